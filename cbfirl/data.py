@@ -1,0 +1,226 @@
+"""Demonstrations, the safe set S_s and the potentially dangerous set S_pd.
+
+Demonstrations are expert rollouts (all episodes in one batch). The safe set is drawn
+from demonstration states (the paper's assumption that demonstrations are safe); the
+potentially dangerous set is built from demonstration frames by moving the agent next to
+one of its three nearest obstacles, as in the paper's code (REFERENCE.md), at an offset
+from the paper's distribution scaled to the env's collision radius r:
+
+    d in {0.01, 0.03, 0.07, 0.1, 0.125, 0.15, 0.2} * r / 0.07,
+    with probabilities (0.3, 0.225, 0.175, 0.1, 0.1, 0.05, 0.05).
+
+Offsets d < r are contacts already and keep the frame's velocity. Offsets d >= r are
+made dangerous by the agent's velocity: it approaches the obstacle head-on so that, at
+constant relative velocity, it is 0.1 r inside contact within ``approach_time`` (MACBF's
+time-to-collision notion of danger); our barrier sees velocities, so it must learn
+these too. Held-out copies of both sets come from held-out expert episodes.
+
+Everything is cached under ``cache_dir / f"{env}-{key}.pt"`` with a key hashed from the
+config, and written atomically (a temporary file renamed into place), so an interrupted
+generation never leaves a file that looks complete.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from cbfirl.envs import BatchedEnv, get_setting, make_env, obstacle_distances, sample_episodes
+from cbfirl.evaluate import rollout
+from cbfirl.expert import Expert, ShieldConfig
+
+DATA_VERSION = 1
+"""Bumped whenever generation changes, so that stale caches are never reused."""
+
+OFFSETS = (0.01, 0.03, 0.07, 0.1, 0.125, 0.15, 0.2)
+OFFSET_PROBS = (0.3, 0.225, 0.175, 0.1, 0.1, 0.05, 0.05)
+REFERENCE_RADIUS = 0.07
+
+
+def default_cache_dir() -> Path:
+    """``$CBFIRL_CACHE`` or ``.cache/cbfirl`` under the working directory."""
+    return Path(os.environ.get("CBFIRL_CACHE", ".cache/cbfirl"))
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """What to generate for one environment; its hash is the cache key."""
+
+    env: str
+    """Environment name."""
+    episodes: int = 200
+    """Expert demonstration episodes."""
+    heldout_episodes: int = 50
+    """Further expert episodes, the source of the held-out state sets."""
+    num_states: int = 1024
+    """Size of each state set (safe and dangerous, training and held out)."""
+    approach_time: float = 1.0
+    """Dangerous approaching states reach contact within this many seconds."""
+    seed: int = 0
+    """Seed of the episodes and of the state-set sampling."""
+    shield: ShieldConfig = field(default_factory=ShieldConfig)
+    """The expert's shield."""
+
+    def key(self) -> str:
+        """Hash of the config and :data:`DATA_VERSION`."""
+        text = json.dumps({"version": DATA_VERSION, **asdict(self)}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass
+class Dataset:
+    """Demonstrations and state sets of one environment.
+
+    Transitions are flattened episode-major: row ``i`` belongs to episode ``episode[i]``
+    at step ``step[i]``; ``states`` and ``next_states`` are full states [M, nx],
+    ``obs`` and ``next_obs`` observations [M, obs_dim], ``actions`` [M, nu].
+    """
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    next_obs: torch.Tensor
+    states: torch.Tensor
+    next_states: torch.Tensor
+    episode: torch.Tensor
+    step: torch.Tensor
+    safe: torch.Tensor
+    dangerous: torch.Tensor
+    safe_heldout: torch.Tensor
+    dangerous_heldout: torch.Tensor
+    metadata: dict
+
+    @property
+    def horizon(self) -> int:
+        """Steps per demonstration episode."""
+        return int(self.step.max()) + 1
+
+
+def expert_rollout(env: BatchedEnv, x0: torch.Tensor, shield: ShieldConfig):
+    """Expert rollout from x0 with states and actions recorded."""
+    return rollout(env, Expert.for_env(env, config=shield), x0, record=True)
+
+
+def dangerous_states(
+    env: BatchedEnv,
+    frames: torch.Tensor,
+    num: int,
+    *,
+    approach_time: float,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """``num`` potentially dangerous full states built from demonstration frames [M, nx].
+
+    See the module docstring for the construction.
+    """
+    system, r = env.system, env.setting.collision_radius
+    robot = system.robot
+    pos, vel = list(robot.position), list(robot.velocity)
+    x = frames[torch.randint(frames.shape[0], (num,), generator=generator)].clone()
+    near = obstacle_distances(system, x).topk(3, largest=False).indices
+    pick = near[torch.arange(num), torch.randint(3, (num,), generator=generator)]
+    z = system.bodies(x)
+    obstacle = z[torch.arange(num), pick + 1]
+
+    probs = torch.tensor(OFFSET_PROBS)
+    d = torch.tensor(OFFSETS)[torch.multinomial(probs, num, True, generator=generator)]
+    d = d * (r / REFERENCE_RADIUS)
+    direction = torch.randn(num, robot.dim, generator=generator)
+    direction = direction / direction.norm(dim=-1, keepdim=True)
+    agent = z[:, 0]
+    agent[:, pos] = obstacle[:, pos] + d[:, None] * direction
+
+    # approaching states: head-on, 0.1 r inside contact by a time ttc <= approach_time
+    approach = d >= r
+    ttc = approach_time * (0.2 + 0.8 * torch.rand(num, generator=generator))
+    speed = (d - 0.9 * r) / ttc
+    head_on = obstacle[:, vel] - speed[:, None] * direction
+    agent[:, vel] = torch.where(approach[:, None], head_on, agent[:, vel])
+    return z.reshape(num, system.nx)
+
+
+def generate(config: DataConfig) -> Dataset:
+    """Generate the dataset of ``config`` (no caching; see :func:`load_or_generate`)."""
+    setting = get_setting(config.env)
+    t0 = time.perf_counter()
+    gen = torch.Generator().manual_seed(config.seed)
+    env = make_env(config.env, num_envs=config.episodes)
+    x0 = sample_episodes(env.system, setting, config.episodes, gen)
+    demo = expert_rollout(env, x0, config.shield)
+    held_env = make_env(config.env, num_envs=config.heldout_episodes)
+    held = expert_rollout(
+        held_env,
+        sample_episodes(env.system, setting, config.heldout_episodes, gen),
+        config.shield,
+    )
+    seconds = time.perf_counter() - t0
+
+    T, E = demo.actions.shape[:2]
+    states = demo.states[:-1].transpose(0, 1).reshape(E * T, -1)
+    next_states = demo.states[1:].transpose(0, 1).reshape(E * T, -1)
+    actions = demo.actions.transpose(0, 1).reshape(E * T, -1)
+    held_states = held.states[:-1].transpose(0, 1).reshape(-1, env.system.nx)
+
+    def sample(frames: torch.Tensor) -> torch.Tensor:
+        return frames[torch.randperm(frames.shape[0], generator=gen)[: config.num_states]]
+
+    kw = {"approach_time": config.approach_time, "generator": gen}
+    m = demo.metrics()
+    return Dataset(
+        obs=env.observe(states),
+        actions=actions,
+        next_obs=env.observe(next_states),
+        states=states,
+        next_states=next_states,
+        episode=torch.arange(E).repeat_interleave(T),
+        step=torch.arange(T).repeat(E),
+        safe=sample(states),
+        dangerous=dangerous_states(env, states, config.num_states, **kw),
+        safe_heldout=sample(held_states),
+        dangerous_heldout=dangerous_states(env, held_states, config.num_states, **kw),
+        metadata={
+            "config": asdict(config),
+            "key": config.key(),
+            "version": DATA_VERSION,
+            "generation_seconds": seconds,
+            "expert_success_rate": m.success_rate,
+            "expert_collision_rate": m.collision_rate,
+            "torch": str(torch.__version__),
+        },
+    )
+
+
+def save_atomic(obj: object, path: Path) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then rename it into place."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def cache_path(config: DataConfig, cache_dir: Path | None = None) -> Path:
+    """Where the dataset of ``config`` is cached."""
+    return (cache_dir or default_cache_dir()) / "data" / f"{config.env}-{config.key()}.pt"
+
+
+def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Dataset:
+    """The dataset of ``config``, from the cache when present, else generated and cached."""
+    path = cache_path(config, cache_dir)
+    if path.exists():
+        return Dataset(**torch.load(path, weights_only=True))
+    data = generate(config)
+    save_atomic(asdict(data), path)
+    return data

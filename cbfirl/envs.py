@@ -1,0 +1,368 @@
+"""Batched moving-obstacle environments: one agent crosses the map while N obstacles move.
+
+Each obstacle is a robot of the agent's model tracking its own goal with the nominal LQR
+controller, so its motion is part of the known drift of the full system
+(:class:`cbfirl.systems.FullSystem`). B episodes are simulated as one tensor; the step is
+the differentiable Euler step of the system. ``make_env`` builds the named settings of
+:data:`ENV_NAMES`; the same settings are registered with gymnasium as
+``cbfirl/Racecar8-v0``, ``cbfirl/Racecar16-v0`` and ``cbfirl/Drone32-v0`` (one episode
+each, numpy in and out).
+
+Observation of the agent (computed from the full state x alone)::
+
+    s = [s_agent - x_ref(goal),                      agent relative to its goal   (n)
+         (s_obs_k - s_agent) * m_k, m_k  for k < K]  K nearest obstacles, sorted  (K (n + 1))
+
+where m_k = 1 when obstacle k is within the observation radius and 0 otherwise (absent
+slots, when N < K, are zero with m_k = 0).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gymnasium
+import numpy as np
+import torch
+
+from cbfirl.systems import FullSystem, make_system
+
+
+@dataclass(frozen=True)
+class EnvSetting:
+    """A named environment setting; every length is in the robot's map units."""
+
+    name: str
+    """Setting name, as in :data:`ENV_NAMES`."""
+    robot: str
+    """Robot model of the agent and the obstacles."""
+    num_obstacles: int
+    """Number of moving obstacles N."""
+    horizon: int
+    """Steps per episode (episodes are truncated there, never terminated)."""
+    collision_radius: float
+    """A contact is an obstacle closer than this to the agent."""
+    success_radius: float
+    """Success is the agent closer than this to its goal at any step."""
+    observation_radius: float
+    """Obstacles farther than this are masked out of the observation."""
+    num_observed: int
+    """K, the number of nearest obstacles in the observation."""
+    map_size: float
+    """Side of the square map in the horizontal plane."""
+    map_height: float = 0.0
+    """Vertical extent of the map (drone only)."""
+    goal_offset: float = 0.5
+    """Goals are the start plus a uniform offset in [-goal_offset, goal_offset] per axis."""
+    min_agent_travel: float = 0.0
+    """The agent's goal is at least this far from its start."""
+    min_obstacle_travel: float = 0.0
+    """Each obstacle's goal is at least this far from its start, so it keeps moving."""
+    start_separation: float = 0.0
+    """Bodies start at least this far apart."""
+    clearance: float = 0.0
+    """No obstacle's goal lies within this distance of the agent's goal."""
+
+
+_SETTINGS = (
+    # MACBF cars: safety radius 0.07, success radius 0.1, observation radius 1.0,
+    # 12 neighbours, map side sqrt(max(1, N / 8)), 100-step episodes.
+    EnvSetting(
+        name="racecar-8",
+        robot="racecar",
+        num_obstacles=8,
+        horizon=100,
+        collision_radius=0.07,
+        success_radius=0.1,
+        observation_radius=1.0,
+        num_observed=12,
+        map_size=1.0,
+        goal_offset=0.5,
+        min_agent_travel=0.5,
+        min_obstacle_travel=0.3,
+        start_separation=0.105,
+        clearance=0.15,
+    ),
+    EnvSetting(
+        name="racecar-16",
+        robot="racecar",
+        num_obstacles=16,
+        horizon=100,
+        collision_radius=0.07,
+        success_radius=0.1,
+        observation_radius=1.0,
+        num_observed=12,
+        map_size=1.1,
+        goal_offset=0.5,
+        min_agent_travel=0.5,
+        min_obstacle_travel=0.3,
+        start_separation=0.105,
+        clearance=0.15,
+    ),
+    # MACBF drones: collision distance 0.6, 8 neighbours, dt 0.05; 400-step episodes as
+    # in the paper. The observation radius is 2.0 rather than MACBF's 1.0: at 1.0 an
+    # obstacle appears only 0.4 outside contact, closer than a drone at 2 m/s can brake.
+    EnvSetting(
+        name="drone-32",
+        robot="drone",
+        num_obstacles=32,
+        horizon=400,
+        collision_radius=0.6,
+        success_radius=0.5,
+        observation_radius=2.0,
+        num_observed=8,
+        map_size=6.0,
+        map_height=2.5,
+        goal_offset=3.0,
+        min_agent_travel=3.0,
+        min_obstacle_travel=2.0,
+        start_separation=0.9,
+        clearance=1.2,
+    ),
+)
+SETTINGS: dict[str, EnvSetting] = {s.name: s for s in _SETTINGS}
+ENV_NAMES: tuple[str, ...] = tuple(SETTINGS)
+
+
+def get_setting(name: str) -> EnvSetting:
+    """Return the named setting, or raise ``ValueError`` naming the valid ones."""
+    if name not in SETTINGS:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    return SETTINGS[name]
+
+
+def observe(system: FullSystem, setting: EnvSetting, x: torch.Tensor) -> torch.Tensor:
+    """Observation s [B, obs_dim] of full states x [B, nx] (see the module docstring)."""
+    robot = system.robot
+    z = system.bodies(x)
+    s = z[..., :, : robot.n]
+    agent, goal = s[..., 0, :], z[..., 0, robot.n :]
+    own = agent - goal @ torch.as_tensor(robot.P.T, dtype=x.dtype)
+    rel = s[..., 1:, :] - agent.unsqueeze(-2)
+    dist = rel[..., list(robot.position)].norm(dim=-1)
+    k = min(setting.num_observed, system.num_obstacles)
+    dist_k, idx = torch.topk(dist, k, dim=-1, largest=False, sorted=True)
+    rel_k = torch.gather(rel, -2, idx.unsqueeze(-1).expand(*idx.shape, robot.n))
+    mask = (dist_k < setting.observation_radius).to(x.dtype).unsqueeze(-1)
+    slots = torch.cat([rel_k * mask, mask], dim=-1)
+    if k < setting.num_observed:
+        pad = slots.new_zeros(*slots.shape[:-2], setting.num_observed - k, robot.n + 1)
+        slots = torch.cat([slots, pad], dim=-2)
+    return torch.cat([own, slots.flatten(-2)], dim=-1)
+
+
+def obstacle_distances(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
+    """Distance [B, N] from the agent to every obstacle."""
+    p = system.positions(x)
+    return (p[..., 1:, :] - p[..., :1, :]).norm(dim=-1)
+
+
+def goal_distance(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
+    """Distance [B] from the agent to its goal."""
+    z = system.bodies(x)[..., 0, :]
+    pos = z[..., list(system.robot.position)]
+    return (pos - z[..., system.robot.n :]).norm(dim=-1)
+
+
+def sample_episodes(
+    system: FullSystem, setting: EnvSetting, num: int, generator: torch.Generator
+) -> torch.Tensor:
+    """Draw ``num`` initial full states [num, nx], all bodies at rest.
+
+    As in MACBF, every body starts uniformly in the map, at least ``start_separation``
+    from every other, and its goal is its start plus a uniform offset in
+    [-goal_offset, goal_offset] per axis, kept inside the map. The agent travels at least
+    ``min_agent_travel`` and every obstacle at least ``min_obstacle_travel``; no obstacle
+    goal lies within ``clearance`` of the agent's goal (an obstacle parked there would
+    make the task infeasible). Rejected bodies are redrawn until all are valid.
+    """
+    robot, n_obs = system.robot, system.num_obstacles
+    L = setting.map_size
+    d = robot.dim
+    extent = torch.tensor([L, L, setting.map_height][:d])
+
+    def uniform(*shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=generator)
+
+    start = uniform(num, n_obs + 1, d) * extent
+    goal = (start + (2 * uniform(num, n_obs + 1, d) - 1) * setting.goal_offset).clamp(
+        torch.zeros(d), extent
+    )
+    min_travel = torch.full((n_obs + 1,), setting.min_obstacle_travel)
+    min_travel[0] = setting.min_agent_travel
+    earlier_or_self = torch.ones(n_obs + 1, n_obs + 1, dtype=torch.bool).triu()
+    while True:
+        # a body too close to an earlier one is redrawn (random sequential addition)
+        gap = (start[:, :, None] - start[:, None, :]).norm(dim=-1)
+        gap = gap.masked_fill(earlier_or_self, math.inf)
+        bad = ((goal - start).norm(dim=-1) < min_travel) | (
+            gap.min(-1).values < setting.start_separation
+        )
+        # the agent's goal must stay free: no obstacle may park on it
+        bad[:, 1:] |= (goal[:, 1:] - goal[:, :1]).norm(dim=-1) < setting.clearance
+        if not bad.any():
+            break
+        k = int(bad.sum())
+        start[bad] = uniform(k, d) * extent
+        goal[bad] = (start[bad] + (2 * uniform(k, d) - 1) * setting.goal_offset).clamp(
+            torch.zeros(d), extent
+        )
+
+    body = torch.zeros(num, system.num_bodies, system.body_dim)
+    body[..., list(robot.position)] = start
+    body[..., robot.n :] = goal
+    return body.reshape(num, system.nx)
+
+
+class BatchedEnv:
+    """B episodes of one setting, simulated as one tensor.
+
+    Parameters
+    ----------
+    setting
+        The environment setting.
+    num_envs
+        Number of episodes B simulated together.
+    seed
+        Seed of the episode generator; :meth:`reset` draws the next B episodes from it.
+    device
+        Torch device of the state.
+    """
+
+    def __init__(
+        self, setting: EnvSetting, *, num_envs: int = 1, seed: int = 0, device: str = "cpu"
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        self.setting = setting
+        self.system = make_system(setting.robot, num_obstacles=setting.num_obstacles)
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        self.obs_dim = self.system.robot.n + setting.num_observed * (self.system.robot.n + 1)
+        self.horizon = setting.horizon
+        self._generator = torch.Generator().manual_seed(seed)
+        self.state: torch.Tensor | None = None
+        self.t = 0
+
+    def __repr__(self) -> str:
+        return f"BatchedEnv({self.setting.name!r}, num_envs={self.num_envs})"
+
+    def observe(self, x: torch.Tensor) -> torch.Tensor:
+        """Observation [B, obs_dim] of full states x [B, nx]."""
+        return observe(self.system, self.setting, x)
+
+    def reset(self, *, seed: int | None = None, state: torch.Tensor | None = None) -> torch.Tensor:
+        """Start B new episodes and return their observations [B, obs_dim].
+
+        ``seed`` reseeds the episode generator first; ``state`` [B, nx] starts from given
+        full states instead of drawing them.
+        """
+        if seed is not None:
+            self._generator.manual_seed(seed)
+        if state is None:
+            state = sample_episodes(self.system, self.setting, self.num_envs, self._generator)
+        elif state.shape != (self.num_envs, self.system.nx):
+            raise ValueError(
+                f"state must have shape ({self.num_envs}, {self.system.nx}), "
+                f"got {tuple(state.shape)}"
+            )
+        self.state = state.to(self.device, torch.float32)
+        self.t = 0
+        # a contact present at the start counts as one event, at the first step
+        self._contact = torch.zeros(self.num_envs, self.system.num_obstacles, dtype=torch.bool)
+        return self.observe(self.state)
+
+    def check_action(self, action: torch.Tensor) -> torch.Tensor:
+        """Validate an action batch and clip it to the input bounds."""
+        expected = (self.num_envs, self.system.nu)
+        if not isinstance(action, torch.Tensor):
+            action = torch.as_tensor(np.asarray(action), dtype=torch.float32)
+        if tuple(action.shape) != expected:
+            raise ValueError(f"action must have shape {expected}, got {tuple(action.shape)}")
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError("action contains NaN or infinite values")
+        return torch.maximum(torch.minimum(action, self.system.u_max), self.system.u_min)
+
+    def step(self, action: torch.Tensor):
+        """Apply ``action`` [B, nu] (clipped to the input bounds) for one step.
+
+        Returns
+        -------
+        obs, reward, terminated, truncated, info
+            ``reward`` is a reference task reward, minus the goal distance times dt
+            minus one per new contact; the learners never use it. ``terminated`` is
+            always False and ``truncated`` becomes True for all episodes at the horizon.
+            ``info`` holds, for this step, ``collision`` (any obstacle in contact),
+            ``contacts`` (contacts that began at this step), ``success`` (agent within
+            the success radius of its goal) and ``min_distance``.
+        """
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        if self.t >= self.horizon:
+            raise RuntimeError(f"episodes ended at the horizon ({self.horizon}); call reset()")
+        u = self.check_action(action)
+        self.state = self.system.step(self.state, u)
+        self.t += 1
+        dist = obstacle_distances(self.system, self.state)
+        contact = dist < self.setting.collision_radius
+        new = (contact & ~self._contact).sum(-1)
+        self._contact = contact
+        goal_dist = goal_distance(self.system, self.state)
+        info = {
+            "collision": contact.any(-1),
+            "contacts": new,
+            "success": goal_dist < self.setting.success_radius,
+            "min_distance": dist.min(-1).values,
+        }
+        reward = -goal_dist * self.system.dt - new
+        terminated = torch.zeros(self.num_envs, dtype=torch.bool)
+        truncated = torch.full((self.num_envs,), self.t >= self.horizon)
+        return self.observe(self.state), reward, terminated, truncated, info
+
+
+def make_env(name: str, *, num_envs: int = 1, seed: int = 0, device: str = "cpu") -> BatchedEnv:
+    """Build the batched environment of a named setting (one of :data:`ENV_NAMES`)."""
+    return BatchedEnv(get_setting(name), num_envs=num_envs, seed=seed, device=device)
+
+
+class GymEnv(gymnasium.Env):
+    """One episode of a setting as a standard gymnasium environment (numpy in and out)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, name: str) -> None:
+        self._env = make_env(name, num_envs=1)
+        system = self._env.system
+        self.observation_space = gymnasium.spaces.Box(
+            -np.inf, np.inf, shape=(self._env.obs_dim,), dtype=np.float32
+        )
+        self.action_space = gymnasium.spaces.Box(
+            system.u_min.numpy(), system.u_max.numpy(), dtype=np.float32
+        )
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode; ``seed`` makes it reproducible."""
+        super().reset(seed=seed)
+        if seed is None:
+            seed = int(self.np_random.integers(2**31))
+        obs = self._env.reset(seed=seed)
+        return obs[0].numpy(), {}
+
+    def step(self, action):
+        """Advance one step with a numpy action of shape (nu,)."""
+        act = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, -1)
+        obs, reward, terminated, truncated, info = self._env.step(act)
+        info = {k: v[0].item() for k, v in info.items()}
+        return obs[0].numpy(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
+
+
+_GYM_IDS = {
+    "racecar-8": "cbfirl/Racecar8-v0",
+    "racecar-16": "cbfirl/Racecar16-v0",
+    "drone-32": "cbfirl/Drone32-v0",
+}
+GYM_IDS: tuple[str, ...] = tuple(_GYM_IDS.values())
+for _name, _id in _GYM_IDS.items():
+    if _id not in gymnasium.registry:
+        gymnasium.register(id=_id, entry_point=GymEnv, kwargs={"name": _name})

@@ -1,0 +1,223 @@
+"""Rollouts and the metrics of every study, defined once.
+
+A *policy* maps full states x [B, nx] to inputs [B, nu]; learned policies observe
+``env.observe(x)`` themselves. Metrics over a set of episodes:
+
+- success rate: fraction of episodes whose agent came within the success radius of its
+  goal at any step;
+- collision rate: fraction of episodes with at least one contact;
+- collisions per episode: contact events (one per contiguous contact with one obstacle)
+  per episode, the paper's "collision rate" column;
+- mean time to goal: seconds until the first success, over the successful episodes.
+
+Command line::
+
+    python -m cbfirl.evaluate --env racecar-8 --policy expert --episodes 500 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import torch
+from tqdm import tqdm
+
+from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env, sample_episodes
+
+Policy = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Summary of a set of episodes (see the module docstring)."""
+
+    episodes: int
+    success_rate: float
+    collision_rate: float
+    collisions_per_episode: float
+    mean_time_to_goal: float
+
+
+@dataclass
+class Rollout:
+    """Per-episode outcomes of :func:`rollout`; tensors have one entry per episode."""
+
+    success: torch.Tensor
+    collided: torch.Tensor
+    contacts: torch.Tensor
+    steps_to_goal: torch.Tensor
+    dt: float
+    states: torch.Tensor | None = None
+    actions: torch.Tensor | None = None
+
+    def metrics(self) -> Metrics:
+        """Summarise the episodes."""
+        return summarize(self)
+
+
+def summarize(r: Rollout) -> Metrics:
+    """The metrics of the module docstring from per-episode outcomes."""
+    reached = r.steps_to_goal[r.success].float()
+    return Metrics(
+        episodes=int(r.success.numel()),
+        success_rate=r.success.float().mean().item(),
+        collision_rate=r.collided.float().mean().item(),
+        collisions_per_episode=r.contacts.float().mean().item(),
+        mean_time_to_goal=(reached.mean().item() * r.dt) if reached.numel() else math.nan,
+    )
+
+
+def initial_states(env_name: str, episodes: int, seed: int) -> torch.Tensor:
+    """The ``episodes`` initial full states of evaluation seed ``seed`` (shared by methods)."""
+    env = make_env(env_name)
+    return sample_episodes(env.system, env.setting, episodes, torch.Generator().manual_seed(seed))
+
+
+def rollout(
+    env: BatchedEnv,
+    policy: Policy,
+    x0: torch.Tensor,
+    *,
+    record: bool = False,
+    progress: bool = False,
+) -> Rollout:
+    """Run ``policy`` from initial states x0 [B, nx] (B = env.num_envs) to the horizon.
+
+    With ``record`` the visited states [T + 1, B, nx] and actions [T, B, nu] are kept.
+    """
+    env.reset(state=x0)
+    b = env.num_envs
+    success = torch.zeros(b, dtype=torch.bool)
+    collided = torch.zeros(b, dtype=torch.bool)
+    contacts = torch.zeros(b, dtype=torch.long)
+    steps_to_goal = torch.full((b,), -1, dtype=torch.long)
+    states, actions = [env.state], []
+    for t in tqdm(range(env.horizon), desc=env.setting.name, disable=not progress, leave=False):
+        u = env.check_action(policy(env.state))
+        _, _, _, _, info = env.step(u)
+        steps_to_goal[info["success"] & ~success] = t + 1
+        success |= info["success"]
+        collided |= info["collision"]
+        contacts += info["contacts"]
+        if record:
+            states.append(env.state)
+            actions.append(u)
+    return Rollout(
+        success=success,
+        collided=collided,
+        contacts=contacts,
+        steps_to_goal=steps_to_goal,
+        dt=env.system.dt,
+        states=torch.stack(states) if record else None,
+        actions=torch.stack(actions) if record else None,
+    )
+
+
+def evaluate(
+    env_name: str,
+    make_policy: Callable[[BatchedEnv], Policy],
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    batch_size: int = 500,
+    progress: bool = False,
+) -> Metrics:
+    """Metrics over ``episodes`` episodes of evaluation seed ``seed``.
+
+    ``make_policy`` builds the policy for each batch of episodes from its env. The
+    episodes do not depend on ``batch_size``.
+    """
+    x0 = initial_states(env_name, episodes, seed)
+    parts = []
+    for chunk in x0.split(batch_size):
+        env = make_env(env_name, num_envs=chunk.shape[0])
+        parts.append(rollout(env, make_policy(env), chunk, progress=progress))
+    return summarize(
+        Rollout(
+            success=torch.cat([p.success for p in parts]),
+            collided=torch.cat([p.collided for p in parts]),
+            contacts=torch.cat([p.contacts for p in parts]),
+            steps_to_goal=torch.cat([p.steps_to_goal for p in parts]),
+            dt=parts[0].dt,
+        )
+    )
+
+
+def policy_factory(name: str) -> Callable[[BatchedEnv], Policy]:
+    """Named policy factory: ``nominal`` (clipped LQR) or ``expert`` (LQR + shield)."""
+    from cbfirl.expert import Expert
+
+    def make(env: BatchedEnv) -> Policy:
+        if name == "nominal":
+            return env.system.nominal
+        if name == "expert":
+            return Expert.for_env(env)
+        raise ValueError(f"unknown policy {name!r}; valid: nominal, expert")
+
+    return make
+
+
+POLICIES = ("nominal", "expert")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns the exit status."""
+    parser = argparse.ArgumentParser(
+        prog="python -m cbfirl.evaluate",
+        description="Evaluate a policy on a moving-obstacle environment and print its "
+        "success rate, collision rate, collisions per episode and mean time to goal.",
+    )
+    parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
+    parser.add_argument(
+        "--policy", required=True, help=f"policy to evaluate: {', '.join(POLICIES)}"
+    )
+    parser.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="evaluation seed; same seed, same episodes"
+    )
+    parser.add_argument(
+        "--batch-size", type=int, default=500, help="episodes simulated at once (default 500)"
+    )
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    args = parser.parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+    if args.env not in ENV_NAMES:
+        return fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
+    if args.policy not in POLICIES:
+        return fail(f"unknown policy {args.policy!r}; valid: {', '.join(POLICIES)}")
+    if args.episodes < 1 or args.batch_size < 1:
+        return fail("--episodes and --batch-size must be positive")
+    if args.seed < 0:
+        return fail(f"--seed must be non-negative, got {args.seed}")
+    torch.set_num_threads(args.threads)
+    m = evaluate(
+        args.env,
+        policy_factory(args.policy),
+        episodes=args.episodes,
+        seed=args.seed,
+        batch_size=args.batch_size,
+        progress=sys.stderr.isatty(),
+    )
+    if args.json:
+        print(json.dumps({"env": args.env, "policy": args.policy, **asdict(m)}))
+    else:
+        print(f"{args.env}  policy={args.policy}  episodes={m.episodes}")
+        print(f"  success rate           {m.success_rate:.3f}")
+        print(f"  collision rate         {m.collision_rate:.3f}")
+        print(f"  collisions per episode {m.collisions_per_episode:.3f}")
+        print(f"  mean time to goal      {m.mean_time_to_goal:.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+import dataclasses
+import os
+
+import pytest
+import torch
+
+from cbfirl import data
+from cbfirl.data import DataConfig, cache_path, load_or_generate
+from cbfirl.envs import make_env, obstacle_distances
+
+SMALL = DataConfig(env="racecar-8", episodes=6, heldout_episodes=3, num_states=128, seed=3)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return load_or_generate(SMALL, tmp_path_factory.mktemp("cache"))
+
+
+def test_shapes_and_boundaries(dataset):
+    env = make_env("racecar-8")
+    m = 6 * env.horizon
+    assert dataset.obs.shape == (m, env.obs_dim)
+    assert dataset.actions.shape == (m, env.system.nu)
+    assert dataset.states.shape == dataset.next_states.shape == (m, env.system.nx)
+    assert dataset.episode.tolist() == [i // env.horizon for i in range(m)]
+    assert dataset.horizon == env.horizon
+    # consecutive rows of an episode chain: next state of step t is the state of step t + 1
+    same = dataset.episode[1:] == dataset.episode[:-1]
+    torch.testing.assert_close(dataset.next_states[:-1][same], dataset.states[1:][same])
+    for name in ("safe", "dangerous", "safe_heldout", "dangerous_heldout"):
+        assert getattr(dataset, name).shape == (128, env.system.nx)
+
+
+def test_transitions_follow_the_dynamics(dataset):
+    sys = make_env("racecar-8").system
+    torch.testing.assert_close(sys.step(dataset.states, dataset.actions), dataset.next_states)
+
+
+def test_dangerous_states_are_contacts_or_approaching(dataset):
+    env = make_env("racecar-8")
+    sys, r = env.system, env.setting.collision_radius
+    for x in (dataset.dangerous, dataset.dangerous_heldout):
+        dist = obstacle_distances(sys, x)
+        z = sys.bodies(x)
+        rel_p = z[:, 1:, :2] - z[:, :1, :2]
+        rel_v = z[:, 1:, 2:4] - z[:, :1, 2:4]
+        # time to contact at constant relative velocity, per obstacle
+        a = (rel_v**2).sum(-1)
+        b = 2 * (rel_p * rel_v).sum(-1)
+        c = (rel_p**2).sum(-1) - r**2
+        disc = b**2 - 4 * a * c
+        ttc = torch.where(disc >= 0, (-b - disc.clamp(min=0).sqrt()) / (2 * a), torch.inf)
+        soon = (ttc >= -1e-5) & (
+            ttc <= SMALL.approach_time + 1e-4
+        )  # offsets at r sit on the boundary
+        assert ((dist < r) | soon).any(-1).all()
+
+
+def test_safe_states_come_from_demonstrations(dataset):
+    sys = make_env("racecar-8").system
+    assert (
+        obstacle_distances(sys, dataset.safe) > make_env("racecar-8").setting.collision_radius
+    ).all()
+    rows = {tuple(r) for r in dataset.states.tolist()}
+    assert all(tuple(r) in rows for r in dataset.safe.tolist())
+
+
+def test_cache_hit_does_not_regenerate(dataset, tmp_path, monkeypatch):
+    path = cache_path(SMALL, tmp_path)
+    first = load_or_generate(SMALL, tmp_path)
+    assert path.exists()
+
+    def boom(config):
+        raise AssertionError("regenerated despite the cache")
+
+    monkeypatch.setattr(data, "generate", boom)
+    again = load_or_generate(SMALL, tmp_path)
+    torch.testing.assert_close(again.dangerous, first.dangerous)
+    torch.testing.assert_close(first.obs, dataset.obs)  # same config, same data
+
+
+def test_key_depends_on_config():
+    assert SMALL.key() != dataclasses.replace(SMALL, seed=4).key()
+    assert SMALL.key() == dataclasses.replace(SMALL).key()
+
+
+def test_interrupted_write_leaves_no_complete_looking_file(tmp_path, monkeypatch):
+    def interrupted(obj, f):
+        f.write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", interrupted)
+    target = tmp_path / "data" / "x.pt"
+    with pytest.raises(KeyboardInterrupt):
+        data.save_atomic({"a": 1}, target)
+    assert not target.exists()
+    assert os.listdir(target.parent) == []

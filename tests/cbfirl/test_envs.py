@@ -1,0 +1,148 @@
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from cbfirl.envs import ENV_NAMES, GYM_IDS, make_env, obstacle_distances
+
+
+def test_env_names():
+    assert ENV_NAMES == ("racecar-8", "racecar-16", "drone-32")
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_shapes(name):
+    env = make_env(name, num_envs=4, seed=0)
+    obs = env.reset()
+    sys = env.system
+    assert obs.shape == (4, env.obs_dim)
+    assert env.state.shape == (4, sys.nx)
+    assert sys.g(env.state).shape == (4, sys.nx, sys.nu)
+    obs, reward, term, trunc, info = env.step(torch.zeros(4, sys.nu))
+    assert obs.shape == (4, env.obs_dim) and reward.shape == (4,)
+    assert term.dtype == trunc.dtype == torch.bool
+    for key in ("collision", "success"):
+        assert info[key].shape == (4,) and info[key].dtype == torch.bool
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_same_seed_same_episodes(name):
+    a = make_env(name, num_envs=3, seed=7).reset()
+    b = make_env(name, num_envs=3, seed=7).reset()
+    c = make_env(name, num_envs=3, seed=8).reset()
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, c)
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_initial_states_are_valid(name):
+    env = make_env(name, num_envs=200, seed=1)
+    env.reset()
+    s = env.setting
+    assert (obstacle_distances(env.system, env.state) >= s.start_separation).all()
+    z = env.system.bodies(env.state)
+    goals = z[..., env.system.robot.n :]
+    assert ((goals[:, 1:] - goals[:, :1]).norm(dim=-1) >= s.clearance).all()
+
+
+def _two_body_env(gap):
+    env = make_env("racecar-8", num_envs=1)
+    env.reset()
+    x = env.state.clone()
+    z = env.system.bodies(x)
+    z[0, :, :4] = 0.0
+    z[0, 1:, 0] = 5.0  # park every obstacle far away, at its goal
+    z[0, 1:, 4] = 5.0
+    z[0, 1:, 5] = 0.0
+    z[0, 1, 0] = gap  # except obstacle 1, at rest at distance `gap` on the x axis
+    z[0, 1, 4] = gap
+    z[0, 0, 4:] = torch.tensor([0.0, 0.0])  # agent goal: where it is
+    env.reset(state=x)
+    return env
+
+
+def test_collision_detected_at_the_radius():
+    r = make_env("racecar-8").setting.collision_radius
+    inside = _two_body_env(r - 1e-3)
+    _, _, _, _, info = inside.step(torch.zeros(1, 2))
+    assert info["collision"].item()
+    outside = _two_body_env(r + 1e-3)
+    _, _, _, _, info = outside.step(torch.zeros(1, 2))
+    assert not info["collision"].item()
+
+
+def test_contact_counted_once_per_contiguous_contact():
+    r = make_env("racecar-8").setting.collision_radius
+    env = _two_body_env(r - 1e-3)
+    counts = [env.step(torch.zeros(1, 2))[4]["contacts"].item() for _ in range(5)]
+    assert counts == [1, 0, 0, 0, 0]
+
+
+def test_success_at_goal():
+    env = _two_body_env(1.0)
+    _, _, _, _, info = env.step(torch.zeros(1, 2))
+    assert info["success"].item()
+
+
+def test_truncated_at_horizon_and_step_after_raises():
+    env = make_env("racecar-8", num_envs=2)
+    env.reset()
+    for t in range(env.horizon):
+        _, _, term, trunc, _ = env.step(torch.zeros(2, 2))
+        assert not term.any()
+        assert trunc.all() == (t == env.horizon - 1)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(torch.zeros(2, 2))
+
+
+def test_observation_sorted_and_masked():
+    env = make_env("racecar-16", num_envs=50, seed=3)
+    obs = env.reset()
+    n = env.system.robot.n
+    slots = obs[:, n:].reshape(50, env.setting.num_observed, n + 1)
+    mask = slots[..., -1]
+    dist = slots[..., :2].norm(dim=-1)
+    assert ((dist <= env.setting.observation_radius) | (mask == 0)).all()
+    visible = torch.where(mask > 0, dist, torch.inf)
+    assert (visible[:, 1:] >= visible[:, :-1]).all()
+
+
+def test_unknown_env_names_the_valid_ones():
+    with pytest.raises(ValueError, match="racecar-8, racecar-16, drone-32"):
+        make_env("racecar-4")
+
+
+def test_wrong_action_shape_raises():
+    env = make_env("racecar-8", num_envs=2)
+    env.reset()
+    with pytest.raises(ValueError, match=r"shape \(2, 2\)"):
+        env.step(torch.zeros(2, 3))
+
+
+def test_nan_action_raises_and_state_is_untouched():
+    env = make_env("racecar-8", num_envs=2)
+    env.reset()
+    before = env.state.clone()
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(torch.tensor([[0.0, float("nan")], [0.0, 0.0]]))
+    torch.testing.assert_close(env.state, before)
+
+
+def test_actions_are_clipped_to_bounds():
+    env = make_env("racecar-8", num_envs=1)
+    env.reset()
+    x0 = env.state.clone()
+    env.step(torch.tensor([[100.0, -100.0]]))
+    dv = (env.state - x0)[0, 2:4] / env.system.dt
+    torch.testing.assert_close(dv, torch.tensor([2.0, -2.0]))
+
+
+@pytest.mark.parametrize("gym_id", GYM_IDS)
+def test_gymnasium_check_env(gym_id):
+    env = gymnasium.make(gym_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.dtype == np.float32
+    obs2, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(obs, obs2)
