@@ -121,7 +121,7 @@ def dangerous_states(
     """
     system, r = env.system, env.setting.collision_radius
     robot = system.robot
-    pos, vel = list(robot.position), list(robot.velocity)
+    pos, vel = robot.pos, robot.vel
     x = frames[torch.randint(frames.shape[0], (num,), generator=generator)].clone()
     near = obstacle_distances(system, x).topk(3, largest=False).indices
     pick = near[torch.arange(num), torch.randint(3, (num,), generator=generator)]

@@ -132,37 +132,45 @@ def get_setting(name: str) -> EnvSetting:
     return SETTINGS[name]
 
 
-def observe(system: FullSystem, setting: EnvSetting, x: torch.Tensor) -> torch.Tensor:
-    """Observation s [B, obs_dim] of full states x [B, nx] (see the module docstring)."""
-    robot = system.robot
+def observe(
+    system: FullSystem, setting: EnvSetting, x: torch.Tensor, sq_dist: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Observation s [B, obs_dim] of full states x [B, nx] (see the module docstring).
+
+    ``sq_dist`` [B, N], the squared agent-obstacle distances, saves recomputing them.
+    """
+    n = system.robot.n
     z = system.bodies(x)
-    s = z[..., :, : robot.n]
-    agent, goal = s[..., 0, :], z[..., 0, robot.n :]
-    own = agent - goal @ torch.as_tensor(robot.P.T, dtype=x.dtype)
-    rel = s[..., 1:, :] - agent.unsqueeze(-2)
-    dist = rel[..., list(robot.position)].norm(dim=-1)
+    agent = z[..., 0, :n]
+    own = system.agent_error(x)
+    if sq_dist is None:
+        sq_dist = squared_distances(system, x)
     k = min(setting.num_observed, system.num_obstacles)
-    dist_k, idx = torch.topk(dist, k, dim=-1, largest=False, sorted=True)
-    rel_k = torch.gather(rel, -2, idx.unsqueeze(-1).expand(*idx.shape, robot.n))
-    mask = (dist_k < setting.observation_radius).to(x.dtype).unsqueeze(-1)
-    slots = torch.cat([rel_k * mask, mask], dim=-1)
+    nearest, order = torch.sort(sq_dist, dim=-1)
+    nearest, order = nearest[..., :k], order[..., :k]
+    rows = order.unsqueeze(-1).expand(*order.shape, n)
+    rel = torch.gather(z[..., 1:, :n], -2, rows) - agent.unsqueeze(-2)
+    mask = (nearest < setting.observation_radius**2).to(x.dtype).unsqueeze(-1)
+    slots = torch.cat([rel * mask, mask], dim=-1)
     if k < setting.num_observed:
-        pad = slots.new_zeros(*slots.shape[:-2], setting.num_observed - k, robot.n + 1)
+        pad = slots.new_zeros(*slots.shape[:-2], setting.num_observed - k, n + 1)
         slots = torch.cat([slots, pad], dim=-2)
     return torch.cat([own, slots.flatten(-2)], dim=-1)
 
 
+def squared_distances(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
+    """Squared distance [B, N] from the agent to every obstacle."""
+    z = system.bodies(x)
+    total = None
+    for i in system.robot.position:  # per coordinate: ~2x faster than a reduction over 2-3
+        d = z[..., 1:, i] - z[..., :1, i]
+        total = d * d if total is None else total + d * d
+    return total
+
+
 def obstacle_distances(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
     """Distance [B, N] from the agent to every obstacle."""
-    p = system.positions(x)
-    return (p[..., 1:, :] - p[..., :1, :]).norm(dim=-1)
-
-
-def goal_distance(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
-    """Distance [B] from the agent to its goal."""
-    z = system.bodies(x)[..., 0, :]
-    pos = z[..., list(system.robot.position)]
-    return (pos - z[..., system.robot.n :]).norm(dim=-1)
+    return squared_distances(system, x).sqrt()
 
 
 def sample_episodes(
@@ -210,7 +218,7 @@ def sample_episodes(
         )
 
     body = torch.zeros(num, system.num_bodies, system.body_dim)
-    body[..., list(robot.position)] = start
+    body[..., robot.pos] = start
     body[..., robot.n :] = goal
     return body.reshape(num, system.nx)
 
@@ -248,9 +256,9 @@ class BatchedEnv:
     def __repr__(self) -> str:
         return f"BatchedEnv({self.setting.name!r}, num_envs={self.num_envs})"
 
-    def observe(self, x: torch.Tensor) -> torch.Tensor:
+    def observe(self, x: torch.Tensor, sq_dist: torch.Tensor | None = None) -> torch.Tensor:
         """Observation [B, obs_dim] of full states x [B, nx]."""
-        return observe(self.system, self.setting, x)
+        return observe(self.system, self.setting, x, sq_dist)
 
     def reset(self, *, seed: int | None = None, state: torch.Tensor | None = None) -> torch.Tensor:
         """Start B new episodes and return their observations [B, obs_dim].
@@ -295,7 +303,7 @@ class BatchedEnv:
             always False and ``truncated`` becomes True for all episodes at the horizon.
             ``info`` holds, for this step, ``collision`` (any obstacle in contact),
             ``contacts`` (contacts that began at this step), ``success`` (agent within
-            the success radius of its goal) and ``min_distance``.
+            the success radius of its goal).
         """
         if self.state is None:
             raise RuntimeError("call reset() before step()")
@@ -304,21 +312,21 @@ class BatchedEnv:
         u = self.check_action(action)
         self.state = self.system.step(self.state, u)
         self.t += 1
-        dist = obstacle_distances(self.system, self.state)
-        contact = dist < self.setting.collision_radius
+        sq_dist = squared_distances(self.system, self.state)
+        contact = sq_dist < self.setting.collision_radius**2
         new = (contact & ~self._contact).sum(-1)
         self._contact = contact
-        goal_dist = goal_distance(self.system, self.state)
+        obs = self.observe(self.state, sq_dist)
+        goal_dist = obs[:, self.system.robot.pos].norm(dim=-1)  # the agent's own slot
         info = {
             "collision": contact.any(-1),
             "contacts": new,
             "success": goal_dist < self.setting.success_radius,
-            "min_distance": dist.min(-1).values,
         }
         reward = -goal_dist * self.system.dt - new
         terminated = torch.zeros(self.num_envs, dtype=torch.bool)
         truncated = torch.full((self.num_envs,), self.t >= self.horizon)
-        return self.observe(self.state), reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, info
 
 
 def make_env(name: str, *, num_envs: int = 1, seed: int = 0, device: str = "cpu") -> BatchedEnv:

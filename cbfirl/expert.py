@@ -108,7 +108,7 @@ class Expert:
         self, x: torch.Tensor, u_first: torch.Tensor, obstacles: torch.Tensor
     ) -> torch.Tensor:
         """Predicted minimum distance [B, C] to any obstacle for candidate inputs [B, C, nu]."""
-        agent, pos = self.agent, list(self.system.robot.position)
+        agent, pos = self.agent, self.system.robot.pos
         za = x[:, None, : self.system.body_dim].expand(-1, u_first.shape[1], -1)
         nearest = torch.full(u_first.shape[:2], math.inf)
         for t in range(self.horizon):

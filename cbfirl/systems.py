@@ -76,6 +76,21 @@ class Robot:
         """Dimension of the workspace (2 for the racecar, 3 for the drone)."""
         return len(self.position)
 
+    def __post_init__(self) -> None:
+        for idx in (self.position, self.velocity):
+            if list(idx) != list(range(idx[0], idx[0] + len(idx))):
+                raise ValueError(f"{self.name}: position and velocity must be contiguous")
+
+    @property
+    def pos(self) -> slice:
+        """Slice of the position components of the state."""
+        return slice(self.position[0], self.position[0] + self.dim)
+
+    @property
+    def vel(self) -> slice:
+        """Slice of the velocity components of the state."""
+        return slice(self.velocity[0], self.velocity[0] + self.dim)
+
     @cached_property
     def K(self) -> np.ndarray:
         """Nominal LQR gain: u = K (x_ref - x) minimises the integral of x'Qx + u'Ru."""
@@ -88,6 +103,32 @@ class Robot:
         p = np.zeros((self.n, self.dim))
         p[list(self.position), range(self.dim)] = 1.0
         return p
+
+
+class _RowsTimesConstant(torch.autograd.Function):
+    """z @ m for a float32 CPU tensor z [R, k] and a constant matrix m [k, j].
+
+    The per-body products of the dynamics are tall and thin (R = B (N + 1) rows, 6-11
+    columns); NumPy's BLAS runs them 5-10x faster than torch's CPU matmul does (see
+    BENCHMARKS.md), so the forward and backward products go through NumPy. The backward
+    is itself this function, so the step stays differentiable to any order.
+    """
+
+    @staticmethod
+    def forward(ctx, z: torch.Tensor, m: np.ndarray) -> torch.Tensor:
+        ctx.m = m
+        return torch.from_numpy(z.detach().numpy() @ m)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        return _RowsTimesConstant.apply(grad, np.ascontiguousarray(ctx.m.T)), None
+
+
+def rows_times(z: torch.Tensor, m: np.ndarray, m_torch: torch.Tensor) -> torch.Tensor:
+    """z [R, k] @ m [k, j] for a constant m given in NumPy and torch form."""
+    if z.device.type == "cpu" and z.dtype == torch.float32:
+        return _RowsTimesConstant.apply(z, m)
+    return z @ m_torch.to(z)
 
 
 def _racecar() -> Robot:
@@ -168,10 +209,17 @@ class FullSystem:
         self.G_agent = np.vstack([robot.B, np.zeros((d, m))])
         self.u_max = torch.tensor(robot.u_max, dtype=torch.float32)
         self.u_min = -self.u_max
-        # torch forms of the same coefficients, transposed for row-vector batches.
-        self._fa = torch.tensor(self.F_agent.T, dtype=torch.float32)
-        self._fo = torch.tensor(self.F_obstacle.T, dtype=torch.float32)
+        # torch forms of the same coefficients. Every body is first moved as an obstacle,
+        # in one product over all bodies, then the agent's rows are corrected.
+        self._fo_np = np.ascontiguousarray(self.F_obstacle.T, dtype=np.float32)
+        self._fo = torch.from_numpy(self._fo_np)
+        step_o = np.eye(self.body_dim) + self.dt * self.F_obstacle
+        self._step_o_np = np.ascontiguousarray(step_o.T, dtype=np.float32)
+        self._step_o = torch.from_numpy(self._step_o_np)
+        self._fa_minus_fo = torch.tensor((self.F_agent - self.F_obstacle).T, dtype=torch.float32)
         self._ga = torch.tensor(self.G_agent.T, dtype=torch.float32)
+        self._reference = torch.tensor(robot.P.T, dtype=torch.float32)
+        self._k = torch.tensor(robot.K.T, dtype=torch.float32)
 
     def __repr__(self) -> str:
         return f"FullSystem({self.robot.name}, num_obstacles={self.num_obstacles}, nx={self.nx})"
@@ -183,9 +231,10 @@ class FullSystem:
 
     def f(self, x: torch.Tensor) -> torch.Tensor:
         """Drift f(x) [B, nx] of x' = f(x) + g(x) u."""
-        z = self.bodies(x)
-        dz = torch.cat([z[..., :1, :] @ self._fa, z[..., 1:, :] @ self._fo], dim=-2)
-        return dz.reshape(x.shape)
+        nb = self.body_dim
+        dz = rows_times(x.reshape(-1, nb), self._fo_np, self._fo).reshape(x.shape)
+        dz[..., :nb] += x[..., :nb] @ self._fa_minus_fo
+        return dz
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Input matrix g(x) [B, nx, nu] (constant: only the agent's rows are non-zero)."""
@@ -195,22 +244,23 @@ class FullSystem:
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Euler step x + dt (f(x) + g(x) u); differentiable in x and u."""
-        dx = self.f(x)
-        agent = dx[..., : self.body_dim] + u @ self._ga
-        return x + self.dt * torch.cat([agent, dx[..., self.body_dim :]], dim=-1)
+        nb = self.body_dim
+        nxt = rows_times(x.reshape(-1, nb), self._step_o_np, self._step_o).reshape(x.shape)
+        nxt[..., :nb] += self.dt * (x[..., :nb] @ self._fa_minus_fo + u @ self._ga)
+        return nxt
 
     def positions(self, x: torch.Tensor) -> torch.Tensor:
         """Positions of all bodies [B, N + 1, dim]; index 0 is the agent."""
-        return self.bodies(x)[..., list(self.robot.position)]
+        return self.bodies(x)[..., self.robot.pos]
+
+    def agent_error(self, x: torch.Tensor) -> torch.Tensor:
+        """The agent's state relative to its reference (its goal, at rest) [B, n]."""
+        z = self.bodies(x)[..., 0, :]
+        return z[..., : self.robot.n] - z[..., self.robot.n :] @ self._reference
 
     def nominal(self, x: torch.Tensor) -> torch.Tensor:
-        """The agent's nominal LQR command K (x_ref - s), clipped to the input bounds."""
-        z = self.bodies(x)[..., 0, :]
-        robot = self.robot
-        s, goal = z[..., : robot.n], z[..., robot.n :]
-        k = torch.tensor(robot.K.T, dtype=x.dtype)
-        p = torch.tensor(robot.P.T, dtype=x.dtype)
-        u = (goal @ p - s) @ k
+        """The agent's nominal LQR command -K (s - x_ref), clipped to the input bounds."""
+        u = -self.agent_error(x) @ self._k
         return torch.maximum(torch.minimum(u, self.u_max), self.u_min)
 
     # ---- CasADi form ------------------------------------------------------------------

@@ -1,0 +1,128 @@
+"""Environment throughput: the batched torch env against a per-episode NumPy loop.
+
+The NumPy loop simulates one episode at a time with the same coefficients, the way the
+reference implementation steps its environments (one state array per episode, a Python
+loop over episodes). Throughput is agent-steps per second, the median of ``--repeats``
+timed runs, with one torch thread.
+
+    python -m studies.env_benchmark [--envs ...] [--batch-sizes 1 64 1024] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
+
+
+def torch_steps_per_second(env: BatchedEnv, steps: int) -> float:
+    """Agent-steps per second of ``env.step`` over ``steps`` steps with random inputs."""
+    gen = torch.Generator().manual_seed(0)
+    actions = (torch.rand(steps, env.num_envs, env.system.nu, generator=gen) * 2 - 1) * 0.5
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for t in range(steps):
+        env.step(actions[t])
+    return steps * env.num_envs / (time.perf_counter() - t0)
+
+
+class NumpyEpisode:
+    """One episode of the same env in NumPy, stepped one agent at a time."""
+
+    def __init__(self, env: BatchedEnv, x0: np.ndarray) -> None:
+        sys_, s = env.system, env.setting
+        self.fa, self.fo, self.ga = sys_.F_agent, sys_.F_obstacle, sys_.G_agent
+        self.dt, self.n = sys_.dt, sys_.robot.n
+        self.pos = list(sys_.robot.position)
+        self.p_ref = sys_.robot.P
+        self.r, self.k, self.r_obs = s.collision_radius, s.num_observed, s.observation_radius
+        self.u_max = sys_.robot.u_max
+        self.z = x0.reshape(sys_.num_bodies, sys_.body_dim).copy()
+        self.contact = np.zeros(sys_.num_obstacles, dtype=bool)
+
+    def step(self, u: np.ndarray):
+        u = np.clip(u, -self.u_max, self.u_max)
+        z = self.z
+        dz = np.empty_like(z)
+        dz[0] = self.fa @ z[0] + self.ga @ u
+        for i in range(1, z.shape[0]):  # obstacles, one by one
+            dz[i] = self.fo @ z[i]
+        self.z = z = z + self.dt * dz
+        s = z[:, : self.n]
+        rel = s[1:] - s[0]
+        dist = np.linalg.norm(rel[:, self.pos], axis=1)
+        order = np.argsort(dist)[: self.k]
+        slots = np.zeros((self.k, self.n + 1))
+        for j, i in enumerate(order):
+            if dist[i] < self.r_obs:
+                slots[j, : self.n], slots[j, -1] = rel[i], 1.0
+        obs = np.concatenate([s[0] - self.p_ref @ z[0, self.n :], slots.ravel()])
+        contact = dist < self.r
+        new = int((contact & ~self.contact).sum())
+        self.contact = contact
+        return obs, new
+
+
+def numpy_steps_per_second(env: BatchedEnv, steps: int, episodes: int) -> float:
+    """Agent-steps per second of the per-episode NumPy loop."""
+    env.reset(seed=0)
+    x0 = env.state[:episodes].numpy()
+    rng = np.random.default_rng(0)
+    actions = (rng.random((episodes, steps, env.system.nu)) * 2 - 1) * 0.5
+    t0 = time.perf_counter()
+    for e in range(episodes):
+        ep = NumpyEpisode(env, x0[e])
+        for t in range(steps):
+            ep.step(actions[e, t])
+    return steps * episodes / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(
+        prog="python -m studies.env_benchmark",
+        description="Agent-steps per second of the batched torch envs against a "
+        "per-episode NumPy loop of the same dynamics (one thread).",
+    )
+    parser.add_argument("--envs", nargs="+", default=list(ENV_NAMES), choices=ENV_NAMES,
+                        help="environments to time (default: all)")
+    parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 64, 1024],
+                        help="episodes per batch for the torch env (default: 1 64 1024)")
+    parser.add_argument("--steps", type=int, default=100, help="steps per timed run")
+    parser.add_argument("--repeats", type=int, default=5, help="timed runs; the median counts")
+    parser.add_argument("--json", action="store_true", help="print JSON rows")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    rows = []
+    for name in args.envs:
+        ref_env = make_env(name, num_envs=8)
+        base = statistics.median(
+            numpy_steps_per_second(ref_env, args.steps, 8) for _ in range(args.repeats)
+        )
+        row = {"env": name, "numpy_loop": base}
+        for b in args.batch_sizes:
+            env = make_env(name, num_envs=b)
+            row[f"torch_B{b}"] = statistics.median(
+                torch_steps_per_second(env, args.steps) for _ in range(args.repeats)
+            )
+        rows.append(row)
+        if not args.json:
+            cells = "  ".join(
+                f"B={b}: {row[f'torch_B{b}']:.3g} ({row[f'torch_B{b}'] / base:.1f}x)"
+                for b in args.batch_sizes
+            )
+            print(f"{name:11s} numpy loop: {base:.3g}  torch {cells}  agent-steps/s")
+    if args.json:
+        print(json.dumps(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
