@@ -125,7 +125,7 @@ class _RowsTimesConstant(torch.autograd.Function):
 
 
 def rows_times(z: torch.Tensor, m: np.ndarray, m_torch: torch.Tensor) -> torch.Tensor:
-    """z [R, k] @ m [k, j] for a constant m given in NumPy and torch form."""
+    """Z [R, k] @ m [k, j] for a constant m given in NumPy and torch form."""
     if z.device.type == "cpu" and z.dtype == torch.float32:
         return _RowsTimesConstant.apply(z, m)
     return z @ m_torch.to(z)

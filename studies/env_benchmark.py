@@ -48,6 +48,7 @@ class NumpyEpisode:
         self.contact = np.zeros(sys_.num_obstacles, dtype=bool)
 
     def step(self, u: np.ndarray):
+        """Advance one step; returns the observation and the number of new contacts."""
         u = np.clip(u, -self.u_max, self.u_max)
         z = self.z
         dz = np.empty_like(z)
@@ -91,10 +92,20 @@ def main(argv: list[str] | None = None) -> int:
         description="Agent-steps per second of the batched torch envs against a "
         "per-episode NumPy loop of the same dynamics (one thread).",
     )
-    parser.add_argument("--envs", nargs="+", default=list(ENV_NAMES), choices=ENV_NAMES,
-                        help="environments to time (default: all)")
-    parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 64, 1024],
-                        help="episodes per batch for the torch env (default: 1 64 1024)")
+    parser.add_argument(
+        "--envs",
+        nargs="+",
+        default=list(ENV_NAMES),
+        choices=ENV_NAMES,
+        help="environments to time (default: all)",
+    )
+    parser.add_argument(
+        "--batch-sizes",
+        nargs="+",
+        type=int,
+        default=[1, 64, 1024],
+        help="episodes per batch for the torch env (default: 1 64 1024)",
+    )
     parser.add_argument("--steps", type=int, default=100, help="steps per timed run")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs; the median counts")
     parser.add_argument("--json", action="store_true", help="print JSON rows")
