@@ -224,3 +224,63 @@ def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Datas
     data = generate(config)
     save_atomic(asdict(data), path)
     return data
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point: generate (or find cached) datasets and report them."""
+    import argparse
+    import sys
+
+    from cbfirl.envs import ENV_NAMES
+
+    parser = argparse.ArgumentParser(
+        prog="python -m cbfirl.data",
+        description="Generate the expert demonstrations and the safe and potentially "
+        "dangerous state sets of each env, or report them from the cache.",
+    )
+    parser.add_argument(
+        "--envs",
+        nargs="+",
+        default=list(ENV_NAMES),
+        metavar="ENV",
+        help=f"environments (default: all of {', '.join(ENV_NAMES)})",
+    )
+    parser.add_argument(
+        "--episodes",
+        type=int,
+        default=DataConfig.episodes,
+        help="demonstration episodes (default %(default)s)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="data seed (default 0)")
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="cache folder (default $CBFIRL_CACHE or .cache/cbfirl)",
+    )
+    args = parser.parse_args(argv)
+    bad = [e for e in args.envs if e not in ENV_NAMES]
+    if bad:
+        print(f"error: unknown env {bad[0]!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)
+        return 2
+    if args.episodes < 1 or args.seed < 0:
+        print("error: --episodes must be positive and --seed non-negative", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    for env in args.envs:
+        config = DataConfig(env=env, episodes=args.episodes, seed=args.seed)
+        cached = cache_path(config, args.cache_dir).exists()
+        data = load_or_generate(config, args.cache_dir)
+        meta = data.metadata
+        print(
+            f"{env}: {data.actions.shape[0]} transitions, "
+            f"{'cached' if cached else 'generated'} in {meta['generation_seconds']:.1f} s "
+            f"(expert success {meta['expert_success_rate']:.3f}, "
+            f"collisions {meta['expert_collision_rate']:.3f}) -> "
+            f"{cache_path(config, args.cache_dir)}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,189 @@
+"""The learned control barrier function h_w and its barrier loss (the paper's eq. 3).
+
+One network is shared by all obstacles and sees one agent-obstacle pair at a time, in
+relative coordinates (obstacle minus agent), scaled to the robot:
+
+    phi_k = [dp_k / r, dv_k / v_ref, da_k / u_max, (|dp_k| - r) / r]
+
+where r is the collision radius, v_ref = sqrt(2 u_max r) (a speed that takes about r
+to brake from) and da are the remaining state components (the drone's tilt terms). The
+velocities must be there: for acceleration-controlled robots h(p) alone has L_g h = 0.
+Then h_k(x) = MLP(phi_k) per obstacle, and h(x) = min_k h_k(x).
+
+Deliberate differences from the paper's network (kernel-1 conv 64-128-64-1, ReLU, on
+positions only): tanh activations, so that h is smooth and its Lie derivatives, which
+the QP filter uses, are continuous; two hidden layers of 64, which keeps the exact Lie
+derivatives of 16 obstacles inside the filter's time budget.
+
+Barrier loss over the safe set S_s and the potentially dangerous set S_pd, with margin
+gamma on both sides (the paper's eq. 3 plus margins):
+
+    L_barrier = mean_{S_s} max(gamma - h(s), 0) + mean_{S_pd} max(h(s) + gamma, 0)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from cbfirl.systems import FullSystem
+
+
+class Barrier(nn.Module):
+    """h_w(x): one value per obstacle, from a network shared by all obstacles.
+
+    Parameters
+    ----------
+    system
+        The full system; sizes the network and supplies the scales.
+    collision_radius
+        The env's collision radius r (feature scale and distance offset).
+    hidden
+        Hidden layer widths.
+    """
+
+    def __init__(
+        self,
+        system: FullSystem,
+        *,
+        collision_radius: float | None = None,
+        hidden: tuple[int, ...] = (64, 64),
+    ) -> None:
+        super().__init__()
+        robot = system.robot
+        if collision_radius is None:
+            from cbfirl.envs import SETTINGS
+
+            radii = {s.collision_radius for s in SETTINGS.values() if s.robot == robot.name}
+            collision_radius = radii.pop() if len(radii) == 1 else 1.0
+        self.system = system
+        self.collision_radius = float(collision_radius)
+        self.hidden = tuple(hidden)
+        u_max = float(robot.u_max.max())
+        v_ref = math.sqrt(2 * u_max * self.collision_radius)
+        scale = torch.full((robot.n,), 1.0 / u_max)
+        scale[robot.pos] = 1.0 / self.collision_radius
+        scale[robot.vel] = 1.0 / v_ref
+        self.register_buffer("scale", scale)
+        layers: list[nn.Module] = []
+        width = robot.n + 1
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.Tanh()]
+            width = h
+        layers.append(nn.Linear(width, 1))
+        self.net = nn.Sequential(*layers)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-obstacle features phi [B, N, n + 1] of full states x [B, nx]."""
+        robot = self.system.robot
+        z = self.system.bodies(x)[..., : robot.n]
+        rel = z[..., 1:, :] - z[..., :1, :]
+        dist = (rel[..., robot.pos].square().sum(-1, keepdim=True) + 1e-12).sqrt()
+        r = self.collision_radius
+        return torch.cat([rel * self.scale, (dist - r) / r], dim=-1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """h [B, N] of full states x [B, nx], one value per obstacle."""
+        return self.net(self.features(x)).squeeze(-1)
+
+    def h(self, x: torch.Tensor) -> torch.Tensor:
+        """h(s) = min over obstacles [B]."""
+        return self(x).min(-1).values
+
+
+@dataclass(frozen=True)
+class BarrierConfig:
+    """Training of the barrier on S_s and S_pd."""
+
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths."""
+    margin: float = 0.05
+    """gamma: safe states are pushed to h >= gamma, dangerous ones to h <= -gamma."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    steps: int = 3000
+    """Gradient steps."""
+    batch_size: int = 512
+    """States of each set per step."""
+    seed: int = 0
+    """Seed of the initialisation and the batches."""
+
+
+def barrier_loss(barrier: Barrier, safe: torch.Tensor, dangerous: torch.Tensor, margin: float):
+    """L_barrier of the module docstring on full-state batches of S_s and S_pd."""
+    loss_safe = torch.relu(margin - barrier.h(safe)).mean()
+    loss_dangerous = torch.relu(barrier.h(dangerous) + margin).mean()
+    return loss_safe + loss_dangerous
+
+
+@torch.no_grad()
+def satisfaction(barrier: Barrier, safe: torch.Tensor, dangerous: torch.Tensor) -> dict:
+    """R1 (h >= 0 on safe states) and R2' (h < 0 on dangerous states) satisfaction rates."""
+    return {
+        "r1_safe": (barrier.h(safe) >= 0).float().mean().item(),
+        "r2_dangerous": (barrier.h(dangerous) < 0).float().mean().item(),
+    }
+
+
+def train_barrier(
+    system: FullSystem,
+    collision_radius: float,
+    safe: torch.Tensor,
+    dangerous: torch.Tensor,
+    *,
+    config: BarrierConfig | None = None,
+    progress: bool = False,
+) -> Barrier:
+    """Fit a :class:`Barrier` to safe and dangerous full states by minimising L_barrier."""
+    config = config or BarrierConfig()
+    gen = torch.Generator().manual_seed(config.seed)
+    torch.manual_seed(config.seed)
+    barrier = Barrier(system, collision_radius=collision_radius, hidden=config.hidden)
+    opt = torch.optim.Adam(barrier.parameters(), lr=config.lr)
+    bar = tqdm(range(config.steps), desc="barrier", disable=not progress, leave=False)
+    for _ in bar:
+        i = torch.randint(safe.shape[0], (config.batch_size,), generator=gen)
+        j = torch.randint(dangerous.shape[0], (config.batch_size,), generator=gen)
+        loss = barrier_loss(barrier, safe[i], dangerous[j], config.margin)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
+    return barrier.eval()
+
+
+def save_barrier(barrier: Barrier, path: Path, *, env: str, extra: dict | None = None) -> None:
+    """Write a barrier checkpoint atomically (weights, env, sizes, and ``extra``)."""
+    from cbfirl.data import save_atomic
+
+    save_atomic(
+        {
+            "kind": "barrier",
+            "env": env,
+            "hidden": list(barrier.hidden),
+            "collision_radius": barrier.collision_radius,
+            "state_dict": barrier.state_dict(),
+            **(extra or {}),
+        },
+        Path(path),
+    )
+
+
+def load_barrier(path: Path) -> tuple[Barrier, str]:
+    """Load a barrier checkpoint; returns the barrier and its env name."""
+    from cbfirl.envs import make_env
+
+    ckpt = torch.load(Path(path), weights_only=True)
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != "barrier":
+        raise ValueError(f"{path} is not a barrier checkpoint")
+    env = make_env(ckpt["env"])
+    barrier = Barrier(
+        env.system, collision_radius=ckpt["collision_radius"], hidden=tuple(ckpt["hidden"])
+    )
+    barrier.load_state_dict(ckpt["state_dict"])
+    return barrier.eval(), ckpt["env"]
