@@ -1,0 +1,177 @@
+"""CasADi models of the full systems and exact Lie derivatives of a learned barrier.
+
+The drift and input matrix come from the same coefficients as the torch form
+(:meth:`cbfirl.systems.FullSystem.f_casadi`). A trained :class:`cbfirl.barrier.Barrier`
+is embedded from its torch weights, and CasADi's algorithmic differentiation gives, for
+every obstacle k,
+
+    L_f h_k(x) = dh_k/dx . f(x),        L_g h_k(x) = dh_k/dx . g(x),
+
+exactly (never by finite differences). h_k depends on x only through the agent and
+obstacle k, so the fast form is one agent-obstacle function, differentiated once and
+mapped over the N obstacles; ``method="full"`` differentiates the stacked h(x) in the
+full state instead and serves as the reference. With ``compiled=True`` (the default when
+a C compiler is on PATH) the function is generated as C, compiled with ``-O3`` and
+loaded back, cached by the hash of its source.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.systems import FullSystem
+
+
+def barrier_expression(barrier: Barrier, z_agent, z_obstacle):
+    """h of agent-obstacle pairs as a CasADi expression, from the torch weights.
+
+    ``z_agent`` and ``z_obstacle`` are [nb, M] (one pair per column, SX or MX); the
+    result is [1, M]. In MX each layer stays one dense matrix product over all pairs.
+    """
+    robot = barrier.system.robot
+    n, r = robot.n, barrier.collision_radius
+    m = z_agent.shape[1]
+    rel = z_obstacle[:n, :] - z_agent[:n, :]
+    p = rel[robot.pos.start : robot.pos.stop, :]
+    dist = ca.sqrt(ca.sum1(p * p) + 1e-12)
+    scale = ca.DM(barrier.scale.detach().double().numpy())
+    a = ca.vertcat(rel * ca.repmat(scale, 1, m), (dist - r) / r)
+    for layer in barrier.net:
+        if isinstance(layer, torch.nn.Linear):
+            w = ca.DM(layer.weight.detach().double().numpy())
+            b = ca.DM(layer.bias.detach().double().numpy())
+            a = ca.mtimes(w, a) + ca.repmat(b, 1, m)
+        elif isinstance(layer, torch.nn.Tanh):
+            a = ca.tanh(a)
+        else:
+            raise TypeError(f"cannot embed layer {layer!r} in CasADi")
+    return a
+
+
+def pairs_lie_function(system: FullSystem, barrier: Barrier, pairs: int) -> ca.Function:
+    """(Z_agent, Z_obstacle) [nb, M] -> (h, L_f h [1, M], L_g h [nu, M]) for M pairs.
+
+    h_k depends on column k alone, so one reverse sweep of sum_k h_k yields every
+    pair's gradient (column k of each result is dh_k / dz).
+    """
+    nb = system.body_dim
+    za, zo = ca.MX.sym("z_agent", nb, pairs), ca.MX.sym("z_obstacle", nb, pairs)
+    h = barrier_expression(barrier, za, zo)
+    ga, go = ca.gradient(ca.sum2(h), za), ca.gradient(ca.sum2(h), zo)
+    fa = ca.mtimes(ca.DM(system.F_agent), za)
+    fo = ca.mtimes(ca.DM(system.F_obstacle), zo)
+    lfh = ca.sum1(ga * fa) + ca.sum1(go * fo)
+    lgh = ca.mtimes(ca.DM(system.G_agent).T, ga)
+    return ca.Function("barrier_pairs_lie", [za, zo], [h, lfh, lgh])
+
+
+def _mapped(system: FullSystem, barrier: Barrier) -> ca.Function:
+    nb, n_obs = system.body_dim, system.num_obstacles
+    x = ca.MX.sym("x", system.nx)
+    pairs = pairs_lie_function(system, barrier, n_obs)
+    h, lfh, lgh = pairs(ca.repmat(x[:nb], 1, n_obs), ca.reshape(x[nb:], nb, n_obs))
+    return ca.Function("barrier_lie", [x], [h.T, lfh.T, lgh.T], ["x"], ["h", "Lfh", "Lgh"])
+
+
+def _full(system: FullSystem, barrier: Barrier) -> ca.Function:
+    nb = system.body_dim
+    x = ca.MX.sym("x", system.nx)
+    h = ca.vertcat(
+        *[
+            barrier_expression(barrier, x[:nb], x[(k + 1) * nb : (k + 2) * nb])
+            for k in range(system.num_obstacles)
+        ]
+    )
+    dh = ca.jacobian(h, x)
+    return ca.Function(
+        "barrier_lie_full", [x],
+        [h, ca.mtimes(dh, system.f_casadi(x)), ca.mtimes(dh, system.g_casadi(x))],
+        ["x"], ["h", "Lfh", "Lgh"],
+    )
+
+
+def compiler_available() -> bool:
+    """Whether a C compiler (``cc``) is on PATH for CasADi code generation."""
+    return shutil.which(os.environ.get("CC", "cc")) is not None
+
+
+def compile_function(fn: ca.Function, cache_dir: Path | None = None) -> ca.Function:
+    """Generate C for ``fn``, compile it with -O3 and load it (cached by source hash)."""
+    from cbfirl.data import default_cache_dir
+
+    cache = (cache_dir or default_cache_dir()) / "casadi"
+    cache.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / f"{fn.name()}.c"
+        gen = ca.CodeGenerator(src.name, {"with_header": False})
+        gen.add(fn)
+        gen.generate(f"{tmp}/")
+        digest = hashlib.sha256(src.read_bytes()).hexdigest()[:16]
+        lib = cache / f"{fn.name()}-{digest}.so"
+        if not lib.exists():
+            part = lib.with_suffix(f".{os.getpid()}.tmp")
+            cc = os.environ.get("CC", "cc")
+            subprocess.run(
+                [cc, "-O3", "-march=native", "-fPIC", "-shared", str(src), "-o", str(part), "-lm"],
+                check=True,
+                capture_output=True,
+            )
+            part.replace(lib)
+    return ca.external(fn.name(), str(lib))
+
+
+def lie_derivatives(
+    system: FullSystem,
+    barrier: Barrier,
+    *,
+    method: str = "mapped",
+    compiled: bool | None = None,
+) -> ca.Function:
+    """Exact Lie derivatives of the barrier: x [nx] -> (h [N], L_f h [N], L_g h [N, nu]).
+
+    Parameters
+    ----------
+    system
+        The full system (agent and obstacles).
+    barrier
+        The barrier whose weights are embedded.
+    method
+        ``"mapped"`` (one agent-obstacle function mapped over obstacles) or ``"full"``
+        (the Jacobian of all of h in the full state; the reference).
+    compiled
+        Generate and compile C code; default: when a C compiler is available.
+    """
+    builders = {"mapped": _mapped, "full": _full}
+    if method not in builders:
+        raise ValueError(f"unknown method {method!r}; valid: {', '.join(builders)}")
+    fn = builders[method](system, barrier)
+    if compiled is None:
+        compiled = compiler_available()
+    return compile_function(fn) if compiled else fn
+
+
+def evaluate_batch(fn: ca.Function, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Evaluate a :func:`lie_derivatives` function on B states x [B, nx].
+
+    Returns h [B, N], L_f h [B, N] and L_g h [B, N, nu].
+    """
+    x = np.asarray(x, dtype=float)
+    b = x.shape[0]
+    h, lfh, lgh = fn.map(b)(x.T)
+    n_obs = h.shape[0]
+    nu = lgh.shape[1] // b
+    return (
+        np.asarray(h).T,
+        np.asarray(lfh).T,
+        np.asarray(lgh).reshape(n_obs, b, nu).transpose(1, 0, 2),
+    )
