@@ -22,7 +22,8 @@ import json
 import math
 import sys
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import torch
 from tqdm import tqdm
@@ -41,6 +42,12 @@ class Metrics:
     collision_rate: float
     collisions_per_episode: float
     mean_time_to_goal: float
+    infeasible_fraction: float | None = None
+    """Filters only: fraction of filtered states whose QP needed slack."""
+    mean_intervention: float | None = None
+    """Filters only: mean |u - u_ref| over filtered states."""
+    filter_us_per_step: float | None = None
+    """Filters only: microseconds per filtered state (Lie derivatives, build, solve)."""
 
 
 @dataclass
@@ -133,11 +140,14 @@ def evaluate(
     episodes do not depend on ``batch_size``.
     """
     x0 = initial_states(env_name, episodes, seed)
-    parts = []
+    parts, filter_stats = [], []
     for chunk in x0.split(batch_size):
         env = make_env(env_name, num_envs=chunk.shape[0])
-        parts.append(rollout(env, make_policy(env), chunk, progress=progress))
-    return summarize(
+        policy = make_policy(env)
+        parts.append(rollout(env, policy, chunk, progress=progress))
+        if hasattr(policy, "stats"):
+            filter_stats.append(policy.stats())
+    metrics = summarize(
         Rollout(
             success=torch.cat([p.success for p in parts]),
             collided=torch.cat([p.collided for p in parts]),
@@ -146,18 +156,39 @@ def evaluate(
             dt=parts[0].dt,
         )
     )
+    if filter_stats:
+        n = sum(f["states"] for f in filter_stats)
+        metrics = replace(
+            metrics,
+            infeasible_fraction=sum(f["infeasible"] for f in filter_stats) / n,
+            mean_intervention=sum(f["intervention"] for f in filter_stats) / n,
+            filter_us_per_step=1e6 * sum(f["seconds"] for f in filter_stats) / n,
+        )
+    return metrics
 
 
-def policy_factory(name: str) -> Callable[[BatchedEnv], Policy]:
-    """Named policy factory: ``nominal`` (clipped LQR) or ``expert`` (LQR + shield)."""
+def policy_factory(
+    name: str, *, barrier=None, qp_backend: str = "qpsolvers:daqp", alpha: float = 1.0
+) -> Callable[[BatchedEnv], Policy]:
+    """Named policy factory: ``nominal`` (clipped LQR) or ``expert`` (LQR + shield).
+
+    With a ``barrier`` the policy is wrapped in the QP safety filter on that barrier.
+    """
     from cbfirl.expert import Expert
 
     def make(env: BatchedEnv) -> Policy:
         if name == "nominal":
-            return env.system.nominal
-        if name == "expert":
-            return Expert.for_env(env)
-        raise ValueError(f"unknown policy {name!r}; valid: nominal, expert")
+            policy = env.system.nominal
+        elif name == "expert":
+            policy = Expert.for_env(env)
+        else:
+            raise ValueError(f"unknown policy {name!r}; valid: nominal, expert")
+        if barrier is None:
+            return policy
+        from solvers.qp_filter import FilteredPolicy, SafetyFilter
+
+        flt = SafetyFilter(env.system, barrier, alpha=alpha, backend=qp_backend)
+        return FilteredPolicy(policy, flt)
 
     return make
 
@@ -183,6 +214,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--batch-size", type=int, default=500, help="episodes simulated at once (default 500)"
     )
+    parser.add_argument(
+        "--filter",
+        choices=["qp"],
+        default=None,
+        help="wrap the policy in a safety filter: qp (the CBF-QP on --barrier)",
+    )
+    parser.add_argument(
+        "--barrier",
+        type=Path,
+        default=None,
+        help="barrier checkpoint for --filter qp (python -m cbfirl.barrier)",
+    )
+    parser.add_argument(
+        "--qp-backend",
+        default="qpsolvers:daqp",
+        help="QP backend of the filter: osqp, cvxpy or qpsolvers:<solver> (default qpsolvers:daqp)",
+    )
+    parser.add_argument(
+        "--alpha",
+        type=float,
+        default=1.0,
+        help="class-K gain of the filter, alpha(h) = alpha h (default 1)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = parser.parse_args(argv)
@@ -199,23 +253,48 @@ def main(argv: list[str] | None = None) -> int:
         return fail("--episodes and --batch-size must be positive")
     if args.seed < 0:
         return fail(f"--seed must be non-negative, got {args.seed}")
+    barrier = None
+    if args.filter == "qp":
+        from cbfirl.barrier import load_barrier
+        from solvers.qp import available_backends
+
+        if args.barrier is None:
+            return fail("--filter qp needs --barrier PATH")
+        if args.qp_backend not in available_backends():
+            return fail(
+                f"unknown QP backend {args.qp_backend!r}; "
+                f"installed: {', '.join(available_backends())}"
+            )
+        try:
+            barrier, barrier_env = load_barrier(args.barrier)
+        except (OSError, ValueError, RuntimeError, KeyError) as e:
+            return fail(f"cannot load barrier {args.barrier}: {str(e).splitlines()[0]}")
+        if barrier_env != args.env:
+            return fail(f"barrier {args.barrier} was trained on {barrier_env}, not {args.env}")
+    elif args.barrier is not None:
+        return fail("--barrier needs --filter qp")
     torch.set_num_threads(args.threads)
     m = evaluate(
         args.env,
-        policy_factory(args.policy),
+        policy_factory(args.policy, barrier=barrier, qp_backend=args.qp_backend, alpha=args.alpha),
         episodes=args.episodes,
         seed=args.seed,
         batch_size=args.batch_size,
         progress=sys.stderr.isatty(),
     )
     if args.json:
-        print(json.dumps({"env": args.env, "policy": args.policy, **asdict(m)}))
+        out = {"env": args.env, "policy": args.policy, "filter": args.filter, **asdict(m)}
+        print(json.dumps(out))
     else:
         print(f"{args.env}  policy={args.policy}  episodes={m.episodes}")
         print(f"  success rate           {m.success_rate:.3f}")
         print(f"  collision rate         {m.collision_rate:.3f}")
         print(f"  collisions per episode {m.collisions_per_episode:.3f}")
         print(f"  mean time to goal      {m.mean_time_to_goal:.2f} s")
+        if m.infeasible_fraction is not None:
+            print(f"  filter: infeasible     {m.infeasible_fraction:.4f} of states")
+            print(f"  filter: intervention   {m.mean_intervention:.4f} mean |u - u_ref|")
+            print(f"  filter: time           {m.filter_us_per_step:.1f} us per state")
     return 0
 
 

@@ -94,9 +94,11 @@ def _full(system: FullSystem, barrier: Barrier) -> ca.Function:
     )
     dh = ca.jacobian(h, x)
     return ca.Function(
-        "barrier_lie_full", [x],
+        "barrier_lie_full",
+        [x],
         [h, ca.mtimes(dh, system.f_casadi(x)), ca.mtimes(dh, system.g_casadi(x))],
-        ["x"], ["h", "Lfh", "Lgh"],
+        ["x"],
+        ["h", "Lfh", "Lgh"],
     )
 
 

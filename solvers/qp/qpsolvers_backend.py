@@ -1,0 +1,33 @@
+"""Any solver installed for qpsolvers (daqp, proxqp, clarabel, quadprog, ...)."""
+
+from __future__ import annotations
+
+import numpy as np
+import qpsolvers
+
+from solvers.qp import QPProblem, QPSolution
+
+# Tight tolerances for the iterative solvers, so that every backend returns the same u.
+_OPTIONS = {
+    "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
+    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True},
+    "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9},
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+}
+
+
+class QpsolversBackend:
+    """Solves each QP with ``qpsolvers.solve_problem`` and the chosen solver."""
+
+    def __init__(self, *, solver: str) -> None:
+        self.solver = solver
+        self.name = f"qpsolvers:{solver}"
+        self.options = _OPTIONS.get(solver, {})
+
+    def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
+        """Solve ``problem`` from scratch (these active-set solvers need no warm start)."""
+        ub = np.where(np.isfinite(problem.ub), problem.ub, 1e20)
+        qp = qpsolvers.Problem(problem.P, problem.q, problem.G, problem.h, lb=problem.lb, ub=ub)
+        sol = qpsolvers.solve_problem(qp, solver=self.solver, **self.options)
+        y = sol.x if sol.x is not None else np.zeros(problem.q.shape)
+        return QPSolution(y=np.asarray(y), found=bool(sol.found), z=sol.z)

@@ -1,0 +1,208 @@
+"""The QP safety filter on a learned barrier (AIRL + QP filter, and any other policy).
+
+For each state, with the exact Lie derivatives of :mod:`solvers.symbolic`,
+
+    minimise    |u - u_ref|^2 + rho delta^2
+    subject to  L_f h_k(x) + L_g h_k(x) u + alpha h_k(x) >= -delta   (obstacles in range)
+                u_min <= u <= u_max,   delta >= 0.
+
+The slack delta keeps every state solvable: where no admissible input meets the CBF
+condition the filter still returns the least-violating bounded input (rho is large)
+and flags the state infeasible; it never raises. The obstacles in range are the
+``max_constraints`` nearest (8 by default); a farther obstacle has a larger
+alpha h_k and its row would be slack anyway. Times are split into Lie-derivative evaluation,
+QP build and solve.
+"""
+
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.systems import FullSystem
+from solvers.qp import QPProblem, available_backends, make_backend
+from solvers.symbolic import compile_function, compiler_available, pairs_lie_function
+
+
+class SafetyFilter:
+    """CBF-QP safety filter on barrier ``barrier`` for the full system ``system``.
+
+    Parameters
+    ----------
+    system
+        The full system.
+    barrier
+        The (trained) barrier h_w.
+    alpha
+        Class-K gain: alpha(h) = alpha * h.
+    backend
+        QP backend: ``"osqp"``, ``"cvxpy"`` or ``"qpsolvers:<solver>"``.
+    slack_weight
+        rho, the weight of the squared slack.
+    max_constraints
+        Number of nearest obstacles that get a CBF row (default 8; None: all). Within
+        one step only the nearest can reach the boundary of the safe set: on
+        racecar-16 the 8 nearest lie within ~0.4, several braking distances.
+    feasibility_tol
+        A state is feasible when the slack it needed is at most this.
+    compiled
+        Compile the Lie derivatives to C (default: when a compiler is available).
+    """
+
+    def __init__(
+        self,
+        system: FullSystem,
+        barrier: Barrier,
+        *,
+        alpha: float = 1.0,
+        backend: str = "qpsolvers:daqp",
+        slack_weight: float = 1e4,
+        max_constraints: int | None = 8,
+        feasibility_tol: float = 1e-6,
+        compiled: bool | None = None,
+    ) -> None:
+        if backend not in available_backends():
+            raise ValueError(
+                f"unknown QP backend {backend!r}; installed: {', '.join(available_backends())}"
+            )
+        if alpha <= 0 or slack_weight <= 0:
+            raise ValueError("alpha and slack_weight must be positive")
+        self.system, self.barrier = system, barrier
+        self.alpha, self.slack_weight = float(alpha), float(slack_weight)
+        self.feasibility_tol = feasibility_tol
+        self.m = min(max_constraints or system.num_obstacles, system.num_obstacles)
+        self.backend_name = backend
+        self.backend = make_backend(backend, num_vars=system.nu + 1, num_constraints=self.m)
+        pairs = pairs_lie_function(system, barrier, self.m)
+        if compiled is None:
+            compiled = compiler_available()
+        self._pairs = compile_function(pairs) if compiled else pairs
+        self._maps: dict[int, ca.Function] = {}
+        nu = system.nu
+        self._P = 2.0 * np.diag(np.r_[np.ones(nu), self.slack_weight])
+        self._lb = np.r_[system.robot.u_max * -1.0, 0.0]
+        self._ub = np.r_[system.robot.u_max, np.inf]
+
+    def lie_derivatives(self, x: np.ndarray):
+        """h, L_f h [B, M] and L_g h [B, M, nu] on the M nearest obstacles of each state."""
+        sys_, m = self.system, self.m
+        b, nb = x.shape[0], sys_.body_dim
+        z = x.reshape(b, sys_.num_bodies, nb)
+        pos = sys_.robot.pos
+        d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
+        near = np.argsort(d2, axis=1)[:, :m] if m < sys_.num_obstacles else None
+        zo = z[:, 1:] if near is None else np.take_along_axis(z[:, 1:], near[..., None], 1)
+        za = np.broadcast_to(z[:, :1], zo.shape)
+        if b not in self._maps:
+            self._maps[b] = self._pairs.map(b)
+        h, lfh, lgh = self._maps[b](za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
+        h = np.asarray(h).reshape(b, m)
+        lfh = np.asarray(lfh).reshape(b, m)
+        lgh = np.asarray(lgh).T.reshape(b, m, sys_.nu)
+        return h, lfh, lgh
+
+    def problems(self, u_ref: np.ndarray, h: np.ndarray, lfh: np.ndarray, lgh: np.ndarray):
+        """The QPs of a batch in the backends' form (variables [u, delta]).
+
+        The CBF rows -L_g h_k u - delta <= L_f h_k + alpha h_k are built for the whole
+        batch at once; each problem holds views into them.
+        """
+        b, m = h.shape
+        g = np.concatenate([-lgh, -np.ones((b, m, 1))], axis=2)
+        rhs = lfh + self.alpha * h
+        q = np.concatenate([-2.0 * u_ref, np.zeros((b, 1))], axis=1)
+        return [
+            QPProblem(P=self._P, q=q[i], G=g[i], h=rhs[i], lb=self._lb, ub=self._ub)
+            for i in range(b)
+        ]
+
+    def __call__(self, x, u_ref):
+        """Filter inputs ``u_ref`` [B, nu] at full states ``x`` [B, nx].
+
+        Returns
+        -------
+        u, info
+            ``u`` like ``u_ref`` (torch in, torch out); ``info`` holds per state
+            ``feasible``, ``slack``, ``h`` (min over obstacles), ``intervention``
+            (|u - u_ref|) and ``solved`` (backend success), and the batch's times in
+            seconds ``lie_s``, ``build_s``, ``solve_s``.
+        """
+        as_torch = isinstance(u_ref, torch.Tensor)
+        xs = _as_array(x, "x")
+        us = _as_array(u_ref, "u_ref")
+        sys_ = self.system
+        if xs.ndim != 2 or xs.shape[1] != sys_.nx:
+            raise ValueError(f"x must have shape (B, {sys_.nx}), got {xs.shape}")
+        if us.shape != (xs.shape[0], sys_.nu):
+            raise ValueError(f"u_ref must have shape ({xs.shape[0]}, {sys_.nu}), got {us.shape}")
+        t0 = time.perf_counter()
+        h, lfh, lgh = self.lie_derivatives(xs)
+        t_lie = time.perf_counter() - t0
+        b = xs.shape[0]
+        t1 = time.perf_counter()
+        problems = self.problems(us, h, lfh, lgh)
+        t2 = time.perf_counter()
+        u = np.empty_like(us)
+        slack, solved = np.empty(b), np.empty(b, dtype=bool)
+        for i, qp in enumerate(problems):
+            sol = self.backend.solve(qp, key=i)
+            solved[i] = sol.found
+            if sol.found:
+                y = np.clip(sol.y, self._lb, self._ub)
+                u[i], slack[i] = y[:-1], y[-1]
+            else:  # should not happen with the slack; fall back to the bounded reference
+                u[i] = np.clip(us[i], self._lb[:-1], self._ub[:-1])
+                slack[i] = np.inf
+        info = {
+            "feasible": slack <= self.feasibility_tol,
+            "slack": slack,
+            "h": h.min(axis=1),
+            "intervention": np.linalg.norm(u - us, axis=1),
+            "solved": solved,
+            "lie_s": t_lie,
+            "build_s": t2 - t1,
+            "solve_s": time.perf_counter() - t2,
+        }
+        return (torch.as_tensor(u, dtype=u_ref.dtype) if as_torch else u), info
+
+
+def _as_array(a, name: str) -> np.ndarray:
+    arr = a.detach().double().numpy() if isinstance(a, torch.Tensor) else np.asarray(a, float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return arr
+
+
+class FilteredPolicy:
+    """A policy x -> u whose inputs pass through a :class:`SafetyFilter`.
+
+    Keeps running filter statistics over every state it filters: the infeasible
+    fraction, the mean intervention |u - u_ref| and the time per filtered state.
+    """
+
+    def __init__(self, policy, safety_filter: SafetyFilter) -> None:
+        self.policy, self.filter = policy, safety_filter
+        self.states = self.infeasible = 0
+        self.intervention = self.seconds = 0.0
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """The filtered input at full states x [B, nx]."""
+        u, info = self.filter(x, self.policy(x))
+        self.states += len(info["slack"])
+        self.infeasible += int((~info["feasible"]).sum())
+        self.intervention += float(info["intervention"].sum())
+        self.seconds += info["lie_s"] + info["build_s"] + info["solve_s"]
+        return u
+
+    def stats(self) -> dict:
+        """Totals so far: states, infeasible, intervention (sum) and seconds."""
+        return {
+            "states": self.states,
+            "infeasible": self.infeasible,
+            "intervention": self.intervention,
+            "seconds": self.seconds,
+        }
