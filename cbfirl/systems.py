@@ -233,20 +233,22 @@ class FullSystem:
         """Drift f(x) [B, nx] of x' = f(x) + g(x) u."""
         nb = self.body_dim
         dz = rows_times(x.reshape(-1, nb), self._fo_np, self._fo).reshape(x.shape)
-        dz[..., :nb] += x[..., :nb] @ self._fa_minus_fo
+        dz[..., :nb] += x[..., :nb] @ self._fa_minus_fo.to(x.dtype)
         return dz
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Input matrix g(x) [B, nx, nu] (constant: only the agent's rows are non-zero)."""
         g = x.new_zeros(*x.shape, self.nu)
-        g[..., : self.body_dim, :] = self._ga.T
+        g[..., : self.body_dim, :] = self._ga.T.to(x.dtype)
         return g
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Euler step x + dt (f(x) + g(x) u); differentiable in x and u."""
         nb = self.body_dim
         nxt = rows_times(x.reshape(-1, nb), self._step_o_np, self._step_o).reshape(x.shape)
-        nxt[..., :nb] += self.dt * (x[..., :nb] @ self._fa_minus_fo + u @ self._ga)
+        nxt[..., :nb] += self.dt * (
+            x[..., :nb] @ self._fa_minus_fo.to(x.dtype) + u @ self._ga.to(x.dtype)
+        )
         return nxt
 
     def positions(self, x: torch.Tensor) -> torch.Tensor:
@@ -256,12 +258,12 @@ class FullSystem:
     def agent_error(self, x: torch.Tensor) -> torch.Tensor:
         """The agent's state relative to its reference (its goal, at rest) [B, n]."""
         z = self.bodies(x)[..., 0, :]
-        return z[..., : self.robot.n] - z[..., self.robot.n :] @ self._reference
+        return z[..., : self.robot.n] - z[..., self.robot.n :] @ self._reference.to(x.dtype)
 
     def nominal(self, x: torch.Tensor) -> torch.Tensor:
         """The agent's nominal LQR command -K (s - x_ref), clipped to the input bounds."""
-        u = -self.agent_error(x) @ self._k
-        return torch.maximum(torch.minimum(u, self.u_max), self.u_min)
+        u = -self.agent_error(x) @ self._k.to(x.dtype)
+        return torch.maximum(torch.minimum(u, self.u_max.to(x.dtype)), self.u_min.to(x.dtype))
 
     # ---- CasADi form ------------------------------------------------------------------
     @cached_property

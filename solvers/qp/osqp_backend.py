@@ -60,7 +60,7 @@ class OSQPBackend:
         )
         if key in self._warm:
             self._solver.warm_start(x=self._warm[key][0], y=self._warm[key][1])
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         found = res.info.status_val in (1, 2)  # solved, solved inaccurate
         self._warm[key] = (res.x, res.y)
         return QPSolution(y=np.asarray(res.x), found=found, z=np.asarray(res.y)[:m])

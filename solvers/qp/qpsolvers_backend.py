@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import qpsolvers
+import scipy.sparse as sp
 
 from solvers.qp import QPProblem, QPSolution
 
@@ -23,11 +24,16 @@ class QpsolversBackend:
         self.solver = solver
         self.name = f"qpsolvers:{solver}"
         self.options = _OPTIONS.get(solver, {})
+        # solvers that only take sparse matrices get them, rather than a conversion warning
+        self._sparse = solver not in qpsolvers.dense_solvers
 
     def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
         """Solve ``problem`` from scratch (these active-set solvers need no warm start)."""
         ub = np.where(np.isfinite(problem.ub), problem.ub, 1e20)
-        qp = qpsolvers.Problem(problem.P, problem.q, problem.G, problem.h, lb=problem.lb, ub=ub)
+        p, g = problem.P, problem.G
+        if self._sparse:
+            p, g = sp.csc_matrix(p), sp.csc_matrix(g)
+        qp = qpsolvers.Problem(p, problem.q, g, problem.h, lb=problem.lb, ub=ub)
         sol = qpsolvers.solve_problem(qp, solver=self.solver, **self.options)
         y = sol.x if sol.x is not None else np.zeros(problem.q.shape)
         return QPSolution(y=np.asarray(y), found=bool(sol.found), z=sol.z)

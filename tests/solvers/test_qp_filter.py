@@ -1,0 +1,118 @@
+import numpy as np
+import pytest
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.envs import make_env
+from solvers.qp import QPProblem, available_backends, make_backend
+from solvers.qp_filter import SafetyFilter
+
+BACKENDS = [
+    "osqp",
+    "cvxpy",
+    *[
+        b
+        for b in available_backends()
+        if b.startswith("qpsolvers:")
+        and b.split(":")[1] in ("daqp", "proxqp", "quadprog", "clarabel")
+    ],
+]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    torch.manual_seed(0)
+    env = make_env("racecar-16", num_envs=24, seed=2)
+    env.reset()
+    for _ in range(8):
+        env.step(env.system.nominal(env.state))
+    barrier = Barrier(env.system).double()
+    return env, barrier, env.state.double().numpy(), env.system.nominal(env.state).double().numpy()
+
+
+def test_backends_agree_and_respect_constraints(scene):
+    env, barrier, x, u_ref = scene
+    out = {}
+    for name in BACKENDS:
+        flt = SafetyFilter(env.system, barrier, backend=name, compiled=False)
+        u, info = flt(x, u_ref)
+        out[name] = u
+        assert info["solved"].all()
+        assert (np.abs(u) <= env.system.robot.u_max + 1e-7).all()
+        h, lfh, lgh = flt.lie_derivatives(x)
+        margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + flt.alpha * h
+        feas = info["feasible"]
+        assert (margin[feas] >= -1e-6).all()
+        # the slack is what the worst row lacks
+        np.testing.assert_allclose(np.maximum(-margin.min(1), 0), info["slack"], atol=1e-5)
+    for name, u in out.items():
+        np.testing.assert_allclose(u, out["cvxpy"], atol=1e-5, err_msg=name)
+
+
+def test_safe_reference_passes_unchanged(scene):
+    env, _, x, u_ref = scene
+    barrier = Barrier(env.system).double()
+    with torch.no_grad():
+        barrier.net[-1].bias += 1e3  # far inside the safe set: every row holds at u_ref
+    u, info = SafetyFilter(env.system, barrier, compiled=False)(x, u_ref)
+    np.testing.assert_allclose(u, u_ref, atol=1e-6)
+    assert info["feasible"].all() and np.allclose(info["intervention"], 0, atol=1e-6)
+
+
+def test_infeasible_state_gives_least_violating_bounded_input(scene):
+    env, barrier, x, u_ref = scene
+    with torch.no_grad():
+        barrier = Barrier(env.system).double()
+        barrier.net[-1].bias -= 5.0  # h < 0 everywhere: no input can satisfy the CBF
+    for name in ("osqp", "qpsolvers:daqp", "cvxpy"):
+        flt = SafetyFilter(env.system, barrier, backend=name, compiled=False)
+        u, info = flt(x[:4], u_ref[:4])
+        assert not info["feasible"].any()
+        assert (info["slack"] > 0).all()
+        assert (np.abs(u) <= env.system.robot.u_max + 1e-7).all()
+        # least violating: u maximises the worst row's L_g h u within the bounds
+        h, lfh, lgh = flt.lie_derivatives(x[:4])
+        worst = lfh + np.einsum("bmu,bu->bm", lgh, u) + flt.alpha * h
+        corners = np.array([[a, b] for a in (-2.0, 2.0) for b in (-2.0, 2.0)])
+        best = max(
+            (lfh[i] + lgh[i] @ c + flt.alpha * h[i]).min() for i in range(1) for c in corners
+        )
+        assert worst[0].min() >= best - 1e-4, name
+
+
+def test_torch_in_torch_out(scene):
+    env, barrier, x, u_ref = scene
+    flt = SafetyFilter(env.system, barrier, compiled=False)
+    u, _ = flt(torch.from_numpy(x).float(), torch.from_numpy(u_ref).float())
+    assert isinstance(u, torch.Tensor) and u.dtype == torch.float32
+
+
+def test_bad_input(scene):
+    env, barrier, x, u_ref = scene
+    with pytest.raises(ValueError, match="installed: osqp, cvxpy"):
+        SafetyFilter(env.system, barrier, backend="gurobi")
+    flt = SafetyFilter(env.system, barrier, compiled=False)
+    with pytest.raises(ValueError, match="x must have shape"):
+        flt(x[:, :-1], u_ref)
+    with pytest.raises(ValueError, match="u_ref must have shape"):
+        flt(x, u_ref[:3])
+    bad = u_ref.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        flt(x, bad)
+
+
+def test_backend_on_a_textbook_qp():
+    # min (y0 - 1)^2 + (y1 - 1)^2  s.t.  y0 + y1 <= 1,  0 <= y <= 1  ->  y = (0.5, 0.5)
+    qp = QPProblem(
+        P=2 * np.eye(2),
+        q=np.array([-2.0, -2.0]),
+        G=np.ones((1, 2)),
+        h=np.array([1.0]),
+        lb=np.zeros(2),
+        ub=np.ones(2),
+    )
+    for name in BACKENDS:
+        sol = make_backend(name, num_vars=2, num_constraints=1).solve(qp)
+        assert sol.found
+        np.testing.assert_allclose(sol.y, [0.5, 0.5], atol=1e-6, err_msg=name)

@@ -1,0 +1,82 @@
+import numpy as np
+import pytest
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.envs import ENV_NAMES, make_env
+from solvers.symbolic import compiler_available, evaluate_batch, lie_derivatives
+
+
+def _states(name, b=6, steps=15, seed=0):
+    env = make_env(name, num_envs=b, seed=seed)
+    env.reset()
+    for _ in range(steps):
+        env.step(env.system.nominal(env.state) + 0.5 * torch.randn(b, env.system.nu))
+    return env, env.state.double()
+
+
+def _torch_lie(env, barrier, x):
+    x = x.clone().requires_grad_(True)
+    h = barrier(x)
+    f, g = env.system.f(x.detach()), env.system.g(x.detach())
+    lf, lg = [], []
+    for k in range(h.shape[1]):
+        (grad,) = torch.autograd.grad(h[:, k].sum(), x, retain_graph=True)
+        lf.append((grad * f).sum(-1))
+        lg.append(torch.einsum("bi,biu->bu", grad, g))
+    return h.detach(), torch.stack(lf, 1), torch.stack(lg, 1)
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("method", ["mapped", "full"])
+def test_lie_derivatives_match_torch_autograd(name, method):
+    torch.manual_seed(1)
+    env, x = _states(name)
+    barrier = Barrier(env.system).double()
+    fn = lie_derivatives(env.system, barrier, method=method, compiled=False)
+    h, lfh, lgh = evaluate_batch(fn, x.numpy())
+    th, tlf, tlg = _torch_lie(env, barrier, x)
+    np.testing.assert_allclose(h, th.numpy(), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(lfh, tlf.numpy(), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(lgh, tlg.numpy(), rtol=1e-6, atol=1e-9)
+    assert np.abs(lgh).max() > 0  # velocities reach h, so the input reaches it too
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_lie_derivatives_match_central_differences(name):
+    torch.manual_seed(2)
+    env, x = _states(name, b=3)
+    sys_ = env.system
+    barrier = Barrier(sys_).double()
+    fn = lie_derivatives(sys_, barrier, compiled=False)
+    h, lfh, lgh = evaluate_batch(fn, x.numpy())
+    eps = 1e-6
+    f = sys_.A_full @ x.numpy().T  # [nx, B]
+    with torch.no_grad():
+        # L_f h = d/dt h(x + t f(x)) at t = 0; L_g h e_j = d/dt h(x + t g e_j)
+        hp = barrier(x + eps * torch.from_numpy(f.T)).numpy()
+        hm = barrier(x - eps * torch.from_numpy(f.T)).numpy()
+        np.testing.assert_allclose(lfh, (hp - hm) / (2 * eps), rtol=1e-4, atol=1e-6)
+        for j in range(sys_.nu):
+            gj = torch.from_numpy(sys_.B_full[:, j]).expand_as(x)
+            d = (barrier(x + eps * gj) - barrier(x - eps * gj)).numpy() / (2 * eps)
+            np.testing.assert_allclose(lgh[..., j], d, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.skipif(not compiler_available(), reason="no C compiler")
+def test_compiled_equals_interpreted(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    torch.manual_seed(3)
+    env, x = _states("racecar-8", b=4)
+    barrier = Barrier(env.system).double()
+    a = evaluate_batch(lie_derivatives(env.system, barrier, compiled=False), x.numpy())
+    b = evaluate_batch(lie_derivatives(env.system, barrier, compiled=True), x.numpy())
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12)
+    assert list((tmp_path / "casadi").glob("*.so"))
+
+
+def test_unknown_method():
+    env = make_env("racecar-8")
+    with pytest.raises(ValueError, match="mapped, full"):
+        lie_derivatives(env.system, Barrier(env.system), method="fd")
