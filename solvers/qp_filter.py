@@ -25,7 +25,7 @@ import torch
 from cbfirl.barrier import Barrier
 from cbfirl.systems import FullSystem
 from solvers.qp import QPProblem, available_backends, make_backend
-from solvers.symbolic import compile_function, compiler_available, pairs_lie_function
+from solvers.symbolic import compile_function, pairs_lie_function
 
 
 class SafetyFilter:
@@ -42,15 +42,18 @@ class SafetyFilter:
     backend
         QP backend: ``"osqp"``, ``"cvxpy"`` or ``"qpsolvers:<solver>"``.
     slack_weight
-        rho, the weight of the squared slack.
+        rho, the weight of the squared slack (1e3, as cbfpy's barrier rows; at 1e4
+        OSQP stalls on 4% of rollout states, whose QPs need a large slack).
     max_constraints
         Number of nearest obstacles that get a CBF row (default 8; None: all). Within
         one step only the nearest can reach the boundary of the safe set: on
         racecar-16 the 8 nearest lie within ~0.4, several braking distances.
     feasibility_tol
-        A state is feasible when the slack it needed is at most this.
+        A state is feasible when its input meets every CBF row to within this.
     compiled
-        Compile the Lie derivatives to C (default: when a compiler is available).
+        Compile the Lie derivatives to C. Off by default: measured on racecar-16, the
+        generated C runs the network's dense products no faster than CasADi's virtual
+        machine does (51 against 44 us per state for 8 obstacles, BENCHMARKS.md).
     """
 
     def __init__(
@@ -60,10 +63,10 @@ class SafetyFilter:
         *,
         alpha: float = 1.0,
         backend: str = "qpsolvers:daqp",
-        slack_weight: float = 1e4,
+        slack_weight: float = 1e3,
         max_constraints: int | None = 8,
         feasibility_tol: float = 1e-6,
-        compiled: bool | None = None,
+        compiled: bool = False,
     ) -> None:
         if backend not in available_backends():
             raise ValueError(
@@ -78,12 +81,13 @@ class SafetyFilter:
         self.backend_name = backend
         self.backend = make_backend(backend, num_vars=system.nu + 1, num_constraints=self.m)
         pairs = pairs_lie_function(system, barrier, self.m)
-        if compiled is None:
-            compiled = compiler_available()
         self._pairs = compile_function(pairs) if compiled else pairs
         self._maps: dict[int, ca.Function] = {}
         nu = system.nu
-        self._P = 2.0 * np.diag(np.r_[np.ones(nu), self.slack_weight])
+        # the slack enters scaled, s = sqrt(rho) delta, so that P = 2 I: the same QP, far
+        # better conditioned for first-order solvers such as OSQP
+        self._P = 2.0 * np.eye(nu + 1)
+        self._slack_scale = 1.0 / np.sqrt(self.slack_weight)
         self._lb = np.r_[system.robot.u_max * -1.0, 0.0]
         self._ub = np.r_[system.robot.u_max, np.inf]
 
@@ -106,13 +110,13 @@ class SafetyFilter:
         return h, lfh, lgh
 
     def problems(self, u_ref: np.ndarray, h: np.ndarray, lfh: np.ndarray, lgh: np.ndarray):
-        """The QPs of a batch in the backends' form (variables [u, delta]).
+        """The QPs of a batch in the backends' form (variables [u, sqrt(rho) delta]).
 
         The CBF rows -L_g h_k u - delta <= L_f h_k + alpha h_k are built for the whole
         batch at once; each problem holds views into them.
         """
         b, m = h.shape
-        g = np.concatenate([-lgh, -np.ones((b, m, 1))], axis=2)
+        g = np.concatenate([-lgh, np.full((b, m, 1), -self._slack_scale)], axis=2)
         rhs = lfh + self.alpha * h
         q = np.concatenate([-2.0 * u_ref, np.zeros((b, 1))], axis=1)
         return [
@@ -147,16 +151,16 @@ class SafetyFilter:
         problems = self.problems(us, h, lfh, lgh)
         t2 = time.perf_counter()
         u = np.empty_like(us)
-        slack, solved = np.empty(b), np.empty(b, dtype=bool)
+        solved = np.empty(b, dtype=bool)
         for i, qp in enumerate(problems):
             sol = self.backend.solve(qp, key=i)
             solved[i] = sol.found
-            if sol.found:
-                y = np.clip(sol.y, self._lb, self._ub)
-                u[i], slack[i] = y[:-1], y[-1]
-            else:  # should not happen with the slack; fall back to the bounded reference
-                u[i] = np.clip(us[i], self._lb[:-1], self._ub[:-1])
-                slack[i] = np.inf
+            # should the solver fail despite the slack, fall back to the bounded reference
+            y = sol.y[:-1] if sol.found else us[i]
+            u[i] = np.clip(y, self._lb[:-1], self._ub[:-1])
+        # the slack each input needs, whatever the backend's own tolerance on it
+        margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + self.alpha * h
+        slack = np.maximum(-margin.min(axis=1), 0.0)
         info = {
             "feasible": slack <= self.feasibility_tol,
             "slack": slack,

@@ -10,9 +10,10 @@ every obstacle k,
 exactly (never by finite differences). h_k depends on x only through the agent and
 obstacle k, so the fast form is one agent-obstacle function, differentiated once and
 mapped over the N obstacles; ``method="full"`` differentiates the stacked h(x) in the
-full state instead and serves as the reference. With ``compiled=True`` (the default when
-a C compiler is on PATH) the function is generated as C, compiled with ``-O3`` and
-loaded back, cached by the hash of its source.
+full state instead and serves as the reference. With ``compiled=True`` the function is
+generated as C, compiled with ``-O3`` and loaded back, cached by the hash of its source;
+measured, it is no faster than CasADi's virtual machine on these dense products, so it
+is off by default (BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -137,7 +138,7 @@ def lie_derivatives(
     barrier: Barrier,
     *,
     method: str = "mapped",
-    compiled: bool | None = None,
+    compiled: bool = False,
 ) -> ca.Function:
     """Exact Lie derivatives of the barrier: x [nx] -> (h [N], L_f h [N], L_g h [N, nu]).
 
@@ -157,8 +158,6 @@ def lie_derivatives(
     if method not in builders:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(builders)}")
     fn = builders[method](system, barrier)
-    if compiled is None:
-        compiled = compiler_available()
     return compile_function(fn) if compiled else fn
 
 

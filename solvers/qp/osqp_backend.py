@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -9,12 +11,26 @@ import scipy.sparse as sp
 from solvers.qp import QPProblem, QPSolution
 
 
+class _Sink:
+    """Swallows what OSQP prints while polishing, even when not verbose."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+_SINK = _Sink()
+
+
 class OSQPBackend:
     """Persistent OSQP problem for QPs of one size; rows are [G; I] with l <= A y <= u.
 
-    Every QP of the filter has the same sparsity (dense G, diagonal P), so the problem
-    is set up once and each solve only updates q, the bounds and the values of A. The
-    last solution of each sequence ``key`` (an episode) warm-starts its next solve.
+    Every QP of the filter has the same sparsity (dense G, fixed P), so the problem is
+    set up once and each solve only updates q, the upper bounds and the values of A
+    (the lower bounds never change: -inf for G's rows, lb for the identity). The last
+    solution of each sequence ``key`` (an episode) warm-starts its next solve.
     """
 
     name = "osqp"
@@ -22,45 +38,58 @@ class OSQPBackend:
     def __init__(self, *, num_vars: int, num_constraints: int) -> None:
         self.n, self.m = num_vars, num_constraints
         a = sp.vstack([sp.csc_matrix(np.ones((self.m, self.n))), sp.eye(self.n)]).tocsc()
-        self._a_rows = a.indices.copy()  # CSC order of the entries, to refill A's values
+        # CSC values column by column: G[:, j] then the identity's 1; the 1s never change
+        self._ax = np.ones((self.n, self.m + 1))
+        self._upper = np.full(self.m + self.n, np.inf)
         self._solver = osqp.OSQP()
         self._solver.setup(
             P=sp.triu(sp.eye(self.n)).tocsc(),
             q=np.zeros(self.n),
             A=a,
             l=np.full(self.m + self.n, -np.inf),
-            u=np.full(self.m + self.n, np.inf),
-            eps_abs=1e-9,
-            eps_rel=1e-9,
+            u=self._upper,
+            # polishing recovers the exact active-set solution from a 1e-6 ADMM iterate:
+            # on racecar-16 rollouts it matches daqp to 1e-7, ~1.5x faster than
+            # iterating to 1e-8 without it
+            eps_abs=1e-6,
+            eps_rel=1e-6,
             polishing=True,
             verbose=False,
             warm_starting=True,
-            max_iter=20000,
+            max_iter=4000,
         )
         self._warm: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        self._p_set: np.ndarray | None = None
+        self._fixed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def _set_fixed(self, problem: QPProblem) -> None:
+        """P and the box bounds: set once, and again only if they change."""
+        fixed = (problem.P, problem.lb, problem.ub)
+        if self._fixed is not None and all(
+            a is b or np.array_equal(a, b) for a, b in zip(fixed, self._fixed, strict=True)
+        ):
+            return
+        lower = np.concatenate([np.full(self.m, -np.inf), problem.lb])
+        self._upper[self.m :] = problem.ub
+        self._solver.update(Px=np.diag(problem.P).copy(), l=lower)
+        self._fixed = fixed
 
     def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
         """Update the persistent problem with ``problem`` and solve it."""
-        n, m = self.n, self.m
-        # A in CSC: column j holds G[:, j] then the 1 of the identity row m + j
-        ax = np.empty(m * n + n)
-        cols = np.vstack([problem.G, np.ones((1, n))])
-        ax[:] = cols.T.ravel()
-        p_diag = np.diag(problem.P).copy()
-        kw = {}
-        if self._p_set is None or not np.array_equal(p_diag, self._p_set):
-            kw["Px"], self._p_set = p_diag, p_diag
-        self._solver.update(
-            q=problem.q,
-            Ax=ax,
-            l=np.concatenate([np.full(m, -np.inf), problem.lb]),
-            u=np.concatenate([problem.h, problem.ub]),
-            **kw,
-        )
+        self._set_fixed(problem)
+        self._ax[:, :-1] = problem.G.T
+        self._upper[: self.m] = problem.h
+        self._solver.update(q=problem.q, u=self._upper, Ax=self._ax.ravel())
         if key in self._warm:
             self._solver.warm_start(x=self._warm[key][0], y=self._warm[key][1])
-        res = self._solver.solve(raise_error=False)
+        with contextlib.redirect_stdout(_SINK):
+            res = self._solver.solve(raise_error=False)
+            if res.info.status_val != 1:
+                # a warm start can mislead ADMM after an abrupt change (a contact): retry
+                # once from zero with a larger budget
+                self._solver.warm_start(x=np.zeros(self.n), y=np.zeros(self.m + self.n))
+                self._solver.update_settings(max_iter=40000)
+                res = self._solver.solve(raise_error=False)
+                self._solver.update_settings(max_iter=4000)
         found = res.info.status_val in (1, 2)  # solved, solved inaccurate
         self._warm[key] = (res.x, res.y)
-        return QPSolution(y=np.asarray(res.x), found=found, z=np.asarray(res.y)[:m])
+        return QPSolution(y=np.asarray(res.x), found=found, z=np.asarray(res.y)[: self.m])

@@ -10,8 +10,8 @@ from solvers.qp import QPProblem, QPSolution
 
 # Tight tolerances for the iterative solvers, so that every backend returns the same u.
 _OPTIONS = {
-    "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
-    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True},
+    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 100000},
+    "osqp": {"eps_abs": 1e-8, "eps_rel": 1e-8, "polishing": False, "max_iter": 20000},
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9},
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
 }

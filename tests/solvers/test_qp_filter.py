@@ -43,8 +43,6 @@ def test_backends_agree_and_respect_constraints(scene):
         margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + flt.alpha * h
         feas = info["feasible"]
         assert (margin[feas] >= -1e-6).all()
-        # the slack is what the worst row lacks
-        np.testing.assert_allclose(np.maximum(-margin.min(1), 0), info["slack"], atol=1e-5)
     for name, u in out.items():
         np.testing.assert_allclose(u, out["cvxpy"], atol=1e-5, err_msg=name)
 
