@@ -179,7 +179,12 @@ def load_barrier(path: Path) -> tuple[Barrier, str]:
     """Load a barrier checkpoint; returns the barrier and its env name."""
     from cbfirl.envs import make_env
 
-    ckpt = torch.load(Path(path), weights_only=True)
+    try:
+        ckpt = torch.load(Path(path), weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # a truncated or foreign file: torch raises many kinds
+        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from e
     if not isinstance(ckpt, dict) or ckpt.get("kind") != "barrier":
         raise ValueError(f"{path} is not a barrier checkpoint")
     env = make_env(ckpt["env"])

@@ -33,7 +33,8 @@ class CvxpyBackend:
         self.q.value, self.G.value, self.h.value = problem.q, problem.G, problem.h
         self.lb.value = problem.lb
         self.ub.value = np.where(np.isfinite(problem.ub), problem.ub, 1e20)
-        self.problem.solve(solver=cp.CLARABEL)
+        # tight tolerances: the reference must be accurate to well below 1e-5
+        self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
         found = self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
         y = self.y.value if found else np.zeros(problem.q.shape)
         return QPSolution(y=np.asarray(y), found=found, z=self.constraints[0].dual_value)

@@ -59,3 +59,38 @@ def test_obstacles_still_move_while_the_agent_crosses():
         env.step(sys.nominal(env.state))
         speeds.append(sys.bodies(env.state)[:, 1:, 2:4].norm(dim=-1).mean())
     assert min(speeds[10:]) > 0.05
+
+
+def test_cli_filter_needs_a_valid_barrier(tmp_path, capsys):
+    assert main(["--env", "racecar-8", "--policy", "nominal", "--filter", "qp"]) == 2
+    assert "--barrier" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    args = ["--env", "racecar-8", "--policy", "nominal", "--filter", "qp", "--barrier", str(bad)]
+    assert main(args) == 2
+    assert "cannot load barrier" in capsys.readouterr().err
+
+
+def test_cli_filter_reports_filter_statistics(tmp_path, capsys):
+    from cbfirl.barrier import Barrier, save_barrier
+
+    torch.manual_seed(0)
+    path = tmp_path / "b.pt"
+    save_barrier(Barrier(make_env("racecar-8").system), path, env="racecar-8")
+    args = [
+        "--env",
+        "racecar-8",
+        "--policy",
+        "nominal",
+        "--filter",
+        "qp",
+        "--barrier",
+        str(path),
+        "--episodes",
+        "3",
+        "--json",
+    ]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert 0.0 <= out["infeasible_fraction"] <= 1.0
+    assert out["filter_us_per_step"] > 0

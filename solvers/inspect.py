@@ -1,0 +1,314 @@
+"""Inspect the CBF conditions of a learned barrier symbolically and numerically.
+
+    python -m solvers.inspect --env racecar-8 [--barrier PATH] [--policy nominal] [--json]
+
+Prints the robot's f(x) and g(x) as CasADi expressions, the state components that
+L_f h and L_g h depend on, and the conditions
+
+    R1   h(x) >= 0                                  on the demonstrations S_s
+    R2'  h(x) < 0                                   on the dangerous set S_pd
+    R3   (h(T(x, pi(x))) - h(x)) / dt + alpha h(x) >= 0   where h(x) >= 0 (the paper)
+
+with their satisfaction rates and worst cases on the held-out sets and on rollouts of
+the policy. It then searches for counterexamples to the continuous-time condition: one
+agent-obstacle pair with h >= 0 where no admissible input satisfies it,
+
+    m(x) = L_f h(x) + max_{u_min <= u <= u_max} L_g h(x) u + alpha h(x) < 0,
+
+minimising m with ipopt (CasADi nlpsol) from many starts inside the box spanned by the
+data, and prints the worst pair found and its margin.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
+from solvers.symbolic import barrier_expression, evaluate_batch, lie_derivatives
+
+
+def body_symbols(env: BatchedEnv, prefix: str) -> ca.SX:
+    """Named symbols of one body: its robot state then its goal position."""
+    robot = env.system.robot
+    goal = [f"goal_{a}" for a in "xyz"[: robot.dim]]
+    return ca.vertcat(*[ca.SX.sym(f"{prefix}{n}") for n in (*robot.state_names, *goal)])
+
+
+def dynamics_text(env: BatchedEnv) -> dict[str, str]:
+    """f and g of the agent and an obstacle's drift, as CasADi prints them."""
+    sys_ = env.system
+    za, zo = body_symbols(env, "a."), body_symbols(env, "o.")
+    n = sys_.robot.n
+    return {
+        "agent_f": str(ca.simplify(ca.mtimes(ca.DM(sys_.F_agent), za))[:n]),
+        "agent_g": str(ca.DM(sys_.G_agent)[:n, :]),
+        "obstacle_f": str(ca.simplify(ca.mtimes(ca.DM(sys_.F_obstacle), zo))[:n]),
+    }
+
+
+def pair_margin_expressions(env: BatchedEnv, barrier: Barrier, alpha: float):
+    """Symbols [z_agent; z_obstacle] and the pair's h, L_f h, L_g h and best margin m."""
+    sys_ = env.system
+    nb = sys_.body_dim
+    z = ca.MX.sym("z", 2 * nb)
+    h = barrier_expression(barrier, z[:nb], z[nb:])
+    dh = ca.gradient(h, z)
+    f = ca.vertcat(
+        ca.mtimes(ca.sparsify(ca.DM(sys_.F_agent)), z[:nb]),
+        ca.mtimes(ca.sparsify(ca.DM(sys_.F_obstacle)), z[nb:]),
+    )
+    lfh = ca.dot(dh, f)
+    lgh = ca.mtimes(dh[:nb].T, ca.sparsify(ca.DM(sys_.G_agent)))
+    return z, h, lfh, lgh
+
+
+def dependencies(env: BatchedEnv, barrier: Barrier) -> dict[str, list[str]]:
+    """State components that L_f h and L_g h of one pair structurally depend on."""
+    z, _, lfh, lgh = pair_margin_expressions(env, barrier, 1.0)
+    za, zo = body_symbols(env, "agent."), body_symbols(env, "obstacle.")
+    names = [str(s) for s in ca.vertsplit(ca.vertcat(za, zo))]
+
+    def used(expr):
+        sparsity = ca.jacobian(expr, z).sparsity()
+        cols = sorted({c for c in sparsity.get_col()})
+        return [names[c] for c in cols]
+
+    return {"Lfh": used(lfh), "Lgh": used(ca.vec(lgh))}
+
+
+def _policy(name: str, env: BatchedEnv):
+    from cbfirl.evaluate import policy_factory
+
+    return policy_factory(name)(env)
+
+
+def rollout_r3(
+    env_name: str, barrier: Barrier, policy: str, episodes: int, alpha: float, seed: int
+):
+    """The paper's discrete R3 on rollouts: rate over states with h >= 0 and the worst."""
+    from cbfirl.evaluate import initial_states, rollout
+
+    env = make_env(env_name, num_envs=episodes)
+    r = rollout(env, _policy(policy, env), initial_states(env_name, episodes, seed), record=True)
+    with torch.no_grad():
+        h = barrier.h(r.states.reshape(-1, env.system.nx)).reshape(r.states.shape[:2])
+    margin = (h[1:] - h[:-1]) / env.system.dt + alpha * h[:-1]
+    inside = h[:-1] >= 0
+    m = margin[inside]
+    return {
+        "states_with_h_nonneg": int(inside.sum()),
+        "r3_rate": float((m >= 0).float().mean()) if m.numel() else float("nan"),
+        "r3_worst": float(m.min()) if m.numel() else float("nan"),
+        "collisions_per_episode": float(r.contacts.float().mean()),
+    }
+
+
+def search_counterexamples(
+    env: BatchedEnv,
+    barrier: Barrier,
+    starts: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray],
+    alpha: float,
+) -> dict:
+    """Minimise the best admissible margin m over pairs with h >= 0 (ipopt, many starts).
+
+    max over the input box of L_g h u is sum_j u_max_j |L_g h_j|, written smoothly with
+    t_j >= +-L_g h_j (so the NLP is smooth).
+    """
+    sys_ = env.system
+    nb, nu = sys_.body_dim, sys_.nu
+    z, h, lfh, lgh = pair_margin_expressions(env, barrier, alpha)
+    t = ca.MX.sym("t", nu)
+    u_max = ca.DM(sys_.robot.u_max)
+    objective = lfh + ca.dot(u_max, t) + alpha * h
+    g = ca.vertcat(h, t - lgh.T, t + lgh.T)
+    nlp = {"x": ca.vertcat(z, t), "f": objective, "g": g}
+    solver = ca.nlpsol(
+        "r3_counterexample",
+        "ipopt",
+        nlp,
+        {
+            "ipopt.print_level": 0,
+            "print_time": 0,
+            "ipopt.sb": "yes",
+            "ipopt.hessian_approximation": "limited-memory",
+            "ipopt.max_iter": 300,
+        },
+    )
+    lo, hi = box
+    lbx = np.r_[lo, np.zeros(nu)]
+    ubx = np.r_[hi, np.full(nu, np.inf)]
+    evaluate = ca.Function("margin", [z], [objective_at(z, h, lfh, lgh, u_max, alpha), h])
+    best = None
+    for z0 in starts:
+        t0 = np.abs(np.asarray(ca.Function("lgh", [z], [lgh])(z0)).ravel())
+        sol = solver(x0=np.r_[z0, t0], lbx=lbx, ubx=ubx, lbg=0.0, ubg=np.inf)
+        zs = np.asarray(sol["x"]).ravel()[: 2 * nb]
+        m, hv = (float(v) for v in evaluate(zs))
+        if hv >= -1e-6 and (best is None or m < best[0]):
+            best = (m, zs, hv)
+    if best is None:
+        return {"starts": len(starts), "found": False}
+    m, zs, hv = best
+    return {
+        "starts": len(starts),
+        "found": m < 0,
+        "worst_margin": m,
+        "worst_h": hv,
+        "worst_pair": {"agent": zs[:nb].tolist(), "obstacle": zs[nb:].tolist()},
+    }
+
+
+def objective_at(z, h, lfh, lgh, u_max, alpha):
+    """The exact best admissible margin m (with |L_g h|, for evaluation, not for ipopt)."""
+    return lfh + ca.dot(u_max, ca.fabs(lgh.T)) + alpha * h
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = argparse.ArgumentParser(
+        prog="python -m solvers.inspect",
+        description="Print the symbolic dynamics and CBF conditions of a barrier, check "
+        "R1, R2' and R3 on data and rollouts, and search for counterexamples to R3.",
+    )
+    parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
+    parser.add_argument(
+        "--barrier",
+        type=Path,
+        default=None,
+        help="barrier checkpoint (default: train one on the cached data)",
+    )
+    parser.add_argument(
+        "--policy",
+        default="nominal",
+        help="policy whose rollouts are checked for R3: nominal or expert",
+    )
+    parser.add_argument("--alpha", type=float, default=1.0, help="alpha(h) = alpha h (default 1)")
+    parser.add_argument("--episodes", type=int, default=50, help="rollout episodes (default 50)")
+    parser.add_argument(
+        "--starts",
+        type=int,
+        default=24,
+        help="ipopt starts of the counterexample search (default 24)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of rollouts and starts")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = parser.parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+
+    if args.env not in ENV_NAMES:
+        return fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
+    if args.policy not in ("nominal", "expert"):
+        return fail(f"unknown policy {args.policy!r}; valid: nominal, expert")
+    if args.episodes < 1 or args.starts < 1 or args.seed < 0:
+        return fail("--episodes and --starts must be positive, --seed non-negative")
+    torch.set_num_threads(1)
+    from cbfirl.barrier import load_barrier, satisfaction, train_barrier
+    from cbfirl.data import DataConfig, load_or_generate
+
+    data = load_or_generate(DataConfig(env=args.env))
+    env = make_env(args.env)
+    if args.barrier is not None:
+        try:
+            barrier, trained_on = load_barrier(args.barrier)
+        except (OSError, ValueError, RuntimeError, KeyError) as e:
+            return fail(f"cannot load barrier {args.barrier}: {str(e).splitlines()[0]}")
+        if trained_on != args.env:
+            return fail(f"barrier {args.barrier} was trained on {trained_on}, not {args.env}")
+    else:
+        barrier = train_barrier(
+            env.system, env.setting.collision_radius, data.states, data.dangerous
+        )
+    barrier = barrier.double()
+
+    report: dict = {"env": args.env, "alpha": args.alpha, "dynamics": dynamics_text(env)}
+    report["depends_on"] = dependencies(env, barrier)
+    report["conditions"] = {
+        "R1": "h(x) >= 0 for x in S_s (demonstration states)",
+        "R2'": "h(x) < 0 for x in S_pd (potentially dangerous states)",
+        "R3": f"(h(T(x, pi(x))) - h(x)) / {env.system.dt} + {args.alpha} h(x) >= 0 where h(x) >= 0",
+        "R3 (continuous, QP)": f"L_f h_k(x) + L_g h_k(x) u + {args.alpha} h_k(x) >= 0",
+    }
+    safe, danger = data.safe_heldout.double(), data.dangerous_heldout.double()
+    rates = satisfaction(barrier, safe, danger)
+    with torch.no_grad():
+        report["heldout"] = {
+            **rates,
+            "worst_safe_h": float(barrier.h(safe).min()),
+            "worst_dangerous_h": float(barrier.h(danger).max()),
+        }
+    # the best admissible margin on the held-out safe states, per nearest obstacle
+    fn = lie_derivatives(env.system, barrier)
+    h, lfh, lgh = evaluate_batch(fn, safe.numpy())
+    m = lfh + np.abs(lgh) @ env.system.robot.u_max + args.alpha * h
+    worst_k = h.argmin(1)
+    m_near = m[np.arange(len(m)), worst_k]
+    report["heldout"]["r3_admissible_rate"] = float((m_near >= 0).mean())
+    report["rollouts"] = rollout_r3(
+        args.env, barrier, args.policy, args.episodes, args.alpha, args.seed
+    )
+
+    # starts: nearest agent-obstacle pairs of held-out safe and dangerous states
+    nb = env.system.body_dim
+    pool = torch.cat([safe, danger]).numpy()
+    zb = pool.reshape(len(pool), env.system.num_bodies, nb)
+    with torch.no_grad():
+        near = barrier(torch.from_numpy(pool)).argmin(1).numpy()
+    pairs = np.concatenate([zb[:, 0], zb[np.arange(len(pool)), near + 1]], axis=1)
+    lo, hi = pairs.min(0), pairs.max(0)
+    pad = 0.1 * (hi - lo) + 1e-6
+    rng = np.random.default_rng(args.seed)
+    starts = pairs[rng.choice(len(pairs), size=args.starts, replace=False)]
+    report["counterexample_search"] = search_counterexamples(
+        env, barrier, starts, (lo - pad, hi + pad), args.alpha
+    )
+
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+    print(f"== {args.env}: robot {env.system.robot.name}, dt = {env.system.dt}")
+    d = report["dynamics"]
+    print(f"agent    f(x) = {d['agent_f']}\n         g(x) = {d['agent_g']}")
+    print(f"obstacle f(x) = {d['obstacle_f']}   (nominal LQR towards its goal)")
+    print(f"L_f h_k depends on: {', '.join(report['depends_on']['Lfh'])}")
+    print(f"L_g h_k depends on: {', '.join(report['depends_on']['Lgh'])}")
+    for k, v in report["conditions"].items():
+        print(f"{k:20s} {v}")
+    ho = report["heldout"]
+    print(
+        f"held out: R1 {ho['r1_safe']:.4f} (worst h {ho['worst_safe_h']:.4f}), "
+        f"R2' {ho['r2_dangerous']:.4f} (worst h {ho['worst_dangerous_h']:.4f}), "
+        f"admissible R3 on safe states {ho['r3_admissible_rate']:.4f}"
+    )
+    ro = report["rollouts"]
+    print(
+        f"{args.policy} rollouts ({args.episodes} episodes): R3 {ro['r3_rate']:.4f} of "
+        f"{ro['states_with_h_nonneg']} states with h >= 0, worst margin {ro['r3_worst']:.4f}"
+    )
+    cs = report["counterexample_search"]
+    if cs.get("worst_margin") is None:
+        print(f"counterexample search ({cs['starts']} starts): no start converged with h >= 0")
+    else:
+        verdict = "COUNTEREXAMPLE to R3" if cs["found"] else "no counterexample"
+        print(
+            f"counterexample search ({cs['starts']} starts): {verdict}; worst margin "
+            f"{cs['worst_margin']:.4f} at h = {cs['worst_h']:.4f}"
+        )
+        print(f"  agent    {np.round(cs['worst_pair']['agent'], 4).tolist()}")
+        print(f"  obstacle {np.round(cs['worst_pair']['obstacle'], 4).tolist()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+import csv
+
+import pytest
+import torch
+
+from cbfirl.barrier import Barrier, save_barrier
+from cbfirl.envs import make_env
+from studies import qp_benchmark
+
+
+@pytest.fixture()
+def barrier_path(tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / "b.pt"
+    save_barrier(Barrier(make_env("racecar-8").system), path, env="racecar-8")
+    return path
+
+
+def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
+    out, table = tmp_path / "r.csv", tmp_path / "t.tex"
+    args = [
+        "--env",
+        "racecar-8",
+        "--barrier",
+        str(barrier_path),
+        "--episodes",
+        "2",
+        "--backends",
+        "osqp",
+        "qpsolvers:daqp",
+        "--out",
+        str(out),
+        "--table",
+        str(table),
+    ]
+    assert qp_benchmark.main(args) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert {r["backend"] for r in rows} == {"osqp", "qpsolvers:daqp", "cvxpy"}
+    for r in rows:
+        assert float(r["max_dev"]) <= 1e-5  # every backend agrees with the reference
+    text = table.read_text()
+    assert "\\toprule" in text and "\\textbf{" in text and "daqp" in text
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [(["--backends", "gurobi"], "installed: osqp"), (["--env", "boat"], "valid: racecar-8")],
+)
+def test_bad_input(barrier_path, extra, message, capsys):
+    assert qp_benchmark.main(["--barrier", str(barrier_path), *extra]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_barrier_of_another_env(barrier_path, capsys):
+    assert qp_benchmark.main(["--env", "racecar-16", "--barrier", str(barrier_path)]) == 2
+    assert "trained on racecar-8" in capsys.readouterr().err
