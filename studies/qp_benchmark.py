@@ -16,6 +16,7 @@ import argparse
 import csv
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +67,30 @@ def benchmark(
         for name, r in times.items()
     }
     return u, summary
+
+
+def lie_variants(system, barrier, states: np.ndarray, max_constraints: int) -> list[dict]:
+    """Median us per state of the Lie-derivative forms: mapped or full, VM or compiled C."""
+    from solvers.symbolic import compiler_available, evaluate_batch, lie_derivatives
+
+    steps = states[:: max(1, states.shape[0] // 20)]
+    forms = {}
+    for compiled in (False, True) if compiler_available() else (False,):
+        tag = "C" if compiled else "VM"
+        for method in ("mapped", "full"):
+            fn = lie_derivatives(system, barrier, method=method, compiled=compiled)
+            forms[f"{method} ({tag}), all {system.num_obstacles}"] = (
+                lambda x, fn=fn: evaluate_batch(fn, x)
+            )
+        flt = SafetyFilter(system, barrier, max_constraints=max_constraints, compiled=compiled)
+        forms[f"filter pairs ({tag}), nearest {flt.m}"] = flt.lie_derivatives
+    times = {name: [] for name in forms}
+    for x in steps:  # interleaved, as for the backends
+        for name, fn in forms.items():
+            t0 = time.perf_counter()
+            fn(x)
+            times[name].append((time.perf_counter() - t0) / x.shape[0])
+    return [{"form": k, "us_per_state": 1e6 * statistics.median(v)} for k, v in times.items()]
 
 
 def write_table(rows: list[dict], path: Path, env: str, states: int) -> None:
@@ -195,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         row["within_1e-5"] = float((dev <= 1e-5).mean())
         row["total_us"] = row["lie_us"] + row["build_us"] + row["solve_us"]
     rows.sort(key=lambda r: r["total_us"])
+    lie_rows = lie_variants(system, barrier, states, args.max_constraints)
     n_states = states.shape[0] * states.shape[1]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".csv.tmp")
@@ -215,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['total_us']:8.1f} {r['max_dev']:9.1e} {r['within_1e-5']:7.4f} "
             f"{r['infeasible']:7.4f}"
         )
+    print("Lie derivatives, median us per state:")
+    for r in lie_rows:
+        print(f"  {r['form']:32s} {r['us_per_state']:8.1f}")
     return 0
 
 
