@@ -167,14 +167,30 @@ def evaluate(
     return metrics
 
 
+def _observing(policy, env: BatchedEnv) -> Policy:
+    """A learned policy (on observations) as a policy on full states, mean action."""
+
+    @torch.no_grad()
+    def act(x: torch.Tensor) -> torch.Tensor:
+        return policy.act(env.observe(x))
+
+    return act
+
+
 def policy_factory(
     name: str, *, barrier=None, qp_backend: str = "qpsolvers:daqp", alpha: float = 1.0
 ) -> Callable[[BatchedEnv], Policy]:
-    """Named policy factory: ``nominal`` (clipped LQR) or ``expert`` (LQR + shield).
+    """Policy factory: ``nominal``, ``expert`` or a ``python -m cbfirl.train`` checkpoint.
 
     With a ``barrier`` the policy is wrapped in the QP safety filter on that barrier.
     """
     from cbfirl.expert import Expert
+
+    learned = None
+    if name not in POLICIES:
+        from cbfirl.train import load_policy
+
+        learned, _ = load_policy(Path(name))
 
     def make(env: BatchedEnv) -> Policy:
         if name == "nominal":
@@ -182,7 +198,7 @@ def policy_factory(
         elif name == "expert":
             policy = Expert.for_env(env)
         else:
-            raise ValueError(f"unknown policy {name!r}; valid: nominal, expert")
+            policy = _observing(learned, env)
         if barrier is None:
             return policy
         from solvers.qp_filter import FilteredPolicy, SafetyFilter
@@ -205,7 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
     parser.add_argument(
-        "--policy", required=True, help=f"policy to evaluate: {', '.join(POLICIES)}"
+        "--policy",
+        required=True,
+        help=f"policy to evaluate: {', '.join(POLICIES)}, or a training checkpoint (PATH)",
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
     parser.add_argument(
@@ -248,7 +266,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.env not in ENV_NAMES:
         return fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
     if args.policy not in POLICIES:
-        return fail(f"unknown policy {args.policy!r}; valid: {', '.join(POLICIES)}")
+        from cbfirl.train import UsageError, load_policy
+
+        if not Path(args.policy).exists():
+            return fail(
+                f"unknown policy {args.policy!r}; valid: {', '.join(POLICIES)} or a checkpoint"
+            )
+        try:
+            _, policy_env = load_policy(Path(args.policy))
+        except UsageError as e:
+            return fail(str(e))
+        if policy_env != args.env:
+            return fail(f"policy {args.policy} was trained on {policy_env}, not {args.env}")
     if args.episodes < 1 or args.batch_size < 1:
         return fail("--episodes and --batch-size must be positive")
     if args.seed < 0:

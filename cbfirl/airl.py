@@ -1,0 +1,299 @@
+"""Adversarial inverse RL (Fu et al. 2018) with a PPO generator, on batched envs.
+
+Discriminator (state-only reward g, shaping potential V; no terminal states here, since
+episodes are only truncated, so V(s') is always used):
+
+    f(s, s') = g(s) + gamma V(s') - V(s)
+    D(s, a, s') = sigmoid(f(s, s') - log pi(a | s))
+    L_D = BCE(D, 1) on expert transitions + BCE(D, 0) on policy transitions
+
+Generator: PPO (clipped surrogate, GAE, value net, entropy bonus) on the reward
+r = f(s, s') - log pi(a | s) = log D - log(1 - D). ``policy_regularizer`` adds a term
+to each PPO minibatch loss; CBFIRL passes w * L_derivative there (``cbfirl.cbfirl``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from cbfirl.data import Dataset
+from cbfirl.envs import BatchedEnv, sample_episodes
+from cbfirl.nets import GaussianPolicy, Normalizer, mlp
+
+
+@dataclass(frozen=True)
+class AIRLConfig:
+    """Hyper-parameters of AIRL; the defaults work on all three envs."""
+
+    iterations: int = 90
+    """Policy iterations (one batch of full episodes each)."""
+    steps_per_iteration: int = 6400
+    """Agent-steps per iteration (episodes = steps / horizon)."""
+    gamma: float = 0.99
+    """Discount factor."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    policy_lr: float = 1e-4
+    """Adam step size of the policy."""
+    value_lr: float = 1e-3
+    """Adam step size of the value net."""
+    ppo_epochs: int = 10
+    """Passes over each batch."""
+    minibatch: int = 800
+    """PPO minibatch size."""
+    clip: float = 0.2
+    """PPO ratio clip."""
+    target_kl: float = 0.01
+    """Stop an iteration's PPO epochs once the mean KL from the old policy exceeds this
+    (the trust region of the paper's TRPO step, 0.01)."""
+    entropy_coef: float = 1e-3
+    """Entropy bonus (of the pre-squash Gaussian)."""
+    max_grad_norm: float = 0.5
+    """Gradient clipping of policy and value updates."""
+    disc_lr: float = 3e-4
+    """Adam step size of the discriminator."""
+    disc_steps: int = 10
+    """Discriminator minibatch updates per policy iteration (as in the paper's code)."""
+    disc_noise: float = 0.2
+    """Instance noise: std of Gaussian noise added to the discriminator's normalised
+    inputs, which hides differences finer than the policy's own exploration jitter (an
+    expert at rest at its goal against a stochastic policy jittering there)."""
+    disc_warmup: int = 200
+    """Discriminator updates before the first policy update, so its reward means something."""
+    disc_batch: int = 512
+    """Expert and policy transitions per discriminator update."""
+    replay_iterations: int = 5
+    """Policy samples of this many past iterations feed the discriminator."""
+    policy_hidden: tuple[int, ...] = (64, 64)
+    """Policy and value net hidden widths."""
+    reward_hidden: tuple[int, ...] = (32, 32)
+    """g and V hidden widths (2x32, as in the paper's code)."""
+    entropy_reward: bool = False
+    """Reward f - log pi (AIRL's log D - log(1 - D)) instead of the learned f alone. Off by
+    default: with a squashed policy, -log pi pays for small actions (the tanh Jacobian)
+    and on racecar-8 it drove the policy away from the goal within 10 iterations."""
+    bc_coef: float = 0.05
+    """Weight of a behaviour-cloning term -log pi(a_E | s_E) in every PPO minibatch.
+    Without it the policy drifts off the demonstrations' support before the
+    discriminator's reward is informative (racecar-8: success 1.0 -> 0.02 in 30
+    iterations); with 0.05, success 0.97 after 90 iterations."""
+    bc_steps: int = 500
+    """Behaviour-cloning warm start of the policy mean (0 for pure AIRL)."""
+
+
+class Discriminator(nn.Module):
+    """AIRL's f(s, s') = g(s) + gamma V(s') - V(s) on normalised observations."""
+
+    def __init__(self, obs_dim: int, *, gamma: float, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.normalizer = Normalizer(obs_dim)
+        self.g = mlp([obs_dim, *hidden, 1], nn.ReLU)
+        self.v = mlp([obs_dim, *hidden, 1], nn.ReLU)
+        self.gamma = gamma
+
+    def f(self, obs: torch.Tensor, next_obs: torch.Tensor, noise: float = 0.0) -> torch.Tensor:
+        """Shaped reward f(s, s') [B]; ``noise`` adds instance noise to the inputs."""
+        s, s2 = self.normalizer(obs), self.normalizer(next_obs)
+        if noise > 0:
+            s, s2 = s + noise * torch.randn_like(s), s2 + noise * torch.randn_like(s2)
+        return (self.g(s) + self.gamma * self.v(s2) - self.v(s)).squeeze(-1)
+
+    def logit(self, obs, next_obs, log_pi, noise: float = 0.0) -> torch.Tensor:
+        """Discriminator logit f(s, s') - log pi(a | s)."""
+        return self.f(obs, next_obs, noise) - log_pi
+
+
+@dataclass
+class Agent:
+    """Everything AIRL trains, with its optimisers (what a checkpoint holds)."""
+
+    policy: GaussianPolicy
+    value: nn.Module
+    disc: Discriminator
+    policy_opt: torch.optim.Optimizer
+    value_opt: torch.optim.Optimizer
+    disc_opt: torch.optim.Optimizer
+    iteration: int = 0
+    replay: list[dict] = field(default_factory=list)
+
+
+def make_agent(env: BatchedEnv, data: Dataset, config: AIRLConfig) -> Agent:
+    """Fresh networks sized for ``env``, observations scaled by the demonstrations."""
+    obs_dim, nu = env.obs_dim, env.system.nu
+    policy = GaussianPolicy(obs_dim, nu, u_max=env.system.u_max, hidden=config.policy_hidden)
+    policy.normalizer.fit(data.obs)
+    value = nn.Sequential(
+        Normalizer(obs_dim).fit(data.obs), mlp([obs_dim, *config.policy_hidden, 1])
+    )
+    disc = Discriminator(obs_dim, gamma=config.gamma, hidden=config.reward_hidden)
+    disc.normalizer.fit(data.obs)
+    return Agent(
+        policy=policy,
+        value=value,
+        disc=disc,
+        policy_opt=torch.optim.Adam(policy.parameters(), lr=config.policy_lr),
+        value_opt=torch.optim.Adam(value.parameters(), lr=config.value_lr),
+        disc_opt=torch.optim.Adam(disc.parameters(), lr=config.disc_lr),
+    )
+
+
+def behaviour_cloning(agent: Agent, data: Dataset, config: AIRLConfig, gen: torch.Generator):
+    """Warm start: maximise log pi(a_E | s_E) on demonstrations for ``bc_steps`` steps."""
+    opt = torch.optim.Adam(agent.policy.parameters(), lr=1e-3)
+    for _ in range(config.bc_steps):
+        i = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
+        loss = -agent.policy.log_prob(data.obs[i], data.actions[i]).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
+@torch.no_grad()
+def collect(env: BatchedEnv, policy: GaussianPolicy, gen: torch.Generator) -> dict:
+    """One batch of full episodes with the stochastic policy, as [T, B, ...] tensors."""
+    x0 = sample_episodes(env.system, env.setting, env.num_envs, gen)
+    obs = env.reset(state=x0)
+    keys = ("obs", "actions", "log_pi", "next_obs", "states")
+    out: dict[str, list] = {k: [] for k in keys}
+    success = torch.zeros(env.num_envs, dtype=torch.bool)
+    collided = torch.zeros(env.num_envs, dtype=torch.bool)
+    for _ in range(env.horizon):
+        action, log_pi = policy.sample(obs)
+        out["states"].append(env.state)
+        next_obs, _, _, _, info = env.step(action)
+        for k, v in zip(keys[:4], (obs, action, log_pi, next_obs), strict=True):
+            out[k].append(v)
+        success |= info["success"]
+        collided |= info["collision"]
+        obs = next_obs
+    batch = {k: torch.stack(v) for k, v in out.items()}
+    batch["success_rate"] = success.float().mean().item()
+    batch["collision_rate"] = collided.float().mean().item()
+    return batch
+
+
+def update_discriminator(
+    agent: Agent, data: Dataset, config: AIRLConfig, gen: torch.Generator, steps: int
+):
+    """``steps`` BCE updates on expert against replayed policy transitions."""
+    pol = {k: torch.cat([b[k] for b in agent.replay]) for k in ("obs", "actions", "next_obs")}
+    bce = nn.functional.binary_cross_entropy_with_logits
+    accuracy = 0.0
+    for _ in range(steps):
+        i = torch.randint(data.obs.shape[0], (config.disc_batch,), generator=gen)
+        j = torch.randint(pol["obs"].shape[0], (config.disc_batch,), generator=gen)
+        with torch.no_grad():
+            lp_e = agent.policy.log_prob(data.obs[i], data.actions[i])
+            lp_p = agent.policy.log_prob(pol["obs"][j], pol["actions"][j])
+        expert = agent.disc.logit(data.obs[i], data.next_obs[i], lp_e, config.disc_noise)
+        fake = agent.disc.logit(pol["obs"][j], pol["next_obs"][j], lp_p, config.disc_noise)
+        loss = bce(expert, torch.ones_like(expert)) + bce(fake, torch.zeros_like(fake))
+        agent.disc_opt.zero_grad()
+        loss.backward()
+        agent.disc_opt.step()
+        accuracy = 0.5 * ((expert > 0).float().mean() + (fake < 0).float().mean()).item()
+    return accuracy
+
+
+def advantages(rewards, values, last_value, gamma: float, lam: float):
+    """GAE over [T, B]; episodes are truncated, not terminated, so the tail bootstraps."""
+    adv = torch.zeros_like(rewards)
+    running = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + gamma * next_value - values[t]
+        running = delta + gamma * lam * running
+        adv[t] = running
+        next_value = values[t]
+    return adv, adv + values
+
+
+def ppo_update(
+    agent: Agent,
+    batch: dict,
+    config: AIRLConfig,
+    gen: torch.Generator,
+    policy_regularizer: Callable[[dict], torch.Tensor] | None = None,
+    data: Dataset | None = None,
+) -> dict:
+    """PPO epochs on the batch; ``policy_regularizer`` adds to every minibatch loss."""
+    flat = {k: v.flatten(0, 1) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    n = flat["obs"].shape[0]
+    stats = {"policy_loss": 0.0, "regularizer": 0.0, "kl": 0.0}
+    for _ in range(config.ppo_epochs):
+        with torch.no_grad():
+            log_ratio = agent.policy.log_prob(flat["obs"], flat["actions"]) - flat["log_pi"]
+            stats["kl"] = ((log_ratio.exp() - 1) - log_ratio).mean().item()
+        if stats["kl"] > config.target_kl:
+            break
+        for idx in torch.randperm(n, generator=gen).split(config.minibatch):
+            mb = {k: v[idx] for k, v in flat.items()}
+            log_pi = agent.policy.log_prob(mb["obs"], mb["actions"])
+            ratio = (log_pi - mb["log_pi"]).exp()
+            adv = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
+            surrogate = torch.min(ratio * adv, ratio.clamp(1 - config.clip, 1 + config.clip) * adv)
+            value_loss = (agent.value(mb["obs"]).squeeze(-1) - mb["returns"]).square().mean()
+            entropy = agent.policy.distribution(mb["obs"]).entropy().sum(-1).mean()
+            loss = -surrogate.mean() - config.entropy_coef * entropy
+            if config.bc_coef > 0 and data is not None:
+                e = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
+                loss = (
+                    loss
+                    - config.bc_coef * agent.policy.log_prob(data.obs[e], data.actions[e]).mean()
+                )
+            reg = policy_regularizer(mb) if policy_regularizer is not None else None
+            if reg is not None:
+                loss = loss + reg
+                stats["regularizer"] = reg.item()
+            agent.policy_opt.zero_grad()
+            agent.value_opt.zero_grad()
+            (loss + value_loss).backward()
+            nn.utils.clip_grad_norm_(agent.policy.parameters(), config.max_grad_norm)
+            nn.utils.clip_grad_norm_(agent.value.parameters(), config.max_grad_norm)
+            agent.policy_opt.step()
+            agent.value_opt.step()
+            stats["policy_loss"] = loss.item()
+            stats["value_loss"] = value_loss.item()
+    return stats
+
+
+def iterate(
+    agent: Agent,
+    env: BatchedEnv,
+    data: Dataset,
+    config: AIRLConfig,
+    gen: torch.Generator,
+    policy_regularizer: Callable[[dict], torch.Tensor] | None = None,
+) -> dict:
+    """One AIRL iteration: collect, update D, reward, GAE, PPO. Returns its metrics."""
+    batch = collect(env, agent.policy, gen)
+    agent.replay = [
+        *agent.replay,
+        {k: batch[k].flatten(0, 1) for k in ("obs", "actions", "next_obs")},
+    ]
+    agent.replay = agent.replay[-config.replay_iterations :]
+    steps = config.disc_steps + (config.disc_warmup if agent.iteration == 0 else 0)
+    disc_accuracy = update_discriminator(agent, data, config, gen, steps)
+    with torch.no_grad():
+        rewards = agent.disc.f(batch["obs"], batch["next_obs"])
+        if config.entropy_reward:
+            rewards = rewards - batch["log_pi"]
+        values = agent.value(batch["obs"]).squeeze(-1)
+        last = agent.value(batch["next_obs"][-1]).squeeze(-1)
+    batch["adv"], batch["returns"] = advantages(
+        rewards, values, last, config.gamma, config.gae_lambda
+    )
+    stats = ppo_update(agent, batch, config, gen, policy_regularizer, data)
+    agent.iteration += 1
+    return {
+        "iteration": agent.iteration,
+        "success_rate": batch["success_rate"],
+        "collision_rate": batch["collision_rate"],
+        "disc_accuracy": disc_accuracy,
+        "reward": rewards.mean().item(),
+        **stats,
+    }

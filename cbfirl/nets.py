@@ -1,0 +1,96 @@
+"""Networks of the learners: MLPs, a tanh-squashed Gaussian policy, observation scaling.
+
+The policy samples z ~ N(mu(s), sigma) and executes a = u_max tanh(z), so every action
+is inside the input box and its log-probability is that of the executed action:
+
+    log pi(a | s) = log N(z; mu, sigma) - sum_j log(u_max_j (1 - tanh(z_j)^2)).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def mlp(sizes: list[int], activation: type[nn.Module] = nn.Tanh) -> nn.Sequential:
+    """Linear layers of the given sizes with ``activation`` between them."""
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+class Normalizer(nn.Module):
+    """Fixed observation scaling clip((s - mean) / std, -10, 10), from demonstrations.
+
+    The floor on std and the clip matter: a feature that is almost constant in the
+    demonstrations (an obstacle's mask flag) would otherwise blow up off their support.
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def fit(self, obs: torch.Tensor) -> Normalizer:
+        """Set mean and std from observations [M, dim] (std floored at 0.05)."""
+        self.mean.copy_(obs.mean(0))
+        self.std.copy_(obs.std(0).clamp(min=0.05))
+        return self
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Scaled observations."""
+        return ((obs - self.mean) / self.std).clamp(-10.0, 10.0)
+
+
+class GaussianPolicy(nn.Module):
+    """Tanh-squashed Gaussian policy with a state-independent learned log-std.
+
+    Parameters
+    ----------
+    obs_dim, act_dim
+        Observation and input sizes.
+    u_max
+        Input bound [act_dim]; actions are u_max tanh(z).
+    hidden
+        Hidden layer widths.
+    """
+
+    def __init__(
+        self, obs_dim: int, act_dim: int, *, u_max: torch.Tensor, hidden: tuple[int, ...] = (64, 64)
+    ) -> None:
+        super().__init__()
+        self.normalizer = Normalizer(obs_dim)
+        self.mean_net = mlp([obs_dim, *hidden, act_dim])
+        self.log_std = nn.Parameter(torch.full((act_dim,), -2.0))
+        self.register_buffer("u_max", u_max.clone().float())
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        """The pre-squash Gaussian N(mu(s), sigma)."""
+        mu = self.mean_net(self.normalizer(obs))
+        return torch.distributions.Normal(mu, self.log_std.exp().expand_as(mu))
+
+    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) [B] of executed actions a (inside the input box)."""
+        y = (action / self.u_max).clamp(-1 + 1e-6, 1 - 1e-6)
+        z = torch.atanh(y)
+        return self._squashed_log_prob(self.distribution(obs), z)
+
+    def _squashed_log_prob(self, dist: torch.distributions.Normal, z: torch.Tensor):
+        # log(1 - tanh(z)^2) = 2 (log 2 - z - softplus(-2 z)), stable for large |z|
+        log_det = 2 * (math.log(2) - z - nn.functional.softplus(-2 * z))
+        return (dist.log_prob(z) - log_det - torch.log(self.u_max)).sum(-1)
+
+    def sample(self, obs: torch.Tensor, *, deterministic: bool = False):
+        """A reparameterised action [B, act_dim] and its log-probability [B]."""
+        dist = self.distribution(obs)
+        z = dist.mean if deterministic else dist.rsample()
+        return self.u_max * torch.tanh(z), self._squashed_log_prob(dist, z)
+
+    def act(self, obs: torch.Tensor, *, deterministic: bool = True) -> torch.Tensor:
+        """Action only (the mean action by default, as in evaluation)."""
+        return self.sample(obs, deterministic=deterministic)[0]
