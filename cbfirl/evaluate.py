@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from cbfirl.cli import UsageError, barrier_for, check_env, guarded
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env, sample_episodes
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
@@ -258,50 +259,43 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = parser.parse_args(argv)
+    return guarded(lambda: _run(args))
 
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
 
-    if args.env not in ENV_NAMES:
-        return fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
-    if args.policy not in POLICIES:
-        from cbfirl.train import UsageError, load_policy
+def check_policy(name: str, env: str) -> None:
+    """Raise a UsageError unless ``name`` is a named policy or a checkpoint of ``env``."""
+    if name in POLICIES:
+        return
+    from cbfirl.train import load_policy
 
-        if not Path(args.policy).exists():
-            return fail(
-                f"unknown policy {args.policy!r}; valid: {', '.join(POLICIES)} or a checkpoint"
-            )
-        try:
-            _, policy_env = load_policy(Path(args.policy))
-        except UsageError as e:
-            return fail(str(e))
-        if policy_env != args.env:
-            return fail(f"policy {args.policy} was trained on {policy_env}, not {args.env}")
+    if not Path(name).exists():
+        raise UsageError(f"unknown policy {name!r}; valid: {', '.join(POLICIES)} or a checkpoint")
+    _, policy_env = load_policy(Path(name))
+    if policy_env != env:
+        raise UsageError(f"policy {name} was trained on {policy_env}, not {env}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    check_env(args.env)
+    check_policy(args.policy, args.env)
     if args.episodes < 1 or args.batch_size < 1:
-        return fail("--episodes and --batch-size must be positive")
+        raise UsageError("--episodes and --batch-size must be positive")
     if args.seed < 0:
-        return fail(f"--seed must be non-negative, got {args.seed}")
+        raise UsageError(f"--seed must be non-negative, got {args.seed}")
     barrier = None
     if args.filter == "qp":
-        from cbfirl.barrier import load_barrier
         from solvers.qp import available_backends
 
         if args.barrier is None:
-            return fail("--filter qp needs --barrier PATH")
+            raise UsageError("--filter qp needs --barrier PATH")
         if args.qp_backend not in available_backends():
-            return fail(
+            raise UsageError(
                 f"unknown QP backend {args.qp_backend!r}; "
                 f"installed: {', '.join(available_backends())}"
             )
-        try:
-            barrier, barrier_env = load_barrier(args.barrier)
-        except (OSError, ValueError, RuntimeError, KeyError) as e:
-            return fail(f"cannot load barrier {args.barrier}: {str(e).splitlines()[0]}")
-        if barrier_env != args.env:
-            return fail(f"barrier {args.barrier} was trained on {barrier_env}, not {args.env}")
+        barrier = barrier_for(args.env, args.barrier)
     elif args.barrier is not None:
-        return fail("--barrier needs --filter qp")
+        raise UsageError("--barrier needs --filter qp")
     torch.set_num_threads(args.threads)
     m = evaluate(
         args.env,

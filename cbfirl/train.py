@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from cbfirl import airl, cbfirl
 from cbfirl.barrier import Barrier, BarrierConfig, satisfaction, train_barrier
+from cbfirl.cli import UsageError, check_env, guarded
 from cbfirl.data import DataConfig, load_or_generate, save_atomic
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.nets import GaussianPolicy
@@ -56,10 +57,6 @@ PROFILES = {
         data_episodes=12,
     ),
 }
-
-
-class UsageError(Exception):
-    """Bad input, reported as one line with exit code 2."""
 
 
 def versions() -> dict:
@@ -312,33 +309,36 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     args = parser.parse_args(argv)
-    try:
-        if args.method not in METHODS:
-            raise UsageError(f"unknown method {args.method!r}; valid: {', '.join(METHODS)}")
-        if args.env not in ENV_NAMES:
-            raise UsageError(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
-        if args.profile not in PROFILES:
-            raise UsageError(f"unknown profile {args.profile!r}; valid: {', '.join(PROFILES)}")
-        if args.seed < 0:
-            raise UsageError(f"--seed must be non-negative, got {args.seed}")
-        if args.airl is not None:
-            if args.method != "cbfirl":
-                raise UsageError("--airl is for --method cbfirl")
-            load_checkpoint(args.airl)
-        torch.set_num_threads(args.threads)
-        r = train(
-            args.method,
-            args.env,
-            args.seed,
-            args.out,
-            profile=args.profile,
-            resume=args.resume,
-            airl_run=args.airl,
-            progress=sys.stderr.isatty(),
-        )
-    except UsageError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return guarded(lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.method not in METHODS:
+        raise UsageError(f"unknown method {args.method!r}; valid: {', '.join(METHODS)}")
+    check_env(args.env)
+    if args.profile not in PROFILES:
+        raise UsageError(f"unknown profile {args.profile!r}; valid: {', '.join(PROFILES)}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be non-negative, got {args.seed}")
+    if args.airl is not None:
+        if args.method != "cbfirl":
+            raise UsageError("--airl is for --method cbfirl")
+        load_checkpoint(args.airl)
+    if args.weight < 0 or args.lam <= 0:
+        raise UsageError("--weight must be non-negative and --lam positive")
+    torch.set_num_threads(args.threads)
+    stage = replace(PROFILES[args.profile].cbfirl, weight=args.weight, lam=args.lam)
+    r = train(
+        args.method,
+        args.env,
+        args.seed,
+        args.out,
+        profile=args.profile,
+        resume=args.resume,
+        airl_run=args.airl,
+        progress=sys.stderr.isatty(),
+        cbfirl_config=stage,
+    )
     print(
         f"{args.method} {args.env} seed {args.seed}: success {r['success_rate']:.3f}, "
         f"collisions per episode {r['collisions_per_episode']:.3f}, "

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier
+from cbfirl.cli import UsageError, barrier_for, check_env, guarded
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
 from solvers.symbolic import barrier_expression, evaluate_batch, lie_derivatives
 
@@ -189,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--policy",
         default="nominal",
-        help="policy whose rollouts are checked for R3: nominal or expert",
+        help="policy whose rollouts are checked for R3: nominal (default), expert, or a "
+        "training checkpoint (PATH)",
     )
     parser.add_argument("--alpha", type=float, default=1.0, help="alpha(h) = alpha h (default 1)")
     parser.add_argument("--episodes", type=int, default=50, help="rollout episodes (default 50)")
@@ -202,35 +204,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of rollouts and starts")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     args = parser.parse_args(argv)
+    return guarded(lambda: _run(args))
 
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
 
-    if args.env not in ENV_NAMES:
-        return fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
-    if args.policy not in ("nominal", "expert"):
-        return fail(f"unknown policy {args.policy!r}; valid: nominal, expert")
+def _run(args: argparse.Namespace) -> int:
+    from cbfirl.evaluate import check_policy
+
+    check_env(args.env)
+    check_policy(args.policy, args.env)
     if args.episodes < 1 or args.starts < 1 or args.seed < 0:
-        return fail("--episodes and --starts must be positive, --seed non-negative")
+        raise UsageError("--episodes and --starts must be positive, --seed non-negative")
     torch.set_num_threads(1)
-    from cbfirl.barrier import load_barrier, satisfaction, train_barrier
+    from cbfirl.barrier import satisfaction
     from cbfirl.data import DataConfig, load_or_generate
 
     data = load_or_generate(DataConfig(env=args.env))
     env = make_env(args.env)
-    if args.barrier is not None:
-        try:
-            barrier, trained_on = load_barrier(args.barrier)
-        except (OSError, ValueError, RuntimeError, KeyError) as e:
-            return fail(f"cannot load barrier {args.barrier}: {str(e).splitlines()[0]}")
-        if trained_on != args.env:
-            return fail(f"barrier {args.barrier} was trained on {trained_on}, not {args.env}")
-    else:
-        barrier = train_barrier(
-            env.system, env.setting.collision_radius, data.states, data.dangerous
-        )
-    barrier = barrier.double()
+    barrier = barrier_for(args.env, args.barrier).double()
 
     report: dict = {"env": args.env, "alpha": args.alpha, "dynamics": dynamics_text(env)}
     report["depends_on"] = dependencies(env, barrier)

@@ -23,7 +23,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.cli import UsageError, barrier_for, check_env, guarded
+from cbfirl.envs import make_env
 from cbfirl.evaluate import initial_states, rollout
 from solvers.qp import available_backends
 from solvers.qp_filter import SafetyFilter
@@ -79,8 +80,8 @@ def lie_variants(system, barrier, states: np.ndarray, max_constraints: int) -> l
         tag = "C" if compiled else "VM"
         for method in ("mapped", "full"):
             fn = lie_derivatives(system, barrier, method=method, compiled=compiled)
-            forms[f"{method} ({tag}), all {system.num_obstacles}"] = (
-                lambda x, fn=fn: evaluate_batch(fn, x)
+            forms[f"{method} ({tag}), all {system.num_obstacles}"] = lambda x, fn=fn: (
+                evaluate_batch(fn, x)
             )
         flt = SafetyFilter(system, barrier, max_constraints=max_constraints, compiled=compiled)
         forms[f"filter pairs ({tag}), nearest {flt.m}"] = flt.lie_derivatives
@@ -170,38 +171,22 @@ def main(argv: list[str] | None = None) -> int:
         help="LaTeX output (default paper/tables/qp_benchmark.tex)",
     )
     args = parser.parse_args(argv)
+    return guarded(lambda: _run(args))
 
-    def fail(msg: str) -> int:
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
 
-    if args.env not in ENV_NAMES:
-        return fail(f"unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}")
+def _run(args: argparse.Namespace) -> int:
+    check_env(args.env)
     installed = available_backends()
     backends = args.backends or installed
     unknown = [b for b in backends if b not in installed]
     if unknown:
-        return fail(f"unknown QP backend {unknown[0]!r}; installed: {', '.join(installed)}")
+        raise UsageError(f"unknown QP backend {unknown[0]!r}; installed: {', '.join(installed)}")
+    if args.episodes < 1:
+        raise UsageError("--episodes must be positive")
     if REFERENCE not in backends:
         backends = [REFERENCE, *backends]
     torch.set_num_threads(1)
-    from cbfirl.barrier import load_barrier, train_barrier
-
-    if args.barrier is not None:
-        try:
-            barrier, trained_on = load_barrier(args.barrier)
-        except (OSError, ValueError, RuntimeError, KeyError) as e:
-            return fail(f"cannot load barrier {args.barrier}: {str(e).splitlines()[0]}")
-        if trained_on != args.env:
-            return fail(f"barrier {args.barrier} was trained on {trained_on}, not {args.env}")
-    else:
-        from cbfirl.data import DataConfig, load_or_generate
-
-        data = load_or_generate(DataConfig(env=args.env))
-        env = make_env(args.env)
-        barrier = train_barrier(
-            env.system, env.setting.collision_radius, data.states, data.dangerous
-        )
+    barrier = barrier_for(args.env, args.barrier)
     barrier = barrier.double()
     system = make_env(args.env).system
     states = rollout_states(args.env, args.episodes, args.seed)
