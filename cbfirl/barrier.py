@@ -198,11 +198,9 @@ def load_barrier(path: Path) -> tuple[Barrier, str]:
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point: train a barrier on an env's cached state sets."""
     import argparse
-    import sys
-    import time
 
-    from cbfirl.data import DataConfig, load_or_generate
-    from cbfirl.envs import ENV_NAMES, make_env
+    from cbfirl.cli import guarded
+    from cbfirl.envs import ENV_NAMES
 
     parser = argparse.ArgumentParser(
         prog="python -m cbfirl.barrier",
@@ -220,12 +218,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     args = parser.parse_args(argv)
-    if args.env not in ENV_NAMES:
-        print(f"error: unknown env {args.env!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)
-        return 2
+    return guarded(lambda: _run(args))
+
+
+def _run(args) -> int:
+    import sys
+    import time
+
+    from cbfirl.cli import UsageError, check_env
+    from cbfirl.data import DataConfig, load_or_generate
+    from cbfirl.envs import make_env
+
+    check_env(args.env)
     if args.steps < 1 or args.seed < 0:
-        print("error: --steps must be positive and --seed non-negative", file=sys.stderr)
-        return 2
+        raise UsageError("--steps must be positive and --seed non-negative")
     torch.set_num_threads(1)
     data = load_or_generate(DataConfig(env=args.env))
     env = make_env(args.env)

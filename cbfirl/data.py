@@ -229,8 +229,8 @@ def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Datas
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point: generate (or find cached) datasets and report them."""
     import argparse
-    import sys
 
+    from cbfirl.cli import guarded
     from cbfirl.envs import ENV_NAMES
 
     parser = argparse.ArgumentParser(
@@ -259,13 +259,16 @@ def main(argv: list[str] | None = None) -> int:
         help="cache folder (default $CBFIRL_CACHE or .cache/cbfirl)",
     )
     args = parser.parse_args(argv)
-    bad = [e for e in args.envs if e not in ENV_NAMES]
-    if bad:
-        print(f"error: unknown env {bad[0]!r}; valid: {', '.join(ENV_NAMES)}", file=sys.stderr)
-        return 2
+    return guarded(lambda: _run(args))
+
+
+def _run(args) -> int:
+    from cbfirl.cli import UsageError, check_env
+
+    for env in args.envs:
+        check_env(env)
     if args.episodes < 1 or args.seed < 0:
-        print("error: --episodes must be positive and --seed non-negative", file=sys.stderr)
-        return 2
+        raise UsageError("--episodes must be positive and --seed non-negative")
     torch.set_num_threads(1)
     for env in args.envs:
         config = DataConfig(env=env, episodes=args.episodes, seed=args.seed)

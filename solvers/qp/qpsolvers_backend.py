@@ -35,5 +35,11 @@ class QpsolversBackend:
             p, g = sp.csc_matrix(p), sp.csc_matrix(g)
         qp = qpsolvers.Problem(p, problem.q, g, problem.h, lb=problem.lb, ub=ub)
         sol = qpsolvers.solve_problem(qp, solver=self.solver, **self.options)
+        if not sol.found and self.solver in _OPTIONS:
+            # iterative solvers stop short on a few states needing a large slack: retry
+            # with a far larger iteration budget
+            sol = qpsolvers.solve_problem(
+                qp, solver=self.solver, **{**self.options, "max_iter": 1_000_000}
+            )
         y = sol.x if sol.x is not None else np.zeros(problem.q.shape)
         return QPSolution(y=np.asarray(y), found=bool(sol.found), z=sol.z)
