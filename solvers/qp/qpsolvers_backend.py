@@ -10,10 +10,22 @@ from solvers.qp import QPProblem, QPSolution
 
 # Tight tolerances for the iterative solvers, so that every backend returns the same u.
 _OPTIONS = {
-    "proxqp": {"eps_abs": 1e-10, "eps_rel": 0.0, "max_iter": 100000},
+    "proxqp": {
+        "eps_abs": 1e-10,
+        "eps_rel": 0.0,
+        "max_iter": 100000,
+        "check_duality_gap": True,
+        "eps_duality_gap_abs": 1e-10,
+        "eps_duality_gap_rel": 0.0,
+    },
     "osqp": {"eps_abs": 1e-8, "eps_rel": 1e-8, "polishing": False, "max_iter": 20000},
     "scs": {"eps_abs": 1e-9, "eps_rel": 1e-9},
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
+}
+
+_RETRY = {
+    "proxqp": {"primal_infeasibility_solving": True},
+    "osqp": {"max_iter": 1_000_000},
 }
 
 
@@ -29,17 +41,18 @@ class QpsolversBackend:
 
     def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
         """Solve ``problem`` from scratch (these active-set solvers need no warm start)."""
-        ub = np.where(np.isfinite(problem.ub), problem.ub, 1e20)
+        # a finite stand-in for +inf: 1e20 upsets proxqp's box scaling; no slack nears 1e6
+        ub = np.where(np.isfinite(problem.ub), problem.ub, 1e6)
         p, g = problem.P, problem.G
         if self._sparse:
             p, g = sp.csc_matrix(p), sp.csc_matrix(g)
         qp = qpsolvers.Problem(p, problem.q, g, problem.h, lb=problem.lb, ub=ub)
         sol = qpsolvers.solve_problem(qp, solver=self.solver, **self.options)
-        if not sol.found and self.solver in _OPTIONS:
-            # iterative solvers stop short on a few states needing a large slack: retry
-            # with a far larger iteration budget
+        if not sol.found and self.solver in _RETRY:
+            # on a few states needing a large slack, OSQP stops short and proxqp wrongly
+            # declares the (always feasible) QP infeasible: retry once
             sol = qpsolvers.solve_problem(
-                qp, solver=self.solver, **{**self.options, "max_iter": 1_000_000}
+                qp, solver=self.solver, **{**self.options, **_RETRY[self.solver]}
             )
         y = sol.x if sol.x is not None else np.zeros(problem.q.shape)
         return QPSolution(y=np.asarray(y), found=bool(sol.found), z=sol.z)
