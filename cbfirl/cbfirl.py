@@ -30,10 +30,12 @@ class CBFIRLConfig:
 
     iterations: int = 30
     """Policy iterations after AIRL's."""
-    weight: float = 10.0
-    """w, the weight of the derivative loss."""
-    lam: float = 1.0
-    """lambda of the class-K function alpha(h) = lambda h."""
+    weight: float = 1.0
+    """w, the weight of the derivative loss. Racecar-8, seed 1, from one AIRL run (success
+    0.87): w = 1 with lambda = 5 kept success (0.86) and cut collisions per episode by 15%;
+    w >= 10 with lambda = 1 cut them by half or more but left the agent short of its goal."""
+    lam: float = 5.0
+    """lambda of the class-K function alpha(h) = lambda h (larger is less conservative)."""
 
 
 def derivative_loss(
