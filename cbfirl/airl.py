@@ -7,9 +7,12 @@ episodes are only truncated, so V(s') is always used):
     D(s, a, s') = sigmoid(f(s, s') - log pi(a | s))
     L_D = BCE(D, 1) on expert transitions + BCE(D, 0) on policy transitions
 
-Generator: PPO (clipped surrogate, GAE, value net, entropy bonus) on the reward
-r = f(s, s') - log pi(a | s) = log D - log(1 - D). ``policy_regularizer`` adds a term
-to each PPO minibatch loss; CBFIRL passes w * L_derivative there (``cbfirl.cbfirl``).
+Generator: PPO (clipped surrogate, GAE, value net, entropy bonus, a KL stop) on the
+learned reward r = f(s, s'), or on AIRL's r = f - log pi = log D - log(1 - D) with
+``entropy_reward``; a behaviour-cloning warm start and a small behaviour-cloning term
+keep it on the demonstrations' support while the discriminator learns (see the config).
+``policy_regularizer`` adds a term to each PPO minibatch loss; CBFIRL passes
+w * L_derivative there (``cbfirl.cbfirl``).
 """
 
 from __future__ import annotations
