@@ -41,8 +41,7 @@ class QpsolversBackend:
 
     def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
         """Solve ``problem`` from scratch (these active-set solvers need no warm start)."""
-        # a finite stand-in for +inf: 1e20 upsets proxqp's box scaling; no slack nears 1e6
-        ub = np.where(np.isfinite(problem.ub), problem.ub, 1e6)
+        ub = np.where(np.isfinite(problem.ub), problem.ub, 1e20)
         p, g = problem.P, problem.G
         if self._sparse:
             p, g = sp.csc_matrix(p), sp.csc_matrix(g)
