@@ -30,7 +30,7 @@ from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 
 @dataclass(frozen=True)
 class AIRLConfig:
-    """Hyper-parameters of AIRL; the defaults work on all three envs."""
+    """Hyper-parameters of AIRL (defaults chosen on racecar-8, checked on racecar-16)."""
 
     iterations: int = 90
     """Policy iterations (one batch of full episodes each)."""
