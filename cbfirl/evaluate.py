@@ -168,7 +168,7 @@ def evaluate(
     return metrics
 
 
-def _observing(policy, env: BatchedEnv) -> Policy:
+def observing(policy, env: BatchedEnv) -> Policy:
     """A learned policy (on observations) as a policy on full states, mean action."""
 
     @torch.no_grad()
@@ -199,7 +199,7 @@ def policy_factory(
         elif name == "expert":
             policy = Expert.for_env(env)
         else:
-            policy = _observing(learned, env)
+            policy = observing(learned, env)
         if barrier is None:
             return policy
         from solvers.qp_filter import FilteredPolicy, SafetyFilter

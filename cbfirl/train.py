@@ -139,7 +139,7 @@ def train(
 
     ``cbfirl_config`` overrides the profile's CBFIRL stage (w and lambda sweeps).
     """
-    from cbfirl.evaluate import evaluate
+    from cbfirl.evaluate import evaluate, observing
 
     prof = PROFILES[profile]
     if cbfirl_config is not None:
@@ -227,11 +227,7 @@ def train(
 
     policy = agent.policy.eval()
 
-    def make_policy(e):
-        return lambda x: policy.act(e.observe(x))
-
-    with torch.no_grad():
-        m = evaluate(env_name, make_policy, episodes=100, seed=0)
+    m = evaluate(env_name, lambda e: observing(policy, e), episodes=100, seed=0)
     result = {**config, **asdict(m), "train_seconds": seconds}
     if barrier is not None:
         result["barrier_heldout"] = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)

@@ -33,7 +33,7 @@ import torch
 from cbfirl.barrier import Barrier
 from cbfirl.cli import UsageError, barrier_for, check_env, guarded
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
-from solvers.symbolic import barrier_expression, evaluate_batch, lie_derivatives
+from solvers.symbolic import evaluate_batch, lie_derivatives, pairs_lie_function
 
 
 def body_symbols(env: BatchedEnv, prefix: str) -> ca.SX:
@@ -55,25 +55,17 @@ def dynamics_text(env: BatchedEnv) -> dict[str, str]:
     }
 
 
-def pair_margin_expressions(env: BatchedEnv, barrier: Barrier, alpha: float):
-    """Symbols [z_agent; z_obstacle] and the pair's h, L_f h, L_g h and best margin m."""
-    sys_ = env.system
-    nb = sys_.body_dim
+def pair_margin_expressions(env: BatchedEnv, barrier: Barrier):
+    """Symbols z = [z_agent; z_obstacle] and one pair's h, L_f h and L_g h [1, nu] of z."""
+    nb = env.system.body_dim
     z = ca.MX.sym("z", 2 * nb)
-    h = barrier_expression(barrier, z[:nb], z[nb:])
-    dh = ca.gradient(h, z)
-    f = ca.vertcat(
-        ca.mtimes(ca.sparsify(ca.DM(sys_.F_agent)), z[:nb]),
-        ca.mtimes(ca.sparsify(ca.DM(sys_.F_obstacle)), z[nb:]),
-    )
-    lfh = ca.dot(dh, f)
-    lgh = ca.mtimes(dh[:nb].T, ca.sparsify(ca.DM(sys_.G_agent)))
-    return z, h, lfh, lgh
+    h, lfh, lgh = pairs_lie_function(env.system, barrier, 1)(z[:nb], z[nb:])
+    return z, h, lfh, lgh.T
 
 
 def dependencies(env: BatchedEnv, barrier: Barrier) -> dict[str, list[str]]:
     """State components that L_f h and L_g h of one pair structurally depend on."""
-    z, _, lfh, lgh = pair_margin_expressions(env, barrier, 1.0)
+    z, _, lfh, lgh = pair_margin_expressions(env, barrier)
     za, zo = body_symbols(env, "agent."), body_symbols(env, "obstacle.")
     names = [str(s) for s in ca.vertsplit(ca.vertcat(za, zo))]
 
@@ -126,7 +118,7 @@ def search_counterexamples(
     """
     sys_ = env.system
     nb, nu = sys_.body_dim, sys_.nu
-    z, h, lfh, lgh = pair_margin_expressions(env, barrier, alpha)
+    z, h, lfh, lgh = pair_margin_expressions(env, barrier)
     t = ca.MX.sym("t", nu)
     u_max = ca.DM(sys_.robot.u_max)
     objective = lfh + ca.dot(u_max, t) + alpha * h

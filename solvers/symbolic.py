@@ -69,10 +69,11 @@ def pairs_lie_function(system: FullSystem, barrier: Barrier, pairs: int) -> ca.F
     za, zo = ca.MX.sym("z_agent", nb, pairs), ca.MX.sym("z_obstacle", nb, pairs)
     h = barrier_expression(barrier, za, zo)
     ga, go = ca.gradient(ca.sum2(h), za), ca.gradient(ca.sum2(h), zo)
-    fa = ca.mtimes(ca.DM(system.F_agent), za)
-    fo = ca.mtimes(ca.DM(system.F_obstacle), zo)
+    # sparse coefficients keep the structural dependencies exact (solvers.inspect reads them)
+    fa = ca.mtimes(ca.sparsify(ca.DM(system.F_agent)), za)
+    fo = ca.mtimes(ca.sparsify(ca.DM(system.F_obstacle)), zo)
     lfh = ca.sum1(ga * fa) + ca.sum1(go * fo)
-    lgh = ca.mtimes(ca.DM(system.G_agent).T, ga)
+    lgh = ca.mtimes(ca.sparsify(ca.DM(system.G_agent)).T, ga)
     return ca.Function("barrier_pairs_lie", [za, zo], [h, lfh, lgh])
 
 
