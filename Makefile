@@ -4,12 +4,16 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test lint benchmark clean
+.PHONY: ablation test lint benchmark paper clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
+
+# The ablation study on its default (paper) profile; finished runs are cached.
+ablation: $(STAMP)
+	$(BIN)/python -m studies.ablation
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -20,5 +24,10 @@ lint: $(STAMP)
 benchmark: $(STAMP)
 	$(BIN)/python -m studies.env_benchmark
 
+# The paper, from the committed (or freshly generated) tables and figures.
+paper:
+	cd paper && latexmk -pdf -interaction=nonstopmode -halt-on-error main.tex
+
 clean:
 	rm -rf $(VENV) .pytest_cache
+	cd paper && latexmk -C main.tex >/dev/null 2>&1 || true

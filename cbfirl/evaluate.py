@@ -67,6 +67,14 @@ class Rollout:
         """Summarise the episodes."""
         return summarize(self)
 
+    def per_episode(self) -> dict[str, list[int]]:
+        """Success, collision and contact count of every episode, as JSON-ready lists."""
+        return {
+            "success": self.success.int().tolist(),
+            "collided": self.collided.int().tolist(),
+            "contacts": self.contacts.tolist(),
+        }
+
 
 def summarize(r: Rollout) -> Metrics:
     """The metrics of the module docstring from per-episode outcomes."""
@@ -140,6 +148,26 @@ def evaluate(
     ``make_policy`` builds the policy for each batch of episodes from its env. The
     episodes do not depend on ``batch_size``.
     """
+    return evaluate_episodes(
+        env_name,
+        make_policy,
+        episodes=episodes,
+        seed=seed,
+        batch_size=batch_size,
+        progress=progress,
+    )[0]
+
+
+def evaluate_episodes(
+    env_name: str,
+    make_policy: Callable[[BatchedEnv], Policy],
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    batch_size: int = 500,
+    progress: bool = False,
+) -> tuple[Metrics, Rollout]:
+    """:func:`evaluate`, also returning the per-episode outcomes (for bootstrap intervals)."""
     x0 = initial_states(env_name, episodes, seed)
     parts, filter_stats = [], []
     for chunk in x0.split(batch_size):
@@ -148,15 +176,14 @@ def evaluate(
         parts.append(rollout(env, policy, chunk, progress=progress))
         if hasattr(policy, "stats"):
             filter_stats.append(policy.stats())
-    metrics = summarize(
-        Rollout(
-            success=torch.cat([p.success for p in parts]),
-            collided=torch.cat([p.collided for p in parts]),
-            contacts=torch.cat([p.contacts for p in parts]),
-            steps_to_goal=torch.cat([p.steps_to_goal for p in parts]),
-            dt=parts[0].dt,
-        )
+    outcomes = Rollout(
+        success=torch.cat([p.success for p in parts]),
+        collided=torch.cat([p.collided for p in parts]),
+        contacts=torch.cat([p.contacts for p in parts]),
+        steps_to_goal=torch.cat([p.steps_to_goal for p in parts]),
+        dt=parts[0].dt,
     )
+    metrics = summarize(outcomes)
     if filter_stats:
         n = sum(f["states"] for f in filter_stats)
         metrics = replace(
@@ -165,7 +192,7 @@ def evaluate(
             mean_intervention=sum(f["intervention"] for f in filter_stats) / n,
             filter_us_per_step=1e6 * sum(f["seconds"] for f in filter_stats) / n,
         )
-    return metrics
+    return metrics, outcomes
 
 
 def observing(policy, env: BatchedEnv) -> Policy:

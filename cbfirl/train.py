@@ -9,7 +9,8 @@ CBFIRL starts from an AIRL checkpoint (``--airl``; without it, AIRL is trained f
 appends a row to ``OUT/metrics.jsonl``; ``OUT/checkpoint.pt`` (written atomically every
 10 iterations and at the end) holds the networks, optimisers, random states, config,
 seed and package versions, so ``--resume`` continues exactly where a run stopped. The
-final policy is evaluated on 100 episodes of evaluation seed 0 (``OUT/eval.json``).
+final policy is evaluated on 100 episodes of evaluation seed 0 (``OUT/eval.json``, with
+every episode's outcome).
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ from tqdm import tqdm
 
 from cbfirl import airl, cbfirl
 from cbfirl.barrier import Barrier, BarrierConfig, satisfaction, train_barrier
-from cbfirl.cli import UsageError, check_env, guarded
-from cbfirl.data import DataConfig, load_or_generate, save_atomic
+from cbfirl.cli import UsageError, barrier_for, check_env, guarded
+from cbfirl.data import DataConfig, load_or_generate, save_atomic, write_text_atomic
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.nets import GaussianPolicy
 
@@ -134,12 +135,17 @@ def train(
     progress: bool = False,
     checkpoint_every: int = 10,
     cbfirl_config: cbfirl.CBFIRLConfig | None = None,
+    barrier_path: Path | None = None,
+    eval_episodes: int = 100,
+    eval_seed: int = 0,
 ) -> dict:
     """Train one run; returns its final evaluation (see the module docstring).
 
-    ``cbfirl_config`` overrides the profile's CBFIRL stage (w and lambda sweeps).
+    ``cbfirl_config`` overrides the profile's CBFIRL stage (w and lambda sweeps);
+    ``barrier_path`` gives CBFIRL a trained barrier checkpoint instead of training one.
+    The final policy is evaluated on ``eval_episodes`` episodes of ``eval_seed``.
     """
-    from cbfirl.evaluate import evaluate, observing
+    from cbfirl.evaluate import evaluate_episodes, observing
 
     prof = PROFILES[profile]
     if cbfirl_config is not None:
@@ -175,7 +181,9 @@ def train(
         torch.set_rng_state(ckpt["torch_rng"])
         start_iteration = ckpt["stage_iteration"]
         if method == "cbfirl":
-            barrier = Barrier(env.system, hidden=prof.barrier.hidden)
+            barrier = Barrier(
+                env.system, collision_radius=ckpt.get("barrier_radius"), hidden=prof.barrier.hidden
+            )
             barrier.load_state_dict(ckpt["barrier"])
     else:
         if method == "airl":
@@ -184,13 +192,16 @@ def train(
             base = _airl_start(env_name, seed, out, profile, airl_run, progress)
             _restore(agent, base, optimisers=True)
             agent.iteration = base["iteration"]
-            barrier = train_barrier(
-                env.system,
-                env.setting.collision_radius,
-                data.states,
-                data.dangerous,
-                config=prof.barrier,
-            )
+            if barrier_path is not None:
+                barrier = barrier_for(env_name, barrier_path)
+            else:
+                barrier = train_barrier(
+                    env.system,
+                    env.setting.collision_radius,
+                    data.states,
+                    data.dangerous,
+                    config=prof.barrier,
+                )
         metrics_path.write_text("")
     # keep only the rows the checkpoint covers, so a resumed run repeats none
     rows = metrics_path.read_text().splitlines() if metrics_path.exists() else []
@@ -227,11 +238,14 @@ def train(
 
     policy = agent.policy.eval()
 
-    m = evaluate(env_name, lambda e: observing(policy, e), episodes=100, seed=0)
-    result = {**config, **asdict(m), "train_seconds": seconds}
+    m, outcomes = evaluate_episodes(
+        env_name, lambda e: observing(policy, e), episodes=eval_episodes, seed=eval_seed
+    )
+    result = {**config, **asdict(m), "train_seconds": seconds, "eval_seed": eval_seed}
+    result["per_episode"] = outcomes.per_episode()
     if barrier is not None:
         result["barrier_heldout"] = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
-    (out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
+    write_text_atomic(out / "eval.json", json.dumps(result, indent=1) + "\n")
     return result
 
 
@@ -247,7 +261,11 @@ def _save(path: Path, agent, gen, config, stage_iteration, barrier, *, complete:
             "torch_rng": torch.get_rng_state(),
             "versions": versions(),
             **_state(agent),
-            **({"barrier": barrier.state_dict()} if barrier is not None else {}),
+            **(
+                {"barrier": barrier.state_dict(), "barrier_radius": barrier.collision_radius}
+                if barrier is not None
+                else {}
+            ),
         },
         path,
     )

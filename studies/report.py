@@ -1,0 +1,340 @@
+r"""Outputs of the ablation study: CSV, provenance JSON, LaTeX tables, terminal table.
+
+Table 1 (``ablation.tex``) shows, per env, the success rate and the collisions per
+episode as mean (std) over training seeds for AIRL, CBFIRL and AIRL + QP, the best value
+of each row in bold, and the reduction of collisions per episode against AIRL,
+
+    improvement = (c_AIRL - c_method) / c_AIRL,
+
+as in the paper. ``ablation_ci.tex`` gives success rate, collision rate and collisions
+per episode with 95% bootstrap intervals that resample both levels of the experiment:
+training seeds with replacement, then evaluation episodes within each drawn seed.
+Everything written here is a pure function of the cached results, so two studies with
+the same seeds write byte-identical CSV and LaTeX.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import subprocess
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from cbfirl.data import write_text_atomic
+
+LABELS = {"airl": "AIRL", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
+ENV_LABELS = {
+    "racecar-8": "2D racecar -- 8 obstacles",
+    "racecar-16": "2D racecar -- 16 obstacles",
+    "drone-32": "3D drone -- 32 obstacles",
+}
+COLUMNS = (
+    "env",
+    "method",
+    "seed",
+    "success_rate",
+    "collision_rate",
+    "collisions_per_episode",
+    "mean_time_to_goal",
+    "infeasible_fraction",
+    "mean_intervention",
+)
+FIT = r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%"
+"""Shrinks a table to the line width only when it is wider (needs graphicx)."""
+PAPER_TABLE_1 = {
+    # The paper's Table 1: success rate and collisions per episode, mean (std) over seeds.
+    "racecar-8": {"airl": (0.97, 0.02, 0.58, 0.07), "cbfirl": (0.95, 0.03, 0.49, 0.09)},
+    "racecar-16": {"airl": (0.63, 0.28, 1.00, 0.12), "cbfirl": (0.64, 0.07, 0.80, 0.09)},
+    "drone-32": {"airl": (0.34, 0.37, 0.61, 0.40), "cbfirl": (0.30, 0.33, 0.31, 0.19)},
+}
+
+
+def runs_frame(nodes, results) -> pd.DataFrame:
+    """One row per env x method x seed, in grid order."""
+    rows = [
+        {
+            "env": n.env,
+            "method": n.kind,
+            "seed": n.seed,
+            **{k: results[n].get(k) for k in COLUMNS[3:]},
+        }
+        for n in nodes
+        if n.kind in LABELS
+    ]
+    frame = pd.DataFrame(rows, columns=list(COLUMNS))
+    order = {m: i for i, m in enumerate(LABELS)}
+    envs = {e: i for i, e in enumerate(ENV_LABELS)}
+    return frame.sort_values(
+        ["env", "method", "seed"], key=lambda c: c.map(order | envs) if c.name != "seed" else c
+    ).reset_index(drop=True)
+
+
+def summary(frame: pd.DataFrame) -> pd.DataFrame:
+    """Mean and std (over seeds, ddof 1) of every metric per env and method."""
+    metrics = ["success_rate", "collision_rate", "collisions_per_episode"]
+    g = frame.groupby(["env", "method"], sort=False)[metrics]
+    out = g.mean().join(g.std(ddof=1).add_suffix("_std")).join(g.size().rename("seeds"))
+    return out
+
+
+def bootstrap_interval(
+    values: np.ndarray, resamples: int, seed: int = 0, level: float = 0.95
+) -> tuple[float, float]:
+    """Two-level percentile bootstrap of the mean of ``values`` [seeds, episodes]."""
+    rng = np.random.default_rng(seed)
+    s, e = values.shape
+    seeds = rng.integers(s, size=(resamples, s))
+    episodes = rng.integers(e, size=(resamples, s, e))
+    means = values[seeds[..., None], episodes].mean(axis=(1, 2))
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def _fmt(mean: float, std: float, bold: bool = False) -> str:
+    text = f"{mean:.2f} ({std:.2f})" if not math.isnan(std) else f"{mean:.2f} (--)"
+    return rf"\textbf{{{text}}}" if bold else text
+
+
+def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: str) -> str:
+    """The paper's Table 1 with an AIRL+QP column, in booktabs."""
+    others = [m for m in methods if m != "airl"]
+    k = len(methods)
+    spec = "l" + "c" * k + "c" + "c" * k + ("c" + "c" * len(others) if others else "")
+    head = (
+        rf" & \multicolumn{{{k}}}{{c}}{{Success rate (std)}} &"
+        rf" & \multicolumn{{{k}}}{{c}}{{Collisions per episode (std)}}"
+    )
+    rules = rf"\cmidrule(lr){{2-{k + 1}}} \cmidrule(lr){{{k + 3}-{2 * k + 2}}}"
+    names = " & ".join(LABELS[m] for m in methods)
+    sub = f"Environment & {names} & & {names}"
+    if others:
+        head += rf" & & \multicolumn{{{len(others)}}}{{c}}{{Improvement}}"
+        first = 2 * k + 4
+        rules += rf" \cmidrule(lr){{{first}-{first + len(others) - 1}}}"
+        sub += " & & " + " & ".join(LABELS[m] for m in others)
+    lines = [
+        r"\begin{table}[t]",
+        r"\centering",
+        r"\scriptsize",
+        r"\setlength{\tabcolsep}{3pt}",
+        FIT,
+        rf"\begin{{tabular}}{{{spec}}}",
+        r"\toprule",
+        head + r" \\",
+        rules,
+        sub + r" \\",
+        r"\midrule",
+    ]
+    for env in envs:
+        row = stats.loc[env]
+        succ = {m: (row.loc[m, "success_rate"], row.loc[m, "success_rate_std"]) for m in methods}
+        coll = {
+            m: (row.loc[m, "collisions_per_episode"], row.loc[m, "collisions_per_episode_std"])
+            for m in methods
+        }
+        best_s = max(round(v[0], 2) for v in succ.values())
+        best_c = min(round(v[0], 2) for v in coll.values())
+        cells = [ENV_LABELS[env]]
+        cells += [_fmt(*succ[m], bold=round(succ[m][0], 2) == best_s) for m in methods]
+        cells.append("")
+        cells += [_fmt(*coll[m], bold=round(coll[m][0], 2) == best_c) for m in methods]
+        if others:
+            base = coll["airl"][0]
+            gains = {m: 100 * (base - coll[m][0]) / base if base > 0 else math.nan for m in others}
+            top = max(round(g, 2) for g in gains.values())
+            cells.append("")
+            for m in others:
+                text = rf"{gains[m]:.2f}\%".replace("-", "$-$")
+                cells.append(rf"\textbf{{{text}}}" if round(gains[m], 2) == top else text)
+        lines.append(" & ".join(cells) + r" \\")
+    lines += [
+        r"\bottomrule",
+        r"\end{tabular}}",
+        rf"\caption{{{caption}}}",
+        r"\label{tb:result}",
+        r"\end{table}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def ci_table(
+    nodes, results, envs: list[str], methods: list[str], resamples: int, caption: str
+) -> str:
+    """Mean and 95% two-level bootstrap interval of each metric, per env and method."""
+    fields = {
+        "success": "Success rate",
+        "collided": "Collision rate",
+        "contacts": "Collisions per episode",
+    }
+    lines = [
+        r"\begin{table}[t]",
+        r"\centering",
+        r"\scriptsize",
+        FIT,
+        r"\begin{tabular}{llccc}",
+        r"\toprule",
+        "Environment & Method & " + " & ".join(fields.values()) + r" \\",
+        r"\midrule",
+    ]
+    for i, env in enumerate(envs):
+        for j, m in enumerate(methods):
+            runs = [results[n]["per_episode"] for n in nodes if n.env == env and n.kind == m]
+            cells = [ENV_LABELS[env] if j == 0 else "", LABELS[m]]
+            for f in fields:
+                values = np.array([r[f] for r in runs], dtype=float)
+                lo, hi = bootstrap_interval(values, resamples)
+                cells.append(f"{values.mean():.2f} [{lo:.2f}, {hi:.2f}]")
+            lines.append(" & ".join(cells) + r" \\")
+        if i + 1 < len(envs):
+            lines.append(r"\midrule")
+    lines += [
+        r"\bottomrule",
+        r"\end{tabular}}",
+        rf"\caption{{{caption}}}",
+        r"\label{tb:ci}",
+        r"\end{table}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def terminal_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> str:
+    """The study's results as plain text, one line per env and method."""
+    rows = []
+    for env in envs:
+        airl = stats.loc[(env, "airl"), "collisions_per_episode"]
+        for m in methods:
+            r = stats.loc[(env, m)]
+            change = 100 * (r["collisions_per_episode"] - airl) / airl if airl > 0 else math.nan
+            rows.append(
+                {
+                    "env": env,
+                    "method": LABELS[m],
+                    "seeds": int(r["seeds"]),
+                    "success": _plain(r["success_rate"], r["success_rate_std"]),
+                    "collision rate": _plain(r["collision_rate"], r["collision_rate_std"]),
+                    "coll./episode": _plain(
+                        r["collisions_per_episode"], r["collisions_per_episode_std"]
+                    ),
+                    "vs AIRL": "" if m == "airl" else f"{change:+.1f}%",
+                }
+            )
+    return pd.DataFrame(rows).to_string(index=False)
+
+
+def _plain(mean: float, std: float) -> str:
+    return f"{mean:.3f} ({std:.3f})" if not math.isnan(std) else f"{mean:.3f}"
+
+
+def provenance(settings, profile: str, nodes, results, study_seconds: float, ran: int) -> dict:
+    """Git commit, package versions, config, machine and wall times of a study."""
+    from cbfirl.train import PROFILES as TRAIN_PROFILES
+    from cbfirl.train import versions
+    from studies.ablation import ROOT
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", *args], capture_output=True, text=True, check=True, cwd=ROOT
+            ).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return "unknown"
+
+    import cvxpy
+    import osqp
+    import qpsolvers
+
+    return {
+        "git_commit": git("rev-parse", "HEAD"),
+        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "versions": {
+            **versions(),
+            "pandas": pd.__version__,
+            "qpsolvers": qpsolvers.__version__,
+            "osqp": getattr(osqp, "__version__", "unknown"),
+            "cvxpy": cvxpy.__version__,
+        },
+        "profile": profile,
+        "config": {
+            "study": asdict(settings),
+            "training": json.loads(json.dumps(asdict(TRAIN_PROFILES[settings.train_profile]))),
+        },
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": __import__("os").cpu_count(),
+        },
+        "study_wall_seconds": study_seconds,
+        "runs_executed_now": ran,
+        "runs": [
+            {
+                "kind": n.kind,
+                "env": n.env,
+                "seed": n.seed,
+                "key": n.key,
+                "seconds": results[n]["seconds"],
+                **{
+                    k: results[n][k]
+                    for k in ("train_seconds", "filter_us_per_step", "heldout")
+                    if results[n].get(k) is not None
+                },
+            }
+            for n in nodes
+        ],
+    }
+
+
+def write_outputs(
+    out: Path,
+    *,
+    profile: str,
+    settings,
+    nodes,
+    results,
+    cache: Path,
+    study_seconds: float,
+    ran: int,
+    methods: list[str],
+    figures: bool = True,
+) -> None:
+    """Write every output of the study under ``out`` and print the terminal table."""
+    envs = list(dict.fromkeys(n.env for n in nodes))
+    frame = runs_frame(nodes, results)
+    stats = summary(frame)
+    seeds = sorted({n.seed for n in nodes if n.seed})
+    caption = (
+        f"AIRL, CBFIRL and AIRL with the QP safety filter on the same learned barrier: "
+        f"mean (std) over {len(seeds)} training seed{'s' * (len(seeds) > 1)}, "
+        f"{settings.episodes} evaluation episodes each ({profile} profile). Improvement: "
+        f"reduction of collisions per episode against AIRL."
+    )
+    ci_caption = (
+        f"Means with 95\\% bootstrap intervals ({settings.bootstrap} resamples of seeds, "
+        f"then of episodes within each seed; {profile} profile)."
+    )
+    write_text_atomic(
+        out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
+    )
+    meta = provenance(settings, profile, nodes, results, study_seconds, ran)
+    write_text_atomic(out / "results" / "ablation.json", json.dumps(meta, indent=1) + "\n")
+    tables = out / "paper" / "tables"
+    write_text_atomic(tables / "ablation.tex", table1(stats, envs, methods, caption))
+    write_text_atomic(
+        tables / "ablation_ci.tex",
+        ci_table(nodes, results, envs, methods, settings.bootstrap, ci_caption),
+    )
+    if figures:
+        from studies import figures as fig
+
+        fig.write_figures(
+            out / "paper" / "figures", nodes=nodes, results=results, cache=cache, settings=settings
+        )
+    print(terminal_table(stats, envs, methods))
+    print(
+        f"{len(nodes)} runs ({ran} run now, {len(nodes) - ran} from the cache) in "
+        f"{study_seconds:.0f} s -> {out / 'results'}, {out / 'paper'}"
+    )

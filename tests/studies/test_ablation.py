@@ -1,0 +1,126 @@
+import json
+
+import pytest
+
+from studies import ablation
+from studies.ablation import StudyProfile, build_grid, run_grid
+
+TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
+OUTPUTS = ("results/ablation.csv", "paper/tables/ablation.tex", "paper/tables/ablation_ci.tex")
+
+
+@pytest.fixture()
+def tiny(monkeypatch, tmp_path):
+    monkeypatch.setitem(ablation.PROFILES, "tiny", TINY)
+
+    def study(name, *extra):
+        monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / f"cache-{name}"))
+        out = tmp_path / f"out-{name}"
+        args = ["--profile", "tiny", "--envs", "racecar-8", "--out", str(out), "--quiet"]
+        assert ablation.main([*args, *extra]) == 0
+        return out
+
+    return study
+
+
+@pytest.mark.slow
+def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, capsys):
+    out = tiny("a", "--jobs", "1")
+    for name in (*OUTPUTS, "results/ablation.json"):
+        assert (out / name).stat().st_size > 0
+    for name in ("barrier_heatmap", "environments"):
+        assert (out / "paper/figures" / f"{name}.pdf").exists()
+        assert (out / "paper/figures" / f"{name}.png").exists()
+    rows = (out / "results/ablation.csv").read_text().splitlines()
+    assert rows[0].startswith("env,method,seed,success_rate")
+    assert [r.split(",")[1] for r in rows[1:]] == ["airl", "cbfirl", "airl+qp"]
+    meta = json.loads((out / "results/ablation.json").read_text())
+    assert meta["profile"] == "tiny" and len(meta["git_commit"]) in (40, 7)
+    assert {"torch", "casadi", "qpsolvers"} <= set(meta["versions"])
+    assert meta["runs_executed_now"] == 5  # data, barrier, airl, cbfirl, airl+qp
+    assert "AIRL+QP" in capsys.readouterr().out  # the terminal table
+
+    # a finished study only re-renders: nothing may run again
+    def must_not_run(node, cache):
+        raise AssertionError(f"{node.name} ran again")
+
+    monkeypatch.setattr(ablation, "execute", must_not_run)
+    again = tiny("a", "--jobs", "1", "--no-figures")
+    for name in OUTPUTS:
+        assert (again / name).read_bytes() == (out / name).read_bytes()
+
+
+@pytest.mark.slow
+def test_same_seeds_give_identical_outputs_serial_parallel_and_dask(tiny):
+    from distributed import LocalCluster
+
+    serial = tiny("serial", "--jobs", "1", "--no-figures")
+    parallel = tiny("parallel", "--jobs", "2", "--no-figures")
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False) as cluster:
+        dask = tiny("dask", "--scheduler", cluster.scheduler_address, "--no-figures")
+    for name in OUTPUTS:
+        reference = (serial / name).read_bytes()
+        assert (parallel / name).read_bytes() == reference, name
+        assert (dask / name).read_bytes() == reference, name
+
+
+def test_interrupted_study_loses_and_repeats_no_finished_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    nodes = build_grid(TINY, ["racecar-8"], list(ablation.METHODS), [1, 2])
+    real, calls = ablation.execute, []
+
+    def killed_after_four(node, cache):
+        if len(calls) == 4:
+            raise KeyboardInterrupt  # the study is killed during its fifth run
+        calls.append(node)
+        return real(node, cache)
+
+    monkeypatch.setattr(ablation, "execute", killed_after_four)
+    with pytest.raises(KeyboardInterrupt):
+        run_grid(nodes, tmp_path / "cache", None, progress=False)
+    first = list(calls)
+    assert len(first) == 4
+
+    def counting(node, cache):
+        calls.append(node)
+        return real(node, cache)
+
+    monkeypatch.setattr(ablation, "execute", counting)
+    results, ran = run_grid(nodes, tmp_path / "cache", None, progress=False)
+    assert set(results) == set(nodes)
+    assert set(ran).isdisjoint(first)  # nothing finished before the kill ran again
+    assert len(calls) == len(nodes)  # every node ran exactly once over both attempts
+
+
+def test_config_change_gets_a_new_cache_key():
+    a = build_grid(TINY, ["racecar-8"], ["airl"], [1])
+    b = build_grid(
+        StudyProfile(train_profile="smoke", seeds=1, episodes=11), ["racecar-8"], ["airl"], [1]
+    )
+    keys = {n.kind: n.key for n in a}
+    assert {n.kind: n.key for n in b}["airl"] != keys["airl"]  # evaluation changed
+    assert {n.kind: n.key for n in b}["barrier"] == keys["barrier"]  # the barrier did not
+    assert len({n.key for n in a}) == len(a)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--envs", "mars"], "unknown env 'mars'"),
+        (["--methods", "ppo"], "unknown method 'ppo'"),
+        (["--seeds", "0"], "--seeds"),
+        (["--seeds", "a,b"], "--seeds"),
+        (["--profile", "huge"], "unknown profile"),
+        (["--jobs", "0"], "--jobs"),
+        (["--scheduler", "tcp://127.0.0.1:9"], "cannot reach dask scheduler"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(
+    args, message, tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "out"
+    assert ablation.main([*args, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and message in err and "\n" not in err
+    assert not out.exists() and not (tmp_path / "cache").exists()

@@ -1,0 +1,88 @@
+import os
+import shutil
+import subprocess
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from studies import report
+
+
+@dataclass(frozen=True)
+class _Node:
+    kind: str
+    seed: int
+    env: str = "racecar-8"
+
+
+def frame():
+    rows = []
+    for seed, (s_a, c_a, s_c, c_c, s_q, c_q) in enumerate(
+        [(0.9, 0.5, 0.9, 0.4, 0.8, 0.1), (0.8, 0.7, 0.9, 0.6, 0.7, 0.3)], start=1
+    ):
+        for method, s, c in (("airl", s_a, c_a), ("cbfirl", s_c, c_c), ("airl+qp", s_q, c_q)):
+            rows.append(
+                {
+                    "env": "racecar-8",
+                    "method": method,
+                    "seed": seed,
+                    "success_rate": s,
+                    "collision_rate": c / 2,
+                    "collisions_per_episode": c,
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def test_table1_shows_mean_std_bold_best_and_improvement():
+    stats = report.summary(frame())
+    tex = report.table1(stats, ["racecar-8"], list(report.LABELS), "cap")
+    row = next(line for line in tex.splitlines() if line.startswith("2D racecar"))
+    cells = [c.strip() for c in row.removesuffix(r"\\").split("&")]
+    assert cells[1] == "0.85 (0.07)"  # AIRL success mean (std over seeds)
+    assert cells[2] == r"\textbf{0.90 (0.00)}"  # best success is bold
+    assert cells[7] == r"\textbf{0.20 (0.14)}"  # fewest collisions per episode is bold
+    assert (
+        cells[9] == r"16.67\%" and cells[10] == r"\textbf{66.67\%}"
+    )  # (0.6-0.5)/0.6, (0.6-0.2)/0.6
+    assert r"\toprule" in tex and r"\bottomrule" in tex
+
+
+def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
+    rng = np.random.default_rng(1)
+    values = rng.integers(0, 2, size=(5, 100)).astype(float)
+    lo, hi = report.bootstrap_interval(values, 500)
+    assert lo < values.mean() < hi
+    assert report.bootstrap_interval(values, 500) == (lo, hi)
+    assert report.bootstrap_interval(np.ones((3, 10)), 100) == (1.0, 1.0)
+
+
+def test_generated_tables_compile_with_pdflatex(tmp_path):
+    if shutil.which("pdflatex") is None:
+        if os.environ.get("CI"):
+            pytest.fail("pdflatex missing in CI (.ci/run installs texlive-latex-recommended)")
+        pytest.skip("pdflatex not installed")
+    stats = report.summary(frame())
+    (tmp_path / "t1.tex").write_text(report.table1(stats, ["racecar-8"], list(report.LABELS), "c"))
+    nodes = [_Node(m, s) for m in report.LABELS for s in (1, 2)]
+    results = {
+        n: {"per_episode": {k: [1, 0, 1] for k in ("success", "collided", "contacts")}}
+        for n in nodes
+    }
+    ci = report.ci_table(nodes, results, ["racecar-8"], list(report.LABELS), 50, "c")
+    (tmp_path / "t2.tex").write_text(ci)
+    doc = (
+        "\\documentclass{article}\\usepackage{booktabs,graphicx}\\begin{document}"
+        "\\input{t1}\\input{t2}\\end{document}\n"
+    )
+    (tmp_path / "doc.tex").write_text(doc)
+    r = subprocess.run(
+        ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stdout[-2000:]
+    assert "Overfull" not in (tmp_path / "doc.log").read_text()
