@@ -158,6 +158,21 @@ def train_barrier(
     return barrier.eval()
 
 
+def barrier_of_env(env_name: str, data, *, config: BarrierConfig | None = None, progress=False):
+    """:func:`train_barrier` on an env's dataset (its S_s and potentially dangerous states)."""
+    from cbfirl.envs import make_env
+
+    env = make_env(env_name)
+    return train_barrier(
+        env.system,
+        env.setting.collision_radius,
+        data.states,
+        data.dangerous,
+        config=config,
+        progress=progress,
+    )
+
+
 def save_barrier(barrier: Barrier, path: Path, *, env: str, extra: dict | None = None) -> None:
     """Write a barrier checkpoint atomically (weights, env, sizes, and ``extra``)."""
     from cbfirl.data import save_atomic
@@ -227,24 +242,15 @@ def _run(args) -> int:
 
     from cbfirl.cli import UsageError, check_env
     from cbfirl.data import DataConfig, load_or_generate
-    from cbfirl.envs import make_env
 
     check_env(args.env)
     if args.steps < 1 or args.seed < 0:
         raise UsageError("--steps must be positive and --seed non-negative")
     torch.set_num_threads(1)
     data = load_or_generate(DataConfig(env=args.env))
-    env = make_env(args.env)
     config = BarrierConfig(steps=args.steps, seed=args.seed)
     t0 = time.perf_counter()
-    barrier = train_barrier(
-        env.system,
-        env.setting.collision_radius,
-        data.states,
-        data.dangerous,
-        config=config,
-        progress=sys.stderr.isatty(),
-    )
+    barrier = barrier_of_env(args.env, data, config=config, progress=sys.stderr.isatty())
     rates = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
     save_barrier(
         barrier,

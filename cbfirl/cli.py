@@ -34,15 +34,12 @@ def barrier_for(env: str, path: Path | None):
 
     Without a path: one trained with the default config on the env's cached state sets.
     """
-    from cbfirl.barrier import load_barrier, train_barrier
+    from cbfirl.barrier import barrier_of_env, load_barrier
 
     if path is None:
         from cbfirl.data import DataConfig, load_or_generate
-        from cbfirl.envs import make_env
 
-        data = load_or_generate(DataConfig(env=env))
-        e = make_env(env)
-        return train_barrier(e.system, e.setting.collision_radius, data.states, data.dangerous)
+        return barrier_of_env(env, load_or_generate(DataConfig(env=env)))
     try:
         barrier, trained_on = load_barrier(path)
     except (OSError, ValueError, KeyError) as e:

@@ -134,28 +134,9 @@ def rollout(
     )
 
 
-def evaluate(
-    env_name: str,
-    make_policy: Callable[[BatchedEnv], Policy],
-    *,
-    episodes: int = 100,
-    seed: int = 0,
-    batch_size: int = 500,
-    progress: bool = False,
-) -> Metrics:
-    """Metrics over ``episodes`` episodes of evaluation seed ``seed``.
-
-    ``make_policy`` builds the policy for each batch of episodes from its env. The
-    episodes do not depend on ``batch_size``.
-    """
-    return evaluate_episodes(
-        env_name,
-        make_policy,
-        episodes=episodes,
-        seed=seed,
-        batch_size=batch_size,
-        progress=progress,
-    )[0]
+def evaluate(env_name: str, make_policy: Callable[[BatchedEnv], Policy], **options) -> Metrics:
+    """Metrics of :func:`evaluate_episodes` (same arguments), without the episodes."""
+    return evaluate_episodes(env_name, make_policy, **options)[0]
 
 
 def evaluate_episodes(
@@ -167,7 +148,11 @@ def evaluate_episodes(
     batch_size: int = 500,
     progress: bool = False,
 ) -> tuple[Metrics, Rollout]:
-    """:func:`evaluate`, also returning the per-episode outcomes (for bootstrap intervals)."""
+    """Metrics over ``episodes`` episodes of evaluation seed ``seed``, and their outcomes.
+
+    ``make_policy`` builds the policy for each batch of episodes from its env. The
+    episodes do not depend on ``batch_size``.
+    """
     x0 = initial_states(env_name, episodes, seed)
     parts, filter_stats = [], []
     for chunk in x0.split(batch_size):

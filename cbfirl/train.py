@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from cbfirl import airl, cbfirl
-from cbfirl.barrier import Barrier, BarrierConfig, satisfaction, train_barrier
+from cbfirl.barrier import Barrier, BarrierConfig, barrier_of_env, satisfaction
 from cbfirl.cli import UsageError, barrier_for, check_env, guarded
 from cbfirl.data import DataConfig, load_or_generate, save_atomic, write_text_atomic
 from cbfirl.envs import ENV_NAMES, make_env
@@ -195,13 +195,7 @@ def train(
             if barrier_path is not None:
                 barrier = barrier_for(env_name, barrier_path)
             else:
-                barrier = train_barrier(
-                    env.system,
-                    env.setting.collision_radius,
-                    data.states,
-                    data.dangerous,
-                    config=prof.barrier,
-                )
+                barrier = barrier_of_env(env_name, data, config=prof.barrier)
         metrics_path.write_text("")
     # keep only the rows the checkpoint covers, so a resumed run repeats none
     rows = metrics_path.read_text().splitlines() if metrics_path.exists() else []

@@ -30,13 +30,14 @@ import multiprocessing
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from tqdm import tqdm
 
 from cbfirl.cli import UsageError, check_env, guarded
 from cbfirl.envs import ENV_NAMES
+from cbfirl.evaluate import Metrics
 
 METHODS = ("airl", "cbfirl", "airl+qp")
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,24 +140,15 @@ def build_grid(
     return roots + airls + after
 
 
-_METRICS = (
-    "success_rate",
-    "collision_rate",
-    "collisions_per_episode",
-    "mean_time_to_goal",
-    "infeasible_fraction",
-    "mean_intervention",
-    "filter_us_per_step",
-)
+_METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
 
 
 def execute(node: Node, cache: Path) -> dict:
     """Run one node in this process (one torch thread) and write its ``result.json``."""
     import torch
 
-    from cbfirl.barrier import satisfaction, save_barrier, train_barrier
+    from cbfirl.barrier import barrier_of_env, satisfaction, save_barrier
     from cbfirl.data import DataConfig, load_or_generate, write_text_atomic
-    from cbfirl.envs import make_env
     from cbfirl.train import PROFILES as TRAIN_PROFILES
     from cbfirl.train import train
 
@@ -172,14 +164,7 @@ def execute(node: Node, cache: Path) -> dict:
         result = {"demonstration_steps": int(data.obs.shape[0])}
     elif node.kind == "barrier":
         data = load_or_generate(DataConfig(env=node.env, episodes=budgets.data_episodes))
-        env = make_env(node.env)
-        barrier = train_barrier(
-            env.system,
-            env.setting.collision_radius,
-            data.states,
-            data.dangerous,
-            config=budgets.barrier,
-        )
+        barrier = barrier_of_env(node.env, data, config=budgets.barrier)
         heldout = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
         save_barrier(barrier, folder / "barrier.pt", env=node.env, extra={"heldout": heldout})
         result = {"heldout": heldout}

@@ -19,13 +19,14 @@ import json
 import math
 import platform
 import subprocess
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from cbfirl.data import write_text_atomic
+from cbfirl.evaluate import Metrics
 
 LABELS = {"airl": "AIRL", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
 ENV_LABELS = {
@@ -37,13 +38,9 @@ COLUMNS = (
     "env",
     "method",
     "seed",
-    "success_rate",
-    "collision_rate",
-    "collisions_per_episode",
-    "mean_time_to_goal",
-    "infeasible_fraction",
-    "mean_intervention",
+    *(f.name for f in fields(Metrics) if f.name not in ("episodes", "filter_us_per_step")),
 )
+"""The CSV's columns: every metric but timings (in the JSON), so reruns are byte-identical."""
 FIT = r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%"
 """Shrinks a table to the line width only when it is wider (needs graphicx)."""
 PAPER_TABLE_1 = {
