@@ -16,7 +16,8 @@ so an interrupted study resumes where it stopped and a finished one only re-rend
     python -m studies.ablation --profile smoke    # 1 seed, tiny budgets (~2 minutes)
     python -m studies.ablation --envs racecar-8 --seeds 3 --jobs 2
 
-Outputs (under ``--out``): ``results/ablation.csv`` and ``results/ablation.json``,
+Outputs (under ``--out``): ``results/ablation.csv``, ``.json`` and ``.md`` (beside the
+paper's Table 1),
 ``paper/tables/ablation.tex`` and ``ablation_ci.tex``, ``paper/figures/*.{pdf,png}``.
 """
 
@@ -28,6 +29,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields
@@ -55,8 +57,12 @@ class StudyProfile:
     """Evaluation episodes per run, shared by every method."""
     eval_seed: int = 0
     """Seed of the evaluation episodes (training episodes never use it)."""
-    alpha: float = 1.0
-    """alpha(h) = alpha h of the QP filter's CBF condition."""
+    alpha: float = 5.0
+    """alpha(h) = alpha h of the QP filter's CBF condition. Chosen on validation episodes
+    (evaluation seed 1, AIRL seeds 1-3): on racecar-8 alpha = 1 / 2 / 5 / 10 cost 0.16 /
+    0.09 / 0.05 / 0.03 of AIRL's success and left 0 / 0 / 0.04 / 0.10 collisions per
+    episode (from 0.55); racecar-16 and drone-32 agree that 5 is where the success cost
+    levels off."""
     qp_backend: str = "qpsolvers:daqp"
     """QP backend of the filter (the fastest in BENCHMARKS.md)."""
     bootstrap: int = 2000
@@ -239,7 +245,7 @@ def run_grid(
     def finished(node: Node, result: dict) -> None:
         results[node] = result
         ran.append(node)
-        bar.set_postfix_str(f"{len(results)}/{len(nodes)} runs, last: {node.name}")
+        bar.set_postfix_str(f"{len(results)}/{len(nodes)} runs, last: {node.name}", refresh=False)
         bar.update(COST[node.kind])
 
     running: dict[cf.Future, Node] = {}
@@ -297,6 +303,17 @@ def connect(address: str):
         raise UsageError(f"cannot reach dask scheduler {address!r}: {e}") from e
 
 
+def _stop(executor: cf.Executor | None, *, now: bool = False) -> None:
+    """Shut the executor down; ``now``: also stop the local workers' unfinished runs."""
+    if isinstance(executor, cf.ProcessPoolExecutor):
+        executor.shutdown(wait=not now, cancel_futures=True)
+        if now:  # a worker left running would write into a run a restarted study resumes
+            for child in multiprocessing.active_children():
+                child.terminate()
+    elif executor is not None:  # dask's executor: cancels what has not finished
+        executor.shutdown(wait=False)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     parser = argparse.ArgumentParser(
@@ -352,7 +369,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    return guarded(lambda: _run(args))
+    # `kill` stops the study like Ctrl-C: workers stopped, finished runs kept
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        return guarded(lambda: _run(args))
+    except KeyboardInterrupt:
+        print("interrupted: finished runs are cached; rerun to resume", file=sys.stderr)
+        return 130
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -385,11 +408,10 @@ def _run(args: argparse.Namespace) -> int:
             executor = None
         try:
             results, ran = run_grid(nodes, cache, executor, progress=not args.quiet)
-        finally:
-            if isinstance(executor, cf.ProcessPoolExecutor):
-                executor.shutdown(cancel_futures=True)
-            elif executor is not None:  # dask's executor: cancels what has not finished
-                executor.shutdown(wait=False)
+        except BaseException:
+            _stop(executor, now=True)
+            raise
+        _stop(executor)
     finally:
         if client is not None:
             client.close()

@@ -223,6 +223,35 @@ def terminal_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> 
     return pd.DataFrame(rows).to_string(index=False)
 
 
+def markdown_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> str:
+    """Our results beside the paper's Table 1, as Markdown (for the README)."""
+    lines = [
+        "| env | method | success (ours) | success (paper) | collisions / episode (ours) "
+        "| collisions / episode (paper) | change vs AIRL (ours) | (paper) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for env in envs:
+        ours_airl = stats.loc[(env, "airl"), "collisions_per_episode"]
+        paper = PAPER_TABLE_1.get(env, {})
+        for m in methods:
+            r = stats.loc[(env, m)]
+            p = paper.get(m)
+            change = 100 * (r["collisions_per_episode"] - ours_airl) / ours_airl
+            paper_change = (
+                f"{100 * (p[2] - paper['airl'][2]) / paper['airl'][2]:+.1f}%"
+                if p is not None and m != "airl"
+                else ""
+            )
+            lines.append(
+                f"| {env} | {LABELS[m]} | {_fmt(r['success_rate'], r['success_rate_std'])} | "
+                f"{_fmt(p[0], p[1]) if p else 'n/a'} | "
+                f"{_fmt(r['collisions_per_episode'], r['collisions_per_episode_std'])} | "
+                f"{_fmt(p[2], p[3]) if p else 'n/a'} | "
+                f"{'' if m == 'airl' else f'{change:+.1f}%'} | {paper_change} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def _plain(mean: float, std: float) -> str:
     return f"{mean:.3f} ({std:.3f})" if not math.isnan(std) else f"{mean:.3f}"
 
@@ -324,6 +353,7 @@ def write_outputs(
         tables / "ablation_ci.tex",
         ci_table(nodes, results, envs, methods, settings.bootstrap, ci_caption),
     )
+    write_text_atomic(out / "results" / "ablation.md", markdown_table(stats, envs, methods))
     if figures:
         from studies import figures as fig
 

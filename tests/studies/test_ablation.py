@@ -124,3 +124,32 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and message in err and "\n" not in err
     assert not out.exists() and not (tmp_path / "cache").exists()
+
+
+@pytest.mark.slow
+def test_killed_study_restarts_without_losing_or_repeating_runs(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = {**os.environ, "CBFIRL_CACHE": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "studies.ablation", "--profile", "smoke", "--envs", "racecar-8"]
+    cmd += ["--methods", "airl", "--jobs", "2", "--no-figures", "--quiet", "--out", str(tmp_path)]
+    study = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    results = tmp_path / "cache" / "ablation" / "racecar-8"
+    deadline = time.time() + 120
+    while not list(results.glob("data-*/result.json")) and time.time() < deadline:
+        time.sleep(0.05)
+    study.send_signal(signal.SIGTERM)
+    assert study.wait(timeout=60) == 128 + signal.SIGTERM
+    finished = {p: p.stat().st_mtime_ns for p in results.glob("*/result.json")}
+    assert finished  # the data run had finished before the kill
+    assert not (tmp_path / "results").exists()  # no half-written outputs
+    subprocess.run(cmd, env=env, check=True, capture_output=True)
+    for path, mtime in finished.items():
+        assert path.stat().st_mtime_ns == mtime  # not run again
+    assert len(list(results.glob("*/result.json"))) == 3  # data, barrier, airl
+    rows = (tmp_path / "results/ablation.csv").read_text().splitlines()
+    assert len(rows) == 2
