@@ -101,7 +101,8 @@ def environment_panel(
 ) -> None:
     """Draw evaluation episode ``episode`` of ``env_name`` for each method."""
     env = make_env(env_name, num_envs=1)
-    x0 = initial_states(env_name, episode + 1, settings.eval_seed)[episode : episode + 1]
+    # the episode as the study drew it: a draw of fewer episodes gives other ones
+    x0 = initial_states(env_name, settings.episodes, settings.eval_seed)[episode : episode + 1]
     system, setting = env.system, env.setting
     paths = {}
     for method, run in runs.items():

@@ -86,3 +86,11 @@ def test_generated_tables_compile_with_pdflatex(tmp_path):
     )
     assert r.returncode == 0, r.stdout[-2000:]
     assert "Overfull" not in (tmp_path / "doc.log").read_text()
+
+
+def test_environment_figure_shows_an_episode_where_the_filter_made_the_difference():
+    from studies.figures import pick_episode
+
+    contacts = {"airl": [0, 2, 1, 1], "cbfirl": [0, 0, 0, 0], "airl+qp": [0, 1, 0, 0]}
+    assert pick_episode(contacts) == 2
+    assert pick_episode({"airl": [1, 1], "airl+qp": [1, 1]}) == 0
