@@ -13,7 +13,7 @@ the whole config the node depends on); a node is done when its ``result.json`` e
 so an interrupted study resumes where it stopped and a finished one only re-renders.
 
     python -m studies.ablation                    # paper profile, every env, 10 seeds
-    python -m studies.ablation --profile smoke    # 1 seed, tiny budgets (~2 minutes)
+    python -m studies.ablation --profile smoke    # 1 seed, tiny budgets (~40 s)
     python -m studies.ablation --envs racecar-8 --seeds 3 --jobs 2
 
 Outputs (under ``--out``): ``results/ablation.csv``, ``.json`` and ``.md`` (beside the
@@ -327,8 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--profile",
         default="paper",
-        help="paper (default: full budgets, 10 seeds, about an hour on 2 cores) or smoke "
-        "(1 seed, tiny budgets, about 2 minutes)",
+        help="paper (default: full budgets, 10 seeds, about 55 minutes on 2 cores) or smoke "
+        "(1 seed, tiny budgets, about 40 s)",
     )
     parser.add_argument(
         "--envs",
