@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 import subprocess
 from dataclasses import asdict, fields
@@ -292,7 +293,7 @@ def provenance(settings, profile: str, nodes, results, study_seconds: float, ran
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
-            "cpus": __import__("os").cpu_count(),
+            "cpus": os.cpu_count(),
         },
         "study_wall_seconds": study_seconds,
         "runs_executed_now": ran,
