@@ -6,7 +6,8 @@ r"""Train AIRL or CBFIRL on one env and seed, with checkpoints, metrics and resu
 
 CBFIRL starts from an AIRL checkpoint (``--airl``; without it, AIRL is trained first into
 ``OUT/airl``) and trains the barrier on the env's cached state sets. Every iteration
-appends a row to ``OUT/metrics.jsonl``; ``OUT/checkpoint.pt`` (written atomically every
+appends a row to ``OUT/metrics.jsonl`` (and to TensorBoard event files in OUT when
+tensorboard is installed); ``OUT/checkpoint.pt`` (written atomically every
 10 iterations and at the end) holds the networks, optimisers, random states, config,
 seed and package versions, so ``--resume`` continues exactly where a run stopped. The
 final policy is evaluated on 100 episodes of evaluation seed 0 (``OUT/eval.json``, with
@@ -212,11 +213,15 @@ def train(
         desc=f"{method} {env_name} s{seed}",
         disable=not progress,
     )
+    board = _tensorboard(out)
     for stage_iteration in range(start_iteration, total):
         m = airl.iterate(agent, env, data, prof.airl, gen, reg)
         m["stage_iteration"] = stage_iteration + 1
         with metrics_path.open("a") as f:
             f.write(json.dumps(m) + "\n")
+        if board is not None:
+            for k, v in m.items():
+                board.add_scalar(f"{method}/{k}", v, stage_iteration + 1)
         bar.set_postfix(
             success=f"{m['success_rate']:.2f}",
             collision=f"{m['collision_rate']:.2f}",
@@ -228,6 +233,8 @@ def train(
         if last or (stage_iteration + 1) % checkpoint_every == 0:
             _save(ckpt_path, agent, gen, config, stage_iteration + 1, barrier, complete=last)
     bar.close()
+    if board is not None:
+        board.close()
     seconds = time.perf_counter() - t0
 
     policy = agent.policy.eval()
@@ -241,6 +248,15 @@ def train(
         result["barrier_heldout"] = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
     write_text_atomic(out / "eval.json", json.dumps(result, indent=1) + "\n")
     return result
+
+
+def _tensorboard(out: Path):
+    """A TensorBoard writer on ``out``, or None when tensorboard is not installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(log_dir=str(out))
 
 
 def _save(path: Path, agent, gen, config, stage_iteration, barrier, *, complete: bool) -> None:

@@ -88,3 +88,14 @@ def test_corrupt_checkpoint(tmp_path, capsys):
     ]
     assert train.main(args) == 2
     assert "corrupt checkpoint" in capsys.readouterr().err
+
+
+def test_metrics_also_go_to_tensorboard_when_installed(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    train.train("airl", "racecar-8", 1, tmp_path, profile="smoke")
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    steps = [e.step for e in events.Scalars("airl/success_rate")]
+    assert steps == list(range(1, train.PROFILES["smoke"].airl.iterations + 1))
