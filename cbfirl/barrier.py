@@ -27,12 +27,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 from tqdm import tqdm
 
 from cbfirl.systems import FullSystem
+
+if TYPE_CHECKING:  # data imports this module's users; the type is only for readers
+    from cbfirl.data import Dataset
 
 
 class Barrier(nn.Module):
@@ -158,7 +162,9 @@ def train_barrier(
     return barrier.eval()
 
 
-def barrier_of_env(env_name: str, data, *, config: BarrierConfig | None = None, progress=False):
+def barrier_of_env(
+    env_name: str, data: Dataset, *, config: BarrierConfig | None = None, progress: bool = False
+) -> Barrier:
     """:func:`train_barrier` on an env's dataset (its S_s and potentially dangerous states)."""
     from cbfirl.envs import make_env
 
