@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from cbfirl.systems import FullSystem
 
-if TYPE_CHECKING:  # data imports this module's users; the type is only for readers
+if TYPE_CHECKING:  # for the annotation only: cbfirl.data pulls in the expert and envs
     from cbfirl.data import Dataset
 
 
