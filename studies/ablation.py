@@ -327,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--profile",
         default="paper",
-        help="paper (default: full budgets, 10 seeds, about 55 minutes on 2 cores) or smoke "
+        help="paper (default: full budgets, 10 seeds, about 46 minutes on 2 cores) or smoke "
         "(1 seed, tiny budgets, about 40 s)",
     )
     parser.add_argument(
