@@ -37,7 +37,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from cbfirl.cli import UsageError, check_env, guarded
+from cbfirl.cli import UsageError, guarded
 from cbfirl.envs import ENV_NAMES
 from cbfirl.evaluate import Metrics
 
@@ -116,6 +116,10 @@ class Node:
         name = self.kind.replace("+", "-") + (f"-s{self.seed}" if self.seed else "")
         return cache / self.env / f"{name}-{self.key}"
 
+    def dep_folders(self, cache: Path) -> dict[str, Path]:
+        """The folders of the nodes this one needs, by their kind."""
+        return {d.kind: d.folder(cache) for d in self.deps}
+
 
 def build_grid(
     profile: StudyProfile, envs: list[str], methods: list[str], seeds: list[int]
@@ -164,7 +168,7 @@ def execute(node: Node, cache: Path) -> dict:
     t0 = time.perf_counter()
     profile = node.config["train_profile"]
     budgets = TRAIN_PROFILES[profile]
-    deps = {d.kind: d.folder(cache) for d in node.deps}
+    deps = node.dep_folders(cache)
     if node.kind == "data":
         data = load_or_generate(DataConfig(env=node.env, episodes=budgets.data_episodes))
         result = {"demonstration_steps": int(data.obs.shape[0])}
@@ -385,8 +389,6 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"unknown profile {args.profile!r}; valid: {', '.join(PROFILES)}")
     profile = PROFILES[args.profile]
     envs = _choose(args.envs, ENV_NAMES, "env")
-    for e in envs:
-        check_env(e)
     chosen = _choose(args.methods, METHODS, "method")
     methods = [m for m in METHODS if m == "airl" or m in chosen]  # the others start from AIRL
     seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(1, profile.seeds + 1))

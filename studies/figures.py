@@ -27,9 +27,9 @@ import torch  # noqa: E402
 from cbfirl.barrier import load_barrier  # noqa: E402
 from cbfirl.envs import make_env  # noqa: E402
 from cbfirl.evaluate import initial_states, policy_factory, rollout  # noqa: E402
+from studies.report import LABELS  # noqa: E402
 
 COLOURS = {"airl": "tab:red", "cbfirl": "tab:blue", "airl+qp": "tab:green"}
-LABELS = {"airl": "AIRL", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
 HEATMAP_STEP = 20
 """Step of the evaluation episode at which the obstacles are frozen (they are moving)."""
 
@@ -144,11 +144,13 @@ def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> Non
     envs = list(dict.fromkeys(n.env for n in nodes))
     barriers = {n.env: n.folder(cache) / "barrier.pt" for n in nodes if n.kind == "barrier"}
     first_seed = min(n.seed for n in nodes if n.seed)
+    shown = [n for n in nodes if n.seed == first_seed and n.kind in COLOURS]
+    # AIRL+QP runs no policy of its own: it filters the AIRL run it depends on
     runs = {
         env: {
-            n.kind: n.folder(cache) if n.kind != "airl+qp" else _airl(n, cache)
-            for n in nodes
-            if n.env == env and n.seed == first_seed and n.kind in COLOURS
+            n.kind: n.dep_folders(cache)["airl"] if n.kind == "airl+qp" else n.folder(cache)
+            for n in shown
+            if n.env == env
         }
         for env in envs
     }
@@ -169,15 +171,6 @@ def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> Non
         1, len(envs), figsize=(4 * len(envs), 4), squeeze=False, layout="constrained"
     )
     for ax, env in zip(axes[0], envs, strict=True):
-        contacts = {
-            n.kind: results[n]["per_episode"]["contacts"]
-            for n in nodes
-            if n.env == env and n.seed == first_seed and n.kind in COLOURS
-        }
+        contacts = {n.kind: results[n]["per_episode"]["contacts"] for n in shown if n.env == env}
         environment_panel(ax, env, runs[env], loaded[env], settings, pick_episode(contacts))
     _save(fig, folder, "environments")
-
-
-def _airl(node, cache: Path) -> Path:
-    """The AIRL run an ``airl+qp`` node filters."""
-    return next(d for d in node.deps if d.kind == "airl").folder(cache)

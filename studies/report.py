@@ -52,6 +52,11 @@ PAPER_TABLE_1 = {
 }
 
 
+def change(base: float, value: float) -> float:
+    """Relative change of ``value`` against ``base`` in percent (nan when base is 0)."""
+    return 100 * (value - base) / base if base > 0 else math.nan
+
+
 def runs_frame(nodes, results) -> pd.DataFrame:
     """One row per env x method x seed, in grid order."""
     rows = [
@@ -143,7 +148,7 @@ def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: st
         cells += [_fmt(*coll[m], bold=round(coll[m][0], 2) == best_c) for m in methods]
         if others:
             base = coll["airl"][0]
-            gains = {m: 100 * (base - coll[m][0]) / base if base > 0 else math.nan for m in others}
+            gains = {m: -change(base, coll[m][0]) for m in others}
             top = max(round(g, 2) for g in gains.values())
             cells.append("")
             for m in others:
@@ -207,7 +212,6 @@ def terminal_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> 
         airl = stats.loc[(env, "airl"), "collisions_per_episode"]
         for m in methods:
             r = stats.loc[(env, m)]
-            change = 100 * (r["collisions_per_episode"] - airl) / airl if airl > 0 else math.nan
             rows.append(
                 {
                     "env": env,
@@ -218,7 +222,9 @@ def terminal_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> 
                     "coll./episode": _plain(
                         r["collisions_per_episode"], r["collisions_per_episode_std"]
                     ),
-                    "vs AIRL": "" if m == "airl" else f"{change:+.1f}%",
+                    "vs AIRL": ""
+                    if m == "airl"
+                    else f"{change(airl, r['collisions_per_episode']):+.1f}%",
                 }
             )
     return pd.DataFrame(rows).to_string(index=False)
@@ -237,18 +243,16 @@ def markdown_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> 
         for m in methods:
             r = stats.loc[(env, m)]
             p = paper.get(m)
-            change = 100 * (r["collisions_per_episode"] - ours_airl) / ours_airl
+            ours = change(ours_airl, r["collisions_per_episode"])
             paper_change = (
-                f"{100 * (p[2] - paper['airl'][2]) / paper['airl'][2]:+.1f}%"
-                if p is not None and m != "airl"
-                else ""
+                f"{change(paper['airl'][2], p[2]):+.1f}%" if p is not None and m != "airl" else ""
             )
             lines.append(
                 f"| {env} | {LABELS[m]} | {_fmt(r['success_rate'], r['success_rate_std'])} | "
                 f"{_fmt(p[0], p[1]) if p else 'n/a'} | "
                 f"{_fmt(r['collisions_per_episode'], r['collisions_per_episode_std'])} | "
                 f"{_fmt(p[2], p[3]) if p else 'n/a'} | "
-                f"{'' if m == 'airl' else f'{change:+.1f}%'} | {paper_change} |"
+                f"{'' if m == 'airl' else f'{ours:+.1f}%'} | {paper_change} |"
             )
     return "\n".join(lines) + "\n"
 
