@@ -160,7 +160,7 @@ def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> Non
         1, len(envs), figsize=(4.4 * len(envs), 3.6), squeeze=False, layout="constrained"
     )
     for ax, env in zip(axes[0], envs, strict=True):
-        x0 = initial_states(env, 1, settings.eval_seed)
+        x0 = initial_states(env, settings.episodes, settings.eval_seed)[:1]  # episode 0
         e = make_env(env, num_envs=1)
         r = rollout(e, e.system.nominal, x0, record=True)
         mesh = barrier_heatmap(ax, env, loaded[env], r.states[min(HEATMAP_STEP, e.horizon), 0])
