@@ -57,8 +57,14 @@ def derivative_loss(
 
 def regularizer(
     barrier: Barrier, env: BatchedEnv, agent: Agent, config: CBFIRLConfig
-) -> Callable[[dict], torch.Tensor]:
-    """The term CBFIRL adds to each PPO minibatch loss: w L_derivative on its states."""
+) -> Callable[[dict], torch.Tensor] | None:
+    """The term CBFIRL adds to each PPO minibatch loss: w L_derivative on its states.
+
+    None when w = 0: the stage is then AIRL trained on for the same iterations, the
+    control that separates the derivative loss from the extra training.
+    """
+    if config.weight == 0:
+        return None
     for p in barrier.parameters():
         p.requires_grad_(False)  # the barrier is frozen
 

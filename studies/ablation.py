@@ -2,10 +2,12 @@ r"""The ablation study of the paper's Table 1: AIRL, CBFIRL and AIRL + QP filter
 
 For every env and training seed: AIRL is trained, CBFIRL is trained from that AIRL run,
 and the AIRL policy is wrapped in the QP safety filter on the same learned barrier (one
-barrier per env, the one CBFIRL's derivative loss uses). Every method is evaluated on
-the same episodes (evaluation seed 0). The grid is a small dependency graph::
+barrier per env, the one CBFIRL's derivative loss uses). A control, ``cbfirl-w0``, trains
+the same AIRL run on for CBFIRL's iterations with w = 0, so that the effect of the
+derivative loss is told apart from that of the extra training. Every method is evaluated
+on the same episodes (evaluation seed 0). The grid is a small dependency graph::
 
-    data(env) -> barrier(env) ---------------+--> cbfirl(env, seed)
+    data(env) -> barrier(env) ---------------+--> cbfirl(env, seed), cbfirl-w0(env, seed)
          \--> airl(env, seed) ---------------+--> airl+qp(env, seed)
 
 Every node is cached under ``$CBFIRL_CACHE/ablation/ENV/NAME-sSEED-HASH`` (HASH covers
@@ -32,7 +34,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from tqdm import tqdm
@@ -41,7 +43,7 @@ from cbfirl.cli import UsageError, guarded
 from cbfirl.envs import ENV_NAMES
 from cbfirl.evaluate import Metrics
 
-METHODS = ("airl", "cbfirl", "airl+qp")
+METHODS = ("airl", "cbfirl-w0", "cbfirl", "airl+qp")
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -78,7 +80,7 @@ PROFILES = {
 
 # Rough single-thread seconds of each node in the paper profile (measured), to weigh the
 # progress bar so its ETA means something; only their ratios matter.
-COST = {"data": 5, "barrier": 40, "airl": 110, "cbfirl": 85, "airl+qp": 15}
+COST = {"data": 5, "barrier": 40, "airl": 110, "cbfirl": 85, "cbfirl-w0": 85, "airl+qp": 15}
 
 
 @dataclass(frozen=True)
@@ -141,9 +143,11 @@ def build_grid(
             cfg = {**evaluation, "airl": asdict(train.airl)}
             airl = Node("airl", env, seed, config=cfg, deps=(data,))
             airls.append(airl)
-            if "cbfirl" in methods:
-                cfg = {**evaluation, "cbfirl": asdict(train.cbfirl)}
-                after.append(Node("cbfirl", env, seed, config=cfg, deps=(airl, barrier)))
+            stages = {"cbfirl-w0": replace(train.cbfirl, weight=0.0), "cbfirl": train.cbfirl}
+            for kind, stage in stages.items():
+                if kind in methods:
+                    cfg = {**evaluation, "cbfirl": asdict(stage)}
+                    after.append(Node(kind, env, seed, config=cfg, deps=(airl, barrier)))
             if "airl+qp" in methods:
                 cfg = {**evaluation, "alpha": profile.alpha, "qp_backend": profile.qp_backend}
                 after.append(Node("airl+qp", env, seed, config=cfg, deps=(airl, barrier)))
@@ -158,6 +162,7 @@ def execute(node: Node, cache: Path) -> dict:
     import torch
 
     from cbfirl.barrier import barrier_of_env, satisfaction, save_barrier
+    from cbfirl.cbfirl import CBFIRLConfig
     from cbfirl.data import DataConfig, load_or_generate, write_text_atomic
     from cbfirl.train import PROFILES as TRAIN_PROFILES
     from cbfirl.train import train
@@ -178,15 +183,17 @@ def execute(node: Node, cache: Path) -> dict:
         heldout = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
         save_barrier(barrier, folder / "barrier.pt", env=node.env, extra={"heldout": heldout})
         result = {"heldout": heldout}
-    elif node.kind in ("airl", "cbfirl"):
+    elif node.kind in ("airl", "cbfirl", "cbfirl-w0"):
+        stage = node.config.get("cbfirl")
         r = train(
-            node.kind,
+            "airl" if node.kind == "airl" else "cbfirl",
             node.env,
             node.seed,
             folder,
             profile=profile,
             resume=True,
             airl_run=deps.get("airl"),
+            cbfirl_config=CBFIRLConfig(**stage) if stage else None,
             barrier_path=deps["barrier"] / "barrier.pt" if "barrier" in deps else None,
             eval_episodes=node.config["episodes"],
             eval_seed=node.config["eval_seed"],

@@ -8,7 +8,9 @@ of each row in bold, and the reduction of collisions per episode against AIRL,
 
 as in the paper. ``ablation_ci.tex`` gives success rate, collision rate and collisions
 per episode with 95% bootstrap intervals that resample both levels of the experiment:
-training seeds with replacement, then evaluation episodes within each drawn seed.
+training seeds with replacement, then evaluation episodes within each drawn seed; it,
+the CSV and the Markdown also hold the control CBFIRL w=0 (CBFIRL's stage without the
+derivative loss).
 Everything written here is a pure function of the cached results, so two studies with
 the same seeds write byte-identical CSV and LaTeX.
 """
@@ -29,7 +31,9 @@ import pandas as pd
 from cbfirl.data import write_text_atomic
 from cbfirl.evaluate import Metrics
 
-LABELS = {"airl": "AIRL", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
+LABELS = {"airl": "AIRL", "cbfirl-w0": "CBFIRL w=0", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
+TABLE_1 = ("airl", "cbfirl", "airl+qp")
+"""The methods of Table 1 (the paper's two and the filter); the others are controls."""
 ENV_LABELS = {
     "racecar-8": "2D racecar -- 8 obstacles",
     "racecar-16": "2D racecar -- 16 obstacles",
@@ -347,13 +351,19 @@ def write_outputs(
         f"Means with 95\\% bootstrap intervals ({settings.bootstrap} resamples of seeds, "
         f"then of episodes within each seed; {profile} profile)."
     )
+    if "cbfirl-w0" in methods:
+        ci_caption += (
+            " CBFIRL w=0: the control that trains AIRL on for CBFIRL's iterations without "
+            "the derivative loss."
+        )
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )
     meta = provenance(settings, profile, nodes, results, study_seconds, ran)
     write_text_atomic(out / "results" / "ablation.json", json.dumps(meta, indent=1) + "\n")
     tables = out / "paper" / "tables"
-    write_text_atomic(tables / "ablation.tex", table1(stats, envs, methods, caption))
+    main = [m for m in methods if m in TABLE_1]
+    write_text_atomic(tables / "ablation.tex", table1(stats, envs, main, caption))
     write_text_atomic(
         tables / "ablation_ci.tex",
         ci_table(nodes, results, envs, methods, settings.bootstrap, ci_caption),
