@@ -191,11 +191,17 @@ def observing(policy, env: BatchedEnv) -> Policy:
 
 
 def policy_factory(
-    name: str, *, barrier=None, qp_backend: str = "qpsolvers:daqp", alpha: float = 1.0
+    name: str,
+    *,
+    barrier=None,
+    qp_backend: str = "qpsolvers:daqp",
+    alpha: float = 1.0,
+    slack_weight: float = 1e3,
 ) -> Callable[[BatchedEnv], Policy]:
     """Policy factory: ``nominal``, ``expert`` or a ``python -m cbfirl.train`` checkpoint.
 
-    With a ``barrier`` the policy is wrapped in the QP safety filter on that barrier.
+    With a ``barrier`` the policy is wrapped in the QP safety filter on that barrier
+    (``alpha`` and ``slack_weight`` as in :class:`solvers.qp_filter.SafetyFilter`).
     """
     from cbfirl.expert import Expert
 
@@ -216,7 +222,9 @@ def policy_factory(
             return policy
         from solvers.qp_filter import FilteredPolicy, SafetyFilter
 
-        flt = SafetyFilter(env.system, barrier, alpha=alpha, backend=qp_backend)
+        flt = SafetyFilter(
+            env.system, barrier, alpha=alpha, backend=qp_backend, slack_weight=slack_weight
+        )
         return FilteredPolicy(policy, flt)
 
     return make
@@ -268,6 +276,13 @@ def main(argv: list[str] | None = None) -> int:
         default=1.0,
         help="class-K gain of the filter, alpha(h) = alpha h (default 1)",
     )
+    parser.add_argument(
+        "--slack-weight",
+        type=float,
+        default=1e3,
+        help="rho, the filter's weight on its squared slack: smaller is a softer filter "
+        "(default 1000)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = parser.parse_args(argv)
@@ -305,13 +320,21 @@ def _run(args: argparse.Namespace) -> int:
                 f"unknown QP backend {args.qp_backend!r}; "
                 f"installed: {', '.join(available_backends())}"
             )
+        if args.alpha <= 0 or args.slack_weight <= 0:
+            raise UsageError("--alpha and --slack-weight must be positive")
         barrier = barrier_for(args.env, args.barrier)
     elif args.barrier is not None:
         raise UsageError("--barrier needs --filter qp")
     torch.set_num_threads(args.threads)
     m = evaluate(
         args.env,
-        policy_factory(args.policy, barrier=barrier, qp_backend=args.qp_backend, alpha=args.alpha),
+        policy_factory(
+            args.policy,
+            barrier=barrier,
+            qp_backend=args.qp_backend,
+            alpha=args.alpha,
+            slack_weight=args.slack_weight,
+        ),
         episodes=args.episodes,
         seed=args.seed,
         batch_size=args.batch_size,

@@ -33,6 +33,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -317,12 +318,29 @@ def connect(address: str):
 def _stop(executor: cf.Executor | None, *, now: bool = False) -> None:
     """Shut the executor down; ``now``: also stop the local workers' unfinished runs."""
     if isinstance(executor, cf.ProcessPoolExecutor):
+        if now:
+            _ignore_cancelled_future_race()
         executor.shutdown(wait=not now, cancel_futures=True)
         if now:  # a worker left running would write into a run a restarted study resumes
             for child in multiprocessing.active_children():
                 child.terminate()
     elif executor is not None:  # dask's executor: cancels what has not finished
         executor.shutdown(wait=False)
+
+
+def _ignore_cancelled_future_race() -> None:
+    """Silence the pool's manager thread when it fails futures we have just cancelled.
+
+    CPython before 3.12 raises InvalidStateError there (gh-107219) and prints a
+    traceback over the one-line message of a stopped study; nothing is lost by it.
+    """
+    previous = threading.excepthook
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if not issubclass(args.exc_type, cf.InvalidStateError):
+            previous(args)
+
+    threading.excepthook = hook
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -69,6 +69,8 @@ def test_cli_filter_needs_a_valid_barrier(tmp_path, capsys):
     args = ["--env", "racecar-8", "--policy", "nominal", "--filter", "qp", "--barrier", str(bad)]
     assert main(args) == 2
     assert "cannot load barrier" in capsys.readouterr().err
+    assert main([*args, "--slack-weight", "0"]) == 2
+    assert "must be positive" in capsys.readouterr().err
 
 
 def test_cli_filter_reports_filter_statistics(tmp_path, capsys):

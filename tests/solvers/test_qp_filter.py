@@ -78,6 +78,20 @@ def test_infeasible_state_gives_least_violating_bounded_input(scene):
         assert worst[0].min() >= best - 1e-4, name
 
 
+def test_softer_slack_weight_intervenes_less_and_needs_more_slack(scene):
+    env, _, x, u_ref = scene
+    barrier = Barrier(env.system).double()
+    with torch.no_grad():
+        barrier.net[-1].bias -= 5.0  # every state needs slack, so rho decides the input
+    soft, hard = (
+        SafetyFilter(env.system, barrier, slack_weight=rho, compiled=False)(x, u_ref)[1]
+        for rho in (1.0, 1e3)
+    )
+    assert (soft["intervention"] <= hard["intervention"] + 1e-6).all()
+    assert (soft["slack"] >= hard["slack"] - 1e-6).all()
+    assert soft["intervention"].sum() < hard["intervention"].sum()
+
+
 def test_torch_in_torch_out(scene):
     env, barrier, x, u_ref = scene
     flt = SafetyFilter(env.system, barrier, compiled=False)

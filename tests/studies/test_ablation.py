@@ -139,7 +139,8 @@ def test_killed_study_restarts_without_losing_or_repeating_runs(tmp_path):
 
     env = {**os.environ, "CBFIRL_CACHE": str(tmp_path / "cache")}
     cmd = [sys.executable, "-m", "studies.ablation", "--profile", "smoke", "--envs", "racecar-8"]
-    cmd += ["--methods", "airl", "--jobs", "2", "--no-figures", "--quiet", "--out", str(tmp_path)]
+    cmd += ["--methods", "airl", "--seeds", "4", "--jobs", "2", "--no-figures", "--quiet"]
+    cmd += ["--out", str(tmp_path)]  # 5 runs ready after data, 2 workers: some wait queued
     study = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     results = tmp_path / "cache" / "ablation" / "racecar-8"
     deadline = time.time() + 120
@@ -147,12 +148,13 @@ def test_killed_study_restarts_without_losing_or_repeating_runs(tmp_path):
         time.sleep(0.05)
     study.send_signal(signal.SIGTERM)
     assert study.wait(timeout=60) == 128 + signal.SIGTERM
+    assert b"Traceback" not in study.stderr.read()  # the queued runs are cancelled quietly
     finished = {p: p.stat().st_mtime_ns for p in results.glob("*/result.json")}
     assert finished  # the data run had finished before the kill
     assert not (tmp_path / "results").exists()  # no half-written outputs
     subprocess.run(cmd, env=env, check=True, capture_output=True)
     for path, mtime in finished.items():
         assert path.stat().st_mtime_ns == mtime  # not run again
-    assert len(list(results.glob("*/result.json"))) == 3  # data, barrier, airl
+    assert len(list(results.glob("*/result.json"))) == 6  # data, barrier, 4 airl
     rows = (tmp_path / "results/ablation.csv").read_text().splitlines()
-    assert len(rows) == 2
+    assert len(rows) == 5
