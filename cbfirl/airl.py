@@ -79,11 +79,17 @@ class AIRLConfig:
     """Reward f - log pi (AIRL's log D - log(1 - D)) instead of the learned f alone. Off by
     default: with a squashed policy, -log pi pays for small actions (the tanh Jacobian)
     and on racecar-8 it drove the policy away from the goal within 10 iterations."""
-    bc_coef: float = 0.05
+    bc_coef: float = 0.5
     """Weight of a behaviour-cloning term -log pi(a_E | s_E) in every PPO minibatch.
     Without it the policy drifts off the demonstrations' support before the
     discriminator's reward is informative (racecar-8: success 1.0 -> 0.02 in 30
-    iterations); with 0.05, success 0.97 after 90 iterations."""
+    iterations). At 0.05 the policy's inputs near the goal erred by more than the
+    expert's own (0.12-0.27 against 0.07-0.09 within 0.2 of it), so it came to rest
+    around the 0.1 success radius, and 30 more iterations (CBFIRL's stage with w = 0)
+    lost 0.06-0.17 success on racecar-16. At 0.5 (validation episodes, evaluation seed
+    1, AIRL seeds 1-2): success 1.00 / 1.00 on racecar-8 (from 0.87 / 0.88), 0.92 / 0.91
+    on racecar-16 (from 0.91 / 0.75), 1.00 on drone-32, and the w = 0 stage keeps it
+    within 0.04; at 1.0, racecar-16 seed 2 collided more (1.04 against 0.96 per episode)."""
     bc_steps: int = 500
     """Behaviour-cloning warm start of the policy mean (0 for pure AIRL)."""
 
