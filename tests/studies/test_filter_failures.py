@@ -1,0 +1,40 @@
+import json
+
+import pytest
+
+from studies import ablation, filter_failures
+from studies.ablation import StudyProfile, build_grid
+
+SMALL = StudyProfile(train_profile="smoke", seeds=1, episodes=40, bootstrap=100)
+
+
+def test_classify():
+    assert filter_failures.classify(0.5, 0.0) == "moving"
+    assert filter_failures.classify(0.0, 0.3) == "deadlock"
+    assert filter_failures.classify(0.01, 0.0) == "stopped short"
+
+
+def test_needs_a_finished_study(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    assert filter_failures.main(["--profile", "smoke", "--envs", "racecar-8"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "have not finished" in err and "\n" not in err
+
+
+@pytest.mark.slow
+def test_every_missed_episode_is_classified(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setitem(ablation.PROFILES, "small", SMALL)
+    args = ["--profile", "small", "--envs", "racecar-8", "--methods", "airl+qp"]
+    assert ablation.main([*args, "--out", str(tmp_path), "--quiet", "--no-figures"]) == 0
+    nodes = {n.kind: n for n in build_grid(SMALL, ["racecar-8"], ["airl+qp"], [1])}
+    cache = tmp_path / "cache" / "ablation"
+
+    def success(kind):
+        result = json.loads((nodes[kind].folder(cache) / "result.json").read_text())
+        return result["per_episode"]["success"]
+
+    expected = sum(a and not q for a, q in zip(success("airl"), success("airl+qp"), strict=True))
+    assert expected > 0  # the seeds give such episodes, so the replay is exercised
+    counts = filter_failures.failures(nodes["airl+qp"], cache, SMALL)
+    assert sum(counts.values()) == expected
