@@ -1,7 +1,7 @@
-"""Why AIRL + QP misses goals that AIRL reaches: the episodes of a finished ablation study.
+"""Diagnostics of a finished ablation study: how the filter fails, and what precedes a contact.
 
-For every episode that AIRL reaches and AIRL + QP does not, the filtered rollout is
-replayed and its end classified:
+**How AIRL + QP misses goals that AIRL reaches.** Every such episode is replayed and its
+end classified:
 
 - ``deadlock``: the agent is at rest and the filter is holding it there (|u - u_ref| is
   large at the last step): the policy pushes into an obstacle and the active barrier rows
@@ -12,8 +12,13 @@ replayed and its end classified:
   success radius after the filter had changed its path;
 - ``moving``: still under way when the episode ended (a detour that took too long).
 
-    python -m studies.filter_failures                 # paper profile, every env, 10 seeds
-    python -m studies.filter_failures --envs racecar-16 --seeds 1,2
+**What precedes a contact (AIRL, CBFIRL).** CBFIRL's derivative loss acts only at states
+with h(s) >= 0. For every contact that begins in an evaluation episode we count the
+steps just before it in which h(s) was already negative: where that count is large, the
+loss had only the one step at which h crossed zero to act on.
+
+    python -m studies.diagnose                 # paper profile, every env, 10 seeds
+    python -m studies.diagnose --envs racecar-16 --seeds 1,2
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import sys
 import torch
 
 from cbfirl.cli import UsageError, guarded
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.envs import ENV_NAMES, make_env, squared_distances
 from cbfirl.evaluate import initial_states, policy_factory, rollout
 
 AT_REST = 0.02
@@ -41,9 +46,8 @@ def classify(speed: float, intervention: float) -> str:
     return "deadlock" if intervention > HOLDING else "stopped short"
 
 
-def failures(node, cache, settings) -> dict[str, int]:
+def failures(node, cache, settings, barrier) -> dict[str, int]:
     """Counts of each kind over the episodes AIRL reaches and AIRL + QP (``node``) misses."""
-    from cbfirl.cli import barrier_for
     from studies.ablation import load_result
 
     deps = node.dep_folders(cache)
@@ -54,7 +58,6 @@ def failures(node, cache, settings) -> dict[str, int]:
     counts = dict.fromkeys(KINDS, 0)
     if not len(episodes):
         return counts
-    barrier = barrier_for(node.env, deps["barrier"] / "barrier.pt")
     make = policy_factory(
         str(deps["airl"]), barrier=barrier, qp_backend=settings.qp_backend, alpha=settings.alpha
     )
@@ -71,16 +74,41 @@ def failures(node, cache, settings) -> dict[str, int]:
     return counts
 
 
+def contact_leads(node, cache, settings, barrier) -> list[int]:
+    """Steps with h(s) < 0 just before each contact of a policy run's evaluation episodes.
+
+    One entry per contact event (an obstacle coming into contact), as the env counts them.
+    """
+    env = make_env(node.env, num_envs=settings.episodes)
+    x0 = initial_states(node.env, settings.episodes, settings.eval_seed)
+    states = rollout(env, policy_factory(str(node.folder(cache)))(env), x0, record=True).states
+    flat = states.flatten(0, 1)
+    with torch.no_grad():
+        h = barrier.h(flat).reshape(states.shape[:2])  # [T + 1, B]
+    # the env's contact: an obstacle within the collision radius (envs.BatchedEnv.step)
+    r2 = env.setting.collision_radius**2
+    contact = (squared_distances(env.system, flat) < r2).reshape(*states.shape[:2], -1)
+    onsets = (contact[1:] & ~contact[:-1]).nonzero().tolist()  # (t, episode, obstacle)
+    leads = []
+    for t, b, _ in onsets:  # the contact begins at state t + 1
+        k = 0
+        while k <= t and h[t - k, b] < 0:
+            k += 1
+        leads.append(k)
+    return leads
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     from studies.ablation import PROFILES
 
     parser = argparse.ArgumentParser(
-        prog="python -m studies.filter_failures",
-        description="Replay the episodes that AIRL reaches and AIRL + QP misses in a finished "
-        "ablation study (python -m studies.ablation, same profile) and count how each "
-        "ends: deadlock (the filter holds the agent at rest), stopped short (at rest, "
-        "filter idle) or moving (out of time).",
+        prog="python -m studies.diagnose",
+        description="Diagnose a finished ablation study (python -m studies.ablation, same "
+        "profile): replay the episodes that AIRL reaches and AIRL + QP misses and count how "
+        "each ends (deadlock: the filter holds the agent at rest; stopped short: at rest, "
+        "filter idle; moving: out of time), and count, for AIRL's and CBFIRL's contacts, "
+        "the steps with h(s) < 0 just before each began.",
     )
     parser.add_argument(
         "--profile", default="paper", help=f"study profile: {', '.join(PROFILES)} (default paper)"
@@ -96,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from cbfirl.cli import barrier_for
     from cbfirl.data import default_cache_dir
     from studies.ablation import PROFILES, _choose, build_grid, load_result, parse_seeds
 
@@ -105,7 +134,7 @@ def _run(args: argparse.Namespace) -> int:
     envs = _choose(args.envs, ENV_NAMES, "env")
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, settings.seeds + 1))
     cache = default_cache_dir() / "ablation"
-    nodes = [n for n in build_grid(settings, envs, ["airl", "airl+qp"], seeds)]
+    nodes = build_grid(settings, envs, ["airl", "cbfirl", "airl+qp"], seeds)
     missing = [n.name for n in nodes if n.seed and load_result(n, cache) is None]
     if missing:
         raise UsageError(
@@ -113,15 +142,39 @@ def _run(args: argparse.Namespace) -> int:
             f"run python -m studies.ablation --profile {args.profile} first"
         )
     torch.set_num_threads(1)
+    barriers = {
+        n.env: barrier_for(n.env, n.folder(cache) / "barrier.pt")
+        for n in nodes
+        if n.kind == "barrier"
+    }
     print(f"{'env':<11} {'episodes':>8} " + " ".join(f"{k:>13}" for k in KINDS))
     for env in envs:
         total = dict.fromkeys(KINDS, 0)
         for node in (n for n in nodes if n.env == env and n.kind == "airl+qp"):
-            for k, v in failures(node, cache, settings).items():
+            for k, v in failures(node, cache, settings, barriers[env]).items():
                 total[k] += v
         n = sum(total.values())
         cells = " ".join(f"{total[k]:>6} ({total[k] / max(n, 1):4.0%})" for k in KINDS)
         print(f"{env:<11} {n:>8} {cells}")
+    print()
+    print(
+        f"{'env':<11} {'method':<7} {'contacts':>8} {'h >= 0 just before':>19} "
+        f"{'median steps with h < 0 before':>31}"
+    )
+    for env in envs:
+        for kind in ("airl", "cbfirl"):
+            leads = torch.tensor(
+                [
+                    k
+                    for n in nodes
+                    if n.env == env and n.kind == kind
+                    for k in contact_leads(n, cache, settings, barriers[env])
+                ],
+                dtype=torch.float,
+            )
+            safe_before = (leads == 0).float().mean().item() if len(leads) else float("nan")
+            median = leads.median().item() if len(leads) else float("nan")
+            print(f"{env:<11} {kind:<7} {len(leads):>8} {safe_before:>19.0%} {median:>31.0f}")
     return 0
 
 

@@ -2,21 +2,22 @@ import json
 
 import pytest
 
-from studies import ablation, filter_failures
+from cbfirl.cli import barrier_for
+from studies import ablation, diagnose
 from studies.ablation import StudyProfile, build_grid
 
 SMALL = StudyProfile(train_profile="smoke", seeds=1, episodes=40, bootstrap=100)
 
 
 def test_classify():
-    assert filter_failures.classify(0.5, 0.0) == "moving"
-    assert filter_failures.classify(0.0, 0.3) == "deadlock"
-    assert filter_failures.classify(0.01, 0.0) == "stopped short"
+    assert diagnose.classify(0.5, 0.0) == "moving"
+    assert diagnose.classify(0.0, 0.3) == "deadlock"
+    assert diagnose.classify(0.01, 0.0) == "stopped short"
 
 
 def test_needs_a_finished_study(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
-    assert filter_failures.main(["--profile", "smoke", "--envs", "racecar-8"]) == 2
+    assert diagnose.main(["--profile", "smoke", "--envs", "racecar-8"]) == 2
     err = capsys.readouterr().err.strip()
     assert "have not finished" in err and "\n" not in err
 
@@ -36,5 +37,11 @@ def test_every_missed_episode_is_classified(tmp_path, monkeypatch):
 
     expected = sum(a and not q for a, q in zip(success("airl"), success("airl+qp"), strict=True))
     assert expected > 0  # the seeds give such episodes, so the replay is exercised
-    counts = filter_failures.failures(nodes["airl+qp"], cache, SMALL)
+    barrier = barrier_for("racecar-8", nodes["barrier"].folder(cache) / "barrier.pt")
+    counts = diagnose.failures(nodes["airl+qp"], cache, SMALL, barrier)
+    assert sum(counts.values()) == expected
+    leads = diagnose.contact_leads(nodes["airl"], cache, SMALL, barrier)
+    contacts = json.loads((nodes["airl"].folder(cache) / "result.json").read_text())
+    assert len(leads) == sum(contacts["per_episode"]["contacts"])  # the env's own count
+    assert all(0 <= k <= 100 for k in leads)
     assert sum(counts.values()) == expected
