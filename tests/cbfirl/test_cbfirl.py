@@ -19,7 +19,8 @@ def parts(tmp_path, monkeypatch):
 
 def test_derivative_loss_trains_the_policy_and_leaves_the_barrier_frozen(parts):
     env, data, agent, barrier = parts
-    term = cbfirl.regularizer(barrier, env, agent, cbfirl.CBFIRLConfig(weight=2.0, lam=0.0))
+    config = cbfirl.CBFIRLConfig(weight=2.0, lam=0.0, unsafe_weight=0.0)
+    term = cbfirl.regularizer(barrier, env, agent, config)
     # lambda = 0: every state with h >= 0 whose next h is lower violates the condition
     states = data.states[:256]
     torch.manual_seed(1)  # the same action sample for the term and the loss itself
@@ -36,3 +37,17 @@ def test_derivative_loss_trains_the_policy_and_leaves_the_barrier_frozen(parts):
 def test_weight_zero_is_plain_airl(parts):
     env, _, agent, barrier = parts
     assert cbfirl.regularizer(barrier, env, agent, cbfirl.CBFIRLConfig(weight=0.0)) is None
+
+
+def test_states_outside_the_safe_set_count_only_with_the_unsafe_term(parts):
+    env, data, agent, barrier = parts
+    with torch.no_grad():
+        barrier.net[-1].bias -= 10.0  # h < 0 at every state
+    states = data.states[:256]
+    assert cbfirl.derivative_loss(barrier, env, agent, states, 5.0).item() == 0.0
+    loss = cbfirl.derivative_loss(
+        barrier, env, agent, states, 5.0, unsafe_weight=2.0, unsafe_margin=0.01
+    )
+    assert loss.item() > 0  # with h < 0, lambda h < 0: the policy must raise h
+    loss.backward()
+    assert agent.policy.mean_net[0].weight.grad.abs().sum() > 0
