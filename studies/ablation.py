@@ -65,7 +65,9 @@ class StudyProfile:
     (evaluation seed 1, AIRL seeds 1-3): on racecar-8 alpha = 1 / 2 / 5 / 10 cost 0.16 /
     0.09 / 0.05 / 0.03 of AIRL's success and left 0 / 0 / 0.04 / 0.10 collisions per
     episode (from 0.55); racecar-16 and drone-32 agree that 5 is where the success cost
-    levels off."""
+    levels off. Rechecked with AIRL's behaviour-cloning weight at 0.5 (racecar-8, AIRL
+    seeds 1-3, success 1.00): alpha = 2 / 5 / 10 / 20 cost 0.04 / 0.02 / 0.01 / 0.01 of
+    success and left 0 / 0.03 / 0.06 / 0.06 collisions per episode (from 0.47)."""
     qp_backend: str = "qpsolvers:daqp"
     """QP backend of the filter (the fastest in BENCHMARKS.md)."""
     bootstrap: int = 2000
