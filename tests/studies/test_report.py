@@ -38,7 +38,7 @@ def frame():
 
 def test_table1_shows_mean_std_bold_best_and_improvement():
     stats = report.summary(frame())
-    tex = report.table1(stats, ["racecar-8"], list(report.LABELS), "cap")
+    tex = report.table1(stats, ["racecar-8"], list(report.TABLE_1), "cap")
     row = next(line for line in tex.splitlines() if line.startswith("2D racecar"))
     cells = [c.strip() for c in row.removesuffix(r"\\").split("&")]
     assert cells[1] == "0.85 (0.07)"  # AIRL success mean (std over seeds)
@@ -65,7 +65,7 @@ def test_generated_tables_compile_with_pdflatex(tmp_path):
             pytest.fail("pdflatex missing in CI (.ci/run installs texlive-latex-recommended)")
         pytest.skip("pdflatex not installed")
     stats = report.summary(frame())
-    (tmp_path / "t1.tex").write_text(report.table1(stats, ["racecar-8"], list(report.LABELS), "c"))
+    (tmp_path / "t1.tex").write_text(report.table1(stats, ["racecar-8"], list(report.TABLE_1), "c"))
     nodes = [_Node(m, s) for m in report.LABELS for s in (1, 2)]
     results = {
         n: {"per_episode": {k: [1, 0, 1] for k in ("success", "collided", "contacts")}}
