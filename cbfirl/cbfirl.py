@@ -14,9 +14,9 @@ code (REFERENCE.md: k = 2, margin 1e-3 per step of 0.1 s) and off by default: ou
 the safe set it makes the policy raise h. Why it might matter: in the study only 6-21%
 of contacts begin right after a state with h >= 0; before the rest h had been negative
 for a median of 6 steps (17 on the drone), where equation 4 alone gives the policy no
-gradient (``python -m studies.diagnose``). With h on positions and velocities the action reaches
-h(T(x, u)) after one step (the paper's code needed a two-step look-ahead because its h
-saw positions only).
+gradient (``python -m studies.diagnose``). With h on positions and velocities the
+action reaches h(T(x, u)) after one step (the paper's code needed a two-step look-ahead
+because its h saw positions only).
 """
 
 from __future__ import annotations
@@ -38,9 +38,11 @@ class CBFIRLConfig:
     iterations: int = 30
     """Policy iterations after AIRL's."""
     weight: float = 1.0
-    """w, the weight of the derivative loss. Racecar-8, seed 1, from one AIRL run (success
-    0.87): w = 1 with lambda = 5 kept success (0.86) and cut collisions per episode by 15%;
-    w >= 10 with lambda = 1 cut them by half or more but left the agent short of its goal."""
+    """w, the weight of the derivative loss. Racecar-8, seed 1, from one AIRL run of the
+    earlier behaviour-cloning weight 0.05 (success 0.87): w = 1 with lambda = 5 kept
+    success (0.86) and cut collisions per episode by 15%; w >= 10 with lambda = 1 cut them
+    by half or more but left the agent short of its goal. On the current AIRL, racecar-16
+    validation episodes: w = 10 and 30 cost success first (README, Reproduced Table 1)."""
     lam: float = 5.0
     """lambda of the class-K function alpha(h) = lambda h (larger is less conservative)."""
     unsafe_weight: float = 0.0

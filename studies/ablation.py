@@ -83,7 +83,7 @@ PROFILES = {
 
 # Rough single-thread seconds of each node in the paper profile (measured), to weigh the
 # progress bar so its ETA means something; only their ratios matter.
-COST = {"data": 5, "barrier": 40, "airl": 110, "cbfirl": 85, "cbfirl-w0": 85, "airl+qp": 15}
+COST = {"data": 5, "barrier": 40, "airl": 110, "cbfirl": 85, "cbfirl-w0": 40, "airl+qp": 15}
 
 
 @dataclass(frozen=True)
@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--profile",
         default="paper",
-        help="paper (default: full budgets, 10 seeds, about 46 minutes on 2 cores) or smoke "
+        help="paper (default: full budgets, 10 seeds, about 65 minutes on 2 cores) or smoke "
         "(1 seed, tiny budgets, about 40 s)",
     )
     parser.add_argument(
