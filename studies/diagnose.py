@@ -50,7 +50,6 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
     """Counts of each kind over the episodes AIRL reaches and AIRL + QP (``node``) misses."""
     from studies.ablation import load_result
 
-    deps = node.dep_folders(cache)
     airl = next(d for d in node.deps if d.kind == "airl")
     reached = torch.tensor(load_result(airl, cache)["per_episode"]["success"], dtype=bool)
     missed = ~torch.tensor(load_result(node, cache)["per_episode"]["success"], dtype=bool)
@@ -59,7 +58,10 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
     if not len(episodes):
         return counts
     make = policy_factory(
-        str(deps["airl"]), barrier=barrier, qp_backend=settings.qp_backend, alpha=settings.alpha
+        str(airl.folder(cache)),
+        barrier=barrier,
+        qp_backend=settings.qp_backend,
+        alpha=settings.alpha,
     )
     x0 = initial_states(node.env, settings.episodes, settings.eval_seed)[episodes]
     env = make_env(node.env, num_envs=len(episodes))
