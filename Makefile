@@ -18,8 +18,10 @@ ablation: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# ruff, and the import contracts of pyproject.toml (the layers of ARCHITECTURE.md)
 lint: $(STAMP)
 	$(BIN)/ruff check cbfirl solvers studies tests
+	$(BIN)/lint-imports
 
 benchmark: $(STAMP)
 	$(BIN)/python -m studies.env_benchmark

@@ -12,7 +12,7 @@ learned reward r = f(s, s'), or on AIRL's r = f - log pi = log D - log(1 - D) wi
 ``entropy_reward``; a behaviour-cloning warm start and a small behaviour-cloning term
 keep it on the demonstrations' support while the discriminator learns (see the config).
 ``policy_regularizer`` adds a term to each PPO minibatch loss; CBFIRL passes
-w * L_derivative there (``cbfirl.cbfirl``).
+w * L_derivative there (:mod:`cbfirl.cbf_loss`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from cbfirl.cli import require
 from cbfirl.data import Dataset
 from cbfirl.envs import BatchedEnv, sample_episodes
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
@@ -77,21 +78,39 @@ class AIRLConfig:
     """g and V hidden widths (2x32, as in the paper's code)."""
     entropy_reward: bool = False
     """Reward f - log pi (AIRL's log D - log(1 - D)) instead of the learned f alone. Off by
-    default: with a squashed policy, -log pi pays for small actions (the tanh Jacobian)
-    and on racecar-8 it drove the policy away from the goal within 10 iterations."""
+    default: with a squashed policy, -log pi pays for small actions (the tanh Jacobian),
+    which drove the policy away from its goal (``docs/experiments.md``)."""
     bc_coef: float = 0.5
-    """Weight of a behaviour-cloning term -log pi(a_E | s_E) in every PPO minibatch.
-    Without it the policy drifts off the demonstrations' support before the
-    discriminator's reward is informative (racecar-8: success 1.0 -> 0.02 in 30
-    iterations). At 0.05 the policy's inputs near the goal erred by more than the
-    expert's own (0.12-0.27 against 0.07-0.09 within 0.2 of it), so it came to rest
-    around the 0.1 success radius, and 30 more iterations (CBFIRL's stage with w = 0)
-    lost 0.06-0.17 success on racecar-16. At 0.5 (validation episodes, evaluation seed
-    1, AIRL seeds 1-2): success 1.00 / 1.00 on racecar-8 (from 0.87 / 0.88), 0.92 / 0.91
-    on racecar-16 (from 0.91 / 0.75), 1.00 on drone-32, and the w = 0 stage keeps it
-    within 0.04; at 1.0, racecar-16 seed 2 collided more (1.04 against 0.96 per episode)."""
+    """Weight of a behaviour-cloning term -log pi(a_E | s_E) in every PPO minibatch. It
+    keeps the policy on the demonstrations' support while the discriminator's reward is
+    uninformative; 0.5 is where the policy came to rest on its goal rather than around
+    the success radius (validation episodes, ``docs/experiments.md``)."""
     bc_steps: int = 500
     """Behaviour-cloning warm start of the policy mean (0 for pure AIRL)."""
+
+    def __post_init__(self) -> None:
+        require(
+            self,
+            positive=(
+                "iterations",
+                "steps_per_iteration",
+                "policy_lr",
+                "value_lr",
+                "ppo_epochs",
+                "minibatch",
+                "clip",
+                "target_kl",
+                "max_grad_norm",
+                "disc_lr",
+                "disc_batch",
+                "replay_iterations",
+                "policy_hidden",
+                "reward_hidden",
+            ),
+            nonnegative=("entropy_coef", "disc_steps", "disc_noise", "disc_warmup", "bc_coef"),
+            fraction=("gamma", "gae_lambda"),
+        )
+        require(self, nonnegative=("bc_steps",))
 
 
 class Discriminator(nn.Module):
@@ -208,14 +227,19 @@ def update_discriminator(
     return accuracy
 
 
-def advantages(rewards, values, last_value, gamma: float, lam: float):
-    """GAE over [T, B]; episodes are truncated, not terminated, so the tail bootstraps."""
+def advantages(rewards, values, last_value, gamma: float, gae_lambda: float):
+    """GAE over [T, B]; episodes are truncated, not terminated, so the tail bootstraps.
+
+        delta_t = r_t + gamma V(s_{t+1}) - V(s_t),   A_t = delta_t + gamma lambda A_{t+1},
+
+    with V(s_T) = ``last_value``. Returns the advantages A and the returns A + V.
+    """
     adv = torch.zeros_like(rewards)
     running = torch.zeros_like(last_value)
     next_value = last_value
     for t in reversed(range(rewards.shape[0])):
         delta = rewards[t] + gamma * next_value - values[t]
-        running = delta + gamma * lam * running
+        running = delta + gamma * gae_lambda * running
         adv[t] = running
         next_value = values[t]
     return adv, adv + values

@@ -14,29 +14,41 @@ Deliberate differences from the paper's network (kernel-1 conv 64-128-64-1, ReLU
 positions only): tanh activations, so that h is smooth and its Lie derivatives, which
 the QP filter uses, are continuous; two hidden layers of 32, which keeps the exact Lie
 derivatives inside the filter's time budget and still separates the held-out sets
-(racecar-16: 99.5% of safe states with h >= 0, 99.1% of dangerous ones with h < 0).
+(``docs/experiments.md``).
 
 Barrier loss over the safe set S_s and the potentially dangerous set S_pd, with margin
 gamma on both sides (the paper's eq. 3 plus margins):
 
     L_barrier = mean_{S_s} max(gamma - h(s), 0) + mean_{S_pd} max(h(s) + gamma, 0)
+
+    python -m cbfirl.barrier --env racecar-8 --out barrier.pt [--steps 3000 ...]
 """
 
 from __future__ import annotations
 
 import math
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 from tqdm import tqdm
 
+from cbfirl.cli import (
+    Parser,
+    UsageError,
+    add_config_arguments,
+    check_choice,
+    config_from_args,
+    guarded,
+    require,
+)
+from cbfirl.data import DataConfig, Dataset, load_or_generate
+from cbfirl.envs import ENV_NAMES, SETTINGS, make_env
+from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
 from cbfirl.systems import FullSystem
-
-if TYPE_CHECKING:  # for the annotation only: cbfirl.data pulls in the expert and envs
-    from cbfirl.data import Dataset
 
 
 class Barrier(nn.Module):
@@ -62,8 +74,6 @@ class Barrier(nn.Module):
         super().__init__()
         robot = system.robot
         if collision_radius is None:
-            from cbfirl.envs import SETTINGS
-
             radii = {s.collision_radius for s in SETTINGS.values() if s.robot == robot.name}
             collision_radius = radii.pop() if len(radii) == 1 else 1.0
         self.system = system
@@ -118,6 +128,10 @@ class BarrierConfig:
     seed: int = 0
     """Seed of the initialisation and the batches."""
 
+    def __post_init__(self) -> None:
+        require(self, positive=("hidden", "lr", "steps", "batch_size"))
+        require(self, nonnegative=("margin", "seed"))
+
 
 def barrier_loss(barrier: Barrier, safe: torch.Tensor, dangerous: torch.Tensor, margin: float):
     """L_barrier of the module docstring on full-state batches of S_s and S_pd."""
@@ -166,8 +180,6 @@ def barrier_of_env(
     env_name: str, data: Dataset, *, config: BarrierConfig | None = None, progress: bool = False
 ) -> Barrier:
     """:func:`train_barrier` on an env's dataset (its S_s and potentially dangerous states)."""
-    from cbfirl.envs import make_env
-
     env = make_env(env_name)
     return train_barrier(
         env.system,
@@ -181,36 +193,27 @@ def barrier_of_env(
 
 def save_barrier(barrier: Barrier, path: Path, *, env: str, extra: dict | None = None) -> None:
     """Write a barrier checkpoint atomically (weights, env, sizes, and ``extra``)."""
-    from cbfirl.data import save_atomic
-
-    save_atomic(
-        {
-            "kind": "barrier",
-            "env": env,
-            "hidden": list(barrier.hidden),
-            "collision_radius": barrier.collision_radius,
-            "state_dict": barrier.state_dict(),
-            **(extra or {}),
-        },
-        Path(path),
-    )
+    payload = {
+        "env": env,
+        "hidden": list(barrier.hidden),
+        "collision_radius": barrier.collision_radius,
+        "state_dict": barrier.state_dict(),
+        **(extra or {}),
+    }
+    save_checkpoint(path, "barrier", payload)
 
 
-def load_barrier(path: Path) -> tuple[Barrier, str]:
-    """Load a barrier checkpoint; returns the barrier and its env name."""
-    from cbfirl.envs import make_env
+def load_barrier(path: Path, *, env: str | None = None) -> tuple[Barrier, str]:
+    """A barrier checkpoint's barrier and env name; with ``env``, checked to be that env's.
 
-    try:
-        ckpt = torch.load(Path(path), weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as e:  # a truncated or foreign file: torch raises many kinds
-        raise ValueError(f"{path} is not a readable checkpoint ({type(e).__name__})") from e
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != "barrier":
-        raise ValueError(f"{path} is not a barrier checkpoint")
-    env = make_env(ckpt["env"])
+    Raises :class:`cbfirl.io.CheckpointError` for any other file.
+    """
+    ckpt = load_checkpoint(path, "barrier")
+    if env is not None and ckpt["env"] != env:
+        raise CheckpointError(f"barrier {path} was trained on {ckpt['env']}, not {env}")
+    system = make_env(ckpt["env"]).system
     barrier = Barrier(
-        env.system, collision_radius=ckpt["collision_radius"], hidden=tuple(ckpt["hidden"])
+        system, collision_radius=ckpt["collision_radius"], hidden=tuple(ckpt["hidden"])
     )
     barrier.load_state_dict(ckpt["state_dict"])
     return barrier.eval(), ckpt["env"]
@@ -218,12 +221,7 @@ def load_barrier(path: Path) -> tuple[Barrier, str]:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point: train a barrier on an env's cached state sets."""
-    import argparse
-
-    from cbfirl.cli import guarded
-    from cbfirl.envs import ENV_NAMES
-
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m cbfirl.barrier",
         description="Train the barrier h_w with L_barrier on the demonstration states (S_s) "
         "and the potentially dangerous states (S_pd) of an env, report R1 and R2' on the "
@@ -231,30 +229,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
     parser.add_argument("--out", required=True, type=Path, help="checkpoint path to write")
-    parser.add_argument(
-        "--steps",
-        type=int,
-        default=BarrierConfig.steps,
-        help="gradient steps (default %(default)s)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    add_config_arguments(parser, BarrierConfig)
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
 
 def _run(args) -> int:
-    import sys
-    import time
-
-    from cbfirl.cli import UsageError, check_env
-    from cbfirl.data import DataConfig, load_or_generate
-
-    check_env(args.env)
-    if args.steps < 1 or args.seed < 0:
-        raise UsageError("--steps must be positive and --seed non-negative")
+    check_choice(args.env, ENV_NAMES, "env")
+    config = config_from_args(args, BarrierConfig, BarrierConfig())
+    if args.out.is_dir():
+        raise UsageError(f"--out {args.out} is a folder; give the checkpoint's file name")
     torch.set_num_threads(1)
     data = load_or_generate(DataConfig(env=args.env))
-    config = BarrierConfig(steps=args.steps, seed=args.seed)
     t0 = time.perf_counter()
     barrier = barrier_of_env(args.env, data, config=config, progress=sys.stderr.isatty())
     rates = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
@@ -262,7 +248,7 @@ def _run(args) -> int:
         barrier,
         args.out,
         env=args.env,
-        extra={"heldout": rates, "steps": args.steps, "seed": args.seed},
+        extra={"heldout": rates, "steps": config.steps, "seed": config.seed},
     )
     print(
         f"{args.env}: barrier trained in {time.perf_counter() - t0:.1f} s; held out: "
@@ -273,4 +259,4 @@ def _run(args) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

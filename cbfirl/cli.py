@@ -1,49 +1,214 @@
-"""What every command line shares: one-line errors with exit code 2, and their checks."""
+"""Configs as command lines: flags generated from config dataclasses, their checks, errors.
+
+Every config of the toolkit is a frozen dataclass whose fields carry a docstring. A
+command line adds them with :func:`add_config_arguments` (one flag per field, the
+docstring as its help, nested configs under a dotted prefix: ``--airl.bc-coef``) and
+builds the config with :func:`config_from_args`, so a new field needs no CLI code. A
+config checks its own values in ``__post_init__`` with :func:`require`; a bad value, a
+bad flag or a bad file is reported as one line ``error: ...`` with exit status 2, never
+a traceback.
+"""
 
 from __future__ import annotations
 
+import argparse
+import ast
+import dataclasses
+import functools
+import inspect
+import math
 import sys
-from collections.abc import Callable
-from pathlib import Path
+import textwrap
+import types
+import typing
+from collections.abc import Callable, Iterable, Sequence
 
-from cbfirl.envs import ENV_NAMES
+from cbfirl.io import CheckpointError
 
 
 class UsageError(Exception):
     """Bad input: reported as one line on stderr with exit code 2, never a traceback."""
 
 
+class ConfigError(ValueError):
+    """A config field with a value it cannot take."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field} {message}")
+        self.field, self.message = field, message
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line, ``error: ...``, with exit status 2."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        """Report a bad command line in one line and exit 2."""
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def guarded(main: Callable[[], int]) -> int:
-    """Run a command's body; a :class:`UsageError` becomes ``error: ...`` and status 2."""
+    """Run a command's body; bad input (:class:`UsageError`, a bad checkpoint) exits 2."""
     try:
         return main()
-    except UsageError as e:
+    except (UsageError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
 
-def check_env(name: str) -> str:
-    """``name`` if it is a known env, else a UsageError naming the valid ones."""
-    if name not in ENV_NAMES:
-        raise UsageError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
-    return name
+def check_choice(value: str, valid: Sequence[str], what: str) -> str:
+    """``value`` if it is one of ``valid``, else a UsageError naming the valid ones."""
+    if value not in valid:
+        raise UsageError(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
+    return value
 
 
-def barrier_for(env: str, path: Path | None):
-    """The barrier of ``path``, checked to belong to ``env``.
+def require(
+    config: object,
+    *,
+    positive: Iterable[str] = (),
+    nonnegative: Iterable[str] = (),
+    fraction: Iterable[str] = (),
+) -> None:
+    """Raise :class:`ConfigError` unless the named fields of ``config`` hold such values.
 
-    Without a path: one trained with the default config on the env's cached state sets.
+    A tuple field must hold such values throughout; every number must be finite.
     """
-    from cbfirl.barrier import barrier_of_env, load_barrier
+    rules = (
+        (positive, lambda v: v > 0, "positive"),
+        (nonnegative, lambda v: v >= 0, "non-negative"),
+        (fraction, lambda v: 0 <= v <= 1, "in [0, 1]"),
+    )
+    for names, ok, what in rules:
+        for name in names:
+            value = getattr(config, name)
+            values = value if isinstance(value, tuple) else (value,)
+            if not values or not all(math.isfinite(v) and ok(v) for v in values):
+                raise ConfigError(name, f"must be {what}, got {value!r}")
 
-    if path is None:
-        from cbfirl.data import DataConfig, load_or_generate
 
-        return barrier_of_env(env, load_or_generate(DataConfig(env=env)))
+def finite_float(text: str) -> float:
+    """A float flag's value; NaN and infinities are rejected."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(text)
+    return value
+
+
+finite_float.__name__ = "finite float"  # argparse names the type in its error
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of dataclass ``cls``, on one line."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    docs = {}
+    for stmt, after in zip(body, body[1:], strict=False):
+        if (
+            isinstance(stmt, ast.AnnAssign)
+            and isinstance(stmt.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            docs[stmt.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+_DEST = "config:"
+"""Prefix of the namespace attributes of generated flags, apart from hand-written ones."""
+
+
+def _flag(prefix: str, name: str) -> str:
+    return f"--{prefix}{name.replace('_', '-')}"
+
+
+def _optional(kind: object) -> object | None:
+    """``X`` for an annotation ``X | None``, else None."""
+    if typing.get_origin(kind) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(kind) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(kind)) == 2:
+            return args[0]
+    return None
+
+
+def _parse_type(kind: object) -> Callable[[str], object]:
+    if kind is float:
+        return finite_float
+    if kind in (int, str):
+        return kind
+    inner = _optional(kind)
+    if inner is not None:
+        parse = _parse_type(inner)
+
+        def optional(text: str):
+            return None if text.lower() == "none" else parse(text)
+
+        optional.__name__ = f"{getattr(parse, '__name__', 'value')} or none"
+        return optional
+    raise TypeError(f"no command-line form for fields of type {kind!r}")
+
+
+def add_config_arguments(
+    parser: argparse.ArgumentParser,
+    cls: type,
+    *,
+    defaults: object | None = None,
+    prefix: str = "",
+    exclude: Iterable[str] = (),
+    aliases: dict[str, Sequence[str]] | None = None,
+    title: str | None = None,
+) -> None:
+    """One flag per field of dataclass ``cls`` (nested dataclasses under ``prefix.name.``).
+
+    Flags are left out of the namespace unless given, so :func:`config_from_args` changes
+    only what the command line names; ``defaults`` (an instance) is what --help shows.
+    ``aliases`` maps a field's dotted name (``"cbfirl.weight"``) to further flags for it.
+    """
+    defaults = defaults if defaults is not None else cls()
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    group = parser.add_argument_group(title or f"{cls.__name__} ({cls.__doc__.splitlines()[0]})")
+    skip = set(exclude)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        kind, value = hints[f.name], getattr(defaults, f.name)
+        if dataclasses.is_dataclass(kind):
+            add_config_arguments(
+                parser, kind, defaults=value, prefix=f"{prefix}{f.name}.", aliases=aliases
+            )
+            continue
+        flags = [_flag(prefix, f.name), *(aliases or {}).get(f"{prefix}{f.name}", ())]
+        options: dict = {"dest": f"{_DEST}{prefix}{f.name}", "default": argparse.SUPPRESS}
+        if kind is bool:
+            options["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(kind) is tuple:
+            options.update(nargs="+", type=_parse_type(typing.get_args(kind)[0]))
+        else:
+            options["type"] = _parse_type(kind)
+        shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
+        help_text = docs.get(f.name, "").replace("%", "%%")
+        group.add_argument(*flags, help=f"{help_text} (default: {shown})", **options)
+
+
+def config_from_args(args: argparse.Namespace, cls: type, base: object, prefix: str = ""):
+    """``base`` with the fields that the command line set; a bad value is a UsageError."""
+    given = vars(args)
+    hints = typing.get_type_hints(cls)
+    changes = {}
+    for f in dataclasses.fields(cls):
+        key = f"{_DEST}{prefix}{f.name}"
+        if dataclasses.is_dataclass(hints[f.name]):
+            inner = config_from_args(
+                args, hints[f.name], getattr(base, f.name), f"{prefix}{f.name}."
+            )
+            if inner != getattr(base, f.name):
+                changes[f.name] = inner
+        elif key in given:
+            value = given[key]
+            changes[f.name] = tuple(value) if isinstance(value, list) else value
     try:
-        barrier, trained_on = load_barrier(path)
-    except (OSError, ValueError, KeyError) as e:
-        raise UsageError(f"cannot load barrier {path}: {str(e).splitlines()[0]}") from e
-    if trained_on != env:
-        raise UsageError(f"barrier {path} was trained on {trained_on}, not {env}")
-    return barrier
+        return dataclasses.replace(base, **changes)
+    except ConfigError as e:
+        raise UsageError(f"{_flag(prefix, e.field)} {e.message}") from None

@@ -15,26 +15,42 @@ constant relative velocity, it is 0.1 r inside contact within ``approach_time`` 
 time-to-collision notion of danger); our barrier sees velocities, so it must learn
 these too. Held-out copies of both sets come from held-out expert episodes.
 
-Everything is cached under ``cache_dir / f"{env}-{key}.pt"`` with a key hashed from the
-config, and written atomically (a temporary file renamed into place), so an interrupted
-generation never leaves a file that looks complete.
+Everything is cached under ``cache_dir / "data" / f"{env}-{key}.pt"`` with a key hashed
+from the config, and written atomically (:mod:`cbfirl.io`), so an interrupted generation
+never leaves a file that looks complete.
+
+    python -m cbfirl.data --envs racecar-8 --episodes 200
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
-import tempfile
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
-from cbfirl.envs import BatchedEnv, get_setting, make_env, obstacle_distances, sample_episodes
-from cbfirl.evaluate import rollout
+from cbfirl.cli import (
+    ConfigError,
+    Parser,
+    add_config_arguments,
+    check_choice,
+    config_from_args,
+    guarded,
+    require,
+)
+from cbfirl.envs import (
+    ENV_NAMES,
+    BatchedEnv,
+    get_setting,
+    make_env,
+    obstacle_distances,
+    sample_episodes,
+)
 from cbfirl.expert import Expert, ShieldConfig
+from cbfirl.io import default_cache_dir, digest, save_atomic
+from cbfirl.rollout import rollout
 
 DATA_VERSION = 1
 """Bumped whenever generation changes, so that stale caches are never reused."""
@@ -42,11 +58,6 @@ DATA_VERSION = 1
 OFFSETS = (0.01, 0.03, 0.07, 0.1, 0.125, 0.15, 0.2)
 OFFSET_PROBS = (0.3, 0.225, 0.175, 0.1, 0.1, 0.05, 0.05)
 REFERENCE_RADIUS = 0.07
-
-
-def default_cache_dir() -> Path:
-    """``$CBFIRL_CACHE`` or ``.cache/cbfirl`` under the working directory."""
-    return Path(os.environ.get("CBFIRL_CACHE", ".cache/cbfirl"))
 
 
 @dataclass(frozen=True)
@@ -68,10 +79,15 @@ class DataConfig:
     shield: ShieldConfig = field(default_factory=ShieldConfig)
     """The expert's shield."""
 
+    def __post_init__(self) -> None:
+        if self.env not in ENV_NAMES:
+            raise ConfigError("env", f"must be one of {', '.join(ENV_NAMES)}, got {self.env!r}")
+        require(self, positive=("episodes", "heldout_episodes", "num_states", "approach_time"))
+        require(self, nonnegative=("seed",))
+
     def key(self) -> str:
         """Hash of the config and :data:`DATA_VERSION`."""
-        text = json.dumps({"version": DATA_VERSION, **asdict(self)}, sort_keys=True)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return digest({"version": DATA_VERSION, **asdict(self)})
 
 
 @dataclass
@@ -196,30 +212,6 @@ def generate(config: DataConfig) -> Dataset:
     )
 
 
-def save_atomic(obj: object, path: Path) -> None:
-    """``torch.save`` to a temporary file beside ``path``, then rename it into place."""
-    _write_atomic(Path(path), lambda f: torch.save(obj, f))
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` so that readers see the old file or the whole new one."""
-    _write_atomic(Path(path), lambda f: f.write(text.encode()))
-
-
-def _write_atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def cache_path(config: DataConfig, cache_dir: Path | None = None) -> Path:
     """Where the dataset of ``config`` is cached."""
     return (cache_dir or default_cache_dir()) / "data" / f"{config.env}-{config.key()}.pt"
@@ -237,12 +229,7 @@ def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Datas
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point: generate (or find cached) datasets and report them."""
-    import argparse
-
-    from cbfirl.cli import guarded
-    from cbfirl.envs import ENV_NAMES
-
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m cbfirl.data",
         description="Generate the expert demonstrations and the safe and potentially "
         "dangerous state sets of each env, or report them from the cache.",
@@ -255,44 +242,35 @@ def main(argv: list[str] | None = None) -> int:
         help=f"environments (default: all of {', '.join(ENV_NAMES)})",
     )
     parser.add_argument(
-        "--episodes",
-        type=int,
-        default=DataConfig.episodes,
-        help="demonstration episodes (default %(default)s)",
-    )
-    parser.add_argument("--seed", type=int, default=0, help="data seed (default 0)")
-    parser.add_argument(
         "--cache-dir",
         type=Path,
         default=None,
         help="cache folder (default $CBFIRL_CACHE or .cache/cbfirl)",
     )
+    add_config_arguments(parser, DataConfig, defaults=DataConfig(env=ENV_NAMES[0]), exclude=["env"])
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
 
 def _run(args) -> int:
-    from cbfirl.cli import UsageError, check_env
-
-    for env in args.envs:
-        check_env(env)
-    if args.episodes < 1 or args.seed < 0:
-        raise UsageError("--episodes must be positive and --seed non-negative")
+    configs = [
+        config_from_args(args, DataConfig, DataConfig(env=check_choice(env, ENV_NAMES, "env")))
+        for env in args.envs
+    ]
     torch.set_num_threads(1)
-    for env in args.envs:
-        config = DataConfig(env=env, episodes=args.episodes, seed=args.seed)
-        cached = cache_path(config, args.cache_dir).exists()
+    for config in configs:
+        path = cache_path(config, args.cache_dir)
+        cached = path.exists()
         data = load_or_generate(config, args.cache_dir)
         meta = data.metadata
         print(
-            f"{env}: {data.actions.shape[0]} transitions, "
+            f"{config.env}: {data.actions.shape[0]} transitions, "
             f"{'cached' if cached else 'generated'} in {meta['generation_seconds']:.1f} s "
             f"(expert success {meta['expert_success_rate']:.3f}, "
-            f"collisions {meta['expert_collision_rate']:.3f}) -> "
-            f"{cache_path(config, args.cache_dir)}"
+            f"collisions {meta['expert_collision_rate']:.3f}) -> {path}"
         )
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

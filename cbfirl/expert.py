@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
+from cbfirl.cli import require
 from cbfirl.envs import BatchedEnv, EnvSetting
 from cbfirl.systems import FullSystem, make_system
 
@@ -43,6 +44,10 @@ class ShieldConfig:
     """Candidate input directions (in the plane for 2-D robots, around each axis for 3-D)."""
     magnitudes: tuple[float, ...] = (0.5, 1.0)
     """Candidate input magnitudes as fractions of the input bound."""
+
+    def __post_init__(self) -> None:
+        require(self, positive=("horizon_s", "hold_s", "directions"), nonnegative=("margin",))
+        require(self, fraction=("magnitudes",))
 
 
 def candidate_inputs(u_max: torch.Tensor, config: ShieldConfig) -> torch.Tensor:
@@ -96,11 +101,11 @@ class Expert:
     @torch.no_grad()
     def predict_obstacles(self, x: torch.Tensor) -> torch.Tensor:
         """Obstacle positions [H, B, N, dim] over the horizon (they ignore the agent)."""
-        sys, out = self.system, []
-        u = torch.zeros(x.shape[0], sys.nu)
+        system, out = self.system, []
+        u = torch.zeros(x.shape[0], system.nu)
         for _ in range(self.horizon):
-            x = sys.step(x, u)
-            out.append(sys.positions(x)[:, 1:])
+            x = system.step(x, u)
+            out.append(system.positions(x)[:, 1:])
         return torch.stack(out)
 
     @torch.no_grad()

@@ -21,7 +21,6 @@ data, and prints the worst pair found and its margin.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -30,9 +29,13 @@ import casadi as ca
 import numpy as np
 import torch
 
-from cbfirl.barrier import Barrier
-from cbfirl.cli import UsageError, barrier_for, check_env, guarded
+from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
+from cbfirl.cli import Parser, UsageError, check_choice, finite_float, guarded
+from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
+from cbfirl.policies import check_policy, policy_factory
+from cbfirl.rollout import initial_states, rollout
+from solvers.qp_filter import FilterConfig
 from solvers.symbolic import evaluate_batch, lie_derivatives, pairs_lie_function
 
 
@@ -45,13 +48,13 @@ def body_symbols(env: BatchedEnv, prefix: str) -> ca.SX:
 
 def dynamics_text(env: BatchedEnv) -> dict[str, str]:
     """f and g of the agent and an obstacle's drift, as CasADi prints them."""
-    sys_ = env.system
+    system = env.system
     za, zo = body_symbols(env, "a."), body_symbols(env, "o.")
-    n = sys_.robot.n
+    n = system.robot.n
     return {
-        "agent_f": str(ca.simplify(ca.mtimes(ca.DM(sys_.F_agent), za))[:n]),
-        "agent_g": str(ca.DM(sys_.G_agent)[:n, :]),
-        "obstacle_f": str(ca.simplify(ca.mtimes(ca.DM(sys_.F_obstacle), zo))[:n]),
+        "agent_f": str(ca.simplify(ca.mtimes(ca.DM(system.F_agent), za))[:n]),
+        "agent_g": str(ca.DM(system.G_agent)[:n, :]),
+        "obstacle_f": str(ca.simplify(ca.mtimes(ca.DM(system.F_obstacle), zo))[:n]),
     }
 
 
@@ -77,20 +80,13 @@ def dependencies(env: BatchedEnv, barrier: Barrier) -> dict[str, list[str]]:
     return {"Lfh": used(lfh), "Lgh": used(ca.vec(lgh))}
 
 
-def _policy(name: str, env: BatchedEnv):
-    from cbfirl.evaluate import policy_factory
-
-    return policy_factory(name)(env)
-
-
 def rollout_r3(
     env_name: str, barrier: Barrier, policy: str, episodes: int, alpha: float, seed: int
 ):
     """The paper's discrete R3 on rollouts: rate over states with h >= 0 and the worst."""
-    from cbfirl.evaluate import initial_states, rollout
-
     env = make_env(env_name, num_envs=episodes)
-    r = rollout(env, _policy(policy, env), initial_states(env_name, episodes, seed), record=True)
+    x0 = initial_states(env_name, episodes, seed)
+    r = rollout(env, policy_factory(policy)(env), x0, record=True)
     with torch.no_grad():
         h = barrier.h(r.states.reshape(-1, env.system.nx)).reshape(r.states.shape[:2])
     margin = (h[1:] - h[:-1]) / env.system.dt + alpha * h[:-1]
@@ -116,11 +112,11 @@ def search_counterexamples(
     max over the input box of L_g h u is sum_j u_max_j |L_g h_j|, written smoothly with
     t_j >= +-L_g h_j (so the NLP is smooth).
     """
-    sys_ = env.system
-    nb, nu = sys_.body_dim, sys_.nu
+    system = env.system
+    nb, nu = system.body_dim, system.nu
     z, h, lfh, lgh = pair_margin_expressions(env, barrier)
     t = ca.MX.sym("t", nu)
-    u_max = ca.DM(sys_.robot.u_max)
+    u_max = ca.DM(system.robot.u_max)
     objective = lfh + ca.dot(u_max, t) + alpha * h
     g = ca.vertcat(h, t - lgh.T, t + lgh.T)
     nlp = {"x": ca.vertcat(z, t), "f": objective, "g": g}
@@ -167,7 +163,7 @@ def objective_at(z, h, lfh, lgh, u_max, alpha):
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m solvers.inspect",
         description="Print the symbolic dynamics and CBF conditions of a barrier, check "
         "R1, R2' and R3 on data and rollouts, and search for counterexamples to R3.",
@@ -185,7 +181,13 @@ def main(argv: list[str] | None = None) -> int:
         help="policy whose rollouts are checked for R3: nominal (default), expert, or a "
         "training checkpoint (PATH)",
     )
-    parser.add_argument("--alpha", type=float, default=1.0, help="alpha(h) = alpha h (default 1)")
+    parser.add_argument(
+        "--alpha",
+        type=finite_float,
+        default=FilterConfig.alpha,
+        help="class-K gain of alpha(h) = alpha h in 1/s (default: the QP filter's, "
+        f"{FilterConfig.alpha})",
+    )
     parser.add_argument("--episodes", type=int, default=50, help="rollout episodes (default 50)")
     parser.add_argument(
         "--starts",
@@ -199,20 +201,21 @@ def main(argv: list[str] | None = None) -> int:
     return guarded(lambda: _run(args))
 
 
-def _run(args: argparse.Namespace) -> int:
-    from cbfirl.evaluate import check_policy
-
-    check_env(args.env)
+def _run(args) -> int:
+    check_choice(args.env, ENV_NAMES, "env")
     check_policy(args.policy, args.env)
     if args.episodes < 1 or args.starts < 1 or args.seed < 0:
         raise UsageError("--episodes and --starts must be positive, --seed non-negative")
+    if args.alpha <= 0:
+        raise UsageError(f"--alpha must be positive, got {args.alpha}")
     torch.set_num_threads(1)
-    from cbfirl.barrier import satisfaction
-    from cbfirl.data import DataConfig, load_or_generate
-
     data = load_or_generate(DataConfig(env=args.env))
     env = make_env(args.env)
-    barrier = barrier_for(args.env, args.barrier).double()
+    if args.barrier is None:
+        barrier = barrier_of_env(args.env, data)
+    else:
+        barrier, _ = load_barrier(args.barrier, env=args.env)
+    barrier = barrier.double()
 
     report: dict = {"env": args.env, "alpha": args.alpha, "dynamics": dynamics_text(env)}
     report["depends_on"] = dependencies(env, barrier)

@@ -17,15 +17,52 @@ QP build and solve.
 from __future__ import annotations
 
 import time
+from dataclasses import asdict, dataclass
 
 import casadi as ca
 import numpy as np
 import torch
+from qpsolvers import Problem
 
 from cbfirl.barrier import Barrier
+from cbfirl.cli import ConfigError, require
 from cbfirl.systems import FullSystem
-from solvers.qp import QPProblem, available_backends, make_backend
+from solvers.qp import available_backends, make_backend
 from solvers.symbolic import compile_function, pairs_lie_function
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """The QP safety filter's settings (the one place their defaults live)."""
+
+    alpha: float = 5.0
+    """Class-K gain of alpha(h) = alpha h in 1/s: 5 is where the success the filter costs
+    levels off (validation episodes, ``docs/experiments.md``)."""
+    qp_backend: str = "qpsolvers:daqp"
+    """QP backend: ``osqp``, ``cvxpy`` or ``qpsolvers:<solver>`` (daqp: the fastest in
+    BENCHMARKS.md)."""
+    slack_weight: float = 1e3
+    """rho, the weight of the squared slack; smaller is a softer filter (1e3 as cbfpy's
+    barrier rows; at 1e4 OSQP stalls on the states that need a large slack)."""
+    max_constraints: int | None = 8
+    """Nearest obstacles that get a CBF row (none: all). Within one step only the
+    nearest can reach the boundary of the safe set (8 lie within several braking
+    distances on racecar-16)."""
+    feasibility_tol: float = 1e-6
+    """A state is feasible when its input meets every CBF row to within this."""
+    compiled: bool = False
+    """Compile the Lie derivatives to C; off, as it is no faster than CasADi's virtual
+    machine on these products (BENCHMARKS.md)."""
+
+    def __post_init__(self) -> None:
+        require(self, positive=("alpha", "slack_weight", "feasibility_tol"))
+        if self.max_constraints is not None:
+            require(self, positive=("max_constraints",))
+        if self.qp_backend not in available_backends():
+            raise ConfigError(
+                "qp_backend",
+                f"{self.qp_backend!r} unknown; installed: {', '.join(available_backends())}",
+            )
 
 
 class SafetyFilter:
@@ -37,23 +74,9 @@ class SafetyFilter:
         The full system.
     barrier
         The (trained) barrier h_w.
-    alpha
-        Class-K gain: alpha(h) = alpha * h.
-    backend
-        QP backend: ``"osqp"``, ``"cvxpy"`` or ``"qpsolvers:<solver>"``.
-    slack_weight
-        rho, the weight of the squared slack (1e3, as cbfpy's barrier rows; at 1e4
-        OSQP stalls on 4% of rollout states, whose QPs need a large slack).
-    max_constraints
-        Number of nearest obstacles that get a CBF row (default 8; None: all). Within
-        one step only the nearest can reach the boundary of the safe set: on
-        racecar-16 the 8 nearest lie within ~0.4, several braking distances.
-    feasibility_tol
-        A state is feasible when its input meets every CBF row to within this.
-    compiled
-        Compile the Lie derivatives to C. Off by default: measured on racecar-16, the
-        generated C runs the network's dense products no faster than CasADi's virtual
-        machine does (51 against 44 us per state for 8 obstacles, BENCHMARKS.md).
+    alpha, backend, slack_weight, max_constraints, feasibility_tol, compiled
+        As the fields of :class:`FilterConfig` (``backend`` is its ``qp_backend``),
+        whose defaults they take.
     """
 
     def __init__(
@@ -61,19 +84,22 @@ class SafetyFilter:
         system: FullSystem,
         barrier: Barrier,
         *,
-        alpha: float = 1.0,
-        backend: str = "qpsolvers:daqp",
-        slack_weight: float = 1e3,
-        max_constraints: int | None = 8,
-        feasibility_tol: float = 1e-6,
-        compiled: bool = False,
+        alpha: float = FilterConfig.alpha,
+        backend: str = FilterConfig.qp_backend,
+        slack_weight: float = FilterConfig.slack_weight,
+        max_constraints: int | None = FilterConfig.max_constraints,
+        feasibility_tol: float = FilterConfig.feasibility_tol,
+        compiled: bool = FilterConfig.compiled,
     ) -> None:
-        if backend not in available_backends():
-            raise ValueError(
-                f"unknown QP backend {backend!r}; installed: {', '.join(available_backends())}"
-            )
-        if alpha <= 0 or slack_weight <= 0:
-            raise ValueError("alpha and slack_weight must be positive")
+        # checks every value (a ConfigError is a ValueError)
+        self.config = FilterConfig(
+            alpha=alpha,
+            qp_backend=backend,
+            slack_weight=slack_weight,
+            max_constraints=max_constraints,
+            feasibility_tol=feasibility_tol,
+            compiled=compiled,
+        )
         self.system, self.barrier = system, barrier
         self.alpha, self.slack_weight = float(alpha), float(slack_weight)
         self.feasibility_tol = feasibility_tol
@@ -91,14 +117,21 @@ class SafetyFilter:
         self._lb = np.r_[system.robot.u_max * -1.0, 0.0]
         self._ub = np.r_[system.robot.u_max, np.inf]
 
+    @classmethod
+    def from_config(cls, system: FullSystem, barrier: Barrier, config: FilterConfig):
+        """The filter of ``config``."""
+        options = asdict(config)
+        options["backend"] = options.pop("qp_backend")
+        return cls(system, barrier, **options)
+
     def lie_derivatives(self, x: np.ndarray):
         """h, L_f h [B, M] and L_g h [B, M, nu] on the M nearest obstacles of each state."""
-        sys_, m = self.system, self.m
-        b, nb = x.shape[0], sys_.body_dim
-        z = x.reshape(b, sys_.num_bodies, nb)
-        pos = sys_.robot.pos
+        system, m = self.system, self.m
+        b, nb = x.shape[0], system.body_dim
+        z = x.reshape(b, system.num_bodies, nb)
+        pos = system.robot.pos
         d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
-        near = np.argsort(d2, axis=1)[:, :m] if m < sys_.num_obstacles else None
+        near = np.argsort(d2, axis=1)[:, :m] if m < system.num_obstacles else None
         zo = z[:, 1:] if near is None else np.take_along_axis(z[:, 1:], near[..., None], 1)
         za = np.broadcast_to(z[:, :1], zo.shape)
         if b not in self._maps:
@@ -106,7 +139,7 @@ class SafetyFilter:
         h, lfh, lgh = self._maps[b](za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
         h = np.asarray(h).reshape(b, m)
         lfh = np.asarray(lfh).reshape(b, m)
-        lgh = np.asarray(lgh).T.reshape(b, m, sys_.nu)
+        lgh = np.asarray(lgh).T.reshape(b, m, system.nu)
         return h, lfh, lgh
 
     def problems(self, u_ref: np.ndarray, h: np.ndarray, lfh: np.ndarray, lgh: np.ndarray):
@@ -120,8 +153,7 @@ class SafetyFilter:
         rhs = lfh + self.alpha * h
         q = np.concatenate([-2.0 * u_ref, np.zeros((b, 1))], axis=1)
         return [
-            QPProblem(P=self._P, q=q[i], G=g[i], h=rhs[i], lb=self._lb, ub=self._ub)
-            for i in range(b)
+            Problem(P=self._P, q=q[i], G=g[i], h=rhs[i], lb=self._lb, ub=self._ub) for i in range(b)
         ]
 
     def __call__(self, x, u_ref):
@@ -138,11 +170,11 @@ class SafetyFilter:
         as_torch = isinstance(u_ref, torch.Tensor)
         xs = _as_array(x, "x")
         us = _as_array(u_ref, "u_ref")
-        sys_ = self.system
-        if xs.ndim != 2 or xs.shape[1] != sys_.nx:
-            raise ValueError(f"x must have shape (B, {sys_.nx}), got {xs.shape}")
-        if us.shape != (xs.shape[0], sys_.nu):
-            raise ValueError(f"u_ref must have shape ({xs.shape[0]}, {sys_.nu}), got {us.shape}")
+        system = self.system
+        if xs.ndim != 2 or xs.shape[1] != system.nx:
+            raise ValueError(f"x must have shape (B, {system.nx}), got {xs.shape}")
+        if us.shape != (xs.shape[0], system.nu):
+            raise ValueError(f"u_ref must have shape ({xs.shape[0]}, {system.nu}), got {us.shape}")
         t0 = time.perf_counter()
         h, lfh, lgh = self.lie_derivatives(xs)
         t_lie = time.perf_counter() - t0
@@ -156,8 +188,8 @@ class SafetyFilter:
             sol = self.backend.solve(qp, key=i)
             solved[i] = sol.found
             # should the solver fail despite the slack, fall back to the bounded reference
-            y = sol.y[:-1] if sol.found else us[i]
-            u[i] = np.clip(y, self._lb[:-1], self._ub[:-1])
+            u_qp = sol.x[:-1] if sol.found else us[i]
+            u[i] = np.clip(u_qp, self._lb[:-1], self._ub[:-1])
         # the slack each input needs, whatever the backend's own tolerance on it
         margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + self.alpha * h
         slack = np.maximum(-margin.min(axis=1), 0.0)
@@ -179,34 +211,3 @@ def _as_array(a, name: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains NaN or infinite values")
     return arr
-
-
-class FilteredPolicy:
-    """A policy x -> u whose inputs pass through a :class:`SafetyFilter`.
-
-    Keeps running filter statistics over every state it filters: the infeasible
-    fraction, the mean intervention |u - u_ref| and the time per filtered state.
-    """
-
-    def __init__(self, policy, safety_filter: SafetyFilter) -> None:
-        self.policy, self.filter = policy, safety_filter
-        self.states = self.infeasible = 0
-        self.intervention = self.seconds = 0.0
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """The filtered input at full states x [B, nx]."""
-        u, info = self.filter(x, self.policy(x))
-        self.states += len(info["slack"])
-        self.infeasible += int((~info["feasible"]).sum())
-        self.intervention += float(info["intervention"].sum())
-        self.seconds += info["lie_s"] + info["build_s"] + info["solve_s"]
-        return u
-
-    def stats(self) -> dict:
-        """Totals so far: states, infeasible, intervention (sum) and seconds."""
-        return {
-            "states": self.states,
-            "infeasible": self.infeasible,
-            "intervention": self.intervention,
-            "seconds": self.seconds,
-        }

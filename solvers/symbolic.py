@@ -12,13 +12,12 @@ obstacle k, so the fast form is one agent-obstacle function, differentiated once
 mapped over the N obstacles; ``method="full"`` differentiates the stacked h(x) in the
 full state instead and serves as the reference. With ``compiled=True`` the function is
 generated as C, compiled with ``-O3`` and loaded back, cached by the hash of its source;
-measured, it is no faster than CasADi's virtual machine on these dense products, so it
-is off by default (BENCHMARKS.md).
+off by default, as it is no faster than CasADi's virtual machine on these dense
+products (BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import subprocess
@@ -30,6 +29,7 @@ import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier
+from cbfirl.io import default_cache_dir, digest
 from cbfirl.systems import FullSystem
 
 
@@ -111,8 +111,6 @@ def compiler_available() -> bool:
 
 def compile_function(fn: ca.Function, cache_dir: Path | None = None) -> ca.Function:
     """Generate C for ``fn``, compile it with -O3 and load it (cached by source hash)."""
-    from cbfirl.data import default_cache_dir
-
     cache = (cache_dir or default_cache_dir()) / "casadi"
     cache.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
@@ -120,8 +118,7 @@ def compile_function(fn: ca.Function, cache_dir: Path | None = None) -> ca.Funct
         gen = ca.CodeGenerator(src.name, {"with_header": False})
         gen.add(fn)
         gen.generate(f"{tmp}/")
-        digest = hashlib.sha256(src.read_bytes()).hexdigest()[:16]
-        lib = cache / f"{fn.name()}-{digest}.so"
+        lib = cache / f"{fn.name()}-{digest(src.read_bytes())}.so"
         if not lib.exists():
             part = lib.with_suffix(f".{os.getpid()}.tmp")
             cc = os.environ.get("CC", "cc")

@@ -23,14 +23,16 @@ loss had only the one step at which h crossed zero to act on.
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 import torch
 
-from cbfirl.cli import UsageError, guarded
-from cbfirl.envs import ENV_NAMES, make_env, squared_distances
-from cbfirl.evaluate import initial_states, policy_factory, rollout
+from cbfirl.barrier import load_barrier
+from cbfirl.cli import Parser, UsageError, guarded
+from cbfirl.envs import make_env, squared_distances
+from cbfirl.policies import policy_factory
+from cbfirl.rollout import initial_states, rollout
+from studies.grid import add_study_arguments, build_grid, load_result, study_cache, study_from_args
 
 AT_REST = 0.02
 """Speed below which the agent counts as at rest (map units per second)."""
@@ -48,8 +50,6 @@ def classify(speed: float, intervention: float) -> str:
 
 def failures(node, cache, settings, barrier) -> dict[str, int]:
     """Counts of each kind over the episodes AIRL reaches and AIRL + QP (``node``) misses."""
-    from studies.ablation import load_result
-
     airl = next(d for d in node.deps if d.kind == "airl")
     reached = torch.tensor(load_result(airl, cache)["per_episode"]["success"], dtype=bool)
     missed = ~torch.tensor(load_result(node, cache)["per_episode"]["success"], dtype=bool)
@@ -57,12 +57,7 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
     counts = dict.fromkeys(KINDS, 0)
     if not len(episodes):
         return counts
-    make = policy_factory(
-        str(airl.folder(cache)),
-        barrier=barrier,
-        qp_backend=settings.qp_backend,
-        alpha=settings.alpha,
-    )
+    make = policy_factory(str(airl.folder(cache)), barrier=barrier, filter_config=settings.filter)
     x0 = initial_states(node.env, settings.episodes, settings.eval_seed)[episodes]
     env = make_env(node.env, num_envs=len(episodes))
     policy = make(env)
@@ -102,40 +97,22 @@ def contact_leads(node, cache, settings, barrier) -> list[int]:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
-    from studies.ablation import PROFILES
-
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m studies.diagnose",
-        description="Diagnose a finished ablation study (python -m studies.ablation, same "
-        "profile): replay the episodes that AIRL reaches and AIRL + QP misses and count how "
-        "each ends (deadlock: the filter holds the agent at rest; stopped short: at rest, "
-        "filter idle; moving: out of time), and count, for AIRL's and CBFIRL's contacts, "
-        "the steps with h(s) < 0 just before each began.",
+        description="Diagnose a finished ablation study (python -m studies.ablation, with the "
+        "same profile and settings): replay the episodes that AIRL reaches and AIRL + QP "
+        "misses and count how each ends (deadlock: the filter holds the agent at rest; "
+        "stopped short: at rest, filter idle; moving: out of time), and count, for AIRL's "
+        "and CBFIRL's contacts, the steps with h(s) < 0 just before each began.",
     )
-    parser.add_argument(
-        "--profile", default="paper", help=f"study profile: {', '.join(PROFILES)} (default paper)"
-    )
-    parser.add_argument(
-        "--envs", default=None, help=f"comma-separated subset of {','.join(ENV_NAMES)}"
-    )
-    parser.add_argument(
-        "--seeds", default=None, help="N for seeds 1..N, or a list like 1,4 (default the profile's)"
-    )
+    add_study_arguments(parser)
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
 
-def _run(args: argparse.Namespace) -> int:
-    from cbfirl.cli import barrier_for
-    from cbfirl.data import default_cache_dir
-    from studies.ablation import PROFILES, _choose, build_grid, load_result, parse_seeds
-
-    if args.profile not in PROFILES:
-        raise UsageError(f"unknown profile {args.profile!r}; valid: {', '.join(PROFILES)}")
-    settings = PROFILES[args.profile]
-    envs = _choose(args.envs, ENV_NAMES, "env")
-    seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, settings.seeds + 1))
-    cache = default_cache_dir() / "ablation"
+def _run(args) -> int:
+    settings, envs, seeds = study_from_args(args)
+    cache = study_cache()
     nodes = build_grid(settings, envs, ["airl", "cbfirl", "airl+qp"], seeds)
     missing = [n.name for n in nodes if n.seed and load_result(n, cache) is None]
     if missing:
@@ -145,7 +122,7 @@ def _run(args: argparse.Namespace) -> int:
         )
     torch.set_num_threads(1)
     barriers = {
-        n.env: barrier_for(n.env, n.folder(cache) / "barrier.pt")
+        n.env: load_barrier(n.folder(cache) / "barrier.pt", env=n.env)[0]
         for n in nodes
         if n.kind == "barrier"
     }

@@ -10,7 +10,6 @@ timed runs, with one torch thread.
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
@@ -19,6 +18,7 @@ import time
 import numpy as np
 import torch
 
+from cbfirl.cli import Parser, UsageError, guarded
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
 
 
@@ -87,7 +87,7 @@ def numpy_steps_per_second(env: BatchedEnv, steps: int, episodes: int) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="python -m studies.env_benchmark",
         description="Agent-steps per second of the batched torch envs against a "
         "per-episode NumPy loop of the same dynamics (one thread).",
@@ -110,6 +110,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=5, help="timed runs; the median counts")
     parser.add_argument("--json", action="store_true", help="print JSON rows")
     args = parser.parse_args(argv)
+    return guarded(lambda: _run(args))
+
+
+def _run(args) -> int:
+    if min(args.batch_sizes) < 1 or args.steps < 1 or args.repeats < 1:
+        raise UsageError("--batch-sizes, --steps and --repeats must be positive")
     torch.set_num_threads(1)
     rows = []
     for name in args.envs:

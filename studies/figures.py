@@ -26,8 +26,10 @@ import torch  # noqa: E402
 
 from cbfirl.barrier import load_barrier  # noqa: E402
 from cbfirl.envs import make_env  # noqa: E402
-from cbfirl.evaluate import initial_states, policy_factory, rollout  # noqa: E402
-from studies.report import LABELS  # noqa: E402
+from cbfirl.io import write_atomic  # noqa: E402
+from cbfirl.policies import policy_factory  # noqa: E402
+from cbfirl.rollout import initial_states, rollout  # noqa: E402
+from studies.grid import LABELS  # noqa: E402
 
 COLOURS = {"airl": "tab:red", "cbfirl": "tab:blue", "airl+qp": "tab:green"}
 HEATMAP_STEP = 20
@@ -35,16 +37,15 @@ HEATMAP_STEP = 20
 
 
 def _save(fig, folder: Path, name: str) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
+    """The figure as ``name.pdf`` (no creation date, so reruns are identical) and ``.png``."""
     for ext in ("pdf", "png"):
-        tmp = folder / f".{name}.tmp.{ext}"
-        fig.savefig(
-            tmp,
-            dpi=150,
-            bbox_inches="tight",
-            metadata={"CreationDate": None} if ext == "pdf" else None,
+        metadata = {"CreationDate": None} if ext == "pdf" else None
+        write_atomic(
+            folder / f"{name}.{ext}",
+            lambda f, ext=ext, metadata=metadata: fig.savefig(
+                f, format=ext, dpi=150, bbox_inches="tight", metadata=metadata
+            ),
         )
-        tmp.replace(folder / f"{name}.{ext}")
     plt.close(fig)
 
 
@@ -109,8 +110,7 @@ def environment_panel(
         make = policy_factory(
             str(run),
             barrier=barrier if method == "airl+qp" else None,
-            qp_backend=settings.qp_backend,
-            alpha=settings.alpha,
+            filter_config=settings.filter,
         )
         paths[method] = rollout(env, make(env), x0, record=True)
     first = next(iter(paths.values()))

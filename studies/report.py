@@ -10,7 +10,8 @@ as in the paper. ``ablation_ci.tex`` gives success rate, collision rate and coll
 per episode with 95% bootstrap intervals that resample both levels of the experiment:
 training seeds with replacement, then evaluation episodes within each drawn seed; it,
 the CSV and the Markdown also hold the control CBFIRL w=0 (CBFIRL's stage without the
-derivative loss).
+derivative loss), and the Markdown gives, per method, the command that reproduces its
+seed-1 run from the cache.
 Everything written here is a pure function of the cached results, so two studies with
 the same seeds write byte-identical CSV and LaTeX.
 """
@@ -28,10 +29,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cbfirl.data import write_text_atomic
-from cbfirl.evaluate import Metrics
+from cbfirl.io import versions, write_text_atomic
+from cbfirl.rollout import Metrics
+from cbfirl.train import PROFILES as TRAIN_PROFILES
+from solvers.qp_filter import FilterConfig
+from studies.grid import LABELS, ROOT
 
-LABELS = {"airl": "AIRL", "cbfirl-w0": "CBFIRL w=0", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
 ENV_LABELS = {
@@ -267,9 +270,6 @@ def _plain(mean: float, std: float) -> str:
 
 def provenance(settings, profile: str, nodes, results, study_seconds: float, ran: int) -> dict:
     """Git commit, package versions, config, machine and wall times of a study."""
-    from cbfirl.train import PROFILES as TRAIN_PROFILES
-    from cbfirl.train import versions
-    from studies.ablation import ROOT
 
     def git(*args: str) -> str:
         try:
@@ -279,20 +279,10 @@ def provenance(settings, profile: str, nodes, results, study_seconds: float, ran
         except (OSError, subprocess.CalledProcessError):
             return "unknown"
 
-    import cvxpy
-    import osqp
-    import qpsolvers
-
     return {
         "git_commit": git("rev-parse", "HEAD"),
         "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
-        "versions": {
-            **versions(),
-            "pandas": pd.__version__,
-            "qpsolvers": qpsolvers.__version__,
-            "osqp": getattr(osqp, "__version__", "unknown"),
-            "cvxpy": cvxpy.__version__,
-        },
+        "versions": versions("pandas", "qpsolvers", "osqp", "cvxpy"),
         "profile": profile,
         "config": {
             "study": asdict(settings),
@@ -323,6 +313,39 @@ def provenance(settings, profile: str, nodes, results, study_seconds: float, ran
     }
 
 
+def reproduce(nodes, cache: Path, settings) -> str:
+    """Markdown: per env and method, the command that reproduces its first seed's run.
+
+    Each reads the run (and, for AIRL + QP, the barrier) from the study's cache; only
+    the filter settings that differ from :class:`FilterConfig`'s defaults are flags.
+    """
+    first = min(n.seed for n in nodes if n.seed)
+    filter_flags = "".join(
+        f" --{name.replace('_', '-')} {value}"
+        for name, value in asdict(settings.filter).items()
+        if value != getattr(FilterConfig(), name)
+    )
+    lines = [
+        f"Each cell above is a mean over seeds; seed {first}'s run of each method is "
+        "reproduced from the study's cache by:",
+        "",
+    ]
+    for n in nodes:
+        if n.seed != first or n.kind not in LABELS:
+            continue
+        common = f"--env {n.env} --episodes {settings.episodes} --seed {settings.eval_seed}"
+        if n.kind == "airl+qp":
+            deps = n.dep_folders(cache)
+            policy = (
+                f"--policy {deps['airl']} --filter qp --barrier "
+                f"{deps['barrier'] / 'barrier.pt'}{filter_flags}"
+            )
+        else:
+            policy = f"--policy {n.folder(cache)}"
+        lines.append(f"- {n.env}, {LABELS[n.kind]}: `python -m cbfirl.evaluate {common} {policy}`")
+    return "\n".join(lines) + "\n"
+
+
 def write_outputs(
     out: Path,
     *,
@@ -334,9 +357,8 @@ def write_outputs(
     study_seconds: float,
     ran: int,
     methods: list[str],
-    figures: bool = True,
 ) -> None:
-    """Write every output of the study under ``out`` and print the terminal table."""
+    """Write the study's CSV, JSON, tables and Markdown under ``out``; print its table."""
     envs = list(dict.fromkeys(n.env for n in nodes))
     frame = runs_frame(nodes, results)
     stats = summary(frame)
@@ -368,15 +390,6 @@ def write_outputs(
         tables / "ablation_ci.tex",
         ci_table(nodes, results, envs, methods, settings.bootstrap, ci_caption),
     )
-    write_text_atomic(out / "results" / "ablation.md", markdown_table(stats, envs, methods))
-    if figures:
-        from studies import figures as fig
-
-        fig.write_figures(
-            out / "paper" / "figures", nodes=nodes, results=results, cache=cache, settings=settings
-        )
+    markdown = markdown_table(stats, envs, methods) + "\n" + reproduce(nodes, cache, settings)
+    write_text_atomic(out / "results" / "ablation.md", markdown)
     print(terminal_table(stats, envs, methods))
-    print(
-        f"{len(nodes)} runs ({ran} run now, {len(nodes) - ran} from the cache) in "
-        f"{study_seconds:.0f} s -> {out / 'results'}, {out / 'paper'}"
-    )

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import cvxpy as cp
 import numpy as np
-
-from solvers.qp import QPProblem, QPSolution
+from qpsolvers import Problem, Solution
 
 
 class CvxpyBackend:
@@ -14,18 +13,18 @@ class CvxpyBackend:
     name = "cvxpy"
 
     def __init__(self, *, num_vars: int, num_constraints: int) -> None:
-        self.y = cp.Variable(num_vars)
+        self.x = cp.Variable(num_vars)
         self.p_diag = cp.Parameter(num_vars, nonneg=True)
         self.q = cp.Parameter(num_vars)
         self.G = cp.Parameter((num_constraints, num_vars))
         self.h = cp.Parameter(num_constraints)
         self.lb = cp.Parameter(num_vars)
         self.ub = cp.Parameter(num_vars)
-        objective = 0.5 * cp.sum(cp.multiply(self.p_diag, cp.square(self.y))) + self.q @ self.y
-        self.constraints = [self.G @ self.y <= self.h, self.y >= self.lb, self.y <= self.ub]
+        objective = 0.5 * cp.sum(cp.multiply(self.p_diag, cp.square(self.x))) + self.q @ self.x
+        self.constraints = [self.G @ self.x <= self.h, self.x >= self.lb, self.x <= self.ub]
         self.problem = cp.Problem(cp.Minimize(objective), self.constraints)
 
-    def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
+    def solve(self, problem: Problem, key: int = 0) -> Solution:
         """Set the parameters and solve with cvxpy's default QP solver."""
         if np.count_nonzero(problem.P - np.diag(np.diag(problem.P))):
             raise ValueError("the cvxpy backend takes diagonal P only")
@@ -36,5 +35,7 @@ class CvxpyBackend:
         # tight tolerances: the reference must be accurate to well below 1e-5
         self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
         found = self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
-        y = self.y.value if found else np.zeros(problem.q.shape)
-        return QPSolution(y=np.asarray(y), found=found, z=self.constraints[0].dual_value)
+        x = self.x.value if found else np.zeros(problem.q.shape)
+        return Solution(
+            problem=problem, found=found, x=np.asarray(x), z=self.constraints[0].dual_value
+        )

@@ -7,8 +7,7 @@ import contextlib
 import numpy as np
 import osqp
 import scipy.sparse as sp
-
-from solvers.qp import QPProblem, QPSolution
+from qpsolvers import Problem, Solution
 
 
 class _Sink:
@@ -25,7 +24,7 @@ _SINK = _Sink()
 
 
 class OSQPBackend:
-    """Persistent OSQP problem for QPs of one size; rows are [G; I] with l <= A y <= u.
+    """Persistent OSQP problem for QPs of one size; rows are [G; I] with l <= A x <= u.
 
     Every QP of the filter has the same sparsity (dense G, fixed P), so the problem is
     set up once and each solve only updates q, the upper bounds and the values of A
@@ -61,7 +60,7 @@ class OSQPBackend:
         self._warm: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._fixed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def _set_fixed(self, problem: QPProblem) -> None:
+    def _set_fixed(self, problem: Problem) -> None:
         """P and the box bounds: set once, and again only if they change."""
         fixed = (problem.P, problem.lb, problem.ub)
         if self._fixed is not None and all(
@@ -73,7 +72,7 @@ class OSQPBackend:
         self._solver.update(Px=np.diag(problem.P).copy(), l=lower)
         self._fixed = fixed
 
-    def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
+    def solve(self, problem: Problem, key: int = 0) -> Solution:
         """Update the persistent problem with ``problem`` and solve it."""
         self._set_fixed(problem)
         self._ax[:, :-1] = problem.G.T
@@ -92,4 +91,6 @@ class OSQPBackend:
                 self._solver.update_settings(max_iter=4000)
         found = res.info.status_val in (1, 2)  # solved, solved inaccurate
         self._warm[key] = (res.x, res.y)
-        return QPSolution(y=np.asarray(res.x), found=found, z=np.asarray(res.y)[: self.m])
+        return Solution(
+            problem=problem, found=found, x=np.asarray(res.x), z=np.asarray(res.y)[: self.m]
+        )

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import qpsolvers
 import scipy.sparse as sp
-
-from solvers.qp import QPProblem, QPSolution
+from qpsolvers import Problem, Solution
 
 # Tight tolerances for the iterative solvers, so that every backend returns the same u.
 _OPTIONS = {
@@ -39,7 +38,7 @@ class QpsolversBackend:
         # solvers that only take sparse matrices get them, rather than a conversion warning
         self._sparse = solver not in qpsolvers.dense_solvers
 
-    def solve(self, problem: QPProblem, key: int = 0) -> QPSolution:
+    def solve(self, problem: Problem, key: int = 0) -> Solution:
         """Solve ``problem`` from scratch (these active-set solvers need no warm start)."""
         ub = np.where(np.isfinite(problem.ub), problem.ub, 1e20)
         p, g = problem.P, problem.G
@@ -53,5 +52,5 @@ class QpsolversBackend:
             sol = qpsolvers.solve_problem(
                 qp, solver=self.solver, **{**self.options, **_RETRY[self.solver]}
             )
-        y = sol.x if sol.x is not None else np.zeros(problem.q.shape)
-        return QPSolution(y=np.asarray(y), found=bool(sol.found), z=sol.z)
+        x = sol.x if sol.x is not None else np.zeros(problem.q.shape)
+        return Solution(problem=problem, found=bool(sol.found), x=np.asarray(x), z=sol.z)

@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+from cbfirl import barrier as barrier_cli
 from cbfirl.barrier import (
     Barrier,
     BarrierConfig,
@@ -42,11 +43,14 @@ def test_barrier_loss_hinges_at_the_margin():
         def forward(self, x):
             return torch.full((x.shape[0], self.system.num_obstacles), self.value)
 
-    sys = make_env("racecar-8").system
-    x = torch.zeros(3, sys.nx)
-    safe_ok = barrier_loss(Const(sys, 0.1), x, x, 0.05)
-    # safe term is 0 (h = 0.1 >= margin), dangerous term is h + margin = 0.15
-    assert safe_ok.item() == pytest.approx(0.15)
+    system = make_env("racecar-8").system
+    x = torch.zeros(3, system.nx)
+    margin = 0.05
+    # on both sides of both kinks: max(margin - h, 0) + max(h + margin, 0)
+    for h in (-0.2, -0.05, -0.01, 0.0, 0.01, 0.05, 0.2):
+        expected = max(margin - h, 0.0) + max(h + margin, 0.0)
+        loss = barrier_loss(Const(system, h), x, x, margin)
+        assert loss.item() == pytest.approx(expected, abs=1e-7), h
 
 
 @pytest.mark.slow
@@ -78,3 +82,32 @@ def test_loading_a_non_barrier_raises(tmp_path):
     torch.save({"kind": "policy"}, tmp_path / "p.pt")
     with pytest.raises(ValueError, match="not a barrier"):
         load_barrier(tmp_path / "p.pt")
+
+
+def test_loading_for_another_env_raises(tmp_path):
+    save_barrier(Barrier(make_env("racecar-8").system), tmp_path / "b.pt", env="racecar-8")
+    with pytest.raises(ValueError, match="trained on racecar-8, not racecar-16"):
+        load_barrier(tmp_path / "b.pt", env="racecar-16")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "boat"], "unknown env 'boat'"),
+        (["--env", "racecar-8", "--steps", "0"], "--steps must be positive"),
+        (["--env", "racecar-8", "--lr", "nan"], "invalid finite float value"),
+        (["--env", "racecar-8", "--hidden", "32", "0"], "--hidden must be positive"),
+        (["--env", "racecar-8", "--margin", "-0.1"], "--margin must be non-negative"),
+    ],
+)
+def test_cli_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys, exit_code):
+    out = tmp_path / "b.pt"
+    assert exit_code(barrier_cli.main, [*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not out.exists()
+
+
+def test_cli_out_that_is_a_folder(tmp_path, capsys):
+    assert barrier_cli.main(["--env", "racecar-8", "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err

@@ -1,5 +1,4 @@
 import dataclasses
-import os
 
 import pytest
 import torch
@@ -32,16 +31,16 @@ def test_shapes_and_boundaries(dataset):
 
 
 def test_transitions_follow_the_dynamics(dataset):
-    sys = make_env("racecar-8").system
-    torch.testing.assert_close(sys.step(dataset.states, dataset.actions), dataset.next_states)
+    system = make_env("racecar-8").system
+    torch.testing.assert_close(system.step(dataset.states, dataset.actions), dataset.next_states)
 
 
 def test_dangerous_states_are_contacts_or_approaching(dataset):
     env = make_env("racecar-8")
-    sys, r = env.system, env.setting.collision_radius
+    system, r = env.system, env.setting.collision_radius
     for x in (dataset.dangerous, dataset.dangerous_heldout):
-        dist = obstacle_distances(sys, x)
-        z = sys.bodies(x)
+        dist = obstacle_distances(system, x)
+        z = system.bodies(x)
         rel_p = z[:, 1:, :2] - z[:, :1, :2]
         rel_v = z[:, 1:, 2:4] - z[:, :1, 2:4]
         # time to contact at constant relative velocity, per obstacle
@@ -57,9 +56,9 @@ def test_dangerous_states_are_contacts_or_approaching(dataset):
 
 
 def test_safe_states_come_from_demonstrations(dataset):
-    sys = make_env("racecar-8").system
+    system = make_env("racecar-8").system
     assert (
-        obstacle_distances(sys, dataset.safe) > make_env("racecar-8").setting.collision_radius
+        obstacle_distances(system, dataset.safe) > make_env("racecar-8").setting.collision_radius
     ).all()
     rows = {tuple(r) for r in dataset.states.tolist()}
     assert all(tuple(r) in rows for r in dataset.safe.tolist())
@@ -84,14 +83,24 @@ def test_key_depends_on_config():
     assert SMALL.key() == dataclasses.replace(SMALL).key()
 
 
-def test_interrupted_write_leaves_no_complete_looking_file(tmp_path, monkeypatch):
-    def interrupted(obj, f):
-        f.write(b"partial")
-        raise KeyboardInterrupt
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--envs", "boat"], "unknown env 'boat'"),
+        (["--episodes", "0"], "--episodes must be positive"),
+        (["--seed", "-1"], "--seed must be non-negative"),
+        (["--shield.horizon-s", "0"], "--shield.horizon-s must be positive"),
+        (["--approach-time", "inf"], "invalid finite float value"),
+    ],
+)
+def test_cli_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys, exit_code):
+    assert exit_code(data.main, [*args, "--cache-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not any(tmp_path.iterdir())  # nothing generated
 
-    monkeypatch.setattr(torch, "save", interrupted)
-    target = tmp_path / "data" / "x.pt"
-    with pytest.raises(KeyboardInterrupt):
-        data.save_atomic({"a": 1}, target)
-    assert not target.exists()
-    assert os.listdir(target.parent) == []
+
+def test_cli_reports_a_generated_dataset(tmp_path, capsys):
+    args = ["--envs", "racecar-8", "--episodes", "3", "--heldout-episodes", "2"]
+    assert data.main([*args, "--num-states", "16", "--cache-dir", str(tmp_path)]) == 0
+    assert "racecar-8: 300 transitions, generated" in capsys.readouterr().out

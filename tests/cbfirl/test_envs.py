@@ -7,19 +7,28 @@ from gymnasium.utils.env_checker import check_env
 from cbfirl.envs import ENV_NAMES, GYM_IDS, make_env, obstacle_distances
 
 
-def test_env_names():
-    assert ENV_NAMES == ("racecar-8", "racecar-16", "drone-32")
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_every_name_makes_its_setting(name):
+    env = make_env(name, num_envs=2)
+    assert env.setting.name == name
+    assert env.system.num_obstacles == int(name.split("-")[1])
+    assert len(GYM_IDS) == len(ENV_NAMES)  # one gymnasium id per setting
+
+
+def test_unknown_name_lists_the_valid_ones():
+    with pytest.raises(ValueError, match=", ".join(ENV_NAMES)):
+        make_env("boat-3")
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
 def test_shapes(name):
     env = make_env(name, num_envs=4, seed=0)
     obs = env.reset()
-    sys = env.system
+    system = env.system
     assert obs.shape == (4, env.obs_dim)
-    assert env.state.shape == (4, sys.nx)
-    assert sys.g(env.state).shape == (4, sys.nx, sys.nu)
-    obs, reward, term, trunc, info = env.step(torch.zeros(4, sys.nu))
+    assert env.state.shape == (4, system.nx)
+    assert system.g(env.state).shape == (4, system.nx, system.nu)
+    obs, reward, term, trunc, info = env.step(torch.zeros(4, system.nu))
     assert obs.shape == (4, env.obs_dim) and reward.shape == (4,)
     assert term.dtype == trunc.dtype == torch.bool
     for key in ("collision", "success"):
@@ -146,3 +155,14 @@ def test_gymnasium_check_env(gym_id):
     assert obs.dtype == np.float32
     obs2, _ = env.reset(seed=0)
     np.testing.assert_array_equal(obs, obs2)
+
+
+def test_obstacles_still_move_while_the_agent_crosses():
+    env = make_env("racecar-8", num_envs=100, seed=0)
+    env.reset()
+    system = env.system
+    speeds = []
+    for _ in range(30):  # the first 3 s; the agent needs ~2.7 s to reach its goal
+        env.step(system.nominal(env.state))
+        speeds.append(system.bodies(env.state)[:, 1:, 2:4].norm(dim=-1).mean())
+    assert min(speeds[10:]) > 0.05

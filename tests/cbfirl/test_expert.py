@@ -2,8 +2,9 @@ import pytest
 import torch
 
 from cbfirl.envs import make_env
-from cbfirl.evaluate import evaluate, policy_factory
 from cbfirl.expert import Expert
+from cbfirl.policies import policy_factory
+from cbfirl.rollout import evaluate
 
 
 @pytest.mark.parametrize("name,episodes", [("racecar-8", 40), ("racecar-16", 40), ("drone-32", 10)])
@@ -14,8 +15,10 @@ def test_expert_is_safe_and_reaches_the_goal(name, episodes):
 
 
 def test_nominal_collides_where_expert_does_not():
-    m = evaluate("racecar-16", policy_factory("nominal"), episodes=40, seed=123)
-    assert m.collision_rate >= 0.3
+    nominal = evaluate("racecar-16", policy_factory("nominal"), episodes=40, seed=123)
+    expert = evaluate("racecar-16", policy_factory("expert"), episodes=40, seed=123)
+    assert nominal.collision_rate >= 0.3
+    assert expert.collision_rate == 0.0
 
 
 def test_expert_keeps_nominal_when_it_is_safe():

@@ -1,9 +1,11 @@
 import json
+from dataclasses import replace
 
 import pytest
 import torch
 
 from cbfirl import airl, train
+from cbfirl.checkpoints import load_policy, load_run
 
 
 @pytest.fixture(autouse=True)
@@ -15,86 +17,148 @@ def _rows(run):
     return [json.loads(r) for r in (run / "metrics.jsonl").read_text().splitlines()]
 
 
+def smoke(method, seed, out, **kw):
+    return train.Run(
+        method=method, env="racecar-8", seed=seed, out=out, profile="smoke",
+        config=train.PROFILES["smoke"], **kw,
+    )  # fmt: skip
+
+
 def test_airl_then_cbfirl_smoke(tmp_path):
-    r = train.train("cbfirl", "racecar-8", 1, tmp_path / "cbfirl", profile="smoke")
+    r = train.train(smoke("cbfirl", 1, tmp_path / "cbfirl"))
     assert (tmp_path / "cbfirl" / "airl" / "checkpoint.pt").exists()
     assert len(_rows(tmp_path / "cbfirl")) == train.PROFILES["smoke"].cbfirl.iterations
     assert {"success_rate", "collisions_per_episode", "barrier_heldout"} <= set(r)
-    ckpt = train.load_checkpoint(tmp_path / "cbfirl")
+    ckpt = load_run(tmp_path / "cbfirl")
     assert ckpt["complete"] and ckpt["method"] == "cbfirl" and "barrier" in ckpt
     assert ckpt["versions"]["torch"] == str(torch.__version__)
-    policy, env = train.load_policy(tmp_path / "cbfirl")
+    policy, env = load_policy(tmp_path / "cbfirl")
     assert env == "racecar-8"
 
 
 def test_same_seed_same_run(tmp_path):
-    a = train.train("airl", "racecar-8", 3, tmp_path / "a", profile="smoke")
-    b = train.train("airl", "racecar-8", 3, tmp_path / "b", profile="smoke")
+    a = train.train(smoke("airl", 3, tmp_path / "a"))
+    b = train.train(smoke("airl", 3, tmp_path / "b"))
     assert _rows(tmp_path / "a") == _rows(tmp_path / "b")
     assert a["collisions_per_episode"] == b["collisions_per_episode"]
-    pa, pb = train.load_checkpoint(tmp_path / "a"), train.load_checkpoint(tmp_path / "b")
+    pa, pb = load_run(tmp_path / "a"), load_run(tmp_path / "b")
     for k, v in pa["policy"].items():
         torch.testing.assert_close(v, pb["policy"][k], rtol=0, atol=0)
 
 
-def test_interrupted_run_resumes_without_repeating(tmp_path, monkeypatch):
-    full = tmp_path / "full"
-    train.train("airl", "racecar-8", 2, full, profile="smoke", checkpoint_every=1)
+def _interrupt_at(monkeypatch, call):
     real, calls = airl.iterate, {"n": 0}
 
     def interrupted(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == call:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    run = tmp_path / "run"
     monkeypatch.setattr(airl, "iterate", interrupted)
+    return real
+
+
+@pytest.mark.parametrize("method", ["airl", "cbfirl"])
+def test_interrupted_run_resumes_exactly(tmp_path, monkeypatch, method):
+    longer = replace(
+        train.PROFILES["smoke"], cbfirl=replace(train.PROFILES["smoke"].cbfirl, iterations=4)
+    )
+    airl_run = None
+    if method == "cbfirl":
+        airl_run = tmp_path / "airl"
+        train.train(smoke("airl", 2, airl_run))
+    full = tmp_path / "full"
+    train.train(replace(smoke(method, 2, full, airl_run=airl_run), config=longer), every=1)
+    run = replace(smoke(method, 2, tmp_path / "run", airl_run=airl_run), config=longer)
+    real = _interrupt_at(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
-        train.train("airl", "racecar-8", 2, run, profile="smoke", checkpoint_every=1)
-    assert len(_rows(run)) == 2
+        train.train(run, every=1)
+    assert len(_rows(run.out)) == 2
     monkeypatch.setattr(airl, "iterate", real)
-    train.train("airl", "racecar-8", 2, run, profile="smoke", resume=True, checkpoint_every=1)
-    assert _rows(run) == _rows(full)
+    train.train(run, resume=True, every=1)
+    assert _rows(run.out) == _rows(full)
+
+
+def test_configs_are_the_command_line(tmp_path):
+    out = tmp_path / "o"
+    args = ["--method", "airl", "--env", "racecar-8", "--out", str(out), "--profile", "smoke"]
+    assert train.main([*args, "--airl.iterations", "2", "--airl.policy-hidden", "16", "8"]) == 0
+    ckpt = load_run(out)
+    assert ckpt["config"]["airl"]["iterations"] == 2
+    assert ckpt["config"]["airl"]["policy_hidden"] == (16, 8)
+    # the rest stays the profile's
+    assert ckpt["config"]["airl"]["bc_steps"] == train.PROFILES["smoke"].airl.bc_steps
+    assert len(_rows(out)) == 2
+
+
+def test_help_lists_every_config_field(capsys):
+    with pytest.raises(SystemExit):
+        train.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for prefix, config in (
+        ("airl.", train.PROFILES["paper"].airl),
+        ("cbfirl.", train.PROFILES["paper"].cbfirl),
+        ("barrier.", train.PROFILES["paper"].barrier),
+    ):
+        for name in type(config).__dataclass_fields__:
+            assert f"--{prefix}{name.replace('_', '-')}" in text
+    assert "--data-episodes" in text
+    # the docstring is the help: the first words of one
+    assert "Weight of a behaviour-cloning term" in text
+
+
+ARGS = ["--env", "racecar-8"]
 
 
 @pytest.mark.parametrize(
     "args,message",
     [
-        (["--method", "gail", "--env", "racecar-8"], "valid: airl, cbfirl"),
+        (["--method", "gail", *ARGS], "valid: airl, cbfirl"),
         (["--method", "airl", "--env", "boat"], "valid: racecar-8"),
-        (["--method", "airl", "--env", "racecar-8", "--seed", "-1"], "non-negative"),
-        (["--method", "cbfirl", "--env", "racecar-8", "--airl", "/nonexistent"], "not found"),
+        (["--method", "airl", *ARGS, "--seed", "-1"], "non-negative"),
+        (["--method", "airl", *ARGS, "--threads", "0"], "--threads must be positive"),
+        (["--method", "airl", *ARGS, "--profile", "huge"], "valid: paper, smoke"),
+        (["--method", "airl", *ARGS, "--airl", "x"], "--airl is for --method cbfirl"),
+        (["--method", "cbfirl", *ARGS, "--airl", "/nonexistent"], "no such file"),
+        (["--method", "airl", *ARGS, "--airl.iterations", "0"], "--airl.iterations must be"),
+        (["--method", "airl", *ARGS, "--airl.gamma", "1.5"], "--airl.gamma must be in [0, 1]"),
+        (["--method", "airl", *ARGS, "--airl.bc-coef", "inf"], "invalid finite float"),
+        (["--method", "cbfirl", *ARGS, "--weight", "-1"], "--cbfirl.weight must be"),
+        (["--method", "cbfirl", *ARGS, "--barrier.hidden", "0"], "--barrier.hidden must be"),
+        (["--method", "airl", *ARGS, "--data-episodes", "0"], "--data-episodes must be"),
     ],
 )
-def test_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys):
-    assert train.main([*args, "--out", str(tmp_path / "o"), "--profile", "smoke"]) == 2
+def test_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys, exit_code):
+    argv = [*args, "--out", str(tmp_path / "o")]
+    if "--profile" not in args:
+        argv += ["--profile", "smoke"]
+    assert exit_code(train.main, argv) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()  # nothing written before the check
+
+
+def test_out_that_is_a_file(tmp_path, capsys):
+    (tmp_path / "o").write_text("")
+    args = ["--method", "airl", *ARGS, "--out", str(tmp_path / "o"), "--profile", "smoke"]
+    assert train.main(args) == 2
+    assert "is a file" in capsys.readouterr().err
 
 
 def test_corrupt_checkpoint(tmp_path, capsys):
     bad = tmp_path / "checkpoint.pt"
     bad.write_bytes(b"\x80\x02garbage")
-    args = [
-        "--method",
-        "cbfirl",
-        "--env",
-        "racecar-8",
-        "--airl",
-        str(bad),
-        "--out",
-        str(tmp_path / "o"),
-    ]
+    args = ["--method", "cbfirl", *ARGS, "--airl", str(bad), "--out", str(tmp_path / "o")]
     assert train.main(args) == 2
-    assert "corrupt checkpoint" in capsys.readouterr().err
+    assert "unreadable" in capsys.readouterr().err
 
 
 def test_metrics_also_go_to_tensorboard_when_installed(tmp_path):
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    train.train("airl", "racecar-8", 1, tmp_path, profile="smoke")
+    train.train(smoke("airl", 1, tmp_path))
     events = EventAccumulator(str(tmp_path))
     events.Reload()
     steps = [e.step for e in events.Scalars("airl/success_rate")]

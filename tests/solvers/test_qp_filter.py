@@ -4,7 +4,7 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.envs import make_env
-from solvers.qp import QPProblem, available_backends, make_backend
+from solvers.qp import Problem, available_backends, make_backend
 from solvers.qp_filter import SafetyFilter
 
 BACKENDS = [
@@ -72,10 +72,9 @@ def test_infeasible_state_gives_least_violating_bounded_input(scene):
         h, lfh, lgh = flt.lie_derivatives(x[:4])
         worst = lfh + np.einsum("bmu,bu->bm", lgh, u) + flt.alpha * h
         corners = np.array([[a, b] for a in (-2.0, 2.0) for b in (-2.0, 2.0)])
-        best = max(
-            (lfh[i] + lgh[i] @ c + flt.alpha * h[i]).min() for i in range(1) for c in corners
-        )
-        assert worst[0].min() >= best - 1e-4, name
+        for i in range(4):
+            best = max((lfh[i] + lgh[i] @ c + flt.alpha * h[i]).min() for c in corners)
+            assert worst[i].min() >= best - 1e-4, (name, i)
 
 
 def test_softer_slack_weight_intervenes_less_and_needs_more_slack(scene):
@@ -116,7 +115,7 @@ def test_bad_input(scene):
 
 def test_backend_on_a_textbook_qp():
     # min (y0 - 1)^2 + (y1 - 1)^2  s.t.  y0 + y1 <= 1,  0 <= y <= 1  ->  y = (0.5, 0.5)
-    qp = QPProblem(
+    qp = Problem(
         P=2 * np.eye(2),
         q=np.array([-2.0, -2.0]),
         G=np.ones((1, 2)),
@@ -127,4 +126,4 @@ def test_backend_on_a_textbook_qp():
     for name in BACKENDS:
         sol = make_backend(name, num_vars=2, num_constraints=1).solve(qp)
         assert sol.found
-        np.testing.assert_allclose(sol.y, [0.5, 0.5], atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(sol.x, [0.5, 0.5], atol=1e-6, err_msg=name)

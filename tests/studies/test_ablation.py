@@ -2,8 +2,8 @@ import json
 
 import pytest
 
-from studies import ablation
-from studies.ablation import StudyProfile, build_grid, run_grid
+from studies import ablation, grid
+from studies.grid import StudyProfile
 
 TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
 OUTPUTS = ("results/ablation.csv", "paper/tables/ablation.tex", "paper/tables/ablation_ci.tex")
@@ -11,7 +11,7 @@ OUTPUTS = ("results/ablation.csv", "paper/tables/ablation.tex", "paper/tables/ab
 
 @pytest.fixture()
 def tiny(monkeypatch, tmp_path):
-    monkeypatch.setitem(ablation.PROFILES, "tiny", TINY)
+    monkeypatch.setitem(grid.PROFILES, "tiny", TINY)
 
     def study(name, *extra):
         monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / f"cache-{name}"))
@@ -47,7 +47,7 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
     def must_not_run(node, cache):
         raise AssertionError(f"{node.name} ran again")
 
-    monkeypatch.setattr(ablation, "execute", must_not_run)
+    monkeypatch.setattr(grid, "execute", must_not_run)
     again = tiny("a", "--jobs", "1", "--no-figures")
     for name in OUTPUTS:
         assert (again / name).read_bytes() == (out / name).read_bytes()
@@ -67,45 +67,6 @@ def test_same_seeds_give_identical_outputs_serial_parallel_and_dask(tiny):
         assert (dask / name).read_bytes() == reference, name
 
 
-def test_interrupted_study_loses_and_repeats_no_finished_run(tmp_path, monkeypatch):
-    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
-    nodes = build_grid(TINY, ["racecar-8"], list(ablation.METHODS), [1, 2])
-    real, calls = ablation.execute, []
-
-    def killed_after_four(node, cache):
-        if len(calls) == 4:
-            raise KeyboardInterrupt  # the study is killed during its fifth run
-        calls.append(node)
-        return real(node, cache)
-
-    monkeypatch.setattr(ablation, "execute", killed_after_four)
-    with pytest.raises(KeyboardInterrupt):
-        run_grid(nodes, tmp_path / "cache", None, progress=False)
-    first = list(calls)
-    assert len(first) == 4
-
-    def counting(node, cache):
-        calls.append(node)
-        return real(node, cache)
-
-    monkeypatch.setattr(ablation, "execute", counting)
-    results, ran = run_grid(nodes, tmp_path / "cache", None, progress=False)
-    assert set(results) == set(nodes)
-    assert set(ran).isdisjoint(first)  # nothing finished before the kill ran again
-    assert len(calls) == len(nodes)  # every node ran exactly once over both attempts
-
-
-def test_config_change_gets_a_new_cache_key():
-    a = build_grid(TINY, ["racecar-8"], ["airl"], [1])
-    b = build_grid(
-        StudyProfile(train_profile="smoke", seeds=1, episodes=11), ["racecar-8"], ["airl"], [1]
-    )
-    keys = {n.kind: n.key for n in a}
-    assert {n.kind: n.key for n in b}["airl"] != keys["airl"]  # evaluation changed
-    assert {n.kind: n.key for n in b}["barrier"] == keys["barrier"]  # the barrier did not
-    assert len({n.key for n in a}) == len(a)
-
-
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -115,15 +76,20 @@ def test_config_change_gets_a_new_cache_key():
         (["--seeds", "a,b"], "--seeds"),
         (["--profile", "huge"], "unknown profile"),
         (["--jobs", "0"], "--jobs"),
+        (["--episodes", "0"], "--episodes must be positive"),
+        (["--filter.alpha", "nan"], "invalid finite float value"),
+        (["--filter.qp-backend", "gurobi"], "--filter.qp-backend 'gurobi' unknown"),
+        (["--train-profile", "huge"], "--train-profile must be one of paper, smoke"),
+        (["--no-such-flag"], "unrecognized arguments"),
         (["--scheduler", "tcp://127.0.0.1:9"], "cannot reach dask scheduler"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(
-    args, message, tmp_path, monkeypatch, capsys
+    args, message, tmp_path, monkeypatch, capsys, exit_code
 ):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "out"
-    assert ablation.main([*args, "--out", str(out), "--quiet"]) == 2
+    assert exit_code(ablation.main, [*args, "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and message in err and "\n" not in err
     assert not out.exists() and not (tmp_path / "cache").exists()

@@ -2,9 +2,9 @@ import json
 
 import pytest
 
-from cbfirl.cli import barrier_for
-from studies import ablation, diagnose
-from studies.ablation import StudyProfile, build_grid
+from cbfirl.barrier import load_barrier
+from studies import ablation, diagnose, grid
+from studies.grid import StudyProfile, build_grid
 
 SMALL = StudyProfile(train_profile="smoke", seeds=1, episodes=40, bootstrap=100)
 
@@ -22,10 +22,26 @@ def test_needs_a_finished_study(tmp_path, monkeypatch, capsys):
     assert "have not finished" in err and "\n" not in err
 
 
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--profile", "huge"], "unknown profile"),
+        (["--envs", "mars"], "unknown env 'mars'"),
+        (["--seeds", "0"], "--seeds"),
+        (["--filter.slack-weight", "-1"], "--filter.slack-weight must be positive"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(args, message, tmp_path, monkeypatch, capsys, exit_code):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    assert exit_code(diagnose.main, args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+
+
 @pytest.mark.slow
 def test_every_missed_episode_is_classified(tmp_path, monkeypatch):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setitem(ablation.PROFILES, "small", SMALL)
+    monkeypatch.setitem(grid.PROFILES, "small", SMALL)
     args = ["--profile", "small", "--envs", "racecar-8", "--methods", "airl+qp"]
     assert ablation.main([*args, "--out", str(tmp_path), "--quiet", "--no-figures"]) == 0
     nodes = {n.kind: n for n in build_grid(SMALL, ["racecar-8"], ["airl+qp"], [1])}
@@ -37,11 +53,10 @@ def test_every_missed_episode_is_classified(tmp_path, monkeypatch):
 
     expected = sum(a and not q for a, q in zip(success("airl"), success("airl+qp"), strict=True))
     assert expected > 0  # the seeds give such episodes, so the replay is exercised
-    barrier = barrier_for("racecar-8", nodes["barrier"].folder(cache) / "barrier.pt")
+    barrier, _ = load_barrier(nodes["barrier"].folder(cache) / "barrier.pt")
     counts = diagnose.failures(nodes["airl+qp"], cache, SMALL, barrier)
     assert sum(counts.values()) == expected
     leads = diagnose.contact_leads(nodes["airl"], cache, SMALL, barrier)
     contacts = json.loads((nodes["airl"].folder(cache) / "result.json").read_text())
     assert len(leads) == sum(contacts["per_episode"]["contacts"])  # the env's own count
     assert all(0 <= k <= 100 for k in leads)
-    assert sum(counts.values()) == expected

@@ -44,11 +44,17 @@ def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "extra,message",
-    [(["--backends", "gurobi"], "installed: osqp"), (["--env", "boat"], "valid: racecar-8")],
+    [
+        (["--backends", "gurobi"], "installed: osqp"),
+        (["--env", "boat"], "valid: racecar-8"),
+        (["--episodes", "0"], "--episodes must be positive"),
+        (["--max-constraints", "x"], "invalid int value"),
+    ],
 )
-def test_bad_input(barrier_path, extra, message, capsys):
-    assert qp_benchmark.main(["--barrier", str(barrier_path), *extra]) == 2
-    assert message in capsys.readouterr().err
+def test_bad_input(barrier_path, extra, message, capsys, exit_code):
+    assert exit_code(qp_benchmark.main, ["--barrier", str(barrier_path), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
 
 
 def test_barrier_of_another_env(barrier_path, capsys):

@@ -1,0 +1,102 @@
+"""Checkpoints of training runs: the agent, its optimisers, random states and barrier.
+
+A run's ``checkpoint.pt`` (kind ``"policy"``, in the format of :mod:`cbfirl.io`, as the
+barrier's own checkpoints are, :func:`cbfirl.barrier.save_barrier`) holds everything
+AIRL trains (policy, value net, discriminator, their optimisers, the discriminator's
+replay), the run's configs, the iteration reached, both random states and, for CBFIRL,
+the frozen barrier: enough for ``--resume`` to continue exactly where a run stopped,
+and for :func:`load_policy` to rebuild the policy alone.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from cbfirl.airl import Agent
+from cbfirl.barrier import Barrier
+from cbfirl.envs import make_env
+from cbfirl.io import load_checkpoint, save_checkpoint
+from cbfirl.nets import GaussianPolicy
+
+KIND = "policy"
+"""The kind of a training run's checkpoint."""
+RUN_KEYS = ("method", "env", "seed", "profile")
+"""What names a run; a resumed run must match its checkpoint in these."""
+
+
+def load_run(path: Path) -> dict:
+    """A training run's checkpoint: a file, or a run folder holding checkpoint.pt."""
+    path = Path(path)
+    return load_checkpoint(path / "checkpoint.pt" if path.is_dir() else path, KIND)
+
+
+def save_run(
+    path: Path,
+    agent: Agent,
+    *,
+    config: dict,
+    stage_iteration: int,
+    generator: torch.Generator,
+    barrier: Barrier | None,
+    complete: bool,
+) -> None:
+    """Write a run's checkpoint atomically (see the module docstring)."""
+    payload = {
+        **{k: config[k] for k in RUN_KEYS},
+        "config": config,
+        "stage_iteration": stage_iteration,
+        "complete": complete,
+        "gen_state": generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        **agent_state(agent),
+    }
+    if barrier is not None:
+        payload |= {"barrier": barrier.state_dict(), "barrier_radius": barrier.collision_radius}
+    save_checkpoint(path, KIND, payload)
+
+
+def agent_state(agent: Agent) -> dict:
+    """The state dicts of everything AIRL trains, its iteration and its replay."""
+    return {
+        "policy": agent.policy.state_dict(),
+        "value": agent.value.state_dict(),
+        "disc": agent.disc.state_dict(),
+        "policy_opt": agent.policy_opt.state_dict(),
+        "value_opt": agent.value_opt.state_dict(),
+        "disc_opt": agent.disc_opt.state_dict(),
+        "iteration": agent.iteration,
+        "replay": agent.replay,
+    }
+
+
+def restore_agent(agent: Agent, ckpt: dict) -> None:
+    """Load a checkpoint's networks, optimisers, iteration and replay into ``agent``."""
+    agent.policy.load_state_dict(ckpt["policy"])
+    agent.value.load_state_dict(ckpt["value"])
+    agent.disc.load_state_dict(ckpt["disc"])
+    agent.policy_opt.load_state_dict(ckpt["policy_opt"])
+    agent.value_opt.load_state_dict(ckpt["value_opt"])
+    agent.disc_opt.load_state_dict(ckpt["disc_opt"])
+    agent.iteration = ckpt["iteration"]
+    agent.replay = list(ckpt["replay"])
+
+
+def run_barrier(ckpt: dict, hidden: tuple[int, ...]) -> Barrier:
+    """The frozen barrier a CBFIRL run's checkpoint holds."""
+    barrier = Barrier(
+        make_env(ckpt["env"]).system, collision_radius=ckpt["barrier_radius"], hidden=hidden
+    )
+    barrier.load_state_dict(ckpt["barrier"])
+    return barrier
+
+
+def load_policy(path: Path) -> tuple[GaussianPolicy, str]:
+    """The policy of a run's checkpoint (file or folder), in evaluation mode, and its env."""
+    ckpt = load_run(path)
+    env = make_env(ckpt["env"])
+    hidden = tuple(ckpt["config"]["airl"]["policy_hidden"])
+    policy = GaussianPolicy(env.obs_dim, env.system.nu, u_max=env.system.u_max, hidden=hidden)
+    policy.load_state_dict(ckpt["policy"])
+    return policy.eval(), ckpt["env"]

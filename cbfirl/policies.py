@@ -1,0 +1,103 @@
+"""The policies every command and study evaluates, built from one spec string.
+
+A spec is ``nominal`` (the LQR of :meth:`cbfirl.systems.FullSystem.nominal`), ``expert``
+(:class:`cbfirl.expert.Expert`) or the path of a training run (its policy, on its mean
+action). With a barrier, :func:`policy_factory` wraps the policy in the QP safety filter
+(:class:`solvers.qp_filter.SafetyFilter`), which is how AIRL + QP is evaluated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.checkpoints import load_policy
+from cbfirl.cli import UsageError
+from cbfirl.envs import BatchedEnv
+from cbfirl.expert import Expert
+from cbfirl.nets import GaussianPolicy
+from cbfirl.rollout import Policy
+from solvers.qp_filter import FilterConfig, SafetyFilter
+
+POLICIES = ("nominal", "expert")
+"""The named policies; any other spec is a training run's path."""
+
+
+def observing(policy: GaussianPolicy, env: BatchedEnv) -> Policy:
+    """A learned policy (on observations) as a policy on full states, mean action."""
+
+    @torch.no_grad()
+    def act(x: torch.Tensor) -> torch.Tensor:
+        return policy.act(env.observe(x))
+
+    return act
+
+
+class FilteredPolicy:
+    """A policy x -> u whose inputs pass through a :class:`SafetyFilter`.
+
+    Keeps running filter statistics over every state it filters: the infeasible
+    fraction, the mean intervention |u - u_ref| and the time per filtered state.
+    """
+
+    def __init__(self, policy, safety_filter: SafetyFilter) -> None:
+        self.policy, self.filter = policy, safety_filter
+        self.states = self.infeasible = 0
+        self.intervention = self.seconds = 0.0
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """The filtered input at full states x [B, nx]."""
+        u, info = self.filter(x, self.policy(x))
+        self.states += len(info["slack"])
+        self.infeasible += int((~info["feasible"]).sum())
+        self.intervention += float(info["intervention"].sum())
+        self.seconds += info["lie_s"] + info["build_s"] + info["solve_s"]
+        return u
+
+    def stats(self) -> dict:
+        """Totals so far: states, infeasible, intervention (sum) and seconds."""
+        return {
+            "states": self.states,
+            "infeasible": self.infeasible,
+            "intervention": self.intervention,
+            "seconds": self.seconds,
+        }
+
+
+def check_policy(spec: str, env: str) -> None:
+    """Raise a UsageError unless ``spec`` is a named policy or a training run on ``env``."""
+    if spec in POLICIES:
+        return
+    if not Path(spec).exists():
+        raise UsageError(f"unknown policy {spec!r}; valid: {', '.join(POLICIES)} or a checkpoint")
+    _, policy_env = load_policy(Path(spec))
+    if policy_env != env:
+        raise UsageError(f"policy {spec} was trained on {policy_env}, not {env}")
+
+
+def policy_factory(
+    spec: str, *, barrier: Barrier | None = None, filter_config: FilterConfig | None = None
+) -> Callable[[BatchedEnv], Policy]:
+    """The policy of ``spec`` for any env; with a ``barrier``, behind the QP filter.
+
+    A run's checkpoint is read once, here; the returned function builds the policy for
+    each batch of episodes from its env.
+    """
+    learned = None if spec in POLICIES else load_policy(Path(spec))[0]
+    config = filter_config or FilterConfig()
+
+    def make(env: BatchedEnv) -> Policy:
+        if spec == "nominal":
+            policy = env.system.nominal
+        elif spec == "expert":
+            policy = Expert.for_env(env)
+        else:
+            policy = observing(learned, env)
+        if barrier is None:
+            return policy
+        return FilteredPolicy(policy, SafetyFilter.from_config(env.system, barrier, config))
+
+    return make

@@ -1,0 +1,183 @@
+"""Rollouts and the metrics of every study, defined once.
+
+A *policy* maps full states x [B, nx] to inputs [B, nu] (:class:`Policy`); learned
+policies observe ``env.observe(x)`` themselves (:mod:`cbfirl.policies`). Metrics over a
+set of episodes:
+
+- success rate: fraction of episodes whose agent came within the success radius of its
+  goal at any step;
+- collision rate: fraction of episodes with at least one contact;
+- collisions per episode: contact events (one per contiguous contact with one obstacle)
+  per episode, the paper's "collision rate" column;
+- mean time to goal: seconds until the first success, over the successful episodes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import torch
+from tqdm import tqdm
+
+from cbfirl.envs import BatchedEnv, make_env, sample_episodes
+
+
+class Policy(Protocol):
+    """A policy on full states: x [B, nx] -> u [B, nu].
+
+    A filtered policy also has ``stats()``, the totals of its filter (see
+    :class:`cbfirl.policies.FilteredPolicy`), which the metrics summarise.
+    """
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """The input at full states x."""
+        ...
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Summary of a set of episodes (see the module docstring)."""
+
+    episodes: int
+    success_rate: float
+    collision_rate: float
+    collisions_per_episode: float
+    mean_time_to_goal: float
+    infeasible_fraction: float | None = None
+    """Filters only: fraction of filtered states whose QP needed slack."""
+    mean_intervention: float | None = None
+    """Filters only: mean |u - u_ref| over filtered states."""
+    filter_us_per_step: float | None = None
+    """Filters only: microseconds per filtered state (Lie derivatives, build, solve)."""
+
+
+@dataclass
+class Rollout:
+    """Per-episode outcomes of :func:`rollout`; tensors have one entry per episode."""
+
+    success: torch.Tensor
+    collided: torch.Tensor
+    contacts: torch.Tensor
+    steps_to_goal: torch.Tensor
+    dt: float
+    states: torch.Tensor | None = None
+    actions: torch.Tensor | None = None
+
+    def metrics(self) -> Metrics:
+        """Summarise the episodes."""
+        return summarize(self)
+
+    def per_episode(self) -> dict[str, list[int]]:
+        """Success, collision and contact count of every episode, as JSON-ready lists."""
+        return {
+            "success": self.success.int().tolist(),
+            "collided": self.collided.int().tolist(),
+            "contacts": self.contacts.tolist(),
+        }
+
+
+def summarize(r: Rollout) -> Metrics:
+    """The metrics of the module docstring from per-episode outcomes."""
+    reached = r.steps_to_goal[r.success].float()
+    return Metrics(
+        episodes=int(r.success.numel()),
+        success_rate=r.success.float().mean().item(),
+        collision_rate=r.collided.float().mean().item(),
+        collisions_per_episode=r.contacts.float().mean().item(),
+        mean_time_to_goal=(reached.mean().item() * r.dt) if reached.numel() else math.nan,
+    )
+
+
+def initial_states(env_name: str, episodes: int, seed: int) -> torch.Tensor:
+    """The ``episodes`` initial full states of evaluation seed ``seed`` (shared by methods)."""
+    env = make_env(env_name)
+    return sample_episodes(env.system, env.setting, episodes, torch.Generator().manual_seed(seed))
+
+
+def rollout(
+    env: BatchedEnv,
+    policy: Policy,
+    x0: torch.Tensor,
+    *,
+    record: bool = False,
+    progress: bool = False,
+) -> Rollout:
+    """Run ``policy`` from initial states x0 [B, nx] (B = env.num_envs) to the horizon.
+
+    With ``record`` the visited states [T + 1, B, nx] and actions [T, B, nu] are kept.
+    """
+    env.reset(state=x0)
+    b = env.num_envs
+    success = torch.zeros(b, dtype=torch.bool)
+    collided = torch.zeros(b, dtype=torch.bool)
+    contacts = torch.zeros(b, dtype=torch.long)
+    steps_to_goal = torch.full((b,), -1, dtype=torch.long)
+    states, actions = [env.state], []
+    for t in tqdm(range(env.horizon), desc=env.setting.name, disable=not progress, leave=False):
+        u = env.check_action(policy(env.state))
+        _, _, _, _, info = env.step(u)
+        steps_to_goal[info["success"] & ~success] = t + 1
+        success |= info["success"]
+        collided |= info["collision"]
+        contacts += info["contacts"]
+        if record:
+            states.append(env.state)
+            actions.append(u)
+    return Rollout(
+        success=success,
+        collided=collided,
+        contacts=contacts,
+        steps_to_goal=steps_to_goal,
+        dt=env.system.dt,
+        states=torch.stack(states) if record else None,
+        actions=torch.stack(actions) if record else None,
+    )
+
+
+def evaluate(env_name: str, make_policy: Callable[[BatchedEnv], Policy], **options) -> Metrics:
+    """Metrics of :func:`evaluate_episodes` (same arguments), without the episodes."""
+    return evaluate_episodes(env_name, make_policy, **options)[0]
+
+
+def evaluate_episodes(
+    env_name: str,
+    make_policy: Callable[[BatchedEnv], Policy],
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    batch_size: int = 500,
+    progress: bool = False,
+) -> tuple[Metrics, Rollout]:
+    """Metrics over ``episodes`` episodes of evaluation seed ``seed``, and their outcomes.
+
+    ``make_policy`` builds the policy for each batch of episodes from its env. The
+    episodes do not depend on ``batch_size``.
+    """
+    x0 = initial_states(env_name, episodes, seed)
+    parts, filter_stats = [], []
+    for chunk in x0.split(batch_size):
+        env = make_env(env_name, num_envs=chunk.shape[0])
+        policy = make_policy(env)
+        parts.append(rollout(env, policy, chunk, progress=progress))
+        if hasattr(policy, "stats"):
+            filter_stats.append(policy.stats())
+    outcomes = Rollout(
+        success=torch.cat([p.success for p in parts]),
+        collided=torch.cat([p.collided for p in parts]),
+        contacts=torch.cat([p.contacts for p in parts]),
+        steps_to_goal=torch.cat([p.steps_to_goal for p in parts]),
+        dt=parts[0].dt,
+    )
+    metrics = summarize(outcomes)
+    if filter_stats:
+        n = sum(f["states"] for f in filter_stats)
+        metrics = replace(
+            metrics,
+            infeasible_fraction=sum(f["infeasible"] for f in filter_stats) / n,
+            mean_intervention=sum(f["intervention"] for f in filter_stats) / n,
+            filter_us_per_step=1e6 * sum(f["seconds"] for f in filter_stats) / n,
+        )
+    return metrics, outcomes

@@ -1,0 +1,367 @@
+r"""The machinery of every study: profiles, the grid of cached nodes, their execution.
+
+A study is a small dependency graph of :class:`Node` objects, one per piece of work (an
+env's data or barrier, one method on one seed), each cached under
+``$CBFIRL_CACHE/ablation/ENV/NAME-sSEED-HASH`` with HASH covering the whole config the
+node depends on. A node is done when its ``result.json`` exists, so an interrupted study
+resumes where it stopped and a finished one only re-renders. :func:`run_grid` runs what
+is missing, on local processes (one torch thread each) or a dask.distributed cluster.
+The ablation grid::
+
+    data(env) -> barrier(env) ---------------+--> cbfirl(env, seed), cbfirl-w0(env, seed)
+         \--> airl(env, seed) ---------------+--> airl+qp(env, seed)
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import multiprocessing
+import threading
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from cbfirl.barrier import barrier_of_env, load_barrier, satisfaction, save_barrier
+from cbfirl.cbf_loss import CBFIRLConfig
+from cbfirl.cli import (
+    ConfigError,
+    Parser,
+    UsageError,
+    add_config_arguments,
+    check_choice,
+    config_from_args,
+    require,
+)
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import ENV_NAMES
+from cbfirl.io import default_cache_dir, digest, write_text_atomic
+from cbfirl.policies import policy_factory
+from cbfirl.rollout import Metrics, evaluate_episodes
+from cbfirl.train import PROFILES as TRAIN_PROFILES
+from cbfirl.train import Run, train
+from solvers.qp_filter import FilterConfig
+
+METHODS = ("airl", "cbfirl-w0", "cbfirl", "airl+qp")
+LABELS = {"airl": "AIRL", "cbfirl-w0": "CBFIRL w=0", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
+"""How tables and figures name each method."""
+ROOT = Path(__file__).resolve().parents[1]
+"""The repository root: the default output folder of the paper profile."""
+
+
+@dataclass(frozen=True)
+class StudyProfile:
+    """Budgets and settings of one study profile."""
+
+    train_profile: str = "paper"
+    """Profile of ``cbfirl.train`` (AIRL, CBFIRL, barrier and data budgets)."""
+    seeds: int = 10
+    """Training seeds 1..seeds."""
+    episodes: int = 100
+    """Evaluation episodes per run, shared by every method."""
+    eval_seed: int = 0
+    """Seed of the evaluation episodes (training episodes never use it)."""
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    """The QP filter of AIRL + QP."""
+    bootstrap: int = 2000
+    """Bootstrap resamples of the confidence-interval table."""
+    out: str = "."
+    """Default output folder (relative to the repository root)."""
+
+    def __post_init__(self) -> None:
+        if self.train_profile not in TRAIN_PROFILES:
+            raise ConfigError(
+                "train_profile",
+                f"must be one of {', '.join(TRAIN_PROFILES)}, got {self.train_profile!r}",
+            )
+        require(self, positive=("seeds", "episodes", "bootstrap"), nonnegative=("eval_seed",))
+
+
+PROFILES = {
+    "paper": StudyProfile(),
+    "smoke": StudyProfile(train_profile="smoke", seeds=1, out="runs/ablation-smoke"),
+}
+
+# Rough single-thread seconds of each node in the paper profile (measured), to weigh the
+# progress bar so its ETA means something; only their ratios matter.
+COST = {"data": 5, "barrier": 40, "airl": 110, "cbfirl": 85, "cbfirl-w0": 40, "airl+qp": 15}
+
+
+@dataclass(frozen=True)
+class Node:
+    """One cached piece of work: data or barrier of an env, or one method on one seed."""
+
+    kind: str
+    env: str
+    seed: int = 0
+    config: dict = field(default_factory=dict, compare=False)
+    deps: tuple[Node, ...] = field(default=(), compare=False)
+
+    @property
+    def key(self) -> str:
+        """Hash of everything the node's result depends on (its deps by their keys)."""
+        content = {
+            "kind": self.kind,
+            "env": self.env,
+            "seed": self.seed,
+            **self.config,
+            "deps": [d.key for d in self.deps],
+        }
+        return digest(content, length=10)
+
+    @property
+    def name(self) -> str:
+        """``kind env seed``, for messages."""
+        return f"{self.kind} {self.env}" + (f" s{self.seed}" if self.seed else "")
+
+    def folder(self, cache: Path) -> Path:
+        """Where the node's files and ``result.json`` live."""
+        name = self.kind.replace("+", "-") + (f"-s{self.seed}" if self.seed else "")
+        return cache / self.env / f"{name}-{self.key}"
+
+    def dep_folders(self, cache: Path) -> dict[str, Path]:
+        """The folders of the nodes this one needs, by their kind."""
+        return {d.kind: d.folder(cache) for d in self.deps}
+
+
+def study_cache() -> Path:
+    """Where the nodes of every study are cached: ``$CBFIRL_CACHE/ablation``."""
+    return default_cache_dir() / "ablation"
+
+
+def build_grid(
+    profile: StudyProfile, envs: list[str], methods: list[str], seeds: list[int]
+) -> list[Node]:
+    """The nodes of the study; AIRL runs first (the longest), then what needs them."""
+    train = TRAIN_PROFILES[profile.train_profile]
+    base = {"train_profile": profile.train_profile}
+    evaluation = {**base, "episodes": profile.episodes, "eval_seed": profile.eval_seed}
+    roots, airls, after = [], [], []
+    for env in envs:
+        data = Node("data", env, config={**base, "data_episodes": train.data_episodes})
+        barrier = Node(
+            "barrier", env, config={**base, "barrier": asdict(train.barrier)}, deps=(data,)
+        )
+        roots += [data, barrier]
+        for seed in seeds:
+            cfg = {**evaluation, "airl": asdict(train.airl)}
+            airl = Node("airl", env, seed, config=cfg, deps=(data,))
+            airls.append(airl)
+            stages = {"cbfirl-w0": replace(train.cbfirl, weight=0.0), "cbfirl": train.cbfirl}
+            for kind, stage in stages.items():
+                if kind in methods:
+                    cfg = {**evaluation, "cbfirl": asdict(stage)}
+                    after.append(Node(kind, env, seed, config=cfg, deps=(airl, barrier)))
+            if "airl+qp" in methods:
+                cfg = {**evaluation, "filter": asdict(profile.filter)}
+                after.append(Node("airl+qp", env, seed, config=cfg, deps=(airl, barrier)))
+    return roots + airls + after
+
+
+METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
+"""The metrics a run's ``result.json`` holds."""
+
+
+def execute(node: Node, cache: Path) -> dict:
+    """Run one node in this process (one torch thread) and write its ``result.json``."""
+    torch.set_num_threads(1)
+    folder = node.folder(cache)
+    folder.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    profile = node.config["train_profile"]
+    budgets = TRAIN_PROFILES[profile]
+    deps = node.dep_folders(cache)
+    if node.kind == "data":
+        data = load_or_generate(DataConfig(env=node.env, episodes=budgets.data_episodes))
+        result = {"demonstration_steps": int(data.obs.shape[0])}
+    elif node.kind == "barrier":
+        data = load_or_generate(DataConfig(env=node.env, episodes=budgets.data_episodes))
+        barrier = barrier_of_env(node.env, data, config=budgets.barrier)
+        heldout = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
+        save_barrier(barrier, folder / "barrier.pt", env=node.env, extra={"heldout": heldout})
+        result = {"heldout": heldout}
+    elif node.kind in ("airl", "cbfirl", "cbfirl-w0"):
+        stage = node.config.get("cbfirl")
+        run = Run(
+            method="airl" if node.kind == "airl" else "cbfirl",
+            env=node.env,
+            seed=node.seed,
+            out=folder,
+            profile=profile,
+            config=replace(budgets, cbfirl=CBFIRLConfig(**stage)) if stage else budgets,
+            airl_run=deps.get("airl"),
+            barrier_path=deps["barrier"] / "barrier.pt" if "barrier" in deps else None,
+            eval_episodes=node.config["episodes"],
+            eval_seed=node.config["eval_seed"],
+        )
+        r = train(run, resume=True)
+        result = {k: r[k] for k in (*METRICS, "train_seconds", "per_episode")}
+    else:
+        result = _evaluate_filtered(node, deps)
+    result["seconds"] = time.perf_counter() - t0
+    write_text_atomic(folder / "result.json", json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
+    """AIRL + QP filter: the AIRL policy's inputs filtered on the env's barrier."""
+    barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+    make = policy_factory(
+        str(deps["airl"]), barrier=barrier, filter_config=FilterConfig(**node.config["filter"])
+    )
+    m, outcomes = evaluate_episodes(
+        node.env, make, episodes=node.config["episodes"], seed=node.config["eval_seed"]
+    )
+    return {**{k: asdict(m)[k] for k in METRICS}, "per_episode": outcomes.per_episode()}
+
+
+def load_result(node: Node, cache: Path) -> dict | None:
+    """The node's cached result, or None when it has not finished."""
+    path = node.folder(cache) / "result.json"
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def run_grid(
+    nodes: list[Node], cache: Path, executor: cf.Executor | None, *, progress: bool = True
+) -> tuple[dict[Node, dict], list[Node]]:
+    """Every node's result: cached ones read, the rest run as their deps finish.
+
+    Returns the results and the nodes that ran now. With ``executor`` None the nodes
+    run one after the other in this process.
+    """
+    results = {n: r for n in nodes if (r := load_result(n, cache)) is not None}
+    todo = [n for n in nodes if n not in results]
+    ran: list[Node] = []
+    bar = tqdm(
+        total=sum(COST[n.kind] for n in nodes),
+        initial=sum(COST[n.kind] for n in results),
+        disable=not progress,
+        desc="ablation",
+        bar_format="{l_bar}{bar}| {postfix} [{elapsed}<{remaining}]",
+        postfix=f"{len(results)}/{len(nodes)} runs",
+    )
+
+    def finished(node: Node, result: dict) -> None:
+        results[node] = result
+        ran.append(node)
+        bar.set_postfix_str(f"{len(results)}/{len(nodes)} runs, last: {node.name}", refresh=False)
+        bar.update(COST[node.kind])
+
+    running: dict[cf.Future, Node] = {}
+    try:
+        while todo or running:
+            for n in [n for n in todo if all(d in results for d in n.deps)]:
+                todo.remove(n)
+                if executor is None:
+                    finished(n, execute(n, cache))
+                else:
+                    running[executor.submit(execute, n, cache)] = n
+            if running:
+                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                for f in done:
+                    finished(running.pop(f), f.result())
+    finally:
+        for f in running:
+            f.cancel()
+        bar.close()
+    return results, ran
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``--seeds``: a count N (seeds 1..N) or a comma-separated list of seeds."""
+    try:
+        seeds = [int(s) for s in text.split(",")] if "," in text else list(range(1, int(text) + 1))
+    except ValueError:
+        raise UsageError(f"--seeds must be a count or a list like 1,2,3, got {text!r}") from None
+    if not seeds or any(s < 1 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise UsageError(f"--seeds must be a positive count or distinct seeds >= 1, got {text!r}")
+    return seeds
+
+
+def choose(text: str | None, valid: tuple[str, ...], what: str) -> list[str]:
+    """``--envs``/``--methods``: a comma-separated subset of ``valid``, in its order."""
+    if text is None:
+        return list(valid)
+    chosen = [t.strip() for t in text.split(",") if t.strip()]
+    for c in chosen:
+        if c not in valid:
+            raise UsageError(f"unknown {what} {c!r}; valid: {', '.join(valid)}")
+    if not chosen:
+        raise UsageError(f"--{what}s names none")
+    return [v for v in valid if v in chosen]
+
+
+def connect(address: str):
+    """A dask.distributed client on ``address``; UsageError when none answers."""
+    try:
+        from distributed import Client
+    except ImportError as e:  # pragma: no cover - distributed is a dependency
+        raise UsageError("--scheduler needs dask.distributed (pip install distributed)") from e
+    try:
+        return Client(address, timeout="5s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise UsageError(f"cannot reach dask scheduler {address!r}: {e}") from e
+
+
+def stop(executor: cf.Executor | None, *, now: bool = False) -> None:
+    """Shut the executor down; ``now``: also stop the local workers' unfinished runs."""
+    if isinstance(executor, cf.ProcessPoolExecutor):
+        if now:
+            _ignore_cancelled_future_race()
+        executor.shutdown(wait=not now, cancel_futures=True)
+        if now:  # a worker left running would write into a run a restarted study resumes
+            for child in multiprocessing.active_children():
+                child.terminate()
+    elif executor is not None:  # dask's executor: cancels what has not finished
+        executor.shutdown(wait=False)
+
+
+def _ignore_cancelled_future_race() -> None:
+    """Silence the pool's manager thread when it fails futures we have just cancelled.
+
+    CPython before 3.12 raises InvalidStateError there (gh-107219) and prints a
+    traceback over the one-line message of a stopped study; nothing is lost by it.
+    """
+    previous = threading.excepthook
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if not issubclass(args.exc_type, cf.InvalidStateError):
+            previous(args)
+
+    threading.excepthook = hook
+
+
+def add_study_arguments(parser: Parser) -> None:
+    """The flags that pick a study's grid: profile, its settings, envs and seeds."""
+    parser.add_argument(
+        "--profile",
+        default="paper",
+        help="paper (default: full budgets, 10 seeds, about 65 minutes on 2 cores) or smoke "
+        "(1 seed, tiny budgets, about 40 s); the settings below start from its values",
+    )
+    parser.add_argument(
+        "--envs",
+        default=None,
+        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default all)",
+    )
+    parser.add_argument(
+        "--seeds",
+        default=None,
+        help="N for seeds 1..N, or a list like 1,4,7 (default: the profile's)",
+    )
+    add_config_arguments(parser, StudyProfile, defaults=PROFILES["paper"], exclude=("seeds", "out"))
+
+
+def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
+    """The study profile, envs and seeds that :func:`add_study_arguments`'s flags chose."""
+    check_choice(args.profile, tuple(PROFILES), "profile")
+    profile = config_from_args(args, StudyProfile, PROFILES[args.profile])
+    envs = choose(args.envs, ENV_NAMES, "env")
+    seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(1, profile.seeds + 1))
+    return profile, envs, seeds

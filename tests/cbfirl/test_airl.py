@@ -1,0 +1,87 @@
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from cbfirl import airl
+from cbfirl.nets import GaussianPolicy, Normalizer, mlp
+
+
+def test_gae_by_hand():
+    # T = 2, one episode, gamma = lambda = 0.5, V(s_2) = 2:
+    # delta_1 = 2 + 0.5 * 2 - 1 = 2,      A_1 = 2
+    # delta_0 = 1 + 0.5 * 1 - 0.5 = 1,    A_0 = 1 + 0.5 * 0.5 * 2 = 1.5
+    rewards = torch.tensor([[1.0], [2.0]])
+    values = torch.tensor([[0.5], [1.0]])
+    adv, returns = airl.advantages(rewards, values, torch.tensor([2.0]), 0.5, 0.5)
+    torch.testing.assert_close(adv, torch.tensor([[1.5], [2.0]]))
+    torch.testing.assert_close(returns, torch.tensor([[2.0], [3.0]]))
+
+
+def test_gae_with_lambda_one_is_the_discounted_return_minus_the_value():
+    torch.manual_seed(0)
+    rewards, values, last = torch.randn(5, 3), torch.randn(5, 3), torch.randn(3)
+    adv, _ = airl.advantages(rewards, values, last, 0.9, 1.0)
+    ret = last.clone()
+    for t in reversed(range(5)):
+        ret = rewards[t] + 0.9 * ret
+        torch.testing.assert_close(adv[t], ret - values[t])
+
+
+class _Linear(nn.Module):
+    def __init__(self, weights):
+        super().__init__()
+        self.w = torch.tensor(weights)
+
+    def forward(self, x):
+        return x @ self.w[:, None]
+
+
+def test_discriminator_logit_is_f_minus_log_pi():
+    disc = airl.Discriminator(2, gamma=0.9, hidden=(4,))
+    disc.g, disc.v = _Linear([1.0, 1.0]), _Linear([2.0, 0.0])  # g = s0 + s1, V = 2 s0
+    s, s2 = torch.tensor([[1.0, 2.0]]), torch.tensor([[3.0, -1.0]])
+    # f = g(s) + gamma V(s') - V(s) = 3 + 0.9 * 6 - 2 = 6.4
+    assert disc.f(s, s2).item() == pytest.approx(6.4)
+    assert disc.logit(s, s2, torch.tensor([0.4])).item() == pytest.approx(6.0)
+
+
+def _agent(obs_dim=3, nu=2):
+    torch.manual_seed(0)
+    policy = GaussianPolicy(obs_dim, nu, u_max=torch.ones(nu), hidden=(8,))
+    value = nn.Sequential(Normalizer(obs_dim), mlp([obs_dim, 8, 1]))
+    disc = airl.Discriminator(obs_dim, gamma=0.99, hidden=(8,))
+    return airl.Agent(
+        policy=policy,
+        value=value,
+        disc=disc,
+        policy_opt=torch.optim.Adam(policy.parameters(), lr=1e-2),
+        value_opt=torch.optim.Adam(value.parameters(), lr=1e-2),
+        disc_opt=torch.optim.Adam(disc.parameters(), lr=1e-2),
+    )
+
+
+def _batch(agent, log_pi_shift):
+    obs = torch.randn(4, 8, 3)
+    with torch.no_grad():
+        actions, _ = agent.policy.sample(obs)
+        log_pi = agent.policy.log_prob(obs, actions) + log_pi_shift
+    adv = torch.randn(4, 8)
+    return {"obs": obs, "actions": actions, "log_pi": log_pi, "adv": adv, "returns": adv}
+
+
+@pytest.mark.parametrize("shift,updates", [(0.0, True), (-1.0, False)])
+def test_kl_stop(shift, updates):
+    agent = _agent()
+    batch = _batch(agent, shift)
+    before = [p.clone() for p in agent.policy.parameters()]
+    config = airl.AIRLConfig(minibatch=8, ppo_epochs=3, target_kl=0.01, bc_coef=0.0)
+    stats = airl.ppo_update(agent, batch, config, torch.Generator().manual_seed(0))
+    changed = any(
+        not torch.equal(a, b) for a, b in zip(before, agent.policy.parameters(), strict=True)
+    )
+    assert changed == updates
+    if not updates:
+        # log ratio 1 everywhere: the estimate (r - 1) - log r is e - 2, over the bound
+        assert stats["kl"] == pytest.approx(math.e - 2, rel=1e-5)

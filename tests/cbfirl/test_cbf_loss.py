@@ -1,0 +1,80 @@
+import pytest
+import torch
+
+from cbfirl import airl, cbf_loss
+from cbfirl.barrier import Barrier
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import make_env
+
+
+@pytest.fixture
+def parts(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    env = make_env("racecar-8", num_envs=4)
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))
+    torch.manual_seed(0)
+    agent = airl.make_agent(env, data, airl.AIRLConfig())
+    return env, data, agent, Barrier(env.system)
+
+
+def test_derivative_loss_trains_the_policy_and_leaves_the_barrier_frozen(parts):
+    env, data, agent, barrier = parts
+    config = cbf_loss.CBFIRLConfig(weight=2.0, alpha=0.0, unsafe_weight=0.0)
+    term = cbf_loss.regularizer(barrier, env, agent.policy, config)
+    # alpha = 0: every state with h >= 0 whose next h is lower violates the condition
+    states = data.states[:256]
+    torch.manual_seed(1)  # the same action sample for the term and the loss itself
+    loss = term({"states": states})
+    assert loss.item() > 0
+    loss.backward()
+    assert agent.policy.mean_net[0].weight.grad.abs().sum() > 0
+    assert all(p.grad is None and not p.requires_grad for p in barrier.parameters())
+    torch.manual_seed(1)
+    expected = 2.0 * cbf_loss.derivative_loss(barrier, env, agent.policy, states, 0.0)
+    assert loss.item() == pytest.approx(expected.item())
+
+
+def test_weight_zero_is_plain_airl(parts):
+    env, _, agent, barrier = parts
+    assert (
+        cbf_loss.regularizer(barrier, env, agent.policy, cbf_loss.CBFIRLConfig(weight=0.0)) is None
+    )
+
+
+def test_states_outside_the_safe_set_count_only_with_the_unsafe_term(parts):
+    env, data, agent, barrier = parts
+    with torch.no_grad():
+        barrier.net[-1].bias -= 10.0  # h < 0 at every state
+    states = data.states[:256]
+    assert cbf_loss.derivative_loss(barrier, env, agent.policy, states, 5.0).item() == 0.0
+    loss = cbf_loss.derivative_loss(
+        barrier, env, agent.policy, states, 5.0, unsafe_weight=2.0, unsafe_margin=0.01
+    )
+    assert loss.item() > 0  # with h < 0, alpha h < 0: the policy must raise h
+    loss.backward()
+    assert agent.policy.mean_net[0].weight.grad.abs().sum() > 0
+
+
+def test_condition_is_the_discrete_cbf_condition(parts):
+    # one state by hand: c = (h(T(x, pi(x))) - h(x)) / dt + alpha h(x), penalised below 0
+    env, data, agent, barrier = parts
+    x = data.states[:64]
+    with torch.no_grad():
+        inside = barrier.h(x) >= 0
+    x = x[inside][:1]
+    assert len(x) == 1
+    torch.manual_seed(3)
+    loss = cbf_loss.derivative_loss(barrier, env, agent.policy, x, 2.0)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        u, _ = agent.policy.sample(env.observe(x))
+        h, h_next = barrier.h(x), barrier.h(env.system.step(x, u))
+        c = (h_next - h) / env.system.dt + 2.0 * h
+    assert loss.item() == pytest.approx(torch.relu(-c).item(), abs=1e-6)
+
+
+def test_config_rejects_values_it_cannot_take():
+    with pytest.raises(ValueError, match="alpha must be non-negative"):
+        cbf_loss.CBFIRLConfig(alpha=-1.0)
+    with pytest.raises(ValueError, match="weight must be non-negative"):
+        cbf_loss.CBFIRLConfig(weight=float("nan"))

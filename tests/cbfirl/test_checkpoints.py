@@ -1,0 +1,63 @@
+import pytest
+import torch
+
+from cbfirl import airl, checkpoints
+from cbfirl.barrier import Barrier, save_barrier
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import make_env
+from cbfirl.io import CheckpointError
+
+
+@pytest.fixture
+def make(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    env = make_env("racecar-8", num_envs=4)
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))
+
+    def agent(seed):
+        torch.manual_seed(seed)
+        return airl.make_agent(env, data, airl.AIRLConfig(policy_hidden=(8, 8)))
+
+    return env, agent
+
+
+def _record():
+    return {
+        "method": "cbfirl",
+        "env": "racecar-8",
+        "seed": 1,
+        "profile": "smoke",
+        "airl": {"policy_hidden": (8, 8)},
+    }
+
+
+def test_run_round_trip(make, tmp_path):
+    env, agent = make
+    a = agent(0)
+    a.iteration, a.replay = 5, [{"obs": torch.ones(2, 3)}]
+    gen = torch.Generator().manual_seed(4)
+    barrier = Barrier(env.system)
+    path = tmp_path / "run" / "checkpoint.pt"
+    checkpoints.save_run(
+        path, a, config=_record(), stage_iteration=2, generator=gen, barrier=barrier, complete=True
+    )
+    ckpt = checkpoints.load_run(tmp_path / "run")  # the folder works as well as the file
+    assert (ckpt["stage_iteration"], ckpt["complete"], ckpt["seed"]) == (2, True, 1)
+    b = agent(9)  # other weights, until restored
+    checkpoints.restore_agent(b, ckpt)
+    assert b.iteration == 5 and torch.equal(b.replay[0]["obs"], torch.ones(2, 3))
+    for p, q in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
+        assert torch.equal(p, q)
+    restored = checkpoints.run_barrier(ckpt, barrier.hidden)
+    env.reset(seed=3)
+    torch.testing.assert_close(restored(env.state), barrier(env.state))
+    policy, name = checkpoints.load_policy(path)
+    assert name == "racecar-8" and not policy.training
+    obs = env.observe(env.state)
+    torch.testing.assert_close(policy.act(obs), a.policy.act(obs))
+
+
+def test_a_barrier_is_not_a_run(tmp_path):
+    save_barrier(Barrier(make_env("racecar-8").system), tmp_path / "b.pt", env="racecar-8")
+    with pytest.raises(CheckpointError, match="not a policy checkpoint but a barrier one"):
+        checkpoints.load_run(tmp_path / "b.pt")

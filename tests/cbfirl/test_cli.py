@@ -1,0 +1,98 @@
+from dataclasses import dataclass, field
+
+import pytest
+
+from cbfirl import cli
+
+
+@dataclass(frozen=True)
+class Inner:
+    """An inner config."""
+
+    rate: float = 0.5
+    """A rate in [0, 1]."""
+
+    def __post_init__(self):
+        cli.require(self, fraction=("rate",))
+
+
+@dataclass(frozen=True)
+class Outer:
+    """A config with every kind of field."""
+
+    steps: int = 3
+    """Gradient steps."""
+    widths: tuple[int, ...] = (4, 4)
+    """Hidden widths
+    over two lines."""
+    limit: int | None = None
+    """A bound, or none."""
+    fast: bool = False
+    """Go fast."""
+    name: str = "x"
+    """A name."""
+    inner: Inner = field(default_factory=Inner)
+    """The inner one."""
+
+    def __post_init__(self):
+        cli.require(self, positive=("steps", "widths"))
+
+
+def parser():
+    p = cli.Parser(prog="tool")
+    cli.add_config_arguments(p, Outer, aliases={"steps": ["--iterations"]})
+    return p
+
+
+def test_field_docs_are_the_help():
+    assert cli.field_docs(Outer)["widths"] == "Hidden widths over two lines."
+    text = parser().format_help()
+    for flag in ("--steps", "--iterations", "--widths", "--limit", "--fast", "--no-fast"):
+        assert flag in text
+    assert "--inner.rate" in text and "A rate in [0, 1]. (default: 0.5)" in " ".join(text.split())
+
+
+def test_only_given_flags_change_the_config():
+    base = Outer(steps=7)
+    args = parser().parse_args(["--widths", "8", "2", "--fast", "--limit", "none"])
+    config = cli.config_from_args(args, Outer, base)
+    assert config == Outer(steps=7, widths=(8, 2), fast=True, limit=None)
+    args = parser().parse_args(["--iterations", "9", "--limit", "5", "--inner.rate", "1"])
+    assert cli.config_from_args(args, Outer, base) == Outer(steps=9, limit=5, inner=Inner(1.0))
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--steps", "0"], "--steps must be positive, got 0"),
+        (["--widths", "4", "-1"], "--widths must be positive"),
+        (["--inner.rate", "2"], "--inner.rate must be in [0, 1]"),
+    ],
+)
+def test_a_bad_value_names_its_flag(argv, message):
+    args = parser().parse_args(argv)
+    with pytest.raises(cli.UsageError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        cli.config_from_args(args, Outer, Outer())
+
+
+@pytest.mark.parametrize("argv", [["--steps", "two"], ["--inner.rate", "nan"], ["--bogus"]])
+def test_a_bad_command_line_is_one_line_and_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        parser().parse_args(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and len(err.splitlines()) == 1
+
+
+def test_require_rejects_nan_and_infinity():
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(cli.ConfigError):
+            Inner(rate=bad)
+
+
+def test_guarded_turns_usage_errors_into_exit_2(capsys):
+    def body():
+        raise cli.UsageError("no good")
+
+    assert cli.guarded(body) == 2
+    assert capsys.readouterr().err == "error: no good\n"

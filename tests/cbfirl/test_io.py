@@ -1,0 +1,58 @@
+import os
+
+import pytest
+import torch
+
+from cbfirl import io
+
+
+def test_write_atomic_keeps_the_old_file_when_the_write_fails(tmp_path):
+    path = tmp_path / "a" / "out.txt"
+    io.write_text_atomic(path, "old")
+
+    def fail(f):
+        f.write(b"half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        io.write_atomic(path, fail)
+    assert path.read_text() == "old"
+    assert [p.name for p in path.parent.iterdir()] == ["out.txt"]  # no temporary left
+
+
+def test_digest_is_stable_and_ignores_key_order():
+    assert io.digest({"a": 1, "b": [2, 3]}) == io.digest({"b": [2, 3], "a": 1})
+    assert io.digest({"a": 1}) != io.digest({"a": 2})
+    assert len(io.digest(b"bytes", length=10)) == 10
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    path = tmp_path / "c.pt"
+    io.save_checkpoint(path, "barrier", {"x": torch.arange(3)})
+    ckpt = io.load_checkpoint(path, "barrier")
+    assert torch.equal(ckpt["x"], torch.arange(3)) and "torch" in ckpt["versions"]
+    with pytest.raises(io.CheckpointError, match="not a policy checkpoint but a barrier one"):
+        io.load_checkpoint(path, "policy")
+    with pytest.raises(io.CheckpointError, match="no such file"):
+        io.load_checkpoint(tmp_path / "missing.pt", "policy")
+    (tmp_path / "bad.pt").write_bytes(b"\x80\x02garbage")
+    with pytest.raises(io.CheckpointError, match="unreadable"):
+        io.load_checkpoint(tmp_path / "bad.pt", "policy")
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    assert io.default_cache_dir() == tmp_path
+
+
+def test_interrupted_write_leaves_no_complete_looking_file(tmp_path, monkeypatch):
+    def interrupted(obj, f):
+        f.write(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", interrupted)
+    target = tmp_path / "data" / "x.pt"
+    with pytest.raises(KeyboardInterrupt):
+        io.save_atomic({"a": 1}, target)
+    assert not target.exists()
+    assert os.listdir(target.parent) == []

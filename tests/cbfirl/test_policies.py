@@ -1,0 +1,40 @@
+import pytest
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.cli import UsageError
+from cbfirl.envs import make_env
+from cbfirl.expert import Expert
+from cbfirl.policies import FilteredPolicy, check_policy, policy_factory
+from solvers.qp_filter import FilterConfig
+
+
+def test_named_policies():
+    env = make_env("racecar-8", num_envs=6)
+    env.reset(seed=1)
+    x = env.state
+    torch.testing.assert_close(policy_factory("nominal")(env)(x), env.system.nominal(x))
+    torch.testing.assert_close(policy_factory("expert")(env)(x), Expert.for_env(env)(x))
+
+
+def test_with_a_barrier_the_policy_is_filtered_with_the_config():
+    env = make_env("racecar-8", num_envs=5)
+    env.reset(seed=2)
+    torch.manual_seed(0)
+    barrier = Barrier(env.system)
+    config = FilterConfig(alpha=2.0, slack_weight=10.0)
+    policy = policy_factory("nominal", barrier=barrier, filter_config=config)(env)
+    assert isinstance(policy, FilteredPolicy)
+    assert (policy.filter.alpha, policy.filter.slack_weight) == (2.0, 10.0)
+    u = policy(env.state)
+    assert u.shape == (5, env.system.nu)
+    stats = policy.stats()
+    assert stats["states"] == 5 and stats["seconds"] > 0
+    default = policy_factory("nominal", barrier=barrier)(env)
+    assert default.filter.alpha == FilterConfig.alpha  # the one default
+
+
+def test_check_policy(tmp_path):
+    check_policy("expert", "racecar-8")
+    with pytest.raises(UsageError, match="unknown policy 'magic'"):
+        check_policy("magic", "racecar-8")

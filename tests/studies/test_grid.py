@@ -1,0 +1,80 @@
+import pytest
+
+from cbfirl.cli import Parser, UsageError
+from solvers.qp_filter import FilterConfig
+from studies import grid
+from studies.grid import StudyProfile, add_study_arguments, build_grid, run_grid, study_from_args
+
+TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
+
+
+def test_interrupted_study_loses_and_repeats_no_finished_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    nodes = build_grid(TINY, ["racecar-8"], list(grid.METHODS), [1, 2])
+    real, calls = grid.execute, []
+
+    def killed_after_four(node, cache):
+        if len(calls) == 4:
+            raise KeyboardInterrupt  # the study is killed during its fifth run
+        calls.append(node)
+        return real(node, cache)
+
+    monkeypatch.setattr(grid, "execute", killed_after_four)
+    with pytest.raises(KeyboardInterrupt):
+        run_grid(nodes, tmp_path / "cache", None, progress=False)
+    first = list(calls)
+    assert len(first) == 4
+
+    def counting(node, cache):
+        calls.append(node)
+        return real(node, cache)
+
+    monkeypatch.setattr(grid, "execute", counting)
+    results, ran = run_grid(nodes, tmp_path / "cache", None, progress=False)
+    assert set(results) == set(nodes)
+    assert set(ran).isdisjoint(first)  # nothing finished before the kill ran again
+    assert len(calls) == len(nodes)  # every node ran exactly once over both attempts
+
+
+def test_config_change_gets_a_new_cache_key():
+    a = build_grid(TINY, ["racecar-8"], ["airl"], [1])
+    b = build_grid(
+        StudyProfile(train_profile="smoke", seeds=1, episodes=11), ["racecar-8"], ["airl"], [1]
+    )
+    keys = {n.kind: n.key for n in a}
+    assert {n.kind: n.key for n in b}["airl"] != keys["airl"]  # evaluation changed
+    assert {n.kind: n.key for n in b}["barrier"] == keys["barrier"]  # the barrier did not
+    assert len({n.key for n in a}) == len(a)
+
+
+def test_filter_settings_change_only_the_filtered_runs_keys():
+    a = build_grid(TINY, ["racecar-8"], list(grid.METHODS), [1])
+    softer = StudyProfile(
+        train_profile="smoke", seeds=1, episodes=10, filter=FilterConfig(slack_weight=10.0)
+    )
+    b = build_grid(softer, ["racecar-8"], list(grid.METHODS), [1])
+    for x, y in zip(a, b, strict=True):
+        assert (x.key == y.key) == (x.kind != "airl+qp"), x.kind
+
+
+def test_study_flags_set_the_profile():
+    parser = Parser(prog="study")
+    add_study_arguments(parser)
+    args = parser.parse_args(
+        ["--profile", "smoke", "--filter.alpha", "10", "--episodes", "7", "--seeds", "2,5"]
+    )
+    profile, envs, seeds = study_from_args(args)
+    assert profile.filter.alpha == 10.0 and profile.episodes == 7
+    assert profile.train_profile == "smoke"  # the rest is the smoke profile's
+    assert envs == ["racecar-8", "racecar-16", "drone-32"] and seeds == [2, 5]
+
+
+@pytest.mark.parametrize(("text", "seeds"), [("3", [1, 2, 3]), ("2,7", [2, 7]), ("1", [1])])
+def test_parse_seeds(text, seeds):
+    assert grid.parse_seeds(text) == seeds
+
+
+@pytest.mark.parametrize("text", ["0", "-2", "1,1", "x", "1,,2"])
+def test_parse_seeds_rejects(text):
+    with pytest.raises(UsageError, match="--seeds"):
+        grid.parse_seeds(text)
