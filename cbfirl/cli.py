@@ -168,7 +168,9 @@ def add_config_arguments(
     defaults = defaults if defaults is not None else cls()
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
-    group = parser.add_argument_group(title or f"{cls.__name__} ({cls.__doc__.splitlines()[0]})")
+    summary = (cls.__doc__ or "").strip().splitlines()[0]
+    flags_of = f"--{prefix}* " if prefix else ""
+    group = parser.add_argument_group(title or f"{flags_of}{cls.__name__}: {summary}")
     skip = set(exclude)
     for f in dataclasses.fields(cls):
         if f.name in skip:
@@ -180,9 +182,14 @@ def add_config_arguments(
             )
             continue
         flags = [_flag(prefix, f.name), *(aliases or {}).get(f"{prefix}{f.name}", ())]
-        options: dict = {"dest": f"{_DEST}{prefix}{f.name}", "default": argparse.SUPPRESS}
+        options: dict = {
+            "dest": f"{_DEST}{prefix}{f.name}",
+            "default": argparse.SUPPRESS,
+            "metavar": f.name.upper(),
+        }
         if kind is bool:
             options["action"] = argparse.BooleanOptionalAction
+            del options["metavar"]
         elif typing.get_origin(kind) is tuple:
             options.update(nargs="+", type=_parse_type(typing.get_args(kind)[0]))
         else:

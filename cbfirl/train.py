@@ -119,6 +119,18 @@ class Run:
         }
 
 
+@dataclass
+class _Training:
+    """A run in progress: what it trains, on what, with which random stream."""
+
+    run: Run
+    agent: Agent
+    env: BatchedEnv
+    data: Dataset
+    gen: torch.Generator
+    barrier: Barrier | None = None
+
+
 def train(run: Run, *, resume: bool = False, progress: bool = False, every: int = 10) -> dict:
     """Train ``run`` (resuming its checkpoint if asked), evaluate it, return the evaluation.
 
@@ -130,42 +142,41 @@ def train(run: Run, *, resume: bool = False, progress: bool = False, every: int 
     data = load_or_generate(DataConfig(env=run.env, episodes=run.config.data_episodes))
     horizon = make_env(run.env).horizon
     env = make_env(run.env, num_envs=max(1, run.config.airl.steps_per_iteration // horizon))
-    agent = airl.make_agent(env, data, run.config.airl)
+    t = _Training(run, airl.make_agent(env, data, run.config.airl), env, data, gen)
     checkpoint = run.out / "checkpoint.pt"
-    if resume and checkpoint.exists():
-        start, barrier = _resume(run, agent, gen, checkpoint)
-    else:
-        start, barrier = 0, _start(run, agent, data, gen, progress)
-    seconds = _iterate(run, agent, env, data, gen, barrier, start, progress, every)
-    return _evaluate(run, agent, data, barrier, seconds)
+    start = _resume(t, checkpoint) if resume and checkpoint.exists() else _start(t, progress)
+    seconds = _iterate(t, start, progress, every)
+    return _evaluate(t, seconds)
 
 
-def _start(
-    run: Run, agent: Agent, data: Dataset, gen: torch.Generator, progress: bool
-) -> Barrier | None:
+def _start(t: _Training, progress: bool) -> int:
     """A fresh run: AIRL's behaviour-cloning warm start, or CBFIRL's AIRL run and barrier."""
+    run = t.run
     (run.out / "metrics.jsonl").write_text("")
     if run.method == "airl":
-        airl.behaviour_cloning(agent, data, run.config.airl, gen)
-        return None
-    restore_agent(agent, _airl_start(run, progress))
+        airl.behaviour_cloning(t.agent, t.data, run.config.airl, t.gen)
+        return 0
+    restore_agent(t.agent, _airl_start(run, progress))
     if run.barrier_path is not None:
-        return load_barrier(run.barrier_path, env=run.env)[0]
-    return barrier_of_env(run.env, data, config=run.config.barrier)
+        t.barrier = load_barrier(run.barrier_path, env=run.env)[0]
+    else:
+        t.barrier = barrier_of_env(run.env, t.data, config=run.config.barrier)
+    return 0
 
 
-def _resume(run: Run, agent: Agent, gen: torch.Generator, path: Path) -> tuple[int, Barrier | None]:
-    """Restore a run from its checkpoint; returns the stage iteration reached and the barrier."""
-    ckpt = load_run(path)
+def _resume(t: _Training, path: Path) -> int:
+    """Restore a run from its checkpoint; returns the stage iteration it had reached."""
+    run, ckpt = t.run, load_run(path)
     if (ckpt["method"], ckpt["env"], ckpt["seed"]) != (run.method, run.env, run.seed):
         raise UsageError(f"{path} belongs to another run; use another --out")
     # the barrier is built before the random states are restored: its initialisation
     # draws from the torch generator, which must continue exactly where the run stopped
-    barrier = run_barrier(ckpt, run.config.barrier.hidden) if run.method == "cbfirl" else None
-    restore_agent(agent, ckpt)
-    gen.set_state(ckpt["gen_state"])
+    if run.method == "cbfirl":
+        t.barrier = run_barrier(ckpt, run.config.barrier.hidden)
+    restore_agent(t.agent, ckpt)
+    t.gen.set_state(ckpt["gen_state"])
     torch.set_rng_state(ckpt["torch_rng"])
-    return ckpt["stage_iteration"], barrier
+    return ckpt["stage_iteration"]
 
 
 def _airl_start(run: Run, progress: bool) -> dict:
@@ -182,18 +193,9 @@ def _airl_start(run: Run, progress: bool) -> dict:
     return ckpt
 
 
-def _iterate(
-    run: Run,
-    agent: Agent,
-    env: BatchedEnv,
-    data: Dataset,
-    gen: torch.Generator,
-    barrier: Barrier | None,
-    start: int,
-    progress: bool,
-    every: int,
-) -> float:
+def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     """The stage's iterations from ``start``: metrics rows, checkpoints; returns seconds."""
+    run = t.run
     metrics = run.out / "metrics.jsonl"
     # keep only the rows the checkpoint covers, so a resumed run repeats none
     rows = metrics.read_text().splitlines() if metrics.exists() else []
@@ -201,14 +203,14 @@ def _iterate(
     total = run.config.airl.iterations if run.method == "airl" else run.config.cbfirl.iterations
     term = None
     if run.method == "cbfirl":
-        term = regularizer(barrier, env, agent.policy, run.config.cbfirl)
+        term = regularizer(t.barrier, t.env, t.agent.policy, run.config.cbfirl)
     t0 = time.perf_counter()
     bar = tqdm(
         total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", disable=not progress
     )
     board = _tensorboard(run.out)
     for i in range(start + 1, total + 1):
-        m = airl.iterate(agent, env, data, run.config.airl, gen, term)
+        m = airl.iterate(t.agent, t.env, t.data, run.config.airl, t.gen, term)
         m["stage_iteration"] = i
         with metrics.open("a") as f:
             f.write(json.dumps(m) + "\n")
@@ -225,11 +227,11 @@ def _iterate(
         if i == total or i % every == 0:
             save_run(
                 run.out / "checkpoint.pt",
-                agent,
+                t.agent,
                 config=run.record(),
                 stage_iteration=i,
-                generator=gen,
-                barrier=barrier,
+                generator=t.gen,
+                barrier=t.barrier,
                 complete=i == total,
             )
     bar.close()
@@ -238,18 +240,17 @@ def _iterate(
     return time.perf_counter() - t0
 
 
-def _evaluate(
-    run: Run, agent: Agent, data: Dataset, barrier: Barrier | None, seconds: float
-) -> dict:
+def _evaluate(t: _Training, seconds: float) -> dict:
     """The final policy on the evaluation episodes, written to OUT/eval.json."""
-    policy = agent.policy.eval()
+    run, policy = t.run, t.agent.policy.eval()
     m, outcomes = evaluate_episodes(
         run.env, lambda e: observing(policy, e), episodes=run.eval_episodes, seed=run.eval_seed
     )
     result = {**run.record(), **asdict(m), "train_seconds": seconds, "eval_seed": run.eval_seed}
     result["per_episode"] = outcomes.per_episode()
-    if barrier is not None:
-        result["barrier_heldout"] = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
+    if t.barrier is not None:
+        heldout = satisfaction(t.barrier, t.data.safe_heldout, t.data.dangerous_heldout)
+        result["barrier_heldout"] = heldout
     write_text_atomic(run.out / "eval.json", json.dumps(result, indent=1) + "\n")
     return result
 

@@ -210,13 +210,21 @@ def _run(args) -> int:
         raise UsageError(f"--alpha must be positive, got {args.alpha}")
     torch.set_num_threads(1)
     data = load_or_generate(DataConfig(env=args.env))
-    env = make_env(args.env)
     if args.barrier is None:
         barrier = barrier_of_env(args.env, data)
     else:
         barrier, _ = load_barrier(args.barrier, env=args.env)
-    barrier = barrier.double()
+    report = inspect_barrier(args, data, barrier.double())
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print_report(report, args)
+    return 0
 
+
+def inspect_barrier(args, data, barrier: Barrier) -> dict:
+    """The report: dynamics, dependencies, conditions, their rates, the worst pair found."""
+    env = make_env(args.env)
     report: dict = {"env": args.env, "alpha": args.alpha, "dynamics": dynamics_text(env)}
     report["depends_on"] = dependencies(env, barrier)
     report["conditions"] = {
@@ -226,42 +234,42 @@ def _run(args) -> int:
         "R3 (continuous, QP)": f"L_f h_k(x) + L_g h_k(x) u + {args.alpha} h_k(x) >= 0",
     }
     safe, danger = data.safe_heldout.double(), data.dangerous_heldout.double()
-    rates = satisfaction(barrier, safe, danger)
     with torch.no_grad():
         report["heldout"] = {
-            **rates,
+            **satisfaction(barrier, safe, danger),
             "worst_safe_h": float(barrier.h(safe).min()),
             "worst_dangerous_h": float(barrier.h(danger).max()),
         }
     # the best admissible margin on the held-out safe states, per nearest obstacle
-    fn = lie_derivatives(env.system, barrier)
-    h, lfh, lgh = evaluate_batch(fn, safe.numpy())
+    h, lfh, lgh = evaluate_batch(lie_derivatives(env.system, barrier), safe.numpy())
     m = lfh + np.abs(lgh) @ env.system.robot.u_max + args.alpha * h
-    worst_k = h.argmin(1)
-    m_near = m[np.arange(len(m)), worst_k]
+    m_near = m[np.arange(len(m)), h.argmin(1)]
     report["heldout"]["r3_admissible_rate"] = float((m_near >= 0).mean())
     report["rollouts"] = rollout_r3(
         args.env, barrier, args.policy, args.episodes, args.alpha, args.seed
     )
+    starts, box = search_starts(env, barrier, torch.cat([safe, danger]), args.starts, args.seed)
+    report["counterexample_search"] = search_counterexamples(env, barrier, starts, box, args.alpha)
+    return report
 
-    # starts: nearest agent-obstacle pairs of held-out safe and dangerous states
+
+def search_starts(env: BatchedEnv, barrier: Barrier, states: torch.Tensor, n: int, seed: int):
+    """``n`` starts of the search, and its box: the nearest pairs of ``states``, padded 10%."""
     nb = env.system.body_dim
-    pool = torch.cat([safe, danger]).numpy()
+    pool = states.numpy()
     zb = pool.reshape(len(pool), env.system.num_bodies, nb)
     with torch.no_grad():
-        near = barrier(torch.from_numpy(pool)).argmin(1).numpy()
+        near = barrier(states).argmin(1).numpy()
     pairs = np.concatenate([zb[:, 0], zb[np.arange(len(pool)), near + 1]], axis=1)
     lo, hi = pairs.min(0), pairs.max(0)
     pad = 0.1 * (hi - lo) + 1e-6
-    rng = np.random.default_rng(args.seed)
-    starts = pairs[rng.choice(len(pairs), size=args.starts, replace=False)]
-    report["counterexample_search"] = search_counterexamples(
-        env, barrier, starts, (lo - pad, hi + pad), args.alpha
-    )
+    rng = np.random.default_rng(seed)
+    return pairs[rng.choice(len(pairs), size=n, replace=False)], (lo - pad, hi + pad)
 
-    if args.json:
-        print(json.dumps(report, indent=1))
-        return 0
+
+def print_report(report: dict, args) -> None:
+    """The report as text."""
+    env = make_env(args.env)
     print(f"== {args.env}: robot {env.system.robot.name}, dt = {env.system.dt}")
     d = report["dynamics"]
     print(f"agent    f(x) = {d['agent_f']}\n         g(x) = {d['agent_g']}")
@@ -284,15 +292,14 @@ def _run(args) -> int:
     cs = report["counterexample_search"]
     if cs.get("worst_margin") is None:
         print(f"counterexample search ({cs['starts']} starts): no start converged with h >= 0")
-    else:
-        verdict = "COUNTEREXAMPLE to R3" if cs["found"] else "no counterexample"
-        print(
-            f"counterexample search ({cs['starts']} starts): {verdict}; worst margin "
-            f"{cs['worst_margin']:.4f} at h = {cs['worst_h']:.4f}"
-        )
-        print(f"  agent    {np.round(cs['worst_pair']['agent'], 4).tolist()}")
-        print(f"  obstacle {np.round(cs['worst_pair']['obstacle'], 4).tolist()}")
-    return 0
+        return
+    verdict = "COUNTEREXAMPLE to R3" if cs["found"] else "no counterexample"
+    print(
+        f"counterexample search ({cs['starts']} starts): {verdict}; worst margin "
+        f"{cs['worst_margin']:.4f} at h = {cs['worst_h']:.4f}"
+    )
+    print(f"  agent    {np.round(cs['worst_pair']['agent'], 4).tolist()}")
+    print(f"  obstacle {np.round(cs['worst_pair']['obstacle'], 4).tolist()}")
 
 
 if __name__ == "__main__":
