@@ -93,18 +93,55 @@ class Barrier(nn.Module):
         layers.append(nn.Linear(width, 1))
         self.net = nn.Sequential(*layers)
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-obstacle features phi [B, N, n + 1] of full states x [B, nx]."""
+    def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
+        """Features phi [..., n + 1] of agent-obstacle pairs of bodies z [..., body_dim]."""
         robot = self.system.robot
-        z = self.system.bodies(x)[..., : robot.n]
-        rel = z[..., 1:, :] - z[..., :1, :]
+        rel = z_obstacle[..., : robot.n] - z_agent[..., : robot.n]
         dist = (rel[..., robot.pos].square().sum(-1, keepdim=True) + 1e-12).sqrt()
         r = self.collision_radius
         return torch.cat([rel * self.scale, (dist - r) / r], dim=-1)
 
+    def pairs(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
+        """h_k of agent-obstacle pairs [...] (the value for obstacle k, in isolation)."""
+        return self.net(self.pair_features(z_agent, z_obstacle)).squeeze(-1)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-obstacle features phi [B, N, n + 1] of full states x [B, nx]."""
+        z = self.system.bodies(x)
+        return self.pair_features(z[..., :1, :], z[..., 1:, :])
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """h [B, N] of full states x [B, nx], one value per obstacle."""
         return self.net(self.features(x)).squeeze(-1)
+
+    def pair_lie_derivatives(
+        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor, *, create_graph: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """h, L_f h [P] and L_g h [P, nu] of P agent-obstacle pairs [P, body_dim], by autograd.
+
+            L_f h_k = dh_k/dz_a . F_a z_a + dh_k/dz_o . F_o z_o,   L_g h_k = dh_k/dz_a . G_a
+
+        with the agent's and the obstacle's linear drifts (an obstacle tracks its goal with
+        the nominal LQR). h_k depends on its own pair alone, so one backward pass of sum h_k
+        gives every pair's gradient. ``create_graph`` keeps them differentiable (in the
+        barrier's parameters and the states), for a filter in a training loop.
+        """
+        system = self.system
+        def leaf(z: torch.Tensor) -> torch.Tensor:
+            # a state that carries a graph keeps it when the result must be differentiable
+            return z if create_graph and z.requires_grad else z.detach().requires_grad_(True)
+
+        with torch.enable_grad():
+            za, zo = leaf(z_agent), leaf(z_obstacle)
+            h = self.pairs(za, zo)
+            ga, go = torch.autograd.grad(h.sum(), (za, zo), create_graph=create_graph)
+        fa = torch.as_tensor(system.F_agent, dtype=za.dtype)
+        fo = torch.as_tensor(system.F_obstacle, dtype=za.dtype)
+        lfh = (ga * (za @ fa.T)).sum(-1) + (go * (zo @ fo.T)).sum(-1)
+        lgh = ga @ torch.as_tensor(system.G_agent, dtype=za.dtype)
+        if not create_graph:
+            h, lfh, lgh = h.detach(), lfh.detach(), lgh.detach()
+        return h, lfh, lgh
 
     def h(self, x: torch.Tensor) -> torch.Tensor:
         """h(s) = min over obstacles [B]."""

@@ -22,13 +22,16 @@ from dataclasses import asdict, dataclass
 import casadi as ca
 import numpy as np
 import torch
-from qpsolvers import Problem
 
 from cbfirl.barrier import Barrier
 from cbfirl.cli import ConfigError, require
 from cbfirl.systems import FullSystem
-from solvers.qp import available_backends, make_backend
+from solvers.qp import BatchProblem, available_backends, make_backend
+from solvers.qp.goldfarb_idnani import active_set_solution, box_rows, project
 from solvers.symbolic import compile_function, pairs_lie_function
+
+LIE_DERIVATIVES = ("casadi", "torch")
+"""The ways the filter computes its Lie derivatives."""
 
 
 @dataclass(frozen=True)
@@ -50,14 +53,23 @@ class FilterConfig:
     distances on racecar-16)."""
     feasibility_tol: float = 1e-6
     """A state is feasible when its input meets every CBF row to within this."""
+    lie_derivatives: str = "casadi"
+    """How L_f h and L_g h are computed, both exact: ``casadi`` (the barrier embedded in
+    CasADi, one evaluation over all the batch's agent-obstacle pairs) or ``torch``
+    (autograd of the same network)."""
     compiled: bool = False
-    """Compile the Lie derivatives to C; off, as it is no faster than CasADi's virtual
-    machine on these products (BENCHMARKS.md)."""
+    """Compile CasADi's Lie derivatives to C; off, as it is no faster than CasADi's
+    virtual machine on these products (BENCHMARKS.md)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("alpha", "slack_weight", "feasibility_tol"))
         if self.max_constraints is not None:
             require(self, positive=("max_constraints",))
+        if self.lie_derivatives not in LIE_DERIVATIVES:
+            raise ConfigError(
+                "lie_derivatives",
+                f"must be one of {', '.join(LIE_DERIVATIVES)}, got {self.lie_derivatives!r}",
+            )
         if self.qp_backend not in available_backends():
             raise ConfigError(
                 "qp_backend",
@@ -74,7 +86,7 @@ class SafetyFilter:
         The full system.
     barrier
         The (trained) barrier h_w.
-    alpha, backend, slack_weight, max_constraints, feasibility_tol, compiled
+    alpha, backend, slack_weight, max_constraints, feasibility_tol, lie_derivatives, compiled
         As the fields of :class:`FilterConfig` (``backend`` is its ``qp_backend``),
         whose defaults they take.
     """
@@ -89,6 +101,7 @@ class SafetyFilter:
         slack_weight: float = FilterConfig.slack_weight,
         max_constraints: int | None = FilterConfig.max_constraints,
         feasibility_tol: float = FilterConfig.feasibility_tol,
+        lie_derivatives: str = FilterConfig.lie_derivatives,
         compiled: bool = FilterConfig.compiled,
     ) -> None:
         # checks every value (a ConfigError is a ValueError)
@@ -98,6 +111,7 @@ class SafetyFilter:
             slack_weight=slack_weight,
             max_constraints=max_constraints,
             feasibility_tol=feasibility_tol,
+            lie_derivatives=lie_derivatives,
             compiled=compiled,
         )
         self.system, self.barrier = system, barrier
@@ -106,9 +120,7 @@ class SafetyFilter:
         self.m = min(max_constraints or system.num_obstacles, system.num_obstacles)
         self.backend_name = backend
         self.backend = make_backend(backend, num_vars=system.nu + 1, num_constraints=self.m)
-        pairs = pairs_lie_function(system, barrier, self.m)
-        self._pairs = compile_function(pairs) if compiled else pairs
-        self._maps: dict[int, ca.Function] = {}
+        self._lie_functions: dict[int, ca.Function] = {}
         nu = system.nu
         # the slack enters scaled, s = sqrt(rho) delta, so that P = 2 I: the same QP, far
         # better conditioned for first-order solvers such as OSQP
@@ -124,37 +136,51 @@ class SafetyFilter:
         options["backend"] = options.pop("qp_backend")
         return cls(system, barrier, **options)
 
-    def lie_derivatives(self, x: np.ndarray):
-        """h, L_f h [B, M] and L_g h [B, M, nu] on the M nearest obstacles of each state."""
-        system, m = self.system, self.m
-        b, nb = x.shape[0], system.body_dim
-        z = x.reshape(b, system.num_bodies, nb)
+    def nearest(self, x: np.ndarray) -> np.ndarray:
+        """Indices [B, M] of each state's M nearest obstacles (all, in order, when M = N)."""
+        system, b = self.system, x.shape[0]
+        if self.m == system.num_obstacles:
+            return np.broadcast_to(np.arange(self.m), (b, self.m))
+        z = x.reshape(b, system.num_bodies, system.body_dim)
         pos = system.robot.pos
         d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
-        near = np.argsort(d2, axis=1)[:, :m] if m < system.num_obstacles else None
-        zo = z[:, 1:] if near is None else np.take_along_axis(z[:, 1:], near[..., None], 1)
+        return np.argsort(d2, axis=1)[:, : self.m]
+
+    def lie_derivatives(self, x: np.ndarray):
+        """h, L_f h [B, M] and L_g h [B, M, nu] on the M nearest obstacles of each state."""
+        system = self.system
+        z = x.reshape(x.shape[0], system.num_bodies, system.body_dim)
+        zo = np.take_along_axis(z[:, 1:], self.nearest(x)[..., None], 1)
         za = np.broadcast_to(z[:, :1], zo.shape)
-        if b not in self._maps:
-            self._maps[b] = self._pairs.map(b)
-        h, lfh, lgh = self._maps[b](za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
+        b, m, nb = zo.shape
+        if self.config.lie_derivatives == "torch":
+            h, lfh, lgh = self.barrier.pair_lie_derivatives(
+                torch.from_numpy(za.reshape(-1, nb)), torch.from_numpy(zo.reshape(-1, nb))
+            )
+            return h.numpy().reshape(b, m), lfh.numpy().reshape(b, m), lgh.numpy().reshape(b, m, -1)
+        pairs = b * m
+        if pairs not in self._lie_functions:
+            # one function over all pairs of the batch: each layer is one matrix product
+            fn = pairs_lie_function(self.system, self.barrier, pairs)
+            self._lie_functions[pairs] = compile_function(fn) if self.config.compiled else fn
+        h, lfh, lgh = self._lie_functions[pairs](za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
         h = np.asarray(h).reshape(b, m)
         lfh = np.asarray(lfh).reshape(b, m)
-        lgh = np.asarray(lgh).T.reshape(b, m, system.nu)
+        lgh = np.asarray(lgh).T.reshape(b, m, self.system.nu)
         return h, lfh, lgh
 
-    def problems(self, u_ref: np.ndarray, h: np.ndarray, lfh: np.ndarray, lgh: np.ndarray):
-        """The QPs of a batch in the backends' form (variables [u, sqrt(rho) delta]).
+    def problems(
+        self, u_ref: np.ndarray, h: np.ndarray, lfh: np.ndarray, lgh: np.ndarray
+    ) -> BatchProblem:
+        """The batch's QPs in the backends' form (variables [u, sqrt(rho) delta]).
 
-        The CBF rows -L_g h_k u - delta <= L_f h_k + alpha h_k are built for the whole
-        batch at once; each problem holds views into them.
+        The CBF rows are -L_g h_k u - delta <= L_f h_k + alpha h_k.
         """
         b, m = h.shape
         g = np.concatenate([-lgh, np.full((b, m, 1), -self._slack_scale)], axis=2)
         rhs = lfh + self.alpha * h
         q = np.concatenate([-2.0 * u_ref, np.zeros((b, 1))], axis=1)
-        return [
-            Problem(P=self._P, q=q[i], G=g[i], h=rhs[i], lb=self._lb, ub=self._ub) for i in range(b)
-        ]
+        return BatchProblem(P=self._P, q=q, G=g, h=rhs, lb=self._lb, ub=self._ub)
 
     def __call__(self, x, u_ref):
         """Filter inputs ``u_ref`` [B, nu] at full states ``x`` [B, nx].
@@ -178,18 +204,13 @@ class SafetyFilter:
         t0 = time.perf_counter()
         h, lfh, lgh = self.lie_derivatives(xs)
         t_lie = time.perf_counter() - t0
-        b = xs.shape[0]
         t1 = time.perf_counter()
-        problems = self.problems(us, h, lfh, lgh)
+        batch = self.problems(us, h, lfh, lgh)
         t2 = time.perf_counter()
-        u = np.empty_like(us)
-        solved = np.empty(b, dtype=bool)
-        for i, qp in enumerate(problems):
-            sol = self.backend.solve(qp, key=i)
-            solved[i] = sol.found
-            # should the solver fail despite the slack, fall back to the bounded reference
-            u_qp = sol.x[:-1] if sol.found else us[i]
-            u[i] = np.clip(u_qp, self._lb[:-1], self._ub[:-1])
+        sol = self.backend.solve_batch(batch)
+        solved = sol.found
+        # should the solver fail despite the slack, fall back to the bounded reference
+        u = np.clip(np.where(solved[:, None], sol.x[:, :-1], us), self._lb[:-1], self._ub[:-1])
         # the slack each input needs, whatever the backend's own tolerance on it
         margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + self.alpha * h
         slack = np.maximum(-margin.min(axis=1), 0.0)
@@ -204,6 +225,50 @@ class SafetyFilter:
             "solve_s": time.perf_counter() - t2,
         }
         return (torch.as_tensor(u, dtype=u_ref.dtype) if as_torch else u), info
+
+    def differentiable(self, x: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
+        """The filtered input [B, nu] as a torch function of u_ref, x and the barrier.
+
+        The QP is solved without gradients by the vectorised dual active-set method, whose
+        active rows N fix the solution locally; it is then recomputed from torch Lie
+        derivatives (:meth:`cbfirl.barrier.Barrier.pair_lie_derivatives`) as
+
+            y = y0 - N' (N N')^-1 (N y0 - b_N),    y = sqrt(2) [u, sqrt(rho) delta],
+
+        (:func:`solvers.qp.goldfarb_idnani.active_set_solution`), so that autograd gives
+        the exact derivative wherever the active set is locally constant. This is what
+        lets a policy be trained with the filter in the loop.
+        """
+        system, nb = self.system, self.system.body_dim
+        x, u_ref = x.double(), u_ref.double()
+        # the pairs of the nearest obstacles, gathered from x so that the gradient reaches it
+        near = np.ascontiguousarray(self.nearest(x.detach().numpy()))
+        bodies = system.bodies(x)
+        zo_t = torch.gather(bodies[:, 1:], 1, torch.as_tensor(near)[..., None].expand(-1, -1, nb))
+        za_t = bodies[:, :1].expand_as(zo_t)
+        b, m = near.shape
+        h, lfh, lgh = self.barrier.pair_lie_derivatives(
+            za_t.reshape(-1, nb), zo_t.reshape(-1, nb), create_graph=True
+        )
+        h, lfh, lgh = h.reshape(b, m), lfh.reshape(b, m), lgh.reshape(b, m, -1)
+        scale = np.sqrt(np.diag(self._P))
+        slack = torch.full((b, m, 1), -self._slack_scale, dtype=x.dtype)
+        cbf_a = torch.cat([-lgh, slack], dim=2) / torch.as_tensor(scale)
+        box_a, box_b = box_rows(self._lb, self._ub, scale)
+        rows = torch.cat([cbf_a, torch.as_tensor(box_a).expand(b, -1, -1)], dim=1)
+        rhs = torch.cat([lfh + self.alpha * h, torch.as_tensor(box_b).expand(b, -1)], dim=1)
+        norm = rows.norm(dim=2)
+        rows, rhs = rows / norm[..., None], rhs / norm
+        y0 = (
+            torch.cat([u_ref, torch.zeros(b, 1, dtype=x.dtype)], dim=1) * 2 / torch.as_tensor(scale)
+        )
+        _, active, found = project(
+            y0.detach().numpy(), rows.detach().numpy(), rhs.detach().numpy(), 1e-12
+        )
+        if not found.all():
+            raise RuntimeError("the dual active-set method failed on a filter QP")
+        y = active_set_solution(y0, rows, rhs, active)
+        return (y / torch.as_tensor(scale))[:, : system.nu]
 
 
 def _as_array(a, name: str) -> np.ndarray:

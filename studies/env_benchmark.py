@@ -3,7 +3,8 @@
 The NumPy loop simulates one episode at a time with the same coefficients, the way the
 reference implementation steps its environments (one state array per episode, a Python
 loop over episodes). Throughput is agent-steps per second, the median of ``--repeats``
-timed runs, with one torch thread.
+timed runs, with one torch thread: of steps alone, and of full episodes (a reset, then
+the env's horizon of steps), so that the cost of drawing episodes counts too.
 
     python -m studies.env_benchmark [--envs ...] [--batch-sizes 1 64 1024] [--json]
 """
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 
 from cbfirl.cli import Parser, UsageError, guarded
-from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
+from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env, sample_episodes
 
 
 def torch_steps_per_second(env: BatchedEnv, steps: int) -> float:
@@ -31,6 +32,17 @@ def torch_steps_per_second(env: BatchedEnv, steps: int) -> float:
     for t in range(steps):
         env.step(actions[t])
     return steps * env.num_envs / (time.perf_counter() - t0)
+
+
+def torch_episodes_per_second(env: BatchedEnv) -> float:
+    """Agent-steps per second of full episodes: ``reset`` of B episodes, then the horizon."""
+    gen = torch.Generator().manual_seed(0)
+    actions = (torch.rand(env.horizon, env.num_envs, env.system.nu, generator=gen) * 2 - 1) * 0.5
+    t0 = time.perf_counter()
+    env.reset(seed=1)
+    for t in range(env.horizon):
+        env.step(actions[t])
+    return env.horizon * env.num_envs / (time.perf_counter() - t0)
 
 
 class NumpyEpisode:
@@ -71,6 +83,20 @@ class NumpyEpisode:
         return obs, new
 
 
+def numpy_episodes_per_second(env: BatchedEnv, episodes: int) -> float:
+    """Agent-steps per second of the NumPy loop's full episodes, each drawn on its own."""
+    gen = torch.Generator().manual_seed(1)
+    rng = np.random.default_rng(0)
+    actions = (rng.random((episodes, env.horizon, env.system.nu)) * 2 - 1) * 0.5
+    t0 = time.perf_counter()
+    for e in range(episodes):
+        x0 = sample_episodes(env.system, env.setting, 1, gen)[0].numpy()
+        ep = NumpyEpisode(env, x0)
+        for t in range(env.horizon):
+            ep.step(actions[e, t])
+    return env.horizon * episodes / (time.perf_counter() - t0)
+
+
 def numpy_steps_per_second(env: BatchedEnv, steps: int, episodes: int) -> float:
     """Agent-steps per second of the per-episode NumPy loop."""
     env.reset(seed=0)
@@ -90,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(
         prog="python -m studies.env_benchmark",
         description="Agent-steps per second of the batched torch envs against a "
-        "per-episode NumPy loop of the same dynamics (one thread).",
+        "per-episode NumPy loop of the same dynamics (one thread), of steps and of full "
+        "episodes (reset included).",
     )
     parser.add_argument(
         "--envs",
@@ -123,19 +150,30 @@ def _run(args) -> int:
         base = statistics.median(
             numpy_steps_per_second(ref_env, args.steps, 8) for _ in range(args.repeats)
         )
-        row = {"env": name, "numpy_loop": base}
+        base_episodes = statistics.median(
+            numpy_episodes_per_second(ref_env, 4) for _ in range(args.repeats)
+        )
+        row = {"env": name, "numpy_loop": base, "numpy_loop_episodes": base_episodes}
         for b in args.batch_sizes:
             env = make_env(name, num_envs=b)
             row[f"torch_B{b}"] = statistics.median(
                 torch_steps_per_second(env, args.steps) for _ in range(args.repeats)
             )
+            row[f"torch_B{b}_episodes"] = statistics.median(
+                torch_episodes_per_second(env) for _ in range(args.repeats)
+            )
         rows.append(row)
         if not args.json:
-            cells = "  ".join(
-                f"B={b}: {row[f'torch_B{b}']:.3g} ({row[f'torch_B{b}'] / base:.1f}x)"
-                for b in args.batch_sizes
-            )
-            print(f"{name:11s} numpy loop: {base:.3g}  torch {cells}  agent-steps/s")
+            for kind, suffix, ref in (
+                ("steps", "", base),
+                ("episodes", "_episodes", base_episodes),
+            ):
+                cells = "  ".join(
+                    f"B={b}: {row[f'torch_B{b}{suffix}']:.3g} "
+                    f"({row[f'torch_B{b}{suffix}'] / ref:.1f}x)"
+                    for b in args.batch_sizes
+                )
+                print(f"{name:11s} {kind:8s} numpy loop: {ref:.3g}  torch {cells}  agent-steps/s")
     if args.json:
         print(json.dumps(rows))
     return 0

@@ -1,13 +1,17 @@
-"""QP safety-filter benchmark: every backend on the same states from real rollouts.
+"""QP safety-filter benchmark: every configuration on the same states from real rollouts.
 
 States come from nominal-LQR rollouts (the policy the filter most often corrects) of
-``--episodes`` episodes; every backend filters them step by step in episode order (so
-OSQP warm-starts each episode from its previous step). Per backend: the median time per
-filtered state, split into Lie-derivative evaluation, QP build and solve; the largest
-deviation from the cvxpy reference and the share of states within 1e-5 of it; the
+``--episodes`` episodes, filtered one time step at a time (a batch of B = episodes
+states, in episode order, so that OSQP warm-starts each episode from its previous
+step). A configuration is a QP backend and a way of computing the Lie derivatives: every
+backend with CasADi's, and the batch backends with torch autograd's as well. Per
+configuration: the median time per filtered state, split into Lie-derivative evaluation,
+QP build and solve, its speed-up over the cvxpy path in the same run, the largest
+deviation from the cvxpy reference and the share of states within 1e-5 of it, and the
 infeasible share. Written to ``--out`` (CSV) and ``--table`` (LaTeX, booktabs).
 
     python -m studies.qp_benchmark --env racecar-16 --barrier PATH
+    python -m studies.qp_benchmark --episodes 1024 --steps 10    # B = 1024, 10 time steps
 """
 
 from __future__ import annotations
@@ -29,11 +33,24 @@ from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.io import write_text_atomic
 from cbfirl.rollout import initial_states, rollout
-from solvers.qp import available_backends
+from solvers.qp import BATCH_BACKENDS, available_backends
 from solvers.qp_filter import FilterConfig, SafetyFilter
-from solvers.symbolic import compiler_available, evaluate_batch, lie_derivatives
+from solvers.symbolic import (
+    compiler_available,
+    evaluate_batch,
+    lie_derivatives,
+    pairs_lie_function,
+)
 
 REFERENCE = "cvxpy"
+"""The reference configuration: cvxpy, CasADi's Lie derivatives."""
+
+
+def configurations(backends: list[str]) -> dict[str, tuple[str, str]]:
+    """Name -> (backend, Lie derivatives) for the backends to time."""
+    out = {b: (b, "casadi") for b in backends}
+    out |= {f"{b} + torch": (b, "torch") for b in backends if b in BATCH_BACKENDS}
+    return out
 
 
 def rollout_states(env_name: str, episodes: int, seed: int) -> np.ndarray:
@@ -75,18 +92,31 @@ def benchmark(
 
 
 def lie_variants(system, barrier, states: np.ndarray, max_constraints: int) -> list[dict]:
-    """Median us per state of the Lie-derivative forms: mapped or full, VM or compiled C."""
+    """Median us per state of every form of the Lie derivatives.
+
+    Per state (mapped or full) or one evaluation over the batch's pairs, in CasADi's
+    virtual machine or compiled C, or by torch autograd.
+    """
     steps = states[:: max(1, states.shape[0] // 20)]
     forms = {}
     for compiled in (False, True) if compiler_available() else (False,):
         tag = "C" if compiled else "VM"
         for method in ("mapped", "full"):
             fn = lie_derivatives(system, barrier, method=method, compiled=compiled)
-            forms[f"{method} ({tag}), all {system.num_obstacles}"] = lambda x, fn=fn: (
+            forms[f"{method} per state ({tag}), all {system.num_obstacles}"] = lambda x, fn=fn: (
                 evaluate_batch(fn, x)
             )
         flt = SafetyFilter(system, barrier, max_constraints=max_constraints, compiled=compiled)
-        forms[f"filter pairs ({tag}), nearest {flt.m}"] = flt.lie_derivatives
+        forms[f"filter, batched ({tag}), nearest {flt.m}"] = flt.lie_derivatives
+    flt = SafetyFilter(system, barrier, max_constraints=max_constraints)
+    per_state = pairs_lie_function(system, barrier, flt.m)
+    forms[f"filter, pairs mapped per state (VM), nearest {flt.m}"] = lambda x: _mapped_pairs(
+        per_state, flt, x
+    )
+    torch_filter = SafetyFilter(
+        system, barrier, max_constraints=max_constraints, lie_derivatives="torch"
+    )
+    forms[f"filter, torch autograd, nearest {flt.m}"] = torch_filter.lie_derivatives
     times = {name: [] for name in forms}
     for x in steps:  # interleaved, as for the backends
         for name, fn in forms.items():
@@ -96,14 +126,26 @@ def lie_variants(system, barrier, states: np.ndarray, max_constraints: int) -> l
     return [{"form": k, "us_per_state": 1e6 * statistics.median(v)} for k, v in times.items()]
 
 
+def _mapped_pairs(fn, flt: SafetyFilter, x: np.ndarray):
+    """The filter's Lie derivatives as they were first computed.
+
+    One function of a state's M pairs, mapped over the batch (evaluated once per state).
+    """
+    z = x.reshape(x.shape[0], flt.system.num_bodies, flt.system.body_dim)
+    zo = np.take_along_axis(z[:, 1:], flt.nearest(x)[..., None], 1)
+    za = np.broadcast_to(z[:, :1], zo.shape)
+    nb = zo.shape[2]
+    return fn.map(x.shape[0])(za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
+
+
 def write_table(rows: list[dict], path: Path, env: str, states: int) -> None:
     """The benchmark as a booktabs LaTeX table; the fastest total in bold."""
     best = min(r["total_us"] for r in rows)
     lines = [
-        "\\begin{tabular}{lrrrrrr}",
+        "\\begin{tabular}{lrrrrrrr}",
         "\\toprule",
-        "Backend & Lie ($\\mu$s) & Build ($\\mu$s) & Solve ($\\mu$s) & Total ($\\mu$s) & "
-        "Max $|u - u_{\\mathrm{cvxpy}}|$ & Infeasible \\\\",
+        "Configuration & Lie ($\\mu$s) & Build ($\\mu$s) & Solve ($\\mu$s) & Total ($\\mu$s) & "
+        "vs cvxpy & Max $|u - u_{\\mathrm{cvxpy}}|$ & Infeasible \\\\",
         "\\midrule",
     ]
     for r in rows:
@@ -113,12 +155,14 @@ def write_table(rows: list[dict], path: Path, env: str, states: int) -> None:
         name = r["backend"].replace("_", "\\_")
         lines.append(
             f"\\texttt{{{name}}} & {r['lie_us']:.1f} & {r['build_us']:.1f} & "
-            f"{r['solve_us']:.1f} & {total} & {r['max_dev']:.1e} & {r['infeasible']:.3f} \\\\"
+            f"{r['solve_us']:.1f} & {total} & {r['speedup']:.0f}$\\times$ & {r['max_dev']:.1e} & "
+            f"{r['infeasible']:.3f} \\\\"
         )
     lines += ["\\bottomrule", "\\end{tabular}"]
     caption = (
         f"% QP safety filter on {env}: median time per filtered state over {states} "
-        "rollout states, one thread. Generated by python -m studies.qp_benchmark.\n"
+        "rollout states, one thread; vs cvxpy: speed-up over the cvxpy path in the same run. "
+        "Generated by python -m studies.qp_benchmark.\n"
     )
     write_text_atomic(path, caption + "\n".join(lines) + "\n")
 
@@ -127,8 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     parser = Parser(
         prog="python -m studies.qp_benchmark",
-        description="Time every QP backend of the safety filter on states from real "
-        "rollouts and check each against the cvxpy reference.",
+        description="Time every configuration (QP backend, Lie derivatives) of the safety "
+        "filter on states from real rollouts and check each against the cvxpy reference.",
     )
     parser.add_argument("--env", default="racecar-16", help="environment (default racecar-16)")
     parser.add_argument(
@@ -151,6 +195,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=FilterConfig.max_constraints,
         help=f"nearest obstacles with a CBF row (default {FilterConfig.max_constraints})",
+    )
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="time only the first STEPS time steps of the rollouts (default: all)",
     )
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed of the rollouts")
     parser.add_argument(
@@ -176,8 +226,8 @@ def _run(args) -> int:
     unknown = [b for b in backends if b not in installed]
     if unknown:
         raise UsageError(f"unknown QP backend {unknown[0]!r}; installed: {', '.join(installed)}")
-    if args.episodes < 1:
-        raise UsageError("--episodes must be positive")
+    if args.episodes < 1 or (args.steps is not None and args.steps < 1):
+        raise UsageError("--episodes and --steps must be positive")
     if REFERENCE not in backends:
         backends = [REFERENCE, *backends]
     torch.set_num_threads(1)
@@ -187,21 +237,30 @@ def _run(args) -> int:
         barrier, _ = load_barrier(args.barrier, env=args.env)
     barrier = barrier.double()
     system = make_env(args.env).system
-    states = rollout_states(args.env, args.episodes, args.seed)
+    states = rollout_states(args.env, args.episodes, args.seed)[: args.steps]
     u_ref = system.nominal(torch.from_numpy(states)).numpy()
     progress = sys.stderr.isatty()
     filters = {
-        name: SafetyFilter(system, barrier, backend=name, max_constraints=args.max_constraints)
-        for name in backends
+        name: SafetyFilter(
+            system,
+            barrier,
+            backend=backend,
+            lie_derivatives=lie,
+            max_constraints=args.max_constraints,
+        )
+        for name, (backend, lie) in configurations(backends).items()
     }
     results, timing = benchmark(filters, states, u_ref, progress)
-    rows = [{"backend": name, **timing[name]} for name in backends]
+    rows = [{"backend": name, **timing[name]} for name in filters]
     ref = results[REFERENCE]
     for row in rows:
         dev = np.abs(results[row["backend"]] - ref).max(-1)
         row["max_dev"] = float(dev.max())
         row["within_1e-5"] = float((dev <= 1e-5).mean())
         row["total_us"] = row["lie_us"] + row["build_us"] + row["solve_us"]
+    reference_us = next(r["total_us"] for r in rows if r["backend"] == REFERENCE)
+    for row in rows:
+        row["speedup"] = reference_us / row["total_us"]
     rows.sort(key=lambda r: r["total_us"])
     lie_rows = lie_variants(system, barrier, states, args.max_constraints)
     n_states = states.shape[0] * states.shape[1]
@@ -213,18 +272,18 @@ def _run(args) -> int:
     write_table(rows, args.table, args.env, n_states)
     print(f"{args.env}: {n_states} rollout states, median us per filtered state")
     print(
-        f"{'backend':22s} {'lie':>7s} {'build':>7s} {'solve':>8s} {'total':>8s} "
-        f"{'max dev':>9s} {'<=1e-5':>7s} {'infeas.':>7s}"
+        f"{'configuration':30s} {'lie':>7s} {'build':>7s} {'solve':>8s} {'total':>8s} "
+        f"{'vs cvxpy':>8s} {'max dev':>9s} {'<=1e-5':>7s} {'infeas.':>7s}"
     )
     for r in rows:
         print(
-            f"{r['backend']:22s} {r['lie_us']:7.1f} {r['build_us']:7.1f} {r['solve_us']:8.1f} "
-            f"{r['total_us']:8.1f} {r['max_dev']:9.1e} {r['within_1e-5']:7.4f} "
-            f"{r['infeasible']:7.4f}"
+            f"{r['backend']:30s} {r['lie_us']:7.1f} {r['build_us']:7.1f} {r['solve_us']:8.1f} "
+            f"{r['total_us']:8.1f} {r['speedup']:7.0f}x {r['max_dev']:9.1e} "
+            f"{r['within_1e-5']:7.4f} {r['infeasible']:7.4f}"
         )
     print("Lie derivatives, median us per state:")
     for r in lie_rows:
-        print(f"  {r['form']:32s} {r['us_per_state']:8.1f}")
+        print(f"  {r['form']:52s} {r['us_per_state']:8.1f}")
     return 0
 
 

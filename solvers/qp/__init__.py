@@ -5,9 +5,12 @@ Every backend solves the same problem, qpsolvers' :class:`qpsolvers.Problem`
     minimise 1/2 x' P x + q' x   subject to   G x <= h,   lb <= x <= ub
 
 (``ub`` may hold ``inf``) and returns a :class:`qpsolvers.Solution` (primal ``x``,
-inequality duals ``z``, ``found``). Backends are named ``"osqp"`` (one persistent
-problem, updated in place and warm-started), ``"cvxpy"`` (a parametrised reference) and
-``"qpsolvers:<name>"`` for any solver that qpsolvers finds installed.
+inequality duals ``z``, ``found``); ``solve_batch`` solves a :class:`BatchProblem` of
+such problems. Backends are named ``"osqp"`` (one persistent problem, updated in place
+and warm-started), ``"cvxpy"`` (a parametrised reference), ``"qpsolvers:<name>"`` for
+any solver that qpsolvers finds installed, and two that take the whole batch at once:
+``"goldfarb-idnani"`` (an exact dual active-set method vectorised in NumPy) and
+``"proxqp-batch"`` (proxsuite's ``BatchQP`` with ``solve_in_parallel``).
 """
 
 from __future__ import annotations
@@ -17,11 +20,25 @@ from typing import Protocol
 import qpsolvers
 from qpsolvers import Problem, Solution
 
+from solvers.qp.batch import BatchProblem, BatchSolution
 from solvers.qp.cvxpy_backend import CvxpyBackend
+from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend
 from solvers.qp.osqp_backend import OSQPBackend
+from solvers.qp.proxqp_batch_backend import ProxQPBatchBackend
 from solvers.qp.qpsolvers_backend import QpsolversBackend
 
-__all__ = ["Backend", "Problem", "Solution", "available_backends", "make_backend"]
+__all__ = [
+    "Backend",
+    "BatchProblem",
+    "BatchSolution",
+    "Problem",
+    "Solution",
+    "available_backends",
+    "make_backend",
+]
+
+BATCH_BACKENDS = {"goldfarb-idnani": GoldfarbIdnaniBackend, "proxqp-batch": ProxQPBatchBackend}
+"""The backends that solve a whole batch in one call."""
 
 
 class Backend(Protocol):
@@ -33,6 +50,10 @@ class Backend(Protocol):
         """Solve ``problem``; ``key`` names the sequence it belongs to (for warm starts)."""
         ...
 
+    def solve_batch(self, batch: BatchProblem) -> BatchSolution:
+        """Solve every problem of ``batch`` (problem i in warm-start sequence i)."""
+        ...
+
 
 def installed_qpsolvers() -> list[str]:
     """qpsolvers' solvers that are installed here."""
@@ -41,7 +62,7 @@ def installed_qpsolvers() -> list[str]:
 
 def available_backends() -> list[str]:
     """Every backend name :func:`make_backend` accepts on this machine."""
-    return ["osqp", "cvxpy"] + [f"qpsolvers:{s}" for s in installed_qpsolvers()]
+    return ["osqp", "cvxpy", *BATCH_BACKENDS] + [f"qpsolvers:{s}" for s in installed_qpsolvers()]
 
 
 def make_backend(name: str, *, num_vars: int, num_constraints: int) -> Backend:
@@ -50,6 +71,8 @@ def make_backend(name: str, *, num_vars: int, num_constraints: int) -> Backend:
         return OSQPBackend(num_vars=num_vars, num_constraints=num_constraints)
     if name == "cvxpy":
         return CvxpyBackend(num_vars=num_vars, num_constraints=num_constraints)
+    if name in BATCH_BACKENDS:
+        return BATCH_BACKENDS[name](num_vars=num_vars, num_constraints=num_constraints)
     if name.startswith("qpsolvers:") and name.split(":", 1)[1] in installed_qpsolvers():
         return QpsolversBackend(solver=name.split(":", 1)[1])
     raise ValueError(f"unknown QP backend {name!r}; installed: {', '.join(available_backends())}")

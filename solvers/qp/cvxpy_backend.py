@@ -6,8 +6,10 @@ import cvxpy as cp
 import numpy as np
 from qpsolvers import Problem, Solution
 
+from solvers.qp.batch import PerProblem
 
-class CvxpyBackend:
+
+class CvxpyBackend(PerProblem):
     """The QP written as cvxpy states it; P is taken as diagonal (the filter's is)."""
 
     name = "cvxpy"

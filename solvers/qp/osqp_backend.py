@@ -9,6 +9,8 @@ import osqp
 import scipy.sparse as sp
 from qpsolvers import Problem, Solution
 
+from solvers.qp.batch import PerProblem
+
 
 class _Sink:
     """Swallows what OSQP prints while polishing, even when not verbose."""
@@ -23,7 +25,7 @@ class _Sink:
 _SINK = _Sink()
 
 
-class OSQPBackend:
+class OSQPBackend(PerProblem):
     """Persistent OSQP problem for QPs of one size; rows are [G; I] with l <= A x <= u.
 
     Every QP of the filter has the same sparsity (dense G, fixed P), so the problem is

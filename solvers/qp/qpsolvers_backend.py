@@ -7,6 +7,8 @@ import qpsolvers
 import scipy.sparse as sp
 from qpsolvers import Problem, Solution
 
+from solvers.qp.batch import PerProblem
+
 # Tight tolerances for the iterative solvers, so that every backend returns the same u.
 _OPTIONS = {
     "proxqp": {
@@ -28,7 +30,7 @@ _RETRY = {
 }
 
 
-class QpsolversBackend:
+class QpsolversBackend(PerProblem):
     """Solves each QP with ``qpsolvers.solve_problem`` and the chosen solver."""
 
     def __init__(self, *, solver: str) -> None:

@@ -1,10 +1,12 @@
+import math
+
 import gymnasium
 import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from cbfirl.envs import ENV_NAMES, GYM_IDS, make_env, obstacle_distances
+from cbfirl.envs import ENV_NAMES, GYM_IDS, make_env, obstacle_distances, sample_episodes
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
@@ -13,11 +15,6 @@ def test_every_name_makes_its_setting(name):
     assert env.setting.name == name
     assert env.system.num_obstacles == int(name.split("-")[1])
     assert len(GYM_IDS) == len(ENV_NAMES)  # one gymnasium id per setting
-
-
-def test_unknown_name_lists_the_valid_ones():
-    with pytest.raises(ValueError, match=", ".join(ENV_NAMES)):
-        make_env("boat-3")
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
@@ -115,6 +112,44 @@ def test_observation_sorted_and_masked():
     assert ((dist <= env.setting.observation_radius) | (mask == 0)).all()
     visible = torch.where(mask > 0, dist, torch.inf)
     assert (visible[:, 1:] >= visible[:, :-1]).all()
+
+
+def _plain_rejection(system, setting, num, generator):
+    # the sampling as first written: every episode checked again in every round
+    d, n = system.robot.dim, system.num_bodies
+    extent = torch.tensor([setting.map_size, setting.map_size, setting.map_height][:d])
+    start = torch.rand(num, n, d, generator=generator) * extent
+    offset = (2 * torch.rand(num, n, d, generator=generator) - 1) * setting.goal_offset
+    goal = (start + offset).clamp(torch.zeros(d), extent)
+    travel = torch.full((n,), setting.min_obstacle_travel)
+    travel[0] = setting.min_agent_travel
+    earlier = torch.ones(n, n, dtype=torch.bool).triu()
+    while True:
+        gap = (start[:, :, None] - start[:, None, :]).norm(dim=-1).masked_fill(earlier, math.inf)
+        bad = ((goal - start).norm(dim=-1) < travel) | (
+            gap.min(-1).values < setting.start_separation
+        )
+        bad[:, 1:] |= (goal[:, 1:] - goal[:, :1]).norm(dim=-1) < setting.clearance
+        if not bad.any():
+            return start, goal
+        k = int(bad.sum())
+        start[bad] = torch.rand(k, d, generator=generator) * extent
+        offset = (2 * torch.rand(k, d, generator=generator) - 1) * setting.goal_offset
+        goal[bad] = (start[bad] + offset).clamp(torch.zeros(d), extent)
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_sampling_draws_the_episodes_of_the_plain_rejection_loop(name):
+    # checking only the episodes still invalid is faster and must not change one draw
+    env = make_env(name)
+    for seed in (0, 5):
+        x = sample_episodes(env.system, env.setting, 64, torch.Generator().manual_seed(seed))
+        start, goal = _plain_rejection(
+            env.system, env.setting, 64, torch.Generator().manual_seed(seed)
+        )
+        z = env.system.bodies(x)
+        assert torch.equal(z[..., env.system.robot.pos], start)
+        assert torch.equal(z[..., env.system.robot.n :], goal)
 
 
 def test_unknown_env_names_the_valid_ones():

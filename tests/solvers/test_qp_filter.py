@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from cbfirl.barrier import Barrier
+from cbfirl.barrier import Barrier, BarrierConfig, train_barrier
+from cbfirl.data import dangerous_states
 from cbfirl.envs import make_env
 from solvers.qp import Problem, available_backends, make_backend
 from solvers.qp_filter import SafetyFilter
@@ -10,6 +11,8 @@ from solvers.qp_filter import SafetyFilter
 BACKENDS = [
     "osqp",
     "cvxpy",
+    "goldfarb-idnani",
+    "proxqp-batch",
     *[
         b
         for b in available_backends()
@@ -127,3 +130,72 @@ def test_backend_on_a_textbook_qp():
         sol = make_backend(name, num_vars=2, num_constraints=1).solve(qp)
         assert sol.found
         np.testing.assert_allclose(sol.x, [0.5, 0.5], atol=1e-6, err_msg=name)
+
+
+def test_lie_derivatives_by_torch_equal_casadi(scene):
+    env, barrier, x, _ = scene
+    a = SafetyFilter(env.system, barrier, lie_derivatives="casadi").lie_derivatives(x)
+    b = SafetyFilter(env.system, barrier, lie_derivatives="torch").lie_derivatives(x)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-9, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def trained_scene():
+    # a barrier that separates contact from free space, so that the filter acts on some states
+    torch.manual_seed(0)
+    env = make_env("racecar-8", num_envs=64, seed=4)
+    env.reset()
+    frames = []
+    for _ in range(30):
+        env.step(env.system.nominal(env.state))
+        frames.append(env.state)
+    frames = torch.cat(frames)
+    danger = dangerous_states(
+        env, frames, 2048, approach_time=1.0, generator=torch.Generator().manual_seed(0)
+    )
+    barrier = train_barrier(
+        env.system, env.setting.collision_radius, frames, danger,
+        config=BarrierConfig(steps=300, hidden=(16, 16)),
+    ).double()  # fmt: skip
+    x = frames[::7].double()
+    return env, barrier, x, env.system.nominal(x).double()
+
+
+def test_differentiable_filter_equals_the_filter(trained_scene):
+    env, barrier, x, u_ref = trained_scene
+    flt = SafetyFilter(env.system, barrier, backend="goldfarb-idnani")
+    u, info = flt(x.numpy(), u_ref.numpy())
+    assert (info["intervention"] > 1e-3).any()  # the filter acts on some of these states
+    np.testing.assert_allclose(flt.differentiable(x, u_ref).detach().numpy(), u, atol=1e-9)
+
+
+def test_differentiable_filter_gradients_match_finite_differences(trained_scene):
+    env, barrier, x, u_ref = trained_scene
+    flt = SafetyFilter(env.system, barrier, backend="goldfarb-idnani")
+    w = torch.randn(x.shape[0], env.system.nu, dtype=torch.float64)
+    u = u_ref.clone().requires_grad_(True)
+    (flt.differentiable(x, u) * w).sum().backward()
+    eps = 1e-6
+
+    def loss(ur):
+        return (flt.differentiable(x, ur) * w).sum(1).detach()
+
+    for j in range(env.system.nu):
+        e = torch.zeros_like(u_ref)
+        e[:, j] = eps
+        fd = (loss(u_ref + e) - loss(u_ref - e)) / (2 * eps)
+        torch.testing.assert_close(u.grad[:, j], fd, atol=1e-6, rtol=1e-5)
+    # and in a parameter of the barrier
+    weight = barrier.net[0].weight
+    barrier.zero_grad()
+    (flt.differentiable(x, u_ref) * w).sum().backward()
+    grad = weight.grad[0, 0].item()
+    with torch.no_grad():
+        weight[0, 0] += eps
+        up = loss(u_ref).sum().item()
+        weight[0, 0] -= 2 * eps
+        down = loss(u_ref).sum().item()
+        weight[0, 0] += eps
+    assert grad != 0.0
+    assert grad == pytest.approx((up - down) / (2 * eps), rel=1e-4, abs=1e-7)

@@ -9,7 +9,8 @@ def test_small_run(capsys):
     args = ["--envs", "racecar-8", "--batch-sizes", "1", "4", "--steps", "3", "--repeats", "1"]
     assert env_benchmark.main([*args, "--json"]) == 0
     (row,) = json.loads(capsys.readouterr().out)
-    assert row["env"] == "racecar-8" and {"numpy_loop", "torch_B1", "torch_B4"} <= set(row)
+    keys = {"numpy_loop", "numpy_loop_episodes", "torch_B1", "torch_B4", "torch_B4_episodes"}
+    assert row["env"] == "racecar-8" and keys <= set(row)
     assert all(v > 0 for k, v in row.items() if k != "env")
 
 

@@ -28,6 +28,9 @@ def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
         "--backends",
         "osqp",
         "qpsolvers:daqp",
+        "goldfarb-idnani",
+        "--steps",
+        "30",
         "--out",
         str(out),
         "--table",
@@ -35,9 +38,12 @@ def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
     ]
     assert qp_benchmark.main(args) == 0
     rows = list(csv.DictReader(out.open()))
-    assert {r["backend"] for r in rows} == {"osqp", "qpsolvers:daqp", "cvxpy"}
+    configurations = {"osqp", "qpsolvers:daqp", "cvxpy", "goldfarb-idnani"}
+    assert {r["backend"] for r in rows} == configurations | {"goldfarb-idnani + torch"}
     for r in rows:
-        assert float(r["max_dev"]) <= 1e-5  # every backend agrees with the reference
+        assert float(r["max_dev"]) <= 1e-5  # every configuration agrees with the reference
+        assert float(r["speedup"]) > 0
+    assert next(float(r["speedup"]) for r in rows if r["backend"] == "cvxpy") == 1.0
     text = table.read_text()
     assert "\\toprule" in text and "\\textbf{" in text and "daqp" in text
 
@@ -47,7 +53,7 @@ def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
     [
         (["--backends", "gurobi"], "installed: osqp"),
         (["--env", "boat"], "valid: racecar-8"),
-        (["--episodes", "0"], "--episodes must be positive"),
+        (["--episodes", "0"], "--episodes and --steps must be positive"),
         (["--max-constraints", "x"], "invalid int value"),
     ],
 )

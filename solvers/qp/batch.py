@@ -1,0 +1,63 @@
+"""Batches of QPs of one shape, the form in which the safety filter hands them to a backend.
+
+A backend solves a :class:`BatchProblem` with ``solve_batch``; those that solve one QP at
+a time get it from :class:`PerProblem`, which solves the problems in order (each index
+is its own warm-start sequence, an episode of the filter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from qpsolvers import Problem
+
+
+@dataclass
+class BatchProblem:
+    """B dense QPs: minimise 1/2 x' P x + q_i' x  s.t.  G_i x <= h_i,  lb <= x <= ub.
+
+    P [n, n], lb and ub [n] are shared (``ub`` may hold ``inf``); q [B, n], G [B, m, n]
+    and h [B, m] are per problem.
+    """
+
+    P: np.ndarray
+    q: np.ndarray
+    G: np.ndarray
+    h: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+
+    def __len__(self) -> int:
+        return self.q.shape[0]
+
+    def problem(self, i: int) -> Problem:
+        """Problem ``i`` on its own, as qpsolvers states it."""
+        return Problem(P=self.P, q=self.q[i], G=self.G[i], h=self.h[i], lb=self.lb, ub=self.ub)
+
+
+@dataclass
+class BatchSolution:
+    """Primal solutions x [B, n] and which problems were solved, ``found`` [B].
+
+    Active-set backends also give ``active`` [B, n]: the indices of the rows active at
+    the solution, in the stacked rows [G; box], -1 for an empty slot (the differentiable
+    filter needs them).
+    """
+
+    x: np.ndarray
+    found: np.ndarray
+    active: np.ndarray | None = None
+
+
+class PerProblem:
+    """``solve_batch`` for backends whose ``solve(problem, key)`` solves one problem."""
+
+    def solve_batch(self, batch: BatchProblem) -> BatchSolution:
+        """Solve problem i with warm-start key i, in order."""
+        x = np.empty_like(batch.q)
+        found = np.empty(len(batch), dtype=bool)
+        for i in range(len(batch)):
+            sol = self.solve(batch.problem(i), key=i)
+            x[i], found[i] = sol.x, sol.found
+        return BatchSolution(x=x, found=found)

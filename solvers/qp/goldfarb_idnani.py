@@ -1,0 +1,171 @@
+"""An exact dual active-set solver (Goldfarb and Idnani, 1983) vectorised over a batch.
+
+For the filter's QPs (n = nu + 1 <= 4 variables, diagonal P, a few rows), the cost of a
+solver is its per-problem overhead; this one solves the whole batch in NumPy array
+operations, one active-set change per iteration for every problem at once.
+
+With y = sqrt(P) x the problem is the projection of y0 = -q / sqrt(P) onto the polytope
+{A y <= b} of the rows [G; box] (each scaled to unit norm). From y = y0 and no active
+row, each iteration takes the most violated row p and, with N the active rows and
+K = N N',
+
+    r = K^-1 N a_p,   z = a_p - N' r   (the part of a_p the active rows leave free),
+    t = min(t_full, t_partial),   t_full = (a_p' y - b_p) / z' z,
+    t_partial = min over active j with r_j > 0 of lambda_j / r_j,
+    y <- y - t z,   lambda_N <- lambda_N - t r,   lambda_p <- lambda_p + t,
+
+adding p on a full step and dropping the blocking row j on a partial one; the duals stay
+non-negative, so when no row is violated y is the exact optimum. After a partial step
+the same row p is pursued (its dual is already positive) until it is added. A row that the active
+ones span (z = 0) with nothing to drop proves the problem infeasible.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from qpsolvers import Problem, Solution
+
+from solvers.qp.batch import BatchProblem, BatchSolution
+
+
+class GoldfarbIdnaniBackend:
+    """The vectorised dual active-set method of the module docstring (diagonal P only).
+
+    Parameters
+    ----------
+    num_vars, num_constraints
+        Sizes of the problems (the common backend signature; the method needs neither).
+    tol
+        A row counts as violated above this distance (rows have unit norm).
+    """
+
+    name = "goldfarb-idnani"
+
+    def __init__(self, *, num_vars: int = 0, num_constraints: int = 0, tol: float = 1e-12):
+        self.tol = tol
+
+    def solve(self, problem: Problem, key: int = 0) -> Solution:
+        """Solve one problem (a batch of one)."""
+        batch = BatchProblem(
+            P=problem.P,
+            q=problem.q[None],
+            G=problem.G[None],
+            h=problem.h[None],
+            lb=problem.lb,
+            ub=problem.ub,
+        )
+        sol = self.solve_batch(batch)
+        return Solution(problem=problem, found=bool(sol.found[0]), x=sol.x[0])
+
+    def solve_batch(self, batch: BatchProblem) -> BatchSolution:
+        """Solve every problem of the batch; ``active`` holds the active rows."""
+        p_diag = np.diag(batch.P)
+        if np.count_nonzero(batch.P - np.diag(p_diag)) or (p_diag <= 0).any():
+            raise ValueError("the goldfarb-idnani backend takes a positive diagonal P only")
+        scale = np.sqrt(p_diag)
+        a, b = _rows(batch, scale)
+        norm = np.linalg.norm(a, axis=2)
+        a, b = a / norm[..., None], b / norm
+        y, active, found = project(-batch.q / scale, a, b, self.tol)
+        return BatchSolution(x=y / scale, found=found, active=active)
+
+
+def box_rows(lb: np.ndarray, ub: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The finite bounds lb <= x <= ub as rows A y <= b in y = scale x (upper, then lower)."""
+    eye = np.eye(len(scale))
+    upper, lower = np.isfinite(ub), np.isfinite(lb)
+    a = np.concatenate([eye[upper], -eye[lower]])
+    b = np.concatenate([scale[upper] * ub[upper], -scale[lower] * lb[lower]])
+    return a, b
+
+
+def _rows(batch: BatchProblem, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows [G; box] in y = scale x, as A [B, m + k, n] and b [B, m + k]."""
+    size = len(batch)
+    box_a, box_b = box_rows(batch.lb, batch.ub, scale)
+    a = np.concatenate([batch.G / scale, np.broadcast_to(box_a, (size, *box_a.shape))], axis=1)
+    b = np.concatenate([batch.h, np.broadcast_to(box_b, (size, len(box_b)))], axis=1)
+    return a, b
+
+
+def active_set_solution(y0, a, b, active):
+    """y = y0 - N' (N N')^-1 (N y0 - b_N) on the active rows N of a [B, m, n] (torch).
+
+    The solution of the projection with the active set ``active`` [B, n] (row indices,
+    -1 empty) held fixed, as a differentiable function of y0, a and b: where the active
+    set is locally constant (strict complementarity) it is the QP's solution, and its
+    derivative is the QP's.
+    """
+    occupied = torch.as_tensor(active >= 0)
+    index = torch.as_tensor(np.maximum(active, 0))
+    rows = torch.arange(a.shape[0])[:, None]
+    n_rows = a[rows, index] * occupied[..., None]
+    n_b = b[rows, index] * occupied
+    gram = n_rows @ n_rows.transpose(1, 2) + torch.diag_embed((~occupied).to(a.dtype))
+    lam = torch.linalg.solve(gram, (n_rows @ y0[..., None])[..., 0] - n_b) * occupied
+    return y0 - (n_rows.transpose(1, 2) @ lam[..., None])[..., 0]
+
+
+def project(y0, a, b, tol, max_iter: int | None = None):
+    """Goldfarb-Idnani iterations (module docstring) for y0 [B, n] and unit rows a, b."""
+    size, rows, n = a.shape
+    y = y0.copy()
+    lam = np.zeros((size, rows))
+    active = np.full((size, n), -1)
+    done = np.zeros(size, dtype=bool)
+    found = np.zeros(size, dtype=bool)
+    # after a partial step the same row is pursued until it is added (its dual is positive)
+    pending = np.full(size, -1)
+    for _ in range(max_iter or 4 * (rows + n)):
+        work = np.flatnonzero(~done)
+        if not len(work):
+            break
+        aw, yw, act = a[work], y[work], active[work]
+        idx = np.arange(len(work))
+        viol = np.einsum("wmn,wn->wm", aw, yw) - b[work]
+        occupied = act >= 0
+        viol[idx[:, None].repeat(n, 1)[occupied], act[occupied]] = -np.inf
+        pend = pending[work]
+        p = np.where(pend >= 0, pend, viol.argmax(1))
+        worst = viol[idx, p]
+        optimal = (pend < 0) & (worst <= tol)
+        done[work[optimal]] = found[work[optimal]] = True
+        keep = ~optimal
+        if not keep.any():
+            continue
+        work, aw, yw, act, p, worst = (v[keep] for v in (work, aw, yw, act, p, worst))
+        idx = np.arange(len(work))
+        occupied = act >= 0
+        n_rows = aw[idx[:, None], np.maximum(act, 0)] * occupied[..., None]  # [w, n, n]
+        ap = aw[idx, p]
+        gram = n_rows @ n_rows.transpose(0, 2, 1) + np.eye(n) * ~occupied[:, None, :]
+        r = np.linalg.solve(gram, (n_rows @ ap[..., None]))[..., 0] * occupied
+        z = ap - np.einsum("wkn,wk->wn", n_rows, r)
+        zz = (z * z).sum(1)
+        # a row the active ones span (z = 0), or a full active set, cannot be added
+        addable = (zz > 1e-14) & (~occupied).any(1)
+        t_full = np.where(addable, worst / np.maximum(zz, 1e-300), np.inf)
+        lam_act = np.where(occupied, lam[work[:, None], np.maximum(act, 0)], 0.0)
+        ratio = np.where(occupied & (r > 1e-14), lam_act / np.where(r > 1e-14, r, 1.0), np.inf)
+        t_partial, blocking = ratio.min(1), ratio.argmin(1)
+        t = np.minimum(t_full, t_partial)
+        infeasible = np.isinf(t)
+        done[work[infeasible]] = True  # found stays False
+        ok = ~infeasible
+        work, act, p, r, z, t, lam_act = (v[ok] for v in (work, act, p, r, z, t, lam_act))
+        t_full, blocking, occupied = t_full[ok], blocking[ok], occupied[ok]
+        idx = np.arange(len(work))
+        y[work] -= t[:, None] * z
+        lam_act = lam_act - t[:, None] * r
+        lam[work[:, None].repeat(n, 1)[occupied], act[occupied]] = lam_act[occupied]
+        lam[work, p] += t
+        full = t_full <= t  # a full step adds p; a partial one drops the blocking row
+        slot = np.where(full, (~occupied).argmax(1), blocking)
+        dropped = act[idx, slot]
+        gone = ~full
+        lam[work[gone], dropped[gone]] = 0.0
+        act[idx, slot] = np.where(full, p, -1)
+        active[work] = act
+        pending[work] = np.where(full, -1, p)
+    return y, active, found
