@@ -1,7 +1,9 @@
 """QP safety-filter benchmark: every configuration on the same states from real rollouts.
 
-States come from nominal-LQR rollouts (the policy the filter most often corrects) of
-``--episodes`` episodes, filtered one time step at a time (a batch of B = episodes
+States come from rollouts of ``--episodes`` episodes of a policy (the nominal LQR by
+default, the policy the filter most often corrects; with ``--policy RUN --filtered``,
+an AIRL run behind the study's filter: the states of a study evaluation), filtered one
+time step at a time (a batch of B = episodes
 states, in episode order, so that OSQP warm-starts each episode from its previous
 step). A configuration is a QP backend and a way of computing the Lie derivatives: every
 backend with CasADi's, and the batch backends with torch autograd's as well. Per
@@ -12,6 +14,7 @@ infeasible share. Written to ``--out`` (CSV) and ``--table`` (LaTeX, booktabs).
 
     python -m studies.qp_benchmark --env racecar-16 --barrier PATH
     python -m studies.qp_benchmark --episodes 1024 --steps 10    # B = 1024, 10 time steps
+    python -m studies.qp_benchmark --env drone-32 --barrier B --policy AIRL_RUN --filtered
 """
 
 from __future__ import annotations
@@ -27,11 +30,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from cbfirl.barrier import barrier_of_env, load_barrier
+from cbfirl.barrier import Barrier, barrier_of_env, load_barrier
 from cbfirl.cli import Parser, UsageError, check_choice, guarded
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.io import write_text_atomic
+from cbfirl.policies import check_policy, policy_factory
 from cbfirl.rollout import initial_states, rollout
 from solvers.qp import BATCH_BACKENDS, available_backends
 from solvers.qp_filter import FilterConfig, SafetyFilter
@@ -53,11 +57,21 @@ def configurations(backends: list[str]) -> dict[str, tuple[str, str]]:
     return out
 
 
-def rollout_states(env_name: str, episodes: int, seed: int) -> np.ndarray:
-    """Full states [T, E, nx] visited by the nominal LQR policy."""
+def rollout_states(
+    env_name: str, episodes: int, seed: int, policy: str, barrier: Barrier | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """States [T, E, nx] that ``policy`` visits and its own inputs there [T, E, nu].
+
+    With a ``barrier`` the policy runs behind the study's filter on it; its own inputs
+    are what the filter gets as u_ref.
+    """
     env = make_env(env_name, num_envs=episodes)
-    r = rollout(env, env.system.nominal, initial_states(env_name, episodes, seed), record=True)
-    return r.states[:-1].double().numpy()
+    x0 = initial_states(env_name, episodes, seed)
+    r = rollout(env, policy_factory(policy, barrier=barrier)(env), x0, record=True)
+    states = r.states[:-1]
+    reference = policy_factory(policy)(env)
+    u_ref = torch.stack([reference(x) for x in states])
+    return states.double().numpy(), u_ref.double().numpy()
 
 
 def benchmark(
@@ -197,6 +211,18 @@ def main(argv: list[str] | None = None) -> int:
         help=f"nearest obstacles with a CBF row (default {FilterConfig.max_constraints})",
     )
     parser.add_argument(
+        "--policy",
+        default="nominal",
+        help="policy whose rollouts give the states: nominal (default), expert or a "
+        "training run (PATH); its inputs are the filter's u_ref",
+    )
+    parser.add_argument(
+        "--filtered",
+        action="store_true",
+        help="roll the policy out behind the study's filter (FilterConfig's defaults), so "
+        "that the states are those of a study evaluation (AIRL + QP with --policy RUN)",
+    )
+    parser.add_argument(
         "--steps",
         type=int,
         default=None,
@@ -221,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     check_choice(args.env, ENV_NAMES, "env")
+    check_policy(args.policy, args.env)
     installed = available_backends()
     backends = args.backends or installed
     unknown = [b for b in backends if b not in installed]
@@ -237,8 +264,10 @@ def _run(args) -> int:
         barrier, _ = load_barrier(args.barrier, env=args.env)
     barrier = barrier.double()
     system = make_env(args.env).system
-    states = rollout_states(args.env, args.episodes, args.seed)[: args.steps]
-    u_ref = system.nominal(torch.from_numpy(states)).numpy()
+    states, u_ref = rollout_states(
+        args.env, args.episodes, args.seed, args.policy, barrier if args.filtered else None
+    )
+    states, u_ref = states[: args.steps], u_ref[: args.steps]
     progress = sys.stderr.isatty()
     filters = {
         name: SafetyFilter(

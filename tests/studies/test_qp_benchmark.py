@@ -66,3 +66,13 @@ def test_bad_input(barrier_path, extra, message, capsys, exit_code):
 def test_barrier_of_another_env(barrier_path, capsys):
     assert qp_benchmark.main(["--env", "racecar-16", "--barrier", str(barrier_path)]) == 2
     assert "trained on racecar-8" in capsys.readouterr().err
+
+
+def test_states_of_a_filtered_evaluation(barrier_path, tmp_path):
+    out, table = tmp_path / "r.csv", tmp_path / "t.tex"
+    args = ["--env", "racecar-8", "--barrier", str(barrier_path), "--episodes", "3"]
+    args += ["--policy", "expert", "--filtered", "--steps", "20", "--backends", "goldfarb-idnani"]
+    assert qp_benchmark.main([*args, "--out", str(out), "--table", str(table)]) == 0
+    rows = {r["backend"]: r for r in csv.DictReader(out.open())}
+    assert set(rows) == {"cvxpy", "goldfarb-idnani", "goldfarb-idnani + torch"}
+    assert all(float(r["max_dev"]) <= 1e-5 for r in rows.values())
