@@ -299,7 +299,13 @@ def _run(args) -> int:
     writer.writerows(rows)
     write_text_atomic(args.out, text.getvalue())
     write_table(rows, args.table, args.env, n_states)
-    print(f"{args.env}: {n_states} rollout states, median us per filtered state")
+    print_rows(rows, lie_rows, f"{args.env}: {n_states} rollout states")
+    return 0
+
+
+def print_rows(rows: list[dict], lie_rows: list[dict], title: str) -> None:
+    """The benchmark as plain text."""
+    print(f"{title}, median us per filtered state")
     print(
         f"{'configuration':30s} {'lie':>7s} {'build':>7s} {'solve':>8s} {'total':>8s} "
         f"{'vs cvxpy':>8s} {'max dev':>9s} {'<=1e-5':>7s} {'infeas.':>7s}"
@@ -313,7 +319,6 @@ def _run(args) -> int:
     print("Lie derivatives, median us per state:")
     for r in lie_rows:
         print(f"  {r['form']:52s} {r['us_per_state']:8.1f}")
-    return 0
 
 
 if __name__ == "__main__":
