@@ -200,12 +200,12 @@ def sample_episodes(
     min_travel = torch.full((n_obs + 1,), setting.min_obstacle_travel)
     min_travel[0] = setting.min_agent_travel
     earlier_or_self = torch.ones(n_obs + 1, n_obs + 1, dtype=torch.bool).triu()
-    # Only episodes with a body redrawn in the last round are checked again: the others
-    # are valid for good. The redrawn bodies, in episode-major order, are those of a check
-    # of every episode, so the draws (and the episodes of a seed) do not depend on it.
-    active = torch.arange(num)
+    # Only episodes with a body redrawn in the last round are checked again (kept apart,
+    # compacted every round): the others are valid for good. The redrawn bodies, in
+    # episode-major order, are those of a check of every episode, so the draws (and the
+    # episodes of a seed) do not depend on it.
+    active, s, g = torch.arange(num), start, goal
     while len(active):
-        s, g = start[active], goal[active]
         # a body too close to an earlier one is redrawn (random sequential addition)
         gap = (s[:, :, None] - s[:, None, :]).norm(dim=-1)
         gap = gap.masked_fill(earlier_or_self, math.inf)
@@ -214,17 +214,17 @@ def sample_episodes(
         )
         # the agent's goal must stay free: no obstacle may park on it
         bad[:, 1:] |= (g[:, 1:] - g[:, :1]).norm(dim=-1) < setting.clearance
-        active = active[bad.any(-1)]
-        bad = bad[bad.any(-1)]
+        retry = bad.any(-1)
+        valid = ~retry
+        start[active[valid]], goal[active[valid]] = s[valid], g[valid]
+        active, s, g, bad = active[retry], s[retry], g[retry], bad[retry]
         k = int(bad.sum())
         if k == 0:
             break
-        s, g = start[active], goal[active]
         s[bad] = uniform(k, d) * extent
         g[bad] = (s[bad] + (2 * uniform(k, d) - 1) * setting.goal_offset).clamp(
             torch.zeros(d), extent
         )
-        start[active], goal[active] = s, g
 
     body = torch.zeros(num, system.num_bodies, system.body_dim)
     body[..., robot.pos] = start
