@@ -16,6 +16,7 @@ QP build and solve.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass
 
@@ -41,9 +42,10 @@ class FilterConfig:
     alpha: float = 5.0
     """Class-K gain of alpha(h) = alpha h in 1/s: 5 is where the success the filter costs
     levels off (validation episodes, ``docs/experiments.md``)."""
-    qp_backend: str = "qpsolvers:daqp"
-    """QP backend: ``osqp``, ``cvxpy`` or ``qpsolvers:<solver>`` (daqp: the fastest in
-    BENCHMARKS.md)."""
+    qp_backend: str = "goldfarb-idnani"
+    """QP backend: ``goldfarb-idnani``, ``proxqp-batch``, ``osqp``, ``cvxpy`` or
+    ``qpsolvers:<solver>``; the vectorised dual active-set method is the fastest and
+    agrees with DAQP, the earlier default, on the study's states (docs/experiments.md)."""
     slack_weight: float = 1e3
     """rho, the weight of the squared slack; smaller is a softer filter (1e3 as cbfpy's
     barrier rows; at 1e4 OSQP stalls on the states that need a large slack)."""
@@ -53,10 +55,10 @@ class FilterConfig:
     distances on racecar-16)."""
     feasibility_tol: float = 1e-6
     """A state is feasible when its input meets every CBF row to within this."""
-    lie_derivatives: str = "casadi"
-    """How L_f h and L_g h are computed, both exact: ``casadi`` (the barrier embedded in
-    CasADi, one evaluation over all the batch's agent-obstacle pairs) or ``torch``
-    (autograd of the same network)."""
+    lie_derivatives: str = "torch"
+    """How L_f h and L_g h are computed, both exact: ``torch`` (autograd of the network,
+    the faster) or ``casadi`` (the barrier embedded in CasADi, one evaluation over all
+    the batch's agent-obstacle pairs; they agree to rounding)."""
     compiled: bool = False
     """Compile CasADi's Lie derivatives to C; off, as it is no faster than CasADi's
     virtual machine on these products (BENCHMARKS.md)."""
@@ -115,6 +117,9 @@ class SafetyFilter:
             compiled=compiled,
         )
         self.system, self.barrier = system, barrier
+        # the Lie derivatives see the weights as they are now, in double precision (as the
+        # CasADi embedding does); a copy, so that no parameter is created anew
+        self._barrier64 = copy.deepcopy(barrier).double().eval()
         self.alpha, self.slack_weight = float(alpha), float(slack_weight)
         self.feasibility_tol = feasibility_tol
         self.m = min(max_constraints or system.num_obstacles, system.num_obstacles)
@@ -154,7 +159,7 @@ class SafetyFilter:
         za = np.broadcast_to(z[:, :1], zo.shape)
         b, m, nb = zo.shape
         if self.config.lie_derivatives == "torch":
-            h, lfh, lgh = self.barrier.pair_lie_derivatives(
+            h, lfh, lgh = self._barrier64.pair_lie_derivatives(
                 torch.from_numpy(za.reshape(-1, nb)), torch.from_numpy(zo.reshape(-1, nb))
             )
             return h.numpy().reshape(b, m), lfh.numpy().reshape(b, m), lgh.numpy().reshape(b, m, -1)
@@ -240,7 +245,8 @@ class SafetyFilter:
         lets a policy be trained with the filter in the loop.
         """
         system, nb = self.system, self.system.body_dim
-        x, u_ref = x.double(), u_ref.double()
+        dtype = next(self.barrier.parameters()).dtype
+        x, u_ref = x.to(dtype), u_ref.to(dtype)
         # the pairs of the nearest obstacles, gathered from x so that the gradient reaches it
         near = np.ascontiguousarray(self.nearest(x.detach().numpy()))
         bodies = system.bodies(x)
@@ -253,14 +259,18 @@ class SafetyFilter:
         h, lfh, lgh = h.reshape(b, m), lfh.reshape(b, m), lgh.reshape(b, m, -1)
         scale = np.sqrt(np.diag(self._P))
         slack = torch.full((b, m, 1), -self._slack_scale, dtype=x.dtype)
-        cbf_a = torch.cat([-lgh, slack], dim=2) / torch.as_tensor(scale)
+        cbf_a = torch.cat([-lgh, slack], dim=2) / torch.as_tensor(scale, dtype=dtype)
         box_a, box_b = box_rows(self._lb, self._ub, scale)
-        rows = torch.cat([cbf_a, torch.as_tensor(box_a).expand(b, -1, -1)], dim=1)
-        rhs = torch.cat([lfh + self.alpha * h, torch.as_tensor(box_b).expand(b, -1)], dim=1)
+        rows = torch.cat([cbf_a, torch.as_tensor(box_a, dtype=dtype).expand(b, -1, -1)], dim=1)
+        rhs = torch.cat(
+            [lfh + self.alpha * h, torch.as_tensor(box_b, dtype=dtype).expand(b, -1)], dim=1
+        )
         norm = rows.norm(dim=2)
         rows, rhs = rows / norm[..., None], rhs / norm
         y0 = (
-            torch.cat([u_ref, torch.zeros(b, 1, dtype=x.dtype)], dim=1) * 2 / torch.as_tensor(scale)
+            torch.cat([u_ref, torch.zeros(b, 1, dtype=x.dtype)], dim=1)
+            * 2
+            / torch.as_tensor(scale, dtype=dtype)
         )
         _, active, found = project(
             y0.detach().numpy(), rows.detach().numpy(), rhs.detach().numpy(), 1e-12
@@ -268,7 +278,7 @@ class SafetyFilter:
         if not found.all():
             raise RuntimeError("the dual active-set method failed on a filter QP")
         y = active_set_solution(y0, rows, rhs, active)
-        return (y / torch.as_tensor(scale))[:, : system.nu]
+        return (y / torch.as_tensor(scale, dtype=dtype))[:, : system.nu]
 
 
 def _as_array(a, name: str) -> np.ndarray:
