@@ -160,7 +160,8 @@ class SafetyFilter:
         b, m, nb = zo.shape
         if self.config.lie_derivatives == "torch":
             h, lfh, lgh = self._barrier64.pair_lie_derivatives(
-                torch.from_numpy(za.reshape(-1, nb)), torch.from_numpy(zo.reshape(-1, nb))
+                torch.from_numpy(np.ascontiguousarray(za.reshape(-1, nb))),
+                torch.from_numpy(np.ascontiguousarray(zo.reshape(-1, nb))),
             )
             return h.numpy().reshape(b, m), lfh.numpy().reshape(b, m), lgh.numpy().reshape(b, m, -1)
         pairs = b * m

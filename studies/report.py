@@ -330,9 +330,10 @@ def reproduce(nodes, cache: Path, settings) -> str:
         "reproduced from the study's cache by:",
         "",
     ]
-    for n in nodes:
-        if n.seed != first or n.kind not in LABELS:
-            continue
+    order = {kind: i for i, kind in enumerate(LABELS)}
+    envs = list(dict.fromkeys(n.env for n in nodes))
+    shown = [n for n in nodes if n.seed == first and n.kind in LABELS]
+    for n in sorted(shown, key=lambda n: (envs.index(n.env), order[n.kind])):
         common = f"--env {n.env} --episodes {settings.episodes} --seed {settings.eval_seed}"
         if n.kind == "airl+qp":
             deps = n.dep_folders(cache)
