@@ -120,7 +120,13 @@ def lie_variants(system, barrier, states: np.ndarray, max_constraints: int) -> l
             forms[f"{method} per state ({tag}), all {system.num_obstacles}"] = lambda x, fn=fn: (
                 evaluate_batch(fn, x)
             )
-        flt = SafetyFilter(system, barrier, max_constraints=max_constraints, compiled=compiled)
+        flt = SafetyFilter(
+            system,
+            barrier,
+            max_constraints=max_constraints,
+            lie_derivatives="casadi",
+            compiled=compiled,
+        )
         forms[f"filter, batched ({tag}), nearest {flt.m}"] = flt.lie_derivatives
     flt = SafetyFilter(system, barrier, max_constraints=max_constraints)
     per_state = pairs_lie_function(system, barrier, flt.m)
