@@ -1,8 +1,10 @@
 """Batches of QPs of one shape, the form in which the safety filter hands them to a backend.
 
-A backend solves a :class:`BatchProblem` with ``solve_batch``; those that solve one QP at
-a time get it from :class:`PerProblem`, which solves the problems in order (each index
-is its own warm-start sequence, an episode of the filter).
+A backend solves a :class:`BatchProblem` with ``solve_batch`` and one problem with
+``solve``. Those that solve one QP at a time get ``solve_batch`` from :class:`PerProblem`,
+which solves the problems in order (each index is its own warm-start sequence, an
+episode of the filter); those that take the whole batch get ``solve`` from
+:class:`WholeBatch`, as a batch of one.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from qpsolvers import Problem
+from qpsolvers import Problem, Solution
 
 
 @dataclass
@@ -30,6 +32,12 @@ class BatchProblem:
 
     def __len__(self) -> int:
         return self.q.shape[0]
+
+    @classmethod
+    def of(cls, problem: Problem) -> BatchProblem:
+        """A batch of the one ``problem``."""
+        return cls(P=problem.P, q=problem.q[None], G=problem.G[None], h=problem.h[None],
+                   lb=problem.lb, ub=problem.ub)  # fmt: skip
 
     def problem(self, i: int) -> Problem:
         """Problem ``i`` on its own, as qpsolvers states it."""
@@ -61,3 +69,12 @@ class PerProblem:
             sol = self.solve(batch.problem(i), key=i)
             x[i], found[i] = sol.x, sol.found
         return BatchSolution(x=x, found=found)
+
+
+class WholeBatch:
+    """``solve`` for backends whose ``solve_batch`` takes the whole batch at once."""
+
+    def solve(self, problem: Problem, key: int = 0) -> Solution:
+        """Solve one problem, as a batch of one (``key``: no warm start to keep)."""
+        sol = self.solve_batch(BatchProblem.of(problem))
+        return Solution(problem=problem, found=bool(sol.found[0]), x=sol.x[0])

@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from qpsolvers import Problem, Solution
 
-from solvers.qp.batch import BatchProblem, BatchSolution
+from solvers.qp.batch import BatchProblem, BatchSolution, WholeBatch
 
 
-class GoldfarbIdnaniBackend:
+class GoldfarbIdnaniBackend(WholeBatch):
     """The vectorised dual active-set method of the module docstring (diagonal P only).
 
     Parameters
@@ -44,19 +43,6 @@ class GoldfarbIdnaniBackend:
 
     def __init__(self, *, num_vars: int = 0, num_constraints: int = 0, tol: float = 1e-12):
         self.tol = tol
-
-    def solve(self, problem: Problem, key: int = 0) -> Solution:
-        """Solve one problem (a batch of one)."""
-        batch = BatchProblem(
-            P=problem.P,
-            q=problem.q[None],
-            G=problem.G[None],
-            h=problem.h[None],
-            lb=problem.lb,
-            ub=problem.ub,
-        )
-        sol = self.solve_batch(batch)
-        return Solution(problem=problem, found=bool(sol.found[0]), x=sol.x[0])
 
     def solve_batch(self, batch: BatchProblem) -> BatchSolution:
         """Solve every problem of the batch; ``active`` holds the active rows."""

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 from proxsuite import proxqp
-from qpsolvers import Problem, Solution
 
-from solvers.qp.batch import BatchProblem, BatchSolution
+from solvers.qp.batch import BatchProblem, BatchSolution, WholeBatch
 
 _INFINITY = 1e20
 """ProxQP's stand-in for an infinite bound."""
 
 
-class ProxQPBatchBackend:
+class ProxQPBatchBackend(WholeBatch):
     """One ProxQP model per problem, solved in C++ on ``threads`` OpenMP threads.
 
     The box enters as rows of C (the models are built without ProxQP's box option, which
@@ -23,13 +22,6 @@ class ProxQPBatchBackend:
 
     def __init__(self, *, num_vars: int, num_constraints: int, threads: int = 1) -> None:
         self.n, self.m, self.threads = num_vars, num_constraints, threads
-
-    def solve(self, problem: Problem, key: int = 0) -> Solution:
-        """Solve one problem (a batch of one)."""
-        batch = BatchProblem(problem.P, problem.q[None], problem.G[None], problem.h[None],
-                             problem.lb, problem.ub)  # fmt: skip
-        sol = self.solve_batch(batch)
-        return Solution(problem=problem, found=bool(sol.found[0]), x=sol.x[0])
 
     def solve_batch(self, batch: BatchProblem) -> BatchSolution:
         """Build the batch's models, solve them in parallel, read the solutions back."""
