@@ -34,6 +34,13 @@ def torch_steps_per_second(env: BatchedEnv, steps: int) -> float:
     return steps * env.num_envs / (time.perf_counter() - t0)
 
 
+def reset_seconds(env: BatchedEnv) -> float:
+    """Seconds of one ``reset`` of the env's B episodes (drawing them included)."""
+    t0 = time.perf_counter()
+    env.reset(seed=2)
+    return time.perf_counter() - t0
+
+
 def torch_episodes_per_second(env: BatchedEnv) -> float:
     """Agent-steps per second of full episodes: ``reset`` of B episodes, then the horizon."""
     gen = torch.Generator().manual_seed(0)
@@ -162,6 +169,9 @@ def _run(args) -> int:
             row[f"torch_B{b}_episodes"] = statistics.median(
                 torch_episodes_per_second(env) for _ in range(args.repeats)
             )
+            row[f"reset_B{b}_ms"] = 1e3 * statistics.median(
+                reset_seconds(env) for _ in range(args.repeats)
+            )
         rows.append(row)
         if not args.json:
             for kind, suffix, ref in (
@@ -174,6 +184,12 @@ def _run(args) -> int:
                     for b in args.batch_sizes
                 )
                 print(f"{name:11s} {kind:8s} numpy loop: {ref:.3g}  torch {cells}  agent-steps/s")
+            resets = "  ".join(
+                f"B={b}: {row[f'reset_B{b}_ms']:.1f} ms "
+                f"({row[f'reset_B{b}_ms'] * 1e-3 * row[f'torch_B{b}'] / b:.0f} steps)"
+                for b in args.batch_sizes
+            )
+            print(f"{name:11s} reset    {resets}")
     if args.json:
         print(json.dumps(rows))
     return 0

@@ -10,6 +10,7 @@ def test_small_run(capsys):
     assert env_benchmark.main([*args, "--json"]) == 0
     (row,) = json.loads(capsys.readouterr().out)
     keys = {"numpy_loop", "numpy_loop_episodes", "torch_B1", "torch_B4", "torch_B4_episodes"}
+    keys |= {"reset_B1_ms", "reset_B4_ms"}
     assert row["env"] == "racecar-8" and keys <= set(row)
     assert all(v > 0 for k, v in row.items() if k != "env")
 
