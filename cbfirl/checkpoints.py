@@ -23,7 +23,9 @@ from cbfirl.nets import GaussianPolicy
 KIND = "policy"
 """The kind of a training run's checkpoint."""
 RUN_KEYS = ("method", "env", "seed", "profile")
-"""What names a run; a resumed run must match its checkpoint in these."""
+"""What names a run, kept at the top level of its checkpoint."""
+MODULES = ("policy", "value", "disc", "policy_opt", "value_opt", "disc_opt")
+"""The fields of :class:`cbfirl.airl.Agent` saved by their state dicts."""
 
 
 def load_run(path: Path) -> dict:
@@ -59,26 +61,14 @@ def save_run(
 
 def agent_state(agent: Agent) -> dict:
     """The state dicts of everything AIRL trains, its iteration and its replay."""
-    return {
-        "policy": agent.policy.state_dict(),
-        "value": agent.value.state_dict(),
-        "disc": agent.disc.state_dict(),
-        "policy_opt": agent.policy_opt.state_dict(),
-        "value_opt": agent.value_opt.state_dict(),
-        "disc_opt": agent.disc_opt.state_dict(),
-        "iteration": agent.iteration,
-        "replay": agent.replay,
-    }
+    states = {name: getattr(agent, name).state_dict() for name in MODULES}
+    return {**states, "iteration": agent.iteration, "replay": agent.replay}
 
 
 def restore_agent(agent: Agent, ckpt: dict) -> None:
     """Load a checkpoint's networks, optimisers, iteration and replay into ``agent``."""
-    agent.policy.load_state_dict(ckpt["policy"])
-    agent.value.load_state_dict(ckpt["value"])
-    agent.disc.load_state_dict(ckpt["disc"])
-    agent.policy_opt.load_state_dict(ckpt["policy_opt"])
-    agent.value_opt.load_state_dict(ckpt["value_opt"])
-    agent.disc_opt.load_state_dict(ckpt["disc_opt"])
+    for name in MODULES:
+        getattr(agent, name).load_state_dict(ckpt[name])
     agent.iteration = ckpt["iteration"]
     agent.replay = list(ckpt["replay"])
 

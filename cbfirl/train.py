@@ -150,7 +150,11 @@ def train(run: Run, *, resume: bool = False, progress: bool = False, every: int 
 
 
 def _start(t: _Training, progress: bool) -> int:
-    """A fresh run: AIRL's behaviour-cloning warm start, or CBFIRL's AIRL run and barrier."""
+    """Start a fresh run; returns its first stage iteration, 0.
+
+    AIRL starts with its behaviour-cloning warm start, CBFIRL from its AIRL run, with
+    its barrier.
+    """
     run = t.run
     (run.out / "metrics.jsonl").write_text("")
     if run.method == "airl":

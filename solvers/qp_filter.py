@@ -91,6 +91,10 @@ class SafetyFilter:
     alpha, backend, slack_weight, max_constraints, feasibility_tol, lie_derivatives, compiled
         As the fields of :class:`FilterConfig` (``backend`` is its ``qp_backend``),
         whose defaults they take.
+
+    The filter uses the barrier's weights as they are when it is built (torch Lie
+    derivatives) or first filters a batch of a size (CasADi); :meth:`differentiable`
+    uses the live barrier, so that its parameters receive gradients.
     """
 
     def __init__(
