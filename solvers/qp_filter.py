@@ -49,6 +49,9 @@ class FilterConfig:
     slack_weight: float = 1e3
     """rho, the weight of the squared slack; smaller is a softer filter (1e3 as cbfpy's
     barrier rows; at 1e4 OSQP stalls on the states that need a large slack)."""
+    qp_threads: int = 1
+    """Threads of a backend that solves its batch in parallel (``proxqp-batch``); one, as
+    every study runs one process per core."""
     max_constraints: int | None = 8
     """Nearest obstacles that get a CBF row (none: all). Within one step only the
     nearest can reach the boundary of the safe set (8 lie within several braking
@@ -64,7 +67,7 @@ class FilterConfig:
     virtual machine on these products (BENCHMARKS.md)."""
 
     def __post_init__(self) -> None:
-        require(self, positive=("alpha", "slack_weight", "feasibility_tol"))
+        require(self, positive=("alpha", "slack_weight", "feasibility_tol", "qp_threads"))
         if self.max_constraints is not None:
             require(self, positive=("max_constraints",))
         if self.lie_derivatives not in LIE_DERIVATIVES:
@@ -88,7 +91,8 @@ class SafetyFilter:
         The full system.
     barrier
         The (trained) barrier h_w.
-    alpha, backend, slack_weight, max_constraints, feasibility_tol, lie_derivatives, compiled
+    alpha, backend, slack_weight, qp_threads, max_constraints, feasibility_tol, lie_derivatives,
+    compiled
         As the fields of :class:`FilterConfig` (``backend`` is its ``qp_backend``),
         whose defaults they take.
 
@@ -105,6 +109,7 @@ class SafetyFilter:
         alpha: float = FilterConfig.alpha,
         backend: str = FilterConfig.qp_backend,
         slack_weight: float = FilterConfig.slack_weight,
+        qp_threads: int = FilterConfig.qp_threads,
         max_constraints: int | None = FilterConfig.max_constraints,
         feasibility_tol: float = FilterConfig.feasibility_tol,
         lie_derivatives: str = FilterConfig.lie_derivatives,
@@ -115,6 +120,7 @@ class SafetyFilter:
             alpha=alpha,
             qp_backend=backend,
             slack_weight=slack_weight,
+            qp_threads=qp_threads,
             max_constraints=max_constraints,
             feasibility_tol=feasibility_tol,
             lie_derivatives=lie_derivatives,
@@ -128,7 +134,9 @@ class SafetyFilter:
         self.feasibility_tol = feasibility_tol
         self.m = min(max_constraints or system.num_obstacles, system.num_obstacles)
         self.backend_name = backend
-        self.backend = make_backend(backend, num_vars=system.nu + 1, num_constraints=self.m)
+        self.backend = make_backend(
+            backend, num_vars=system.nu + 1, num_constraints=self.m, threads=qp_threads
+        )
         self._lie_functions: dict[int, ca.Function] = {}
         nu = system.nu
         # the slack enters scaled, s = sqrt(rho) delta, so that P = 2 I: the same QP, far

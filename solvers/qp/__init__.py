@@ -65,14 +65,21 @@ def available_backends() -> list[str]:
     return ["osqp", "cvxpy", *BATCH_BACKENDS] + [f"qpsolvers:{s}" for s in installed_qpsolvers()]
 
 
-def make_backend(name: str, *, num_vars: int, num_constraints: int) -> Backend:
-    """Build the backend ``name`` for QPs with the given numbers of variables and rows."""
+def make_backend(name: str, *, num_vars: int, num_constraints: int, threads: int = 1) -> Backend:
+    """Build the backend ``name`` for QPs with the given numbers of variables and rows.
+
+    ``threads``: the OpenMP threads of ``proxqp-batch`` (the others run on one).
+    """
     if name == "osqp":
         return OSQPBackend(num_vars=num_vars, num_constraints=num_constraints)
     if name == "cvxpy":
         return CvxpyBackend(num_vars=num_vars, num_constraints=num_constraints)
-    if name in BATCH_BACKENDS:
-        return BATCH_BACKENDS[name](num_vars=num_vars, num_constraints=num_constraints)
+    if name == "proxqp-batch":
+        return ProxQPBatchBackend(
+            num_vars=num_vars, num_constraints=num_constraints, threads=threads
+        )
+    if name == "goldfarb-idnani":
+        return GoldfarbIdnaniBackend(num_vars=num_vars, num_constraints=num_constraints)
     if name.startswith("qpsolvers:") and name.split(":", 1)[1] in installed_qpsolvers():
         return QpsolversBackend(solver=name.split(":", 1)[1])
     raise ValueError(f"unknown QP backend {name!r}; installed: {', '.join(available_backends())}")

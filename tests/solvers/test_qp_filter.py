@@ -199,3 +199,12 @@ def test_differentiable_filter_gradients_match_finite_differences(trained_scene)
         weight[0, 0] += eps
     assert grad != 0.0
     assert grad == pytest.approx((up - down) / (2 * eps), rel=1e-4, abs=1e-7)
+
+
+def test_proxqp_batch_threads_change_nothing_but_speed(scene):
+    env, barrier, x, u_ref = scene
+    one, _ = SafetyFilter(env.system, barrier, backend="proxqp-batch", qp_threads=1)(x, u_ref)
+    two, _ = SafetyFilter(env.system, barrier, backend="proxqp-batch", qp_threads=2)(x, u_ref)
+    np.testing.assert_allclose(one, two, atol=1e-9)
+    with pytest.raises(ValueError, match="qp_threads must be positive"):
+        SafetyFilter(env.system, barrier, qp_threads=0)
