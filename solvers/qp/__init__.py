@@ -37,7 +37,7 @@ __all__ = [
     "make_backend",
 ]
 
-BATCH_BACKENDS = {"goldfarb-idnani": GoldfarbIdnaniBackend, "proxqp-batch": ProxQPBatchBackend}
+BATCH_BACKENDS = (GoldfarbIdnaniBackend.name, ProxQPBatchBackend.name)
 """The backends that solve a whole batch in one call."""
 
 
@@ -74,11 +74,11 @@ def make_backend(name: str, *, num_vars: int, num_constraints: int, threads: int
         return OSQPBackend(num_vars=num_vars, num_constraints=num_constraints)
     if name == "cvxpy":
         return CvxpyBackend(num_vars=num_vars, num_constraints=num_constraints)
-    if name == "proxqp-batch":
+    if name == ProxQPBatchBackend.name:
         return ProxQPBatchBackend(
             num_vars=num_vars, num_constraints=num_constraints, threads=threads
         )
-    if name == "goldfarb-idnani":
+    if name == GoldfarbIdnaniBackend.name:
         return GoldfarbIdnaniBackend(num_vars=num_vars, num_constraints=num_constraints)
     if name.startswith("qpsolvers:") and name.split(":", 1)[1] in installed_qpsolvers():
         return QpsolversBackend(solver=name.split(":", 1)[1])
