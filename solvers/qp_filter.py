@@ -172,10 +172,10 @@ class SafetyFilter:
         b, m, nb = zo.shape
         if self.config.lie_derivatives == "torch":
             h, lfh, lgh = self._barrier64.pair_lie_derivatives(
-                torch.from_numpy(np.ascontiguousarray(za.reshape(-1, nb))),
-                torch.from_numpy(np.ascontiguousarray(zo.reshape(-1, nb))),
+                torch.tensor(za.reshape(-1, nb)), torch.tensor(zo.reshape(-1, nb))
             )
-            return h.numpy().reshape(b, m), lfh.numpy().reshape(b, m), lgh.numpy().reshape(b, m, -1)
+            nu = self.system.nu
+            return h.numpy().reshape(b, m), lfh.numpy().reshape(b, m), lgh.numpy().reshape(b, m, nu)
         pairs = b * m
         if pairs not in self._lie_functions:
             # one function over all pairs of the batch: each layer is one matrix product
@@ -242,7 +242,11 @@ class SafetyFilter:
             "build_s": t2 - t1,
             "solve_s": time.perf_counter() - t2,
         }
-        return (torch.as_tensor(u, dtype=u_ref.dtype) if as_torch else u), info
+        if not as_torch:
+            return u, info
+        # a float input comes back in its precision, any other as torch's default float
+        dtype = u_ref.dtype if u_ref.is_floating_point() else torch.get_default_dtype()
+        return torch.as_tensor(u, dtype=dtype), info
 
     def differentiable(self, x: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
         """The filtered input [B, nu] as a torch function of u_ref, x and the barrier.

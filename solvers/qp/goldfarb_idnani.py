@@ -51,7 +51,9 @@ class GoldfarbIdnaniBackend(WholeBatch):
             raise ValueError("the goldfarb-idnani backend takes a positive diagonal P only")
         scale = np.sqrt(p_diag)
         a, b = _rows(batch, scale)
+        # a zero row stays zero: satisfied, or (b < 0) it proves the problem infeasible
         norm = np.linalg.norm(a, axis=2)
+        norm = np.where(norm > 0, norm, 1.0)
         a, b = a / norm[..., None], b / norm
         y, active, found = project(-batch.q / scale, a, b, self.tol)
         return BatchSolution(x=y / scale, found=found, active=active)

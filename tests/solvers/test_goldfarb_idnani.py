@@ -64,3 +64,13 @@ def test_only_a_positive_diagonal_p():
     batch.P = np.array([[2.0, 0.5, 0], [0.5, 2.0, 0], [0, 0, 2.0]])
     with pytest.raises(ValueError, match="positive diagonal P"):
         GoldfarbIdnaniBackend().solve_batch(batch)
+
+
+def test_zero_rows_are_satisfied_or_infeasible():
+    g = np.array([[0.0, 0.0], [1.0, 0.0]])
+    qp = Problem(P=np.eye(2), q=np.zeros(2), G=g, h=np.array([1.0, 1.0]), lb=-np.ones(2),
+                 ub=np.ones(2))  # fmt: skip
+    sol = GoldfarbIdnaniBackend().solve(qp)
+    assert sol.found and np.allclose(sol.x, 0.0)
+    qp.h = np.array([-1.0, 1.0])  # 0 <= -1
+    assert not GoldfarbIdnaniBackend().solve(qp).found

@@ -208,3 +208,12 @@ def test_proxqp_batch_threads_change_nothing_but_speed(scene):
     np.testing.assert_allclose(one, two, atol=1e-9)
     with pytest.raises(ValueError, match="qp_threads must be positive"):
         SafetyFilter(env.system, barrier, qp_threads=0)
+
+
+def test_an_empty_batch_and_integer_inputs(scene):
+    env, barrier, x, u_ref = scene
+    flt = SafetyFilter(env.system, barrier)
+    u, info = flt(x[:0], u_ref[:0])
+    assert u.shape == (0, env.system.nu) and info["feasible"].shape == (0,)
+    u, _ = flt(torch.from_numpy(x[:3]), torch.zeros(3, env.system.nu, dtype=torch.long))
+    assert u.dtype == torch.get_default_dtype()  # never truncated to integers
