@@ -2,10 +2,11 @@ r"""The ablation study of the paper's Table 1: AIRL, CBFIRL and AIRL + QP filter
 
 For every env and training seed: AIRL is trained, CBFIRL is trained from that AIRL run,
 and the AIRL policy is wrapped in the QP safety filter on the same learned barrier (one
-barrier per env, the one CBFIRL's derivative loss uses). A control, ``cbfirl-w0``, trains
-the same AIRL run on for CBFIRL's iterations with w = 0, so that the effect of the
-derivative loss is told apart from that of the extra training. Every method is evaluated
-on the same episodes (evaluation seed 0). The grid and its cache are those of
+barrier per env, the one CBFIRL's derivative loss uses); so is the CBFIRL policy
+(``cbfirl+qp``: does a policy trained on the barrier need the filter less?). A control,
+``cbfirl-w0``, trains the same AIRL run on for CBFIRL's iterations with w = 0, so that
+the effect of the derivative loss is told apart from that of the extra training. Every
+method is evaluated on the same episodes (evaluation seed 0). The grid and its cache are those of
 :mod:`studies.grid`: an interrupted study resumes where it stopped and a finished one
 only re-renders.
 
@@ -41,6 +42,7 @@ from studies.grid import (
     stop,
     study_cache,
     study_from_args,
+    with_prerequisites,
 )
 
 
@@ -58,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--methods",
         default=None,
-        help=f"comma-separated subset of {','.join(METHODS)} (default all; airl always runs)",
+        help=f"comma-separated subset of {','.join(METHODS)} (default all; airl always runs, "
+        "and the run a filtered method filters)",
     )
     parser.add_argument(
         "--jobs",
@@ -95,8 +98,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     profile, envs, seeds = study_from_args(args)
-    chosen = choose(args.methods, METHODS, "method")
-    methods = [m for m in METHODS if m == "airl" or m in chosen]  # the others start from AIRL
+    methods = with_prerequisites(choose(args.methods, METHODS, "method"))
     if args.jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     out = args.out if args.out is not None else ROOT / profile.out

@@ -8,8 +8,8 @@ resumes where it stopped and a finished one only re-renders. :func:`run_grid` ru
 is missing, on local processes (one torch thread each) or a dask.distributed cluster.
 The ablation grid::
 
-    data(env) -> barrier(env) ---------------+--> cbfirl(env, seed), cbfirl-w0(env, seed)
-         \--> airl(env, seed) ---------------+--> airl+qp(env, seed)
+    data(env) -> barrier(env) ---------------+--> cbfirl(env, seed) --> cbfirl+qp(env, seed)
+         \--> airl(env, seed) ---------------+--> cbfirl-w0(env, seed), airl+qp(env, seed)
 """
 
 from __future__ import annotations
@@ -45,9 +45,17 @@ from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.qp_filter import FilterConfig
 
-METHODS = ("airl", "cbfirl-w0", "cbfirl", "airl+qp")
-LABELS = {"airl": "AIRL", "cbfirl-w0": "CBFIRL w=0", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP"}
+METHODS = ("airl", "cbfirl-w0", "cbfirl", "airl+qp", "cbfirl+qp")
+LABELS = {
+    "airl": "AIRL",
+    "cbfirl-w0": "CBFIRL w=0",
+    "cbfirl": "CBFIRL",
+    "airl+qp": "AIRL+QP",
+    "cbfirl+qp": "CBFIRL+QP",
+}
 """How tables and figures name each method."""
+FILTERED = {"airl+qp": "airl", "cbfirl+qp": "cbfirl"}
+"""The filtered methods, and the method whose run's policy each puts behind the filter."""
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root: the default output folder of the paper profile."""
 
@@ -87,7 +95,15 @@ PROFILES = {
 
 # Rough single-thread seconds of each node in the paper profile (measured), to weigh the
 # progress bar so its ETA means something; only their ratios matter.
-COST = {"data": 5, "barrier": 40, "airl": 110, "cbfirl": 85, "cbfirl-w0": 40, "airl+qp": 15}
+COST = {
+    "data": 5,
+    "barrier": 40,
+    "airl": 110,
+    "cbfirl": 85,
+    "cbfirl-w0": 40,
+    "airl+qp": 2,
+    "cbfirl+qp": 2,
+}
 
 
 @dataclass(frozen=True)
@@ -135,7 +151,11 @@ def study_cache() -> Path:
 def build_grid(
     profile: StudyProfile, envs: list[str], methods: list[str], seeds: list[int]
 ) -> list[Node]:
-    """The nodes of the study; AIRL runs first (the longest), then what needs them."""
+    """The nodes of the study; AIRL runs first (the longest), then what needs them.
+
+    ``methods`` is completed by :func:`with_prerequisites`.
+    """
+    methods = with_prerequisites(methods)
     train = TRAIN_PROFILES[profile.train_profile]
     base = {"train_profile": profile.train_profile}
     evaluation = {**base, "episodes": profile.episodes, "eval_seed": profile.eval_seed}
@@ -150,15 +170,24 @@ def build_grid(
             cfg = {**evaluation, "airl": asdict(train.airl)}
             airl = Node("airl", env, seed, config=cfg, deps=(data,))
             airls.append(airl)
+            runs = {"airl": airl}
             stages = {"cbfirl-w0": replace(train.cbfirl, weight=0.0), "cbfirl": train.cbfirl}
             for kind, stage in stages.items():
                 if kind in methods:
                     cfg = {**evaluation, "cbfirl": asdict(stage)}
-                    after.append(Node(kind, env, seed, config=cfg, deps=(airl, barrier)))
-            if "airl+qp" in methods:
-                cfg = {**evaluation, "filter": asdict(profile.filter)}
-                after.append(Node("airl+qp", env, seed, config=cfg, deps=(airl, barrier)))
+                    runs[kind] = Node(kind, env, seed, config=cfg, deps=(airl, barrier))
+                    after.append(runs[kind])
+            for kind, policy in FILTERED.items():
+                if kind in methods:
+                    cfg = {**evaluation, "filter": asdict(profile.filter)}
+                    after.append(Node(kind, env, seed, config=cfg, deps=(runs[policy], barrier)))
     return roots + airls + after
+
+
+def with_prerequisites(methods: list[str]) -> list[str]:
+    """``methods`` with the runs they start from (AIRL always, a filtered method's run)."""
+    needed = {"airl", *methods, *(FILTERED[m] for m in methods if m in FILTERED)}
+    return [m for m in METHODS if m in needed]
 
 
 METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
@@ -207,10 +236,11 @@ def execute(node: Node, cache: Path) -> dict:
 
 
 def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
-    """AIRL + QP filter: the AIRL policy's inputs filtered on the env's barrier."""
+    """A filtered method: its run's policy's inputs filtered on the env's barrier."""
     barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+    run = deps[FILTERED[node.kind]]
     make = policy_factory(
-        str(deps["airl"]), barrier=barrier, filter_config=FilterConfig(**node.config["filter"])
+        str(run), barrier=barrier, filter_config=FilterConfig(**node.config["filter"])
     )
     m, outcomes = evaluate_episodes(
         node.env, make, episodes=node.config["episodes"], seed=node.config["eval_seed"]

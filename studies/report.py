@@ -33,7 +33,7 @@ from cbfirl.io import versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.qp_filter import FilterConfig
-from studies.grid import LABELS, ROOT
+from studies.grid import FILTERED, LABELS, ROOT
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
@@ -335,10 +335,10 @@ def reproduce(nodes, cache: Path, settings) -> str:
     shown = [n for n in nodes if n.seed == first and n.kind in LABELS]
     for n in sorted(shown, key=lambda n: (envs.index(n.env), order[n.kind])):
         common = f"--env {n.env} --episodes {settings.episodes} --seed {settings.eval_seed}"
-        if n.kind == "airl+qp":
+        if n.kind in FILTERED:
             deps = n.dep_folders(cache)
             policy = (
-                f"--policy {deps['airl']} --filter qp --barrier "
+                f"--policy {deps[FILTERED[n.kind]]} --filter qp --barrier "
                 f"{deps['barrier'] / 'barrier.pt'}{filter_flags}"
             )
         else:
@@ -379,6 +379,8 @@ def write_outputs(
             " CBFIRL w=0: the control that trains AIRL on for CBFIRL's iterations without "
             "the derivative loss."
         )
+    if "cbfirl+qp" in methods:
+        ci_caption += " CBFIRL+QP: the CBFIRL policy behind the same QP filter."
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )

@@ -33,14 +33,15 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
         assert (out / "paper/figures" / f"{name}.png").exists()
     rows = (out / "results/ablation.csv").read_text().splitlines()
     assert rows[0].startswith("env,method,seed,success_rate")
-    assert [r.split(",")[1] for r in rows[1:]] == ["airl", "cbfirl-w0", "cbfirl", "airl+qp"]
+    methods = ["airl", "cbfirl-w0", "cbfirl", "airl+qp", "cbfirl+qp"]
+    assert [r.split(",")[1] for r in rows[1:]] == methods
     # Table 1 is the paper's (and the filter's); the w = 0 control is in the others
     assert "w=0" not in (out / "paper/tables/ablation.tex").read_text()
     assert "CBFIRL w=0" in (out / "paper/tables/ablation_ci.tex").read_text()
     meta = json.loads((out / "results/ablation.json").read_text())
     assert meta["profile"] == "tiny" and len(meta["git_commit"]) in (40, 7)
     assert {"torch", "casadi", "qpsolvers"} <= set(meta["versions"])
-    assert meta["runs_executed_now"] == 6  # data, barrier, airl, cbfirl-w0, cbfirl, airl+qp
+    assert meta["runs_executed_now"] == 7  # data, barrier and the five methods
     assert "AIRL+QP" in capsys.readouterr().out  # the terminal table
 
     # a finished study only re-renders: nothing may run again

@@ -54,7 +54,7 @@ def test_filter_settings_change_only_the_filtered_runs_keys():
     )
     b = build_grid(softer, ["racecar-8"], list(grid.METHODS), [1])
     for x, y in zip(a, b, strict=True):
-        assert (x.key == y.key) == (x.kind != "airl+qp"), x.kind
+        assert (x.key == y.key) == (x.kind not in grid.FILTERED), x.kind
 
 
 def test_study_flags_set_the_profile():
@@ -78,3 +78,12 @@ def test_parse_seeds(text, seeds):
 def test_parse_seeds_rejects(text):
     with pytest.raises(UsageError, match="--seeds"):
         grid.parse_seeds(text)
+
+
+def test_a_filtered_method_brings_the_run_it_filters():
+    assert grid.with_prerequisites(["cbfirl+qp"]) == ["airl", "cbfirl", "cbfirl+qp"]
+    nodes = build_grid(TINY, ["racecar-8"], ["cbfirl+qp"], [1])
+    kinds = {n.kind: n for n in nodes}
+    assert set(kinds) == {"data", "barrier", "airl", "cbfirl", "cbfirl+qp"}
+    assert {d.kind for d in kinds["cbfirl+qp"].deps} == {"cbfirl", "barrier"}
+    assert kinds["cbfirl"] in kinds["cbfirl+qp"].deps
