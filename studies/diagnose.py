@@ -1,7 +1,8 @@
 """Diagnostics of a finished ablation study: how the filter fails, and what precedes a contact.
 
-**How AIRL + QP misses goals that AIRL reaches.** Every such episode is replayed and its
-end classified:
+**How a filtered method misses goals that its policy alone reaches** (AIRL + QP against
+AIRL, CBFIRL + QP against CBFIRL). Every such episode is replayed and its end
+classified:
 
 - ``deadlock``: the agent is at rest and the filter is holding it there (|u - u_ref| is
   large at the last step): the policy pushes into an obstacle and the active barrier rows
@@ -32,7 +33,15 @@ from cbfirl.cli import Parser, UsageError, guarded
 from cbfirl.envs import make_env, squared_distances
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import initial_states, rollout
-from studies.grid import add_study_arguments, build_grid, load_result, study_cache, study_from_args
+from studies.grid import (
+    FILTERED,
+    LABELS,
+    add_study_arguments,
+    build_grid,
+    load_result,
+    study_cache,
+    study_from_args,
+)
 
 AT_REST = 0.02
 """Speed below which the agent counts as at rest (map units per second)."""
@@ -49,15 +58,19 @@ def classify(speed: float, intervention: float) -> str:
 
 
 def failures(node, cache, settings, barrier) -> dict[str, int]:
-    """Counts of each kind over the episodes AIRL reaches and AIRL + QP (``node``) misses."""
-    airl = next(d for d in node.deps if d.kind == "airl")
-    reached = torch.tensor(load_result(airl, cache)["per_episode"]["success"], dtype=bool)
+    """Counts of each kind over the episodes a filtered method (``node``) misses.
+
+    Only the episodes that the run it filters reaches count (AIRL's for AIRL + QP,
+    CBFIRL's for CBFIRL + QP).
+    """
+    run = next(d for d in node.deps if d.kind == FILTERED[node.kind])
+    reached = torch.tensor(load_result(run, cache)["per_episode"]["success"], dtype=bool)
     missed = ~torch.tensor(load_result(node, cache)["per_episode"]["success"], dtype=bool)
     episodes = (reached & missed).nonzero().flatten()
     counts = dict.fromkeys(KINDS, 0)
     if not len(episodes):
         return counts
-    make = policy_factory(str(airl.folder(cache)), barrier=barrier, filter_config=settings.filter)
+    make = policy_factory(str(run.folder(cache)), barrier=barrier, filter_config=settings.filter)
     x0 = initial_states(node.env, settings.episodes, settings.eval_seed)[episodes]
     env = make_env(node.env, num_envs=len(episodes))
     policy = make(env)
@@ -113,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     settings, envs, seeds = study_from_args(args)
     cache = study_cache()
-    nodes = build_grid(settings, envs, ["airl", "cbfirl", "airl+qp"], seeds)
+    nodes = build_grid(settings, envs, ["airl", "cbfirl", *FILTERED], seeds)
     missing = [n.name for n in nodes if n.seed and load_result(n, cache) is None]
     if missing:
         raise UsageError(
@@ -126,15 +139,16 @@ def _run(args) -> int:
         for n in nodes
         if n.kind == "barrier"
     }
-    print(f"{'env':<11} {'episodes':>8} " + " ".join(f"{k:>13}" for k in KINDS))
+    print(f"{'env':<11} {'method':<10} {'episodes':>8} " + " ".join(f"{k:>13}" for k in KINDS))
     for env in envs:
-        total = dict.fromkeys(KINDS, 0)
-        for node in (n for n in nodes if n.env == env and n.kind == "airl+qp"):
-            for k, v in failures(node, cache, settings, barriers[env]).items():
-                total[k] += v
-        n = sum(total.values())
-        cells = " ".join(f"{total[k]:>6} ({total[k] / max(n, 1):4.0%})" for k in KINDS)
-        print(f"{env:<11} {n:>8} {cells}")
+        for kind in FILTERED:
+            total = dict.fromkeys(KINDS, 0)
+            for node in (n for n in nodes if n.env == env and n.kind == kind):
+                for k, v in failures(node, cache, settings, barriers[env]).items():
+                    total[k] += v
+            n = sum(total.values())
+            cells = " ".join(f"{total[k]:>6} ({total[k] / max(n, 1):4.0%})" for k in KINDS)
+            print(f"{env:<11} {LABELS[kind]:<10} {n:>8} {cells}")
     print()
     print(
         f"{'env':<11} {'method':<7} {'contacts':>8} {'h >= 0 just before':>19} "
