@@ -127,6 +127,7 @@ class Barrier(nn.Module):
         barrier's parameters and the states), for a filter in a training loop.
         """
         system = self.system
+
         def leaf(z: torch.Tensor) -> torch.Tensor:
             # a state that carries a graph keeps it when the result must be differentiable
             return z if create_graph and z.requires_grad else z.detach().requires_grad_(True)

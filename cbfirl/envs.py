@@ -209,9 +209,7 @@ def sample_episodes(
         # a body too close to an earlier one is redrawn (random sequential addition)
         gap = (s[:, :, None] - s[:, None, :]).norm(dim=-1)
         gap = gap.masked_fill(earlier_or_self, math.inf)
-        bad = ((g - s).norm(dim=-1) < min_travel) | (
-            gap.min(-1).values < setting.start_separation
-        )
+        bad = ((g - s).norm(dim=-1) < min_travel) | (gap.min(-1).values < setting.start_separation)
         # the agent's goal must stay free: no obstacle may park on it
         bad[:, 1:] |= (g[:, 1:] - g[:, :1]).norm(dim=-1) < setting.clearance
         retry = bad.any(-1)

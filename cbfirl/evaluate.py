@@ -107,6 +107,7 @@ def _run(args) -> int:
         print(f"  mean time to goal      {m.mean_time_to_goal:.2f} s")
         if m.infeasible_fraction is not None:
             print(f"  filter: infeasible     {m.infeasible_fraction:.4f} of states")
+            print(f"  filter: unsolved       {m.unsolved_fraction:.4f} of states")
             print(f"  filter: intervention   {m.mean_intervention:.4f} mean |u - u_ref|")
             print(f"  filter: time           {m.filter_us_per_step:.1f} us per state")
     return 0

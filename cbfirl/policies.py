@@ -39,13 +39,13 @@ def observing(policy: GaussianPolicy, env: BatchedEnv) -> Policy:
 class FilteredPolicy:
     """A policy x -> u whose inputs pass through a :class:`SafetyFilter`.
 
-    Keeps running filter statistics over every state it filters: the infeasible
-    fraction, the mean intervention |u - u_ref| and the time per filtered state.
+    Keeps running filter statistics over every state it filters: the infeasible and the
+    unsolved fraction, the mean intervention |u - u_ref| and the time per filtered state.
     """
 
     def __init__(self, policy, safety_filter: SafetyFilter) -> None:
         self.policy, self.filter = policy, safety_filter
-        self.states = self.infeasible = 0
+        self.states = self.infeasible = self.unsolved = 0
         self.intervention = self.seconds = 0.0
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
@@ -53,15 +53,17 @@ class FilteredPolicy:
         u, info = self.filter(x, self.policy(x))
         self.states += len(info["slack"])
         self.infeasible += int((~info["feasible"]).sum())
+        self.unsolved += int((~info["solved"]).sum())
         self.intervention += float(info["intervention"].sum())
         self.seconds += info["lie_s"] + info["build_s"] + info["solve_s"]
         return u
 
     def stats(self) -> dict:
-        """Totals so far: states, infeasible, intervention (sum) and seconds."""
+        """Totals so far: states, infeasible, unsolved, intervention (sum) and seconds."""
         return {
             "states": self.states,
             "infeasible": self.infeasible,
+            "unsolved": self.unsolved,
             "intervention": self.intervention,
             "seconds": self.seconds,
         }

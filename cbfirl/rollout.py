@@ -15,6 +15,7 @@ set of episodes:
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
@@ -50,6 +51,9 @@ class Metrics:
     """Filters only: fraction of filtered states whose QP needed slack."""
     mean_intervention: float | None = None
     """Filters only: mean |u - u_ref| over filtered states."""
+    unsolved_fraction: float | None = None
+    """Filters only: fraction of filtered states whose QP the backend failed to solve (the
+    input fell back to the clipped reference)."""
     filter_us_per_step: float | None = None
     """Filters only: microseconds per filtered state (Lie derivatives, build, solve)."""
 
@@ -178,6 +182,14 @@ def evaluate_episodes(
             metrics,
             infeasible_fraction=sum(f["infeasible"] for f in filter_stats) / n,
             mean_intervention=sum(f["intervention"] for f in filter_stats) / n,
+            unsolved_fraction=sum(f["unsolved"] for f in filter_stats) / n,
             filter_us_per_step=1e6 * sum(f["seconds"] for f in filter_stats) / n,
         )
+        if metrics.unsolved_fraction > 0:
+            warnings.warn(
+                f"{env_name}: the QP backend failed on {metrics.unsolved_fraction:.2%} of the "
+                "filtered states; their inputs fell back to the clipped reference",
+                RuntimeWarning,
+                stacklevel=2,
+            )
     return metrics, outcomes

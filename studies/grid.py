@@ -93,6 +93,9 @@ PROFILES = {
     "smoke": StudyProfile(train_profile="smoke", seeds=1, out="runs/ablation-smoke"),
 }
 
+METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
+"""The metrics a run's ``result.json`` holds."""
+
 # Rough single-thread seconds of each node in the paper profile (measured), to weigh the
 # progress bar so its ETA means something; only their ratios matter.
 COST = {
@@ -179,7 +182,8 @@ def build_grid(
                     after.append(runs[kind])
             for kind, policy in FILTERED.items():
                 if kind in methods:
-                    cfg = {**evaluation, "filter": asdict(profile.filter)}
+                    # an evaluation (seconds) is redone when the metrics it reports change
+                    cfg = {**evaluation, "filter": asdict(profile.filter), "metrics": METRICS}
                     after.append(Node(kind, env, seed, config=cfg, deps=(runs[policy], barrier)))
     return roots + airls + after
 
@@ -188,10 +192,6 @@ def with_prerequisites(methods: list[str]) -> list[str]:
     """``methods`` with the runs they start from (AIRL always, a filtered method's run)."""
     needed = {"airl", *methods, *(FILTERED[m] for m in methods if m in FILTERED)}
     return [m for m in METHODS if m in needed]
-
-
-METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
-"""The metrics a run's ``result.json`` holds."""
 
 
 def execute(node: Node, cache: Path) -> dict:

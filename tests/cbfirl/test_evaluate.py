@@ -71,4 +71,5 @@ def test_cli_filter_reports_filter_statistics(barrier_path, capsys):
     assert main(args) == 0
     out = json.loads(capsys.readouterr().out)
     assert 0.0 <= out["infeasible_fraction"] <= 1.0
+    assert out["unsolved_fraction"] == 0.0
     assert out["filter_us_per_step"] > 0

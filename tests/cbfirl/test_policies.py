@@ -6,6 +6,8 @@ from cbfirl.cli import UsageError
 from cbfirl.envs import make_env
 from cbfirl.expert import Expert
 from cbfirl.policies import FilteredPolicy, check_policy, policy_factory
+from cbfirl.rollout import evaluate
+from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend
 from solvers.qp_filter import FilterConfig
 
 
@@ -38,3 +40,20 @@ def test_check_policy(tmp_path):
     check_policy("expert", "racecar-8")
     with pytest.raises(UsageError, match="unknown policy 'magic'"):
         check_policy("magic", "racecar-8")
+
+
+def test_a_backend_failure_is_counted_and_warned(monkeypatch):
+    real = GoldfarbIdnaniBackend.solve_batch
+
+    def failing(self, batch):
+        sol = real(self, batch)
+        sol.found[::2] = False  # every other state: the backend gives up
+        return sol
+
+    monkeypatch.setattr(GoldfarbIdnaniBackend, "solve_batch", failing)
+    torch.manual_seed(0)
+    barrier = Barrier(make_env("racecar-8").system)
+    make = policy_factory("nominal", barrier=barrier)
+    with pytest.warns(RuntimeWarning, match="failed on 50.00% of the filtered states"):
+        m = evaluate("racecar-8", make, episodes=4, seed=0)
+    assert m.unsolved_fraction == pytest.approx(0.5)
