@@ -29,6 +29,8 @@ import sys
 import time
 from pathlib import Path
 
+import torch
+
 from cbfirl.cli import Parser, UsageError, guarded
 from studies import figures, report
 from studies.grid import (
@@ -102,6 +104,9 @@ def _run(args) -> int:
     if args.jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     out = args.out if args.out is not None else ROOT / profile.out
+    # the figures evaluate networks here: with several threads float32 products vary in
+    # their last bits from run to run, and the figures' bytes with them
+    torch.set_num_threads(1)
     client = connect(args.scheduler) if args.scheduler else None  # before anything is written
     cache = study_cache()
     nodes = build_grid(profile, envs, methods, seeds)
