@@ -28,7 +28,7 @@ from cbfirl.barrier import Barrier
 from cbfirl.cli import ConfigError, require
 from cbfirl.systems import FullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
-from solvers.qp.goldfarb_idnani import active_set_solution, box_rows, project
+from solvers.qp.goldfarb_idnani import active_set_solution, project, projection
 from solvers.symbolic import compile_function, pairs_lie_function
 
 LIE_DERIVATIVES = ("casadi", "torch")
@@ -187,17 +187,23 @@ class SafetyFilter:
         lgh = np.asarray(lgh).T.reshape(b, m, self.system.nu)
         return h, lfh, lgh
 
+    def qp_data(self, u_ref, h, lfh, lgh):
+        """q [B, n], G [B, M, n] and h [B, M] of the batch's QPs (torch, differentiable).
+
+        The variables are [u, sqrt(rho) delta] and the CBF rows
+        -L_g h_k u - delta <= L_f h_k + alpha h_k.
+        """
+        b, m = h.shape
+        slack = torch.full((b, m, 1), -self._slack_scale, dtype=h.dtype)
+        q = torch.cat([-2.0 * u_ref, torch.zeros(b, 1, dtype=h.dtype)], dim=1)
+        return q, torch.cat([-lgh, slack], dim=2), lfh + self.alpha * h
+
     def problems(
         self, u_ref: np.ndarray, h: np.ndarray, lfh: np.ndarray, lgh: np.ndarray
     ) -> BatchProblem:
-        """The batch's QPs in the backends' form (variables [u, sqrt(rho) delta]).
-
-        The CBF rows are -L_g h_k u - delta <= L_f h_k + alpha h_k.
-        """
-        b, m = h.shape
-        g = np.concatenate([-lgh, np.full((b, m, 1), -self._slack_scale)], axis=2)
-        rhs = lfh + self.alpha * h
-        q = np.concatenate([-2.0 * u_ref, np.zeros((b, 1))], axis=1)
+        """The batch's QPs in the backends' form (:meth:`qp_data`)."""
+        data = self.qp_data(*(torch.from_numpy(v) for v in (u_ref, h, lfh, lgh)))
+        q, g, rhs = (v.numpy() for v in data)
         return BatchProblem(P=self._P, q=q, G=g, h=rhs, lb=self._lb, ub=self._ub)
 
     def __call__(self, x, u_ref):
@@ -274,20 +280,8 @@ class SafetyFilter:
             za_t.reshape(-1, nb), zo_t.reshape(-1, nb), create_graph=True
         )
         h, lfh, lgh = h.reshape(b, m), lfh.reshape(b, m), lgh.reshape(b, m, -1)
-        scale = np.sqrt(np.diag(self._P))
-        slack = torch.full((b, m, 1), -self._slack_scale, dtype=x.dtype)
-        cbf_a = torch.cat([-lgh, slack], dim=2) / torch.as_tensor(scale, dtype=dtype)
-        box_a, box_b = box_rows(self._lb, self._ub, scale)
-        rows = torch.cat([cbf_a, torch.as_tensor(box_a, dtype=dtype).expand(b, -1, -1)], dim=1)
-        rhs = torch.cat(
-            [lfh + self.alpha * h, torch.as_tensor(box_b, dtype=dtype).expand(b, -1)], dim=1
-        )
-        norm = rows.norm(dim=2)
-        rows, rhs = rows / norm[..., None], rhs / norm
-        y0 = (
-            torch.cat([u_ref, torch.zeros(b, 1, dtype=x.dtype)], dim=1)
-            * 2
-            / torch.as_tensor(scale, dtype=dtype)
+        y0, rows, rhs, scale = projection(
+            self._P, self._lb, self._ub, *self.qp_data(u_ref, h, lfh, lgh)
         )
         _, active, found = project(
             y0.detach().numpy(), rows.detach().numpy(), rhs.detach().numpy(), 1e-12
@@ -295,7 +289,7 @@ class SafetyFilter:
         if not found.all():
             raise RuntimeError("the dual active-set method failed on a filter QP")
         y = active_set_solution(y0, rows, rhs, active)
-        return (y / torch.as_tensor(scale, dtype=dtype))[:, : system.nu]
+        return (y / scale)[:, : system.nu]
 
 
 def _as_array(a, name: str) -> np.ndarray:

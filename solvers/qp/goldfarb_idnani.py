@@ -46,35 +46,33 @@ class GoldfarbIdnaniBackend(WholeBatch):
 
     def solve_batch(self, batch: BatchProblem) -> BatchSolution:
         """Solve every problem of the batch; ``active`` holds the active rows."""
-        p_diag = np.diag(batch.P)
-        if np.count_nonzero(batch.P - np.diag(p_diag)) or (p_diag <= 0).any():
-            raise ValueError("the goldfarb-idnani backend takes a positive diagonal P only")
-        scale = np.sqrt(p_diag)
-        a, b = _rows(batch, scale)
-        # a zero row stays zero: satisfied, or (b < 0) it proves the problem infeasible
-        norm = np.linalg.norm(a, axis=2)
-        norm = np.where(norm > 0, norm, 1.0)
-        a, b = a / norm[..., None], b / norm
-        y, active, found = project(-batch.q / scale, a, b, self.tol)
+        data = (torch.from_numpy(v) for v in (batch.q, batch.G, batch.h))
+        y0, a, b, scale = (t.numpy() for t in projection(batch.P, batch.lb, batch.ub, *data))
+        y, active, found = project(y0, a, b, self.tol)
         return BatchSolution(x=y / scale, found=found, active=active)
 
 
-def box_rows(lb: np.ndarray, ub: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The finite bounds lb <= x <= ub as rows A y <= b in y = scale x (upper, then lower)."""
-    eye = np.eye(len(scale))
-    upper, lower = np.isfinite(ub), np.isfinite(lb)
-    a = np.concatenate([eye[upper], -eye[lower]])
-    b = np.concatenate([scale[upper] * ub[upper], -scale[lower] * lb[lower]])
-    return a, b
+def projection(P: np.ndarray, lb: np.ndarray, ub: np.ndarray, q, G, h):
+    """The problems minimise 1/2 x'Px + q'x, Gx <= h, lb <= x <= ub as projections.
 
-
-def _rows(batch: BatchProblem, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rows [G; box] in y = scale x, as A [B, m + k, n] and b [B, m + k]."""
-    size = len(batch)
-    box_a, box_b = box_rows(batch.lb, batch.ub, scale)
-    a = np.concatenate([batch.G / scale, np.broadcast_to(box_a, (size, *box_a.shape))], axis=1)
-    b = np.concatenate([batch.h, np.broadcast_to(box_b, (size, len(box_b)))], axis=1)
-    return a, b
+    Returns y0 [B, n], the unit rows A [B, m + k, n] and b [B, m + k] of [G; box] in
+    y = scale x, and scale = sqrt(diag P) [n], for q, G, h torch tensors (P, lb, ub
+    shared NumPy arrays): differentiable in q, G and h. A zero row stays zero: satisfied,
+    or (b < 0) a proof of infeasibility.
+    """
+    p_diag = np.diag(P)
+    if np.count_nonzero(P - np.diag(p_diag)) or (p_diag <= 0).any():
+        raise ValueError("the goldfarb-idnani backend takes a positive diagonal P only")
+    scale = np.sqrt(p_diag)
+    eye, upper, lower = np.eye(len(scale)), np.isfinite(ub), np.isfinite(lb)
+    box_a = torch.as_tensor(np.concatenate([eye[upper], -eye[lower]]), dtype=q.dtype)
+    box_b = np.concatenate([scale[upper] * ub[upper], -scale[lower] * lb[lower]])
+    size, s = q.shape[0], torch.as_tensor(scale, dtype=q.dtype)
+    a = torch.cat([G / s, box_a.expand(size, -1, -1)], dim=1)
+    b = torch.cat([h, torch.as_tensor(box_b, dtype=q.dtype).expand(size, -1)], dim=1)
+    norm = torch.linalg.vector_norm(a, dim=2)
+    norm = torch.where(norm > 0, norm, torch.ones_like(norm))
+    return -q / s, a / norm[..., None], b / norm, s
 
 
 def active_set_solution(y0, a, b, active):
