@@ -163,12 +163,15 @@ class SafetyFilter:
         d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
         return np.argsort(d2, axis=1)[:, : self.m]
 
+    def nearest_pairs(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Agent and obstacle bodies [B, M, body_dim] of each state's M nearest obstacles."""
+        z = x.reshape(x.shape[0], self.system.num_bodies, self.system.body_dim)
+        zo = np.take_along_axis(z[:, 1:], self.nearest(x)[..., None], 1)
+        return np.broadcast_to(z[:, :1], zo.shape), zo
+
     def lie_derivatives(self, x: np.ndarray):
         """h, L_f h [B, M] and L_g h [B, M, nu] on the M nearest obstacles of each state."""
-        system = self.system
-        z = x.reshape(x.shape[0], system.num_bodies, system.body_dim)
-        zo = np.take_along_axis(z[:, 1:], self.nearest(x)[..., None], 1)
-        za = np.broadcast_to(z[:, :1], zo.shape)
+        za, zo = self.nearest_pairs(x)
         b, m, nb = zo.shape
         if self.config.lie_derivatives == "torch":
             h, lfh, lgh = self._barrier64.pair_lie_derivatives(

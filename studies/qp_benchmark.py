@@ -151,9 +151,7 @@ def _mapped_pairs(fn, flt: SafetyFilter, x: np.ndarray):
 
     One function of a state's M pairs, mapped over the batch (evaluated once per state).
     """
-    z = x.reshape(x.shape[0], flt.system.num_bodies, flt.system.body_dim)
-    zo = np.take_along_axis(z[:, 1:], flt.nearest(x)[..., None], 1)
-    za = np.broadcast_to(z[:, :1], zo.shape)
+    za, zo = flt.nearest_pairs(x)
     nb = zo.shape[2]
     return fn.map(x.shape[0])(za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
 

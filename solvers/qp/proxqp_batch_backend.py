@@ -21,7 +21,7 @@ class ProxQPBatchBackend(WholeBatch):
     name = "proxqp-batch"
 
     def __init__(self, *, num_vars: int, num_constraints: int, threads: int = 1) -> None:
-        self.n, self.m, self.threads = num_vars, num_constraints, threads
+        self.n, self.threads = num_vars, threads
 
     def solve_batch(self, batch: BatchProblem) -> BatchSolution:
         """Build the batch's models, solve them in parallel, read the solutions back."""
