@@ -49,7 +49,7 @@ from cbfirl.envs import (
     sample_episodes,
 )
 from cbfirl.expert import Expert, ShieldConfig
-from cbfirl.io import default_cache_dir, digest, save_atomic
+from cbfirl.io import default_cache_dir, digest, locked, notice, save_atomic, seal_problem
 from cbfirl.rollout import rollout
 
 DATA_VERSION = 1
@@ -164,7 +164,6 @@ def dangerous_states(
 def generate(config: DataConfig) -> Dataset:
     """Generate the dataset of ``config`` (no caching; see :func:`load_or_generate`)."""
     setting = get_setting(config.env)
-    t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(config.seed)
     env = make_env(config.env, num_envs=config.episodes)
     x0 = sample_episodes(env.system, setting, config.episodes, gen)
@@ -175,7 +174,6 @@ def generate(config: DataConfig) -> Dataset:
         sample_episodes(env.system, setting, config.heldout_episodes, gen),
         config.shield,
     )
-    seconds = time.perf_counter() - t0
 
     T, E = demo.actions.shape[:2]
     states = demo.states[:-1].transpose(0, 1).reshape(E * T, -1)
@@ -204,7 +202,6 @@ def generate(config: DataConfig) -> Dataset:
             "config": asdict(config),
             "key": config.key(),
             "version": DATA_VERSION,
-            "generation_seconds": seconds,
             "expert_success_rate": m.success_rate,
             "expert_collision_rate": m.collision_rate,
             "torch": str(torch.__version__),
@@ -218,12 +215,23 @@ def cache_path(config: DataConfig, cache_dir: Path | None = None) -> Path:
 
 
 def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Dataset:
-    """The dataset of ``config``, from the cache when present, else generated and cached."""
+    """The dataset of ``config``, from the cache when present, else generated and cached.
+
+    A cached file that fails its seal (corrupted, truncated, unsealed) is regenerated with
+    a one-line notice; processes asking for one dataset at once generate it once.
+    """
     path = cache_path(config, cache_dir)
-    if path.exists():
-        return Dataset(**torch.load(path, weights_only=True))
-    data = generate(config)
-    save_atomic(asdict(data), path)
+    with locked(path.with_name(path.name + ".lock")):
+        if path.exists():
+            problem = seal_problem(path)
+            if problem is None:
+                try:
+                    return Dataset(**torch.load(path, weights_only=True))
+                except Exception as e:  # sealed by another toolkit version, say
+                    problem = f"unreadable ({type(e).__name__})"
+            notice(f"cache: {path}: {problem}; regenerating it")
+        data = generate(config)
+        save_atomic(asdict(data), path, seal=True)
     return data
 
 
@@ -261,11 +269,13 @@ def _run(args) -> int:
     for config in configs:
         path = cache_path(config, args.cache_dir)
         cached = path.exists()
+        t0 = time.perf_counter()
         data = load_or_generate(config, args.cache_dir)
         meta = data.metadata
         print(
             f"{config.env}: {data.actions.shape[0]} transitions, "
-            f"{'cached' if cached else 'generated'} in {meta['generation_seconds']:.1f} s "
+            f"{'read from the cache' if cached else 'generated'} in "
+            f"{time.perf_counter() - t0:.1f} s "
             f"(expert success {meta['expert_success_rate']:.3f}, "
             f"collisions {meta['expert_collision_rate']:.3f}) -> {path}"
         )

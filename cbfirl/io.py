@@ -2,21 +2,26 @@
 
 Every file a run or a study leaves behind is written atomically (a temporary file beside
 it, renamed into place), so an interrupted write never leaves a file that looks complete.
-Cached artefacts are named by :func:`digest` of the config they were made from. A
-checkpoint is a dict saved with ``torch.save`` whose ``kind`` says what it holds
+Cached artefacts are named by :func:`digest` of the config they were made from, and
+*sealed*: a ``NAME.sha256`` file beside each holds the digest of its content, which
+:func:`check_seal` verifies on load, so a flipped byte or a truncation is found instead of
+loaded. A checkpoint is a dict saved with ``torch.save`` whose ``kind`` says what it holds
 (``"policy"`` for a training run, ``"barrier"``) and whose ``versions`` say what made it;
-:func:`load_checkpoint` checks the kind, so every loader reports a wrong file the same way.
+:func:`load_checkpoint` checks the kind and the seal, so every loader reports a wrong file
+the same way. :func:`locked` serialises the processes that build one cached artefact.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import importlib.metadata
 import json
 import os
 import sys
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -42,8 +47,16 @@ def digest(content: bytes | object, length: int = 16) -> str:
     return hashlib.sha256(content).hexdigest()[:length]
 
 
-def write_atomic(path: Path, write: Callable[[BinaryIO], object]) -> None:
-    """Call ``write`` on a temporary file beside ``path``, then rename it into place."""
+def notice(message: str) -> None:
+    """One line to stderr about something the toolkit mended on its own (a stale cache)."""
+    print(message, file=sys.stderr)
+
+
+def write_atomic(path: Path, write: Callable[[BinaryIO], object], *, seal: bool = False) -> None:
+    """Call ``write`` on a temporary file beside ``path``, then rename it into place.
+
+    With ``seal``, the content's digest is written beside it (:func:`check_seal`).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -56,11 +69,70 @@ def write_atomic(path: Path, write: Callable[[BinaryIO], object]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    if seal:
+        # written after the file: a kill in between leaves it unsealed, which reads as corrupt
+        write_text_atomic(seal_path(path), file_digest(path) + "\n")
 
 
-def save_atomic(obj: object, path: Path) -> None:
-    """``torch.save`` ``obj`` to ``path`` atomically."""
-    write_atomic(path, lambda f: torch.save(obj, f))
+def file_digest(path: Path) -> str:
+    """Hex SHA-256 of a file's content."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def seal_path(path: Path) -> Path:
+    """Where the digest of a sealed file lives: ``NAME.sha256`` beside it."""
+    path = Path(path)
+    return path.with_name(path.name + ".sha256")
+
+
+def seal_problem(path: Path) -> str | None:
+    """What is wrong with a sealed file (missing, unsealed, content changed), or None."""
+    path, seal = Path(path), seal_path(path)
+    if not path.is_file():
+        return "no such file"
+    if not seal.is_file():
+        return f"no digest beside it ({seal.name}), so unverifiable"
+    if seal.read_text().strip() != file_digest(path):
+        return "content does not match its digest (corrupted or truncated)"
+    return None
+
+
+def check_seal(path: Path) -> str:
+    """The digest of a sealed file, after checking its content against it.
+
+    Raises :class:`CheckpointError` naming the :func:`seal_problem`.
+    """
+    if (problem := seal_problem(path)) is not None:
+        raise CheckpointError(f"{path}: {problem}")
+    return seal_path(path).read_text().strip()
+
+
+@contextlib.contextmanager
+def locked(path: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``path`` (created if missing) for the ``with`` block.
+
+    Processes building the same artefact wait here instead of building it twice; the
+    operating system drops the lock of a killed process, so none is ever left stale.
+    (``flock`` locks are local to a machine: dask workers on several machines sharing
+    one cache over NFS are not serialised by it.)
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def save_atomic(obj: object, path: Path, *, seal: bool = False) -> None:
+    """``torch.save`` ``obj`` to ``path`` atomically (``seal``: with its digest beside it)."""
+    write_atomic(path, lambda f: torch.save(obj, f), seal=seal)
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -80,16 +152,22 @@ def versions(*extra: str) -> dict[str, str]:
 
 
 def save_checkpoint(path: Path, kind: str, payload: dict) -> None:
-    """Write a checkpoint of ``kind`` holding ``payload`` (and the versions) atomically."""
-    save_atomic({"kind": kind, "versions": versions(), **payload}, path)
+    """Write a sealed checkpoint of ``kind`` holding ``payload`` (and the versions) atomically."""
+    save_atomic({"kind": kind, "versions": versions(), **payload}, path, seal=True)
 
 
 def load_checkpoint(path: Path, kind: str) -> dict:
-    """The checkpoint of ``kind`` at ``path``; :class:`CheckpointError` for any other file."""
+    """The checkpoint of ``kind`` at ``path``; :class:`CheckpointError` for any other file.
+
+    A sealed checkpoint is checked against its digest; one without (copied from elsewhere,
+    or written before seals existed) is loaded as it is.
+    """
     path = Path(path)
     cannot = f"cannot load {kind} checkpoint {path}"
     if not path.is_file():
         raise CheckpointError(f"{cannot}: no such file")
+    if seal_path(path).is_file() and (problem := seal_problem(path)) is not None:
+        raise CheckpointError(f"{cannot}: {problem}")
     try:
         ckpt = torch.load(path, weights_only=True)
     except Exception as e:  # truncated or foreign files: torch raises many kinds

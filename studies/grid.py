@@ -3,9 +3,13 @@ r"""The machinery of every study: profiles, the grid of cached nodes, their exec
 A study is a small dependency graph of :class:`Node` objects, one per piece of work (an
 env's data or barrier, one method on one seed), each cached under
 ``$CBFIRL_CACHE/ablation/ENV/NAME-sSEED-HASH`` with HASH covering the whole config the
-node depends on. A node is done when its ``result.json`` exists, so an interrupted study
-resumes where it stopped and a finished one only re-renders. :func:`run_grid` runs what
-is missing, on local processes (one torch thread each) or a dask.distributed cluster.
+node depends on. A node is done when its ``result.json`` exists and still holds: its
+artefact (dataset, barrier, checkpoint) passes its seal (:func:`cbfirl.io.check_seal`)
+and the content digests of its inputs are the ones it was built on, so a regenerated
+dataset or barrier invalidates every run built on it, while an interrupted study resumes
+where it stopped and a finished one only re-renders. :func:`run_grid` runs what is
+missing, on local processes (one torch thread each) or a dask.distributed cluster; a lock
+per node folder makes two studies on one cache build each node once.
 The ablation grid::
 
     data(env) -> barrier(env) ---------------+--> cbfirl(env, seed) --> cbfirl+qp(env, seed)
@@ -17,6 +21,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import json
 import multiprocessing
+import shutil
 import threading
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -36,9 +41,17 @@ from cbfirl.cli import (
     config_from_args,
     require,
 )
-from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.data import DataConfig, cache_path, load_or_generate
 from cbfirl.envs import ENV_NAMES
-from cbfirl.io import default_cache_dir, digest, write_text_atomic
+from cbfirl.io import (
+    check_seal,
+    default_cache_dir,
+    digest,
+    locked,
+    notice,
+    seal_problem,
+    write_text_atomic,
+)
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import Metrics, evaluate_episodes
 from cbfirl.train import PROFILES as TRAIN_PROFILES
@@ -145,6 +158,17 @@ class Node:
         """The folders of the nodes this one needs, by their kind."""
         return {d.kind: d.folder(cache) for d in self.deps}
 
+    def artefact(self, cache: Path) -> Path | None:
+        """The sealed file the node makes and its dependants use (None: only its result)."""
+        if self.kind == "data":
+            budgets = TRAIN_PROFILES[self.config["train_profile"]]
+            return cache_path(DataConfig(env=self.env, episodes=budgets.data_episodes))
+        if self.kind == "barrier":
+            return self.folder(cache) / "barrier.pt"
+        if self.kind in FILTERED:
+            return None
+        return self.folder(cache) / "checkpoint.pt"
+
 
 def study_cache() -> Path:
     """Where the nodes of every study are cached: ``$CBFIRL_CACHE/ablation``."""
@@ -194,11 +218,56 @@ def with_prerequisites(methods: list[str]) -> list[str]:
     return [m for m in METHODS if m in needed]
 
 
-def execute(node: Node, cache: Path) -> dict:
-    """Run one node in this process (one torch thread) and write its ``result.json``."""
-    torch.set_num_threads(1)
+REUSED = "_reused"
+"""Marks a result :func:`execute` found finished by another process (never written)."""
+
+
+def inputs_of(node: Node, results: dict[Node, dict]) -> dict[str, str]:
+    """The content digests of the node's inputs, by kind, from its deps' results."""
+    return {d.kind: results[d]["digest"] for d in node.deps}
+
+
+def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
+    """Run one node in this process (one torch thread) and write its ``result.json``.
+
+    ``inputs`` are the digests of its deps' artefacts (:func:`inputs_of`). Under the
+    node's lock: a result another process finished meanwhile is returned as it is; a
+    folder left by other inputs, or holding a stale result or a corrupted file, is
+    emptied first, so only a clean interrupted run is resumed.
+    """
     folder = node.folder(cache)
     folder.mkdir(parents=True, exist_ok=True)
+    with locked(folder / ".lock"):
+        if (result := load_result(node, cache, inputs)) is not None:
+            return {**result, REUSED: True}  # another study finished it while we waited
+        _clear_unless_resumable(folder, inputs)
+        write_text_atomic(folder / "inputs.json", json.dumps(inputs, indent=1) + "\n")
+        result = _compute(node, cache)
+        result["inputs"] = inputs
+        artefact = node.artefact(cache)
+        result["digest"] = check_seal(artefact) if artefact is not None else None
+        write_text_atomic(folder / "result.json", json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def _clear_unless_resumable(folder: Path, inputs: dict[str, str]) -> None:
+    """Empty ``folder`` unless it is an interrupted run on these inputs with sound files."""
+    files = [p for p in folder.iterdir() if p.name != ".lock"]
+    try:
+        same_inputs = json.loads((folder / "inputs.json").read_text()) == inputs
+    except (OSError, ValueError):
+        same_inputs = False
+    sound = all(seal_problem(p) is None for p in files if p.suffix == ".pt")
+    if files and not (same_inputs and sound and not (folder / "result.json").exists()):
+        notice(f"cache: {folder} was left by other inputs or holds a damaged file; redoing it")
+        for p in files:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+
+
+def _compute(node: Node, cache: Path) -> dict:
+    """The node's work, on one torch thread; returns its result (without inputs, digest)."""
+    torch.set_num_threads(1)
+    folder = node.folder(cache)
     t0 = time.perf_counter()
     profile = node.config["train_profile"]
     budgets = TRAIN_PROFILES[profile]
@@ -231,7 +300,6 @@ def execute(node: Node, cache: Path) -> dict:
     else:
         result = _evaluate_filtered(node, deps)
     result["seconds"] = time.perf_counter() - t0
-    write_text_atomic(folder / "result.json", json.dumps(result, indent=1) + "\n")
     return result
 
 
@@ -248,13 +316,27 @@ def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
     return {**{k: asdict(m)[k] for k in METRICS}, "per_episode": outcomes.per_episode()}
 
 
-def load_result(node: Node, cache: Path) -> dict | None:
-    """The node's cached result, or None when it has not finished."""
-    path = node.folder(cache) / "result.json"
+def load_result(node: Node, cache: Path, inputs: dict[str, str] | None = None) -> dict | None:
+    """The node's cached result, or None when it has not finished or no longer holds.
+
+    It holds while its artefact passes its seal with the digest the result recorded and,
+    with ``inputs`` given, while it was built on those inputs.
+    """
     try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
+        result = json.loads((node.folder(cache) / "result.json").read_text())
+    except (OSError, ValueError):
         return None
+    if inputs is not None and result.get("inputs") != inputs:
+        return None
+    artefact = node.artefact(cache)
+    if artefact is not None:
+        if (problem := seal_problem(artefact)) is not None:
+            if artefact.exists():
+                notice(f"cache: {artefact}: {problem}; {node.name} will be redone")
+            return None
+        if check_seal(artefact) != result.get("digest"):
+            return None
+    return result
 
 
 def run_grid(
@@ -265,7 +347,11 @@ def run_grid(
     Returns the results and the nodes that ran now. With ``executor`` None the nodes
     run one after the other in this process.
     """
-    results = {n: r for n in nodes if (r := load_result(n, cache)) is not None}
+    results: dict[Node, dict] = {}
+    for n in nodes:  # deps come first, so each is checked against its inputs as they are
+        if all(d in results for d in n.deps):
+            if (r := load_result(n, cache, inputs_of(n, results))) is not None:
+                results[n] = r
     todo = [n for n in nodes if n not in results]
     ran: list[Node] = []
     bar = tqdm(
@@ -278,8 +364,9 @@ def run_grid(
     )
 
     def finished(node: Node, result: dict) -> None:
+        if not result.pop(REUSED, False):
+            ran.append(node)
         results[node] = result
-        ran.append(node)
         bar.set_postfix_str(f"{len(results)}/{len(nodes)} runs, last: {node.name}", refresh=False)
         bar.update(COST[node.kind])
 
@@ -288,10 +375,11 @@ def run_grid(
         while todo or running:
             for n in [n for n in todo if all(d in results for d in n.deps)]:
                 todo.remove(n)
+                inputs = inputs_of(n, results)
                 if executor is None:
-                    finished(n, execute(n, cache))
+                    finished(n, execute(n, cache, inputs))
                 else:
-                    running[executor.submit(execute, n, cache)] = n
+                    running[executor.submit(execute, n, cache, inputs)] = n
             if running:
                 done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
                 for f in done:

@@ -3,7 +3,7 @@ import dataclasses
 import pytest
 import torch
 
-from cbfirl import data
+from cbfirl import data, io
 from cbfirl.data import DataConfig, cache_path, load_or_generate
 from cbfirl.envs import make_env, obstacle_distances
 
@@ -76,6 +76,25 @@ def test_cache_hit_does_not_regenerate(dataset, tmp_path, monkeypatch):
     again = load_or_generate(SMALL, tmp_path)
     torch.testing.assert_close(again.dangerous, first.dangerous)
     torch.testing.assert_close(first.obs, dataset.obs)  # same config, same data
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate"])
+def test_a_damaged_cached_dataset_is_regenerated_with_a_notice(damage, tmp_path, capsys):
+    path = cache_path(SMALL, tmp_path)
+    first = load_or_generate(SMALL, tmp_path)
+    digest = io.check_seal(path)
+    content = bytearray(path.read_bytes())
+    if damage == "flip":
+        content[len(content) // 3 : len(content) // 3 + 256] = bytes(256)
+    else:
+        content = content[: len(content) // 2]
+    path.write_bytes(bytes(content))
+    capsys.readouterr()
+    again = load_or_generate(SMALL, tmp_path)
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "(corrupted or truncated); regenerating it" in err
+    assert io.check_seal(path) == digest  # generation is deterministic: the same bytes
+    torch.testing.assert_close(again.obs, first.obs)
 
 
 def test_key_depends_on_config():

@@ -56,3 +56,46 @@ def test_interrupted_write_leaves_no_complete_looking_file(tmp_path, monkeypatch
         io.save_atomic({"a": 1}, target)
     assert not target.exists()
     assert os.listdir(target.parent) == []
+
+
+def test_a_seal_finds_a_flipped_byte_and_a_truncation(tmp_path):
+    path = tmp_path / "c.pt"
+    io.save_checkpoint(path, "barrier", {"x": torch.arange(100)})
+    digest = io.check_seal(path)
+    assert io.seal_problem(path) is None and len(digest) == 64
+    content = bytearray(path.read_bytes())
+    content[len(content) // 2] ^= 0xFF
+    path.write_bytes(bytes(content))
+    assert "corrupted or truncated" in io.seal_problem(path)
+    with pytest.raises(io.CheckpointError, match="does not match its digest"):
+        io.load_checkpoint(path, "barrier")
+    path.write_bytes(bytes(content[:-100]))
+    with pytest.raises(io.CheckpointError, match="corrupted or truncated"):
+        io.check_seal(path)
+    io.seal_path(path).unlink()  # a checkpoint from elsewhere, unsealed: loaded as it is...
+    assert "unverifiable" in io.seal_problem(path)  # ...but never trusted as a cache entry
+
+
+def test_locked_serialises_processes(tmp_path):
+    import multiprocessing
+
+    log = tmp_path / "log"
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_append_twice, args=(tmp_path / ".lock", log, i)) for i in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+    lines = log.read_text().split()
+    assert len(lines) == 6
+    assert all(lines[i] == lines[i + 1] for i in range(0, 6, 2))  # never interleaved
+
+
+def _append_twice(lock, log, i):
+    import time
+
+    with io.locked(lock):
+        for _ in range(2):
+            with open(log, "a") as f:
+                f.write(f"{i}\n")
+            time.sleep(0.05)

@@ -45,7 +45,7 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
     assert "AIRL+QP" in capsys.readouterr().out  # the terminal table
 
     # a finished study only re-renders: nothing may run again
-    def must_not_run(node, cache):
+    def must_not_run(node, cache, inputs):
         raise AssertionError(f"{node.name} ran again")
 
     monkeypatch.setattr(grid, "execute", must_not_run)

@@ -1,5 +1,12 @@
-import pytest
+import json
+import os
+import subprocess
+import sys
 
+import pytest
+import torch
+
+from cbfirl import io
 from cbfirl.cli import Parser, UsageError
 from solvers.qp_filter import FilterConfig
 from studies import grid
@@ -13,11 +20,11 @@ def test_interrupted_study_loses_and_repeats_no_finished_run(tmp_path, monkeypat
     nodes = build_grid(TINY, ["racecar-8"], list(grid.METHODS), [1, 2])
     real, calls = grid.execute, []
 
-    def killed_after_four(node, cache):
+    def killed_after_four(node, cache, inputs):
         if len(calls) == 4:
             raise KeyboardInterrupt  # the study is killed during its fifth run
         calls.append(node)
-        return real(node, cache)
+        return real(node, cache, inputs)
 
     monkeypatch.setattr(grid, "execute", killed_after_four)
     with pytest.raises(KeyboardInterrupt):
@@ -25,9 +32,9 @@ def test_interrupted_study_loses_and_repeats_no_finished_run(tmp_path, monkeypat
     first = list(calls)
     assert len(first) == 4
 
-    def counting(node, cache):
+    def counting(node, cache, inputs):
         calls.append(node)
-        return real(node, cache)
+        return real(node, cache, inputs)
 
     monkeypatch.setattr(grid, "execute", counting)
     results, ran = run_grid(nodes, tmp_path / "cache", None, progress=False)
@@ -87,3 +94,82 @@ def test_a_filtered_method_brings_the_run_it_filters():
     assert set(kinds) == {"data", "barrier", "airl", "cbfirl", "cbfirl+qp"}
     assert {d.kind for d in kinds["cbfirl+qp"].deps} == {"cbfirl", "barrier"}
     assert kinds["cbfirl"] in kinds["cbfirl+qp"].deps
+
+
+def _grid_once(tmp_path, monkeypatch, methods):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    nodes = build_grid(TINY, ["racecar-8"], methods, [1])
+    results, ran = run_grid(nodes, grid.study_cache(), None, progress=False)
+    assert set(ran) == set(nodes)
+    return {n.kind: n for n in nodes}, results
+
+
+@pytest.mark.slow
+def test_a_damaged_barrier_is_rebuilt_and_what_is_built_on_it_kept(tmp_path, monkeypatch, capsys):
+    nodes, first = _grid_once(tmp_path, monkeypatch, ["airl+qp"])
+    path = nodes["barrier"].artefact(grid.study_cache())
+    path.write_bytes(path.read_bytes()[:-64])  # truncated
+    capsys.readouterr()
+    results, ran = run_grid(list(nodes.values()), grid.study_cache(), None, progress=False)
+    assert ran == [nodes["barrier"]]
+    assert "corrupted or truncated" in capsys.readouterr().err
+    # retraining is deterministic: the same bytes, so the filtered run built on them holds
+    assert results[nodes["barrier"]]["digest"] == first[nodes["barrier"]]["digest"]
+
+
+@pytest.mark.slow
+def test_an_input_with_other_content_invalidates_every_run_built_on_it(tmp_path, monkeypatch):
+    nodes, first = _grid_once(tmp_path, monkeypatch, ["cbfirl", "airl+qp"])
+    # the dataset replaced by another, soundly sealed one (as a changed generator would)
+    path = nodes["data"].artefact(grid.study_cache())
+    data = torch.load(path, weights_only=True)
+    data["actions"] = data["actions"].flip(0)
+    io.save_atomic(data, path, seal=True)
+    results, ran = run_grid(list(nodes.values()), grid.study_cache(), None, progress=False)
+    assert set(ran) == set(nodes.values())  # the data node records the new digest; all redone
+    assert results[nodes["data"]]["digest"] == io.check_seal(path) != first[nodes["data"]]["digest"]
+    for kind in ("barrier", "airl", "cbfirl", "airl+qp"):
+        assert results[nodes[kind]]["inputs"] != first[nodes[kind]]["inputs"], kind
+    metrics = nodes["airl"].folder(grid.study_cache()) / "metrics.jsonl"
+    rows = [json.loads(r)["stage_iteration"] for r in metrics.read_text().splitlines()]
+    assert rows == list(range(1, len(rows) + 1))  # redone from scratch, not resumed
+
+
+@pytest.mark.slow
+def test_two_studies_on_one_cache_do_each_run_once(tmp_path):
+    env = {**os.environ, "CBFIRL_CACHE": str(tmp_path / "cache"), "OMP_NUM_THREADS": "1"}
+    args = ["--profile", "smoke", "--envs", "racecar-8", "--methods", "airl,cbfirl,airl+qp"]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "studies.ablation",
+                *args,
+                "--out",
+                str(tmp_path / f"o{i}"),
+                "--quiet",
+                "--no-figures",
+                "--jobs",
+                "1",
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    ran = [
+        json.loads((tmp_path / f"o{i}/results/ablation.json").read_text())["runs_executed_now"]
+        for i in range(2)
+    ]
+    assert sum(ran) == 5  # data, barrier, airl, cbfirl, airl+qp: each built once
+    for metrics in (tmp_path / "cache/ablation/racecar-8").glob("*/metrics.jsonl"):
+        rows = [json.loads(r)["stage_iteration"] for r in metrics.read_text().splitlines()]
+        assert rows == list(range(1, len(rows) + 1)), metrics  # no doubled rows
+    tables = [(tmp_path / f"o{i}/results/ablation.csv").read_bytes() for i in range(2)]
+    assert tables[0] == tables[1]
