@@ -44,10 +44,13 @@ from cbfirl.cli import (
     config_from_args,
     guarded,
     require,
+    writable_cache,
+    writable_folder,
 )
 from cbfirl.data import DataConfig, Dataset, load_or_generate
 from cbfirl.envs import ENV_NAMES, SETTINGS, make_env
 from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
+from cbfirl.nets import load_weights
 from cbfirl.systems import FullSystem
 
 
@@ -168,7 +171,7 @@ class BarrierConfig:
 
     def __post_init__(self) -> None:
         require(self, positive=("hidden", "lr", "steps", "batch_size"))
-        require(self, nonnegative=("margin", "seed"))
+        require(self, nonnegative=("margin",), seeds=("seed",))
 
 
 def barrier_loss(barrier: Barrier, safe: torch.Tensor, dangerous: torch.Tensor, margin: float):
@@ -253,7 +256,7 @@ def load_barrier(path: Path, *, env: str | None = None) -> tuple[Barrier, str]:
     barrier = Barrier(
         system, collision_radius=ckpt["collision_radius"], hidden=tuple(ckpt["hidden"])
     )
-    barrier.load_state_dict(ckpt["state_dict"])
+    load_weights(barrier, ckpt["state_dict"], f"barrier {path}")
     return barrier.eval(), ckpt["env"]
 
 
@@ -277,6 +280,8 @@ def _run(args) -> int:
     config = config_from_args(args, BarrierConfig, BarrierConfig())
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; give the checkpoint's file name")
+    writable_folder(args.out.parent, "--out's folder")
+    writable_cache()
     torch.set_num_threads(1)
     data = load_or_generate(DataConfig(env=args.env))
     t0 = time.perf_counter()

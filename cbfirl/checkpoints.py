@@ -18,7 +18,7 @@ from cbfirl.airl import Agent
 from cbfirl.barrier import Barrier
 from cbfirl.envs import make_env
 from cbfirl.io import load_checkpoint, save_checkpoint
-from cbfirl.nets import GaussianPolicy
+from cbfirl.nets import GaussianPolicy, load_weights
 
 KIND = "policy"
 """The kind of a training run's checkpoint."""
@@ -68,7 +68,7 @@ def agent_state(agent: Agent) -> dict:
 def restore_agent(agent: Agent, ckpt: dict) -> None:
     """Load a checkpoint's networks, optimisers, iteration and replay into ``agent``."""
     for name in MODULES:
-        getattr(agent, name).load_state_dict(ckpt[name])
+        load_weights(getattr(agent, name), ckpt[name], f"the {name} of a {ckpt['env']} run")
     agent.iteration = ckpt["iteration"]
     agent.replay = list(ckpt["replay"])
 
@@ -78,7 +78,7 @@ def run_barrier(ckpt: dict, hidden: tuple[int, ...]) -> Barrier:
     barrier = Barrier(
         make_env(ckpt["env"]).system, collision_radius=ckpt["barrier_radius"], hidden=hidden
     )
-    barrier.load_state_dict(ckpt["barrier"])
+    load_weights(barrier, ckpt["barrier"], f"the barrier of a {ckpt['env']} run")
     return barrier
 
 
@@ -88,5 +88,5 @@ def load_policy(path: Path) -> tuple[GaussianPolicy, str]:
     env = make_env(ckpt["env"])
     hidden = tuple(ckpt["config"]["airl"]["policy_hidden"])
     policy = GaussianPolicy(env.obs_dim, env.system.nu, u_max=env.system.u_max, hidden=hidden)
-    policy.load_state_dict(ckpt["policy"])
+    load_weights(policy, ckpt["policy"], f"policy {path}")
     return policy.eval(), ckpt["env"]

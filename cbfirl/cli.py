@@ -17,13 +17,16 @@ import dataclasses
 import functools
 import inspect
 import math
+import os
 import sys
+import tempfile
 import textwrap
 import types
 import typing
 from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
 
-from cbfirl.io import CheckpointError
+from cbfirl.io import CheckpointError, default_cache_dir
 
 
 class UsageError(Exception):
@@ -47,12 +50,81 @@ class Parser(argparse.ArgumentParser):
 
 
 def guarded(main: Callable[[], int]) -> int:
-    """Run a command's body; bad input (:class:`UsageError`, a bad checkpoint) exits 2."""
+    """Run a command's body; bad input exits 2 with one line, never a traceback.
+
+    Bad input: a :class:`UsageError`, a config value a config refused, a bad checkpoint.
+    """
     try:
         return main()
+    except ConfigError as e:  # a config built in the command's body, not from its flags
+        print(f"error: {_flag('', e.field)} {e.message}", file=sys.stderr)
+        return 2
     except (UsageError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+MAX_SEED = 2**32 - 1
+"""The largest seed: every random stream of the toolkit takes seeds in [0, 2^32 - 1]."""
+
+
+def check_seed(seed: int) -> int:
+    """``seed`` if it is an integer in [0, :data:`MAX_SEED`], else a ValueError."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"seed must be an integer in [0, 2^32 - 1], got {seed!r}")
+    return seed
+
+
+def seed_arg(text: str) -> int:
+    """A ``--seed`` flag's value (argparse type)."""
+    return check_seed(int(text))
+
+
+seed_arg.__name__ = "seed (an integer in [0, 2^32 - 1])"
+
+
+def count_arg(text: str) -> int:
+    """A positive integer flag's value (argparse type)."""
+    value = int(text)
+    if value < 1:
+        raise ValueError(text)
+    return value
+
+
+count_arg.__name__ = "positive integer"
+
+
+def memory_problem(nbytes: float) -> str | None:
+    """Why tensors of ``nbytes`` cannot be held (over half this machine's memory), or None."""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if nbytes <= total / 2:
+        return None
+    return (
+        f"would need about {nbytes / 1e9:.3g} GB of memory; this machine has {total / 1e9:.3g} GB"
+    )
+
+
+def writable_cache() -> Path:
+    """The cache folder, checked writable (:func:`writable_folder`) before any work."""
+    return writable_folder(default_cache_dir(), "the cache folder ($CBFIRL_CACHE)")
+
+
+def writable_folder(path: Path, what: str) -> Path:
+    """``path`` as a folder, created if missing and probed by writing a file into it.
+
+    Called before a command's work, so that an output it cannot write fails at once
+    (a UsageError naming ``what``) rather than after the work.
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except (FileExistsError, NotADirectoryError):
+        raise UsageError(f"{what} {path} is a file, or inside one, not a folder") from None
+    except OSError as e:
+        raise UsageError(f"{what} {path} is not writable ({e.strerror})") from None
+    return path
 
 
 def check_choice(value: str, valid: Sequence[str], what: str) -> str:
@@ -68,11 +140,20 @@ def require(
     positive: Iterable[str] = (),
     nonnegative: Iterable[str] = (),
     fraction: Iterable[str] = (),
+    seeds: Iterable[str] = (),
 ) -> None:
     """Raise :class:`ConfigError` unless the named fields of ``config`` hold such values.
 
-    A tuple field must hold such values throughout; every number must be finite.
+    A tuple field must hold such values throughout; every number must be finite; a seed
+    is an integer in [0, :data:`MAX_SEED`].
     """
+    for name in seeds:
+        try:
+            check_seed(getattr(config, name))
+        except ValueError:
+            raise ConfigError(
+                name, f"must be an integer in [0, 2^32 - 1], got {getattr(config, name)!r}"
+            ) from None
     rules = (
         (positive, lambda v: v > 0, "positive"),
         (nonnegative, lambda v: v >= 0, "non-negative"),

@@ -38,7 +38,10 @@ from cbfirl.cli import (
     check_choice,
     config_from_args,
     guarded,
+    memory_problem,
     require,
+    writable_cache,
+    writable_folder,
 )
 from cbfirl.envs import (
     ENV_NAMES,
@@ -83,7 +86,13 @@ class DataConfig:
         if self.env not in ENV_NAMES:
             raise ConfigError("env", f"must be one of {', '.join(ENV_NAMES)}, got {self.env!r}")
         require(self, positive=("episodes", "heldout_episodes", "num_states", "approach_time"))
-        require(self, nonnegative=("seed",))
+        require(self, seeds=("seed",))
+        setting = get_setting(self.env)
+        nx = make_env(self.env).system.nx
+        # demonstrations hold states, next states and observations of every step
+        states = 3 * (self.episodes + self.heldout_episodes) * (setting.horizon + 1) * nx
+        if (problem := memory_problem(8 * states)) is not None:
+            raise ConfigError("episodes", f"{self.episodes} on {self.env} {problem}")
 
     def key(self) -> str:
         """Hash of the config and :data:`DATA_VERSION`."""
@@ -265,6 +274,10 @@ def _run(args) -> int:
         config_from_args(args, DataConfig, DataConfig(env=check_choice(env, ENV_NAMES, "env")))
         for env in args.envs
     ]
+    if args.cache_dir is None:
+        writable_cache()
+    else:
+        writable_folder(args.cache_dir, "--cache-dir")
     torch.set_num_threads(1)
     for config in configs:
         path = cache_path(config, args.cache_dir)

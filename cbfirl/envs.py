@@ -26,6 +26,7 @@ import gymnasium
 import numpy as np
 import torch
 
+from cbfirl.cli import check_seed
 from cbfirl.systems import FullSystem, make_system
 
 
@@ -250,6 +251,7 @@ class BatchedEnv:
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        check_seed(seed)
         self.setting = setting
         self.system = make_system(setting.robot, num_obstacles=setting.num_obstacles)
         self.num_envs = num_envs
@@ -274,7 +276,7 @@ class BatchedEnv:
         full states instead of drawing them.
         """
         if seed is not None:
-            self._generator.manual_seed(seed)
+            self._generator.manual_seed(check_seed(seed))
         if state is None:
             state = sample_episodes(self.system, self.setting, self.num_envs, self._generator)
         elif state.shape != (self.num_envs, self.system.nx):
@@ -282,6 +284,8 @@ class BatchedEnv:
                 f"state must have shape ({self.num_envs}, {self.system.nx}), "
                 f"got {tuple(state.shape)}"
             )
+        elif not bool(torch.isfinite(state).all()):
+            raise ValueError("state contains NaN or infinite values")
         self.state = state.to(self.device, torch.float32)
         self.t = 0
         # a contact present at the start counts as one event, at the first step
@@ -289,10 +293,13 @@ class BatchedEnv:
         return self.observe(self.state)
 
     def check_action(self, action: torch.Tensor) -> torch.Tensor:
-        """Validate an action batch and clip it to the input bounds."""
+        """Validate an action batch (any real dtype, as float32) and clip it to the bounds."""
         expected = (self.num_envs, self.system.nu)
         if not isinstance(action, torch.Tensor):
-            action = torch.as_tensor(np.asarray(action), dtype=torch.float32)
+            action = torch.as_tensor(np.asarray(action))
+        if action.is_complex() or action.dtype == torch.bool:
+            raise ValueError(f"action must be real numbers, got {action.dtype}")
+        action = action.to(self.device, torch.float32)
         if tuple(action.shape) != expected:
             raise ValueError(f"action must have shape {expected}, got {tuple(action.shape)}")
         if not bool(torch.isfinite(action).all()):

@@ -26,6 +26,7 @@ from cbfirl.cli import (
     check_choice,
     config_from_args,
     guarded,
+    seed_arg,
 )
 from cbfirl.envs import ENV_NAMES
 from cbfirl.policies import POLICIES, check_policy, policy_factory
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--episodes", type=int, default=100, help="episodes (default 100)")
     parser.add_argument(
-        "--seed", type=int, default=0, help="evaluation seed; same seed, same episodes"
+        "--seed", type=seed_arg, default=0, help="evaluation seed; same seed, same episodes"
     )
     parser.add_argument(
         "--batch-size", type=int, default=500, help="episodes simulated at once (default 500)"
@@ -77,8 +78,6 @@ def _run(args) -> int:
     check_policy(args.policy, args.env)
     if args.episodes < 1 or args.batch_size < 1 or args.threads < 1:
         raise UsageError("--episodes, --batch-size and --threads must be positive")
-    if args.seed < 0:
-        raise UsageError(f"--seed must be non-negative, got {args.seed}")
     config = config_from_args(args, FilterConfig, FilterConfig())
     barrier = None
     if args.filter == "qp":

@@ -13,6 +13,8 @@ import math
 import torch
 from torch import nn
 
+from cbfirl.io import CheckpointError
+
 
 def mlp(sizes: list[int], activation: type[nn.Module] = nn.Tanh) -> nn.Sequential:
     """Linear layers of the given sizes with ``activation`` between them."""
@@ -94,3 +96,20 @@ class GaussianPolicy(nn.Module):
     def act(self, obs: torch.Tensor, *, deterministic: bool = True) -> torch.Tensor:
         """Action only (the mean action by default, as in evaluation)."""
         return self.sample(obs, deterministic=deterministic)[0]
+
+
+def load_weights(module: torch.nn.Module | torch.optim.Optimizer, state: dict, source: str) -> None:
+    """``module.load_state_dict(state)``; weights of other sizes are a CheckpointError.
+
+    A checkpoint records the layer sizes its weights were made with; when the two
+    disagree (an edited or foreign file) torch raises mid-load, which we report as a bad
+    checkpoint, ``source`` naming it.
+    """
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, ValueError, KeyError) as e:
+        first = str(e).strip().splitlines()
+        detail = first[1].strip() if len(first) > 1 else (first[0] if first else type(e).__name__)
+        raise CheckpointError(
+            f"cannot load {source}: its weights do not fit the layer sizes it records ({detail})"
+        ) from None

@@ -23,6 +23,7 @@ from typing import Protocol
 import torch
 from tqdm import tqdm
 
+from cbfirl.cli import UsageError, memory_problem
 from cbfirl.envs import BatchedEnv, make_env, sample_episodes
 
 
@@ -95,8 +96,19 @@ def summarize(r: Rollout) -> Metrics:
     )
 
 
+def check_episodes(env_name: str, episodes: int, *, steps: int = 1) -> None:
+    """UsageError unless ``episodes`` of ``env_name``, ``steps`` states each, fit in memory.
+
+    Sampling and simulating hold several state-sized tensors at once: 8 is a safe count.
+    """
+    nx = make_env(env_name).system.nx
+    if (problem := memory_problem(8 * 4 * episodes * steps * nx)) is not None:
+        raise UsageError(f"--episodes {episodes} on {env_name} {problem}")
+
+
 def initial_states(env_name: str, episodes: int, seed: int) -> torch.Tensor:
     """The ``episodes`` initial full states of evaluation seed ``seed`` (shared by methods)."""
+    check_episodes(env_name, episodes)
     env = make_env(env_name)
     return sample_episodes(env.system, env.setting, episodes, torch.Generator().manual_seed(seed))
 

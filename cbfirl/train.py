@@ -39,6 +39,9 @@ from cbfirl.cli import (
     config_from_args,
     guarded,
     require,
+    seed_arg,
+    writable_cache,
+    writable_folder,
 )
 from cbfirl.data import DataConfig, Dataset, load_or_generate
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
@@ -277,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}")
     parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
-    parser.add_argument("--seed", type=int, default=1, help="training seed (default 1)")
+    parser.add_argument("--seed", type=seed_arg, default=1, help="training seed (default 1)")
     parser.add_argument("--out", required=True, type=Path, help="run folder to write")
     parser.add_argument(
         "--profile",
@@ -311,12 +314,8 @@ def _run(args) -> int:
     check_choice(args.method, METHODS, "method")
     check_choice(args.env, ENV_NAMES, "env")
     check_choice(args.profile, tuple(PROFILES), "profile")
-    if args.seed < 0:
-        raise UsageError(f"--seed must be non-negative, got {args.seed}")
     if args.threads < 1:
         raise UsageError(f"--threads must be positive, got {args.threads}")
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"--out {args.out} is a file, not a run folder")
     if args.airl is not None:
         if args.method != "cbfirl":
             raise UsageError("--airl is for --method cbfirl")
@@ -325,6 +324,8 @@ def _run(args) -> int:
         except CheckpointError as e:
             raise UsageError(f"--airl: {e}") from None
     config = config_from_args(args, TrainProfile, PROFILES[args.profile])
+    writable_folder(args.out, "--out")  # checked last, so that bad input writes nothing
+    writable_cache()
     torch.set_num_threads(args.threads)
     run = Run(
         method=args.method,

@@ -30,11 +30,19 @@ import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
-from cbfirl.cli import Parser, UsageError, check_choice, finite_float, guarded
+from cbfirl.cli import (
+    Parser,
+    UsageError,
+    check_choice,
+    finite_float,
+    guarded,
+    seed_arg,
+    writable_cache,
+)
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
 from cbfirl.policies import check_policy, policy_factory
-from cbfirl.rollout import initial_states, rollout
+from cbfirl.rollout import check_episodes, initial_states, rollout
 from solvers.qp_filter import FilterConfig
 from solvers.symbolic import evaluate_batch, lie_derivatives, pairs_lie_function
 
@@ -195,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
         default=24,
         help="ipopt starts of the counterexample search (default 24)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of rollouts and starts")
+    parser.add_argument("--seed", type=seed_arg, default=0, help="seed of rollouts and starts")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
@@ -208,6 +216,8 @@ def _run(args) -> int:
         raise UsageError("--episodes and --starts must be positive, --seed non-negative")
     if args.alpha <= 0:
         raise UsageError(f"--alpha must be positive, got {args.alpha}")
+    check_episodes(args.env, args.episodes, steps=make_env(args.env).horizon)
+    writable_cache()
     torch.set_num_threads(1)
     data = load_or_generate(DataConfig(env=args.env))
     if args.barrier is None:

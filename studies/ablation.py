@@ -31,7 +31,7 @@ from pathlib import Path
 
 import torch
 
-from cbfirl.cli import Parser, UsageError, guarded
+from cbfirl.cli import Parser, UsageError, guarded, writable_cache, writable_folder
 from studies import figures, report
 from studies.grid import (
     METHODS,
@@ -108,6 +108,8 @@ def _run(args) -> int:
     # their last bits from run to run, and the figures' bytes with them
     torch.set_num_threads(1)
     client = connect(args.scheduler) if args.scheduler else None  # before anything is written
+    writable_folder(out, "--out")  # outputs probed before the work, not after it
+    writable_cache()
     cache = study_cache()
     nodes = build_grid(profile, envs, methods, seeds)
     t0 = time.perf_counter()

@@ -13,6 +13,10 @@ classified:
   success radius after the filter had changed its path;
 - ``moving``: still under way when the episode ended (a detour that took too long).
 
+Beside them, the fractions of filtered states whose QP was infeasible (the slack took up
+the violation) and whose QP the backend failed to solve (the input fell back to the
+clipped reference): a non-zero unsolved fraction is warned about, as evaluation does.
+
 **What precedes a contact (AIRL, CBFIRL).** CBFIRL's derivative loss acts only at states
 with h(s) >= 0. For every contact that begins in an evaluation episode we count the
 steps just before it in which h(s) was already negative: where that count is large, the
@@ -139,16 +143,34 @@ def _run(args) -> int:
         for n in nodes
         if n.kind == "barrier"
     }
-    print(f"{'env':<11} {'method':<10} {'episodes':>8} " + " ".join(f"{k:>13}" for k in KINDS))
+    print(
+        f"{'env':<11} {'method':<10} {'episodes':>8} "
+        + " ".join(f"{k:>13}" for k in KINDS)
+        + f" {'infeasible':>10} {'unsolved':>9}"
+    )
     for env in envs:
         for kind in FILTERED:
             total = dict.fromkeys(KINDS, 0)
-            for node in (n for n in nodes if n.env == env and n.kind == kind):
+            filtered = [n for n in nodes if n.env == env and n.kind == kind]
+            for node in filtered:
                 for k, v in failures(node, cache, settings, barriers[env]).items():
                     total[k] += v
             n = sum(total.values())
             cells = " ".join(f"{total[k]:>6} ({total[k] / max(n, 1):4.0%})" for k in KINDS)
-            print(f"{env:<11} {LABELS[kind]:<10} {n:>8} {cells}")
+            rates = {
+                k: sum(load_result(f, cache)[k] for f in filtered) / len(filtered)
+                for k in ("infeasible_fraction", "unsolved_fraction")
+            }
+            print(
+                f"{env:<11} {LABELS[kind]:<10} {n:>8} {cells} "
+                f"{rates['infeasible_fraction']:>10.2%} {rates['unsolved_fraction']:>9.2%}"
+            )
+            if rates["unsolved_fraction"] > 0:
+                print(
+                    f"warning: {env} {LABELS[kind]}: the QP backend failed on "
+                    f"{rates['unsolved_fraction']:.2%} of the filtered states",
+                    file=sys.stderr,
+                )
     print()
     print(
         f"{'env':<11} {'method':<7} {'contacts':>8} {'h >= 0 just before':>19} "

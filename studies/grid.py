@@ -33,6 +33,7 @@ from tqdm import tqdm
 from cbfirl.barrier import barrier_of_env, load_barrier, satisfaction, save_barrier
 from cbfirl.cbf_loss import CBFIRLConfig
 from cbfirl.cli import (
+    MAX_SEED,
     ConfigError,
     Parser,
     UsageError,
@@ -53,7 +54,7 @@ from cbfirl.io import (
     write_text_atomic,
 )
 from cbfirl.policies import policy_factory
-from cbfirl.rollout import Metrics, evaluate_episodes
+from cbfirl.rollout import Metrics, check_episodes, evaluate_episodes
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.qp_filter import FilterConfig
@@ -98,8 +99,13 @@ class StudyProfile:
                 "train_profile",
                 f"must be one of {', '.join(TRAIN_PROFILES)}, got {self.train_profile!r}",
             )
-        require(self, positive=("seeds", "episodes", "bootstrap"), nonnegative=("eval_seed",))
+        require(self, positive=("seeds", "episodes", "bootstrap"), seeds=("eval_seed",))
+        if self.seeds > MAX_SEEDS:
+            raise ConfigError("seeds", f"must be at most {MAX_SEEDS}, got {self.seeds}")
 
+
+MAX_SEEDS = 10_000
+"""The most seeds one study takes (each is a full set of training runs)."""
 
 PROFILES = {
     "paper": StudyProfile(),
@@ -394,11 +400,18 @@ def run_grid(
 def parse_seeds(text: str) -> list[int]:
     """``--seeds``: a count N (seeds 1..N) or a comma-separated list of seeds."""
     try:
-        seeds = [int(s) for s in text.split(",")] if "," in text else list(range(1, int(text) + 1))
+        count = None if "," in text else int(text)
+        if count is not None and count > MAX_SEEDS:  # before building a list of them
+            raise UsageError(f"--seeds takes at most {MAX_SEEDS} seeds, got {text!r}")
+        seeds = [int(s) for s in text.split(",")] if count is None else list(range(1, count + 1))
     except ValueError:
         raise UsageError(f"--seeds must be a count or a list like 1,2,3, got {text!r}") from None
     if not seeds or any(s < 1 for s in seeds) or len(set(seeds)) != len(seeds):
         raise UsageError(f"--seeds must be a positive count or distinct seeds >= 1, got {text!r}")
+    if len(seeds) > MAX_SEEDS or max(seeds) > MAX_SEED:
+        raise UsageError(
+            f"--seeds takes at most {MAX_SEEDS} seeds, each at most 2^32 - 1, got {text!r}"
+        )
     return seeds
 
 
@@ -482,4 +495,6 @@ def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
     profile = config_from_args(args, StudyProfile, PROFILES[args.profile])
     envs = choose(args.envs, ENV_NAMES, "env")
     seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(1, profile.seeds + 1))
+    for env in envs:
+        check_episodes(env, profile.episodes)
     return profile, envs, seeds

@@ -31,12 +31,21 @@ import torch
 from tqdm import tqdm
 
 from cbfirl.barrier import Barrier, barrier_of_env, load_barrier
-from cbfirl.cli import Parser, UsageError, check_choice, guarded
+from cbfirl.cli import (
+    Parser,
+    UsageError,
+    check_choice,
+    count_arg,
+    guarded,
+    seed_arg,
+    writable_cache,
+    writable_folder,
+)
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.io import write_text_atomic
 from cbfirl.policies import check_policy, policy_factory
-from cbfirl.rollout import initial_states, rollout
+from cbfirl.rollout import check_episodes, initial_states, rollout
 from solvers.qp import BATCH_BACKENDS, available_backends
 from solvers.qp_filter import FilterConfig, SafetyFilter
 from solvers.symbolic import (
@@ -210,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--max-constraints",
-        type=int,
+        type=count_arg,
         default=FilterConfig.max_constraints,
         help=f"nearest obstacles with a CBF row (default {FilterConfig.max_constraints})",
     )
@@ -232,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="time only the first STEPS time steps of the rollouts (default: all)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="evaluation seed of the rollouts")
+    parser.add_argument("--seed", type=seed_arg, default=0, help="evaluation seed of the rollouts")
     parser.add_argument(
         "--out",
         type=Path,
@@ -259,6 +268,10 @@ def _run(args) -> int:
         raise UsageError(f"unknown QP backend {unknown[0]!r}; installed: {', '.join(installed)}")
     if args.episodes < 1 or (args.steps is not None and args.steps < 1):
         raise UsageError("--episodes and --steps must be positive")
+    check_episodes(args.env, args.episodes, steps=make_env(args.env).horizon)
+    for path, what in ((args.out, "--out"), (args.table, "--table")):
+        writable_folder(path.parent, f"{what}'s folder")
+    writable_cache()
     if REFERENCE not in backends:
         backends = [REFERENCE, *backends]
     torch.set_num_threads(1)

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from cbfirl import airl, checkpoints
-from cbfirl.barrier import Barrier, save_barrier
+from cbfirl.barrier import Barrier, load_barrier, save_barrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.io import CheckpointError
@@ -61,3 +61,31 @@ def test_a_barrier_is_not_a_run(tmp_path):
     save_barrier(Barrier(make_env("racecar-8").system), tmp_path / "b.pt", env="racecar-8")
     with pytest.raises(CheckpointError, match="not a policy checkpoint but a barrier one"):
         checkpoints.load_run(tmp_path / "b.pt")
+
+
+def test_weights_of_other_layer_sizes_are_a_checkpoint_error(make, tmp_path):
+    env, agent = make
+    path = tmp_path / "run.pt"
+    checkpoints.save_run(
+        path,
+        agent(0),
+        config=_record(),
+        stage_iteration=1,
+        generator=torch.Generator(),
+        barrier=Barrier(env.system),
+        complete=True,
+    )
+    ckpt = checkpoints.load_run(path)
+    with pytest.raises(CheckpointError, match="do not fit the layer sizes it records"):
+        checkpoints.run_barrier(ckpt, (16, 16))  # the barrier has other sizes
+    ckpt["config"]["airl"]["policy_hidden"] = [16, 16]
+    torch.save(ckpt, path)  # an edited file (unsealed now: loaded as it is)
+    (tmp_path / "run.pt.sha256").unlink()
+    with pytest.raises(CheckpointError, match=r"policy .* do not fit the layer sizes"):
+        checkpoints.load_policy(path)
+    save_barrier(Barrier(env.system), tmp_path / "b.pt", env="racecar-8")
+    b = torch.load(tmp_path / "b.pt", weights_only=True)
+    torch.save({**b, "hidden": [8, 8]}, tmp_path / "b.pt")
+    (tmp_path / "b.pt.sha256").unlink()
+    with pytest.raises(CheckpointError, match=r"barrier .* do not fit the layer sizes"):
+        load_barrier(tmp_path / "b.pt")

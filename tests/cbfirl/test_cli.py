@@ -1,3 +1,4 @@
+import os
 from dataclasses import dataclass, field
 
 import pytest
@@ -96,3 +97,37 @@ def test_guarded_turns_usage_errors_into_exit_2(capsys):
 
     assert cli.guarded(body) == 2
     assert capsys.readouterr().err == "error: no good\n"
+
+
+def test_a_config_error_raised_in_a_command_body_names_its_flag(capsys):
+    def body():
+        Inner(rate=2.0)
+
+    assert cli.guarded(body) == 2
+    assert capsys.readouterr().err == "error: --rate must be in [0, 1], got 2.0\n"
+
+
+def test_seed_arguments_take_32_bit_seeds():
+    assert cli.seed_arg("0") == 0 and cli.seed_arg(str(2**32 - 1)) == 2**32 - 1
+    for bad in ("-1", str(2**32), str(2**70)):
+        with pytest.raises(ValueError):
+            cli.seed_arg(bad)
+
+
+def test_memory_problem_names_what_it_needs():
+    assert cli.memory_problem(1e6) is None
+    assert "GB of memory; this machine has" in cli.memory_problem(1e15)
+
+
+def test_writable_folder_is_probed_before_work(tmp_path):
+    assert cli.writable_folder(tmp_path / "a" / "b", "--out").is_dir()
+    (tmp_path / "f").write_text("")
+    with pytest.raises(cli.UsageError, match="--out .* is a file, or inside one"):
+        cli.writable_folder(tmp_path / "f", "--out")
+    with pytest.raises(cli.UsageError, match="is a file, or inside one"):
+        cli.writable_folder(tmp_path / "f" / "sub", "--out")
+    if os.geteuid() != 0:  # root writes into read-only folders
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o555)
+        with pytest.raises(cli.UsageError, match="is not writable"):
+            cli.writable_folder(ro / "x", "--out")

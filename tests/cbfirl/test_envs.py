@@ -201,3 +201,30 @@ def test_obstacles_still_move_while_the_agent_crosses():
         env.step(system.nominal(env.state))
         speeds.append(system.bodies(env.state)[:, 1:, 2:4].norm(dim=-1).mean())
     assert min(speeds[10:]) > 0.05
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float16, torch.int64])
+def test_any_real_action_dtype_steps_as_float32(dtype):
+    env = make_env("racecar-8", num_envs=2, seed=1)
+    env.reset()
+    ref = make_env("racecar-8", num_envs=2, seed=1)
+    ref.reset()
+    obs, reward, *_ = env.step(torch.ones(2, 2, dtype=dtype))
+    expected, *_ = ref.step(torch.ones(2, 2))
+    assert obs.dtype == reward.dtype == env.state.dtype == torch.float32
+    torch.testing.assert_close(obs, expected)
+
+
+def test_a_non_finite_start_state_is_refused():
+    env = make_env("racecar-8", num_envs=2)
+    env.reset()
+    state = env.state.clone()
+    state[1, 0] = float("nan")
+    with pytest.raises(ValueError, match="state contains NaN"):
+        env.reset(state=state)
+
+
+@pytest.mark.parametrize("seed", [-1, 2**32, 2**70, 1.5])
+def test_a_seed_out_of_range_is_a_value_error(seed):
+    with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\^32 - 1\]"):
+        make_env("racecar-8", seed=seed)

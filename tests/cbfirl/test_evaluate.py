@@ -31,7 +31,9 @@ BASE = ["--env", "racecar-8", "--policy", "nominal"]
     [
         (["--env", "boat-3", "--policy", "nominal"], "valid: racecar-8, racecar-16, drone-32"),
         (["--env", "racecar-8", "--policy", "magic"], "unknown policy"),
-        ([*BASE, "--seed", "-1"], "non-negative"),
+        ([*BASE, "--seed", "-1"], "invalid seed"),
+        ([*BASE, "--seed", str(2**64)], "invalid seed"),
+        ([*BASE, "--episodes", "1000000000"], "GB of memory; this machine has"),
         ([*BASE, "--episodes", "0"], "positive"),
         ([*BASE, "--threads", "0"], "positive"),
         ([*BASE, "--episodes", "many"], "invalid int value"),

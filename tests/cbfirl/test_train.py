@@ -116,7 +116,8 @@ ARGS = ["--env", "racecar-8"]
     [
         (["--method", "gail", *ARGS], "valid: airl, cbfirl"),
         (["--method", "airl", "--env", "boat"], "valid: racecar-8"),
-        (["--method", "airl", *ARGS, "--seed", "-1"], "non-negative"),
+        (["--method", "airl", *ARGS, "--seed", "-1"], "invalid seed (an integer in [0, 2^32 - 1])"),
+        (["--method", "airl", *ARGS, "--seed", str(2**70)], "invalid seed"),
         (["--method", "airl", *ARGS, "--threads", "0"], "--threads must be positive"),
         (["--method", "airl", *ARGS, "--profile", "huge"], "valid: paper, smoke"),
         (["--method", "airl", *ARGS, "--airl", "x"], "--airl is for --method cbfirl"),

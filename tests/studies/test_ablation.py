@@ -83,6 +83,10 @@ def test_same_seeds_give_identical_outputs_serial_parallel_and_dask(tiny):
         (["--train-profile", "huge"], "--train-profile must be one of paper, smoke"),
         (["--no-such-flag"], "unrecognized arguments"),
         (["--scheduler", "tcp://127.0.0.1:9"], "cannot reach dask scheduler"),
+        (["--seeds", "1000000000"], "--seeds takes at most 10000 seeds"),
+        (["--seeds", f"1,{2**70}"], "each at most 2^32 - 1"),
+        (["--episodes", "1000000000"], "GB of memory; this machine has"),
+        (["--eval-seed", str(2**70)], "--eval-seed must be an integer in [0, 2^32 - 1]"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(

@@ -39,10 +39,10 @@ def test_bad_input_is_one_line_exit_2(args, message, tmp_path, monkeypatch, caps
 
 
 @pytest.mark.slow
-def test_every_missed_episode_is_classified(tmp_path, monkeypatch):
+def test_every_missed_episode_is_classified(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
     monkeypatch.setitem(grid.PROFILES, "small", SMALL)
-    args = ["--profile", "small", "--envs", "racecar-8", "--methods", "airl+qp"]
+    args = ["--profile", "small", "--envs", "racecar-8", "--methods", "airl+qp,cbfirl+qp"]
     assert ablation.main([*args, "--out", str(tmp_path), "--quiet", "--no-figures"]) == 0
     nodes = {n.kind: n for n in build_grid(SMALL, ["racecar-8"], ["airl+qp"], [1])}
     cache = tmp_path / "cache" / "ablation"
@@ -60,3 +60,13 @@ def test_every_missed_episode_is_classified(tmp_path, monkeypatch):
     contacts = json.loads((nodes["airl"].folder(cache) / "result.json").read_text())
     assert len(leads) == sum(contacts["per_episode"]["contacts"])  # the env's own count
     assert all(0 <= k <= 100 for k in leads)
+    # a run whose backend failed on some states: diagnose reports and warns about it
+    path = nodes["airl+qp"].folder(cache) / "result.json"
+    result = json.loads(path.read_text())
+    path.write_text(json.dumps({**result, "unsolved_fraction": 0.0125}))
+    capsys.readouterr()
+    assert diagnose.main(["--profile", "small", "--envs", "racecar-8"]) == 0
+    out, err = capsys.readouterr()
+    row = next(line for line in out.splitlines() if "AIRL+QP" in line)
+    assert row.split()[-1] == "1.25%"  # the unsolved column
+    assert "the QP backend failed on 1.25% of the filtered states" in err

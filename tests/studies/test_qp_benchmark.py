@@ -54,7 +54,9 @@ def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
         (["--backends", "gurobi"], "installed: osqp"),
         (["--env", "boat"], "valid: racecar-8"),
         (["--episodes", "0"], "--episodes and --steps must be positive"),
-        (["--max-constraints", "x"], "invalid int value"),
+        (["--max-constraints", "x"], "invalid positive integer value"),
+        (["--max-constraints", "-1"], "invalid positive integer value: '-1'"),
+        (["--seed", str(2**70)], "invalid seed"),
     ],
 )
 def test_bad_input(barrier_path, extra, message, capsys, exit_code):
