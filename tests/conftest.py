@@ -19,3 +19,26 @@ def exit_code():
             return e.code
 
     return run
+
+
+@pytest.fixture
+def same_checkpoint():
+    """Assert that two checkpoints hold the same values, tensors bit for bit."""
+    return _assert_same_checkpoint
+
+
+def _assert_same_checkpoint(a, b, path="checkpoint"):
+    """Two checkpoints hold the same values, tensors bit for bit (versions aside)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), path
+    elif isinstance(a, dict):
+        keys = set(a) - {"versions"}
+        assert keys == set(b) - {"versions"}, path
+        for k in keys:
+            _assert_same_checkpoint(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same_checkpoint(x, y, f"{path}[{i}]")
+    else:
+        assert a == b, path

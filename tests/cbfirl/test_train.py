@@ -59,18 +59,20 @@ def _interrupt_at(monkeypatch, call):
     return real
 
 
-@pytest.mark.parametrize("method", ["airl", "cbfirl"])
-def test_interrupted_run_resumes_exactly(tmp_path, monkeypatch, method):
-    longer = replace(
-        train.PROFILES["smoke"], cbfirl=replace(train.PROFILES["smoke"].cbfirl, iterations=4)
-    )
+@pytest.mark.parametrize("method", ["airl", "cbfirl", "cbfirl-w0"])
+def test_interrupted_run_resumes_exactly(tmp_path, monkeypatch, method, same_checkpoint):
+    stage = replace(train.PROFILES["smoke"].cbfirl, iterations=4)
+    if method == "cbfirl-w0":
+        stage = replace(stage, weight=0.0)
+    longer = replace(train.PROFILES["smoke"], cbfirl=stage)
+    kind = "airl" if method == "airl" else "cbfirl"
     airl_run = None
-    if method == "cbfirl":
+    if kind == "cbfirl":
         airl_run = tmp_path / "airl"
         train.train(smoke("airl", 2, airl_run))
     full = tmp_path / "full"
-    train.train(replace(smoke(method, 2, full, airl_run=airl_run), config=longer), every=1)
-    run = replace(smoke(method, 2, tmp_path / "run", airl_run=airl_run), config=longer)
+    train.train(replace(smoke(kind, 2, full, airl_run=airl_run), config=longer), every=1)
+    run = replace(smoke(kind, 2, tmp_path / "run", airl_run=airl_run), config=longer)
     real = _interrupt_at(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         train.train(run, every=1)
@@ -78,6 +80,7 @@ def test_interrupted_run_resumes_exactly(tmp_path, monkeypatch, method):
     monkeypatch.setattr(airl, "iterate", real)
     train.train(run, resume=True, every=1)
     assert _rows(run.out) == _rows(full)
+    same_checkpoint(load_run(run.out), load_run(full))
 
 
 def test_configs_are_the_command_line(tmp_path):

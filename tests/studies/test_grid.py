@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import os
 import subprocess
@@ -6,7 +7,7 @@ import sys
 import pytest
 import torch
 
-from cbfirl import io
+from cbfirl import airl, io
 from cbfirl.cli import Parser, UsageError
 from solvers.qp_filter import FilterConfig
 from studies import grid
@@ -173,3 +174,49 @@ def test_two_studies_on_one_cache_do_each_run_once(tmp_path):
         assert rows == list(range(1, len(rows) + 1)), metrics  # no doubled rows
     tables = [(tmp_path / f"o{i}/results/ablation.csv").read_bytes() for i in range(2)]
     assert tables[0] == tables[1]
+
+
+@pytest.mark.slow
+def test_a_study_killed_in_a_cbfirl_run_resumes_it_exactly(tmp_path, monkeypatch, same_checkpoint):
+
+    smoke = grid.TRAIN_PROFILES["smoke"]
+    # 12 CBFIRL iterations: a checkpoint at 10, the kill at 11
+    longer = dataclasses.replace(smoke, cbfirl=dataclasses.replace(smoke.cbfirl, iterations=12))
+    monkeypatch.setitem(grid.TRAIN_PROFILES, "longer", longer)
+    profile = dataclasses.replace(TINY, train_profile="longer")
+    nodes = build_grid(profile, ["racecar-8"], ["cbfirl"], [1])
+    cbfirl = next(n for n in nodes if n.kind == "cbfirl")
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    monkeypatch.setenv("CBFIRL_CACHE", str(whole))
+    run_grid(nodes, grid.study_cache(), None, progress=False)
+
+    monkeypatch.setenv("CBFIRL_CACHE", str(killed))
+    real, calls = airl.iterate, []
+
+    def killed_at_eleven(*args, **kwargs):
+        if args[5] is not None:  # a CBFIRL iteration (it has a derivative-loss term)
+            calls.append(1)
+            if len(calls) == 11:
+                raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(airl, "iterate", killed_at_eleven)
+    with pytest.raises(KeyboardInterrupt):
+        run_grid(nodes, grid.study_cache(), None, progress=False)
+    folder = cbfirl.folder(grid.study_cache())
+    assert io.load_checkpoint(folder / "checkpoint.pt", "policy")["stage_iteration"] == 10
+    monkeypatch.setattr(airl, "iterate", real)
+    run_grid(nodes, grid.study_cache(), None, progress=False)
+    a, b = (cbfirl.folder(root / "ablation") for root in (whole, killed))
+    assert (a / "metrics.jsonl").read_text() == (b / "metrics.jsonl").read_text()
+    same_checkpoint(
+        io.load_checkpoint(a / "checkpoint.pt", "policy"),
+        io.load_checkpoint(b / "checkpoint.pt", "policy"),
+    )
+    ra, rb = (json.loads((f / "result.json").read_text()) for f in (a, b))
+    # the same values, though not the same bytes: a resumed run's tensors were loaded
+    # from its checkpoint, and torch.save lays out loaded storages otherwise
+    timing = {"digest", "seconds", "train_seconds"}
+    assert {k: v for k, v in ra.items() if k not in timing} == {
+        k: v for k, v in rb.items() if k not in timing
+    }
