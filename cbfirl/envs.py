@@ -6,7 +6,10 @@ controller, so its motion is part of the known drift of the full system
 the differentiable Euler step of the system. ``make_env`` builds the named settings of
 :data:`ENV_NAMES`; the same settings are registered with gymnasium as
 ``cbfirl/Racecar8-v0``, ``cbfirl/Racecar16-v0`` and ``cbfirl/Drone32-v0`` (one episode
-each, numpy in and out).
+each, numpy in and out) when this module is imported. Gymnasium 1.0 removed the plugin
+entry points through which a package registered its ids at gymnasium's import, so in an
+interpreter that has not imported it name the module in the id, as gymnasium allows:
+``gymnasium.make("cbfirl.envs:cbfirl/Racecar16-v0")``.
 
 Observation of the agent (computed from the full state x alone)::
 

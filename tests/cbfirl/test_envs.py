@@ -1,4 +1,6 @@
 import math
+import subprocess
+import sys
 
 import gymnasium
 import numpy as np
@@ -228,3 +230,12 @@ def test_a_non_finite_start_state_is_refused():
 def test_a_seed_out_of_range_is_a_value_error(seed):
     with pytest.raises(ValueError, match=r"seed must be an integer in \[0, 2\^32 - 1\]"):
         make_env("racecar-8", seed=seed)
+
+
+def test_gymnasium_makes_an_env_in_a_fresh_interpreter():
+    code = (
+        "import sys, gymnasium; env = gymnasium.make('cbfirl.envs:cbfirl/Racecar16-v0'); "
+        "obs, _ = env.reset(seed=0); print(obs.shape, 'cbfirl.envs' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["(64,)", "True"]
