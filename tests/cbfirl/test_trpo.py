@@ -1,0 +1,88 @@
+import pytest
+import torch
+
+from cbfirl.nets import GaussianPolicy
+from cbfirl.trpo import TRPOConfig, conjugate_gradient, trpo_step
+
+
+def test_conjugate_gradient_solves_a_positive_definite_system():
+    gen = torch.Generator().manual_seed(0)
+    m = torch.randn(12, 12, generator=gen, dtype=torch.float64)
+    a = m @ m.T + torch.eye(12, dtype=torch.float64)
+    b = torch.randn(12, generator=gen, dtype=torch.float64)
+    x = conjugate_gradient(lambda v: a @ v, b, iterations=12)
+    torch.testing.assert_close(x, torch.linalg.solve(a, b))
+
+
+def _problem(seed=0, weight=0.0):
+    """A small policy-gradient problem: a batch sampled from a policy, with advantages."""
+    torch.manual_seed(seed)
+    policy = GaussianPolicy(4, 2, u_max=torch.ones(2), hidden=(16, 16))
+    policy.log_std.data.fill_(0.0)
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.randn(512, 4, generator=gen)
+    with torch.no_grad():
+        old = policy.distribution(obs)
+        old = torch.distributions.Normal(old.mean.clone(), old.stddev.clone())
+        actions, log_pi_old = policy.sample(obs)
+    adv = actions[:, 0] - actions[:, 1] + 0.1 * torch.randn(512, generator=gen)
+
+    def loss():
+        ratio = (policy.log_prob(obs, actions) - log_pi_old).exp()
+        surrogate = -(ratio * adv).mean()
+        return surrogate + weight * policy.distribution(obs).mean[:, 0].square().mean()
+
+    def kl():
+        return torch.distributions.kl_divergence(old, policy.distribution(obs)).sum(-1).mean()
+
+    return policy, loss, kl
+
+
+@pytest.mark.parametrize("weight", [0.0, 1000.0])
+def test_a_step_improves_the_objective_within_the_kl_bound(weight):
+    config = TRPOConfig(max_kl=0.01)
+    policy, loss, kl = _problem(weight=weight)
+    before = loss().item()
+    stats = trpo_step(policy, loss, kl, config)
+    assert stats["step_fraction"] > 0  # a step was taken...
+    assert stats["loss_after"] < before and loss().item() == pytest.approx(stats["loss_after"])
+    assert stats["kl"] <= config.max_kl and kl().item() == pytest.approx(stats["kl"])
+    # the step length comes from the KL, not from the regulariser's weight
+    assert stats["kl"] > 0.1 * config.max_kl
+
+
+def test_a_smaller_trust_region_takes_a_smaller_step():
+    small, large = (_problem() for _ in range(2))
+    trpo_step(small[0], small[1], small[2], TRPOConfig(max_kl=1e-4))
+    trpo_step(large[0], large[1], large[2], TRPOConfig(max_kl=1e-2))
+    assert small[2]().item() <= 1e-4 < large[2]().item() <= 1e-2
+
+
+def test_without_an_improving_step_the_policy_stays():
+    policy, _, kl = _problem()
+    before = [p.detach().clone() for p in policy.parameters()]
+
+    def flat():  # an objective with no descent direction
+        return sum((p * 0).sum() for p in policy.parameters())
+
+    stats = trpo_step(policy, flat, kl, TRPOConfig())
+    assert stats["step_fraction"] == 0.0 and stats["loss_after"] == stats["loss_before"]
+    for p, q in zip(policy.parameters(), before, strict=True):
+        assert torch.equal(p, q)
+
+
+def test_same_problem_same_step():
+    a, b = _problem(seed=3), _problem(seed=3)
+    trpo_step(a[0], a[1], a[2], TRPOConfig())
+    trpo_step(b[0], b[1], b[2], TRPOConfig())
+    for p, q in zip(a[0].parameters(), b[0].parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("max_kl", 0.0), ("max_kl", float("nan")), ("backtrack_ratio", 1.5), ("cg_iterations", 0)],
+)
+def test_config_refuses_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        TRPOConfig(**{field: value})
