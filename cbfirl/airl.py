@@ -253,10 +253,17 @@ def ppo_update(
     policy_regularizer: Callable[[dict], torch.Tensor] | None = None,
     data: Dataset | None = None,
 ) -> dict:
-    """PPO epochs on the batch; ``policy_regularizer`` adds to every minibatch loss."""
+    """PPO epochs on the batch; ``policy_regularizer`` adds to every minibatch loss.
+
+    With a regulariser, the stats say whether it was active: the means over minibatches
+    of its ``diagnostics`` (prefixed ``derivative_``), and, on the first minibatch,
+    ``regularizer_grad_ratio`` = |grad reg| / |grad policy loss| and their cosine
+    ``regularizer_grad_cosine``, on the policy's parameters.
+    """
     flat = {k: v.flatten(0, 1) for k, v in batch.items() if isinstance(v, torch.Tensor)}
     n = flat["obs"].shape[0]
     stats = {"policy_loss": 0.0, "regularizer": 0.0, "kl": 0.0}
+    diagnostics: dict[str, list[float]] = {}
     for _ in range(config.ppo_epochs):
         with torch.no_grad():
             log_ratio = agent.policy.log_prob(flat["obs"], flat["actions"]) - flat["log_pi"]
@@ -280,6 +287,10 @@ def ppo_update(
                 )
             reg = policy_regularizer(mb) if policy_regularizer is not None else None
             if reg is not None:
+                for k, v in getattr(policy_regularizer, "diagnostics", {}).items():
+                    diagnostics.setdefault(f"derivative_{k}", []).append(v)
+                if "regularizer_grad_ratio" not in stats:
+                    stats |= gradient_comparison(agent.policy, reg, loss)
                 loss = loss + reg
                 stats["regularizer"] = reg.item()
             agent.policy_opt.zero_grad()
@@ -291,7 +302,33 @@ def ppo_update(
             agent.value_opt.step()
             stats["policy_loss"] = loss.item()
             stats["value_loss"] = value_loss.item()
-    return stats
+    return stats | {k: sum(v) / len(v) for k, v in diagnostics.items()}
+
+
+def gradient_comparison(policy: nn.Module, reg: torch.Tensor, loss: torch.Tensor) -> dict:
+    """|grad reg| / |grad loss| and the cosine of the two gradients on ``policy``'s parameters.
+
+    Read off the graph before the update's own backward pass, which it leaves as it is.
+    """
+    params = [p for p in policy.parameters() if p.requires_grad]
+
+    def flat(x: torch.Tensor) -> torch.Tensor:
+        grads = torch.autograd.grad(x, params, retain_graph=True, allow_unused=True)
+        return torch.cat(
+            [
+                (g if g is not None else torch.zeros_like(p)).reshape(-1)
+                for g, p in zip(grads, params, strict=True)
+            ]
+        )
+
+    if not reg.requires_grad:  # no state counted: the term is a constant
+        return {"regularizer_grad_ratio": 0.0, "regularizer_grad_cosine": 0.0}
+    g_reg, g_loss = flat(reg), flat(loss)
+    norms = g_reg.norm() * g_loss.norm()
+    return {
+        "regularizer_grad_ratio": (g_reg.norm() / g_loss.norm().clamp_min(1e-30)).item(),
+        "regularizer_grad_cosine": (g_reg @ g_loss / norms).item() if norms > 0 else 0.0,
+    }
 
 
 def iterate(

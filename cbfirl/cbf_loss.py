@@ -54,6 +54,37 @@ class CBFIRLConfig:
         require(self, nonnegative=("weight", "alpha", "unsafe_weight", "unsafe_margin"))
 
 
+def derivative_penalties(
+    barrier: Barrier,
+    env: BatchedEnv,
+    policy: GaussianPolicy,
+    states: torch.Tensor,
+    alpha: float,
+    *,
+    unsafe_weight: float = 0.0,
+    unsafe_margin: float = 0.0,
+) -> torch.Tensor:
+    """The summands of L_derivative (module docstring) at the full states [M, nx] that count.
+
+    With ``unsafe_weight`` 0 only the states with h >= 0 count, so fewer than M may come
+    back (none when none is in the safe set).
+    """
+    system = env.system
+    with torch.no_grad():
+        h = barrier.h(states)
+        inside = h >= 0
+    if unsafe_weight == 0:
+        states, h, inside = states[inside], h[inside], inside[inside]
+        if not len(states):
+            return states.new_zeros(0)
+    action, _ = policy.sample(env.observe(states))
+    h_next = barrier.h(system.step(states, action))
+    condition = (h_next - h) / system.dt + alpha * h
+    return torch.where(
+        inside, torch.relu(-condition), unsafe_weight * torch.relu(unsafe_margin - condition)
+    )
+
+
 def derivative_loss(
     barrier: Barrier,
     env: BatchedEnv,
@@ -64,31 +95,26 @@ def derivative_loss(
     unsafe_weight: float = 0.0,
     unsafe_margin: float = 0.0,
 ) -> torch.Tensor:
-    """L_derivative of the module docstring on full states [M, nx].
-
-    With ``unsafe_weight`` 0 only the states with h >= 0 count (0 if there are none).
-    """
-    system = env.system
-    with torch.no_grad():
-        h = barrier.h(states)
-        inside = h >= 0
-    if unsafe_weight == 0:
-        if not inside.any():
-            return states.new_zeros(())
-        states, h, inside = states[inside], h[inside], inside[inside]
-    action, _ = policy.sample(env.observe(states))
-    h_next = barrier.h(system.step(states, action))
-    condition = (h_next - h) / system.dt + alpha * h
-    penalty = torch.where(
-        inside, torch.relu(-condition), unsafe_weight * torch.relu(unsafe_margin - condition)
+    """L_derivative of the module docstring on full states [M, nx] (0 when no state counts)."""
+    penalty = derivative_penalties(
+        barrier,
+        env,
+        policy,
+        states,
+        alpha,
+        unsafe_weight=unsafe_weight,
+        unsafe_margin=unsafe_margin,
     )
-    return penalty.mean()
+    return penalty.mean() if len(penalty) else states.new_zeros(())
 
 
 def regularizer(
     barrier: Barrier, env: BatchedEnv, policy: GaussianPolicy, config: CBFIRLConfig
 ) -> Callable[[dict], torch.Tensor] | None:
     """The term CBFIRL adds to each PPO minibatch loss: w L_derivative on its states.
+
+    After each call its ``diagnostics`` hold the fraction of the minibatch's states that
+    were penalised and the mean penalty (L_derivative), for the run's metrics.
 
     None when w = 0: the stage is then AIRL trained on for the same iterations, the
     control that separates the derivative loss from the extra training.
@@ -99,15 +125,22 @@ def regularizer(
         p.requires_grad_(False)  # the barrier is frozen
 
     def term(minibatch: dict) -> torch.Tensor:
-        loss = derivative_loss(
+        states = minibatch["states"]
+        penalty = derivative_penalties(
             barrier,
             env,
             policy,
-            minibatch["states"],
+            states,
             config.alpha,
             unsafe_weight=config.unsafe_weight,
             unsafe_margin=config.unsafe_margin,
         )
+        loss = penalty.mean() if len(penalty) else states.new_zeros(())
+        # whether the loss was active at all: read by the PPO update into the metrics
+        term.diagnostics = {
+            "penalised_fraction": (penalty > 0).sum().item() / states.shape[0],
+            "mean_penalty": loss.item(),
+        }
         return config.weight * loss
 
     return term

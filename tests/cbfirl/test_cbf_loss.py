@@ -78,3 +78,47 @@ def test_config_rejects_values_it_cannot_take():
         cbf_loss.CBFIRLConfig(alpha=-1.0)
     with pytest.raises(ValueError, match="weight must be non-negative"):
         cbf_loss.CBFIRLConfig(weight=float("nan"))
+
+
+def test_the_term_reports_whether_it_was_active(parts):
+    env, data, agent, barrier = parts
+    states = data.states[:256]
+    term = cbf_loss.regularizer(barrier, env, agent.policy, cbf_loss.CBFIRLConfig(alpha=0.0))
+    torch.manual_seed(1)
+    loss = term({"states": states})
+    torch.manual_seed(1)
+    penalty = cbf_loss.derivative_penalties(barrier, env, agent.policy, states, 0.0)
+    assert term.diagnostics["penalised_fraction"] == (penalty > 0).sum().item() / 256 > 0
+    assert term.diagnostics["mean_penalty"] == pytest.approx(loss.item())
+    with torch.no_grad():
+        barrier.net[-1].bias -= 10.0  # no state in the safe set: eq. 4 is inactive
+    term({"states": states})
+    assert term.diagnostics == {"penalised_fraction": 0.0, "mean_penalty": 0.0}
+
+
+def test_gradient_comparison_is_the_ratio_and_cosine_of_the_two_gradients():
+    net = torch.nn.Linear(3, 1)
+    x = torch.randn(16, 3)
+    loss, reg = net(x).square().mean(), 3.0 * net(x).mean()
+    out = airl.gradient_comparison(net, reg, loss)
+    g = [
+        torch.cat([t.reshape(-1) for t in torch.autograd.grad(y, list(net.parameters()))])
+        for y in (net(x).square().mean(), 3.0 * net(x).mean())
+    ]
+    assert out["regularizer_grad_ratio"] == pytest.approx((g[1].norm() / g[0].norm()).item())
+    cosine = (g[0] @ g[1] / (g[0].norm() * g[1].norm())).item()
+    assert out["regularizer_grad_cosine"] == pytest.approx(cosine)
+    assert all(p.grad is None for p in net.parameters())  # the update's own backward untouched
+
+
+def test_ppo_update_records_the_loss_diagnostics(parts):
+    env, data, agent, barrier = parts
+    config = airl.AIRLConfig(steps_per_iteration=400, minibatch=100, ppo_epochs=1)
+    env = make_env("racecar-8", num_envs=4)
+    term = cbf_loss.regularizer(barrier, env, agent.policy, cbf_loss.CBFIRLConfig(alpha=0.0))
+    m = airl.iterate(agent, env, data, config, torch.Generator().manual_seed(0), term)
+    for key in ("derivative_penalised_fraction", "derivative_mean_penalty",
+                "regularizer_grad_ratio", "regularizer_grad_cosine"):  # fmt: skip
+        assert key in m and m[key] == m[key]  # present and not NaN
+    assert 0 <= m["derivative_penalised_fraction"] <= 1
+    assert -1 <= m["regularizer_grad_cosine"] <= 1
