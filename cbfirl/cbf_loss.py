@@ -14,6 +14,18 @@ code (REFERENCE.md: k = 2, margin 1e-3 per step of 0.1 s) and off by default: ou
 the safe set it makes the policy raise h, where equation 4 alone gives no gradient.
 With h on positions and velocities the action reaches h(T(x, u)) after one step (the
 paper's code needed a two-step look-ahead because its h saw positions only).
+
+**The authors' form** (their public code, ``REFERENCE.md``), :func:`authors_penalties`:
+the condition over a look-ahead of k steps, in units of h rather than per second,
+
+    d(x) = h(T^k(x, u)) - h(x) + k dt gamma h(x),    u = pi(x) held for the k steps,
+
+penalised max(-d, 0) where h >= 0 and k_u max(m - d, 0) where h < 0, averaged over all
+the states given (a random subset of the sampled paths, in their code 32), both terms
+together. The obstacles follow their known drift during the look-ahead (the authors: one
+recorded step, then constant velocity). Their numbers: k = 2, dt = 0.1 s, gamma = 0.5/s
+(their d = h_2 - h + 0.1 h), k_u = 2, m = 1e-3. The two forms share
+:func:`condition`: d = k dt c with c at gain gamma over k steps.
 """
 
 from __future__ import annotations
@@ -54,6 +66,50 @@ class CBFIRLConfig:
         require(self, nonnegative=("weight", "alpha", "unsafe_weight", "unsafe_margin"))
 
 
+def condition(
+    barrier: Barrier,
+    env: BatchedEnv,
+    x: torch.Tensor,
+    u: torch.Tensor,
+    gain: float,
+    steps: int = 1,
+    h: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """c(x, u) = (h(T^k(x, u)) - h(x)) / (k dt) + gain h(x) [M], in units of h per second.
+
+    T^k applies the Euler step k times holding u; the obstacles follow their drift.
+    ``h``: h(x) when the caller has it already.
+    """
+    system = env.system
+    h = barrier.h(x) if h is None else h
+    ahead = x
+    for _ in range(steps):
+        ahead = system.step(ahead, u)
+    return (barrier.h(ahead) - h) / (steps * system.dt) + gain * h
+
+
+def authors_penalties(
+    barrier: Barrier,
+    env: BatchedEnv,
+    policy: GaussianPolicy,
+    states: torch.Tensor,
+    *,
+    steps: int = 2,
+    gain: float = 0.5,
+    unsafe_weight: float = 2.0,
+    unsafe_margin: float = 1e-3,
+) -> torch.Tensor:
+    """The summands [M] of the authors' derivative loss (module docstring) at every state.
+
+    Defaults: their code's (two steps, 0.5/s, h < 0 term weight 2 with margin 1e-3 of h).
+    """
+    with torch.no_grad():
+        inside = barrier.h(states) >= 0
+    action, _ = policy.sample(env.observe(states))
+    d = steps * env.system.dt * condition(barrier, env, states, action, gain, steps)
+    return torch.where(inside, torch.relu(-d), unsafe_weight * torch.relu(unsafe_margin - d))
+
+
 def derivative_penalties(
     barrier: Barrier,
     env: BatchedEnv,
@@ -69,7 +125,6 @@ def derivative_penalties(
     With ``unsafe_weight`` 0 only the states with h >= 0 count, so fewer than M may come
     back (none when none is in the safe set).
     """
-    system = env.system
     with torch.no_grad():
         h = barrier.h(states)
         inside = h >= 0
@@ -78,11 +133,8 @@ def derivative_penalties(
         if not len(states):
             return states.new_zeros(0)
     action, _ = policy.sample(env.observe(states))
-    h_next = barrier.h(system.step(states, action))
-    condition = (h_next - h) / system.dt + alpha * h
-    return torch.where(
-        inside, torch.relu(-condition), unsafe_weight * torch.relu(unsafe_margin - condition)
-    )
+    c = condition(barrier, env, states, action, alpha, h=h)
+    return torch.where(inside, torch.relu(-c), unsafe_weight * torch.relu(unsafe_margin - c))
 
 
 def derivative_loss(

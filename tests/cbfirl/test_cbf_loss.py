@@ -122,3 +122,73 @@ def test_ppo_update_records_the_loss_diagnostics(parts):
         assert key in m and m[key] == m[key]  # present and not NaN
     assert 0 <= m["derivative_penalised_fraction"] <= 1
     assert -1 <= m["regularizer_grad_cosine"] <= 1
+
+
+def _centred(barrier, states):
+    """The barrier shifted so that about half of ``states`` are in its safe set."""
+    with torch.no_grad():
+        barrier.net[-1].bias -= barrier.h(states).median()
+    return barrier
+
+
+def test_the_look_ahead_holds_the_action_for_k_steps(parts):
+    env, data, agent, barrier = parts
+    x = data.states[:32]
+    u = torch.randn(32, 2)
+    c = cbf_loss.condition(barrier, env, x, u, 0.5, steps=2)
+    x2 = env.system.step(env.system.step(x, u), u)
+    with torch.no_grad():
+        h, h2 = barrier.h(x), barrier.h(x2)
+    torch.testing.assert_close(c, (h2 - h) / (2 * env.system.dt) + 0.5 * h)
+
+
+def test_the_look_ahead_condition_has_the_gradient_of_finite_differences(parts):
+    env, data, _, barrier = parts
+    barrier = _centred(barrier, data.states[:64]).double()
+    x = data.states[:6].double()
+    u = torch.randn(6, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda u: cbf_loss.condition(barrier, env, x, u, 0.5, steps=2), (u,), eps=1e-6, atol=1e-5
+    )
+
+
+def test_the_authors_penalties_each_active_where_their_condition_fails(parts):
+    env, data, agent, barrier = parts
+    states = data.states[:512]
+    barrier = _centred(barrier, states)
+    torch.manual_seed(5)
+    penalty = cbf_loss.authors_penalties(barrier, env, agent.policy, states)
+    torch.manual_seed(5)
+    with torch.no_grad():
+        u, _ = agent.policy.sample(env.observe(states))
+        h = barrier.h(states)
+        d = 2 * env.system.dt * cbf_loss.condition(barrier, env, states, u, 0.5, steps=2)
+    inside = h >= 0
+    cases = {
+        "safe, violated": inside & (d < 0),
+        "safe, held": inside & (d >= 0),
+        "unsafe, short of the margin": ~inside & (d < 1e-3),
+        "unsafe, rising enough": ~inside & (d >= 1e-3),
+    }
+    assert all(m.any() for m in cases.values()), {k: int(m.sum()) for k, m in cases.items()}
+    expected = torch.where(inside, torch.relu(-d), 2.0 * torch.relu(1e-3 - d))
+    torch.testing.assert_close(penalty.detach(), expected)
+    assert (penalty[cases["safe, held"] | cases["unsafe, rising enough"]] == 0).all()
+    assert (penalty[cases["safe, violated"] | cases["unsafe, short of the margin"]] > 0).all()
+    penalty.mean().backward()  # every state counts, and the policy gets the gradient
+    assert agent.policy.mean_net[0].weight.grad.abs().sum() > 0
+
+
+def test_one_step_authors_form_is_equation_4_times_dt(parts):
+    env, data, agent, barrier = parts
+    states = data.states[:256]
+    barrier = _centred(barrier, states)
+    torch.manual_seed(2)
+    ours = cbf_loss.derivative_penalties(barrier, env, agent.policy, states, 5.0, unsafe_weight=1.0)
+    torch.manual_seed(2)
+    theirs = cbf_loss.authors_penalties(
+        barrier, env, agent.policy, states, steps=1, gain=5.0, unsafe_weight=0.0
+    )
+    with torch.no_grad():
+        inside = barrier.h(states) >= 0
+    torch.testing.assert_close(theirs[inside], env.system.dt * ours[inside])
