@@ -89,12 +89,19 @@ class Barrier(nn.Module):
         scale[robot.vel] = 1.0 / v_ref
         self.register_buffer("scale", scale)
         layers: list[nn.Module] = []
-        width = robot.n + 1
+        width = self.feature_width()
         for h in hidden:
-            layers += [nn.Linear(width, h), nn.Tanh()]
+            layers += [nn.Linear(width, h), self.activation()]
             width = h
         layers.append(nn.Linear(width, 1))
         self.net = nn.Sequential(*layers)
+
+    activation: type[nn.Module] = nn.Tanh
+    """The hidden layers' activation: tanh, so that h and its Lie derivatives are smooth."""
+
+    def feature_width(self) -> int:
+        """Size of phi_k: the relative body state and the distance term."""
+        return self.system.robot.n + 1
 
     def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
         """Features phi [..., n + 1] of agent-obstacle pairs of bodies z [..., body_dim]."""
@@ -150,6 +157,70 @@ class Barrier(nn.Module):
     def h(self, x: torch.Tensor) -> torch.Tensor:
         """h(s) = min over obstacles [B]."""
         return self(x).min(-1).values
+
+
+class PositionBarrier(Barrier):
+    r"""The authors' barrier (their ``network_cbf_vel``): positions only, zero when far.
+
+        phi_k = [dp_k, |dp_k| - r]   (map units, unscaled, as theirs),
+        h_k = MLP(phi_k) 1{|dp_k| <= R_obs},   h = min_k h_k,
+
+    a ReLU MLP 64-128-64-1 (their kernel-1 convolutions; their ``is_self`` input is 0 on
+    every agent-obstacle pair and is left out). As in their code the far obstacles'
+    zeros stay in the minimum, so h <= 0 whenever an obstacle is beyond R_obs, and the
+    class-K term alpha h then never asks for a margin. With positions alone L_g h = 0
+    for acceleration-controlled robots: the action reaches h only through a look-ahead
+    of two or more steps (:func:`cbfirl.cbf_loss.authors_penalties`), and the QP filter
+    cannot use it.
+
+    Parameters
+    ----------
+    system, collision_radius
+        As for :class:`Barrier`.
+    hidden
+        Hidden widths (theirs: 64, 128, 64).
+    observation_radius
+        R_obs, beyond which h_k is 0 (theirs: 1.0, the env's observation radius).
+    """
+
+    activation = nn.ReLU
+
+    def __init__(
+        self,
+        system: FullSystem,
+        *,
+        collision_radius: float | None = None,
+        hidden: tuple[int, ...] = (64, 128, 64),
+        observation_radius: float = 1.0,
+    ) -> None:
+        self.observation_radius = float(observation_radius)
+        super().__init__(system, collision_radius=collision_radius, hidden=hidden)
+
+    def feature_width(self) -> int:
+        """Size of phi_k: the relative position and the distance term."""
+        return self.system.robot.dim + 1
+
+    def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
+        """Features [..., dim + 1] of agent-obstacle pairs: [dp, |dp| - r]."""
+        pos = self.system.robot.pos
+        dp = z_obstacle[..., pos] - z_agent[..., pos]
+        dist = (dp.square().sum(-1, keepdim=True) + 1e-12).sqrt()
+        return torch.cat([dp, dist - self.collision_radius], dim=-1)
+
+    def pairs(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
+        """h_k of agent-obstacle pairs, 0 beyond the observation radius."""
+        phi = self.pair_features(z_agent, z_obstacle)
+        near = phi[..., -1] + self.collision_radius <= self.observation_radius
+        return self.net(phi).squeeze(-1) * near
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """h [B, N] of full states x [B, nx], 0 for the obstacles beyond R_obs."""
+        z = self.system.bodies(x)
+        return self.pairs(z[..., :1, :], z[..., 1:, :])
+
+
+BARRIERS = {"relative": Barrier, "positions": PositionBarrier}
+"""The barrier variants by name: ours (relative state) and the authors' (positions)."""
 
 
 @dataclass(frozen=True)
@@ -239,9 +310,30 @@ def save_barrier(barrier: Barrier, path: Path, *, env: str, extra: dict | None =
         "hidden": list(barrier.hidden),
         "collision_radius": barrier.collision_radius,
         "state_dict": barrier.state_dict(),
+        **variant_record(barrier),
         **(extra or {}),
     }
     save_checkpoint(path, "barrier", payload)
+
+
+def variant_record(barrier: Barrier) -> dict:
+    """What a checkpoint records of a barrier's variant (nothing for the default one)."""
+    if isinstance(barrier, PositionBarrier):
+        return {"variant": "positions", "observation_radius": barrier.observation_radius}
+    return {}
+
+
+def barrier_from_record(system: FullSystem, record: dict, hidden: tuple[int, ...]) -> Barrier:
+    """An untrained barrier of the variant and sizes a checkpoint records."""
+    kind, radius = record.get("variant", "relative"), record["collision_radius"]
+    if kind == "positions":
+        return PositionBarrier(
+            system,
+            collision_radius=radius,
+            hidden=hidden,
+            observation_radius=record["observation_radius"],
+        )
+    return Barrier(system, collision_radius=radius, hidden=hidden)
 
 
 def load_barrier(path: Path, *, env: str | None = None) -> tuple[Barrier, str]:
@@ -253,9 +345,7 @@ def load_barrier(path: Path, *, env: str | None = None) -> tuple[Barrier, str]:
     if env is not None and ckpt["env"] != env:
         raise CheckpointError(f"barrier {path} was trained on {ckpt['env']}, not {env}")
     system = make_env(ckpt["env"]).system
-    barrier = Barrier(
-        system, collision_radius=ckpt["collision_radius"], hidden=tuple(ckpt["hidden"])
-    )
+    barrier = barrier_from_record(system, ckpt, tuple(ckpt["hidden"]))
     load_weights(barrier, ckpt["state_dict"], f"barrier {path}")
     return barrier.eval(), ckpt["env"]
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from cbfirl.airl import Agent
-from cbfirl.barrier import Barrier
+from cbfirl.barrier import Barrier, barrier_from_record, variant_record
 from cbfirl.envs import make_env
 from cbfirl.io import load_checkpoint, save_checkpoint
 from cbfirl.nets import GaussianPolicy, load_weights
@@ -56,6 +56,7 @@ def save_run(
     }
     if barrier is not None:
         payload |= {"barrier": barrier.state_dict(), "barrier_radius": barrier.collision_radius}
+        payload |= {f"barrier_{k}": v for k, v in variant_record(barrier).items()}
     save_checkpoint(path, KIND, payload)
 
 
@@ -75,9 +76,11 @@ def restore_agent(agent: Agent, ckpt: dict) -> None:
 
 def run_barrier(ckpt: dict, hidden: tuple[int, ...]) -> Barrier:
     """The frozen barrier a CBFIRL run's checkpoint holds."""
-    barrier = Barrier(
-        make_env(ckpt["env"]).system, collision_radius=ckpt["barrier_radius"], hidden=hidden
-    )
+    variant = {
+        k: ckpt[f"barrier_{k}"] for k in ("variant", "observation_radius") if f"barrier_{k}" in ckpt
+    }
+    record = {"collision_radius": ckpt["barrier_radius"], **variant}
+    barrier = barrier_from_record(make_env(ckpt["env"]).system, record, hidden)
     load_weights(barrier, ckpt["barrier"], f"the barrier of a {ckpt['env']} run")
     return barrier
 

@@ -170,6 +170,40 @@ def dangerous_states(
     return z.reshape(num, system.nx)
 
 
+CONTACT_OFFSETS = (0.01, 0.03, 0.07)
+CONTACT_PROBS = (0.5, 0.3, 0.2)
+"""The authors' dangerous set as they ran it (``comb_cbf.py``): offsets and probabilities."""
+
+
+def contact_states(
+    env: BatchedEnv, frames: torch.Tensor, num: int, *, generator: torch.Generator
+) -> torch.Tensor:
+    """``num`` dangerous full states built the authors' way: every one in contact.
+
+    From a random demonstration frame [M, nx], the agent is moved next to one of its 3
+    nearest obstacles: per axis, offset d / sqrt(dim) U(-1, 1) with d drawn from
+    :data:`CONTACT_OFFSETS` (scaled by r / 0.07 for other collision radii r, so within
+    r), and velocity -U v_ref along the same signs (toward the obstacle; v_ref = 1 map
+    unit per second at r = 0.07).
+    """
+    system, r = env.system, env.setting.collision_radius
+    robot = system.robot
+    x = frames[torch.randint(frames.shape[0], (num,), generator=generator)].clone()
+    near = obstacle_distances(system, x).topk(3, largest=False).indices
+    pick = near[torch.arange(num), torch.randint(3, (num,), generator=generator)]
+    z = system.bodies(x)
+    obstacle = z[torch.arange(num), pick + 1]
+    scale = r / REFERENCE_RADIUS
+    d = torch.tensor(CONTACT_OFFSETS)[
+        torch.multinomial(torch.tensor(CONTACT_PROBS), num, True, generator=generator)
+    ]
+    signs = 2 * torch.rand(num, robot.dim, generator=generator) - 1
+    agent = z[:, 0]
+    agent[:, robot.pos] = obstacle[:, robot.pos] + (scale * d / robot.dim**0.5)[:, None] * signs
+    agent[:, robot.vel] = -scale * signs
+    return z.reshape(num, system.nx)
+
+
 def generate(config: DataConfig) -> Dataset:
     """Generate the dataset of ``config`` (no caching; see :func:`load_or_generate`)."""
     setting = get_setting(config.env)

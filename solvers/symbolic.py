@@ -39,6 +39,11 @@ def barrier_expression(barrier: Barrier, z_agent, z_obstacle):
     ``z_agent`` and ``z_obstacle`` are [nb, M] (one pair per column, SX or MX); the
     result is [1, M]. In MX each layer stays one dense matrix product over all pairs.
     """
+    if type(barrier) is not Barrier:  # its features are written out below, for this one only
+        raise TypeError(
+            f"a {type(barrier).__name__} cannot be embedded in CasADi; use the torch Lie "
+            "derivatives (FilterConfig.lie_derivatives='torch')"
+        )
     robot = barrier.system.robot
     n, r = robot.n, barrier.collision_radius
     m = z_agent.shape[1]

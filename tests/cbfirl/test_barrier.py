@@ -5,14 +5,15 @@ from cbfirl import barrier as barrier_cli
 from cbfirl.barrier import (
     Barrier,
     BarrierConfig,
+    PositionBarrier,
     barrier_loss,
     load_barrier,
     satisfaction,
     save_barrier,
     train_barrier,
 )
-from cbfirl.data import DataConfig, load_or_generate
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.data import DataConfig, contact_states, load_or_generate
+from cbfirl.envs import ENV_NAMES, make_env, obstacle_distances
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
@@ -111,3 +112,35 @@ def test_cli_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys, exit_
 def test_cli_out_that_is_a_folder(tmp_path, capsys):
     assert barrier_cli.main(["--env", "racecar-8", "--out", str(tmp_path)]) == 2
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_the_authors_barrier_sees_positions_only_and_is_zero_when_far(tmp_path):
+    env = make_env("racecar-8", num_envs=64, seed=2)
+    env.reset()
+    torch.manual_seed(0)
+    barrier = PositionBarrier(env.system)
+    x = env.state.clone()
+    h = barrier(x)
+    z = env.system.bodies(x)
+    dist = (z[:, 1:, env.system.robot.pos] - z[:, :1, env.system.robot.pos]).norm(dim=-1)
+    assert (h[dist > 1.0] == 0).all() and (h[dist <= 1.0] != 0).any()
+    moved = env.system.bodies(x.clone())
+    moved[:, :, env.system.robot.vel] += 1.0  # velocities do not reach it
+    torch.testing.assert_close(barrier(moved.reshape(x.shape)), h)
+    _, lfh, lgh = barrier.pair_lie_derivatives(z[:, 0], z[:, 1])
+    assert (lgh == 0).all()  # L_g h = 0: the action needs a look-ahead to reach h
+    save_barrier(barrier, tmp_path / "b.pt", env="racecar-8")
+    loaded, _ = load_barrier(tmp_path / "b.pt")
+    assert isinstance(loaded, PositionBarrier) and loaded.observation_radius == 1.0
+    torch.testing.assert_close(loaded(x), h)
+
+
+def test_the_authors_dangerous_states_are_all_in_contact():
+    env = make_env("racecar-8", num_envs=8)
+    env.reset(seed=1)
+    frames = env.state.clone()
+    x = contact_states(env, frames, 500, generator=torch.Generator().manual_seed(0))
+    r = env.setting.collision_radius
+    assert (obstacle_distances(env.system, x).min(-1).values <= 0.07 * r / 0.07 + 1e-6).all()
+    again = contact_states(env, frames, 500, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(x, again)

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from cbfirl import airl, checkpoints
-from cbfirl.barrier import Barrier, load_barrier, save_barrier
+from cbfirl.barrier import Barrier, PositionBarrier, load_barrier, save_barrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.io import CheckpointError
@@ -89,3 +89,17 @@ def test_weights_of_other_layer_sizes_are_a_checkpoint_error(make, tmp_path):
     (tmp_path / "b.pt.sha256").unlink()
     with pytest.raises(CheckpointError, match=r"barrier .* do not fit the layer sizes"):
         load_barrier(tmp_path / "b.pt")
+
+
+def test_a_run_keeps_the_variant_of_its_barrier(make, tmp_path):
+    env, agent = make
+    barrier = PositionBarrier(env.system, hidden=(8, 8), observation_radius=0.5)
+    path = tmp_path / "run.pt"
+    checkpoints.save_run(
+        path, agent(0), config=_record(), stage_iteration=1, generator=torch.Generator(),
+        barrier=barrier, complete=True,
+    )  # fmt: skip
+    restored = checkpoints.run_barrier(checkpoints.load_run(path), (8, 8))
+    assert isinstance(restored, PositionBarrier) and restored.observation_radius == 0.5
+    env.reset(seed=1)
+    torch.testing.assert_close(restored(env.state), barrier(env.state))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from cbfirl.barrier import Barrier
+from cbfirl.barrier import Barrier, PositionBarrier
 from cbfirl.envs import ENV_NAMES, make_env
 from solvers.symbolic import compiler_available, evaluate_batch, lie_derivatives
 
@@ -80,3 +80,9 @@ def test_unknown_method():
     env = make_env("racecar-8")
     with pytest.raises(ValueError, match="mapped, full"):
         lie_derivatives(env.system, Barrier(env.system), method="fd")
+
+
+def test_only_the_relative_state_barrier_embeds_in_casadi():
+    system = make_env("racecar-8").system
+    with pytest.raises(TypeError, match="cannot be embedded in CasADi"):
+        lie_derivatives(system, PositionBarrier(system))
