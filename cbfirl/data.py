@@ -122,6 +122,11 @@ class Dataset:
     metadata: dict
 
     @property
+    def scenarios(self) -> torch.Tensor:
+        """The initial full states [E, nx] of the demonstration episodes."""
+        return self.states[self.step == 0]
+
+    @property
     def horizon(self) -> int:
         """Steps per demonstration episode."""
         return int(self.step.max()) + 1

@@ -27,10 +27,12 @@ from cbfirl.cli import (
     config_from_args,
     guarded,
     seed_arg,
+    writable_cache,
 )
+from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES
 from cbfirl.policies import POLICIES, check_policy, policy_factory
-from cbfirl.rollout import evaluate
+from cbfirl.rollout import evaluate_episodes, evaluate_scenarios
 from solvers.qp_filter import FilterConfig
 
 
@@ -66,7 +68,25 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="barrier checkpoint for --filter qp (python -m cbfirl.barrier)",
     )
+    parser.add_argument(
+        "--protocol",
+        choices=["ours", "paper"],
+        default="ours",
+        help="ours (default): fresh episodes of --seed, mean actions; paper: the paper's "
+        "evaluation, scenarios drawn (by --seed) from the training demonstrations' own, so "
+        "the obstacles move as they did there, with sampled actions; both count contacts "
+        "as we do and as the paper's code does (one per contiguous contact with any "
+        "obstacle, none inside the goal radius)",
+    )
     add_config_arguments(parser, FilterConfig, title="the QP filter (with --filter qp)")
+    add_config_arguments(
+        parser,
+        DataConfig,
+        defaults=DataConfig(env=ENV_NAMES[0]),
+        prefix="data.",
+        exclude=["env"],
+        title="--data.*: the demonstrations whose scenarios --protocol paper draws",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = parser.parse_args(argv)
@@ -87,22 +107,28 @@ def _run(args) -> int:
     elif args.barrier is not None:
         raise UsageError("--barrier needs --filter qp")
     torch.set_num_threads(args.threads)
-    m = evaluate(
-        args.env,
-        policy_factory(args.policy, barrier=barrier, filter_config=config),
-        episodes=args.episodes,
-        seed=args.seed,
-        batch_size=args.batch_size,
-        progress=sys.stderr.isatty(),
-    )
+    paper = args.protocol == "paper"
+    make = policy_factory(args.policy, barrier=barrier, filter_config=config, stochastic=paper)
+    options = {"episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size}
+    options["progress"] = sys.stderr.isatty()
+    if paper:
+        writable_cache()
+        data = config_from_args(args, DataConfig, DataConfig(env=args.env), prefix="data.")
+        scenarios = load_or_generate(data).scenarios
+        m, outcomes = evaluate_scenarios(args.env, make, scenarios, **options)
+    else:
+        m, outcomes = evaluate_episodes(args.env, make, **options)
+    paper_count = outcomes.paper_contacts.float().mean().item()
     if args.json:
         out = {"env": args.env, "policy": args.policy, "filter": args.filter, **asdict(m)}
+        out |= {"protocol": args.protocol, "paper_collisions_per_episode": paper_count}
         print(json.dumps(out))
     else:
-        print(f"{args.env}  policy={args.policy}  episodes={m.episodes}")
+        print(f"{args.env}  policy={args.policy}  episodes={m.episodes}  protocol={args.protocol}")
         print(f"  success rate           {m.success_rate:.3f}")
         print(f"  collision rate         {m.collision_rate:.3f}")
         print(f"  collisions per episode {m.collisions_per_episode:.3f}")
+        print(f"    counted as the paper {paper_count:.3f}")
         print(f"  mean time to goal      {m.mean_time_to_goal:.2f} s")
         if m.infeasible_fraction is not None:
             print(f"  filter: infeasible     {m.infeasible_fraction:.4f} of states")

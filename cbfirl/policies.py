@@ -26,12 +26,16 @@ POLICIES = ("nominal", "expert")
 """The named policies; any other spec is a training run's path."""
 
 
-def observing(policy: GaussianPolicy, env: BatchedEnv) -> Policy:
-    """A learned policy (on observations) as a policy on full states, mean action."""
+def observing(policy: GaussianPolicy, env: BatchedEnv, *, stochastic: bool = False) -> Policy:
+    """A learned policy (on observations) as a policy on full states.
+
+    Its mean action by default (our evaluation); ``stochastic``: sampled actions, as the
+    paper's evaluation ran its policies (from torch's generator).
+    """
 
     @torch.no_grad()
     def act(x: torch.Tensor) -> torch.Tensor:
-        return policy.act(env.observe(x))
+        return policy.act(env.observe(x), deterministic=not stochastic)
 
     return act
 
@@ -81,12 +85,17 @@ def check_policy(spec: str, env: str) -> None:
 
 
 def policy_factory(
-    spec: str, *, barrier: Barrier | None = None, filter_config: FilterConfig | None = None
+    spec: str,
+    *,
+    barrier: Barrier | None = None,
+    filter_config: FilterConfig | None = None,
+    stochastic: bool = False,
 ) -> Callable[[BatchedEnv], Policy]:
     """The policy of ``spec`` for any env; with a ``barrier``, behind the QP filter.
 
     A run's checkpoint is read once, here; the returned function builds the policy for
-    each batch of episodes from its env.
+    each batch of episodes from its env. ``stochastic``: a run's policy samples its
+    actions (:func:`observing`).
     """
     learned = None if spec in POLICIES else load_policy(Path(spec))[0]
     config = filter_config or FilterConfig()
@@ -97,7 +106,7 @@ def policy_factory(
         elif spec == "expert":
             policy = Expert.for_env(env)
         else:
-            policy = observing(learned, env)
+            policy = observing(learned, env, stochastic=stochastic)
         if barrier is None:
             return policy
         return FilteredPolicy(policy, SafetyFilter.from_config(env.system, barrier, config))

@@ -10,6 +10,13 @@ set of episodes:
 - collisions per episode: contact events (one per contiguous contact with one obstacle)
   per episode, the paper's "collision rate" column;
 - mean time to goal: seconds until the first success, over the successful episodes.
+
+Beside them every rollout counts contacts as the paper's code does
+(``Rollout.paper_contacts``): one event per contiguous contact with *any* obstacle, none
+while the agent is inside the goal radius. :func:`evaluate_scenarios` is the paper's
+evaluation protocol: fixed scenarios (the demonstrations' own, whose obstacles then move
+exactly as they did there, since an obstacle does not react to the agent) and, with a
+stochastic policy, sampled actions.
 """
 
 from __future__ import annotations
@@ -70,6 +77,8 @@ class Rollout:
     dt: float
     states: torch.Tensor | None = None
     actions: torch.Tensor | None = None
+    paper_contacts: torch.Tensor | None = None
+    """Contact events counted the paper's way (module docstring), per episode."""
 
     def metrics(self) -> Metrics:
         """Summarise the episodes."""
@@ -130,6 +139,8 @@ def rollout(
     success = torch.zeros(b, dtype=torch.bool)
     collided = torch.zeros(b, dtype=torch.bool)
     contacts = torch.zeros(b, dtype=torch.long)
+    paper_contacts = torch.zeros(b, dtype=torch.long)
+    touching = torch.zeros(b, dtype=torch.bool)  # any obstacle in contact at the last step
     steps_to_goal = torch.full((b,), -1, dtype=torch.long)
     states, actions = [env.state], []
     for t in tqdm(range(env.horizon), desc=env.setting.name, disable=not progress, leave=False):
@@ -139,6 +150,8 @@ def rollout(
         success |= info["success"]
         collided |= info["collision"]
         contacts += info["contacts"]
+        paper_contacts += info["collision"] & ~touching & ~info["success"]
+        touching = info["collision"]
         if record:
             states.append(env.state)
             actions.append(u)
@@ -150,6 +163,32 @@ def rollout(
         dt=env.system.dt,
         states=torch.stack(states) if record else None,
         actions=torch.stack(actions) if record else None,
+        paper_contacts=paper_contacts,
+    )
+
+
+def evaluate_scenarios(
+    env_name: str,
+    make_policy: Callable[[BatchedEnv], Policy],
+    scenarios: torch.Tensor,
+    *,
+    episodes: int,
+    seed: int,
+    batch_size: int = 500,
+    progress: bool = False,
+) -> tuple[Metrics, Rollout]:
+    """The paper's protocol: ``episodes`` scenarios drawn from a fixed pool [E, nx].
+
+    Scenarios are drawn with replacement by a generator seeded with ``seed``, which also
+    seeds torch's generator for a stochastic policy's action samples. The outcomes' mean
+    ``paper_contacts`` is the paper's "collision rate" column.
+    """
+    check_episodes(env_name, episodes)
+    gen = torch.Generator().manual_seed(seed)
+    x0 = scenarios[torch.randint(scenarios.shape[0], (episodes,), generator=gen)]
+    torch.manual_seed(seed)
+    return evaluate_episodes(
+        env_name, make_policy, starts=x0, batch_size=batch_size, progress=progress
     )
 
 
@@ -166,13 +205,14 @@ def evaluate_episodes(
     seed: int = 0,
     batch_size: int = 500,
     progress: bool = False,
+    starts: torch.Tensor | None = None,
 ) -> tuple[Metrics, Rollout]:
     """Metrics over ``episodes`` episodes of evaluation seed ``seed``, and their outcomes.
 
     ``make_policy`` builds the policy for each batch of episodes from its env. The
-    episodes do not depend on ``batch_size``.
+    episodes do not depend on ``batch_size``. ``starts`` [E, nx]: these episodes instead.
     """
-    x0 = initial_states(env_name, episodes, seed)
+    x0 = initial_states(env_name, episodes, seed) if starts is None else starts
     parts, filter_stats = [], []
     for chunk in x0.split(batch_size):
         env = make_env(env_name, num_envs=chunk.shape[0])
@@ -186,6 +226,7 @@ def evaluate_episodes(
         contacts=torch.cat([p.contacts for p in parts]),
         steps_to_goal=torch.cat([p.steps_to_goal for p in parts]),
         dt=parts[0].dt,
+        paper_contacts=torch.cat([p.paper_contacts for p in parts]),
     )
     metrics = summarize(outcomes)
     if filter_stats:

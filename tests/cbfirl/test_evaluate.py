@@ -26,6 +26,15 @@ def test_cli_json(capsys):
 BASE = ["--env", "racecar-8", "--policy", "nominal"]
 
 
+def test_cli_paper_protocol(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    args = [*BASE, "--episodes", "30", "--protocol", "paper", "--data.episodes", "5"]
+    assert main([*args, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["protocol"] == "paper" and out["episodes"] == 30
+    assert 0 <= out["paper_collisions_per_episode"] <= out["collisions_per_episode"]
+
+
 @pytest.mark.parametrize(
     "args,message",
     [

@@ -5,7 +5,8 @@ from cbfirl.barrier import Barrier
 from cbfirl.cli import UsageError
 from cbfirl.envs import make_env
 from cbfirl.expert import Expert
-from cbfirl.policies import FilteredPolicy, check_policy, policy_factory
+from cbfirl.nets import GaussianPolicy
+from cbfirl.policies import FilteredPolicy, check_policy, observing, policy_factory
 from cbfirl.rollout import evaluate
 from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend
 from solvers.qp_filter import FilterConfig
@@ -57,3 +58,16 @@ def test_a_backend_failure_is_counted_and_warned(monkeypatch):
     with pytest.warns(RuntimeWarning, match="failed on 50.00% of the filtered states"):
         m = evaluate("racecar-8", make, episodes=4, seed=0)
     assert m.unsolved_fraction == pytest.approx(0.5)
+
+
+def test_a_stochastic_learned_policy_samples_its_actions():
+    env = make_env("racecar-8", num_envs=64)
+    env.reset(seed=3)
+    policy = GaussianPolicy(env.obs_dim, 2, u_max=env.system.u_max, hidden=(8,))
+    mean = observing(policy, env)(env.state)
+    torch.manual_seed(0)
+    sampled = observing(policy, env, stochastic=True)(env.state)
+    torch.manual_seed(0)
+    again = observing(policy, env, stochastic=True)(env.state)
+    assert torch.equal(sampled, again) and not torch.allclose(sampled, mean)
+    torch.testing.assert_close(mean, policy.act(env.observe(env.state)))
