@@ -107,7 +107,9 @@ def test_key_depends_on_config():
     [
         (["--envs", "boat"], "unknown env 'boat'"),
         (["--episodes", "0"], "--episodes must be positive"),
-        (["--seed", "-1"], "--seed must be non-negative"),
+        (["--seed", "-1"], "--seed must be an integer in [0, 2^32 - 1]"),
+        (["--seed", str(2**70)], "--seed must be an integer in [0, 2^32 - 1]"),
+        (["--episodes", "1000000000"], "GB of memory; this machine has"),
         (["--shield.horizon-s", "0"], "--shield.horizon-s must be positive"),
         (["--approach-time", "inf"], "invalid finite float value"),
     ],
