@@ -137,27 +137,9 @@ def derivative_penalties(
     return torch.where(inside, torch.relu(-c), unsafe_weight * torch.relu(unsafe_margin - c))
 
 
-def derivative_loss(
-    barrier: Barrier,
-    env: BatchedEnv,
-    policy: GaussianPolicy,
-    states: torch.Tensor,
-    alpha: float,
-    *,
-    unsafe_weight: float = 0.0,
-    unsafe_margin: float = 0.0,
-) -> torch.Tensor:
-    """L_derivative of the module docstring on full states [M, nx] (0 when no state counts)."""
-    penalty = derivative_penalties(
-        barrier,
-        env,
-        policy,
-        states,
-        alpha,
-        unsafe_weight=unsafe_weight,
-        unsafe_margin=unsafe_margin,
-    )
-    return penalty.mean() if len(penalty) else states.new_zeros(())
+def derivative_loss(penalty: torch.Tensor) -> torch.Tensor:
+    """L_derivative from :func:`derivative_penalties`: their mean (0 when no state counts)."""
+    return penalty.mean() if len(penalty) else penalty.new_zeros(())
 
 
 def regularizer(
@@ -187,7 +169,7 @@ def regularizer(
             unsafe_weight=config.unsafe_weight,
             unsafe_margin=config.unsafe_margin,
         )
-        loss = penalty.mean() if len(penalty) else states.new_zeros(())
+        loss = derivative_loss(penalty)
         # whether the loss was active at all: read by the PPO update into the metrics
         term.diagnostics = {
             "penalised_fraction": (penalty > 0).sum().item() / states.shape[0],

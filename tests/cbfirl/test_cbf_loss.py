@@ -17,6 +17,10 @@ def parts(tmp_path, monkeypatch):
     return env, data, agent, Barrier(env.system)
 
 
+def _loss(*args, **kwargs):
+    return cbf_loss.derivative_loss(cbf_loss.derivative_penalties(*args, **kwargs))
+
+
 def test_derivative_loss_trains_the_policy_and_leaves_the_barrier_frozen(parts):
     env, data, agent, barrier = parts
     config = cbf_loss.CBFIRLConfig(weight=2.0, alpha=0.0, unsafe_weight=0.0)
@@ -30,7 +34,7 @@ def test_derivative_loss_trains_the_policy_and_leaves_the_barrier_frozen(parts):
     assert agent.policy.mean_net[0].weight.grad.abs().sum() > 0
     assert all(p.grad is None and not p.requires_grad for p in barrier.parameters())
     torch.manual_seed(1)
-    expected = 2.0 * cbf_loss.derivative_loss(barrier, env, agent.policy, states, 0.0)
+    expected = 2.0 * _loss(barrier, env, agent.policy, states, 0.0)
     assert loss.item() == pytest.approx(expected.item())
 
 
@@ -46,10 +50,8 @@ def test_states_outside_the_safe_set_count_only_with_the_unsafe_term(parts):
     with torch.no_grad():
         barrier.net[-1].bias -= 10.0  # h < 0 at every state
     states = data.states[:256]
-    assert cbf_loss.derivative_loss(barrier, env, agent.policy, states, 5.0).item() == 0.0
-    loss = cbf_loss.derivative_loss(
-        barrier, env, agent.policy, states, 5.0, unsafe_weight=2.0, unsafe_margin=0.01
-    )
+    assert _loss(barrier, env, agent.policy, states, 5.0).item() == 0.0
+    loss = _loss(barrier, env, agent.policy, states, 5.0, unsafe_weight=2.0, unsafe_margin=0.01)
     assert loss.item() > 0  # with h < 0, alpha h < 0: the policy must raise h
     loss.backward()
     assert agent.policy.mean_net[0].weight.grad.abs().sum() > 0
@@ -64,7 +66,7 @@ def test_condition_is_the_discrete_cbf_condition(parts):
     x = x[inside][:1]
     assert len(x) == 1
     torch.manual_seed(3)
-    loss = cbf_loss.derivative_loss(barrier, env, agent.policy, x, 2.0)
+    loss = _loss(barrier, env, agent.policy, x, 2.0)
     torch.manual_seed(3)
     with torch.no_grad():
         u, _ = agent.policy.sample(env.observe(x))
