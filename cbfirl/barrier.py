@@ -270,11 +270,17 @@ def train_barrier(
     config: BarrierConfig | None = None,
     progress: bool = False,
 ) -> Barrier:
-    """Fit a :class:`Barrier` to safe and dangerous full states by minimising L_barrier."""
+    """Fit a :class:`Barrier` to safe and dangerous full states by minimising L_barrier.
+
+    The initialisation draws from torch's generator seeded with ``config.seed``, in a fork
+    of it: the caller's stream goes on untouched, so a CBFIRL run that trains its barrier
+    in-process draws what one that loads the same barrier from a file draws.
+    """
     config = config or BarrierConfig()
     gen = torch.Generator().manual_seed(config.seed)
-    torch.manual_seed(config.seed)
-    barrier = Barrier(system, collision_radius=collision_radius, hidden=config.hidden)
+    with torch.random.fork_rng():
+        torch.manual_seed(config.seed)
+        barrier = Barrier(system, collision_radius=collision_radius, hidden=config.hidden)
     opt = torch.optim.Adam(barrier.parameters(), lr=config.lr)
     bar = tqdm(range(config.steps), desc="barrier", disable=not progress, leave=False)
     for _ in bar:

@@ -180,16 +180,17 @@ def evaluate_scenarios(
     """The paper's protocol: ``episodes`` scenarios drawn from a fixed pool [E, nx].
 
     Scenarios are drawn with replacement by a generator seeded with ``seed``, which also
-    seeds torch's generator for a stochastic policy's action samples. The outcomes' mean
+    seeds (a fork of) torch's generator for a stochastic policy's action samples. The outcomes' mean
     ``paper_contacts`` is the paper's "collision rate" column.
     """
     check_episodes(env_name, episodes)
     gen = torch.Generator().manual_seed(seed)
     x0 = scenarios[torch.randint(scenarios.shape[0], (episodes,), generator=gen)]
-    torch.manual_seed(seed)
-    return evaluate_episodes(
-        env_name, make_policy, starts=x0, batch_size=batch_size, progress=progress
-    )
+    with torch.random.fork_rng():  # the caller's stream goes on untouched
+        torch.manual_seed(seed)
+        return evaluate_episodes(
+            env_name, make_policy, starts=x0, batch_size=batch_size, progress=progress
+        )
 
 
 def evaluate(env_name: str, make_policy: Callable[[BatchedEnv], Policy], **options) -> Metrics:

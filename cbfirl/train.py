@@ -28,7 +28,14 @@ from tqdm import tqdm
 
 from cbfirl import airl
 from cbfirl.airl import Agent, AIRLConfig
-from cbfirl.barrier import Barrier, BarrierConfig, barrier_of_env, load_barrier, satisfaction
+from cbfirl.barrier import (
+    Barrier,
+    BarrierConfig,
+    barrier_of_env,
+    load_barrier,
+    satisfaction,
+    save_barrier,
+)
 from cbfirl.cbf_loss import CBFIRLConfig, regularizer
 from cbfirl.checkpoints import load_run, restore_agent, run_barrier, save_run
 from cbfirl.cli import (
@@ -103,7 +110,8 @@ class Run:
     airl_run: Path | None = None
     """CBFIRL: the AIRL run to start from (None: train one in OUT/airl)."""
     barrier_path: Path | None = None
-    """CBFIRL: a trained barrier checkpoint (None: train one on the env's data)."""
+    """CBFIRL: a trained barrier checkpoint (None: train one on the env's data, kept in
+    OUT/barrier.pt)."""
     eval_episodes: int = 100
     """Episodes of the final evaluation."""
     eval_seed: int = 0
@@ -164,10 +172,14 @@ def _start(t: _Training, progress: bool) -> int:
         airl.behaviour_cloning(t.agent, t.data, run.config.airl, t.gen)
         return 0
     restore_agent(t.agent, _airl_start(run, progress))
-    if run.barrier_path is not None:
-        t.barrier = load_barrier(run.barrier_path, env=run.env)[0]
-    else:
-        t.barrier = barrier_of_env(run.env, t.data, config=run.config.barrier)
+    path = run.barrier_path
+    if path is None:  # trained here, kept in OUT, then loaded as a given one would be
+        path = run.out / "barrier.pt"
+        barrier = barrier_of_env(run.env, t.data, config=run.config.barrier)
+        save_barrier(barrier, path, env=run.env)
+    # loading draws the same random numbers either way (the barrier's initialisation,
+    # then overwritten), so a run that trains its barrier is the study's run that loads it
+    t.barrier = load_barrier(path, env=run.env)[0]
     return 0
 
 

@@ -167,3 +167,14 @@ def test_metrics_also_go_to_tensorboard_when_installed(tmp_path):
     events.Reload()
     steps = [e.step for e in events.Scalars("airl/success_rate")]
     assert steps == list(range(1, train.PROFILES["smoke"].airl.iterations + 1))
+
+
+def test_a_run_that_trains_its_barrier_is_the_run_that_loads_it(tmp_path, same_checkpoint):
+    airl_run = tmp_path / "airl"
+    train.train(smoke("airl", 1, airl_run))
+    own = tmp_path / "own"
+    train.train(smoke("cbfirl", 1, own, airl_run=airl_run))
+    given = tmp_path / "given"
+    train.train(smoke("cbfirl", 1, given, airl_run=airl_run, barrier_path=own / "barrier.pt"))
+    same_checkpoint(load_run(own), load_run(given))
+    assert _rows(own) == _rows(given)
