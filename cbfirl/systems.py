@@ -22,12 +22,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import TYPE_CHECKING
 
-import casadi as ca
-import control
 import numpy as np
 import scipy.linalg
 import torch
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,8 @@ class Robot:
     @cached_property
     def K(self) -> np.ndarray:
         """Nominal LQR gain: u = K (x_ref - x) minimises the integral of x'Qx + u'Ru."""
+        import control  # on first use: importing the envs should not load python-control
+
         gain, _, _ = control.lqr(self.A, self.B, self.lqr_q, self.lqr_r)
         return np.asarray(gain)
 
@@ -280,10 +284,14 @@ class FullSystem:
 
     def f_casadi(self, x: ca.SX | ca.MX) -> ca.SX | ca.MX:
         """Symbolic drift f(x) [nx] from the same coefficients as :meth:`f`."""
+        import casadi as ca  # on first use, as python-control
+
         return ca.mtimes(ca.sparsify(ca.DM(self.A_full)), x)
 
     def g_casadi(self, x: ca.SX | ca.MX) -> ca.DM:
         """Symbolic input matrix g(x) [nx, nu] (constant)."""
+        import casadi as ca
+
         return ca.sparsify(ca.DM(self.B_full))
 
 

@@ -239,3 +239,12 @@ def test_gymnasium_makes_an_env_in_a_fresh_interpreter():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["(64,)", "True"]
+
+
+def test_importing_the_envs_loads_neither_casadi_nor_python_control():
+    code = (
+        "import sys, cbfirl.envs; "
+        "print(sorted(m for m in ('casadi', 'control') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
