@@ -358,13 +358,15 @@ class GymEnv(gymnasium.Env):
 
     def __init__(self, name: str) -> None:
         self._env = make_env(name, num_envs=1)
-        system = self._env.system
-        self.observation_space = gymnasium.spaces.Box(
-            -np.inf, np.inf, shape=(self._env.obs_dim,), dtype=np.float32
-        )
-        self.action_space = gymnasium.spaces.Box(
-            system.u_min.numpy(), system.u_max.numpy(), dtype=np.float32
-        )
+        self.observation_space, self.action_space = self.spaces(self._env)
+
+    @staticmethod
+    def spaces(env: BatchedEnv) -> tuple[gymnasium.spaces.Box, gymnasium.spaces.Box]:
+        """The observation and action spaces of one episode of ``env``."""
+        system = env.system
+        obs = gymnasium.spaces.Box(-np.inf, np.inf, shape=(env.obs_dim,), dtype=np.float32)
+        act = gymnasium.spaces.Box(system.u_min.numpy(), system.u_max.numpy(), dtype=np.float32)
+        return obs, act
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Start an episode; ``seed`` makes it reproducible."""
@@ -382,6 +384,51 @@ class GymEnv(gymnasium.Env):
         return obs[0].numpy(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
 
 
+class GymVectorEnv(gymnasium.vector.VectorEnv):
+    """B episodes of a setting as one gymnasium vector env (numpy in and out).
+
+    A thin layer over :class:`BatchedEnv`, so that other libraries step B episodes as one
+    batch instead of B single envs. Every episode runs to the horizon (none terminates),
+    so all B are truncated at the same step; by gymnasium's next-step autoreset, the step
+    after that one ignores its actions and returns the first observations of B new
+    episodes, with zero rewards, nothing terminated or truncated and an empty info.
+    ``info`` otherwise holds per-env arrays ``collision``, ``contacts`` and ``success``;
+    ``batched`` is the :class:`BatchedEnv` it steps.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, name: str, num_envs: int = 1) -> None:
+        self.batched = make_env(name, num_envs=num_envs)
+        self.num_envs = num_envs
+        single = GymEnv.spaces(self.batched)
+        self.single_observation_space, self.single_action_space = single
+        self.observation_space = gymnasium.vector.utils.batch_space(single[0], num_envs)
+        self.action_space = gymnasium.vector.utils.batch_space(single[1], num_envs)
+        self._ended = False
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start B episodes; ``seed`` makes them, and the ones after them, reproducible."""
+        super().reset(seed=seed)
+        self._ended = False
+        return self.batched.reset(seed=self._next_seed(seed)).numpy(), {}
+
+    def _next_seed(self, seed: int | None = None) -> int:
+        return seed if seed is not None else int(self.np_random.integers(2**31))
+
+    def step(self, actions):
+        """Advance the B episodes one step with actions [B, nu] (or autoreset them)."""
+        if self._ended:  # the previous step truncated every episode: start new ones
+            self._ended = False
+            obs = self.batched.reset(seed=self._next_seed())
+            none = np.zeros(self.num_envs, dtype=bool)
+            return obs.numpy(), np.zeros(self.num_envs, np.float32), none, none.copy(), {}
+        obs, reward, terminated, truncated, info = self.batched.step(torch.as_tensor(actions))
+        self._ended = bool(truncated.all())
+        info = {k: v.numpy() for k, v in info.items()}
+        return obs.numpy(), reward.numpy(), terminated.numpy(), truncated.numpy(), info
+
+
 _GYM_IDS = {
     "racecar-8": "cbfirl/Racecar8-v0",
     "racecar-16": "cbfirl/Racecar16-v0",
@@ -390,4 +437,6 @@ _GYM_IDS = {
 GYM_IDS: tuple[str, ...] = tuple(_GYM_IDS.values())
 for _name, _id in _GYM_IDS.items():
     if _id not in gymnasium.registry:
-        gymnasium.register(id=_id, entry_point=GymEnv, kwargs={"name": _name})
+        gymnasium.register(
+            id=_id, entry_point=GymEnv, vector_entry_point=GymVectorEnv, kwargs={"name": _name}
+        )

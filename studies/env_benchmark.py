@@ -4,7 +4,9 @@ The NumPy loop simulates one episode at a time with the same coefficients, the w
 reference implementation steps its environments (one state array per episode, a Python
 loop over episodes). Throughput is agent-steps per second, the median of ``--repeats``
 timed runs, with one torch thread: of steps alone, and of full episodes (a reset, then
-the env's horizon of steps), so that the cost of drawing episodes counts too.
+the env's horizon of steps), so that the cost of drawing episodes counts too; and full
+episodes through the gymnasium vector env (:class:`cbfirl.envs.GymVectorEnv`, numpy in
+and out) against the same episodes on the torch env.
 
     python -m studies.env_benchmark [--envs ...] [--batch-sizes 1 64 1024] [--json]
 """
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 
 from cbfirl.cli import Parser, UsageError, guarded
-from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env, sample_episodes
+from cbfirl.envs import ENV_NAMES, BatchedEnv, GymVectorEnv, make_env, sample_episodes
 
 
 def torch_steps_per_second(env: BatchedEnv, steps: int) -> float:
@@ -50,6 +52,20 @@ def torch_episodes_per_second(env: BatchedEnv) -> float:
     for t in range(env.horizon):
         env.step(actions[t])
     return env.horizon * env.num_envs / (time.perf_counter() - t0)
+
+
+def vector_env_episodes_per_second(name: str, num_envs: int) -> float:
+    """Agent-steps per second of full episodes through the gymnasium vector env (numpy)."""
+    vec = GymVectorEnv(name, num_envs=num_envs)
+    horizon = vec.batched.horizon
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.5, 0.5, size=(horizon, num_envs, vec.batched.system.nu))
+    actions = actions.astype(np.float32)
+    t0 = time.perf_counter()
+    vec.reset(seed=1)
+    for t in range(horizon):
+        vec.step(actions[t])
+    return horizon * num_envs / (time.perf_counter() - t0)
 
 
 class NumpyEpisode:
@@ -169,6 +185,9 @@ def _run(args) -> int:
             row[f"torch_B{b}_episodes"] = statistics.median(
                 torch_episodes_per_second(env) for _ in range(args.repeats)
             )
+            row[f"gym_vector_B{b}_episodes"] = statistics.median(
+                vector_env_episodes_per_second(name, b) for _ in range(args.repeats)
+            )
             row[f"reset_B{b}_ms"] = 1e3 * statistics.median(
                 reset_seconds(env) for _ in range(args.repeats)
             )
@@ -190,6 +209,12 @@ def _run(args) -> int:
                 for b in args.batch_sizes
             )
             print(f"{name:11s} reset    {resets}")
+            vector = "  ".join(
+                f"B={b}: {row[f'gym_vector_B{b}_episodes']:.3g} "
+                f"({row[f'gym_vector_B{b}_episodes'] / row[f'torch_B{b}_episodes']:.2f}x torch)"
+                for b in args.batch_sizes
+            )
+            print(f"{name:11s} gymnasium vector env, episodes: {vector}  agent-steps/s")
     if args.json:
         print(json.dumps(rows))
     return 0

@@ -8,7 +8,14 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
-from cbfirl.envs import ENV_NAMES, GYM_IDS, make_env, obstacle_distances, sample_episodes
+from cbfirl.envs import (
+    ENV_NAMES,
+    GYM_IDS,
+    GymVectorEnv,
+    make_env,
+    obstacle_distances,
+    sample_episodes,
+)
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
@@ -248,3 +255,44 @@ def test_importing_the_envs_loads_neither_casadi_nor_python_control():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_make_vec_gives_the_batched_vector_env_and_autoresets():
+    vec = gymnasium.make_vec(
+        "cbfirl/Racecar16-v0", num_envs=8, vectorization_mode="vector_entry_point"
+    )
+    assert isinstance(vec.unwrapped, GymVectorEnv) and vec.num_envs == 8
+    assert vec.observation_space.shape == (8, 64) and vec.action_space.shape == (8, 2)
+    obs, _ = vec.reset(seed=3)
+    ref = make_env("racecar-16", num_envs=8)
+    expected = ref.reset(seed=3)
+    np.testing.assert_array_equal(obs, expected.numpy())
+    rng = np.random.default_rng(0)
+    for t in range(ref.horizon):
+        actions = rng.uniform(-1, 1, size=(8, 2)).astype(np.float32)
+        obs, reward, terminated, truncated, info = vec.step(actions)
+        ref_obs, ref_reward, _, ref_truncated, ref_info = ref.step(torch.as_tensor(actions))
+        np.testing.assert_array_equal(obs, ref_obs.numpy())
+        np.testing.assert_array_equal(reward, ref_reward.numpy())
+        assert vec.observation_space.contains(obs) and not terminated.any()
+        assert truncated.all() == (t == ref.horizon - 1) and truncated.dtype == bool
+        assert set(info) == {"collision", "contacts", "success"}
+        np.testing.assert_array_equal(info["collision"], ref_info["collision"].numpy())
+    # next-step autoreset: actions ignored, new episodes, nothing ended, zero reward
+    obs, reward, terminated, truncated, info = vec.step(np.zeros((8, 2), np.float32))
+    assert not truncated.any() and not terminated.any() and (reward == 0).all() and info == {}
+    assert not np.array_equal(obs, expected.numpy()) and vec.observation_space.contains(obs)
+    obs2, *_ = vec.step(np.zeros((8, 2), np.float32))  # and the new episodes run on
+    assert not np.array_equal(obs2, obs)
+
+
+def test_the_vector_env_is_reproducible_through_its_autoresets():
+    def episodes(seed):
+        vec = GymVectorEnv("racecar-8", num_envs=4)
+        vec.reset(seed=seed)
+        zeros = np.zeros((4, 2), np.float32)
+        return [vec.step(zeros)[0] for _ in range(2 * make_env("racecar-8").horizon + 1)]
+
+    a, b, c = episodes(1), episodes(1), episodes(2)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
