@@ -280,6 +280,11 @@ def add_config_arguments(
         group.add_argument(*flags, help=f"{help_text} (default: {shown})", **options)
 
 
+def given(args: argparse.Namespace, name: str) -> bool:
+    """Whether the command line set the generated flag of field ``name`` (dotted)."""
+    return f"{_DEST}{name}" in vars(args)
+
+
 def config_from_args(args: argparse.Namespace, cls: type, base: object, prefix: str = ""):
     """``base`` with the fields that the command line set; a bad value is a UsageError."""
     given = vars(args)

@@ -9,10 +9,13 @@ CBFIRL starts from an AIRL checkpoint (``--airl``; without it, AIRL is trained f
 training configs is a flag (``--airl.bc-coef``, ``--cbfirl.alpha``, ``--barrier.steps``,
 ...; ``--help`` lists them), over the values of ``--profile``. Every iteration appends a
 row to ``OUT/metrics.jsonl`` (and to TensorBoard event files in OUT when tensorboard is
-installed); ``OUT/checkpoint.pt`` (:mod:`cbfirl.checkpoints`, written every 10
-iterations and at the end) lets ``--resume`` continue exactly where a run stopped. The
-final policy is evaluated on 100 episodes of evaluation seed 0 (``OUT/eval.json``, with
-every episode's outcome).
+installed), with the stage's agent-steps so far and the run's wall and CPU seconds so far
+(its warm start included, and its earlier sessions when resumed); ``--steps`` sets the
+stage's length in agent-steps instead of iterations. ``OUT/checkpoint.pt``
+(:mod:`cbfirl.checkpoints`, written every 10 iterations and at the end) lets ``--resume``
+continue exactly where a run stopped. The final policy is evaluated on 100 episodes of
+evaluation seed 0 (``OUT/eval.json``, with every episode's outcome, the stage's
+agent-steps and the whole run's wall and CPU seconds).
 """
 
 from __future__ import annotations
@@ -44,6 +47,8 @@ from cbfirl.cli import (
     add_config_arguments,
     check_choice,
     config_from_args,
+    count_arg,
+    given,
     guarded,
     require,
     seed_arg,
@@ -131,6 +136,30 @@ class Run:
 
 
 @dataclass
+class _Clock:
+    """Wall and CPU seconds of a run: this session's, plus its earlier sessions' (resumed)."""
+
+    wall0: float = field(default_factory=time.perf_counter)
+    cpu0: float = field(default_factory=time.process_time)
+    before: tuple[float, float] = (0.0, 0.0)
+
+    def resume(self, path: Path) -> None:
+        """Go on from the seconds a run's earlier sessions recorded (``OUT/clock.json``)."""
+        try:
+            seen = json.loads(path.read_text())
+            self.before = (float(seen["wall_seconds"]), float(seen["cpu_seconds"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            self.before = (0.0, 0.0)  # a run from before the clock: its time is unknown
+
+    def elapsed(self) -> dict[str, float]:
+        """``wall_seconds`` and ``cpu_seconds`` so far."""
+        return {
+            "wall_seconds": self.before[0] + time.perf_counter() - self.wall0,
+            "cpu_seconds": self.before[1] + time.process_time() - self.cpu0,
+        }
+
+
+@dataclass
 class _Training:
     """A run in progress: what it trains, on what, with which random stream."""
 
@@ -139,6 +168,7 @@ class _Training:
     env: BatchedEnv
     data: Dataset
     gen: torch.Generator
+    clock: _Clock
     barrier: Barrier | None = None
 
 
@@ -147,13 +177,14 @@ def train(run: Run, *, resume: bool = False, progress: bool = False, every: int 
 
     Checkpoints are written every ``every`` iterations and at the end.
     """
+    clock = _Clock()
     run.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(run.seed)
     gen = torch.Generator().manual_seed(TRAIN_SEED_OFFSET + run.seed)
     data = load_or_generate(DataConfig(env=run.env, episodes=run.config.data_episodes))
     horizon = make_env(run.env).horizon
     env = make_env(run.env, num_envs=max(1, run.config.airl.steps_per_iteration // horizon))
-    t = _Training(run, airl.make_agent(env, data, run.config.airl), env, data, gen)
+    t = _Training(run, airl.make_agent(env, data, run.config.airl), env, data, gen, clock)
     checkpoint = run.out / "checkpoint.pt"
     start = _resume(t, checkpoint) if resume and checkpoint.exists() else _start(t, progress)
     seconds = _iterate(t, start, progress, every)
@@ -193,6 +224,7 @@ def _resume(t: _Training, path: Path) -> int:
     if run.method == "cbfirl":
         t.barrier = run_barrier(ckpt, run.config.barrier.hidden)
     restore_agent(t.agent, ckpt)
+    t.clock.resume(run.out / "clock.json")
     t.gen.set_state(ckpt["gen_state"])
     torch.set_rng_state(ckpt["torch_rng"])
     return ckpt["stage_iteration"]
@@ -231,6 +263,8 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     for i in range(start + 1, total + 1):
         m = airl.iterate(t.agent, t.env, t.data, run.config.airl, t.gen, term)
         m["stage_iteration"] = i
+        m["agent_steps"] = i * t.env.num_envs * t.env.horizon
+        m |= t.clock.elapsed()
         with metrics.open("a") as f:
             f.write(json.dumps(m) + "\n")
         if board is not None:
@@ -253,6 +287,9 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
                 barrier=t.barrier,
                 complete=i == total,
             )
+            # beside the checkpoint, not in it: the checkpoint holds only what training
+            # computed, so that the same run always gives the same bytes (and digest)
+            write_text_atomic(run.out / "clock.json", json.dumps(t.clock.elapsed()) + "\n")
     bar.close()
     if board is not None:
         board.close()
@@ -266,6 +303,9 @@ def _evaluate(t: _Training, seconds: float) -> dict:
         run.env, lambda e: observing(policy, e), episodes=run.eval_episodes, seed=run.eval_seed
     )
     result = {**run.record(), **asdict(m), "train_seconds": seconds, "eval_seed": run.eval_seed}
+    total = run.config.airl.iterations if run.method == "airl" else run.config.cbfirl.iterations
+    result["agent_steps"] = total * t.env.num_envs * t.env.horizon
+    result |= t.clock.elapsed()  # the whole run: warm start, iterations and this evaluation
     result["per_episode"] = outcomes.per_episode()
     if t.barrier is not None:
         heldout = satisfaction(t.barrier, t.data.safe_heldout, t.data.dangerous_heldout)
@@ -311,6 +351,13 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="cbfirl only: the AIRL run (folder or checkpoint) to start from",
     )
+    parser.add_argument(
+        "--steps",
+        type=count_arg,
+        default=None,
+        help="the stage's length in agent-steps (AIRL's, or CBFIRL's after it), rounded up "
+        "to whole iterations; instead of --airl.iterations or --cbfirl.iterations",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     add_config_arguments(
         parser,
@@ -320,6 +367,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
+
+
+def with_steps(config: TrainProfile, method: str, env: str, steps: int) -> TrainProfile:
+    """``config`` with the stage of ``method`` long enough for ``steps`` agent-steps.
+
+    An iteration steps every one of its episodes to the horizon, so the stage gets
+    ceil(steps / (episodes x horizon)) iterations.
+    """
+    horizon = make_env(env).horizon
+    per_iteration = max(1, config.airl.steps_per_iteration // horizon) * horizon
+    stage = getattr(config, method)
+    return replace(config, **{method: replace(stage, iterations=-(-steps // per_iteration))})
 
 
 def _run(args) -> int:
@@ -336,6 +395,12 @@ def _run(args) -> int:
         except CheckpointError as e:
             raise UsageError(f"--airl: {e}") from None
     config = config_from_args(args, TrainProfile, PROFILES[args.profile])
+    if args.steps is not None:
+        config = with_steps(config, args.method, args.env, args.steps)
+        if given(args, f"{args.method}.iterations"):
+            raise UsageError(
+                f"--steps and --{args.method}.iterations both set the length; give one"
+            )
     writable_folder(args.out, "--out")  # checked last, so that bad input writes nothing
     writable_cache()
     torch.set_num_threads(args.threads)

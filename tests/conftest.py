@@ -32,8 +32,9 @@ def _assert_same_checkpoint(a, b, path="checkpoint"):
     if isinstance(a, torch.Tensor):
         assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), path
     elif isinstance(a, dict):
-        keys = set(a) - {"versions"}
-        assert keys == set(b) - {"versions"}, path
+        skip = {"versions"}  # what made it
+        keys = set(a) - skip
+        assert keys == set(b) - skip, path
         for k in keys:
             _assert_same_checkpoint(a[k], b[k], f"{path}.{k}")
     elif isinstance(a, list | tuple):

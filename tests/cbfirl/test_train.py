@@ -14,7 +14,12 @@ def _cache(tmp_path, monkeypatch):
 
 
 def _rows(run):
-    return [json.loads(r) for r in (run / "metrics.jsonl").read_text().splitlines()]
+    """The metrics rows of a run, without the timings (which no two runs share)."""
+    rows = [json.loads(r) for r in (run / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if k not in TIMINGS} for r in rows]
+
+
+TIMINGS = ("wall_seconds", "cpu_seconds")
 
 
 def smoke(method, seed, out, **kw):
@@ -81,6 +86,9 @@ def test_interrupted_run_resumes_exactly(tmp_path, monkeypatch, method, same_che
     train.train(run, resume=True, every=1)
     assert _rows(run.out) == _rows(full)
     same_checkpoint(load_run(run.out), load_run(full))
+    raw = [json.loads(r) for r in (run.out / "metrics.jsonl").read_text().splitlines()]
+    walls = [r["wall_seconds"] for r in raw]
+    assert walls == sorted(walls)  # the resumed session counts on from the first one
 
 
 def test_configs_are_the_command_line(tmp_path):
@@ -178,3 +186,27 @@ def test_a_run_that_trains_its_barrier_is_the_run_that_loads_it(tmp_path, same_c
     train.train(smoke("cbfirl", 1, given, airl_run=airl_run, barrier_path=own / "barrier.pt"))
     same_checkpoint(load_run(own), load_run(given))
     assert _rows(own) == _rows(given)
+
+
+def test_runs_count_their_agent_steps_and_whole_time(tmp_path):
+    out = tmp_path / "a"
+    r = train.train(smoke("airl", 2, out))
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    env = train.make_env("racecar-8")
+    per = max(1, train.PROFILES["smoke"].airl.steps_per_iteration // env.horizon) * env.horizon
+    assert [row["agent_steps"] for row in rows] == [per * (i + 1) for i in range(len(rows))]
+    assert r["agent_steps"] == rows[-1]["agent_steps"]
+    walls = [row["wall_seconds"] for row in rows]
+    assert walls == sorted(walls) and r["wall_seconds"] > walls[-1] > 0  # evaluation after
+    assert r["cpu_seconds"] > 0 and r["train_seconds"] < r["wall_seconds"]
+
+
+def test_steps_sets_the_stage_length(tmp_path, capsys):
+    out = tmp_path / "o"
+    args = ["--method", "airl", "--env", "racecar-8", "--profile", "smoke", "--out", str(out)]
+    env = train.make_env("racecar-8")
+    per = max(1, train.PROFILES["smoke"].airl.steps_per_iteration // env.horizon) * env.horizon
+    assert train.main([*args, "--steps", str(2 * per + 1)]) == 0  # rounded up: 3 iterations
+    assert load_run(out)["config"]["airl"]["iterations"] == 3 and len(_rows(out)) == 3
+    assert train.main([*args, "--steps", "100", "--airl.iterations", "2"]) == 2
+    assert "give one" in capsys.readouterr().err

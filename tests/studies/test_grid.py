@@ -208,7 +208,14 @@ def test_a_study_killed_in_a_cbfirl_run_resumes_it_exactly(tmp_path, monkeypatch
     monkeypatch.setattr(airl, "iterate", real)
     run_grid(nodes, grid.study_cache(), None, progress=False)
     a, b = (cbfirl.folder(root / "ablation") for root in (whole, killed))
-    assert (a / "metrics.jsonl").read_text() == (b / "metrics.jsonl").read_text()
+    rows = [
+        [
+            {k: v for k, v in json.loads(r).items() if not k.endswith("_seconds")}
+            for r in (f / "metrics.jsonl").read_text().splitlines()
+        ]
+        for f in (a, b)
+    ]
+    assert rows[0] == rows[1] and len(rows[0]) == 12
     same_checkpoint(
         io.load_checkpoint(a / "checkpoint.pt", "policy"),
         io.load_checkpoint(b / "checkpoint.pt", "policy"),
