@@ -248,6 +248,8 @@ def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
             return {**result, REUSED: True}  # another study finished it while we waited
         _clear_unless_resumable(folder, inputs)
         write_text_atomic(folder / "inputs.json", json.dumps(inputs, indent=1) + "\n")
+        record = {"kind": node.kind, "env": node.env, "seed": node.seed, "config": node.config}
+        write_text_atomic(folder / "node.json", json.dumps(record, indent=1) + "\n")
         result = _compute(node, cache)
         result["inputs"] = inputs
         artefact = node.artefact(cache)

@@ -1,0 +1,139 @@
+"""What the cache holds, and which of it the current code can still reach.
+
+    python -m studies.cache list            # every entry: kind, size, reached or not
+    python -m studies.cache prune --dry-run # what prune would remove
+    python -m studies.cache prune           # remove the entries no current config reaches
+
+An entry is a cached dataset (``data/ENV-KEY.pt``, its seal and lock), a study node's
+folder (``ablation/ENV/KIND-sSEED-KEY``) or a compiled CasADi function
+(``casadi/*.so``). A dataset or node is *reached* when a study of the current code on one
+of its profiles (every env, method and seed of the profile, with the profile's settings)
+would use it: a changed config leaves the old entries unreached, and only unreached ones
+are pruned. Runs made with settings changed on a study's command line (``--filter.alpha
+10``, ``--seeds 20``) are unreached too, so ``list`` first: it names each run's kind, env
+and seed from its ``node.json``. Compiled functions are listed, never pruned (they are
+keyed by the barrier's weights and cost seconds to rebuild).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from cbfirl.cli import Parser, guarded
+from cbfirl.data import DataConfig, cache_path
+from cbfirl.envs import ENV_NAMES
+from cbfirl.io import default_cache_dir
+from studies.grid import METHODS, PROFILES, build_grid, study_cache
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One thing in the cache: its paths, what it is, its size, whether it is reached."""
+
+    paths: tuple[Path, ...]
+    kind: str
+    description: str
+    bytes: int
+    reached: bool
+    prunable: bool
+
+
+def reached_paths() -> set[Path]:
+    """What the current code reaches: every profile's full study, each env's default data.
+
+    The default datasets are those of ``python -m cbfirl.data`` and ``cbfirl.barrier``.
+    """
+    cache = study_cache()
+    reached = {cache_path(DataConfig(env=env)) for env in ENV_NAMES}
+    for profile in PROFILES.values():
+        seeds = list(range(1, profile.seeds + 1))
+        for node in build_grid(profile, list(ENV_NAMES), list(METHODS), seeds):
+            reached.add(node.folder(cache))
+            if node.kind == "data":
+                reached.add(node.artefact(cache))
+    return {p.resolve() for p in reached}
+
+
+def _size(path: Path) -> int:
+    if path.is_dir():
+        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return path.stat().st_size if path.exists() else 0
+
+
+def _describe_node(folder: Path) -> str:
+    try:
+        record = json.loads((folder / "node.json").read_text())
+    except (OSError, ValueError):
+        return "no node.json: made by an older version, or never started"
+    done = "finished" if (folder / "result.json").exists() else "unfinished"
+    return f"{record['kind']} {record['env']} seed {record['seed']}, {done}"
+
+
+def entries(root: Path | None = None) -> list[Entry]:
+    """Every entry of the cache at ``root`` (default: the cache folder), sorted by path."""
+    root = Path(root or default_cache_dir())
+    reached = reached_paths()
+    found = []
+    for data in sorted((root / "data").glob("*.pt")):
+        extra = [
+            p for p in (data.with_name(data.name + s) for s in (".sha256", ".lock")) if p.exists()
+        ]
+        hit = data.resolve() in reached
+        found.append(
+            Entry((data, *extra), "dataset", data.stem, sum(map(_size, (data, *extra))), hit, True)
+        )
+    for folder in sorted((root / "ablation").glob("*/*")):
+        if folder.is_dir():
+            hit = folder.resolve() in reached
+            found.append(Entry((folder,), "run", _describe_node(folder), _size(folder), hit, True))
+    for fn in sorted((root / "casadi").glob("*")):
+        found.append(Entry((fn,), "compiled", fn.name, _size(fn), True, False))
+    return found
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = Parser(
+        prog="python -m studies.cache",
+        description="List the cache ($CBFIRL_CACHE or .cache/cbfirl) with each entry's size "
+        "and whether the current code's studies reach it, or prune the entries none reaches.",
+    )
+    parser.add_argument("action", choices=["list", "prune"], help="list, or prune")
+    parser.add_argument(
+        "--dry-run", action="store_true", help="prune: say what would go, remove nothing"
+    )
+    args = parser.parse_args(argv)
+    return guarded(lambda: _run(args))
+
+
+def _run(args) -> int:
+    found = entries()
+    if args.action == "list":
+        for e in found:
+            state = "kept" if not e.prunable else "reached" if e.reached else "UNREACHED"
+            print(
+                f"{state:9s} {e.bytes / 1e6:9.1f} MB  {e.kind:8s} {e.paths[0]}  ({e.description})"
+            )
+        unreached = [e for e in found if not e.reached]
+        print(
+            f"{len(found)} entries, {sum(e.bytes for e in found) / 1e6:.1f} MB; "
+            f"{len(unreached)} unreached, {sum(e.bytes for e in unreached) / 1e6:.1f} MB"
+        )
+        return 0
+    gone = [e for e in found if e.prunable and not e.reached]
+    for e in gone:
+        print(f"{'would remove' if args.dry_run else 'removing'} {e.paths[0]} ({e.description})")
+        if not args.dry_run:
+            for p in e.paths:
+                shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+    verb = "would free" if args.dry_run else "freed"
+    print(f"{len(gone)} entries, {verb} {sum(e.bytes for e in gone) / 1e6:.1f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
