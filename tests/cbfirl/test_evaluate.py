@@ -26,6 +26,14 @@ def test_cli_json(capsys):
 BASE = ["--env", "racecar-8", "--policy", "nominal"]
 
 
+def test_cli_barrier_of_other_layer_sizes(tmp_path, barrier_path, capsys):
+    bad = torch.load(barrier_path, weights_only=True)
+    torch.save({**bad, "hidden": [8, 8]}, tmp_path / "edited.pt")  # sizes its weights lack
+    assert main([*BASE, "--filter", "qp", "--barrier", str(tmp_path / "edited.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "do not fit the layer sizes it records" in err and len(err.splitlines()) == 1
+
+
 def test_cli_paper_protocol(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
     args = [*BASE, "--episodes", "30", "--protocol", "paper", "--data.episodes", "5"]

@@ -137,6 +137,7 @@ ARGS = ["--env", "racecar-8"]
         (["--method", "airl", *ARGS, "--airl.gamma", "1.5"], "--airl.gamma must be in [0, 1]"),
         (["--method", "airl", *ARGS, "--airl.bc-coef", "inf"], "invalid finite float"),
         (["--method", "cbfirl", *ARGS, "--weight", "-1"], "--cbfirl.weight must be"),
+        (["--method", "cbfirl", *ARGS, "--weight", "nan"], "invalid finite float value: 'nan'"),
         (["--method", "cbfirl", *ARGS, "--barrier.hidden", "0"], "--barrier.hidden must be"),
         (["--method", "airl", *ARGS, "--data-episodes", "0"], "--data-episodes must be"),
     ],
@@ -149,6 +150,17 @@ def test_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys, exit_code
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()  # nothing written before the check
+
+
+def test_a_cache_folder_that_cannot_be_written_is_refused_before_work(
+    tmp_path, monkeypatch, capsys
+):
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "file" / "cache"))
+    args = ["--method", "airl", *ARGS, "--out", str(tmp_path / "o"), "--profile", "smoke"]
+    assert train.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "the cache folder ($CBFIRL_CACHE)" in err and len(err.splitlines()) == 1
 
 
 def test_out_that_is_a_file(tmp_path, capsys):

@@ -217,3 +217,14 @@ def test_an_empty_batch_and_integer_inputs(scene):
     assert u.shape == (0, env.system.nu) and info["feasible"].shape == (0,)
     u, _ = flt(torch.from_numpy(x[:3]), torch.zeros(3, env.system.nu, dtype=torch.long))
     assert u.dtype == torch.get_default_dtype()  # never truncated to integers
+
+
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [("max_constraints", -1), ("max_constraints", 0), ("alpha", float("nan")),
+     ("alpha", float("inf")), ("slack_weight", float("nan")), ("feasibility_tol", float("nan"))],
+)  # fmt: skip
+def test_parameters_it_cannot_take_are_refused(scene, option, value):
+    env, barrier, _, _ = scene
+    with pytest.raises(ValueError, match=f"{option} must be positive"):
+        SafetyFilter(env.system, barrier, **{option: value})
