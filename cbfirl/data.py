@@ -24,11 +24,13 @@ never leaves a file that looks complete.
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from cbfirl.cli import (
@@ -52,7 +54,15 @@ from cbfirl.envs import (
     sample_episodes,
 )
 from cbfirl.expert import Expert, ShieldConfig
-from cbfirl.io import default_cache_dir, digest, locked, notice, save_atomic, seal_problem
+from cbfirl.io import (
+    default_cache_dir,
+    digest,
+    locked,
+    notice,
+    save_atomic,
+    seal_problem,
+    write_atomic,
+)
 from cbfirl.rollout import rollout
 
 DATA_VERSION = 1
@@ -120,6 +130,29 @@ class Dataset:
     safe_heldout: torch.Tensor
     dangerous_heldout: torch.Tensor
     metadata: dict
+
+    def episodes(self) -> dict[str, np.ndarray]:
+        """The demonstrations episode by episode, as the field's datasets hold them.
+
+        ``observations`` [E, T + 1, obs_dim] and ``states`` [E, T + 1, nx] (the final ones
+        included), ``actions`` [E, T, nu], ``terminations`` and ``truncations`` [E, T]
+        (none terminates; every episode is truncated at its last step).
+        """
+        e, t = int(self.episode.max()) + 1, self.horizon
+
+        def with_final(now: torch.Tensor, after: torch.Tensor) -> np.ndarray:
+            per = now.reshape(e, t, -1)
+            return torch.cat([per, after.reshape(e, t, -1)[:, -1:]], dim=1).numpy()
+
+        truncations = np.zeros((e, t), dtype=bool)
+        truncations[:, -1] = True
+        return {
+            "observations": with_final(self.obs, self.next_obs),
+            "states": with_final(self.states, self.next_states),
+            "actions": self.actions.reshape(e, t, -1).numpy(),
+            "terminations": np.zeros((e, t), dtype=bool),
+            "truncations": truncations,
+        }
 
     @property
     def scenarios(self) -> torch.Tensor:
@@ -283,6 +316,22 @@ def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Datas
     return data
 
 
+def export_npz(data: Dataset, path: Path) -> None:
+    """Write the demonstrations of ``data`` episode by episode to a NumPy ``.npz`` file.
+
+    The arrays of :meth:`Dataset.episodes`, and ``config`` (the DataConfig, as JSON).
+    """
+    arrays = data.episodes()
+    config = np.array(json.dumps(data.metadata["config"], sort_keys=True))
+    write_atomic(Path(path), lambda f: np.savez_compressed(f, config=config, **arrays))
+
+
+def load_npz(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of :func:`export_npz` (``config`` as the JSON string)."""
+    with np.load(path) as f:
+        return {k: f[k] for k in f.files}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point: generate (or find cached) datasets and report them."""
     parser = Parser(
@@ -303,6 +352,15 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="cache folder (default $CBFIRL_CACHE or .cache/cbfirl)",
     )
+    parser.add_argument(
+        "--export",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write each env's demonstrations episode by episode to DIR/ENV.npz "
+        "(observations and full states with the final ones, actions, terminations, "
+        "truncations, the config)",
+    )
     add_config_arguments(parser, DataConfig, defaults=DataConfig(env=ENV_NAMES[0]), exclude=["env"])
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
@@ -317,6 +375,8 @@ def _run(args) -> int:
         writable_cache()
     else:
         writable_folder(args.cache_dir, "--cache-dir")
+    if args.export is not None:
+        writable_folder(args.export, "--export")
     torch.set_num_threads(1)
     for config in configs:
         path = cache_path(config, args.cache_dir)
@@ -331,6 +391,9 @@ def _run(args) -> int:
             f"(expert success {meta['expert_success_rate']:.3f}, "
             f"collisions {meta['expert_collision_rate']:.3f}) -> {path}"
         )
+        if args.export is not None:
+            export_npz(data, args.export / f"{config.env}.npz")
+            print(f"{config.env}: exported -> {args.export / f'{config.env}.npz'}")
     return 0
 
 

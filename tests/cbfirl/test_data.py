@@ -1,5 +1,7 @@
 import dataclasses
+import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -125,3 +127,27 @@ def test_cli_reports_a_generated_dataset(tmp_path, capsys):
     args = ["--envs", "racecar-8", "--episodes", "3", "--heldout-episodes", "2"]
     assert data.main([*args, "--num-states", "16", "--cache-dir", str(tmp_path)]) == 0
     assert "racecar-8: 300 transitions, generated" in capsys.readouterr().out
+
+
+def test_demonstrations_exported_episode_by_episode_round_trip(dataset, tmp_path, capsys):
+    data.export_npz(dataset, tmp_path / "d.npz")
+    back = data.load_npz(tmp_path / "d.npz")
+    env = make_env("racecar-8")
+    e, t = 6, env.horizon
+    assert back["observations"].shape == (e, t + 1, env.obs_dim)
+    assert back["actions"].shape == (e, t, env.system.nu)
+    # the same transitions, bit for bit: (s_t, a_t, s_t+1) of every episode and step
+    np.testing.assert_array_equal(back["observations"][:, :-1].reshape(e * t, -1), dataset.obs)
+    np.testing.assert_array_equal(back["observations"][:, 1:].reshape(e * t, -1), dataset.next_obs)
+    np.testing.assert_array_equal(back["states"][:, 1:].reshape(e * t, -1), dataset.next_states)
+    np.testing.assert_array_equal(back["actions"].reshape(e * t, -1), dataset.actions)
+    assert not back["terminations"].any() and back["truncations"][:, -1].all()
+    assert back["truncations"].sum() == e
+    assert json.loads(str(back["config"]))["episodes"] == 6
+
+
+def test_cli_exports(tmp_path, capsys):
+    args = ["--envs", "racecar-8", "--episodes", "3", "--heldout-episodes", "2"]
+    args += ["--num-states", "16", "--cache-dir", str(tmp_path / "c")]
+    assert data.main([*args, "--export", str(tmp_path / "x")]) == 0
+    assert data.load_npz(tmp_path / "x" / "racecar-8.npz")["actions"].shape[0] == 3
