@@ -1,4 +1,4 @@
-"""Adversarial inverse RL (Fu et al. 2018) with a PPO generator, on batched envs.
+"""Adversarial inverse RL (Fu et al. 2018) with a PPO or TRPO generator, on batched envs.
 
 Discriminator (state-only reward g, shaping potential V; no terminal states here, since
 episodes are only truncated, so V(s') is always used):
@@ -7,8 +7,9 @@ episodes are only truncated, so V(s') is always used):
     D(s, a, s') = sigmoid(f(s, s') - log pi(a | s))
     L_D = BCE(D, 1) on expert transitions + BCE(D, 0) on policy transitions
 
-Generator: PPO (clipped surrogate, GAE, value net, entropy bonus, a KL stop) on the
-learned reward r = f(s, s'), or on AIRL's r = f - log pi = log D - log(1 - D) with
+Generator: PPO (clipped surrogate, GAE, value net, entropy bonus, a KL stop), or the
+paper's TRPO (``generator = "trpo"``: :func:`trpo_update`), on the learned reward
+r = f(s, s'), or on AIRL's r = f - log pi = log D - log(1 - D) with
 ``entropy_reward``; a behaviour-cloning warm start and a small behaviour-cloning term
 keep it on the demonstrations' support while the discriminator learns (see the config).
 ``policy_regularizer`` adds a term to each PPO minibatch loss; CBFIRL passes
@@ -23,10 +24,23 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from cbfirl.cli import require
+from cbfirl.cli import ConfigError, require
 from cbfirl.data import Dataset
 from cbfirl.envs import BatchedEnv, sample_episodes
+from cbfirl.io import neutral
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
+from cbfirl.trpo import TRPOConfig, trpo_step
+
+GENERATORS = ("ppo", "trpo")
+"""The policy updates of AIRL and of the CBFIRL stage."""
+TRPO_NEUTRAL = {
+    "max_kl": 0.01,
+    "cg_iterations": 10,
+    "cg_damping": 1e-5,
+    "backtrack_ratio": 0.8,
+    "max_backtracks": 15,
+}
+"""The TRPO settings the cache keys of runs from before the TRPO generator leave out."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +101,15 @@ class AIRLConfig:
     the success radius (validation episodes, ``docs/experiments.md``)."""
     bc_steps: int = 500
     """Behaviour-cloning warm start of the policy mean (0 for pure AIRL)."""
+    generator: str = field(default="ppo", metadata=neutral("ppo"))
+    """The policy update: ``ppo`` (clipped surrogate, Adam, the KL stop) or ``trpo`` (the
+    paper's: a natural-gradient step in a hard KL bound, :mod:`cbfirl.trpo`). PPO: it
+    trained our AIRL to the success the paper reports (``docs/experiments.md``)."""
+    trpo: TRPOConfig = field(default_factory=TRPOConfig, metadata=neutral(TRPO_NEUTRAL))
+    """The TRPO step, with ``generator = "trpo"`` (garage's defaults, as the paper ran)."""
+    trpo_steps: int = field(default=1, metadata=neutral(1))
+    """TRPO steps per iteration, each from the current policy, with ``generator = "trpo"``
+    (one, as garage's AIRL; the authors' CBFIRL stage took 10)."""
 
     def __post_init__(self) -> None:
         require(
@@ -110,7 +133,11 @@ class AIRLConfig:
             nonnegative=("entropy_coef", "disc_steps", "disc_noise", "disc_warmup", "bc_coef"),
             fraction=("gamma", "gae_lambda"),
         )
-        require(self, nonnegative=("bc_steps",))
+        require(self, nonnegative=("bc_steps",), positive=("trpo_steps",))
+        if self.generator not in GENERATORS:
+            raise ConfigError(
+                "generator", f"must be one of {', '.join(GENERATORS)}, got {self.generator!r}"
+            )
 
 
 class Discriminator(nn.Module):
@@ -305,6 +332,87 @@ def ppo_update(
     return stats | {k: sum(v) / len(v) for k, v in diagnostics.items()}
 
 
+def trpo_update(
+    agent: Agent,
+    batch: dict,
+    config: AIRLConfig,
+    gen: torch.Generator,
+    policy_regularizer: Callable[[dict], torch.Tensor] | None = None,
+    data: Dataset | None = None,
+) -> dict:
+    """The value net as in :func:`ppo_update`, then ``trpo_steps`` TRPO steps of the policy.
+
+    Each step minimises -mean(ratio A) - entropy bonus (+ behaviour cloning, + the
+    regulariser on the whole batch) inside the KL bound around the policy it starts from.
+    The random draws inside the objective (the regulariser's sampled actions, the
+    behaviour-cloning rows) are fixed for the step, so its line search compares like with
+    like: torch's generator is set back to the step's state before every evaluation.
+    """
+    flat = {k: v.flatten(0, 1) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    n = flat["obs"].shape[0]
+    value_loss = torch.zeros(())
+    for _ in range(config.ppo_epochs):
+        for idx in torch.randperm(n, generator=gen).split(config.minibatch):
+            value_loss = (agent.value(flat["obs"][idx]).squeeze(-1) - flat["returns"][idx]).square()
+            value_loss = value_loss.mean()
+            agent.value_opt.zero_grad()
+            value_loss.backward()
+            nn.utils.clip_grad_norm_(agent.value.parameters(), config.max_grad_norm)
+            agent.value_opt.step()
+    adv = (flat["adv"] - flat["adv"].mean()) / (flat["adv"].std() + 1e-8)
+    stats: dict = {"regularizer": 0.0}
+    diagnostics: dict[str, list[float]] = {}
+    for _ in range(config.trpo_steps):
+        expert = None
+        if config.bc_coef > 0 and data is not None:
+            expert = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
+        terms = _trpo_terms(agent.policy, flat, adv, config, data, expert, policy_regularizer)
+        with torch.no_grad():
+            now = agent.policy.distribution(flat["obs"])
+            before = torch.distributions.Normal(now.mean.clone(), now.stddev.clone())
+
+        def kl(before=before) -> torch.Tensor:
+            after = agent.policy.distribution(flat["obs"])
+            return torch.distributions.kl_divergence(before, after).sum(-1).mean()
+
+        if policy_regularizer is not None:
+            policy_loss, reg = terms()
+            stats["regularizer"] = reg.item()
+            for k, v in getattr(policy_regularizer, "diagnostics", {}).items():
+                diagnostics.setdefault(f"derivative_{k}", []).append(v)
+            if "regularizer_grad_ratio" not in stats:
+                stats |= gradient_comparison(agent.policy, reg, policy_loss)
+        step = trpo_step(agent.policy, lambda terms=terms: sum(terms()), kl, config.trpo)
+        stats |= {"policy_loss": step["loss_after"], "kl": step["kl"]}
+        stats["trpo_step_fraction"] = step["step_fraction"]
+    stats["value_loss"] = value_loss.item()
+    return stats | {k: sum(v) / len(v) for k, v in diagnostics.items()}
+
+
+def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
+    """The TRPO objective's two parts at the policy's current parameters: a function.
+
+    It returns (policy loss, regulariser or 0), drawing the same random numbers at every
+    call: torch's generator is set back to its state when the function was made.
+    """
+    draws = torch.get_rng_state()
+
+    def terms() -> tuple[torch.Tensor, torch.Tensor]:
+        torch.set_rng_state(draws)
+        ratio = (policy.log_prob(flat["obs"], flat["actions"]) - flat["log_pi"]).exp()
+        entropy = policy.distribution(flat["obs"]).entropy().sum(-1).mean()
+        loss = -(ratio * adv).mean() - config.entropy_coef * entropy
+        if expert is not None:
+            loss = (
+                loss
+                - config.bc_coef * policy.log_prob(data.obs[expert], data.actions[expert]).mean()
+            )
+        reg = policy_regularizer(flat) if policy_regularizer is not None else loss.new_zeros(())
+        return loss, reg
+
+    return terms
+
+
 def gradient_comparison(policy: nn.Module, reg: torch.Tensor, loss: torch.Tensor) -> dict:
     """|grad reg| / |grad loss| and the cosine of the two gradients on ``policy``'s parameters.
 
@@ -357,7 +465,8 @@ def iterate(
     batch["adv"], batch["returns"] = advantages(
         rewards, values, last, config.gamma, config.gae_lambda
     )
-    stats = ppo_update(agent, batch, config, gen, policy_regularizer, data)
+    update = trpo_update if config.generator == "trpo" else ppo_update
+    stats = update(agent, batch, config, gen, policy_regularizer, data)
     agent.iteration += 1
     return {
         "iteration": agent.iteration,

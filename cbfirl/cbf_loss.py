@@ -30,15 +30,21 @@ recorded step, then constant velocity). Their numbers: k = 2, dt = 0.1 s, gamma 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import torch
 
+from cbfirl.airl import GENERATORS, AIRLConfig
 from cbfirl.barrier import Barrier
-from cbfirl.cli import require
+from cbfirl.cli import ConfigError, require
 from cbfirl.envs import BatchedEnv
+from cbfirl.io import neutral
 from cbfirl.nets import GaussianPolicy
+
+LOSSES = ("eq4", "authors")
+"""The forms of the derivative loss."""
 
 
 @dataclass(frozen=True)
@@ -60,10 +66,57 @@ class CBFIRLConfig:
     unsafe_margin: float = 0.01
     """eps: at states with h < 0, h must rise by this much per second (the code's 1e-3 per
     step of dt = 0.1)."""
+    loss: str = field(default="eq4", metadata=neutral("eq4"))
+    """The derivative loss: ``eq4`` (the paper's equation 4, the fields above) or
+    ``authors`` (their code's form, the fields below; module docstring). eq4: it is the
+    paper's method as written."""
+    lookahead: int = field(default=2, metadata=neutral(2))
+    """``authors``: k, the steps of the look-ahead (theirs: 2, since their h saw positions)."""
+    gain: float = field(default=0.5, metadata=neutral(0.5))
+    """``authors``: gamma, the class-K gain in 1/s (theirs: 0.5, their 0.1 h over 0.2 s)."""
+    authors_unsafe_weight: float = field(default=2.0, metadata=neutral(2.0))
+    """``authors``: k_u, the weight of their h < 0 term (theirs: 2)."""
+    authors_unsafe_margin: float = field(default=1e-3, metadata=neutral(1e-3))
+    """``authors``: m, the rise of h over the look-ahead asked for where h < 0 (theirs:
+    1e-3)."""
+    states: int = field(default=0, metadata=neutral(0))
+    """States the loss averages over at each update: 0, all of the update's (a PPO
+    minibatch, or TRPO's whole batch); n, n of them drawn at random (the authors: 32)."""
+    generator: str | None = field(default=None, metadata=neutral(None))
+    """The stage's policy update, ``ppo`` or ``trpo`` (None: AIRL's, ``AIRLConfig.generator``;
+    the authors: trpo)."""
+    trpo_steps: int | None = field(default=None, metadata=neutral(None))
+    """The stage's TRPO steps per iteration (None: AIRL's; the authors: 10)."""
+    bc_coef: float | None = field(default=None, metadata=neutral(None))
+    """The stage's behaviour-cloning weight (None: AIRL's ``bc_coef``; the authors: 0)."""
 
     def __post_init__(self) -> None:
-        require(self, positive=("iterations",))
-        require(self, nonnegative=("weight", "alpha", "unsafe_weight", "unsafe_margin"))
+        require(self, positive=("iterations", "lookahead"))
+        require(
+            self,
+            nonnegative=(
+                "weight", "alpha", "unsafe_weight", "unsafe_margin", "gain",
+                "authors_unsafe_weight", "authors_unsafe_margin", "states",
+            ),
+        )  # fmt: skip
+        if self.loss not in LOSSES:
+            raise ConfigError("loss", f"must be one of {', '.join(LOSSES)}, got {self.loss!r}")
+        if self.generator not in (None, *GENERATORS):
+            raise ConfigError("generator", f"must be ppo or trpo, got {self.generator!r}")
+        if self.trpo_steps is not None and self.trpo_steps < 1:
+            raise ConfigError("trpo_steps", f"must be positive, got {self.trpo_steps}")
+        if self.bc_coef is not None and not (math.isfinite(self.bc_coef) and self.bc_coef >= 0):
+            raise ConfigError("bc_coef", f"must be non-negative, got {self.bc_coef}")
+
+    def stage_airl(self, airl: AIRLConfig) -> AIRLConfig:
+        """AIRL's config as the stage runs it: with the stage's generator and cloning."""
+        changes = {
+            "generator": self.generator,
+            "trpo_steps": self.trpo_steps,
+            "bc_coef": self.bc_coef,
+        }
+        changes = {k: v for k, v in changes.items() if v is not None}
+        return replace(airl, **changes) if changes else airl
 
 
 def condition(
@@ -160,15 +213,29 @@ def regularizer(
 
     def term(minibatch: dict) -> torch.Tensor:
         states = minibatch["states"]
-        penalty = derivative_penalties(
-            barrier,
-            env,
-            policy,
-            states,
-            config.alpha,
-            unsafe_weight=config.unsafe_weight,
-            unsafe_margin=config.unsafe_margin,
-        )
+        if 0 < config.states < states.shape[0]:  # drawn from torch's generator
+            states = states[torch.randperm(states.shape[0])[: config.states]]
+        if config.loss == "authors":
+            penalty = authors_penalties(
+                barrier,
+                env,
+                policy,
+                states,
+                steps=config.lookahead,
+                gain=config.gain,
+                unsafe_weight=config.authors_unsafe_weight,
+                unsafe_margin=config.authors_unsafe_margin,
+            )
+        else:
+            penalty = derivative_penalties(
+                barrier,
+                env,
+                policy,
+                states,
+                config.alpha,
+                unsafe_weight=config.unsafe_weight,
+                unsafe_margin=config.unsafe_margin,
+            )
         loss = derivative_loss(penalty)
         # whether the loss was active at all: read by the PPO update into the metrics
         term.diagnostics = {

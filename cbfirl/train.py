@@ -252,16 +252,17 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     rows = metrics.read_text().splitlines() if metrics.exists() else []
     metrics.write_text("".join(r + "\n" for r in rows[:start]))
     total = run.config.airl.iterations if run.method == "airl" else run.config.cbfirl.iterations
-    term = None
+    term, config = None, run.config.airl
     if run.method == "cbfirl":
         term = regularizer(t.barrier, t.env, t.agent.policy, run.config.cbfirl)
+        config = run.config.cbfirl.stage_airl(config)  # the stage's generator and cloning
     t0 = time.perf_counter()
     bar = tqdm(
         total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", disable=not progress
     )
     board = _tensorboard(run.out)
     for i in range(start + 1, total + 1):
-        m = airl.iterate(t.agent, t.env, t.data, run.config.airl, t.gen, term)
+        m = airl.iterate(t.agent, t.env, t.data, config, t.gen, term)
         m["stage_iteration"] = i
         m["agent_steps"] = i * t.env.num_envs * t.env.horizon
         m |= t.clock.elapsed()

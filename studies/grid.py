@@ -48,6 +48,8 @@ from cbfirl.io import (
     check_seal,
     default_cache_dir,
     digest,
+    from_key_content,
+    key_content,
     locked,
     notice,
     seal_problem,
@@ -196,24 +198,24 @@ def build_grid(
     for env in envs:
         data = Node("data", env, config={**base, "data_episodes": train.data_episodes})
         barrier = Node(
-            "barrier", env, config={**base, "barrier": asdict(train.barrier)}, deps=(data,)
+            "barrier", env, config={**base, "barrier": key_content(train.barrier)}, deps=(data,)
         )
         roots += [data, barrier]
         for seed in seeds:
-            cfg = {**evaluation, "airl": asdict(train.airl)}
+            cfg = {**evaluation, "airl": key_content(train.airl)}
             airl = Node("airl", env, seed, config=cfg, deps=(data,))
             airls.append(airl)
             runs = {"airl": airl}
             stages = {"cbfirl-w0": replace(train.cbfirl, weight=0.0), "cbfirl": train.cbfirl}
             for kind, stage in stages.items():
                 if kind in methods:
-                    cfg = {**evaluation, "cbfirl": asdict(stage)}
+                    cfg = {**evaluation, "cbfirl": key_content(stage)}
                     runs[kind] = Node(kind, env, seed, config=cfg, deps=(airl, barrier))
                     after.append(runs[kind])
             for kind, policy in FILTERED.items():
                 if kind in methods:
                     # an evaluation (seconds) is redone when the metrics it reports change
-                    cfg = {**evaluation, "filter": asdict(profile.filter), "metrics": METRICS}
+                    cfg = {**evaluation, "filter": key_content(profile.filter), "metrics": METRICS}
                     after.append(Node(kind, env, seed, config=cfg, deps=(runs[policy], barrier)))
     return roots + airls + after
 
@@ -297,7 +299,9 @@ def _compute(node: Node, cache: Path) -> dict:
             seed=node.seed,
             out=folder,
             profile=profile,
-            config=replace(budgets, cbfirl=CBFIRLConfig(**stage)) if stage else budgets,
+            config=replace(budgets, cbfirl=from_key_content(CBFIRLConfig, stage))
+            if stage
+            else budgets,
             airl_run=deps.get("airl"),
             barrier_path=deps["barrier"] / "barrier.pt" if "barrier" in deps else None,
             eval_episodes=node.config["episodes"],
@@ -316,7 +320,9 @@ def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
     barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
     run = deps[FILTERED[node.kind]]
     make = policy_factory(
-        str(run), barrier=barrier, filter_config=FilterConfig(**node.config["filter"])
+        str(run),
+        barrier=barrier,
+        filter_config=from_key_content(FilterConfig, node.config["filter"]),
     )
     m, outcomes = evaluate_episodes(
         node.env, make, episodes=node.config["episodes"], seed=node.config["eval_seed"]

@@ -5,6 +5,8 @@ import torch
 from torch import nn
 
 from cbfirl import airl
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import make_env
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 
 
@@ -85,3 +87,36 @@ def test_kl_stop(shift, updates):
     if not updates:
         # log ratio 1 everywhere: the estimate (r - 1) - log r is e - 2, over the bound
         assert stats["kl"] == pytest.approx(math.e - 2, rel=1e-5)
+
+
+def test_the_training_configs_keep_their_old_cache_keys():
+    from cbfirl.cbf_loss import CBFIRLConfig
+    from cbfirl.io import key_content
+
+    assert not {"generator", "trpo", "trpo_steps"} & set(key_content(airl.AIRLConfig()))
+    new = {"loss", "lookahead", "gain", "states", "generator", "trpo_steps", "bc_coef"}
+    assert not new & set(key_content(CBFIRLConfig()))
+    assert key_content(airl.AIRLConfig(generator="trpo"))["generator"] == "trpo"
+
+
+def test_a_trpo_iteration_stays_inside_its_trust_region(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))
+    config = airl.AIRLConfig(
+        generator="trpo", trpo_steps=2, steps_per_iteration=400, ppo_epochs=1, minibatch=200
+    )
+
+    def run():
+        torch.manual_seed(0)
+        env = make_env("racecar-8", num_envs=4)
+        agent = airl.make_agent(env, data, config)
+        gen = torch.Generator().manual_seed(1)
+        return [airl.iterate(agent, env, data, config, gen) for _ in range(3)], agent
+
+    rows, agent = run()
+    assert all(0 <= r["kl"] <= config.trpo.max_kl for r in rows)
+    assert any(r["trpo_step_fraction"] > 0 for r in rows)  # steps were taken
+    again, other = run()
+    assert rows == again  # same seeds, same run
+    for p, q in zip(agent.policy.parameters(), other.policy.parameters(), strict=True):
+        assert torch.equal(p, q)

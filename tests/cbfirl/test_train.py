@@ -222,3 +222,59 @@ def test_steps_sets_the_stage_length(tmp_path, capsys):
     assert load_run(out)["config"]["airl"]["iterations"] == 3 and len(_rows(out)) == 3
     assert train.main([*args, "--steps", "100", "--airl.iterations", "2"]) == 2
     assert "give one" in capsys.readouterr().err
+
+
+AUTHORS = [
+    "--cbfirl.loss", "authors", "--cbfirl.states", "32", "--cbfirl.generator", "trpo",
+    "--cbfirl.trpo-steps", "2", "--cbfirl.bc-coef", "0", "--cbfirl.weight", "1000",
+]  # fmt: skip
+
+
+def test_the_stage_as_its_authors_ran_it(tmp_path):
+    airl_run = tmp_path / "airl"
+    train.train(smoke("airl", 1, airl_run))
+    out = tmp_path / "c"
+    args = ["--method", "cbfirl", *ARGS, "--profile", "smoke", "--airl", str(airl_run)]
+    assert train.main([*args, "--out", str(out), *AUTHORS]) == 0
+    config = load_run(out)["config"]["cbfirl"]
+    assert (config["loss"], config["generator"], config["bc_coef"]) == ("authors", "trpo", 0.0)
+    rows = _rows(out)
+    assert all(r["kl"] <= 0.01 for r in rows) and "trpo_step_fraction" in rows[0]
+    assert all(0 <= r["derivative_penalised_fraction"] <= 1 for r in rows)
+
+
+def test_the_authors_stage_resumes_exactly(tmp_path, monkeypatch, same_checkpoint):
+    stage = replace(
+        train.PROFILES["smoke"].cbfirl, iterations=4, loss="authors", states=32,
+        generator="trpo", trpo_steps=2, bc_coef=0.0, weight=1000.0,
+    )  # fmt: skip
+    config = replace(train.PROFILES["smoke"], cbfirl=stage)
+    airl_run = tmp_path / "airl"
+    train.train(smoke("airl", 2, airl_run))
+    full = tmp_path / "full"
+    train.train(replace(smoke("cbfirl", 2, full, airl_run=airl_run), config=config), every=1)
+    run = replace(smoke("cbfirl", 2, tmp_path / "run", airl_run=airl_run), config=config)
+    real = _interrupt_at(monkeypatch, 3)
+    with pytest.raises(KeyboardInterrupt):
+        train.train(run, every=1)
+    monkeypatch.setattr(airl, "iterate", real)
+    train.train(run, resume=True, every=1)
+    assert _rows(run.out) == _rows(full)
+    same_checkpoint(load_run(run.out), load_run(full))
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--airl.generator", "sgd", "--airl.generator must be one of ppo, trpo"),
+        ("--cbfirl.loss", "l2", "--cbfirl.loss must be one of eq4, authors"),
+        ("--cbfirl.generator", "sgd", "--cbfirl.generator must be ppo or trpo"),
+        ("--airl.trpo.max-kl", "0", "--airl.trpo.max-kl must be positive"),
+        ("--cbfirl.bc-coef", "-1", "--cbfirl.bc-coef must be non-negative"),
+    ],
+)
+def test_bad_choices_of_the_authors_options(flag, value, message, tmp_path, capsys):
+    args = ["--method", "cbfirl", *ARGS, "--profile", "smoke", "--out", str(tmp_path / "o")]
+    assert train.main([*args, flag, value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
