@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -37,6 +37,7 @@ from torch import nn
 from tqdm import tqdm
 
 from cbfirl.cli import (
+    ConfigError,
     Parser,
     UsageError,
     add_config_arguments,
@@ -47,9 +48,9 @@ from cbfirl.cli import (
     writable_cache,
     writable_folder,
 )
-from cbfirl.data import DataConfig, Dataset, load_or_generate
+from cbfirl.data import DataConfig, Dataset, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, SETTINGS, make_env
-from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
+from cbfirl.io import CheckpointError, load_checkpoint, neutral, save_checkpoint
 from cbfirl.nets import load_weights
 from cbfirl.systems import FullSystem
 
@@ -221,6 +222,8 @@ class PositionBarrier(Barrier):
 
 BARRIERS = {"relative": Barrier, "positions": PositionBarrier}
 """The barrier variants by name: ours (relative state) and the authors' (positions)."""
+DANGEROUS_SETS = ("ours", "contact")
+"""The potentially dangerous sets a barrier trains on: ours, and the authors' contacts."""
 
 
 @dataclass(frozen=True)
@@ -239,10 +242,27 @@ class BarrierConfig:
     """States of each set per step."""
     seed: int = 0
     """Seed of the initialisation and the batches."""
+    variant: str = field(default="relative", metadata=neutral("relative"))
+    """The network: ``relative`` (ours, :class:`Barrier`) or ``positions`` (the authors',
+    :class:`PositionBarrier`; theirs had ``hidden`` 64 128 64). Ours: with velocities in
+    it, L_g h != 0, which the QP filter needs."""
+    dangerous_set: str = field(default="ours", metadata=neutral("ours"))
+    """The potentially dangerous states it is trained on: ``ours`` (the dataset's, contacts
+    and approaches) or ``contact`` (the authors', :func:`cbfirl.data.contact_states`)."""
+    observation_radius: float = field(default=1.0, metadata=neutral(1.0))
+    """``positions``: R_obs, beyond which h_k = 0 (theirs: 1.0)."""
 
     def __post_init__(self) -> None:
-        require(self, positive=("hidden", "lr", "steps", "batch_size"))
+        require(self, positive=("hidden", "lr", "steps", "batch_size", "observation_radius"))
         require(self, nonnegative=("margin",), seeds=("seed",))
+        if self.variant not in BARRIERS:
+            raise ConfigError(
+                "variant", f"must be one of {', '.join(BARRIERS)}, got {self.variant!r}"
+            )
+        if self.dangerous_set not in DANGEROUS_SETS:
+            raise ConfigError(
+                "dangerous_set", f"must be ours or contact, got {self.dangerous_set!r}"
+            )
 
 
 def barrier_loss(barrier: Barrier, safe: torch.Tensor, dangerous: torch.Tensor, margin: float):
@@ -280,7 +300,15 @@ def train_barrier(
     gen = torch.Generator().manual_seed(config.seed)
     with torch.random.fork_rng():
         torch.manual_seed(config.seed)
-        barrier = Barrier(system, collision_radius=collision_radius, hidden=config.hidden)
+        if config.variant == "positions":
+            barrier = PositionBarrier(
+                system,
+                collision_radius=collision_radius,
+                hidden=config.hidden,
+                observation_radius=config.observation_radius,
+            )
+        else:
+            barrier = Barrier(system, collision_radius=collision_radius, hidden=config.hidden)
     opt = torch.optim.Adam(barrier.parameters(), lr=config.lr)
     bar = tqdm(range(config.steps), desc="barrier", disable=not progress, leave=False)
     for _ in bar:
@@ -297,16 +325,33 @@ def train_barrier(
 def barrier_of_env(
     env_name: str, data: Dataset, *, config: BarrierConfig | None = None, progress: bool = False
 ) -> Barrier:
-    """:func:`train_barrier` on an env's dataset (its S_s and potentially dangerous states)."""
+    """:func:`train_barrier` on an env's dataset (its S_s and potentially dangerous states).
+
+    With ``dangerous_set = "contact"`` the dangerous states are the authors' (as many as the
+    dataset's, from its demonstration frames, seeded by the config's seed).
+    """
+    config = config or BarrierConfig()
     env = make_env(env_name)
     return train_barrier(
         env.system,
         env.setting.collision_radius,
         data.states,
-        data.dangerous,
+        dangerous_set(env_name, data, config),
         config=config,
         progress=progress,
     )
+
+
+def dangerous_set(
+    env_name: str, data: Dataset, config: BarrierConfig, *, heldout: bool = False
+) -> torch.Tensor:
+    """The potentially dangerous states of ``config.dangerous_set`` (training or held out)."""
+    ours = data.dangerous_heldout if heldout else data.dangerous
+    if config.dangerous_set == "ours":
+        return ours
+    frames = data.safe_heldout if heldout else data.states
+    gen = torch.Generator().manual_seed(config.seed + (2 if heldout else 1))
+    return contact_states(make_env(env_name), frames, ours.shape[0], generator=gen)
 
 
 def save_barrier(barrier: Barrier, path: Path, *, env: str, extra: dict | None = None) -> None:
@@ -371,6 +416,11 @@ def main(argv: list[str] | None = None) -> int:
     return guarded(lambda: _run(args))
 
 
+def contact_states_heldout(env_name: str, data: Dataset) -> torch.Tensor:
+    """The authors' dangerous states on the held-out frames, for R2' on their set."""
+    return dangerous_set(env_name, data, BarrierConfig(dangerous_set="contact"), heldout=True)
+
+
 def _run(args) -> int:
     check_choice(args.env, ENV_NAMES, "env")
     config = config_from_args(args, BarrierConfig, BarrierConfig())
@@ -383,6 +433,7 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     barrier = barrier_of_env(args.env, data, config=config, progress=sys.stderr.isatty())
     rates = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
+    theirs = satisfaction(barrier, data.safe_heldout, contact_states_heldout(args.env, data))
     save_barrier(
         barrier,
         args.out,
@@ -392,7 +443,8 @@ def _run(args) -> int:
     print(
         f"{args.env}: barrier trained in {time.perf_counter() - t0:.1f} s; held out: "
         f"R1 {rates['r1_safe']:.4f} of safe states with h >= 0, "
-        f"R2' {rates['r2_dangerous']:.4f} of dangerous states with h < 0 -> {args.out}"
+        f"R2' {rates['r2_dangerous']:.4f} of dangerous states with h < 0 "
+        f"({theirs['r2_dangerous']:.4f} of the authors' contact states) -> {args.out}"
     )
     return 0
 

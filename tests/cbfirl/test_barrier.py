@@ -144,3 +144,35 @@ def test_the_authors_dangerous_states_are_all_in_contact():
     assert (obstacle_distances(env.system, x).min(-1).values <= 0.07 * r / 0.07 + 1e-6).all()
     again = contact_states(env, frames, 500, generator=torch.Generator().manual_seed(0))
     assert torch.equal(x, again)
+
+
+def test_a_run_can_train_the_authors_barrier_on_their_dangerous_set(tmp_path, monkeypatch):
+    from cbfirl.barrier import barrier_of_env, dangerous_set
+    from cbfirl.io import key_content
+
+    assert key_content(BarrierConfig()) == key_content(BarrierConfig(variant="relative"))
+    assert "variant" not in key_content(BarrierConfig())  # the cached barriers keep their keys
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))
+    config = BarrierConfig(variant="positions", dangerous_set="contact", steps=50, hidden=(16,))
+    barrier = barrier_of_env("racecar-8", data, config=config)
+    assert isinstance(barrier, PositionBarrier) and barrier.hidden == (16,)
+    contact = dangerous_set("racecar-8", data, config)
+    env = make_env("racecar-8")
+    assert contact.shape == data.dangerous.shape
+    assert (obstacle_distances(env.system, contact).min(-1).values <= 0.07 + 1e-6).all()
+    assert torch.equal(contact, dangerous_set("racecar-8", data, config))  # seeded
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "message"),
+    [
+        ("--variant", "cones", "--variant must be one of relative, positions"),
+        ("--dangerous-set", "all", "--dangerous-set must be ours or contact"),
+    ],
+)
+def test_cli_bad_variants(flag, value, message, tmp_path, capsys, exit_code):
+    out = tmp_path / "b.pt"
+    assert exit_code(barrier_cli.main, ["--env", "racecar-8", "--out", str(out), flag, value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
