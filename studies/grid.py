@@ -30,7 +30,13 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from cbfirl.barrier import barrier_of_env, load_barrier, satisfaction, save_barrier
+from cbfirl.barrier import (
+    BarrierConfig,
+    barrier_of_env,
+    load_barrier,
+    satisfaction,
+    save_barrier,
+)
 from cbfirl.cbf_loss import CBFIRLConfig
 from cbfirl.cli import (
     MAX_SEED,
@@ -56,7 +62,7 @@ from cbfirl.io import (
     write_text_atomic,
 )
 from cbfirl.policies import policy_factory
-from cbfirl.rollout import Metrics, check_episodes, evaluate_episodes
+from cbfirl.rollout import Metrics, check_episodes, evaluate_episodes, evaluate_scenarios
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.qp_filter import FilterConfig
@@ -127,6 +133,7 @@ COST = {
     "cbfirl-w0": 40,
     "airl+qp": 2,
     "cbfirl+qp": 2,
+    "evaluation": 2,
 }
 
 
@@ -173,7 +180,7 @@ class Node:
             return cache_path(DataConfig(env=self.env, episodes=budgets.data_episodes))
         if self.kind == "barrier":
             return self.folder(cache) / "barrier.pt"
-        if self.kind in FILTERED:
+        if self.kind in FILTERED or self.kind == "evaluation":
             return None
         return self.folder(cache) / "checkpoint.pt"
 
@@ -287,12 +294,16 @@ def _compute(node: Node, cache: Path) -> dict:
         result = {"demonstration_steps": int(data.obs.shape[0])}
     elif node.kind == "barrier":
         data = load_or_generate(DataConfig(env=node.env, episodes=budgets.data_episodes))
-        barrier = barrier_of_env(node.env, data, config=budgets.barrier)
+        config = from_key_content(BarrierConfig, node.config["barrier"])
+        barrier = barrier_of_env(node.env, data, config=config)
         heldout = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
         save_barrier(barrier, folder / "barrier.pt", env=node.env, extra={"heldout": heldout})
         result = {"heldout": heldout}
     elif node.kind in ("airl", "cbfirl", "cbfirl-w0"):
         stage = node.config.get("cbfirl")
+        if "barrier" in node.config:  # a run on a barrier other than the profile's
+            barrier = from_key_content(BarrierConfig, node.config["barrier"])
+            budgets = replace(budgets, barrier=barrier)
         run = Run(
             method="airl" if node.kind == "airl" else "cbfirl",
             env=node.env,
@@ -309,10 +320,37 @@ def _compute(node: Node, cache: Path) -> dict:
         )
         r = train(run, resume=True)
         result = {k: r[k] for k in (*METRICS, "train_seconds", "per_episode")}
+    elif node.kind == "evaluation":
+        result = _evaluate_protocol(node, deps["run"], budgets.data_episodes)
     else:
         result = _evaluate_filtered(node, deps)
     result["seconds"] = time.perf_counter() - t0
     return result
+
+
+def _evaluate_protocol(node: Node, run: Path, data_episodes: int) -> dict:
+    """A run's policy evaluated by a protocol, ``ours`` or ``paper``.
+
+    Ours: fresh episodes, mean actions; the paper's: the training demonstrations'
+    scenarios, sampled actions (:func:`cbfirl.rollout.evaluate_scenarios`).
+    """
+    config = node.config
+    if config["protocol"] == "paper":
+        scenarios = load_or_generate(DataConfig(env=node.env, episodes=data_episodes)).scenarios
+        make = policy_factory(str(run), stochastic=True)
+        m, outcomes = evaluate_scenarios(
+            node.env, make, scenarios, episodes=config["episodes"], seed=config["eval_seed"]
+        )
+    else:
+        make = policy_factory(str(run))
+        m, outcomes = evaluate_episodes(
+            node.env, make, episodes=config["episodes"], seed=config["eval_seed"]
+        )
+    return {
+        **{k: asdict(m)[k] for k in METRICS},
+        "paper_collisions_per_episode": outcomes.paper_contacts.float().mean().item(),
+        "per_episode": outcomes.per_episode(),
+    }
 
 
 def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
