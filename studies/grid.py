@@ -25,6 +25,7 @@ import shutil
 import threading
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import cached_property
 from pathlib import Path
 
 import torch
@@ -137,17 +138,34 @@ COST = {
 }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Node:
-    """One cached piece of work: data or barrier of an env, or one method on one seed."""
+    """One cached piece of work: data or barrier of an env, or one method on one seed.
+
+    Two nodes are the same node when their kind, env, seed and key agree (a study may
+    hold several nodes of one kind, env and seed: runs of other configs).
+    """
 
     kind: str
     env: str
     seed: int = 0
-    config: dict = field(default_factory=dict, compare=False)
-    deps: tuple[Node, ...] = field(default=(), compare=False)
+    config: dict = field(default_factory=dict)
+    deps: tuple[Node, ...] = ()
 
-    @property
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Node):
+            return NotImplemented
+        return (self.kind, self.env, self.seed, self.key) == (
+            other.kind,
+            other.env,
+            other.seed,
+            other.key,
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.kind, self.env, self.seed, self.key))
+
+    @cached_property
     def key(self) -> str:
         """Hash of everything the node's result depends on (its deps by their keys)."""
         content = {
@@ -321,7 +339,8 @@ def _compute(node: Node, cache: Path) -> dict:
         r = train(run, resume=True)
         result = {k: r[k] for k in (*METRICS, "train_seconds", "per_episode")}
     elif node.kind == "evaluation":
-        result = _evaluate_protocol(node, deps["run"], budgets.data_episodes)
+        (run,) = deps.values()  # the run it evaluates
+        result = _evaluate_protocol(node, run, budgets.data_episodes)
     else:
         result = _evaluate_filtered(node, deps)
     result["seconds"] = time.perf_counter() - t0
