@@ -316,7 +316,9 @@ def _run(args) -> int:
         else:
             executor = None
         try:
-            results, ran = run_grid(nodes, study_cache(), executor, progress=not args.quiet)
+            results, ran = run_grid(
+                nodes, study_cache(), executor, progress=not args.quiet, desc="fidelity"
+            )
         except BaseException:
             stop(executor, now=True)
             raise

@@ -411,7 +411,12 @@ def load_result(node: Node, cache: Path, inputs: dict[str, str] | None = None) -
 
 
 def run_grid(
-    nodes: list[Node], cache: Path, executor: cf.Executor | None, *, progress: bool = True
+    nodes: list[Node],
+    cache: Path,
+    executor: cf.Executor | None,
+    *,
+    progress: bool = True,
+    desc: str = "ablation",
 ) -> tuple[dict[Node, dict], list[Node]]:
     """Every node's result: cached ones read, the rest run as their deps finish.
 
@@ -429,7 +434,7 @@ def run_grid(
         total=sum(COST[n.kind] for n in nodes),
         initial=sum(COST[n.kind] for n in results),
         disable=not progress,
-        desc="ablation",
+        desc=desc,
         bar_format="{l_bar}{bar}| {postfix} [{elapsed}<{remaining}]",
         postfix=f"{len(results)}/{len(nodes)} runs",
     )
