@@ -21,17 +21,14 @@ paper's Table 1, with the command that reproduces each method's run),
 
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 
 import torch
 
-from cbfirl.cli import Parser, UsageError, guarded, writable_cache, writable_folder
+from cbfirl.cli import Parser, UsageError, writable_cache, writable_folder
 from studies import figures, report
 from studies.grid import (
     METHODS,
@@ -40,8 +37,8 @@ from studies.grid import (
     build_grid,
     choose,
     connect,
-    run_grid,
-    stop,
+    interruptible,
+    run_study,
     study_cache,
     study_from_args,
     with_prerequisites,
@@ -89,13 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    # `kill` stops the study like Ctrl-C: workers stopped, finished runs kept
-    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
-    try:
-        return guarded(lambda: _run(args))
-    except KeyboardInterrupt:
-        print("interrupted: finished runs are cached; rerun to resume", file=sys.stderr)
-        return 130
+    return interruptible(lambda: _run(args))
 
 
 def _run(args) -> int:
@@ -113,24 +104,7 @@ def _run(args) -> int:
     cache = study_cache()
     nodes = build_grid(profile, envs, methods, seeds)
     t0 = time.perf_counter()
-    try:
-        if client is not None:
-            executor = client.get_executor(pure=False)
-        elif args.jobs > 1:
-            executor = cf.ProcessPoolExecutor(
-                max_workers=args.jobs, mp_context=multiprocessing.get_context("spawn")
-            )
-        else:
-            executor = None
-        try:
-            results, ran = run_grid(nodes, cache, executor, progress=not args.quiet)
-        except BaseException:
-            stop(executor, now=True)
-            raise
-        stop(executor)
-    finally:
-        if client is not None:
-            client.close()
+    results, ran = run_study(nodes, cache, jobs=args.jobs, client=client, progress=not args.quiet)
     seconds = time.perf_counter() - t0
     report.write_outputs(
         out,

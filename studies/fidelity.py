@@ -30,12 +30,9 @@ Outputs (under ``--out``): ``results/fidelity.{csv,json,md}``, ``paper/tables/fi
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import itertools
 import json
-import multiprocessing
 import os
-import signal
 import sys
 import time
 from dataclasses import replace
@@ -45,7 +42,7 @@ import numpy as np
 import pandas as pd
 
 from cbfirl.barrier import BarrierConfig
-from cbfirl.cli import Parser, UsageError, check_choice, guarded, writable_cache, writable_folder
+from cbfirl.cli import Parser, UsageError, check_choice, writable_cache, writable_folder
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import key_content, write_text_atomic
 from studies.grid import (
@@ -55,9 +52,9 @@ from studies.grid import (
     StudyProfile,
     choose,
     connect,
+    interruptible,
     parse_seeds,
-    run_grid,
-    stop,
+    run_study,
     study_cache,
 )
 from studies.report import provenance
@@ -286,12 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="folder for results/ and paper/")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
-    try:
-        return guarded(lambda: _run(args))
-    except KeyboardInterrupt:
-        print("interrupted: finished runs are cached; rerun to resume", file=sys.stderr)
-        return 130
+    return interruptible(lambda: _run(args))
 
 
 def _run(args) -> int:
@@ -307,25 +299,10 @@ def _run(args) -> int:
     writable_cache()
     nodes, rows = build_nodes(profile, envs, seeds)
     t0 = time.perf_counter()
-    try:
-        if client is not None:
-            executor = client.get_executor(pure=False)
-        elif args.jobs > 1:
-            context = multiprocessing.get_context("spawn")
-            executor = cf.ProcessPoolExecutor(max_workers=args.jobs, mp_context=context)
-        else:
-            executor = None
-        try:
-            results, ran = run_grid(
-                nodes, study_cache(), executor, progress=not args.quiet, desc="fidelity"
-            )
-        except BaseException:
-            stop(executor, now=True)
-            raise
-        stop(executor)
-    finally:
-        if client is not None:
-            client.close()
+    results, ran = run_study(
+        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet,
+        desc="fidelity",
+    )  # fmt: skip
     df = frame(rows, results)
     eff = effects(df, profile.bootstrap)
     meta = provenance(profile, args.profile, nodes, results, time.perf_counter() - t0, len(ran))

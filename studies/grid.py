@@ -22,6 +22,8 @@ import concurrent.futures as cf
 import json
 import multiprocessing
 import shutil
+import signal
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -47,6 +49,7 @@ from cbfirl.cli import (
     add_config_arguments,
     check_choice,
     config_from_args,
+    guarded,
     require,
 )
 from cbfirl.data import DataConfig, cache_path, load_or_generate
@@ -465,6 +468,49 @@ def run_grid(
             f.cancel()
         bar.close()
     return results, ran
+
+
+def run_study(
+    nodes: list[Node],
+    cache: Path,
+    *,
+    jobs: int,
+    client=None,
+    progress: bool = True,
+    desc: str = "ablation",
+) -> tuple[dict[Node, dict], list[Node]]:
+    """:func:`run_grid` on ``jobs`` local processes or a dask ``client``'s workers.
+
+    The workers are stopped however the study ends, and the client closed.
+    """
+    try:
+        if client is not None:
+            executor = client.get_executor(pure=False)
+        elif jobs > 1:
+            context = multiprocessing.get_context("spawn")
+            executor = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=context)
+        else:
+            executor = None
+        try:
+            results, ran = run_grid(nodes, cache, executor, progress=progress, desc=desc)
+        except BaseException:
+            stop(executor, now=True)
+            raise
+        stop(executor)
+    finally:
+        if client is not None:
+            client.close()
+    return results, ran
+
+
+def interruptible(body) -> int:
+    """Run a study's command body: ``kill`` stops it as Ctrl-C does, in one line, exit 130."""
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        return guarded(body)
+    except KeyboardInterrupt:
+        print("interrupted: finished runs are cached; rerun to resume", file=sys.stderr)
+        return 130
 
 
 def parse_seeds(text: str) -> list[int]:
