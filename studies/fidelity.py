@@ -13,10 +13,11 @@ authors' code (``../shared/REFERENCE.md``, "The paper's code, read again"):
 The cells are the half fraction 2^(4-1) with barrier = loss x generator x cloning
 (resolution IV: no main effect is confounded with a two-factor interaction), 8 cells.
 Every cell starts from each seed's AIRL run (the ablation's own, from the shared cache)
-and has its control beside it: the same cell at w = 0, so that its effect is told apart
-from that of training on. Every run is evaluated on the validation episodes (evaluation
-seed 1, where settings are chosen) and the reported ones (seed 0), by our protocol and by
-the paper's (:mod:`cbfirl.rollout`).
+and has its control beside it: the same stage at w = 0, so that its effect is told apart
+from that of training on (at w = 0 neither the loss nor the barrier acts, so the two
+cells that share a generator and a cloning level share one control). Every run is
+evaluated on the validation episodes (evaluation seed 1, where settings are chosen) and
+the reported ones (seed 0), by our protocol and by the paper's (:mod:`cbfirl.rollout`).
 
 The effect of a cell is its collisions per episode relative to its control's, and to
 AIRL's; the main effect of a factor is the mean effect of the cells at the authors'
@@ -125,15 +126,15 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
             airl = Node("airl", env, seed, config=cfg, deps=(data,))
             runs = [((), "airl", airl)]
             for cell in CELLS:
-                stage = cell_stage(train.cbfirl, cell)
                 extra = {"barrier": key_content(AUTHORS_BARRIER)} if cell[3] else {}
-                deps = (airl, barriers[cell[3]])
-                for role, kind, w in (
-                    ("cbfirl", "cbfirl", stage),
-                    ("control", "cbfirl-w0", replace(stage, weight=0.0)),
-                ):
-                    cfg = {**evaluation, "cbfirl": key_content(w), **extra}
-                    runs.append((cell, role, Node(kind, env, seed, config=cfg, deps=deps)))
+                cfg = {**evaluation, "cbfirl": key_content(cell_stage(train.cbfirl, cell)), **extra}
+                run = Node("cbfirl", env, seed, config=cfg, deps=(airl, barriers[cell[3]]))
+                # at w = 0 neither the loss nor the barrier acts: the control of a cell is
+                # the stage of its generator and cloning alone, shared by two cells
+                control = replace(cell_stage(train.cbfirl, (0, *cell[1:3], 0)), weight=0.0)
+                cfg = {**evaluation, "cbfirl": key_content(control)}
+                control = Node("cbfirl-w0", env, seed, config=cfg, deps=(airl, barriers[0]))
+                runs += [(cell, "cbfirl", run), (cell, "control", control)]
             nodes += [run for _, _, run in runs]
             for (cell, role, run), protocol, eval_seed in itertools.product(
                 runs, PROTOCOLS, (VALIDATION, REPORTED)

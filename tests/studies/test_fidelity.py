@@ -26,8 +26,10 @@ def test_the_default_cell_and_airl_are_the_ablations_own_runs():
     assert ours[((0, 0, 0, 0), "cbfirl")].key == ablation[("cbfirl", 1)]
     assert ours[((0, 0, 0, 0), "control")].key == ablation[("cbfirl-w0", 1)]
     assert ours[((), "airl")].key == ablation[("airl", 1)]
-    runs = [n for n in nodes if n.kind in ("cbfirl", "cbfirl-w0")]
-    assert len(runs) == 16 and len({n.key for n in runs}) == 16  # one per cell and role
+    cells = [n for n in nodes if n.kind == "cbfirl"]
+    controls = [n for n in nodes if n.kind == "cbfirl-w0"]
+    assert len({n.key for n in cells}) == 8  # one run per cell
+    assert len({n.key for n in controls}) == 4  # one control per generator and cloning
 
 
 def test_main_effects_are_the_difference_of_the_levels_means():
