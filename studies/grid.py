@@ -55,6 +55,7 @@ from cbfirl.cli import (
 from cbfirl.data import DataConfig, cache_path, load_or_generate
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import (
+    CheckpointError,
     check_seal,
     default_cache_dir,
     digest,
@@ -404,11 +405,13 @@ def load_result(node: Node, cache: Path, inputs: dict[str, str] | None = None) -
         return None
     artefact = node.artefact(cache)
     if artefact is not None:
-        if (problem := seal_problem(artefact)) is not None:
+        try:
+            sealed = check_seal(artefact)  # hashes the file once
+        except CheckpointError as e:
             if artefact.exists():
-                notice(f"cache: {artefact}: {problem}; {node.name} will be redone")
+                notice(f"cache: {e}; {node.name} will be redone")
             return None
-        if check_seal(artefact) != result.get("digest"):
+        if sealed != result.get("digest"):
             return None
     return result
 
