@@ -183,7 +183,7 @@ def train(run: Run, *, resume: bool = False, progress: bool = False, every: int 
     gen = torch.Generator().manual_seed(TRAIN_SEED_OFFSET + run.seed)
     data = load_or_generate(DataConfig(env=run.env, episodes=run.config.data_episodes))
     horizon = make_env(run.env).horizon
-    env = make_env(run.env, num_envs=max(1, run.config.airl.steps_per_iteration // horizon))
+    env = make_env(run.env, num_envs=episodes_per_iteration(run.config.airl, horizon))
     t = _Training(run, airl.make_agent(env, data, run.config.airl), env, data, gen, clock)
     checkpoint = run.out / "checkpoint.pt"
     start = _resume(t, checkpoint) if resume and checkpoint.exists() else _start(t, progress)
@@ -370,6 +370,11 @@ def main(argv: list[str] | None = None) -> int:
     return guarded(lambda: _run(args))
 
 
+def episodes_per_iteration(config: AIRLConfig, horizon: int) -> int:
+    """The episodes each iteration steps to the horizon: steps_per_iteration of them, whole."""
+    return max(1, config.steps_per_iteration // horizon)
+
+
 def with_steps(config: TrainProfile, method: str, env: str, steps: int) -> TrainProfile:
     """``config`` with the stage of ``method`` long enough for ``steps`` agent-steps.
 
@@ -377,7 +382,7 @@ def with_steps(config: TrainProfile, method: str, env: str, steps: int) -> Train
     ceil(steps / (episodes x horizon)) iterations.
     """
     horizon = make_env(env).horizon
-    per_iteration = max(1, config.airl.steps_per_iteration // horizon) * horizon
+    per_iteration = episodes_per_iteration(config.airl, horizon) * horizon
     stage = getattr(config, method)
     return replace(config, **{method: replace(stage, iterations=-(-steps // per_iteration))})
 
