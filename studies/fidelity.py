@@ -11,20 +11,27 @@ authors' code (``../shared/REFERENCE.md``, "The paper's code, read again"):
   trained on their all-contact dangerous set).
 
 The cells are the half fraction 2^(4-1) with barrier = loss x generator x cloning
-(resolution IV: no main effect is confounded with a two-factor interaction), 8 cells.
-Every cell starts from each seed's AIRL run (the ablation's own, from the shared cache)
-and has its control beside it: the same stage at w = 0, so that its effect is told apart
-from that of training on (at w = 0 neither the loss nor the barrier acts, so the two
-cells that share a generator and a cloning level share one control). Every run is
-evaluated on the validation episodes (evaluation seed 1, where settings are chosen) and
-the reported ones (seed 0), by our protocol and by the paper's (:mod:`cbfirl.rollout`).
+(resolution IV: no main effect is confounded with a two-factor interaction), 8 cells, on
+racecar-8 and racecar-16; on drone-32 the decisive two, ours and the authors' (every
+factor at their level). Every cell starts from each seed's AIRL run (the ablation's own,
+from the shared cache) and has its control beside it: the same stage at w = 0, so that
+its effect is told apart from that of training on (at w = 0 neither the loss nor the
+barrier acts, so the two cells that share a generator and a cloning level share one
+control). Beside this paired design runs the paper's: the decisive cells as fine-tunes
+of ONE AIRL checkpoint (the first seed's), one per seed, compared with the independent
+AIRL runs and no control. Every run is evaluated on the validation episodes (evaluation
+seed 1, where settings are chosen) and the reported ones (seed 0), by our protocol and
+by the paper's (:mod:`cbfirl.rollout`).
 
 The effect of a cell is its collisions per episode relative to its control's, and to
 AIRL's; the main effect of a factor is the mean effect of the cells at the authors'
-level minus that at ours, with a 95% bootstrap interval over seeds.
+level minus that at ours, with a 95% bootstrap interval over seeds. The paper's design
+is read as the fine-tunes' mean against the AIRL runs' mean (the paper's arithmetic),
+split into the luck of the checkpoint (its own collisions against the AIRL mean) and
+what the fine-tuning adds.
 
     python -m studies.fidelity --profile smoke     # racecar-8, 1 seed, tiny budgets
-    python -m studies.fidelity                     # racecar-8 and racecar-16, 5 seeds
+    python -m studies.fidelity                     # racecar-8/16 and drone-32, 5 seeds
 
 Outputs (under ``--out``): ``results/fidelity.{csv,json,md}``, ``paper/tables/fidelity.tex``.
 """
@@ -72,8 +79,21 @@ PROFILES = {
         train_profile="smoke", seeds=1, episodes=20, bootstrap=200, out="runs/fidelity-smoke"
     ),
 }
-ENVS = {"paper": ("racecar-8", "racecar-16"), "smoke": ("racecar-8",)}
-"""The envs of each profile (the drone's decisive cells are the next step)."""
+ENVS = {"paper": ("racecar-8", "racecar-16", "drone-32"), "smoke": ("racecar-8",)}
+"""The envs of each profile."""
+DECISIVE = ((0, 0, 0, 0), (1, 1, 1, 1))
+"""Ours and the authors': the cells of the drone (its runs cost 2-3x a car's) and of the
+paper's design."""
+FRACTION_ENVS = ("racecar-8", "racecar-16")
+"""The envs that run the whole half fraction; any other runs the decisive cells."""
+DESIGN_ENVS = ("racecar-8", "racecar-16")
+"""The envs that run the paper's design (fine-tunes of one AIRL checkpoint)."""
+PAPER = {"racecar-8": -0.155, "racecar-16": -0.20, "drone-32": -0.49}
+"""The paper's reductions of collisions per episode, CBFIRL against AIRL (its Table 1)."""
+DECISION = {"env": "racecar-8", "reduction": 0.15, "success": 0.05}
+"""Issue 11's rule: a cell that cuts collisions by 15% against its control on racecar-8
+(validation, our protocol) with success within 0.05 of its control's and of AIRL's (a cell
+whose training on alone loses success is no replacement) replaces our CBFIRL."""
 PROTOCOLS = ("ours", "paper")
 VALIDATION, REPORTED = 1, 0
 """Evaluation seeds: settings are chosen on 1, the tables report 0."""
@@ -103,12 +123,19 @@ def cell_name(cell: tuple[int, ...]) -> str:
     return " ".join(f"{f}={levels[f][v]}" for f, v in zip(FACTORS, cell, strict=True))
 
 
+def cells_of(env: str) -> tuple[tuple[int, ...], ...]:
+    """The cells an env runs: the half fraction, or the decisive two."""
+    return CELLS if env in FRACTION_ENVS else DECISIVE
+
+
 def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tuple[list, list]:
     """The study's nodes, and its evaluations as rows.
 
     A row is (env, cell, role, seed, protocol, evaluation seed, node), role ``airl``,
-    ``cbfirl`` or ``control``. The default cell (all ours), its control and every AIRL run
-    are the ablation's own nodes (same keys), so a finished ablation is reused.
+    ``cbfirl``, ``control`` or ``finetune`` (the paper's design: the stage of seed
+    ``seed`` on the first seed's AIRL run). The default cell (all ours), its control and
+    every AIRL run are the ablation's own nodes (same keys), so a finished ablation is
+    reused.
     """
     train = TRAIN_PROFILES[profile.train_profile]
     base = {"train_profile": profile.train_profile}
@@ -121,29 +148,39 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
             for level, c in ((0, train.barrier), (1, AUTHORS_BARRIER))
         }
         nodes += [data, *barriers.values()]
-        for seed in seeds:
-            cfg = {**evaluation, "airl": key_content(train.airl)}
-            airl = Node("airl", env, seed, config=cfg, deps=(data,))
-            runs = [((), "airl", airl)]
-            for cell in CELLS:
-                extra = {"barrier": key_content(AUTHORS_BARRIER)} if cell[3] else {}
-                cfg = {**evaluation, "cbfirl": key_content(cell_stage(train.cbfirl, cell)), **extra}
-                run = Node("cbfirl", env, seed, config=cfg, deps=(airl, barriers[cell[3]]))
+
+        def stage(cell, seed, airl, env=env, barriers=barriers):
+            extra = {"barrier": key_content(AUTHORS_BARRIER)} if cell[3] else {}
+            cfg = {**evaluation, "cbfirl": key_content(cell_stage(train.cbfirl, cell)), **extra}
+            return Node("cbfirl", env, seed, config=cfg, deps=(airl, barriers[cell[3]]))
+
+        airls = {
+            seed: Node("airl", env, seed, config={**evaluation, "airl": key_content(train.airl)},
+                       deps=(data,))
+            for seed in seeds
+        }  # fmt: skip
+        runs = []
+        for seed, airl in airls.items():
+            runs.append(((), "airl", seed, airl))
+            for cell in cells_of(env):
                 # at w = 0 neither the loss nor the barrier acts: the control of a cell is
                 # the stage of its generator and cloning alone, shared by two cells
                 control = replace(cell_stage(train.cbfirl, (0, *cell[1:3], 0)), weight=0.0)
                 cfg = {**evaluation, "cbfirl": key_content(control)}
                 control = Node("cbfirl-w0", env, seed, config=cfg, deps=(airl, barriers[0]))
-                runs += [(cell, "cbfirl", run), (cell, "control", control)]
-            nodes += [run for _, _, run in runs]
-            for (cell, role, run), protocol, eval_seed in itertools.product(
-                runs, PROTOCOLS, (VALIDATION, REPORTED)
-            ):
-                cfg = {**base, "protocol": protocol, "episodes": profile.episodes}
-                cfg["eval_seed"] = eval_seed
-                ev = Node("evaluation", env, seed, config=cfg, deps=(run,))
-                nodes.append(ev)
-                rows.append((env, cell, role, seed, protocol, eval_seed, ev))
+                runs += [(cell, "cbfirl", seed, stage(cell, seed, airl))]
+                runs += [(cell, "control", seed, control)]
+            if env in DESIGN_ENVS:
+                runs += [(c, "finetune", seed, stage(c, seed, airls[seeds[0]])) for c in DECISIVE]
+        nodes += [run for *_, run in runs]
+        for (cell, role, seed, run), protocol, eval_seed in itertools.product(
+            runs, PROTOCOLS, (VALIDATION, REPORTED)
+        ):
+            cfg = {**base, "protocol": protocol, "episodes": profile.episodes}
+            cfg["eval_seed"] = eval_seed
+            ev = Node("evaluation", env, seed, config=cfg, deps=(run,))
+            nodes.append(ev)
+            rows.append((env, cell, role, seed, protocol, eval_seed, ev))
     return list(dict.fromkeys(nodes)), rows  # each node once (Node equality is by key)
 
 
@@ -168,53 +205,211 @@ def frame(rows, results) -> pd.DataFrame:
     )
 
 
+METRIC = {"ours": "collisions_per_episode", "paper": "paper_collisions_per_episode"}
+"""The collision count of each protocol: our onsets per obstacle, the paper's events."""
+
+
 def effects(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
     """Each cell's change against its control and AIRL, and each factor's main effect.
 
-    Per env, protocol and evaluation seed; intervals are bootstraps over seeds.
+    Per env, protocol and evaluation seed; intervals are bootstraps over seeds. Main
+    effects only where the env ran the whole fraction.
     """
-    metric = {"ours": "collisions_per_episode", "paper": "paper_collisions_per_episode"}
     out = []
     for (env, protocol, eval_seed), g in df.groupby(["env", "protocol", "eval_seed"], sort=True):
-        col = metric[protocol]
+        col = METRIC[protocol]
         airl = g[g.role == "airl"].set_index("seed")[col]
+        airl_success = g[g.role == "airl"].success_rate.mean()
         runs = g[g.role == "cbfirl"].set_index(["cell", "seed"])
         controls = g[g.role == "control"].set_index(["cell", "seed"])
         change = (runs[col] / controls[col] - 1).rename("vs_control")
         vs_airl = runs[col] / airl.reindex(runs.index.get_level_values("seed")).values - 1
-        cells = runs.assign(vs_control=change, vs_airl=vs_airl.values).reset_index()
+        cells = runs.assign(
+            vs_control=change, vs_airl=vs_airl.values, control_success=controls.success_rate
+        ).reset_index()
         for cell, c in cells.groupby("cell", sort=True):
             out.append({
                 "env": env, "protocol": protocol, "eval_seed": eval_seed, "row": cell,
                 "success_rate": c.success_rate.mean(), "collisions": c[col].mean(),
+                "control_success": c.control_success.mean(), "airl_success": airl_success,
                 "vs_control": c.vs_control.mean(), "vs_airl": c.vs_airl.mean(),
-                **_interval(c.pivot_table(index="seed", values="vs_control").values.T, resamples),
+                **_interval(c.vs_control.to_numpy(), resamples),
+                **_interval(c.vs_airl.to_numpy(), resamples, "airl_"),
             })  # fmt: skip
+        if cells.cell.nunique() < len(CELLS):
+            continue
         for f in FACTORS:
             per_seed = cells.groupby(["seed", f]).vs_control.mean().unstack(f)
             diff = (per_seed[1] - per_seed[0]).to_numpy()
             out.append({
                 "env": env, "protocol": protocol, "eval_seed": eval_seed,
-                "row": f"main effect of {f}", "success_rate": np.nan, "collisions": np.nan,
-                "vs_control": float(diff.mean()), "vs_airl": np.nan,
-                **_interval(diff[None, :], resamples),
+                "row": f"main effect of {f}", "vs_control": float(diff.mean()),
+                **_interval(diff, resamples),
             })  # fmt: skip
-    return pd.DataFrame(out)
+    return pd.DataFrame(out).reindex(columns=EFFECT_COLUMNS)
 
 
-def _interval(values: np.ndarray, resamples: int) -> dict:
-    """95% percentile bootstrap over seeds of the mean of ``values`` [1, seeds]."""
-    seeds = values.reshape(-1)
+EFFECT_COLUMNS = (
+    "env", "protocol", "eval_seed", "row", "success_rate", "collisions", "control_success",
+    "airl_success", "vs_control", "lo", "hi", "vs_airl", "airl_lo", "airl_hi",
+)  # fmt: skip
+
+
+def paper_design(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
+    r"""The paper's arithmetic on our runs: one checkpoint's fine-tunes against AIRL.
+
+    ``design_vs_airl`` = mean(fine-tunes) / mean(AIRL runs) - 1, the paper's reduction,
+    with a 95% bootstrap interval resampling both rows' seeds; it splits into
+    ``checkpoint_luck`` = c_1 / mean(AIRL) - 1 (c_1: the collisions of the checkpoint
+    itself) and ``finetune_vs_checkpoint`` = mean(fine-tunes) / c_1 - 1. Every env also
+    gets ``one_per_checkpoint_lo/hi``: the least and the most that the paper's arithmetic
+    shows with one paired run of the cell per checkpoint, c_k^cell / mean(AIRL) - 1.
+    """
+    out = []
+    for (env, protocol, eval_seed), g in df.groupby(["env", "protocol", "eval_seed"], sort=True):
+        col = METRIC[protocol]
+        airl = g[g.role == "airl"].set_index("seed")[col].sort_index()
+        for cell in DECISIVE:
+            name = cell_name(cell)
+            paired = g[(g.role == "cbfirl") & (g.cell == name)][col].to_numpy()
+            if not len(paired):
+                continue
+            row = {"env": env, "protocol": protocol, "eval_seed": eval_seed, "row": name}
+            row["one_per_checkpoint_lo"] = float(paired.min() / airl.mean() - 1)
+            row["one_per_checkpoint_hi"] = float(paired.max() / airl.mean() - 1)
+            tunes = g[(g.role == "finetune") & (g.cell == name)][col].to_numpy()
+            if len(tunes):
+                checkpoint = airl.iloc[0]
+                row["design_vs_airl"] = float(tunes.mean() / airl.mean() - 1)
+                row.update(_ratio_interval(tunes, airl.to_numpy(), resamples))
+                row["checkpoint_luck"] = float(checkpoint / airl.mean() - 1)
+                row["finetune_vs_checkpoint"] = float(tunes.mean() / checkpoint - 1)
+            out.append(row)
+    return pd.DataFrame(out).reindex(columns=DESIGN_COLUMNS)
+
+
+DESIGN_COLUMNS = (
+    "env", "protocol", "eval_seed", "row", "design_vs_airl", "lo", "hi", "checkpoint_luck",
+    "finetune_vs_checkpoint", "one_per_checkpoint_lo", "one_per_checkpoint_hi",
+)  # fmt: skip
+
+
+def decision(eff: pd.DataFrame) -> dict:
+    """Issue 11's rule (:data:`DECISION`) on the validation episodes, our protocol."""
+    cells = eff[
+        (eff.env == DECISION["env"]) & (eff.protocol == "ours") & (eff.eval_seed == VALIDATION)
+        & eff.control_success.notna()
+    ]  # fmt: skip
+    passing = cells[
+        (cells.vs_control <= -DECISION["reduction"])
+        & ((cells.success_rate - cells.control_success).abs() <= DECISION["success"])
+        & ((cells.success_rate - cells.airl_success).abs() <= DECISION["success"])
+    ]
+    best = passing.sort_values("vs_control").row.iloc[0] if len(passing) else None
+    return {
+        **DECISION,
+        "evaluated": bool(len(cells)),
+        "passing": passing.row.tolist(),
+        "replaces_our_cbfirl": best,
+    }
+
+
+def _interval(values: np.ndarray, resamples: int, prefix: str = "") -> dict:
+    """95% percentile bootstrap over seeds of the mean of ``values``."""
+    seeds = np.asarray(values, dtype=float).reshape(-1)
     if len(seeds) < 2:
-        return {"lo": np.nan, "hi": np.nan}
+        return {f"{prefix}lo": np.nan, f"{prefix}hi": np.nan}
     rng = np.random.default_rng(0)
     means = seeds[rng.integers(len(seeds), size=(resamples, len(seeds)))].mean(axis=1)
     lo, hi = np.quantile(means, [0.025, 0.975])
+    return {f"{prefix}lo": float(lo), f"{prefix}hi": float(hi)}
+
+
+def _ratio_interval(a: np.ndarray, b: np.ndarray, resamples: int) -> dict:
+    """95% bootstrap of mean(a) / mean(b) - 1, resampling the two samples independently."""
+    if len(a) < 2 or len(b) < 2:
+        return {"lo": np.nan, "hi": np.nan}
+    rng = np.random.default_rng(0)
+    ma = a[rng.integers(len(a), size=(resamples, len(a)))].mean(axis=1)
+    mb = b[rng.integers(len(b), size=(resamples, len(b)))].mean(axis=1)
+    lo, hi = np.quantile(ma / mb - 1, [0.025, 0.975])
     return {"lo": float(lo), "hi": float(hi)}
 
 
-def markdown(eff: pd.DataFrame) -> str:
-    """The effects, reported seed, both protocols, one table per env."""
+def _ci(lo: float, hi: float) -> str:
+    return "" if np.isnan(lo) else f" [{lo:+.1%}, {hi:+.1%}]"
+
+
+ESTIMATES = (
+    ("ours (paired) vs AIRL", "cell", 0, "vs_airl"),
+    ("ours vs its w=0 control", "cell", 0, "vs_control"),
+    ("the authors' cell (paired) vs AIRL", "cell", 1, "vs_airl"),
+    ("the authors' cell vs its w=0 control", "cell", 1, "vs_control"),
+    ("paper's design: the authors' cell, fine-tunes of AIRL seed 1 vs AIRL", "design", 1,
+     "design_vs_airl"),
+    ("paper's design: ours, fine-tunes of AIRL seed 1 vs AIRL", "design", 0, "design_vs_airl"),
+    ("of which the checkpoint's luck (AIRL seed 1 vs AIRL)", "design", 1, "checkpoint_luck"),
+    ("the authors' cell, one fine-tune per checkpoint vs AIRL: range", "design", 1,
+     "one_per_checkpoint"),
+)  # fmt: skip
+"""The estimates of the paper's reduction: label, table, decisive cell, column."""
+BOUNDS = {"vs_airl": ("airl_lo", "airl_hi"), "vs_control": ("lo", "hi"),
+          "design_vs_airl": ("lo", "hi")}  # fmt: skip
+"""The 95% interval of each estimate that has one."""
+
+
+def estimate(table: pd.DataFrame, env: str, protocol: str, row: str, what: str):
+    """One estimate on the reported episodes as text, and its interval (or None)."""
+    r = table[(table.env == env) & (table.protocol == protocol) & (table.eval_seed == REPORTED)]
+    r = r[r.row == row]
+    if what == "one_per_checkpoint":
+        if not len(r):
+            return "", None
+        lo, hi = r.iloc[0].one_per_checkpoint_lo, r.iloc[0].one_per_checkpoint_hi
+        return f"{lo:+.1%} to {hi:+.1%}", None
+    if not len(r) or np.isnan(r.iloc[0][what]):
+        return "", None
+    r = r.iloc[0]
+    if what not in BOUNDS:
+        return f"{r[what]:+.1%}", None
+    lo, hi = (r[b] for b in BOUNDS[what])
+    return f"{r[what]:+.1%}{_ci(lo, hi)}", (lo, hi)
+
+
+def reductions(eff: pd.DataFrame, design: pd.DataFrame) -> list[str]:
+    """Markdown: each env's estimates of the paper's reduction, reported seed, both protocols.
+
+    An estimate reaches the paper's figure when its 95% interval holds it or lies below it.
+    """
+    lines = ["## The paper's reductions", ""]
+    lines += [
+        "Each estimate of the paper's reduction of collisions per episode (its Table 1) on the",
+        "reported episodes. *reaches* marks an estimate whose 95% interval holds the paper's",
+        "figure or lies below it.",
+        "",
+    ]
+    tables = {"cell": eff, "design": design}
+    for env in sorted(set(eff.env)):
+        paper = PAPER.get(env, np.nan)
+        lines += [f"### {env}: the paper reports {paper:+.1%}", ""]
+        lines += ["| estimate | our protocol | paper's protocol |", "| --- | --- | --- |"]
+        reached = []
+        for label, table, cell, what in ESTIMATES:
+            texts = []
+            for protocol in PROTOCOLS:
+                text, ci = estimate(tables[table], env, protocol, cell_name(DECISIVE[cell]), what)
+                if ci is not None and not np.isnan(ci[0]) and ci[0] <= paper:
+                    text += " *reaches*"
+                    reached.append(f"{label} ({protocol} protocol)")
+                texts.append(text)
+            if any(texts):
+                lines.append(f"| {label} | {texts[0]} | {texts[1]} |")
+        lines += ["", f"Reached by: {'; '.join(reached)}." if reached else "Reached by none.", ""]
+    return lines
+
+
+def markdown(eff: pd.DataFrame, design: pd.DataFrame, chosen: dict) -> str:
+    """The reductions, the decision, and every cell's effects (reported seed, both protocols)."""
     lines = ["# CBFIRL as its authors ran it: the factors", ""]
     lines += [
         "Collisions per episode of each cell against its w = 0 control and against AIRL",
@@ -223,15 +418,32 @@ def markdown(eff: pd.DataFrame) -> str:
         "bootstrap intervals over seeds.",
         "",
     ]
+    lines += reductions(eff, design)
+    lines += ["## The decision (validation episodes, our protocol)", ""]
+    rule = (
+        f"A cell that cuts collisions per episode by at least {chosen['reduction']:.0%} against "
+        f"its w=0 control on {chosen['env']} with success within {chosen['success']} of the "
+        "control's and of AIRL's replaces our CBFIRL."
+    )
+    if not chosen["evaluated"]:
+        verdict = f"{chosen['env']} was not in this run: no decision."
+    elif chosen["replaces_our_cbfirl"]:
+        verdict = f"Passing: {', '.join(chosen['passing'])}; best: {chosen['replaces_our_cbfirl']}."
+    else:
+        verdict = "No cell passes: our CBFIRL stays the study's."
+    lines += [rule, verdict, ""]
     for (env, protocol), g in eff[eff.eval_seed == REPORTED].groupby(["env", "protocol"]):
         lines += [f"## {env}, {protocol} protocol", ""]
-        lines += ["| cell | success | collisions | vs control [95%] | vs AIRL |"]
+        lines += ["| cell | success (control) | collisions | vs control [95%] | vs AIRL [95%] |"]
         lines += ["| --- | --- | --- | --- | --- |"]
         for r in g.itertuples():
-            ci = "" if np.isnan(r.lo) else f" [{r.lo:+.1%}, {r.hi:+.1%}]"
+            success = "" if np.isnan(r.success_rate) else (
+                f"{r.success_rate:.3f} ({r.control_success:.3f})"
+            )  # fmt: skip
             lines.append(
-                f"| {r.row} | {_num(r.success_rate)} | {_num(r.collisions)} | "
-                f"{r.vs_control:+.1%}{ci} | {_pct(r.vs_airl)} |"
+                f"| {r.row} | {success} | {_num(r.collisions)} | "
+                f"{r.vs_control:+.1%}{_ci(r.lo, r.hi)} | {_pct(r.vs_airl)}"
+                f"{_ci(r.airl_lo, r.airl_hi) if not np.isnan(r.vs_airl) else ''} |"
             )
         lines.append("")
     return "\n".join(lines)
@@ -306,14 +518,18 @@ def _run(args) -> int:
     )  # fmt: skip
     df = frame(rows, results)
     eff = effects(df, profile.bootstrap)
+    design = paper_design(df, profile.bootstrap)
+    chosen = decision(eff)
     meta = provenance(profile, args.profile, nodes, results, time.perf_counter() - t0, len(ran))
     meta["design"] = {"factors": FACTORS, "cells": [cell_name(c) for c in CELLS]}
     meta["envs"], meta["seeds"] = envs, seeds
+    meta["decision"] = chosen
+    meta["paper_design"] = json.loads(design.to_json(orient="records"))
     write_text_atomic(out / "results/fidelity.csv", df.to_csv(index=False, float_format="%.6g"))
     write_text_atomic(out / "results/fidelity.json", json.dumps(meta, indent=1, default=str) + "\n")
-    write_text_atomic(out / "results/fidelity.md", markdown(eff) + "\n")
+    write_text_atomic(out / "results/fidelity.md", markdown(eff, design, chosen) + "\n")
     write_text_atomic(out / "paper/tables/fidelity.tex", latex(eff))
-    print(markdown(eff))
+    print(markdown(eff, design, chosen))
     print(f"{len(nodes)} nodes ({len(ran)} run now) -> {out / 'results'}, {out / 'paper'}")
     return 0
 

@@ -74,3 +74,64 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     monkeypatch.setattr(grid, "execute", must_not_run)
     assert fidelity.main([*args, "--out", str(tmp_path / "b")]) == 0
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
+
+
+def test_the_drone_runs_the_decisive_cells_and_the_paper_design_one_checkpoint():
+    profile = fidelity.PROFILES["paper"]
+    nodes, rows = fidelity.build_nodes(profile, ["drone-32", "racecar-8"], [1, 2, 3])
+    drone = {cell for env, cell, role, *_ in rows if env == "drone-32" and role == "cbfirl"}
+    assert drone == set(fidelity.DECISIVE)
+    assert not any(env == "drone-32" and role == "finetune" for env, _, role, *_ in rows)
+    tunes = [ev.deps[0] for env, _, role, *_, ev in rows if role == "finetune"]
+    airl_1 = next(n for n in nodes if n.kind == "airl" and n.env == "racecar-8" and n.seed == 1)
+    assert {t.seed for t in tunes} == {1, 2, 3}
+    assert all(t.deps[0] == airl_1 for t in tunes)  # every fine-tune starts from seed 1's AIRL
+    paired = {(cell, ev.deps[0].seed): ev.deps[0] for env, cell, role, *_, ev in rows
+              if env == "racecar-8" and role == "cbfirl"}  # fmt: skip
+    # seed 1's fine-tune is its paired run; the others are new runs of the same stage
+    for t in tunes:
+        cell = next(c for c in fidelity.DECISIVE if paired[(c, 1)].config == t.config)
+        assert (t == paired[(cell, t.seed)]) == (t.seed == 1)
+
+
+def _design_rows(airl, tunes, paired):
+    rows = [{"env": "e", "cell": "airl", "role": "airl", "seed": s, "protocol": "ours",
+             "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": c,
+             "paper_collisions_per_episode": c} for s, c in enumerate(airl, 1)]  # fmt: skip
+    name = fidelity.cell_name(fidelity.DECISIVE[1])
+    for role, values in (("finetune", tunes), ("cbfirl", paired)):
+        rows += [{**rows[0], "cell": name, "role": role, "seed": s, "collisions_per_episode": c,
+                  "paper_collisions_per_episode": c} for s, c in enumerate(values, 1)]  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_the_paper_design_splits_into_the_checkpoints_luck_and_the_fine_tuning():
+    # the checkpoint (AIRL seed 1) collides half as often as the mean of the AIRL runs and
+    # fine-tuning it changes nothing: the paper's arithmetic still shows -50%
+    df = _design_rows(airl=[1.0, 3.0, 2.0], tunes=[1.0, 1.0, 1.0], paired=[1.0, 3.0, 0.5])
+    (r,) = fidelity.paper_design(df, resamples=200).itertuples()
+    assert r.design_vs_airl == pytest.approx(-0.5)
+    assert r.checkpoint_luck == pytest.approx(-0.5)
+    assert r.finetune_vs_checkpoint == pytest.approx(0.0)
+    assert (r.one_per_checkpoint_lo, r.one_per_checkpoint_hi) == pytest.approx((-0.75, 0.5))
+    assert r.lo <= -0.5 <= r.hi
+
+
+def _cell_effect(row, vs_control, success, control_success, airl_success=0.95):
+    return {"env": "racecar-8", "protocol": "ours", "eval_seed": fidelity.VALIDATION,
+            "row": row, "vs_control": vs_control, "success_rate": success,
+            "control_success": control_success, "airl_success": airl_success}  # fmt: skip
+
+
+def test_the_decision_takes_the_best_cell_that_cuts_15_percent_and_keeps_success():
+    eff = pd.DataFrame([
+        _cell_effect("a", -0.30, 0.80, 0.95),  # safer but stops: success falls by 0.15
+        _cell_effect("b", -0.16, 0.93, 0.95),
+        _cell_effect("c", -0.20, 0.94, 0.96),
+        _cell_effect("d", -0.05, 0.95, 0.95),
+        _cell_effect("e", -0.40, 0.10, 0.10),  # its control stops as well: not a method
+    ])  # fmt: skip
+    chosen = fidelity.decision(eff)
+    assert chosen["passing"] == ["b", "c"] and chosen["replaces_our_cbfirl"] == "c"
+    none = fidelity.decision(eff[eff.row.isin(["a", "d", "e"])])
+    assert none["passing"] == [] and none["replaces_our_cbfirl"] is None
