@@ -32,6 +32,7 @@ from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 from cbfirl.trpo import TRPOConfig, trpo_step
 
 GENERATORS = ("ppo", "trpo")
+SCENARIOS = ("fresh", "demonstrations")
 """The policy updates of AIRL and of the CBFIRL stage."""
 TRPO_NEUTRAL = {
     "max_kl": 0.01,
@@ -110,6 +111,11 @@ class AIRLConfig:
     trpo_steps: int = field(default=1, metadata=neutral(1))
     """TRPO steps per iteration, each from the current policy, with ``generator = "trpo"``
     (one, as garage's AIRL; the authors' CBFIRL stage took 10)."""
+    scenarios: str = field(default="fresh", metadata=neutral("fresh"))
+    """Where training episodes start: ``fresh`` (drawn anew from the env, as evaluation's)
+    or ``demonstrations`` (drawn from the demonstrations' own, whose obstacles then replay
+    their recorded paths: the paper's code, trained and tested on one pool). Fresh: a
+    policy should not be scored on the episodes it trained on."""
 
     def __post_init__(self) -> None:
         require(
@@ -137,6 +143,10 @@ class AIRLConfig:
         if self.generator not in GENERATORS:
             raise ConfigError(
                 "generator", f"must be one of {', '.join(GENERATORS)}, got {self.generator!r}"
+            )
+        if self.scenarios not in SCENARIOS:
+            raise ConfigError(
+                "scenarios", f"must be one of {', '.join(SCENARIOS)}, got {self.scenarios!r}"
             )
 
 
@@ -208,9 +218,20 @@ def behaviour_cloning(agent: Agent, data: Dataset, config: AIRLConfig, gen: torc
 
 
 @torch.no_grad()
-def collect(env: BatchedEnv, policy: GaussianPolicy, gen: torch.Generator) -> dict:
-    """One batch of full episodes with the stochastic policy, as [T, B, ...] tensors."""
-    x0 = sample_episodes(env.system, env.setting, env.num_envs, gen)
+def collect(
+    env: BatchedEnv,
+    policy: GaussianPolicy,
+    gen: torch.Generator,
+    scenarios: torch.Tensor | None = None,
+) -> dict:
+    """One batch of full episodes with the stochastic policy, as [T, B, ...] tensors.
+
+    ``scenarios`` [E, nx]: the episodes start from these, drawn with replacement.
+    """
+    if scenarios is None:
+        x0 = sample_episodes(env.system, env.setting, env.num_envs, gen)
+    else:
+        x0 = scenarios[torch.randint(scenarios.shape[0], (env.num_envs,), generator=gen)]
     obs = env.reset(state=x0)
     keys = ("obs", "actions", "log_pi", "next_obs", "states")
     out: dict[str, list] = {k: [] for k in keys}
@@ -448,7 +469,8 @@ def iterate(
     policy_regularizer: Callable[[dict], torch.Tensor] | None = None,
 ) -> dict:
     """One AIRL iteration: collect, update D, reward, GAE, PPO. Returns its metrics."""
-    batch = collect(env, agent.policy, gen)
+    pool = data.scenarios if config.scenarios == "demonstrations" else None
+    batch = collect(env, agent.policy, gen, pool)
     agent.replay = [
         *agent.replay,
         {k: batch[k].flatten(0, 1) for k in ("obs", "actions", "next_obs")},

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from cbfirl.airl import GENERATORS, AIRLConfig
+from cbfirl.airl import GENERATORS, SCENARIOS, AIRLConfig
 from cbfirl.barrier import Barrier
 from cbfirl.cli import ConfigError, require
 from cbfirl.envs import BatchedEnv
@@ -89,6 +89,9 @@ class CBFIRLConfig:
     """The stage's TRPO steps per iteration (None: AIRL's; the authors: 10)."""
     bc_coef: float | None = field(default=None, metadata=neutral(None))
     """The stage's behaviour-cloning weight (None: AIRL's ``bc_coef``; the authors: 0)."""
+    scenarios: str | None = field(default=None, metadata=neutral(None))
+    """Where the stage's training episodes start (None: AIRL's, ``AIRLConfig.scenarios``;
+    the authors: ``demonstrations``)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("iterations", "lookahead"))
@@ -103,6 +106,10 @@ class CBFIRLConfig:
             raise ConfigError("loss", f"must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         if self.generator not in (None, *GENERATORS):
             raise ConfigError("generator", f"must be ppo or trpo, got {self.generator!r}")
+        if self.scenarios not in (None, *SCENARIOS):
+            raise ConfigError(
+                "scenarios", f"must be one of {', '.join(SCENARIOS)}, got {self.scenarios!r}"
+            )
         if self.trpo_steps is not None and self.trpo_steps < 1:
             raise ConfigError("trpo_steps", f"must be positive, got {self.trpo_steps}")
         if self.bc_coef is not None and not (math.isfinite(self.bc_coef) and self.bc_coef >= 0):
@@ -114,6 +121,7 @@ class CBFIRLConfig:
             "generator": self.generator,
             "trpo_steps": self.trpo_steps,
             "bc_coef": self.bc_coef,
+            "scenarios": self.scenarios,
         }
         changes = {k: v for k, v in changes.items() if v is not None}
         return replace(airl, **changes) if changes else airl

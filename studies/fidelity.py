@@ -81,9 +81,21 @@ PROFILES = {
 }
 ENVS = {"paper": ("racecar-8", "racecar-16", "drone-32"), "smoke": ("racecar-8",)}
 """The envs of each profile."""
+LEVELS = {
+    "loss": ("eq4", "authors"),
+    "generator": ("ppo", "trpo"),
+    "cloning": ("kept", "none"),
+    "barrier": ("ours", "authors"),
+    "scenarios": ("fresh", "demonstrations"),
+}
+"""The names of each factor's levels, ours first."""
 DECISIVE = ((0, 0, 0, 0), (1, 1, 1, 1))
-"""Ours and the authors': the cells of the drone (its runs cost 2-3x a car's) and of the
-paper's design."""
+"""Ours and the authors': the cells of the drone (its runs cost 2-3x a car's)."""
+POOLED = ((0, 0, 0, 0, 1), (1, 1, 1, 1, 1))
+"""Ours and the authors' with the stage's training episodes drawn from the
+demonstrations' scenarios, the pool that the paper's protocol evaluates on (its code)."""
+FINE_TUNED = ((0, 0, 0, 0), (1, 1, 1, 1, 1))
+"""The cells of the paper's design: ours, and the authors' in every respect."""
 FRACTION_ENVS = ("racecar-8", "racecar-16")
 """The envs that run the whole half fraction; any other runs the decisive cells."""
 DESIGN_ENVS = ("racecar-8", "racecar-16")
@@ -101,7 +113,7 @@ VALIDATION, REPORTED = 1, 0
 
 def cell_stage(base, cell: tuple[int, ...]):
     """The CBFIRL stage of a cell, from the profile's stage ``base``."""
-    loss, generator, cloning, _ = cell
+    loss, generator, cloning, _, pool = levels(cell)
     stage = base
     if loss:
         stage = replace(stage, loss="authors", weight=1000.0, states=32)
@@ -109,23 +121,36 @@ def cell_stage(base, cell: tuple[int, ...]):
         stage = replace(stage, generator="trpo", trpo_steps=10)
     if cloning:
         stage = replace(stage, bc_coef=0.0)
+    if pool:
+        stage = replace(stage, scenarios="demonstrations")
     return stage
+
+
+def levels(cell: tuple[int, ...]) -> tuple[int, ...]:
+    """A cell's five levels: the four factors', then the training scenarios' (0: fresh)."""
+    return (*cell, 0) if len(cell) == len(FACTORS) else cell
+
+
+def control_of(cell: tuple[int, ...]) -> tuple[int, ...]:
+    """The cell whose stage at w = 0 is a cell's control: its generator, cloning, scenarios.
+
+    At w = 0 neither the loss nor the barrier acts, so two cells may share one control.
+    """
+    _, generator, cloning, _, pool = levels(cell)
+    return (0, generator, cloning, 0, pool) if pool else (0, generator, cloning, 0)
 
 
 def cell_name(cell: tuple[int, ...]) -> str:
     """``loss=authors generator=ppo ...``: the cell's levels, for tables."""
-    levels = {
-        "loss": ("eq4", "authors"),
-        "generator": ("ppo", "trpo"),
-        "cloning": ("kept", "none"),
-        "barrier": ("ours", "authors"),
-    }
-    return " ".join(f"{f}={levels[f][v]}" for f, v in zip(FACTORS, cell, strict=True))
+    names = [f"{f}={LEVELS[f][v]}" for f, v in zip(FACTORS, cell[: len(FACTORS)], strict=True)]
+    if levels(cell)[-1]:
+        names.append("scenarios=demonstrations")
+    return " ".join(names)
 
 
 def cells_of(env: str) -> tuple[tuple[int, ...], ...]:
-    """The cells an env runs: the half fraction, or the decisive two."""
-    return CELLS if env in FRACTION_ENVS else DECISIVE
+    """The cells an env runs: the half fraction and the pooled two, or the decisive two."""
+    return CELLS + POOLED if env in FRACTION_ENVS else DECISIVE
 
 
 def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tuple[list, list]:
@@ -163,15 +188,13 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
         for seed, airl in airls.items():
             runs.append(((), "airl", seed, airl))
             for cell in cells_of(env):
-                # at w = 0 neither the loss nor the barrier acts: the control of a cell is
-                # the stage of its generator and cloning alone, shared by two cells
-                control = replace(cell_stage(train.cbfirl, (0, *cell[1:3], 0)), weight=0.0)
+                control = replace(cell_stage(train.cbfirl, control_of(cell)), weight=0.0)
                 cfg = {**evaluation, "cbfirl": key_content(control)}
                 control = Node("cbfirl-w0", env, seed, config=cfg, deps=(airl, barriers[0]))
                 runs += [(cell, "cbfirl", seed, stage(cell, seed, airl))]
                 runs += [(cell, "control", seed, control)]
             if env in DESIGN_ENVS:
-                runs += [(c, "finetune", seed, stage(c, seed, airls[seeds[0]])) for c in DECISIVE]
+                runs += [(c, "finetune", seed, stage(c, seed, airls[seeds[0]])) for c in FINE_TUNED]
         nodes += [run for *_, run in runs]
         for (cell, role, seed, run), protocol, eval_seed in itertools.product(
             runs, PROTOCOLS, (VALIDATION, REPORTED)
@@ -198,7 +221,9 @@ def frame(rows, results) -> pd.DataFrame:
                 "success_rate": results[ev]["success_rate"],
                 "collisions_per_episode": results[ev]["collisions_per_episode"],
                 "paper_collisions_per_episode": results[ev]["paper_collisions_per_episode"],
-                **{f: (cell[i] if cell else -1) for i, f in enumerate(FACTORS)},
+                **dict(
+                    zip((*FACTORS, "scenarios"), levels(cell) if cell else (-1,) * 5, strict=True)
+                ),
             }
             for env, cell, role, seed, protocol, eval_seed, ev in rows
         ]
@@ -236,6 +261,7 @@ def effects(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
                 **_interval(c.vs_control.to_numpy(), resamples),
                 **_interval(c.vs_airl.to_numpy(), resamples, "airl_"),
             })  # fmt: skip
+        cells = cells[cells.scenarios == 0]  # the fraction's cells
         if cells.cell.nunique() < len(CELLS):
             continue
         for f in FACTORS:
@@ -269,7 +295,7 @@ def paper_design(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
     for (env, protocol, eval_seed), g in df.groupby(["env", "protocol", "eval_seed"], sort=True):
         col = METRIC[protocol]
         airl = g[g.role == "airl"].set_index("seed")[col].sort_index()
-        for cell in DECISIVE:
+        for cell in dict.fromkeys(DECISIVE + POOLED):
             name = cell_name(cell)
             paired = g[(g.role == "cbfirl") & (g.cell == name)][col].to_numpy()
             if not len(paired):
@@ -340,16 +366,23 @@ def _ci(lo: float, hi: float) -> str:
     return "" if np.isnan(lo) else f" [{lo:+.1%}, {hi:+.1%}]"
 
 
+OURS, THEIRS, THEIRS_POOLED = (0, 0, 0, 0), (1, 1, 1, 1), (1, 1, 1, 1, 1)
 ESTIMATES = (
-    ("ours (paired) vs AIRL", "cell", 0, "vs_airl"),
-    ("ours vs its w=0 control", "cell", 0, "vs_control"),
-    ("the authors' cell (paired) vs AIRL", "cell", 1, "vs_airl"),
-    ("the authors' cell vs its w=0 control", "cell", 1, "vs_control"),
-    ("paper's design: the authors' cell, fine-tunes of AIRL seed 1 vs AIRL", "design", 1,
+    ("ours (paired) vs AIRL", "cell", OURS, "vs_airl"),
+    ("ours vs its w=0 control", "cell", OURS, "vs_control"),
+    ("the authors' cell (paired) vs AIRL", "cell", THEIRS, "vs_airl"),
+    ("the authors' cell vs its w=0 control", "cell", THEIRS, "vs_control"),
+    ("the authors' cell trained on the demonstrations' scenarios vs AIRL", "cell",
+     THEIRS_POOLED, "vs_airl"),
+    ("the same vs its w=0 control (trained on them too)", "cell", THEIRS_POOLED, "vs_control"),
+    ("paper's design: that cell, fine-tunes of AIRL seed 1 vs AIRL", "design", THEIRS_POOLED,
      "design_vs_airl"),
-    ("paper's design: ours, fine-tunes of AIRL seed 1 vs AIRL", "design", 0, "design_vs_airl"),
-    ("of which the checkpoint's luck (AIRL seed 1 vs AIRL)", "design", 1, "checkpoint_luck"),
-    ("the authors' cell, one fine-tune per checkpoint vs AIRL: range", "design", 1,
+    ("paper's design: ours, fine-tunes of AIRL seed 1 vs AIRL", "design", OURS,
+     "design_vs_airl"),
+    ("of which the checkpoint's luck (AIRL seed 1 vs AIRL)", "design", OURS, "checkpoint_luck"),
+    ("the authors' cell, one fine-tune per checkpoint vs AIRL: range", "design", THEIRS,
+     "one_per_checkpoint"),
+    ("the same trained on the demonstrations' scenarios: range", "design", THEIRS_POOLED,
      "one_per_checkpoint"),
 )  # fmt: skip
 """The estimates of the paper's reduction: label, table, decisive cell, column."""
@@ -397,7 +430,7 @@ def reductions(eff: pd.DataFrame, design: pd.DataFrame) -> list[str]:
         for label, table, cell, what in ESTIMATES:
             texts = []
             for protocol in PROTOCOLS:
-                text, ci = estimate(tables[table], env, protocol, cell_name(DECISIVE[cell]), what)
+                text, ci = estimate(tables[table], env, protocol, cell_name(cell), what)
                 if ci is not None and not np.isnan(ci[0]) and ci[0] <= paper:
                     text += " *reaches*"
                     reached.append(f"{label} ({protocol} protocol)")
@@ -521,7 +554,11 @@ def _run(args) -> int:
     design = paper_design(df, profile.bootstrap)
     chosen = decision(eff)
     meta = provenance(profile, args.profile, nodes, results, time.perf_counter() - t0, len(ran))
-    meta["design"] = {"factors": FACTORS, "cells": [cell_name(c) for c in CELLS]}
+    meta["design"] = {
+        "factors": FACTORS,
+        "cells": {env: [cell_name(c) for c in cells_of(env)] for env in envs},
+        "paper_design": [cell_name(c) for c in FINE_TUNED],
+    }
     meta["envs"], meta["seeds"] = envs, seeds
     meta["decision"] = chosen
     meta["paper_design"] = json.loads(design.to_json(orient="records"))

@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from cbfirl import airl
+from cbfirl.cli import ConfigError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
@@ -93,8 +94,10 @@ def test_the_training_configs_keep_their_old_cache_keys():
     from cbfirl.cbf_loss import CBFIRLConfig
     from cbfirl.io import key_content
 
-    assert not {"generator", "trpo", "trpo_steps"} & set(key_content(airl.AIRLConfig()))
+    new = {"generator", "trpo", "trpo_steps", "scenarios"}
+    assert not new & set(key_content(airl.AIRLConfig()))
     new = {"loss", "lookahead", "gain", "states", "generator", "trpo_steps", "bc_coef"}
+    new |= {"scenarios"}
     assert not new & set(key_content(CBFIRLConfig()))
     assert key_content(airl.AIRLConfig(generator="trpo"))["generator"] == "trpo"
 
@@ -120,3 +123,19 @@ def test_a_trpo_iteration_stays_inside_its_trust_region(tmp_path, monkeypatch):
     assert rows == again  # same seeds, same run
     for p, q in zip(agent.policy.parameters(), other.policy.parameters(), strict=True):
         assert torch.equal(p, q)
+
+
+def test_training_episodes_can_start_from_the_demonstrations_scenarios(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=3, heldout_episodes=2))
+    env = make_env("racecar-8", num_envs=16)
+    agent = airl.make_agent(env, data, airl.AIRLConfig())
+    pool = data.scenarios
+    batch = airl.collect(env, agent.policy, torch.Generator().manual_seed(0), pool)
+    starts = batch["states"][0]
+    # every episode starts from one of the 3 scenarios, and so do its obstacles' paths
+    assert all((pool == x).all(dim=1).any() for x in starts)
+    fresh = airl.collect(env, agent.policy, torch.Generator().manual_seed(0))["states"][0]
+    assert not any((pool == x).all(dim=1).any() for x in fresh)
+    with pytest.raises(ConfigError, match="scenarios"):
+        airl.AIRLConfig(scenarios="replayed")

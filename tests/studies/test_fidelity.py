@@ -28,8 +28,9 @@ def test_the_default_cell_and_airl_are_the_ablations_own_runs():
     assert ours[((), "airl")].key == ablation[("airl", 1)]
     cells = [n for n in nodes if n.kind == "cbfirl"]
     controls = [n for n in nodes if n.kind == "cbfirl-w0"]
-    assert len({n.key for n in cells}) == 8  # one run per cell
-    assert len({n.key for n in controls}) == 4  # one control per generator and cloning
+    assert len({n.key for n in cells}) == 8 + 2  # one run per cell, and the pooled two
+    # one control per generator and cloning, and one for each pooled cell
+    assert len({n.key for n in controls}) == 4 + 2
 
 
 def test_main_effects_are_the_difference_of_the_levels_means():
@@ -41,12 +42,12 @@ def test_main_effects_are_the_difference_of_the_levels_means():
                 {"env": "e", "cell": fidelity.cell_name(cell), "role": role, "seed": seed,
                  "protocol": "ours", "eval_seed": 0, "success_rate": 1.0,
                  "collisions_per_episode": collisions, "paper_collisions_per_episode": 0.0,
-                 **dict(zip(FACTORS, cell, strict=True))}
+                 **dict(zip(FACTORS, cell, strict=True)), "scenarios": 0}
             )  # fmt: skip
         rows.append(
             {"env": "e", "cell": "airl", "role": "airl", "seed": seed, "protocol": "ours",
              "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": 2.0,
-             "paper_collisions_per_episode": 0.0, **dict.fromkeys(FACTORS, -1)}
+             "paper_collisions_per_episode": 0.0, **dict.fromkeys(FACTORS, -1), "scenarios": -1}
         )  # fmt: skip
     eff = fidelity.effects(pd.DataFrame(rows), resamples=100).set_index("row")
     assert eff.loc["main effect of loss", "vs_control"] == pytest.approx(-0.5)
@@ -81,6 +82,8 @@ def test_the_drone_runs_the_decisive_cells_and_the_paper_design_one_checkpoint()
     nodes, rows = fidelity.build_nodes(profile, ["drone-32", "racecar-8"], [1, 2, 3])
     drone = {cell for env, cell, role, *_ in rows if env == "drone-32" and role == "cbfirl"}
     assert drone == set(fidelity.DECISIVE)
+    car = {cell for env, cell, role, *_ in rows if env == "racecar-8" and role == "cbfirl"}
+    assert car == set(CELLS) | set(fidelity.POOLED)
     assert not any(env == "drone-32" and role == "finetune" for env, _, role, *_ in rows)
     tunes = [ev.deps[0] for env, _, role, *_, ev in rows if role == "finetune"]
     airl_1 = next(n for n in nodes if n.kind == "airl" and n.env == "racecar-8" and n.seed == 1)
@@ -90,7 +93,7 @@ def test_the_drone_runs_the_decisive_cells_and_the_paper_design_one_checkpoint()
               if env == "racecar-8" and role == "cbfirl"}  # fmt: skip
     # seed 1's fine-tune is its paired run; the others are new runs of the same stage
     for t in tunes:
-        cell = next(c for c in fidelity.DECISIVE if paired[(c, 1)].config == t.config)
+        cell = next(c for c in fidelity.FINE_TUNED if paired[(c, 1)].config == t.config)
         assert (t == paired[(cell, t.seed)]) == (t.seed == 1)
 
 
@@ -98,7 +101,7 @@ def _design_rows(airl, tunes, paired):
     rows = [{"env": "e", "cell": "airl", "role": "airl", "seed": s, "protocol": "ours",
              "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": c,
              "paper_collisions_per_episode": c} for s, c in enumerate(airl, 1)]  # fmt: skip
-    name = fidelity.cell_name(fidelity.DECISIVE[1])
+    name = fidelity.cell_name(fidelity.THEIRS_POOLED)
     for role, values in (("finetune", tunes), ("cbfirl", paired)):
         rows += [{**rows[0], "cell": name, "role": role, "seed": s, "collisions_per_episode": c,
                   "paper_collisions_per_episode": c} for s, c in enumerate(values, 1)]  # fmt: skip
@@ -135,3 +138,13 @@ def test_the_decision_takes_the_best_cell_that_cuts_15_percent_and_keeps_success
     assert chosen["passing"] == ["b", "c"] and chosen["replaces_our_cbfirl"] == "c"
     none = fidelity.decision(eff[eff.row.isin(["a", "d", "e"])])
     assert none["passing"] == [] and none["replaces_our_cbfirl"] is None
+
+
+def test_a_pooled_cell_and_its_control_train_on_the_demonstrations_scenarios():
+    base = fidelity.TRAIN_PROFILES["paper"].cbfirl
+    assert fidelity.cell_stage(base, (1, 1, 1, 1, 1)).scenarios == "demonstrations"
+    assert fidelity.cell_stage(base, (1, 1, 1, 1)).scenarios is None  # AIRL's: fresh
+    assert fidelity.control_of((1, 1, 1, 1, 1)) == (0, 1, 1, 0, 1)
+    assert fidelity.control_of((1, 0, 1, 0)) == (0, 0, 1, 0)
+    assert fidelity.cell_name((0, 0, 0, 0, 1)).endswith("scenarios=demonstrations")
+    assert fidelity.cell_name((0, 0, 0, 0)) == fidelity.cell_name((0, 0, 0, 0, 0))
