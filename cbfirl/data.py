@@ -24,18 +24,23 @@ never leaves a file that looks complete.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import torch
 
 from cbfirl.cli import (
     ConfigError,
     Parser,
+    UsageError,
     add_config_arguments,
     check_choice,
     config_from_args,
@@ -47,6 +52,7 @@ from cbfirl.cli import (
 )
 from cbfirl.envs import (
     ENV_NAMES,
+    GYM_ID,
     BatchedEnv,
     get_setting,
     make_env,
@@ -332,6 +338,131 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
         return {k: f[k] for k in f.files}
 
 
+EXPORTS = ("npz", "minari")
+"""The formats of ``--export``."""
+MINARI_IDS = {env: f"cbfirl/{env}/expert-v0" for env in ENV_NAMES}
+"""The Minari dataset id of each env's demonstrations."""
+
+
+def export_minari(data: Dataset, *, root: Path | None = None):
+    """Write the demonstrations of ``data`` as a Minari dataset, one episode each.
+
+    The dataset is :data:`MINARI_IDS` of the env, under ``root`` (default: Minari's own
+    store, ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``), replacing an earlier
+    export; its env spec is the gymnasium id of :mod:`cbfirl.envs`, so that
+    ``recover_environment()`` makes the env. Each episode holds the arrays of
+    :meth:`Dataset.episodes`, zero rewards (demonstrations have none) and the full
+    states as ``infos["state"]``; the DataConfig is in the description.
+    Returns the :class:`minari.MinariDataset`.
+    """
+    minari = _minari()
+    from minari.data_collector import EpisodeBuffer
+
+    config = data.metadata["config"]
+    dataset_id = MINARI_IDS[config["env"]]
+    arrays = data.episodes()
+    buffers = [
+        EpisodeBuffer(
+            id=i,
+            observations=arrays["observations"][i],
+            actions=arrays["actions"][i],
+            rewards=np.zeros(arrays["actions"].shape[1]),
+            terminations=arrays["terminations"][i],
+            truncations=arrays["truncations"][i],
+            infos={"state": arrays["states"][i]},
+        )
+        for i in range(arrays["actions"].shape[0])
+    ]
+    with _minari_root(root):
+        if dataset_id in minari.list_local_datasets():
+            minari.delete_dataset(dataset_id)
+        spec = gymnasium.spec(GYM_ID[config["env"]])
+        try:
+            # Minari asks for an author, an e-mail and a permalink; the DataConfig says more
+            with warnings.catch_warnings(action="ignore", message=".* is set to None"):
+                return minari.create_dataset_from_buffers(
+                    dataset_id,
+                    buffers,
+                    env=spec,
+                    eval_env=spec,
+                    algorithm_name="expert (LQR nominal + model-based safety shield)",
+                    description="CBFIRL expert demonstrations; DataConfig "
+                    + json.dumps(config, sort_keys=True),
+                )
+        except BaseException:  # no half-written dataset
+            if dataset_id in minari.list_local_datasets():
+                minari.delete_dataset(dataset_id)
+            raise
+
+
+def load_minari(env: str, *, root: Path | None = None) -> dict[str, np.ndarray]:
+    """The arrays of :meth:`Dataset.episodes` from the Minari export of ``env``."""
+    minari = _minari()
+    with _minari_root(root):
+        dataset = minari.load_dataset(MINARI_IDS[env])
+        episodes = list(dataset.iterate_episodes())
+    return {
+        "observations": np.stack([e.observations for e in episodes]),
+        "states": np.stack([e.infos["state"] for e in episodes]),
+        "actions": np.stack([e.actions for e in episodes]),
+        "terminations": np.stack([e.terminations for e in episodes]),
+        "truncations": np.stack([e.truncations for e in episodes]),
+    }
+
+
+def _minari():
+    try:
+        import minari
+    except ImportError:
+        raise UsageError(
+            "exporting to Minari needs the minari extra: pip install -e '.[minari]'"
+        ) from None
+    return minari
+
+
+@contextlib.contextmanager
+def _minari_root(root: Path | None):
+    """``$MINARI_DATASETS_PATH`` set to ``root`` for the block (Minari reads it per call)."""
+    if root is None:
+        yield
+        return
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(Path(root).resolve())
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["MINARI_DATASETS_PATH"]
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+
+
+def to_trajectories(data: Dataset) -> list:
+    """The demonstrations as imitation's ``TrajectoryWithRew`` objects, one per episode.
+
+    Observations with the final one, actions, zero rewards, ``terminal=False`` (every
+    episode is truncated at the horizon) and each step's full state in ``infos``. Needs
+    imitation (``make reference`` installs it beside the toolkit).
+    """
+    try:
+        from imitation.data.types import TrajectoryWithRew
+    except ImportError:
+        raise UsageError(
+            "imitation is not installed here; `make reference` builds .venv-reference with it"
+        ) from None
+    arrays = data.episodes()
+    return [
+        TrajectoryWithRew(
+            obs=arrays["observations"][i],
+            acts=arrays["actions"][i],
+            infos=np.array([{"state": x} for x in arrays["states"][i, :-1]]),
+            terminal=False,
+            rews=np.zeros(arrays["actions"].shape[1], dtype=np.float32),
+        )
+        for i in range(arrays["actions"].shape[0])
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point: generate (or find cached) datasets and report them."""
     parser = Parser(
@@ -354,12 +485,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--export",
+        choices=EXPORTS,
+        default=None,
+        help="also write each env's demonstrations episode by episode (observations and "
+        "full states with the final ones, actions, terminations, truncations, the config): "
+        "npz, a NumPy file EXPORT_DIR/ENV.npz; minari, the Minari dataset "
+        "cbfirl/ENV/expert-v0 (full states in infos['state']; needs the minari extra)",
+    )
+    parser.add_argument(
+        "--export-dir",
         type=Path,
         default=None,
         metavar="DIR",
-        help="also write each env's demonstrations episode by episode to DIR/ENV.npz "
-        "(observations and full states with the final ones, actions, terminations, "
-        "truncations, the config)",
+        help="where --export writes: npz, DIR (default exports/); minari, the root of the "
+        "Minari datasets (default $MINARI_DATASETS_PATH or ~/.minari/datasets)",
     )
     add_config_arguments(parser, DataConfig, defaults=DataConfig(env=ENV_NAMES[0]), exclude=["env"])
     args = parser.parse_args(argv)
@@ -375,8 +514,15 @@ def _run(args) -> int:
         writable_cache()
     else:
         writable_folder(args.cache_dir, "--cache-dir")
-    if args.export is not None:
-        writable_folder(args.export, "--export")
+    if args.export_dir is not None and args.export is None:
+        raise UsageError("--export-dir names where --export writes: give --export npz or minari")
+    if args.export == "minari":
+        _minari()  # before any work: a missing extra is one line
+    folder = args.export_dir
+    if args.export == "npz" and folder is None:
+        folder = Path("exports")
+    if folder is not None:
+        writable_folder(folder, "--export-dir")
     torch.set_num_threads(1)
     for config in configs:
         path = cache_path(config, args.cache_dir)
@@ -391,9 +537,12 @@ def _run(args) -> int:
             f"(expert success {meta['expert_success_rate']:.3f}, "
             f"collisions {meta['expert_collision_rate']:.3f}) -> {path}"
         )
-        if args.export is not None:
-            export_npz(data, args.export / f"{config.env}.npz")
-            print(f"{config.env}: exported -> {args.export / f'{config.env}.npz'}")
+        if args.export == "npz":
+            export_npz(data, folder / f"{config.env}.npz")
+            print(f"{config.env}: exported -> {folder / f'{config.env}.npz'}")
+        elif args.export == "minari":
+            dataset = export_minari(data, root=folder)
+            print(f"{config.env}: exported -> Minari dataset {dataset.spec.dataset_id}")
     return 0
 
 

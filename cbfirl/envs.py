@@ -429,14 +429,19 @@ class GymVectorEnv(gymnasium.vector.VectorEnv):
         return obs.numpy(), reward.numpy(), terminated.numpy(), truncated.numpy(), info
 
 
-_GYM_IDS = {
+GYM_ID = {
     "racecar-8": "cbfirl/Racecar8-v0",
     "racecar-16": "cbfirl/Racecar16-v0",
     "drone-32": "cbfirl/Drone32-v0",
 }
-GYM_IDS: tuple[str, ...] = tuple(_GYM_IDS.values())
-for _name, _id in _GYM_IDS.items():
+"""The gymnasium id of each setting."""
+GYM_IDS: tuple[str, ...] = tuple(GYM_ID.values())
+for _name, _id in GYM_ID.items():
     if _id not in gymnasium.registry:
+        # entry points as strings, so that a spec serialises (Minari stores it with a dataset)
         gymnasium.register(
-            id=_id, entry_point=GymEnv, vector_entry_point=GymVectorEnv, kwargs={"name": _name}
+            id=_id,
+            entry_point="cbfirl.envs:GymEnv",
+            vector_entry_point="cbfirl.envs:GymVectorEnv",
+            kwargs={"name": _name},
         )

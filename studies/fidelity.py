@@ -111,14 +111,22 @@ VALIDATION, REPORTED = 1, 0
 """Evaluation seeds: settings are chosen on 1, the tables report 0."""
 
 
-def cell_stage(base, cell: tuple[int, ...]):
-    """The CBFIRL stage of a cell, from the profile's stage ``base``."""
+def cell_stage(base, cell: tuple[int, ...], minibatch: int | None = None):
+    """The CBFIRL stage of a cell, from the profile's stage ``base``.
+
+    Equation 4 averages over the states of one update: a PPO minibatch (``minibatch``,
+    AIRL's), and as many drawn from TRPO's whole batch, so that the generator does not
+    change how many states the loss sees (and a TRPO step's line search stays cheap).
+    None: no draw (a control, at w = 0, computes no loss).
+    """
     loss, generator, cloning, _, pool = levels(cell)
     stage = base
     if loss:
         stage = replace(stage, loss="authors", weight=1000.0, states=32)
     if generator:
         stage = replace(stage, generator="trpo", trpo_steps=10)
+        if not loss and minibatch is not None:
+            stage = replace(stage, states=minibatch)
     if cloning:
         stage = replace(stage, bc_coef=0.0)
     if pool:
@@ -176,7 +184,8 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
 
         def stage(cell, seed, airl, env=env, barriers=barriers):
             extra = {"barrier": key_content(AUTHORS_BARRIER)} if cell[3] else {}
-            cfg = {**evaluation, "cbfirl": key_content(cell_stage(train.cbfirl, cell)), **extra}
+            cbfirl = cell_stage(train.cbfirl, cell, train.airl.minibatch)
+            cfg = {**evaluation, "cbfirl": key_content(cbfirl), **extra}
             return Node("cbfirl", env, seed, config=cfg, deps=(airl, barriers[cell[3]]))
 
         airls = {
@@ -482,19 +491,50 @@ def markdown(eff: pd.DataFrame, design: pd.DataFrame, chosen: dict) -> str:
     return "\n".join(lines)
 
 
-def latex(eff: pd.DataFrame) -> str:
-    """The reported seed's effects under our protocol as a booktabs table."""
-    rows = []
-    for r in eff[(eff.eval_seed == REPORTED) & (eff.protocol == "ours")].itertuples():
-        ci = "" if np.isnan(r.lo) else f" [{r.lo:+.2f}, {r.hi:+.2f}]"
-        rows.append(f"{r.env} & {r.row} & {r.vs_control:+.2f}{ci} & {_pct(r.vs_airl)} \\\\")
-    body = "\n".join(rows).replace("%", "\\%").replace("_", "\\_")
+def latex(eff: pd.DataFrame, design: pd.DataFrame) -> str:
+    """Two booktabs tables: the estimates of the paper's reductions, and every cell's effects.
+
+    Reported episodes; the cells' under both protocols.
+    """
+    tables = {"cell": eff, "design": design}
+    reductions = []
+    for env in sorted(set(eff.env)):
+        reductions.append(
+            f"\\midrule\n\\multicolumn{{3}}{{l}}{{{env}: the paper reports "
+            f"{PAPER.get(env, np.nan):+.1%}}} \\\\"
+        )
+        for label, table, cell, what in ESTIMATES:
+            texts = [estimate(tables[table], env, p, cell_name(cell), what)[0] for p in PROTOCOLS]
+            if any(texts):
+                reductions.append(f"{label} & {texts[0]} & {texts[1]} \\\\")
+    cells = []
+    ours, paper = (eff[(eff.eval_seed == REPORTED) & (eff.protocol == p)] for p in PROTOCOLS)
+    for r in ours.itertuples():
+        other = paper[(paper.env == r.env) & (paper.row == r.row)].iloc[0]
+        success = "" if np.isnan(r.success_rate) else f"{r.success_rate:.2f}"
+        cells.append(
+            f"{r.env} & {r.row} & {success} & {r.vs_control:+.1%}{_ci(r.lo, r.hi)} & "
+            f"{_pct(r.vs_airl)} & {other.vs_control:+.1%}{_ci(other.lo, other.hi)} \\\\"
+        )
+
+    def escape(rows: list[str]) -> str:
+        return "\n".join(rows).replace("%", "\\%").replace("_", "\\_").replace("=", "$=$")
+
     return (
-        "\\begin{table}[t]\\centering\\small\n\\begin{tabular}{llll}\n\\toprule\n"
-        "env & cell & vs control & vs AIRL \\\\\n\\midrule\n"
-        f"{body}\n\\bottomrule\n\\end{{tabular}}\n"
+        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
+        "\\begin{tabular}{lll}\n\\toprule\n"
+        "estimate of the reduction & our protocol & paper's protocol \\\\\n"
+        f"{escape(reductions)}\n\\bottomrule\n\\end{{tabular}}}}\n"
+        "\\caption{The paper's reductions of collisions per episode, CBFIRL against AIRL, "
+        "estimated on our runs (reported episodes, 95\\% bootstrap intervals over seeds).}\n"
+        "\\label{tab:fidelity-reductions}\n\\end{table}\n\n"
+        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
+        "\\begin{tabular}{llllll}\n\\toprule\n"
+        "env & cell & success & vs control & vs AIRL & vs control, paper's protocol \\\\\n"
+        f"\\midrule\n{escape(cells)}\n\\bottomrule\n\\end{{tabular}}}}\n"
         "\\caption{Relative change of collisions per episode of each CBFIRL cell against its "
-        "$w=0$ control and against AIRL, and main effects of the authors' choices.}\n"
+        "$w=0$ control and against AIRL, and the main effects of the authors' choices "
+        "(reported episodes, our protocol unless named; 95\\% bootstrap intervals).}\n"
         "\\label{tab:fidelity}\n\\end{table}\n"
     )
 
@@ -565,7 +605,7 @@ def _run(args) -> int:
     write_text_atomic(out / "results/fidelity.csv", df.to_csv(index=False, float_format="%.6g"))
     write_text_atomic(out / "results/fidelity.json", json.dumps(meta, indent=1, default=str) + "\n")
     write_text_atomic(out / "results/fidelity.md", markdown(eff, design, chosen) + "\n")
-    write_text_atomic(out / "paper/tables/fidelity.tex", latex(eff))
+    write_text_atomic(out / "paper/tables/fidelity.tex", latex(eff, design))
     print(markdown(eff, design, chosen))
     print(f"{len(nodes)} nodes ({len(ran)} run now) -> {out / 'results'}, {out / 'paper'}")
     return 0

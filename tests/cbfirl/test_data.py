@@ -146,8 +146,31 @@ def test_demonstrations_exported_episode_by_episode_round_trip(dataset, tmp_path
     assert json.loads(str(back["config"]))["episodes"] == 6
 
 
-def test_cli_exports(tmp_path, capsys):
+def test_cli_exports(tmp_path, capsys, exit_code):
     args = ["--envs", "racecar-8", "--episodes", "3", "--heldout-episodes", "2"]
     args += ["--num-states", "16", "--cache-dir", str(tmp_path / "c")]
-    assert data.main([*args, "--export", str(tmp_path / "x")]) == 0
+    assert data.main([*args, "--export", "npz", "--export-dir", str(tmp_path / "x")]) == 0
     assert data.load_npz(tmp_path / "x" / "racecar-8.npz")["actions"].shape[0] == 3
+    assert data.main([*args, "--export", "minari", "--export-dir", str(tmp_path / "m")]) == 0
+    assert "cbfirl/racecar-8/expert-v0" in capsys.readouterr().out
+    assert data.load_minari("racecar-8", root=tmp_path / "m")["actions"].shape[0] == 3
+    assert exit_code(data.main, [*args, "--export-dir", str(tmp_path / "y")]) == 2
+    assert "--export npz or minari" in capsys.readouterr().err
+
+
+def test_demonstrations_round_trip_through_minari(dataset, tmp_path):
+    pytest.importorskip("minari")
+    exported = data.export_minari(dataset, root=tmp_path)
+    assert exported.total_episodes == 6
+    again = data.export_minari(dataset, root=tmp_path)  # an export replaces the earlier one
+    assert again.total_episodes == 6
+    back, mine = data.load_minari("racecar-8", root=tmp_path), dataset.episodes()
+    assert back.keys() == mine.keys()
+    for k in mine:  # the same transitions and full states, bit for bit
+        np.testing.assert_array_equal(back[k], mine[k])
+        assert back[k].dtype == mine[k].dtype, k
+    with data._minari_root(tmp_path):
+        import minari
+
+        env = minari.load_dataset("cbfirl/racecar-8/expert-v0").recover_environment()
+    assert env.observation_space.shape == mine["observations"].shape[2:]

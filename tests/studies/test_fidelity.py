@@ -1,4 +1,7 @@
 import itertools
+import os
+import shutil
+import subprocess
 
 import numpy as np
 import pandas as pd
@@ -33,7 +36,7 @@ def test_the_default_cell_and_airl_are_the_ablations_own_runs():
     assert len({n.key for n in controls}) == 4 + 2
 
 
-def test_main_effects_are_the_difference_of_the_levels_means():
+def _fraction_rows():
     rows = []
     for seed, cell in itertools.product((1, 2), CELLS):
         # the authors' loss halves collisions against the control; nothing else matters
@@ -49,7 +52,11 @@ def test_main_effects_are_the_difference_of_the_levels_means():
              "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": 2.0,
              "paper_collisions_per_episode": 0.0, **dict.fromkeys(FACTORS, -1), "scenarios": -1}
         )  # fmt: skip
-    eff = fidelity.effects(pd.DataFrame(rows), resamples=100).set_index("row")
+    return pd.DataFrame(rows)
+
+
+def test_main_effects_are_the_difference_of_the_levels_means():
+    eff = fidelity.effects(_fraction_rows(), resamples=100).set_index("row")
     assert eff.loc["main effect of loss", "vs_control"] == pytest.approx(-0.5)
     for f in ("generator", "cloning", "barrier"):
         assert eff.loc[f"main effect of {f}", "vs_control"] == pytest.approx(0.0)
@@ -148,3 +155,24 @@ def test_a_pooled_cell_and_its_control_train_on_the_demonstrations_scenarios():
     assert fidelity.control_of((1, 0, 1, 0)) == (0, 0, 1, 0)
     assert fidelity.cell_name((0, 0, 0, 0, 1)).endswith("scenarios=demonstrations")
     assert fidelity.cell_name((0, 0, 0, 0)) == fidelity.cell_name((0, 0, 0, 0, 0))
+
+
+def test_the_fidelity_tables_compile_with_pdflatex(tmp_path):
+    if shutil.which("pdflatex") is None:
+        if os.environ.get("CI"):
+            pytest.fail("pdflatex missing in CI (.ci/run installs texlive-latex-recommended)")
+        pytest.skip("pdflatex not installed")
+    df = _fraction_rows()
+    df = pd.concat([df, df.assign(protocol="paper")], ignore_index=True)
+    eff = fidelity.effects(df, resamples=100)
+    (tmp_path / "t.tex").write_text(fidelity.latex(eff, fidelity.paper_design(df, 100)))
+    doc = (
+        "\\documentclass{article}\\usepackage{booktabs,graphicx}\\begin{document}"
+        "\\input{t}\\end{document}\n"
+    )
+    (tmp_path / "doc.tex").write_text(doc)
+    r = subprocess.run(
+        ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
+        cwd=tmp_path, capture_output=True, text=True,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout[-2000:]
