@@ -4,7 +4,10 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: ablation test lint benchmark paper clean
+REF := .venv-reference
+REF_STAMP := $(REF)/.installed
+
+.PHONY: ablation test lint benchmark reference paper clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,10 +29,22 @@ lint: $(STAMP)
 benchmark: $(STAMP)
 	$(BIN)/python -m studies.env_benchmark
 
+# The reference stack (imitation 1.0.1 + SB3 2.2.1 pin gymnasium ~0.29, so a venv of its
+# own), its tests and the smoke profile of python -m studies.reference.
+$(REF_STAMP): pyproject.toml constraints.txt
+	test -x $(REF)/bin/python || $(PYTHON) -m venv $(REF)
+	$(REF)/bin/python -m pip install -q --disable-pip-version-check -c constraints.txt \
+		'imitation==1.0.1' 'stable-baselines3==2.2.1' 'pytest>=8' -e .
+	touch $(REF_STAMP)
+
+reference: $(REF_STAMP)
+	$(REF)/bin/python -m pytest -q -p no:cacheprovider tests/studies/test_reference.py
+	$(REF)/bin/python -m studies.reference --profile smoke
+
 # The paper, from the committed (or freshly generated) tables and figures.
 paper:
 	cd paper && latexmk -pdf -interaction=nonstopmode -halt-on-error main.tex
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) $(REF) .pytest_cache
 	cd paper && latexmk -C main.tex >/dev/null 2>&1 || true

@@ -29,7 +29,7 @@ import gymnasium
 import numpy as np
 import torch
 
-from cbfirl.cli import check_seed
+from cbfirl.cli import UsageError, check_seed
 from cbfirl.systems import FullSystem, make_system
 
 
@@ -384,6 +384,11 @@ class GymEnv(gymnasium.Env):
         return obs[0].numpy(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
 
 
+_GYMNASIUM = tuple(int(p) for p in gymnasium.__version__.split(".")[:2])
+# gymnasium >= 1.1 names its autoreset modes; 1.0 autoresets at the next step by default
+_NEXT_STEP = getattr(getattr(gymnasium.vector, "AutoresetMode", None), "NEXT_STEP", "next_step")
+
+
 class GymVectorEnv(gymnasium.vector.VectorEnv):
     """B episodes of a setting as one gymnasium vector env (numpy in and out).
 
@@ -396,9 +401,14 @@ class GymVectorEnv(gymnasium.vector.VectorEnv):
     ``batched`` is the :class:`BatchedEnv` it steps.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": gymnasium.vector.AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": [], "autoreset_mode": _NEXT_STEP}
 
     def __init__(self, name: str, num_envs: int = 1) -> None:
+        if _GYMNASIUM < (1, 0):
+            raise UsageError(
+                f"the vector env needs gymnasium >= 1.0 (its vector API); this is "
+                f"{gymnasium.__version__}: use GymEnv, or BatchedEnv itself"
+            )
         self.batched = make_env(name, num_envs=num_envs)
         self.num_envs = num_envs
         single = GymEnv.spaces(self.batched)
