@@ -49,7 +49,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cbfirl.barrier import BarrierConfig
 from cbfirl.cli import Parser, UsageError, check_choice, writable_cache, writable_folder
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import key_content, write_text_atomic
@@ -71,8 +70,9 @@ FACTORS = ("loss", "generator", "cloning", "barrier")
 """The factors, each at level 0 (ours) or 1 (the authors')."""
 CELLS = tuple((a, b, c, a ^ b ^ c) for a, b, c in itertools.product((0, 1), repeat=3))
 """The half fraction: barrier = loss x generator x cloning (in +-1 coding, I = ABCD)."""
-AUTHORS_BARRIER = BarrierConfig(variant="positions", dangerous_set="contact", hidden=(64, 128, 64))
-"""The authors' barrier, trained by our optimiser on their dangerous set."""
+AUTHORS_BARRIER = {"variant": "positions", "dangerous_set": "contact", "hidden": (64, 128, 64)}
+"""The authors' barrier, trained by our optimiser (on the profile's budget) on their
+dangerous set."""
 PROFILES = {
     "paper": StudyProfile(seeds=5, out="."),
     "smoke": StudyProfile(
@@ -173,17 +173,18 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
     train = TRAIN_PROFILES[profile.train_profile]
     base = {"train_profile": profile.train_profile}
     evaluation = {**base, "episodes": profile.episodes, "eval_seed": profile.eval_seed}
+    theirs = replace(train.barrier, **AUTHORS_BARRIER)
     nodes, rows = [], []
     for env in envs:
         data = Node("data", env, config={**base, "data_episodes": train.data_episodes})
         barriers = {
             level: Node("barrier", env, config={**base, "barrier": key_content(c)}, deps=(data,))
-            for level, c in ((0, train.barrier), (1, AUTHORS_BARRIER))
+            for level, c in ((0, train.barrier), (1, theirs))
         }
         nodes += [data, *barriers.values()]
 
         def stage(cell, seed, airl, env=env, barriers=barriers):
-            extra = {"barrier": key_content(AUTHORS_BARRIER)} if cell[3] else {}
+            extra = {"barrier": key_content(theirs)} if cell[3] else {}
             cbfirl = cell_stage(train.cbfirl, cell, train.airl.minibatch)
             cfg = {**evaluation, "cbfirl": key_content(cbfirl), **extra}
             return Node("cbfirl", env, seed, config=cfg, deps=(airl, barriers[cell[3]]))
