@@ -379,7 +379,8 @@ def export_minari(data: Dataset, *, root: Path | None = None):
         spec = gymnasium.spec(GYM_ID[config["env"]])
         try:
             # Minari asks for an author, an e-mail and a permalink; the DataConfig says more
-            with warnings.catch_warnings(action="ignore", message=".* is set to None"):
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".* is set to None")
                 return minari.create_dataset_from_buffers(
                     dataset_id,
                     buffers,

@@ -1,3 +1,7 @@
+import os
+import shutil
+import subprocess
+
 import pytest
 import torch
 
@@ -43,3 +47,30 @@ def _assert_same_checkpoint(a, b, path="checkpoint"):
             _assert_same_checkpoint(x, y, f"{path}[{i}]")
     else:
         assert a == b, path
+
+
+@pytest.fixture
+def pdflatex(tmp_path):
+    """Compile LaTeX tables in a bare article; returns the log (skips where none is installed)."""
+    if shutil.which("pdflatex") is None:
+        if os.environ.get("CI"):
+            pytest.fail("pdflatex missing in CI (.ci/run installs texlive-latex-recommended)")
+        pytest.skip("pdflatex not installed")
+
+    def compile_tables(**tables: str) -> str:
+        for name, tex in tables.items():
+            (tmp_path / f"{name}.tex").write_text(tex)
+        inputs = "".join(f"\\input{{{name}}}" for name in tables)
+        doc = (
+            "\\documentclass{article}\\usepackage{booktabs,graphicx}\\begin{document}"
+            f"{inputs}\\end{{document}}\n"
+        )
+        (tmp_path / "doc.tex").write_text(doc)
+        r = subprocess.run(
+            ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
+            cwd=tmp_path, capture_output=True, text=True,
+        )  # fmt: skip
+        assert r.returncode == 0, r.stdout[-2000:]
+        return (tmp_path / "doc.log").read_text()
+
+    return compile_tables

@@ -1,7 +1,4 @@
 import itertools
-import os
-import shutil
-import subprocess
 
 import numpy as np
 import pandas as pd
@@ -157,22 +154,8 @@ def test_a_pooled_cell_and_its_control_train_on_the_demonstrations_scenarios():
     assert fidelity.cell_name((0, 0, 0, 0)) == fidelity.cell_name((0, 0, 0, 0, 0))
 
 
-def test_the_fidelity_tables_compile_with_pdflatex(tmp_path):
-    if shutil.which("pdflatex") is None:
-        if os.environ.get("CI"):
-            pytest.fail("pdflatex missing in CI (.ci/run installs texlive-latex-recommended)")
-        pytest.skip("pdflatex not installed")
+def test_the_fidelity_tables_compile_with_pdflatex(pdflatex):
     df = _fraction_rows()
     df = pd.concat([df, df.assign(protocol="paper")], ignore_index=True)
     eff = fidelity.effects(df, resamples=100)
-    (tmp_path / "t.tex").write_text(fidelity.latex(eff, fidelity.paper_design(df, 100)))
-    doc = (
-        "\\documentclass{article}\\usepackage{booktabs,graphicx}\\begin{document}"
-        "\\input{t}\\end{document}\n"
-    )
-    (tmp_path / "doc.tex").write_text(doc)
-    r = subprocess.run(
-        ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
-        cwd=tmp_path, capture_output=True, text=True,
-    )  # fmt: skip
-    assert r.returncode == 0, r.stdout[-2000:]
+    pdflatex(t=fidelity.latex(eff, fidelity.paper_design(df, 100)))

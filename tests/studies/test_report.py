@@ -1,11 +1,7 @@
-import os
-import shutil
-import subprocess
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-import pytest
 
 from studies import report
 
@@ -59,33 +55,16 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
     assert report.bootstrap_interval(np.ones((3, 10)), 100) == (1.0, 1.0)
 
 
-def test_generated_tables_compile_with_pdflatex(tmp_path):
-    if shutil.which("pdflatex") is None:
-        if os.environ.get("CI"):
-            pytest.fail("pdflatex missing in CI (.ci/run installs texlive-latex-recommended)")
-        pytest.skip("pdflatex not installed")
+def test_generated_tables_compile_with_pdflatex(pdflatex):
     stats = report.summary(frame())
-    (tmp_path / "t1.tex").write_text(report.table1(stats, ["racecar-8"], list(report.TABLE_1), "c"))
+    t1 = report.table1(stats, ["racecar-8"], list(report.TABLE_1), "c")
     nodes = [_Node(m, s) for m in report.LABELS for s in (1, 2)]
     results = {
         n: {"per_episode": {k: [1, 0, 1] for k in ("success", "collided", "contacts")}}
         for n in nodes
     }
-    ci = report.ci_table(nodes, results, ["racecar-8"], list(report.LABELS), 50, "c")
-    (tmp_path / "t2.tex").write_text(ci)
-    doc = (
-        "\\documentclass{article}\\usepackage{booktabs,graphicx}\\begin{document}"
-        "\\input{t1}\\input{t2}\\end{document}\n"
-    )
-    (tmp_path / "doc.tex").write_text(doc)
-    r = subprocess.run(
-        ["pdflatex", "-interaction=nonstopmode", "-halt-on-error", "doc.tex"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-    )
-    assert r.returncode == 0, r.stdout[-2000:]
-    assert "Overfull" not in (tmp_path / "doc.log").read_text()
+    t2 = report.ci_table(nodes, results, ["racecar-8"], list(report.LABELS), 50, "c")
+    assert "Overfull" not in pdflatex(t1=t1, t2=t2)
 
 
 def test_environment_figure_shows_an_episode_where_the_filter_made_the_difference():
