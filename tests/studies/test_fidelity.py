@@ -71,7 +71,8 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     first = {f: (tmp_path / "a" / f).read_bytes() for f in outputs}
     assert b"main effect of loss" in first["results/fidelity.md"]
     csv = pd.read_csv(tmp_path / "a/results/fidelity.csv")
-    assert set(csv.role) == {"airl", "cbfirl", "control"} and set(csv.protocol) == {"ours", "paper"}
+    assert set(csv.role) == {"airl", "cbfirl", "control", "finetune"}
+    assert set(csv.protocol) == {"ours", "paper"}
 
     def must_not_run(node, cache, inputs):
         raise AssertionError(f"{node.name} ran again")
