@@ -32,8 +32,9 @@ from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 from cbfirl.trpo import TRPOConfig, trpo_step
 
 GENERATORS = ("ppo", "trpo")
-SCENARIOS = ("fresh", "demonstrations")
 """The policy updates of AIRL and of the CBFIRL stage."""
+SCENARIOS = ("fresh", "demonstrations")
+"""Where training episodes may start (``AIRLConfig.scenarios``)."""
 TRPO_NEUTRAL = {
     "max_kl": 0.01,
     "cg_iterations": 10,
