@@ -17,11 +17,13 @@ factor at their level). Every cell starts from each seed's AIRL run (the ablatio
 from the shared cache) and has its control beside it: the same stage at w = 0, so that
 its effect is told apart from that of training on (at w = 0 neither the loss nor the
 barrier acts, so the two cells that share a generator and a cloning level share one
-control). Beside this paired design runs the paper's: the decisive cells as fine-tunes
-of ONE AIRL checkpoint (the first seed's), one per seed, compared with the independent
-AIRL runs and no control. Every run is evaluated on the validation episodes (evaluation
-seed 1, where settings are chosen) and the reported ones (seed 0), by our protocol and
-by the paper's (:mod:`cbfirl.rollout`).
+control). On the cars, ours and the authors' cell also run with the stage's training
+episodes drawn from the demonstrations' scenarios, the pool the paper's protocol evaluates
+on (:data:`POOLED`). Beside this paired design runs the paper's: ours and the authors'
+cell in every respect as fine-tunes of ONE AIRL checkpoint (the first seed's), one per
+seed, compared with the independent AIRL runs and no control. Every run is evaluated on
+the validation episodes (evaluation seed 1, where settings are chosen) and the reported
+ones (seed 0), by our protocol and by the paper's (:mod:`cbfirl.rollout`).
 
 The effect of a cell is its collisions per episode relative to its control's, and to
 AIRL's; the main effect of a factor is the mean effect of the cells at the authors'
