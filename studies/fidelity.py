@@ -154,7 +154,7 @@ def cell_name(cell: tuple[int, ...]) -> str:
     """``loss=authors generator=ppo ...``: the cell's levels, for tables."""
     names = [f"{f}={LEVELS[f][v]}" for f, v in zip(FACTORS, cell[: len(FACTORS)], strict=True)]
     if levels(cell)[-1]:
-        names.append("scenarios=demonstrations")
+        names.append(f"scenarios={LEVELS['scenarios'][1]}")
     return " ".join(names)
 
 

@@ -231,7 +231,7 @@ def evaluate_peer(model, *, episodes: int) -> dict:
     return {"success_rate": m.success_rate, "collisions_per_episode": m.collisions_per_episode}
 
 
-def run_seed(profile: ReferenceProfile, peer: PeerConfig, seed: int, work: Path) -> list[dict]:
+def run_seed(profile: ReferenceProfile, seed: int, work: Path) -> list[dict]:
     """Both stacks on one seed: their metrics and times."""
     torch.set_num_threads(1)
     budgets = TRAIN_PROFILES[profile.train_profile]
@@ -255,7 +255,9 @@ def run_seed(profile: ReferenceProfile, peer: PeerConfig, seed: int, work: Path)
 
     torch.manual_seed(seed)
     t0, c0 = time.perf_counter(), time.process_time()
-    model = train_peer(data, peer, steps=profile.steps, seed=seed, log=work / f"peer-s{seed}")
+    model = train_peer(
+        data, profile.peer, steps=profile.steps, seed=seed, log=work / f"peer-s{seed}"
+    )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     rows.append({"stack": "imitation AIRL + SB3 PPO", "seed": seed,
                  "agent_steps": int(model.num_timesteps),
@@ -264,7 +266,7 @@ def run_seed(profile: ReferenceProfile, peer: PeerConfig, seed: int, work: Path)
     return rows
 
 
-def markdown(rows: list[dict], profile: ReferenceProfile, peer: PeerConfig, versions) -> str:
+def markdown(rows: list[dict], profile: ReferenceProfile, versions) -> str:
     """The table (mean over seeds) and both stacks' settings."""
     lines = ["# Our AIRL beside imitation's, same budget", ""]
     lines += [
@@ -278,21 +280,25 @@ def markdown(rows: list[dict], profile: ReferenceProfile, peer: PeerConfig, vers
     for stack in dict.fromkeys(r["stack"] for r in rows):
         g = [r for r in rows if r["stack"] == stack]
 
-        def ms(key, fmt, g=g):
-            v = np.array([r[key] for r in g], dtype=float)
+        def ms(values, fmt):
+            v = np.array(values, dtype=float)
             return f"{v.mean():{fmt}} ({v.std():{fmt}})" if len(v) > 1 else f"{v.mean():{fmt}}"
 
-        per = np.array([r["cpu_seconds"] / r["agent_steps"] * 1e5 for r in g])
-        cpu = f"{per.mean():.0f} ({per.std():.0f})" if len(per) > 1 else f"{per.mean():.0f}"
+        cpu = ms([r["cpu_seconds"] / r["agent_steps"] * 1e5 for r in g], ".0f")
+        wall, success, collisions = (
+            ms([r[k] for r in g], fmt)
+            for k, fmt in (
+                ("wall_seconds", ".0f"), ("success_rate", ".2f"), ("collisions_per_episode", ".2f")
+            )
+        )  # fmt: skip
         lines.append(
-            f"| {stack} | {g[0]['agent_steps']} | {cpu} | {ms('wall_seconds', '.0f')} | "
-            f"{ms('success_rate', '.2f')} | {ms('collisions_per_episode', '.2f')} |"
+            f"| {stack} | {g[0]['agent_steps']} | {cpu} | {wall} | {success} | {collisions} |"
         )
     ours = with_steps(TRAIN_PROFILES[profile.train_profile], "airl", ENV, profile.steps).airl
     lines += ["", "## Settings", ""]
     lines += [f"- ours: `cbfirl.train --method airl --steps {profile.steps}`, profile "
               f"`{profile.train_profile}`: `{json.dumps(asdict(ours))}`"]  # fmt: skip
-    lines += [f"- imitation AIRL + SB3 PPO: `{json.dumps(asdict(peer))}`"]
+    lines += [f"- imitation AIRL + SB3 PPO: `{json.dumps(asdict(profile.peer))}`"]
     lines += [f"- versions: `{json.dumps(versions)}`", ""]
     return "\n".join(lines)
 
@@ -315,14 +321,13 @@ def _run(args) -> int:
     check_choice(args.profile, tuple(PROFILES), "profile")
     _peer_modules()
     profile = PROFILES[args.profile]
-    peer = profile.peer
     out = args.out if args.out is not None else ROOT / profile.out
     writable_folder(out, "--out")
     work = out / "runs" / "reference"
     rows = []
     t0 = time.perf_counter()
     for seed in range(1, profile.seeds + 1):
-        rows += run_seed(profile, peer, seed, work)
+        rows += run_seed(profile, seed, work)
         print(f"seed {seed}: " + "; ".join(
             f"{r['stack']} success {r['success_rate']:.2f}, collisions "
             f"{r['collisions_per_episode']:.2f}, {r['cpu_seconds']:.0f} CPU s" for r in rows[-2:]
@@ -332,10 +337,10 @@ def _run(args) -> int:
 
     versions = {"imitation": imitation.__version__, "torch": torch.__version__,
                 "stable_baselines3": stable_baselines3.__version__}  # fmt: skip
-    meta = {"profile": args.profile, "study": asdict(profile), "peer": asdict(peer),
+    meta = {"profile": args.profile, "study": asdict(profile), "peer": asdict(profile.peer),
             "versions": versions, "rows": rows, "wall_seconds": time.perf_counter() - t0,
             "cpus": os.cpu_count()}  # fmt: skip
-    text = markdown(rows, profile, peer, versions)
+    text = markdown(rows, profile, versions)
     write_text_atomic(out / "results/reference.json", json.dumps(meta, indent=1) + "\n")
     write_text_atomic(out / "results/reference.md", text)
     print(text)
