@@ -17,11 +17,11 @@ factor at their level). Every cell starts from each seed's AIRL run (the ablatio
 from the shared cache) and has its control beside it: the same stage at w = 0, so that
 its effect is told apart from that of training on (at w = 0 neither the loss nor the
 barrier acts, so the two cells that share a generator and a cloning level share one
-control). On the cars, ours and the authors' cell also run with the stage's training
+control). On racecar-8, ours and the authors' cell also run with the stage's training
 episodes drawn from the demonstrations' scenarios, the pool the paper's protocol evaluates
-on (:data:`POOLED`). Beside this paired design runs the paper's: ours and the authors'
-cell in every respect as fine-tunes of ONE AIRL checkpoint (the first seed's), one per
-seed, compared with the independent AIRL runs and no control. Every run is evaluated on
+on (:data:`POOLED`), and beside this paired design runs the paper's: ours and the
+authors' cell in every respect as fine-tunes of ONE AIRL checkpoint (the first seed's),
+one per seed, compared with the independent AIRL runs and no control. Every run is evaluated on
 the validation episodes (evaluation seed 1, where settings are chosen) and the reported
 ones (seed 0), by our protocol and by the paper's (:mod:`cbfirl.rollout`).
 
@@ -100,8 +100,10 @@ FINE_TUNED = ((0, 0, 0, 0), (1, 1, 1, 1, 1))
 """The cells of the paper's design: ours, and the authors' in every respect."""
 FRACTION_ENVS = ("racecar-8", "racecar-16")
 """The envs that run the whole half fraction; any other runs the decisive cells."""
-DESIGN_ENVS = ("racecar-8", "racecar-16")
-"""The envs that run the paper's design (fine-tunes of one AIRL checkpoint)."""
+DESIGN_ENVS = ("racecar-8",)
+"""The env that also runs the pooled cells and the paper's design (fine-tunes of one AIRL
+checkpoint). There they moved the estimates by a few points (``results/fidelity.md``); on
+the other envs they would add a third to the study's runs."""
 PAPER = {"racecar-8": -0.155, "racecar-16": -0.20, "drone-32": -0.49}
 """The paper's reductions of collisions per episode, CBFIRL against AIRL (its Table 1)."""
 DECISION = {"env": "racecar-8", "reduction": 0.15, "success": 0.05}
@@ -159,8 +161,10 @@ def cell_name(cell: tuple[int, ...]) -> str:
 
 
 def cells_of(env: str) -> tuple[tuple[int, ...], ...]:
-    """The cells an env runs: the half fraction and the pooled two, or the decisive two."""
-    return CELLS + POOLED if env in FRACTION_ENVS else DECISIVE
+    """The cells an env runs: the half fraction (and the pooled two), or the decisive two."""
+    if env not in FRACTION_ENVS:
+        return DECISIVE
+    return CELLS + POOLED if env in DESIGN_ENVS else CELLS
 
 
 def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tuple[list, list]:

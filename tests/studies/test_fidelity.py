@@ -84,12 +84,16 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
 
 def test_the_drone_runs_the_decisive_cells_and_the_paper_design_one_checkpoint():
     profile = fidelity.PROFILES["paper"]
-    nodes, rows = fidelity.build_nodes(profile, ["drone-32", "racecar-8"], [1, 2, 3])
-    drone = {cell for env, cell, role, *_ in rows if env == "drone-32" and role == "cbfirl"}
-    assert drone == set(fidelity.DECISIVE)
-    car = {cell for env, cell, role, *_ in rows if env == "racecar-8" and role == "cbfirl"}
-    assert car == set(CELLS) | set(fidelity.POOLED)
-    assert not any(env == "drone-32" and role == "finetune" for env, _, role, *_ in rows)
+    envs = ["drone-32", "racecar-8", "racecar-16"]
+    nodes, rows = fidelity.build_nodes(profile, envs, [1, 2, 3])
+    cells = {
+        e: {cell for env, cell, role, *_ in rows if env == e and role == "cbfirl"} for e in envs
+    }
+    assert cells["drone-32"] == set(fidelity.DECISIVE)
+    assert cells["racecar-8"] == set(CELLS) | set(fidelity.POOLED)
+    assert cells["racecar-16"] == set(CELLS)
+    tuned = {env for env, _, role, *_ in rows if role == "finetune"}
+    assert tuned == {"racecar-8"}
     tunes = [ev.deps[0] for env, _, role, *_, ev in rows if role == "finetune"]
     airl_1 = next(n for n in nodes if n.kind == "airl" and n.env == "racecar-8" and n.seed == 1)
     assert {t.seed for t in tunes} == {1, 2, 3}
