@@ -45,6 +45,9 @@ from cbfirl.nets import GaussianPolicy
 
 LOSSES = ("eq4", "authors")
 """The forms of the derivative loss."""
+AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
+"""The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form
+at w = 1000, over 32 random states of each update."""
 
 
 @dataclass(frozen=True)

@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cbfirl.cbf_loss import AUTHORS_LOSS
 from cbfirl.cli import Parser, UsageError, check_choice, writable_cache, writable_folder
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import key_content, write_text_atomic
@@ -126,7 +127,7 @@ def cell_stage(base, cell: tuple[int, ...], minibatch: int | None = None):
     loss, generator, cloning, _, pool = levels(cell)
     stage = base
     if loss:
-        stage = replace(stage, loss="authors", weight=1000.0, states=32)
+        stage = replace(stage, **AUTHORS_LOSS)
     if generator:
         stage = replace(stage, generator="trpo", trpo_steps=10)
         if not loss and minibatch is not None:

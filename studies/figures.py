@@ -36,7 +36,7 @@ HEATMAP_STEP = 20
 """Step of the evaluation episode at which the obstacles are frozen (they are moving)."""
 
 
-def _save(fig, folder: Path, name: str) -> None:
+def save_figure(fig, folder: Path, name: str) -> None:
     """The figure as ``name.pdf`` (no creation date, so reruns are identical) and ``.png``."""
     for ext in ("pdf", "png"):
         metadata = {"CreationDate": None} if ext == "pdf" else None
@@ -165,7 +165,7 @@ def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> Non
         r = rollout(e, e.system.nominal, x0, record=True)
         mesh = barrier_heatmap(ax, env, loaded[env], r.states[min(HEATMAP_STEP, e.horizon), 0])
         fig.colorbar(mesh, ax=ax, shrink=0.85, label="h(x)")
-    _save(fig, folder, "barrier_heatmap")
+    save_figure(fig, folder, "barrier_heatmap")
 
     fig, axes = plt.subplots(
         1, len(envs), figsize=(4 * len(envs), 4), squeeze=False, layout="constrained"
@@ -173,4 +173,4 @@ def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> Non
     for ax, env in zip(axes[0], envs, strict=True):
         contacts = {n.kind: results[n]["per_episode"]["contacts"] for n in shown if n.env == env}
         environment_panel(ax, env, runs[env], loaded[env], settings, pick_episode(contacts))
-    _save(fig, folder, "environments")
+    save_figure(fig, folder, "environments")

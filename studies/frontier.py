@@ -1,0 +1,474 @@
+r"""The safety-success frontier: each method's success against its collisions as its knob moves.
+
+Table 1 compares one operating point per method (CBFIRL at w = 1, the filter at
+alpha = 5), but a method with a safety knob buys safety with success. Each curve here is
+one method with its knob swept (:data:`CURVES`):
+
+- CBFIRL (equation 4) over w in {0, 0.3, 1, 3, 10, 30}: w = 0 is the ablation's control,
+  w = 1 its CBFIRL;
+- CBFIRL with the authors' loss (:data:`cbfirl.cbf_loss.AUTHORS_LOSS`: their form over 32
+  states; our stage otherwise: PPO, behaviour cloning, our barrier) over w in {10, 100, 1000};
+- AIRL + QP over alpha in {1, 2, 5, 10, 20}, and over the slack weight rho in
+  {10, 100, 1e3, 1e4} at alpha = 5 (Table 1's point: alpha = 5, rho = 1e3);
+- CBFIRL + QP, CBFIRL's policy (w = 1) behind the filter, over alpha.
+
+Every point is evaluated on the validation episodes (evaluation seed 1) and on the
+reported ones (seed 0), and gets 95% two-level bootstrap intervals (seeds, then episodes)
+on both axes. A method's operating point on an env is chosen on validation: the knob
+value with the fewest collisions per episode among those whose success is at least
+AIRL's - 0.02 (:data:`TOLERANCE`). It is reported on seed 0 beside AIRL + QP at Table 1's
+point, the safest method we had, to say whether some method is as safe at AIRL's success.
+Every run is the ablation's own node where the ablation has it (same keys), so a finished
+ablation is reused.
+
+    python -m studies.frontier --profile smoke     # racecar-8, 1 seed, tiny budgets
+    python -m studies.frontier                     # 3 envs, 5 seeds
+
+Outputs (under ``--out``): ``results/frontier.{csv,json,md}``,
+``paper/figures/frontier.{pdf,png}`` and ``paper/tables/frontier.tex``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
+from cbfirl.cli import Parser, UsageError, check_choice, writable_cache, writable_folder  # noqa: E402
+from cbfirl.envs import ENV_NAMES  # noqa: E402
+from cbfirl.io import key_content, write_text_atomic  # noqa: E402
+from studies.figures import save_figure  # noqa: E402
+from studies.grid import (  # noqa: E402
+    FILTERED,
+    METRICS,
+    ROOT,
+    TRAIN_PROFILES,
+    Node,
+    StudyProfile,
+    choose,
+    connect,
+    interruptible,
+    parse_seeds,
+    run_study,
+    study_cache,
+)
+from studies.report import ENV_LABELS, bootstrap_interval, provenance  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Curve:
+    """One method with its safety knob: the runs of one line of the frontier."""
+
+    name: str
+    """Identifier in the results (``cbfirl-authors``)."""
+    label: str
+    """How tables and the figure name it."""
+    method: str
+    """The ablation's method: ``cbfirl``, ``airl+qp`` or ``cbfirl+qp``."""
+    knob: str
+    """The swept field: of ``CBFIRLConfig`` (CBFIRL) or ``FilterConfig`` (the filters)."""
+    values: tuple[float, ...]
+    """The knob's values, in the order the curve joins them."""
+    stage: dict = field(default_factory=dict)
+    """Changes of the CBFIRL stage beyond the knob (the authors' loss)."""
+
+
+CURVES = (
+    Curve("cbfirl", "CBFIRL", "cbfirl", "weight", (0.0, 0.3, 1.0, 3.0, 10.0, 30.0)),
+    Curve("cbfirl-authors", "CBFIRL, authors' loss", "cbfirl", "weight", (10.0, 100.0, 1000.0),
+          stage={k: v for k, v in AUTHORS_LOSS.items() if k != "weight"}),
+    Curve("airl+qp", "AIRL+QP", "airl+qp", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
+    Curve("airl+qp-slack", "AIRL+QP, slack weight", "airl+qp", "slack_weight",
+          (10.0, 100.0, 1e3, 1e4)),
+    Curve("cbfirl+qp", "CBFIRL+QP", "cbfirl+qp", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
+)  # fmt: skip
+"""The frontier's curves."""
+SYMBOLS = {"weight": "w", "alpha": "alpha", "slack_weight": "rho"}
+"""How a knob is written in tables."""
+AIRL = "airl"
+"""The reference point: AIRL, no knob."""
+TABLE_1 = ("airl+qp", 5.0)
+"""AIRL + QP at Table 1's point (the filter's default alpha and slack weight)."""
+TOLERANCE = 0.02
+"""A method's operating point keeps success at least AIRL's minus this (issue 13)."""
+VALIDATION, REPORTED = 1, 0
+"""Evaluation seeds: operating points are chosen on 1, the tables report 0."""
+PROFILES = {
+    "paper": StudyProfile(seeds=5, out="."),
+    "smoke": StudyProfile(
+        train_profile="smoke", seeds=1, episodes=20, bootstrap=200, out="runs/frontier-smoke"
+    ),
+}
+ENVS = {"paper": ENV_NAMES, "smoke": ("racecar-8",)}
+"""The envs of each profile (the smoke profile's one env keeps it under two minutes)."""
+
+
+def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tuple[list, list]:
+    """The study's nodes, and its points as rows (env, curve, value, seed, eval seed, node).
+
+    A training run's own evaluation is its reported point (the ablation's runs evaluate on
+    seed 0); an ``evaluation`` node gives its validation point. A filtered point is its
+    own node per evaluation seed.
+    """
+    train = TRAIN_PROFILES[profile.train_profile]
+    base = {"train_profile": profile.train_profile}
+    evaluation = {**base, "episodes": profile.episodes, "eval_seed": REPORTED}
+    validation = {**base, "protocol": "ours", "episodes": profile.episodes}
+    validation["eval_seed"] = VALIDATION
+    nodes, rows = [], []
+    for env in envs:
+        data = Node("data", env, config={**base, "data_episodes": train.data_episodes})
+        barrier = Node(
+            "barrier", env, config={**base, "barrier": key_content(train.barrier)}, deps=(data,)
+        )
+        nodes += [data, barrier]
+        for seed in seeds:
+            airl = Node("airl", env, seed, config={**evaluation, "airl": key_content(train.airl)},
+                        deps=(data,))  # fmt: skip
+            runs = [(AIRL, math.nan, airl)]  # (curve, value, training run)
+            for curve in CURVES:
+                for value in curve.values:
+                    if curve.method == "cbfirl":
+                        stage = {**curve.stage, curve.knob: value}
+                        runs.append(
+                            (curve.name, value, _stage(train, evaluation, stage, airl, barrier))
+                        )
+                        continue
+                    policy = airl
+                    if FILTERED[curve.method] != "airl":
+                        policy = _stage(train, evaluation, {}, airl, barrier)
+                    nodes.append(policy)
+                    config = key_content(replace(profile.filter, **{curve.knob: value}))
+                    for eval_seed in (VALIDATION, REPORTED):
+                        cfg = {**evaluation, "eval_seed": eval_seed, "filter": config}
+                        node = Node(curve.method, env, seed, config={**cfg, "metrics": METRICS},
+                                    deps=(policy, barrier))  # fmt: skip
+                        nodes.append(node)
+                        rows.append((env, curve.name, value, seed, eval_seed, node))
+            for curve, value, run in runs:
+                check = Node("evaluation", env, seed, config=validation, deps=(run,))
+                nodes += [run, check]
+                rows += [(env, curve, value, seed, REPORTED, run)]
+                rows += [(env, curve, value, seed, VALIDATION, check)]
+    return list(dict.fromkeys(nodes)), rows  # each node once (Node equality is by key)
+
+
+def _stage(train, evaluation: dict, changes: dict, airl: Node, barrier: Node) -> Node:
+    """The CBFIRL stage with ``changes`` on an AIRL run, named as the ablation names it."""
+    stage = replace(train.cbfirl, **changes)
+    kind = "cbfirl-w0" if stage.weight == 0 else "cbfirl"
+    cfg = {**evaluation, "cbfirl": key_content(stage)}
+    return Node(kind, airl.env, airl.seed, config=cfg, deps=(airl, barrier))
+
+
+def frame(rows, results) -> pd.DataFrame:
+    """One row per point and seed: env, curve, knob value, seed, eval seed, metrics."""
+    return pd.DataFrame(
+        [
+            {"env": env, "curve": curve, "value": value, "seed": seed, "eval_seed": eval_seed,
+             "success_rate": results[node]["success_rate"],
+             "collisions_per_episode": results[node]["collisions_per_episode"]}
+            for env, curve, value, seed, eval_seed, node in rows
+        ]
+    )  # fmt: skip
+
+
+def points(rows, results, resamples: int) -> pd.DataFrame:
+    """Each point's means over seeds with 95% two-level bootstrap intervals on both axes."""
+    groups: dict[tuple, list] = {}
+    for env, curve, value, _, eval_seed, node in rows:
+        groups.setdefault((env, curve, value, eval_seed), []).append(results[node]["per_episode"])
+    out = []
+    for (env, curve, value, eval_seed), episodes in groups.items():
+        success = np.array([e["success"] for e in episodes], dtype=float)
+        contacts = np.array([e["contacts"] for e in episodes], dtype=float)
+        s_lo, s_hi = bootstrap_interval(success, resamples)
+        c_lo, c_hi = bootstrap_interval(contacts, resamples)
+        out.append({
+            "env": env, "curve": curve, "value": value, "eval_seed": eval_seed,
+            "seeds": len(episodes), "success_rate": success.mean(), "success_lo": s_lo,
+            "success_hi": s_hi, "collisions_per_episode": contacts.mean(),
+            "collisions_lo": c_lo, "collisions_hi": c_hi,
+        })  # fmt: skip
+    order = {name: i for i, name in enumerate([AIRL, *(c.name for c in CURVES)])}
+    return (
+        pd.DataFrame(out)
+        .sort_values(["env", "curve"], key=lambda c: c.map(order) if c.name == "curve" else c,
+                     kind="stable")
+        .reset_index(drop=True)
+    )  # fmt: skip
+
+
+def operating_points(pts: pd.DataFrame) -> pd.DataFrame:
+    """Each method's chosen point per env (validation), and how it reports (seed 0).
+
+    ``value`` is NaN where no knob value keeps success within :data:`TOLERANCE` of AIRL's
+    on validation. ``as_safe_as_table_1``: reported collisions at most AIRL + QP's at
+    Table 1's point, with success at least AIRL's - :data:`TOLERANCE`.
+    """
+    out = []
+    for env in dict.fromkeys(pts.env):
+        p = pts[pts.env == env]
+        airl_val, airl_rep = (p[(p.curve == AIRL) & (p.eval_seed == s)].iloc[0]
+                              for s in (VALIDATION, REPORTED))  # fmt: skip
+        p = p[p.curve != AIRL]
+        val, rep = (
+            p[p.eval_seed == s].set_index(["curve", "value"]) for s in (VALIDATION, REPORTED)
+        )
+        table_1 = rep.loc[TABLE_1] if TABLE_1 in rep.index else None
+        for curve in CURVES:
+            if curve.name not in val.index.get_level_values(0):
+                continue
+            v = val.loc[curve.name]
+            kept = v[v.success_rate >= airl_val.success_rate - TOLERANCE]
+            row = {"env": env, "curve": curve.name, "value": math.nan,
+                   "airl_success": airl_rep.success_rate,
+                   "airl_collisions": airl_rep.collisions_per_episode}  # fmt: skip
+            if table_1 is not None:
+                row["table_1_collisions"] = table_1.collisions_per_episode
+                row["table_1_success"] = table_1.success_rate
+            if len(kept):
+                # the fewest collisions; a tie goes to the first value, the mildest knob
+                value = kept.collisions_per_episode.idxmin()
+                chosen = rep.loc[(curve.name, value)]
+                row |= {"value": value, **chosen[list(POINT_COLUMNS)].to_dict()}
+                row["as_safe_as_table_1"] = bool(
+                    table_1 is not None
+                    and chosen.collisions_per_episode <= table_1.collisions_per_episode
+                    and chosen.success_rate >= airl_rep.success_rate - TOLERANCE
+                )
+            out.append(row)
+    return pd.DataFrame(out).reindex(columns=OPERATING_COLUMNS)
+
+
+POINT_COLUMNS = (
+    "success_rate", "success_lo", "success_hi", "collisions_per_episode", "collisions_lo",
+    "collisions_hi",
+)  # fmt: skip
+OPERATING_COLUMNS = (
+    "env", "curve", "value", *POINT_COLUMNS, "as_safe_as_table_1", "airl_success",
+    "airl_collisions", "table_1_success", "table_1_collisions",
+)  # fmt: skip
+
+
+def _knob(curve: str, value: float) -> str:
+    spec = next(c for c in CURVES if c.name == curve)
+    return f"{SYMBOLS[spec.knob]} = {value:g}"
+
+
+def _label(curve: str) -> str:
+    return "AIRL" if curve == AIRL else next(c.label for c in CURVES if c.name == curve)
+
+
+def _interval(mean: float, lo: float, hi: float, digits: int = 2) -> str:
+    return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
+    """The operating points and every point of every curve (reported episodes)."""
+    lines = ["# The safety-success frontier", ""]
+    lines += [
+        f"Each method's operating point, chosen on the validation episodes (evaluation seed "
+        f"{VALIDATION}): the knob value with the fewest collisions per episode among those whose "
+        f"success is at least AIRL's - {TOLERANCE}; reported on seed {REPORTED} with 95% "
+        "bootstrap intervals (seeds, then episodes). *As safe as Table 1's AIRL+QP*: its "
+        "collisions at most AIRL+QP's at alpha = 5, at success at least AIRL's - "
+        f"{TOLERANCE}.",
+        "",
+    ]
+    lines += [
+        "| env | method | chosen | success | collisions / episode | as safe as Table 1's AIRL+QP |"
+    ]
+    lines += ["| --- | --- | --- | --- | --- | --- |"]
+    for r in ops.itertuples():
+        if math.isnan(r.value):
+            lines.append(f"| {r.env} | {_label(r.curve)} | none keeps AIRL's success | | | |")
+            continue
+        lines.append(
+            f"| {r.env} | {_label(r.curve)} | {_knob(r.curve, r.value)} | "
+            f"{_interval(r.success_rate, r.success_lo, r.success_hi)} | "
+            f"{_interval(r.collisions_per_episode, r.collisions_lo, r.collisions_hi)} | "
+            f"{'yes' if r.as_safe_as_table_1 else 'no'} |"
+        )
+    lines.append("")
+    for env in dict.fromkeys(ops.env):
+        r = ops[ops.env == env].iloc[0]
+        lines.append(
+            f"{env}: AIRL {r.airl_success:.2f} success, {r.airl_collisions:.2f} collisions per "
+            f"episode; AIRL+QP at Table 1's point {r.table_1_success:.2f} and "
+            f"{r.table_1_collisions:.2f}."
+        )
+    lines.append("")
+    for env, p in pts[pts.eval_seed == REPORTED].groupby("env", sort=False):
+        lines += [f"## {env}: every point (reported episodes)", ""]
+        lines += ["| method | knob | success | collisions / episode |", "| --- | --- | --- | --- |"]
+        for r in p.itertuples():
+            knob = "" if r.curve == AIRL else _knob(r.curve, r.value)
+            lines.append(
+                f"| {_label(r.curve)} | {knob} | "
+                f"{_interval(r.success_rate, r.success_lo, r.success_hi)} | "
+                f"{_interval(r.collisions_per_episode, r.collisions_lo, r.collisions_hi)} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def latex(ops: pd.DataFrame, episodes: int, seeds: int) -> str:
+    """A booktabs table of every method's operating point per env."""
+    rows = []
+    for env in dict.fromkeys(ops.env):
+        first = ops[ops.env == env].iloc[0]
+        rows.append(
+            f"\\midrule\n\\multicolumn{{5}}{{l}}{{{ENV_LABELS.get(env, env)}: AIRL "
+            f"{first.airl_success:.2f} success, {first.airl_collisions:.2f} collisions; "
+            f"AIRL+QP at $\\alpha = 5$: {first.table_1_success:.2f}, "
+            f"{first.table_1_collisions:.2f}}} \\\\"
+        )
+        for r in ops[ops.env == env].itertuples():
+            if math.isnan(r.value):
+                rows.append(f"{_label(r.curve)} & none & & & \\\\")
+                continue
+            knob = _knob(r.curve, r.value).replace("alpha", "\\alpha").replace("rho", "\\rho")
+            rows.append(
+                f"{_label(r.curve)} & ${knob}$ & "
+                f"{_interval(r.success_rate, r.success_lo, r.success_hi)} & "
+                f"{_interval(r.collisions_per_episode, r.collisions_lo, r.collisions_hi)} & "
+                f"{'yes' if r.as_safe_as_table_1 else 'no'} \\\\"
+            )
+    body = "\n".join(rows)
+    return (
+        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
+        "\\begin{tabular}{lllll}\n\\toprule\n"
+        "method & chosen & success & collisions / episode & as safe as AIRL+QP \\\\\n"
+        f"{body}\n\\bottomrule\n\\end{{tabular}}}}\n"
+        f"\\caption{{Each method's operating point: the knob value with the fewest collisions "
+        f"per episode at success at least AIRL's $-\\,{TOLERANCE}$, chosen on validation "
+        f"episodes and reported on {episodes} others per seed ({seeds} seeds; 95\\% bootstrap "
+        "intervals). Last column: collisions at most those of AIRL+QP at Table~1's point, "
+        "at that success.}\n\\label{tab:frontier}\n\\end{table}\n"
+    )
+
+
+def figure(pts: pd.DataFrame, folder: Path) -> None:
+    """Success (x) against collisions per episode (y), a panel per env, a curve per method."""
+    rep = pts[pts.eval_seed == REPORTED]
+    envs = list(dict.fromkeys(rep.env))
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.8), squeeze=False)
+    colours = dict(zip([c.name for c in CURVES], plt.get_cmap("tab10").colors, strict=False))
+    for ax, env in zip(axes[0], envs, strict=True):
+        p = rep[rep.env == env]
+        airl = p[p.curve == AIRL].iloc[0]
+        ax.axvline(airl.success_rate - TOLERANCE, color="0.6", ls="--", lw=0.8)
+        for curve in CURVES:
+            c = p[p.curve == curve.name]
+            if not len(c):
+                continue
+            c = c.set_index("value").loc[list(curve.values)].reset_index()
+            ax.errorbar(
+                c.success_rate, c.collisions_per_episode,
+                xerr=[c.success_rate - c.success_lo, c.success_hi - c.success_rate],
+                yerr=[c.collisions_per_episode - c.collisions_lo,
+                      c.collisions_hi - c.collisions_per_episode],
+                marker="o", ms=3.5, lw=1.2, elinewidth=0.6, capsize=1.5,
+                color=colours[curve.name], label=curve.label,
+            )  # fmt: skip
+            for r in c.itertuples():
+                ax.annotate(f"{r.value:g}", (r.success_rate, r.collisions_per_episode),
+                            fontsize=5.5, xytext=(2, 2), textcoords="offset points")  # fmt: skip
+        ax.plot(airl.success_rate, airl.collisions_per_episode, "k*", ms=9, label="AIRL")
+        ax.set_title(ENV_LABELS.get(env, env), fontsize=10)
+        ax.set_xlabel("success rate")
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("collisions per episode")
+    axes[0][-1].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    save_figure(fig, folder, "frontier")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = Parser(
+        prog="python -m studies.frontier",
+        description="Sweep each method's safety knob (CBFIRL's w, with our loss and the "
+        "authors'; the QP filter's alpha and slack weight, behind AIRL and CBFIRL), evaluate "
+        "every point on validation and reported episodes, choose each method's operating "
+        "point at AIRL's success on validation and report it (results/frontier.*, "
+        "paper/figures/frontier.*, paper/tables/frontier.tex). Runs are cached with the "
+        "ablation's and reused from it.",
+    )
+    parser.add_argument("--profile", default="paper", help="paper (default, 5 seeds) or smoke")
+    parser.add_argument(
+        "--envs",
+        default=None,
+        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default: all for paper, "
+        "racecar-8 for smoke)",
+    )
+    parser.add_argument(
+        "--seeds", default=None, help="N for seeds 1..N, or a list (default: the profile's)"
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=os.cpu_count() or 1,
+        help="parallel worker processes, one torch thread each (default: the CPU count)",
+    )  # fmt: skip
+    parser.add_argument("--scheduler", default=None, help="a dask.distributed scheduler address")
+    parser.add_argument(
+        "--out", type=Path, default=None,
+        help="folder for results/ and paper/ (default: the repository root for paper, "
+        "runs/frontier-smoke for smoke)",
+    )  # fmt: skip
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    return interruptible(lambda: _run(args))
+
+
+def _run(args) -> int:
+    check_choice(args.profile, tuple(PROFILES), "profile")
+    profile = PROFILES[args.profile]
+    envs = choose(args.envs, ENV_NAMES, "env") if args.envs else list(ENVS[args.profile])
+    seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, profile.seeds + 1))
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+    out = args.out if args.out is not None else ROOT / profile.out
+    client = connect(args.scheduler) if args.scheduler else None
+    writable_folder(out, "--out")
+    writable_cache()
+    nodes, rows = build_nodes(profile, envs, seeds)
+    t0 = time.perf_counter()
+    results, ran = run_study(
+        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet,
+        desc="frontier",
+    )  # fmt: skip
+    df = frame(rows, results)
+    pts = points(rows, results, profile.bootstrap)
+    ops = operating_points(pts)
+    meta = provenance(profile, args.profile, nodes, results, time.perf_counter() - t0, len(ran))
+    meta["envs"], meta["seeds"] = envs, seeds
+    meta["curves"] = [
+        {"name": c.name, "method": c.method, "knob": c.knob, "values": c.values, "stage": c.stage}
+        for c in CURVES
+    ]
+    meta["operating_points"] = json.loads(ops.to_json(orient="records"))
+    write_text_atomic(out / "results/frontier.csv", df.to_csv(index=False, float_format="%.6g"))
+    write_text_atomic(out / "results/frontier.json", json.dumps(meta, indent=1) + "\n")
+    write_text_atomic(out / "results/frontier.md", markdown(pts, ops) + "\n")
+    write_text_atomic(out / "paper/tables/frontier.tex", latex(ops, profile.episodes, len(seeds)))
+    figure(pts, out / "paper" / "figures")
+    print(markdown(pts, ops))
+    print(f"{len(nodes)} nodes ({len(ran)} run now) -> {out / 'results'}, {out / 'paper'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

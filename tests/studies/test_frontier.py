@@ -1,0 +1,102 @@
+import math
+
+import pandas as pd
+import pytest
+
+from studies import frontier, grid
+from studies.frontier import AIRL, REPORTED, VALIDATION
+
+
+def test_the_ablations_points_are_its_own_runs():
+    nodes, rows = frontier.build_nodes(frontier.PROFILES["paper"], ["racecar-8"], [1])
+    ablation = {
+        n.kind: n.key
+        for n in grid.build_grid(grid.PROFILES["paper"], ["racecar-8"], list(grid.METHODS), [1])
+    }
+    reported = {(curve, value): node for _, curve, value, _, s, node in rows if s == REPORTED}
+    assert reported[(AIRL, next(v for c, v in reported if c == AIRL))].key == ablation["airl"]
+    assert reported[("cbfirl", 0.0)].key == ablation["cbfirl-w0"]
+    assert reported[("cbfirl", 1.0)].key == ablation["cbfirl"]
+    assert reported[frontier.TABLE_1].key == ablation["airl+qp"]
+    assert reported[("airl+qp-slack", 1e3)].key == ablation["airl+qp"]
+    assert reported[("cbfirl+qp", 5.0)].key == ablation["cbfirl+qp"]
+    # every point has a validation evaluation of its own, on other episodes
+    validation = [node for *_, s, node in rows if s == VALIDATION]
+    assert len(validation) == len(reported)
+    assert all(n.config["eval_seed"] == VALIDATION for n in validation)
+
+
+def test_the_authors_curve_runs_their_loss_at_each_weight():
+    nodes, rows = frontier.build_nodes(frontier.PROFILES["paper"], ["racecar-8"], [1])
+    runs = [node for _, curve, _, _, s, node in rows if curve == "cbfirl-authors" and s == REPORTED]
+    stages = [n.config["cbfirl"] for n in runs]
+    assert [s["weight"] for s in stages] == [10.0, 100.0, 1000.0]
+    assert all(s["loss"] == "authors" and s["states"] == 32 for s in stages)
+    assert all("generator" not in s and "bc_coef" not in s for s in stages)  # our stage
+
+
+def _points(curve_points, airl=(0.90, 1.0)):
+    """A points frame: (curve, value) -> (validation success, collisions, reported ...)."""
+    rows = []
+    for (curve, value), (vs, vc, rs, rc) in {
+        (AIRL, math.nan): (*airl, *airl),
+        **curve_points,
+    }.items():
+        for seed, (s, c) in ((VALIDATION, (vs, vc)), (REPORTED, (rs, rc))):
+            rows.append({"env": "e", "curve": curve, "value": value, "eval_seed": seed,
+                         "seeds": 2, "success_rate": s, "success_lo": s - 0.01,
+                         "success_hi": s + 0.01, "collisions_per_episode": c,
+                         "collisions_lo": c - 0.1, "collisions_hi": c + 0.1})  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_the_operating_point_is_the_safest_that_keeps_airls_success_on_validation():
+    pts = _points({
+        # validation success, collisions; reported success, collisions
+        ("airl+qp", 1.0): (0.70, 0.1, 0.72, 0.1),   # too much success lost
+        ("airl+qp", 5.0): (0.80, 0.3, 0.80, 0.3),   # Table 1's point
+        ("airl+qp", 20.0): (0.89, 0.6, 0.85, 0.6),  # kept on validation, reported lower
+        ("cbfirl", 0.0): (0.90, 1.0, 0.90, 1.0),
+        ("cbfirl", 3.0): (0.88, 0.3, 0.89, 0.25),   # as safe as Table 1's, at AIRL's success
+        ("cbfirl", 10.0): (0.87, 0.2, 0.87, 0.2),   # safer, but 0.03 of success lost
+        ("cbfirl+qp", 5.0): (0.50, 0.1, 0.50, 0.1),
+    })  # fmt: skip
+    ops = frontier.operating_points(pts).set_index("curve")
+    assert ops.loc["cbfirl", "value"] == 3.0
+    assert ops.loc["cbfirl", "collisions_per_episode"] == pytest.approx(0.25)  # reported
+    assert bool(ops.loc["cbfirl", "as_safe_as_table_1"])
+    # chosen on validation: the reported success below AIRL's - 0.02 does not unchoose it
+    assert ops.loc["airl+qp", "value"] == 20.0
+    assert not bool(ops.loc["airl+qp", "as_safe_as_table_1"])
+    assert math.isnan(ops.loc["cbfirl+qp", "value"])  # no value keeps AIRL's success
+    assert ops.loc["cbfirl", "table_1_collisions"] == pytest.approx(0.3)
+
+
+def test_the_frontier_table_compiles_with_pdflatex(pdflatex):
+    pts = _points({("airl+qp", 5.0): (0.8, 0.3, 0.8, 0.3), ("cbfirl", 1.0): (0.9, 0.9, 0.9, 0.9),
+                   ("cbfirl-authors", 1000.0): (0.1, 0.1, 0.1, 0.1)})  # fmt: skip
+    ops = frontier.operating_points(pts)
+    log = pdflatex(frontier=frontier.latex(ops, episodes=100, seeds=2))
+    assert "Overfull" not in log
+
+
+@pytest.mark.slow
+def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    args = ["--profile", "smoke", "--quiet", "--jobs", "1"]
+    assert frontier.main([*args, "--out", str(tmp_path / "a")]) == 0
+    outputs = (
+        "results/frontier.csv", "results/frontier.md", "paper/tables/frontier.tex",
+        "paper/figures/frontier.pdf", "paper/figures/frontier.png",
+    )  # fmt: skip
+    first = {f: (tmp_path / "a" / f).read_bytes() for f in outputs}
+    csv = pd.read_csv(tmp_path / "a/results/frontier.csv")
+    assert set(csv.curve) == {AIRL, *(c.name for c in frontier.CURVES)}
+    assert set(csv.eval_seed) == {VALIDATION, REPORTED}
+
+    def must_not_run(node, cache, inputs):
+        raise AssertionError(f"{node.name} ran again")
+
+    monkeypatch.setattr(grid, "execute", must_not_run)
+    assert frontier.main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
