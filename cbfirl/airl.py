@@ -224,10 +224,15 @@ def collect(
     policy: GaussianPolicy,
     gen: torch.Generator,
     scenarios: torch.Tensor | None = None,
+    executed: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
 ) -> dict:
     """One batch of full episodes with the stochastic policy, as [T, B, ...] tensors.
 
     ``scenarios`` [E, nx]: the episodes start from these, drawn with replacement.
+    ``executed(x, a)``: the input the env executes for the policy's action ``a`` at full
+    state ``x`` (a safety filter in the loop, part of the environment the policy learns
+    in); the batch keeps the policy's own actions, whose log-probabilities PPO and the
+    discriminator use.
     """
     if scenarios is None:
         x0 = sample_episodes(env.system, env.setting, env.num_envs, gen)
@@ -241,7 +246,8 @@ def collect(
     for _ in range(env.horizon):
         action, log_pi = policy.sample(obs)
         out["states"].append(env.state)
-        next_obs, _, _, _, info = env.step(action)
+        u = action if executed is None else executed(env.state, action)
+        next_obs, _, _, _, info = env.step(u)
         for k, v in zip(keys[:4], (obs, action, log_pi, next_obs), strict=True):
             out[k].append(v)
         success |= info["success"]
@@ -468,10 +474,14 @@ def iterate(
     config: AIRLConfig,
     gen: torch.Generator,
     policy_regularizer: Callable[[dict], torch.Tensor] | None = None,
+    executed: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
 ) -> dict:
-    """One AIRL iteration: collect, update D, reward, GAE, PPO. Returns its metrics."""
+    """One AIRL iteration: collect, update D, reward, GAE, PPO. Returns its metrics.
+
+    ``executed``: a filter between the policy and the env (:func:`collect`).
+    """
     pool = data.scenarios if config.scenarios == "demonstrations" else None
-    batch = collect(env, agent.policy, gen, pool)
+    batch = collect(env, agent.policy, gen, pool, executed)
     agent.replay = [
         *agent.replay,
         {k: batch[k].flatten(0, 1) for k in ("obs", "actions", "next_obs")},

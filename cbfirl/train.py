@@ -1,12 +1,18 @@
-r"""Train AIRL or CBFIRL on one env and seed, with checkpoints, metrics and resumption.
+r"""Train AIRL, CBFIRL or qp-loop on one env and seed, with checkpoints, metrics, resumption.
 
     python -m cbfirl.train --method airl --env racecar-8 --seed 1 --out runs/airl-r8-s1
     python -m cbfirl.train --method cbfirl --env racecar-8 --seed 1 --out runs/cbfirl-r8-s1 \\
         --airl runs/airl-r8-s1 --cbfirl.weight 3
+    python -m cbfirl.train --method qp-loop --env racecar-8 --seed 1 --out runs/loop-r8-s1 \\
+        --airl runs/airl-r8-s1 --filter.alpha 5
 
 CBFIRL starts from an AIRL checkpoint (``--airl``; without it, AIRL is trained first into
-``OUT/airl``) and trains the barrier on the env's cached state sets. Every field of the
-training configs is a flag (``--airl.bc-coef``, ``--cbfirl.alpha``, ``--barrier.steps``,
+``OUT/airl``) and trains the barrier on the env's cached state sets. ``qp-loop`` is the
+same stage without the derivative loss and with the QP safety filter in the loop: every
+training rollout's inputs pass through the filter on the barrier (``--filter.*``), part
+of the environment the policy learns in, so that it may learn to plan around what the
+filter blocks; its metrics rows add the filter's mean intervention |u - a|. Every field
+of the training configs is a flag (``--airl.bc-coef``, ``--cbfirl.alpha``, ``--barrier.steps``,
 ...; ``--help`` lists them), over the values of ``--profile``. Every iteration appends a
 row to ``OUT/metrics.jsonl`` (and to TensorBoard event files in OUT when tensorboard is
 installed), with the stage's agent-steps so far and the run's wall and CPU seconds so far
@@ -60,8 +66,11 @@ from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
 from cbfirl.io import CheckpointError, write_text_atomic
 from cbfirl.policies import observing
 from cbfirl.rollout import evaluate_episodes
+from solvers.qp_filter import FilterConfig, SafetyFilter
 
-METHODS = ("airl", "cbfirl")
+METHODS = ("airl", "cbfirl", "qp-loop")
+STAGES = ("cbfirl", "qp-loop")
+"""The methods that go on from an AIRL run, for the CBFIRL stage's iterations."""
 TRAIN_SEED_OFFSET = 10_000
 """Training episodes are drawn from seed + this, so they never repeat evaluation seeds."""
 
@@ -76,6 +85,8 @@ class TrainProfile:
     """The CBFIRL stage."""
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
     """The barrier a CBFIRL run trains when it is given none."""
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    """The QP filter in the loop of a ``qp-loop`` run (Table 1's filter)."""
     data_episodes: int = DataConfig.episodes
     """Expert demonstration episodes (the demonstrations and the barrier's state sets)."""
 
@@ -124,7 +135,7 @@ class Run:
 
     def record(self) -> dict:
         """What the checkpoint and the evaluation record of the run."""
-        return {
+        record = {
             "method": self.method,
             "env": self.env,
             "seed": self.seed,
@@ -133,6 +144,9 @@ class Run:
             "cbfirl": asdict(self.config.cbfirl),
             "barrier": asdict(self.config.barrier),
         }
+        if self.method == "qp-loop":  # the other methods' records, and bytes, unchanged
+            record["filter"] = asdict(self.config.filter)
+        return record
 
 
 @dataclass
@@ -194,8 +208,8 @@ def train(run: Run, *, resume: bool = False, progress: bool = False, every: int 
 def _start(t: _Training, progress: bool) -> int:
     """Start a fresh run; returns its first stage iteration, 0.
 
-    AIRL starts with its behaviour-cloning warm start, CBFIRL from its AIRL run, with
-    its barrier.
+    AIRL starts with its behaviour-cloning warm start, a stage (CBFIRL, qp-loop) from its
+    AIRL run, with its barrier.
     """
     run = t.run
     (run.out / "metrics.jsonl").write_text("")
@@ -221,7 +235,7 @@ def _resume(t: _Training, path: Path) -> int:
         raise UsageError(f"{path} belongs to another run; use another --out")
     # the barrier is built before the random states are restored: its initialisation
     # draws from the torch generator, which must continue exactly where the run stopped
-    if run.method == "cbfirl":
+    if run.method in STAGES:
         t.barrier = run_barrier(ckpt, run.config.barrier.hidden)
     restore_agent(t.agent, ckpt)
     t.clock.resume(run.out / "clock.json")
@@ -251,18 +265,23 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     # keep only the rows the checkpoint covers, so a resumed run repeats none
     rows = metrics.read_text().splitlines() if metrics.exists() else []
     metrics.write_text("".join(r + "\n" for r in rows[:start]))
-    total = run.config.airl.iterations if run.method == "airl" else run.config.cbfirl.iterations
-    term, config = None, run.config.airl
+    total = getattr(run.config, stage_config(run.method)).iterations
+    term, config, loop = None, run.config.airl, None
+    if run.method in STAGES:
+        config = run.config.cbfirl.stage_airl(config)  # the stage's generator and cloning
     if run.method == "cbfirl":
         term = regularizer(t.barrier, t.env, t.agent.policy, run.config.cbfirl)
-        config = run.config.cbfirl.stage_airl(config)  # the stage's generator and cloning
+    if run.method == "qp-loop":
+        loop = _LoopFilter(SafetyFilter.from_config(t.env.system, t.barrier, run.config.filter))
     t0 = time.perf_counter()
     bar = tqdm(
         total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", disable=not progress
     )
     board = _tensorboard(run.out)
     for i in range(start + 1, total + 1):
-        m = airl.iterate(t.agent, t.env, t.data, config, t.gen, term)
+        m = airl.iterate(t.agent, t.env, t.data, config, t.gen, term, loop)
+        if loop is not None:
+            m["loop_intervention"] = loop.mean_intervention()
         m["stage_iteration"] = i
         m["agent_steps"] = i * t.env.num_envs * t.env.horizon
         m |= t.clock.elapsed()
@@ -304,7 +323,7 @@ def _evaluate(t: _Training, seconds: float) -> dict:
         run.env, lambda e: observing(policy, e), episodes=run.eval_episodes, seed=run.eval_seed
     )
     result = {**run.record(), **asdict(m), "train_seconds": seconds, "eval_seed": run.eval_seed}
-    total = run.config.airl.iterations if run.method == "airl" else run.config.cbfirl.iterations
+    total = getattr(run.config, stage_config(run.method)).iterations
     result["agent_steps"] = total * t.env.num_envs * t.env.horizon
     result |= t.clock.elapsed()  # the whole run: warm start, iterations and this evaluation
     result["per_episode"] = outcomes.per_episode()
@@ -313,6 +332,24 @@ def _evaluate(t: _Training, seconds: float) -> dict:
         result["barrier_heldout"] = heldout
     write_text_atomic(run.out / "eval.json", json.dumps(result, indent=1) + "\n")
     return result
+
+
+class _LoopFilter:
+    """The filter between a ``qp-loop`` run's policy and its env: (x, a) -> u."""
+
+    def __init__(self, safety_filter: SafetyFilter) -> None:
+        self.filter, self.interventions = safety_filter, []
+
+    def __call__(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        u, info = self.filter(x, action)
+        self.interventions.append(float(info["intervention"].mean()))
+        return u
+
+    def mean_intervention(self) -> float:
+        """Mean |u - a| over the steps since the last call."""
+        mean = sum(self.interventions) / max(len(self.interventions), 1)
+        self.interventions = []
+        return mean
 
 
 def _tensorboard(out: Path):
@@ -328,7 +365,8 @@ def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     parser = Parser(
         prog="python -m cbfirl.train",
-        description="Train AIRL, or CBFIRL from an AIRL run, on one env and seed. Every "
+        description="Train AIRL, or from an AIRL run CBFIRL or qp-loop (AIRL trained on "
+        "with the QP filter in the loop), on one env and seed. Every "
         "field of the training configs is a flag; each overrides the value of --profile.",
     )
     parser.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}")
@@ -350,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
         "--airl",
         type=Path,
         default=None,
-        help="cbfirl only: the AIRL run (folder or checkpoint) to start from",
+        help="cbfirl and qp-loop: the AIRL run (folder or checkpoint) to start from",
     )
     parser.add_argument(
         "--steps",
@@ -383,8 +421,14 @@ def with_steps(config: TrainProfile, method: str, env: str, steps: int) -> Train
     """
     horizon = make_env(env).horizon
     per_iteration = episodes_per_iteration(config.airl, horizon) * horizon
-    stage = getattr(config, method)
-    return replace(config, **{method: replace(stage, iterations=-(-steps // per_iteration))})
+    name = stage_config(method)
+    stage = getattr(config, name)
+    return replace(config, **{name: replace(stage, iterations=-(-steps // per_iteration))})
+
+
+def stage_config(method: str) -> str:
+    """The field of :class:`TrainProfile` that holds ``method``'s iterations."""
+    return "airl" if method == "airl" else "cbfirl"
 
 
 def _run(args) -> int:
@@ -394,8 +438,8 @@ def _run(args) -> int:
     if args.threads < 1:
         raise UsageError(f"--threads must be positive, got {args.threads}")
     if args.airl is not None:
-        if args.method != "cbfirl":
-            raise UsageError("--airl is for --method cbfirl")
+        if args.method not in STAGES:
+            raise UsageError(f"--airl is for --method {' or '.join(STAGES)}")
         try:
             load_run(args.airl)
         except CheckpointError as e:
@@ -403,9 +447,10 @@ def _run(args) -> int:
     config = config_from_args(args, TrainProfile, PROFILES[args.profile])
     if args.steps is not None:
         config = with_steps(config, args.method, args.env, args.steps)
-        if given(args, f"{args.method}.iterations"):
+        if given(args, f"{stage_config(args.method)}.iterations"):
             raise UsageError(
-                f"--steps and --{args.method}.iterations both set the length; give one"
+                f"--steps and --{stage_config(args.method)}.iterations both set the length; "
+                "give one"
             )
     writable_folder(args.out, "--out")  # checked last, so that bad input writes nothing
     writable_cache()

@@ -3,7 +3,9 @@ r"""The ablation study of the paper's Table 1: AIRL, CBFIRL and AIRL + QP filter
 For every env and training seed: AIRL is trained, CBFIRL is trained from that AIRL run,
 and the AIRL policy is wrapped in the QP safety filter on the same learned barrier (one
 barrier per env, the one CBFIRL's derivative loss uses); so is the CBFIRL policy
-(``cbfirl+qp``: does a policy trained on the barrier need the filter less?). A control,
+(``cbfirl+qp``: does a policy trained on the barrier need the filter less?), and so is
+``qp-loop``, AIRL trained on with the filter in its rollouts (``airl+qp-loop``: does a
+policy that learned behind the filter plan around what it blocks?). A control,
 ``cbfirl-w0``, trains the same AIRL run on for CBFIRL's iterations with w = 0, so that
 the effect of the derivative loss is told apart from that of the extra training. Every
 method is evaluated on the same episodes (evaluation seed 0). The grid and its cache are those of

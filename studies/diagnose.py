@@ -1,7 +1,8 @@
 """Diagnostics of a finished ablation study: how the filter fails, and what precedes a contact.
 
 **How a filtered method misses goals that its policy alone reaches** (AIRL + QP against
-AIRL, CBFIRL + QP against CBFIRL). Every such episode is replayed and its end
+AIRL, CBFIRL + QP against CBFIRL, AIRL + QP-loop against its policy alone: every method of
+:data:`studies.grid.FILTERED`). Every such episode is replayed and its end
 classified:
 
 - ``deadlock``: the agent is at rest and the filter is holding it there (|u - u_ref| is
@@ -23,7 +24,7 @@ steps just before it in which h(s) was already negative: where that count is lar
 loss had only the one step at which h crossed zero to act on.
 
     python -m studies.diagnose                 # paper profile, every env, 10 seeds
-    python -m studies.diagnose --envs racecar-16 --seeds 1,2
+    python -m studies.diagnose --envs racecar-16 --seeds 1,2 --methods airl+qp
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from studies.grid import (
     LABELS,
     add_study_arguments,
     build_grid,
+    choose,
     load_result,
     study_cache,
     study_from_args,
@@ -117,25 +119,32 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(
         prog="python -m studies.diagnose",
         description="Diagnose a finished ablation study (python -m studies.ablation, with the "
-        "same profile and settings): replay the episodes that AIRL reaches and AIRL + QP "
-        "misses and count how each ends (deadlock: the filter holds the agent at rest; "
+        "same profile and settings): for every filtered method, replay the episodes that "
+        "its policy alone reaches and the filtered method misses, and count how each ends "
+        "(deadlock: the filter holds the agent at rest; "
         "stopped short: at rest, filter idle; moving: out of time), and count, for AIRL's "
         "and CBFIRL's contacts, the steps with h(s) < 0 just before each began.",
     )
     add_study_arguments(parser)
+    parser.add_argument(
+        "--methods",
+        default=None,
+        help=f"comma-separated filtered methods to diagnose, of {','.join(FILTERED)} (default all)",
+    )
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
 
 def _run(args) -> int:
     settings, envs, seeds = study_from_args(args)
+    filtered = choose(args.methods, tuple(FILTERED), "method")
     cache = study_cache()
-    nodes = build_grid(settings, envs, ["airl", "cbfirl", *FILTERED], seeds)
+    nodes = build_grid(settings, envs, ["airl", "cbfirl", *filtered], seeds)
     missing = [n.name for n in nodes if n.seed and load_result(n, cache) is None]
     if missing:
         raise UsageError(
-            f"{len(missing)} runs have not finished (first: {missing[0]}); "
-            f"run python -m studies.ablation --profile {args.profile} first"
+            f"{len(missing)} runs have not finished (first: {missing[0]}); run python -m "
+            f"studies.ablation --profile {args.profile} first, or choose --methods"
         )
     torch.set_num_threads(1)
     barriers = {
@@ -149,7 +158,7 @@ def _run(args) -> int:
         + f" {'infeasible':>10} {'unsolved':>9}"
     )
     for env in envs:
-        for kind in FILTERED:
+        for kind in filtered:
             total = dict.fromkeys(KINDS, 0)
             filtered = [n for n in nodes if n.env == env and n.kind == kind]
             for node in filtered:

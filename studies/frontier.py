@@ -10,7 +10,9 @@ one method with its knob swept (:data:`CURVES`):
   states; our stage otherwise: PPO, behaviour cloning, our barrier) over w in {10, 100, 1000};
 - AIRL + QP over alpha in {1, 2, 5, 10, 20}, and over the slack weight rho in
   {10, 100, 1e3, 1e4} at alpha = 5 (Table 1's point: alpha = 5, rho = 1e3);
-- CBFIRL + QP, CBFIRL's policy (w = 1) behind the filter, over alpha.
+- CBFIRL + QP, CBFIRL's policy (w = 1) behind the filter, over alpha;
+- AIRL + QP-loop, AIRL trained on with the filter in its rollouts and evaluated behind it
+  (:mod:`cbfirl.train`, ``qp-loop``), over the alpha of both.
 
 Every point is evaluated on the validation episodes (evaluation seed 1) and on the
 reported ones (seed 0), and gets 95% two-level bootstrap intervals (seeds, then episodes)
@@ -60,6 +62,7 @@ from studies.grid import (  # noqa: E402
     choose,
     connect,
     interruptible,
+    loop_node,
     parse_seeds,
     run_study,
     study_cache,
@@ -76,7 +79,7 @@ class Curve:
     label: str
     """How tables and the figure name it."""
     method: str
-    """The ablation's method: ``cbfirl``, ``airl+qp`` or ``cbfirl+qp``."""
+    """The ablation's method: ``cbfirl`` or a filtered one (``airl+qp``, ...)."""
     knob: str
     """The swept field: of ``CBFIRLConfig`` (CBFIRL) or ``FilterConfig`` (the filters)."""
     values: tuple[float, ...]
@@ -93,6 +96,7 @@ CURVES = (
     Curve("airl+qp-slack", "AIRL+QP, slack weight", "airl+qp", "slack_weight",
           (10.0, 100.0, 1e3, 1e4)),
     Curve("cbfirl+qp", "CBFIRL+QP", "cbfirl+qp", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
+    Curve("airl+qp-loop", "AIRL+QP-loop", "airl+qp-loop", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
 )  # fmt: skip
 """The frontier's curves."""
 SYMBOLS = {"weight": "w", "alpha": "alpha", "slack_weight": "rho"}
@@ -146,11 +150,15 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
                             (curve.name, value, _stage(train, evaluation, stage, airl, barrier))
                         )
                         continue
-                    policy = airl
-                    if FILTERED[curve.method] != "airl":
-                        policy = _stage(train, evaluation, {}, airl, barrier)
+                    flt = replace(profile.filter, **{curve.knob: value})
+                    policy = {
+                        "airl": airl,
+                        "cbfirl": _stage(train, evaluation, {}, airl, barrier),
+                        # trained with the filter it is evaluated behind
+                        "qp-loop": loop_node(train, evaluation, flt, airl, barrier),
+                    }[FILTERED[curve.method]]
                     nodes.append(policy)
-                    config = key_content(replace(profile.filter, **{curve.knob: value}))
+                    config = key_content(flt)
                     for eval_seed in (VALIDATION, REPORTED):
                         cfg = {**evaluation, "eval_seed": eval_seed, "filter": config}
                         node = Node(curve.method, env, seed, config={**cfg, "metrics": METRICS},

@@ -72,16 +72,20 @@ from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.qp_filter import FilterConfig
 
-METHODS = ("airl", "cbfirl-w0", "cbfirl", "airl+qp", "cbfirl+qp")
+METHODS = ("airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp", "cbfirl+qp", "airl+qp-loop")
 LABELS = {
     "airl": "AIRL",
     "cbfirl-w0": "CBFIRL w=0",
     "cbfirl": "CBFIRL",
+    "qp-loop": "QP-loop policy",
     "airl+qp": "AIRL+QP",
     "cbfirl+qp": "CBFIRL+QP",
+    "airl+qp-loop": "AIRL+QP-loop",
 }
-"""How tables and figures name each method."""
-FILTERED = {"airl+qp": "airl", "cbfirl+qp": "cbfirl"}
+"""How tables and figures name each method. ``qp-loop``: AIRL trained on with the filter
+in the loop (:mod:`cbfirl.train`), evaluated alone; ``airl+qp-loop``: that policy behind
+the filter it learned with."""
+FILTERED = {"airl+qp": "airl", "cbfirl+qp": "cbfirl", "airl+qp-loop": "qp-loop"}
 """The filtered methods, and the method whose run's policy each puts behind the filter."""
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root: the default output folder of the paper profile."""
@@ -136,8 +140,10 @@ COST = {
     "airl": 110,
     "cbfirl": 85,
     "cbfirl-w0": 40,
+    "qp-loop": 60,
     "airl+qp": 2,
     "cbfirl+qp": 2,
+    "airl+qp-loop": 2,
     "evaluation": 2,
 }
 
@@ -241,12 +247,25 @@ def build_grid(
                     cfg = {**evaluation, "cbfirl": key_content(stage)}
                     runs[kind] = Node(kind, env, seed, config=cfg, deps=(airl, barrier))
                     after.append(runs[kind])
+            if "qp-loop" in methods:
+                runs["qp-loop"] = loop_node(train, evaluation, profile.filter, airl, barrier)
+                after.append(runs["qp-loop"])
             for kind, policy in FILTERED.items():
                 if kind in methods:
                     # an evaluation (seconds) is redone when the metrics it reports change
                     cfg = {**evaluation, "filter": key_content(profile.filter), "metrics": METRICS}
                     after.append(Node(kind, env, seed, config=cfg, deps=(runs[policy], barrier)))
     return roots + airls + after
+
+
+def loop_node(train, evaluation: dict, loop: FilterConfig, airl: Node, barrier: Node) -> Node:
+    """The ``qp-loop`` run on ``airl``: the CBFIRL stage at w = 0, the filter ``loop`` in the loop.
+
+    Its stage config is the CBFIRL control's, so the two differ by the filter alone.
+    """
+    stage = key_content(replace(train.cbfirl, weight=0.0))
+    cfg = {**evaluation, "cbfirl": stage, "filter": key_content(loop)}
+    return Node("qp-loop", airl.env, airl.seed, config=cfg, deps=(airl, barrier))
 
 
 def with_prerequisites(methods: list[str]) -> list[str]:
@@ -321,13 +340,15 @@ def _compute(node: Node, cache: Path) -> dict:
         heldout = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
         save_barrier(barrier, folder / "barrier.pt", env=node.env, extra={"heldout": heldout})
         result = {"heldout": heldout}
-    elif node.kind in ("airl", "cbfirl", "cbfirl-w0"):
+    elif node.kind in ("airl", "cbfirl", "cbfirl-w0", "qp-loop"):
         stage = node.config.get("cbfirl")
         if "barrier" in node.config:  # a run on a barrier other than the profile's
             barrier = from_key_content(BarrierConfig, node.config["barrier"])
             budgets = replace(budgets, barrier=barrier)
+        if node.kind == "qp-loop":
+            budgets = replace(budgets, filter=from_key_content(FilterConfig, node.config["filter"]))
         run = Run(
-            method="airl" if node.kind == "airl" else "cbfirl",
+            method={"airl": "airl", "qp-loop": "qp-loop"}.get(node.kind, "cbfirl"),
             env=node.env,
             seed=node.seed,
             out=folder,

@@ -381,6 +381,11 @@ def write_outputs(
         )
     if "cbfirl+qp" in methods:
         ci_caption += " CBFIRL+QP: the CBFIRL policy behind the same QP filter."
+    if "qp-loop" in methods:
+        ci_caption += (
+            " QP-loop policy: AIRL trained on for CBFIRL's iterations with the filter in its "
+            "rollouts, evaluated alone; AIRL+QP-loop: that policy behind the filter."
+        )
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )

@@ -139,3 +139,24 @@ def test_training_episodes_can_start_from_the_demonstrations_scenarios(tmp_path,
     assert not any((pool == x).all(dim=1).any() for x in fresh)
     with pytest.raises(ConfigError, match="scenarios"):
         airl.AIRLConfig(scenarios="replayed")
+
+
+def test_the_env_executes_what_the_filter_in_the_loop_returns(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=3, heldout_episodes=2))
+    env = make_env("racecar-8", num_envs=8)
+    agent = airl.make_agent(env, data, airl.AIRLConfig())
+    seen = []
+
+    def halve(x, a):  # a stand-in filter: it must see the env's state and the policy's action
+        seen.append((x.clone(), a.clone()))
+        return 0.5 * a
+
+    batch = airl.collect(env, agent.policy, torch.Generator().manual_seed(0), executed=halve)
+    assert len(seen) == env.horizon
+    for t, (x, a) in enumerate(seen):
+        assert torch.equal(x, batch["states"][t]) and torch.equal(a, batch["actions"][t])
+    # the env stepped with the filtered inputs; the batch kept the policy's actions
+    states, actions = batch["states"], batch["actions"]
+    torch.testing.assert_close(env.system.step(states[:-1], 0.5 * actions[:-1]), states[1:])
+    assert not torch.allclose(env.system.step(states[:-1], actions[:-1]), states[1:])

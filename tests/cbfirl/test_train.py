@@ -6,6 +6,7 @@ import torch
 
 from cbfirl import airl, train
 from cbfirl.checkpoints import load_policy, load_run
+from cbfirl.envs import make_env
 
 
 @pytest.fixture(autouse=True)
@@ -39,6 +40,36 @@ def test_airl_then_cbfirl_smoke(tmp_path):
     assert ckpt["versions"]["torch"] == str(torch.__version__)
     policy, env = load_policy(tmp_path / "cbfirl")
     assert env == "racecar-8"
+
+
+def test_a_qp_loop_run_trains_behind_the_filter(tmp_path, monkeypatch):
+    airl_run = tmp_path / "airl"
+    train.train(smoke("airl", 1, airl_run))
+    calls = []
+    original = train.SafetyFilter.__call__
+
+    def spy(self, x, u_ref):
+        u, info = original(self, x, u_ref)
+        calls.append(float(info["intervention"].mean()))
+        return u, info
+
+    monkeypatch.setattr(train.SafetyFilter, "__call__", spy)
+    config = replace(train.PROFILES["smoke"], filter=replace(train.FilterConfig(), alpha=2.0))
+    run = replace(smoke("qp-loop", 1, tmp_path / "loop", airl_run=airl_run), config=config)
+    train.train(run)
+    rows, profile = _rows(tmp_path / "loop"), train.PROFILES["smoke"]
+    env = make_env("racecar-8")
+    assert len(rows) == profile.cbfirl.iterations
+    assert len(calls) == profile.cbfirl.iterations * env.horizon  # every step of every rollout
+    steps = env.horizon
+    for i, row in enumerate(rows):  # each row's intervention is its iteration's mean
+        assert row["loop_intervention"] == pytest.approx(
+            sum(calls[i * steps : (i + 1) * steps]) / steps
+        )
+    assert any(c > 0 for c in calls)  # the filter changed some inputs
+    ckpt = load_run(tmp_path / "loop")
+    assert ckpt["method"] == "qp-loop" and ckpt["config"]["filter"]["alpha"] == 2.0
+    assert "barrier" in ckpt and "filter" not in load_run(airl_run)["config"]
 
 
 def test_same_seed_same_run(tmp_path):

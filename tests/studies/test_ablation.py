@@ -33,7 +33,7 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
         assert (out / "paper/figures" / f"{name}.png").exists()
     rows = (out / "results/ablation.csv").read_text().splitlines()
     assert rows[0].startswith("env,method,seed,success_rate")
-    methods = ["airl", "cbfirl-w0", "cbfirl", "airl+qp", "cbfirl+qp"]
+    methods = list(grid.METHODS)
     assert [r.split(",")[1] for r in rows[1:]] == methods
     # Table 1 is the paper's (and the filter's); the w = 0 control is in the others
     assert "w=0" not in (out / "paper/tables/ablation.tex").read_text()
@@ -41,7 +41,7 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
     meta = json.loads((out / "results/ablation.json").read_text())
     assert meta["profile"] == "tiny" and len(meta["git_commit"]) in (40, 7)
     assert {"torch", "casadi", "qpsolvers"} <= set(meta["versions"])
-    assert meta["runs_executed_now"] == 7  # data, barrier and the five methods
+    assert meta["runs_executed_now"] == 2 + len(grid.METHODS)  # data, barrier, the methods
     assert "AIRL+QP" in capsys.readouterr().out  # the terminal table
 
     # a finished study only re-renders: nothing may run again

@@ -28,6 +28,7 @@ def test_needs_a_finished_study(tmp_path, monkeypatch, capsys):
         (["--profile", "huge"], "unknown profile"),
         (["--envs", "mars"], "unknown env 'mars'"),
         (["--seeds", "0"], "--seeds"),
+        (["--methods", "airl"], "unknown method 'airl'"),
         (["--filter.slack-weight", "-1"], "--filter.slack-weight must be positive"),
     ],
 )
@@ -65,7 +66,8 @@ def test_every_missed_episode_is_classified(tmp_path, monkeypatch, capsys):
     result = json.loads(path.read_text())
     path.write_text(json.dumps({**result, "unsolved_fraction": 0.0125}))
     capsys.readouterr()
-    assert diagnose.main(["--profile", "small", "--envs", "racecar-8"]) == 0
+    args = ["--profile", "small", "--envs", "racecar-8", "--methods", "airl+qp,cbfirl+qp"]
+    assert diagnose.main(args) == 0
     out, err = capsys.readouterr()
     row = next(line for line in out.splitlines() if "AIRL+QP" in line)
     assert row.split()[-1] == "1.25%"  # the unsolved column

@@ -20,6 +20,11 @@ def test_the_ablations_points_are_its_own_runs():
     assert reported[frontier.TABLE_1].key == ablation["airl+qp"]
     assert reported[("airl+qp-slack", 1e3)].key == ablation["airl+qp"]
     assert reported[("cbfirl+qp", 5.0)].key == ablation["cbfirl+qp"]
+    assert reported[("airl+qp-loop", 5.0)].key == ablation["airl+qp-loop"]
+    # the loop's policy is trained with the filter it is evaluated behind
+    loops = {v: n.deps[0] for (c, v), n in reported.items() if c == "airl+qp-loop"}
+    assert all(run.config["filter"]["alpha"] == v for v, run in loops.items() if v != 5.0)
+    assert len({run.key for run in loops.values()}) == 5
     # every point has a validation evaluation of its own, on other episodes
     validation = [node for *_, s, node in rows if s == VALIDATION]
     assert len(validation) == len(reported)

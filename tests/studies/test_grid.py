@@ -62,7 +62,8 @@ def test_filter_settings_change_only_the_filtered_runs_keys():
     )
     b = build_grid(softer, ["racecar-8"], list(grid.METHODS), [1])
     for x, y in zip(a, b, strict=True):
-        assert (x.key == y.key) == (x.kind not in grid.FILTERED), x.kind
+        # the filtered runs, and the run that trains with the filter in its loop
+        assert (x.key == y.key) == (x.kind not in (*grid.FILTERED, "qp-loop")), x.kind
 
 
 def test_study_flags_set_the_profile():
