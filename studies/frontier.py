@@ -400,8 +400,9 @@ def figure(pts: pd.DataFrame, folder: Path) -> None:
         ax.set_xlabel("success rate")
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("collisions per episode")
-    axes[0][-1].legend(fontsize=7, loc="best")
-    fig.tight_layout()
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=4, frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     save_figure(fig, folder, "frontier")
 
 
