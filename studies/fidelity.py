@@ -42,28 +42,23 @@ from __future__ import annotations
 
 import itertools
 import json
-import os
 import sys
 import time
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from cbfirl.cbf_loss import AUTHORS_LOSS
-from cbfirl.cli import Parser, UsageError, check_choice, writable_cache, writable_folder
-from cbfirl.envs import ENV_NAMES
+from cbfirl.cli import Parser
 from cbfirl.io import key_content, write_text_atomic
 from studies.grid import (
-    ROOT,
     TRAIN_PROFILES,
     Node,
     StudyProfile,
-    choose,
-    connect,
+    add_own_profile_arguments,
     interruptible,
-    parse_seeds,
+    own_profile_from_args,
     run_study,
     study_cache,
 )
@@ -565,32 +560,13 @@ def main(argv: list[str] | None = None) -> int:
         "cell's and factor's effect on collisions (results/fidelity.*, "
         "paper/tables/fidelity.tex). Runs are cached with the ablation's.",
     )
-    parser.add_argument("--profile", default="paper", help="paper (default) or smoke")
-    parser.add_argument(
-        "--envs", default=None, help="comma-separated envs (default: the profile's)"
-    )
-    parser.add_argument(
-        "--seeds", default=None, help="N for seeds 1..N, or a list (default: the profile's)"
-    )
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers")
-    parser.add_argument("--scheduler", default=None, help="a dask.distributed scheduler address")
-    parser.add_argument("--out", type=Path, default=None, help="folder for results/ and paper/")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_own_profile_arguments(parser, PROFILES, ENVS)
     args = parser.parse_args(argv)
     return interruptible(lambda: _run(args))
 
 
 def _run(args) -> int:
-    check_choice(args.profile, tuple(PROFILES), "profile")
-    profile = PROFILES[args.profile]
-    envs = choose(args.envs, ENV_NAMES, "env") if args.envs else list(ENVS[args.profile])
-    seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, profile.seeds + 1))
-    if args.jobs < 1:
-        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
-    out = args.out if args.out is not None else ROOT / profile.out
-    client = connect(args.scheduler) if args.scheduler else None
-    writable_folder(out, "--out")
-    writable_cache()
+    profile, envs, seeds, out, client = own_profile_from_args(args, PROFILES, ENVS)
     nodes, rows = build_nodes(profile, envs, seeds)
     t0 = time.perf_counter()
     results, ran = run_study(

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -48,22 +47,20 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
-from cbfirl.cli import Parser, UsageError, check_choice, writable_cache, writable_folder  # noqa: E402
+from cbfirl.cli import Parser  # noqa: E402
 from cbfirl.envs import ENV_NAMES  # noqa: E402
 from cbfirl.io import key_content, write_text_atomic  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.grid import (  # noqa: E402
     FILTERED,
     METRICS,
-    ROOT,
     TRAIN_PROFILES,
     Node,
     StudyProfile,
-    choose,
-    connect,
+    add_own_profile_arguments,
     interruptible,
     loop_node,
-    parse_seeds,
+    own_profile_from_args,
     run_study,
     study_cache,
 )
@@ -280,8 +277,12 @@ def _label(curve: str) -> str:
     return "AIRL" if curve == AIRL else next(c.label for c in CURVES if c.name == curve)
 
 
-def _interval(mean: float, lo: float, hi: float, digits: int = 2) -> str:
-    return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+def _axes(r) -> tuple[str, str]:
+    """A point's success and collisions per episode, each with its interval."""
+    return (
+        f"{r.success_rate:.2f} [{r.success_lo:.2f}, {r.success_hi:.2f}]",
+        f"{r.collisions_per_episode:.2f} [{r.collisions_lo:.2f}, {r.collisions_hi:.2f}]",
+    )
 
 
 def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
@@ -306,9 +307,7 @@ def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
             continue
         lines.append(
             f"| {r.env} | {_label(r.curve)} | {_knob(r.curve, r.value)} | "
-            f"{_interval(r.success_rate, r.success_lo, r.success_hi)} | "
-            f"{_interval(r.collisions_per_episode, r.collisions_lo, r.collisions_hi)} | "
-            f"{'yes' if r.as_safe_as_table_1 else 'no'} |"
+            f"{' | '.join(_axes(r))} | {'yes' if r.as_safe_as_table_1 else 'no'} |"
         )
     lines.append("")
     for env in dict.fromkeys(ops.env):
@@ -324,11 +323,7 @@ def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
         lines += ["| method | knob | success | collisions / episode |", "| --- | --- | --- | --- |"]
         for r in p.itertuples():
             knob = "" if r.curve == AIRL else _knob(r.curve, r.value)
-            lines.append(
-                f"| {_label(r.curve)} | {knob} | "
-                f"{_interval(r.success_rate, r.success_lo, r.success_hi)} | "
-                f"{_interval(r.collisions_per_episode, r.collisions_lo, r.collisions_hi)} |"
-            )
+            lines.append(f"| {_label(r.curve)} | {knob} | {' | '.join(_axes(r))} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -351,8 +346,7 @@ def latex(ops: pd.DataFrame, episodes: int, seeds: int) -> str:
             knob = _knob(r.curve, r.value).replace("alpha", "\\alpha").replace("rho", "\\rho")
             rows.append(
                 f"{_label(r.curve)} & ${knob}$ & "
-                f"{_interval(r.success_rate, r.success_lo, r.success_hi)} & "
-                f"{_interval(r.collisions_per_episode, r.collisions_lo, r.collisions_hi)} & "
+                f"{' & '.join(_axes(r))} & "
                 f"{'yes' if r.as_safe_as_table_1 else 'no'} \\\\"
             )
     body = "\n".join(rows)
@@ -417,42 +411,13 @@ def main(argv: list[str] | None = None) -> int:
         "paper/figures/frontier.*, paper/tables/frontier.tex). Runs are cached with the "
         "ablation's and reused from it.",
     )
-    parser.add_argument("--profile", default="paper", help="paper (default, 5 seeds) or smoke")
-    parser.add_argument(
-        "--envs",
-        default=None,
-        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default: all for paper, "
-        "racecar-8 for smoke)",
-    )
-    parser.add_argument(
-        "--seeds", default=None, help="N for seeds 1..N, or a list (default: the profile's)"
-    )
-    parser.add_argument(
-        "--jobs", type=int, default=os.cpu_count() or 1,
-        help="parallel worker processes, one torch thread each (default: the CPU count)",
-    )  # fmt: skip
-    parser.add_argument("--scheduler", default=None, help="a dask.distributed scheduler address")
-    parser.add_argument(
-        "--out", type=Path, default=None,
-        help="folder for results/ and paper/ (default: the repository root for paper, "
-        "runs/frontier-smoke for smoke)",
-    )  # fmt: skip
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_own_profile_arguments(parser, PROFILES, ENVS)
     args = parser.parse_args(argv)
     return interruptible(lambda: _run(args))
 
 
 def _run(args) -> int:
-    check_choice(args.profile, tuple(PROFILES), "profile")
-    profile = PROFILES[args.profile]
-    envs = choose(args.envs, ENV_NAMES, "env") if args.envs else list(ENVS[args.profile])
-    seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, profile.seeds + 1))
-    if args.jobs < 1:
-        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
-    out = args.out if args.out is not None else ROOT / profile.out
-    client = connect(args.scheduler) if args.scheduler else None
-    writable_folder(out, "--out")
-    writable_cache()
+    profile, envs, seeds, out, client = own_profile_from_args(args, PROFILES, ENVS)
     nodes, rows = build_nodes(profile, envs, seeds)
     t0 = time.perf_counter()
     results, ran = run_study(

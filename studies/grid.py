@@ -51,6 +51,8 @@ from cbfirl.cli import (
     config_from_args,
     guarded,
     require,
+    writable_cache,
+    writable_folder,
 )
 from cbfirl.data import DataConfig, cache_path, load_or_generate
 from cbfirl.envs import ENV_NAMES
@@ -627,6 +629,56 @@ def add_study_arguments(parser: Parser) -> None:
         help="N for seeds 1..N, or a list like 1,4,7 (default: the profile's)",
     )
     add_config_arguments(parser, StudyProfile, defaults=PROFILES["paper"], exclude=("seeds", "out"))
+
+
+def add_own_profile_arguments(
+    parser: Parser, profiles: dict[str, StudyProfile], envs: dict[str, tuple[str, ...]]
+) -> None:
+    """The flags of a study with profiles of its own (``studies.fidelity``, ``.frontier``)."""
+    parser.add_argument(
+        "--profile", default="paper",
+        help=f"paper (default, {profiles['paper'].seeds} seeds) or smoke "
+        f"({profiles['smoke'].seeds} seed, tiny budgets)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--envs", default=None,
+        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default: "
+        f"{','.join(envs['paper'])} for paper, {','.join(envs['smoke'])} for smoke)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--seeds", default=None, help="N for seeds 1..N, or a list (default: the profile's)"
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=multiprocessing.cpu_count(),
+        help="parallel worker processes, one torch thread each (default: the CPU count)",
+    )  # fmt: skip
+    parser.add_argument("--scheduler", default=None, help="a dask.distributed scheduler address")
+    parser.add_argument(
+        "--out", type=Path, default=None,
+        help=f"folder for results/ and paper/ (default: the repository root for paper, "
+        f"{profiles['smoke'].out} for smoke)",
+    )  # fmt: skip
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def own_profile_from_args(
+    args, profiles: dict[str, StudyProfile], envs: dict[str, tuple[str, ...]]
+) -> tuple[StudyProfile, list[str], list[int], Path, object]:
+    """Profile, envs, seeds, output folder and dask client (or None) of those flags.
+
+    Everything is checked, and the outputs and the cache probed writable, before any work.
+    """
+    check_choice(args.profile, tuple(profiles), "profile")
+    profile = profiles[args.profile]
+    chosen = choose(args.envs, ENV_NAMES, "env") if args.envs else list(envs[args.profile])
+    seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, profile.seeds + 1))
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+    out = args.out if args.out is not None else ROOT / profile.out
+    client = connect(args.scheduler) if args.scheduler else None
+    writable_folder(out, "--out")
+    writable_cache()
+    return profile, chosen, seeds, out, client
 
 
 def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
