@@ -137,9 +137,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     settings, envs, seeds = study_from_args(args)
-    filtered = choose(args.methods, tuple(FILTERED), "method")
+    methods = choose(args.methods, tuple(FILTERED), "method")
     cache = study_cache()
-    nodes = build_grid(settings, envs, ["airl", "cbfirl", *filtered], seeds)
+    nodes = build_grid(settings, envs, ["airl", "cbfirl", *methods], seeds)
     missing = [n.name for n in nodes if n.seed and load_result(n, cache) is None]
     if missing:
         raise UsageError(
@@ -158,7 +158,7 @@ def _run(args) -> int:
         + f" {'infeasible':>10} {'unsolved':>9}"
     )
     for env in envs:
-        for kind in filtered:
+        for kind in methods:
             total = dict.fromkeys(KINDS, 0)
             filtered = [n for n in nodes if n.env == env and n.kind == kind]
             for node in filtered:
