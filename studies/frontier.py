@@ -207,13 +207,10 @@ def points(rows, results, resamples: int) -> pd.DataFrame:
             "success_hi": s_hi, "collisions_per_episode": contacts.mean(),
             "collisions_lo": c_lo, "collisions_hi": c_hi,
         })  # fmt: skip
-    order = {name: i for i, name in enumerate([AIRL, *(c.name for c in CURVES)])}
-    return (
-        pd.DataFrame(out)
-        .sort_values(["env", "curve"], key=lambda c: c.map(order) if c.name == "curve" else c,
-                     kind="stable")
-        .reset_index(drop=True)
-    )  # fmt: skip
+    # envs as ENV_NAMES, curves as CURVES, knob values in their curve's order
+    order = {name: i for i, name in enumerate([*ENV_NAMES, AIRL, *(c.name for c in CURVES)])}
+    pts = pd.DataFrame(out).sort_values(["env", "curve"], key=lambda c: c.map(order), kind="stable")
+    return pts.reset_index(drop=True)
 
 
 def operating_points(pts: pd.DataFrame) -> pd.DataFrame:
