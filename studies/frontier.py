@@ -242,7 +242,7 @@ def operating_points(pts: pd.DataFrame) -> pd.DataFrame:
                 row["table_1_collisions"] = table_1.collisions_per_episode
                 row["table_1_success"] = table_1.success_rate
             if len(kept):
-                # the fewest collisions; a tie goes to the first value, the mildest knob
+                # the fewest collisions; a tie goes to the first of the curve's values
                 value = kept.collisions_per_episode.idxmin()
                 chosen = rep.loc[(curve.name, value)]
                 row |= {"value": value, **chosen[list(POINT_COLUMNS)].to_dict()}
