@@ -54,12 +54,17 @@ from cbfirl.cli import Parser
 from cbfirl.io import key_content, write_text_atomic
 from studies.grid import (
     TRAIN_PROFILES,
-    Node,
     StudyProfile,
     add_own_profile_arguments,
+    airl_node,
+    barrier_node,
+    data_node,
+    evaluation_node,
     interruptible,
     own_profile_from_args,
+    run_evaluation,
     run_study,
+    stage_node,
     study_cache,
 )
 from studies.report import provenance
@@ -173,36 +178,26 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
     reused.
     """
     train = TRAIN_PROFILES[profile.train_profile]
-    base = {"train_profile": profile.train_profile}
-    evaluation = {**base, "episodes": profile.episodes, "eval_seed": profile.eval_seed}
+    evaluation = run_evaluation(profile)
     theirs = replace(train.barrier, **AUTHORS_BARRIER)
     nodes, rows = [], []
     for env in envs:
-        data = Node("data", env, config={**base, "data_episodes": train.data_episodes})
-        barriers = {
-            level: Node("barrier", env, config={**base, "barrier": key_content(c)}, deps=(data,))
-            for level, c in ((0, train.barrier), (1, theirs))
-        }
+        data = data_node(profile, env)
+        barriers = {0: barrier_node(data, train.barrier), 1: barrier_node(data, theirs)}
         nodes += [data, *barriers.values()]
 
-        def stage(cell, seed, airl, env=env, barriers=barriers):
+        def stage(cell, seed, airl, barriers=barriers):
             extra = {"barrier": key_content(theirs)} if cell[3] else {}
             cbfirl = cell_stage(train.cbfirl, cell, train.airl.minibatch)
-            cfg = {**evaluation, "cbfirl": key_content(cbfirl), **extra}
-            return Node("cbfirl", env, seed, config=cfg, deps=(airl, barriers[cell[3]]))
+            return stage_node(evaluation, cbfirl, airl, barriers[cell[3]], seed=seed, extra=extra)
 
-        airls = {
-            seed: Node("airl", env, seed, config={**evaluation, "airl": key_content(train.airl)},
-                       deps=(data,))
-            for seed in seeds
-        }  # fmt: skip
+        airls = {seed: airl_node(evaluation, train.airl, data, seed) for seed in seeds}
         runs = []
         for seed, airl in airls.items():
             runs.append(((), "airl", seed, airl))
             for cell in cells_of(env):
                 control = replace(cell_stage(train.cbfirl, control_of(cell)), weight=0.0)
-                cfg = {**evaluation, "cbfirl": key_content(control)}
-                control = Node("cbfirl-w0", env, seed, config=cfg, deps=(airl, barriers[0]))
+                control = stage_node(evaluation, control, airl, barriers[0])
                 runs += [(cell, "cbfirl", seed, stage(cell, seed, airl))]
                 runs += [(cell, "control", seed, control)]
             if env in DESIGN_ENVS:
@@ -211,9 +206,7 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
         for (cell, role, seed, run), protocol, eval_seed in itertools.product(
             runs, PROTOCOLS, (VALIDATION, REPORTED)
         ):
-            cfg = {**base, "protocol": protocol, "episodes": profile.episodes}
-            cfg["eval_seed"] = eval_seed
-            ev = Node("evaluation", env, seed, config=cfg, deps=(run,))
+            ev = evaluation_node(run, profile, protocol=protocol, eval_seed=eval_seed)
             nodes.append(ev)
             rows.append((env, cell, role, seed, protocol, eval_seed, ev))
     return list(dict.fromkeys(nodes)), rows  # each node once (Node equality is by key)

@@ -49,19 +49,24 @@ import pandas as pd  # noqa: E402
 from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
 from cbfirl.cli import Parser  # noqa: E402
 from cbfirl.envs import ENV_NAMES  # noqa: E402
-from cbfirl.io import key_content, write_text_atomic  # noqa: E402
+from cbfirl.io import write_text_atomic  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.grid import (  # noqa: E402
     FILTERED,
-    METRICS,
     TRAIN_PROFILES,
-    Node,
     StudyProfile,
     add_own_profile_arguments,
+    airl_node,
+    barrier_node,
+    data_node,
+    evaluation_node,
+    filtered_node,
     interruptible,
     loop_node,
     own_profile_from_args,
+    run_evaluation,
     run_study,
+    stage_node,
     study_cache,
 )
 from studies.report import ENV_LABELS, bootstrap_interval, provenance  # noqa: E402
@@ -124,58 +129,42 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
     own node per evaluation seed.
     """
     train = TRAIN_PROFILES[profile.train_profile]
-    base = {"train_profile": profile.train_profile}
-    evaluation = {**base, "episodes": profile.episodes, "eval_seed": REPORTED}
-    validation = {**base, "protocol": "ours", "episodes": profile.episodes}
-    validation["eval_seed"] = VALIDATION
+    evaluation = run_evaluation(profile, REPORTED)
     nodes, rows = [], []
     for env in envs:
-        data = Node("data", env, config={**base, "data_episodes": train.data_episodes})
-        barrier = Node(
-            "barrier", env, config={**base, "barrier": key_content(train.barrier)}, deps=(data,)
-        )
+        data = data_node(profile, env)
+        barrier = barrier_node(data, train.barrier)
         nodes += [data, barrier]
         for seed in seeds:
-            airl = Node("airl", env, seed, config={**evaluation, "airl": key_content(train.airl)},
-                        deps=(data,))  # fmt: skip
+            airl = airl_node(evaluation, train.airl, data, seed)
             runs = [(AIRL, math.nan, airl)]  # (curve, value, training run)
             for curve in CURVES:
                 for value in curve.values:
                     if curve.method == "cbfirl":
-                        stage = {**curve.stage, curve.knob: value}
+                        stage = replace(train.cbfirl, **curve.stage, **{curve.knob: value})
                         runs.append(
-                            (curve.name, value, _stage(train, evaluation, stage, airl, barrier))
+                            (curve.name, value, stage_node(evaluation, stage, airl, barrier))
                         )
                         continue
                     flt = replace(profile.filter, **{curve.knob: value})
                     policy = {
                         "airl": airl,
-                        "cbfirl": _stage(train, evaluation, {}, airl, barrier),
+                        "cbfirl": stage_node(evaluation, train.cbfirl, airl, barrier),
                         # trained with the filter it is evaluated behind
                         "qp-loop": loop_node(train, evaluation, flt, airl, barrier),
                     }[FILTERED[curve.method]]
                     nodes.append(policy)
-                    config = key_content(flt)
                     for eval_seed in (VALIDATION, REPORTED):
-                        cfg = {**evaluation, "eval_seed": eval_seed, "filter": config}
-                        node = Node(curve.method, env, seed, config={**cfg, "metrics": METRICS},
-                                    deps=(policy, barrier))  # fmt: skip
+                        cfg = {**evaluation, "eval_seed": eval_seed}
+                        node = filtered_node(curve.method, cfg, flt, policy, barrier)
                         nodes.append(node)
                         rows.append((env, curve.name, value, seed, eval_seed, node))
             for curve, value, run in runs:
-                check = Node("evaluation", env, seed, config=validation, deps=(run,))
+                check = evaluation_node(run, profile, protocol="ours", eval_seed=VALIDATION)
                 nodes += [run, check]
                 rows += [(env, curve, value, seed, REPORTED, run)]
                 rows += [(env, curve, value, seed, VALIDATION, check)]
     return list(dict.fromkeys(nodes)), rows  # each node once (Node equality is by key)
-
-
-def _stage(train, evaluation: dict, changes: dict, airl: Node, barrier: Node) -> Node:
-    """The CBFIRL stage with ``changes`` on an AIRL run, named as the ablation names it."""
-    stage = replace(train.cbfirl, **changes)
-    kind = "cbfirl-w0" if stage.weight == 0 else "cbfirl"
-    cfg = {**evaluation, "cbfirl": key_content(stage)}
-    return Node(kind, airl.env, airl.seed, config=cfg, deps=(airl, barrier))
 
 
 def frame(rows, results) -> pd.DataFrame:

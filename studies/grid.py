@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from cbfirl.airl import AIRLConfig
 from cbfirl.barrier import (
     BarrierConfig,
     barrier_of_env,
@@ -229,35 +230,107 @@ def build_grid(
     """
     methods = with_prerequisites(methods)
     train = TRAIN_PROFILES[profile.train_profile]
-    base = {"train_profile": profile.train_profile}
-    evaluation = {**base, "episodes": profile.episodes, "eval_seed": profile.eval_seed}
+    evaluation = run_evaluation(profile)
     roots, airls, after = [], [], []
     for env in envs:
-        data = Node("data", env, config={**base, "data_episodes": train.data_episodes})
-        barrier = Node(
-            "barrier", env, config={**base, "barrier": key_content(train.barrier)}, deps=(data,)
-        )
+        data = data_node(profile, env)
+        barrier = barrier_node(data, train.barrier)
         roots += [data, barrier]
         for seed in seeds:
-            cfg = {**evaluation, "airl": key_content(train.airl)}
-            airl = Node("airl", env, seed, config=cfg, deps=(data,))
+            airl = airl_node(evaluation, train.airl, data, seed)
             airls.append(airl)
             runs = {"airl": airl}
             stages = {"cbfirl-w0": replace(train.cbfirl, weight=0.0), "cbfirl": train.cbfirl}
             for kind, stage in stages.items():
                 if kind in methods:
-                    cfg = {**evaluation, "cbfirl": key_content(stage)}
-                    runs[kind] = Node(kind, env, seed, config=cfg, deps=(airl, barrier))
+                    runs[kind] = stage_node(evaluation, stage, airl, barrier)
                     after.append(runs[kind])
             if "qp-loop" in methods:
                 runs["qp-loop"] = loop_node(train, evaluation, profile.filter, airl, barrier)
                 after.append(runs["qp-loop"])
             for kind, policy in FILTERED.items():
                 if kind in methods:
-                    # an evaluation (seconds) is redone when the metrics it reports change
-                    cfg = {**evaluation, "filter": key_content(profile.filter), "metrics": METRICS}
-                    after.append(Node(kind, env, seed, config=cfg, deps=(runs[policy], barrier)))
+                    after.append(
+                        filtered_node(kind, evaluation, profile.filter, runs[policy], barrier)
+                    )
     return roots + airls + after
+
+
+def run_evaluation(profile: StudyProfile, eval_seed: int | None = None) -> dict:
+    """The start of a training run's node config: its training profile and final evaluation.
+
+    The evaluation's episodes are the profile's, its seed ``eval_seed`` (default: the
+    profile's).
+    """
+    seed = profile.eval_seed if eval_seed is None else eval_seed
+    return {"train_profile": profile.train_profile, "episodes": profile.episodes, "eval_seed": seed}
+
+
+def data_node(profile: StudyProfile, env: str) -> Node:
+    """An env's demonstrations and state sets, on ``profile``'s training budgets."""
+    episodes = TRAIN_PROFILES[profile.train_profile].data_episodes
+    return Node("data", env, config={"train_profile": profile.train_profile,
+                                     "data_episodes": episodes})  # fmt: skip
+
+
+def barrier_node(data: Node, config: BarrierConfig) -> Node:
+    """The barrier of ``config`` trained on ``data``'s state sets."""
+    cfg = {"train_profile": data.config["train_profile"], "barrier": key_content(config)}
+    return Node("barrier", data.env, config=cfg, deps=(data,))
+
+
+def airl_node(evaluation: dict, airl: AIRLConfig, data: Node, seed: int) -> Node:
+    """AIRL of ``airl`` on ``data``'s demonstrations, seed ``seed``.
+
+    Evaluated as ``evaluation`` says (``train_profile``, ``episodes``, ``eval_seed``).
+    """
+    cfg = {**evaluation, "airl": key_content(airl)}
+    return Node("airl", data.env, seed, config=cfg, deps=(data,))
+
+
+def stage_node(
+    evaluation: dict,
+    stage: CBFIRLConfig,
+    airl: Node,
+    barrier: Node,
+    *,
+    seed: int | None = None,
+    extra: dict | None = None,
+) -> Node:
+    """The CBFIRL stage ``stage`` on an AIRL run, evaluated as ``evaluation`` says.
+
+    Its kind is the ablation's name for it, ``cbfirl-w0`` at w = 0 and ``cbfirl`` else, so
+    that every study reuses the ablation's runs. ``seed``: the stage's own (default: its
+    AIRL run's; the paper's design fine-tunes one AIRL run on several seeds); ``extra``
+    joins its config (a barrier other than the profile's).
+    """
+    kind = "cbfirl-w0" if stage.weight == 0 else "cbfirl"
+    cfg = {**evaluation, "cbfirl": key_content(stage), **(extra or {})}
+    seed = airl.seed if seed is None else seed
+    return Node(kind, airl.env, seed, config=cfg, deps=(airl, barrier))
+
+
+def filtered_node(
+    kind: str, evaluation: dict, config: FilterConfig, run: Node, barrier: Node
+) -> Node:
+    """Method ``kind``: ``run``'s policy behind the QP filter of ``config``.
+
+    An evaluation (seconds) is redone when the metrics it reports change.
+    """
+    cfg = {**evaluation, "filter": key_content(config), "metrics": METRICS}
+    return Node(kind, run.env, run.seed, config=cfg, deps=(run, barrier))
+
+
+def evaluation_node(run: Node, profile: StudyProfile, *, protocol: str, eval_seed: int) -> Node:
+    """``run``'s policy evaluated by ``protocol``, ``ours`` or ``paper``.
+
+    On ``profile``'s number of episodes, of evaluation seed ``eval_seed``.
+    """
+    cfg = {
+        "train_profile": profile.train_profile, "protocol": protocol,
+        "episodes": profile.episodes, "eval_seed": eval_seed,
+    }  # fmt: skip
+    return Node("evaluation", run.env, run.seed, config=cfg, deps=(run,))
 
 
 def loop_node(train, evaluation: dict, loop: FilterConfig, airl: Node, barrier: Node) -> Node:
