@@ -2,11 +2,13 @@
 
     python -m cbfirl.evaluate --env racecar-8 --policy expert --episodes 500 --json
     python -m cbfirl.evaluate --env racecar-8 --policy RUN --filter qp --barrier PATH
+    python -m cbfirl.evaluate --env racecar-8 --policy RUN --filter predictive --barrier PATH
 
 Prints the metrics of :mod:`cbfirl.rollout` (success rate, collision rate, collisions per
 episode, mean time to goal) and, for a filtered policy, the filter's statistics. The
-filter's flags are the fields of :class:`solvers.qp_filter.FilterConfig`, with the
-defaults the ablation study uses.
+QP filter's flags are the fields of :class:`solvers.qp_filter.FilterConfig`, the predictive
+filter's those of :class:`solvers.predictive_filter.PredictiveConfig` (``--predictive.*``),
+with the defaults the ablation study uses.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES
 from cbfirl.policies import POLICIES, check_policy, policy_factory
 from cbfirl.rollout import evaluate_episodes, evaluate_scenarios
+from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 
 
@@ -58,15 +61,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--filter",
-        choices=["qp"],
+        choices=["qp", "predictive"],
         default=None,
-        help="wrap the policy in a safety filter: qp (the CBF-QP on --barrier)",
+        help="wrap the policy in a safety filter on --barrier: qp (the CBF-QP) or predictive "
+        "(the predictive safety filter, N steps ahead)",
     )
     parser.add_argument(
         "--barrier",
         type=Path,
         default=None,
-        help="barrier checkpoint for --filter qp (python -m cbfirl.barrier)",
+        help="barrier checkpoint for --filter (python -m cbfirl.barrier)",
     )
     parser.add_argument(
         "--protocol",
@@ -79,6 +83,10 @@ def main(argv: list[str] | None = None) -> int:
         "obstacle, none inside the goal radius)",
     )
     add_config_arguments(parser, FilterConfig, title="the QP filter (with --filter qp)")
+    add_config_arguments(
+        parser, PredictiveConfig, prefix="predictive.",
+        title="--predictive.*: the predictive filter (with --filter predictive)",
+    )  # fmt: skip
     add_config_arguments(
         parser,
         DataConfig,
@@ -99,13 +107,15 @@ def _run(args) -> int:
     if args.episodes < 1 or args.batch_size < 1 or args.threads < 1:
         raise UsageError("--episodes, --batch-size and --threads must be positive")
     config = config_from_args(args, FilterConfig, FilterConfig())
+    if args.filter == "predictive":
+        config = config_from_args(args, PredictiveConfig, PredictiveConfig(), prefix="predictive.")
     barrier = None
-    if args.filter == "qp":
+    if args.filter is not None:
         if args.barrier is None:
-            raise UsageError("--filter qp needs --barrier PATH")
+            raise UsageError(f"--filter {args.filter} needs --barrier PATH")
         barrier, _ = load_barrier(args.barrier, env=args.env)
     elif args.barrier is not None:
-        raise UsageError("--barrier needs --filter qp")
+        raise UsageError("--barrier needs --filter qp or --filter predictive")
     torch.set_num_threads(args.threads)
     paper = args.protocol == "paper"
     make = policy_factory(args.policy, barrier=barrier, filter_config=config, stochastic=paper)

@@ -3,7 +3,9 @@
 A spec is ``nominal`` (the LQR of :meth:`cbfirl.systems.FullSystem.nominal`), ``expert``
 (:class:`cbfirl.expert.Expert`) or the path of a training run (its policy, on its mean
 action). With a barrier, :func:`policy_factory` wraps the policy in the QP safety filter
-(:class:`solvers.qp_filter.SafetyFilter`), which is how AIRL + QP is evaluated.
+(:class:`solvers.qp_filter.SafetyFilter`), which is how AIRL + QP is evaluated, or in the
+predictive safety filter (:class:`solvers.predictive_filter.PredictiveFilter`, AIRL +
+predictive) when its config is a ``PredictiveConfig``.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from cbfirl.envs import BatchedEnv
 from cbfirl.expert import Expert
 from cbfirl.nets import GaussianPolicy
 from cbfirl.rollout import Policy
+from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
 from solvers.qp_filter import FilterConfig, SafetyFilter
 
 POLICIES = ("nominal", "expert")
@@ -41,7 +44,7 @@ def observing(policy: GaussianPolicy, env: BatchedEnv, *, stochastic: bool = Fal
 
 
 class FilteredPolicy:
-    """A policy x -> u whose inputs pass through a :class:`SafetyFilter`.
+    """A policy x -> u whose inputs pass through a safety filter (QP or predictive).
 
     Keeps running filter statistics over every state it filters: the infeasible and the
     unsolved fraction, the mean intervention |u - u_ref| and the time per filtered state.
@@ -88,14 +91,15 @@ def policy_factory(
     spec: str,
     *,
     barrier: Barrier | None = None,
-    filter_config: FilterConfig | None = None,
+    filter_config: FilterConfig | PredictiveConfig | None = None,
     stochastic: bool = False,
 ) -> Callable[[BatchedEnv], Policy]:
-    """The policy of ``spec`` for any env; with a ``barrier``, behind the QP filter.
+    """The policy of ``spec`` for any env; with a ``barrier``, behind a safety filter.
 
-    A run's checkpoint is read once, here; the returned function builds the policy for
-    each batch of episodes from its env. ``stochastic``: a run's policy samples its
-    actions (:func:`observing`).
+    The filter is ``filter_config``'s: a ``FilterConfig`` (default: its defaults) for the
+    QP filter, a ``PredictiveConfig`` for the predictive one. A run's checkpoint is read
+    once, here; the returned function builds the policy for each batch of episodes from
+    its env. ``stochastic``: a run's policy samples its actions (:func:`observing`).
     """
     learned = None if spec in POLICIES else load_policy(Path(spec))[0]
     config = filter_config or FilterConfig()
@@ -109,6 +113,7 @@ def policy_factory(
             policy = observing(learned, env, stochastic=stochastic)
         if barrier is None:
             return policy
-        return FilteredPolicy(policy, SafetyFilter.from_config(env.system, barrier, config))
+        kind = PredictiveFilter if isinstance(config, PredictiveConfig) else SafetyFilter
+        return FilteredPolicy(policy, kind.from_config(env.system, barrier, config))
 
     return make

@@ -221,13 +221,7 @@ class SafetyFilter:
             seconds ``lie_s``, ``build_s``, ``solve_s``.
         """
         as_torch = isinstance(u_ref, torch.Tensor)
-        xs = _as_array(x, "x")
-        us = _as_array(u_ref, "u_ref")
-        system = self.system
-        if xs.ndim != 2 or xs.shape[1] != system.nx:
-            raise ValueError(f"x must have shape (B, {system.nx}), got {xs.shape}")
-        if us.shape != (xs.shape[0], system.nu):
-            raise ValueError(f"u_ref must have shape ({xs.shape[0]}, {system.nu}), got {us.shape}")
+        xs, us = filter_inputs(self.system, x, u_ref)
         t0 = time.perf_counter()
         h, lfh, lgh = self.lie_derivatives(xs)
         t_lie = time.perf_counter() - t0
@@ -293,6 +287,16 @@ class SafetyFilter:
             raise RuntimeError("the dual active-set method failed on a filter QP")
         y = active_set_solution(y0, rows, rhs, active)
         return (y / scale)[:, : system.nu]
+
+
+def filter_inputs(system: FullSystem, x, u_ref) -> tuple[np.ndarray, np.ndarray]:
+    """A filter's states [B, nx] and reference inputs [B, nu] as float64 arrays, checked."""
+    xs, us = _as_array(x, "x"), _as_array(u_ref, "u_ref")
+    if xs.ndim != 2 or xs.shape[1] != system.nx:
+        raise ValueError(f"x must have shape (B, {system.nx}), got {xs.shape}")
+    if us.shape != (xs.shape[0], system.nu):
+        raise ValueError(f"u_ref must have shape ({xs.shape[0]}, {system.nu}), got {us.shape}")
+    return xs, us
 
 
 def _as_array(a, name: str) -> np.ndarray:

@@ -82,6 +82,17 @@ def pairs_lie_function(system: FullSystem, barrier: Barrier, pairs: int) -> ca.F
     return ca.Function("barrier_pairs_lie", [za, zo], [h, lfh, lgh])
 
 
+def pairs_gradient_function(barrier: Barrier, body_dim: int, pairs: int) -> ca.Function:
+    """(Z_agent, Z_obstacle) [nb, M] -> (h [1, M], dh/dz_agent [nb, M]) for M pairs.
+
+    The linearisation of h along a planned path (:mod:`solvers.predictive_filter`): one
+    reverse sweep of sum_k h_k, as in :func:`pairs_lie_function`.
+    """
+    za, zo = ca.MX.sym("z_agent", body_dim, pairs), ca.MX.sym("z_obstacle", body_dim, pairs)
+    h = barrier_expression(barrier, za, zo)
+    return ca.Function("barrier_pairs_gradient", [za, zo], [h, ca.gradient(ca.sum2(h), za)])
+
+
 def _mapped(system: FullSystem, barrier: Barrier) -> ca.Function:
     nb, n_obs = system.body_dim, system.num_obstacles
     x = ca.MX.sym("x", system.nx)

@@ -44,6 +44,7 @@ from studies.grid import (
     add_study_arguments,
     build_grid,
     choose,
+    filter_of,
     load_result,
     study_cache,
     study_from_args,
@@ -76,7 +77,8 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
     counts = dict.fromkeys(KINDS, 0)
     if not len(episodes):
         return counts
-    make = policy_factory(str(run.folder(cache)), barrier=barrier, filter_config=settings.filter)
+    config = filter_of(node.kind, settings)
+    make = policy_factory(str(run.folder(cache)), barrier=barrier, filter_config=config)
     x0 = initial_states(node.env, settings.episodes, settings.eval_seed)[episodes]
     env = make_env(node.env, num_envs=len(episodes))
     policy = make(env)

@@ -12,7 +12,9 @@ one method with its knob swept (:data:`CURVES`):
   {10, 100, 1e3, 1e4} at alpha = 5 (Table 1's point: alpha = 5, rho = 1e3);
 - CBFIRL + QP, CBFIRL's policy (w = 1) behind the filter, over alpha;
 - AIRL + QP-loop, AIRL trained on with the filter in its rollouts and evaluated behind it
-  (:mod:`cbfirl.train`, ``qp-loop``), over the alpha of both.
+  (:mod:`cbfirl.train`, ``qp-loop``), over the alpha of both;
+- AIRL + predictive, AIRL behind the predictive safety filter
+  (:mod:`solvers.predictive_filter`), over its alpha in {1, 2, 5, 10} (at most 1 / dt).
 
 Every point is evaluated on the validation episodes (evaluation seed 1) and on the
 reported ones (seed 0), and gets 95% two-level bootstrap intervals (seeds, then episodes)
@@ -60,6 +62,7 @@ from studies.grid import (  # noqa: E402
     barrier_node,
     data_node,
     evaluation_node,
+    filter_of,
     filtered_node,
     interruptible,
     loop_node,
@@ -99,6 +102,7 @@ CURVES = (
           (10.0, 100.0, 1e3, 1e4)),
     Curve("cbfirl+qp", "CBFIRL+QP", "cbfirl+qp", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
     Curve("airl+qp-loop", "AIRL+QP-loop", "airl+qp-loop", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
+    Curve("airl+predictive", "AIRL+predictive", "airl+predictive", "alpha", (1.0, 2.0, 5.0, 10.0)),
 )  # fmt: skip
 """The frontier's curves."""
 SYMBOLS = {"weight": "w", "alpha": "alpha", "slack_weight": "rho"}
@@ -146,7 +150,7 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
                             (curve.name, value, stage_node(evaluation, stage, airl, barrier))
                         )
                         continue
-                    flt = replace(profile.filter, **{curve.knob: value})
+                    flt = replace(filter_of(curve.method, profile), **{curve.knob: value})
                     policy = {
                         "airl": airl,
                         "cbfirl": stage_node(evaluation, train.cbfirl, airl, barrier),

@@ -73,9 +73,13 @@ from cbfirl.policies import policy_factory
 from cbfirl.rollout import Metrics, check_episodes, evaluate_episodes, evaluate_scenarios
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
+from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 
-METHODS = ("airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp", "cbfirl+qp", "airl+qp-loop")
+METHODS = (
+    "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp", "cbfirl+qp", "airl+qp-loop",
+    "airl+predictive",
+)  # fmt: skip
 LABELS = {
     "airl": "AIRL",
     "cbfirl-w0": "CBFIRL w=0",
@@ -84,12 +88,20 @@ LABELS = {
     "airl+qp": "AIRL+QP",
     "cbfirl+qp": "CBFIRL+QP",
     "airl+qp-loop": "AIRL+QP-loop",
+    "airl+predictive": "AIRL+predictive",
 }
 """How tables and figures name each method. ``qp-loop``: AIRL trained on with the filter
 in the loop (:mod:`cbfirl.train`), evaluated alone; ``airl+qp-loop``: that policy behind
-the filter it learned with."""
-FILTERED = {"airl+qp": "airl", "cbfirl+qp": "cbfirl", "airl+qp-loop": "qp-loop"}
+the filter it learned with; ``airl+predictive``: AIRL behind the predictive safety filter
+(:mod:`solvers.predictive_filter`)."""
+FILTERED = {
+    "airl+qp": "airl", "cbfirl+qp": "cbfirl", "airl+qp-loop": "qp-loop",
+    "airl+predictive": "airl",
+}  # fmt: skip
 """The filtered methods, and the method whose run's policy each puts behind the filter."""
+PREDICTIVE = ("airl+predictive",)
+"""The filtered methods whose filter is the predictive one (``StudyProfile.predictive``);
+the others' is the QP filter (``StudyProfile.filter``)."""
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root: the default output folder of the paper profile."""
 
@@ -107,7 +119,9 @@ class StudyProfile:
     eval_seed: int = 0
     """Seed of the evaluation episodes (training episodes never use it)."""
     filter: FilterConfig = field(default_factory=FilterConfig)
-    """The QP filter of AIRL + QP."""
+    """The QP filter of AIRL + QP (and of CBFIRL + QP, and in AIRL + QP-loop's loop)."""
+    predictive: PredictiveConfig = field(default_factory=PredictiveConfig)
+    """The predictive safety filter of AIRL + predictive."""
     bootstrap: int = 2000
     """Bootstrap resamples of the confidence-interval table."""
     out: str = "."
@@ -147,6 +161,7 @@ COST = {
     "airl+qp": 2,
     "cbfirl+qp": 2,
     "airl+qp-loop": 2,
+    "airl+predictive": 20,
     "evaluation": 2,
 }
 
@@ -250,9 +265,8 @@ def build_grid(
                 after.append(runs["qp-loop"])
             for kind, policy in FILTERED.items():
                 if kind in methods:
-                    after.append(
-                        filtered_node(kind, evaluation, profile.filter, runs[policy], barrier)
-                    )
+                    config = filter_of(kind, profile)
+                    after.append(filtered_node(kind, evaluation, config, runs[policy], barrier))
     return roots + airls + after
 
 
@@ -310,14 +324,20 @@ def stage_node(
     return Node(kind, airl.env, seed, config=cfg, deps=(airl, barrier))
 
 
+def filter_of(kind: str, profile: StudyProfile) -> FilterConfig | PredictiveConfig:
+    """The filter config of a filtered method in ``profile``."""
+    return profile.predictive if kind in PREDICTIVE else profile.filter
+
+
 def filtered_node(
-    kind: str, evaluation: dict, config: FilterConfig, run: Node, barrier: Node
+    kind: str, evaluation: dict, config: FilterConfig | PredictiveConfig, run: Node, barrier: Node
 ) -> Node:
-    """Method ``kind``: ``run``'s policy behind the QP filter of ``config``.
+    """Method ``kind``: ``run``'s policy behind the filter of ``config`` (QP or predictive).
 
     An evaluation (seconds) is redone when the metrics it reports change.
     """
-    cfg = {**evaluation, "filter": key_content(config), "metrics": METRICS}
+    name = "predictive" if isinstance(config, PredictiveConfig) else "filter"
+    cfg = {**evaluation, name: key_content(config), "metrics": METRICS}
     return Node(kind, run.env, run.seed, config=cfg, deps=(run, barrier))
 
 
@@ -476,11 +496,11 @@ def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
     """A filtered method: its run's policy's inputs filtered on the env's barrier."""
     barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
     run = deps[FILTERED[node.kind]]
-    make = policy_factory(
-        str(run),
-        barrier=barrier,
-        filter_config=from_key_content(FilterConfig, node.config["filter"]),
-    )
+    if "predictive" in node.config:
+        config = from_key_content(PredictiveConfig, node.config["predictive"])
+    else:
+        config = from_key_content(FilterConfig, node.config["filter"])
+    make = policy_factory(str(run), barrier=barrier, filter_config=config)
     m, outcomes = evaluate_episodes(
         node.env, make, episodes=node.config["episodes"], seed=node.config["eval_seed"]
     )

@@ -32,8 +32,7 @@ import pandas as pd
 from cbfirl.io import versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
-from solvers.qp_filter import FilterConfig
-from studies.grid import FILTERED, LABELS, ROOT
+from studies.grid import FILTERED, LABELS, PREDICTIVE, ROOT, filter_of
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
@@ -317,14 +316,19 @@ def reproduce(nodes, cache: Path, settings) -> str:
     """Markdown: per env and method, the command that reproduces its first seed's run.
 
     Each reads the run (and, for AIRL + QP, the barrier) from the study's cache; only
-    the filter settings that differ from :class:`FilterConfig`'s defaults are flags.
+    the filter settings that differ from their config's defaults are flags.
     """
     first = min(n.seed for n in nodes if n.seed)
-    filter_flags = "".join(
-        f" --{name.replace('_', '-')} {value}"
-        for name, value in asdict(settings.filter).items()
-        if value != getattr(FilterConfig(), name)
-    )
+
+    def flags(kind: str) -> str:
+        config = filter_of(kind, settings)
+        prefix = "predictive." if kind in PREDICTIVE else ""
+        return "".join(
+            f" --{prefix}{name.replace('_', '-')} {value}"
+            for name, value in asdict(config).items()
+            if value != getattr(type(config)(), name)
+        )
+
     lines = [
         f"Each cell above is a mean over seeds; seed {first}'s run of each method is "
         "reproduced from the study's cache by:",
@@ -338,8 +342,9 @@ def reproduce(nodes, cache: Path, settings) -> str:
         if n.kind in FILTERED:
             deps = n.dep_folders(cache)
             policy = (
-                f"--policy {deps[FILTERED[n.kind]]} --filter qp --barrier "
-                f"{deps['barrier'] / 'barrier.pt'}{filter_flags}"
+                f"--policy {deps[FILTERED[n.kind]]} "
+                f"--filter {'predictive' if n.kind in PREDICTIVE else 'qp'} "
+                f"--barrier {deps['barrier'] / 'barrier.pt'}{flags(n.kind)}"
             )
         else:
             policy = f"--policy {n.folder(cache)}"
@@ -381,6 +386,11 @@ def write_outputs(
         )
     if "cbfirl+qp" in methods:
         ci_caption += " CBFIRL+QP: the CBFIRL policy behind the same QP filter."
+    if "airl+predictive" in methods:
+        ci_caption += (
+            " AIRL+predictive: the AIRL policy behind the predictive safety filter (the CBF "
+            "condition along a planned path)."
+        )
     if "qp-loop" in methods:
         ci_caption += (
             " QP-loop policy: AIRL trained on for CBFIRL's iterations with the filter in its "

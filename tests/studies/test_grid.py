@@ -9,6 +9,7 @@ import torch
 
 from cbfirl import airl, io
 from cbfirl.cli import Parser, UsageError
+from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 from studies import grid
 from studies.grid import StudyProfile, add_study_arguments, build_grid, run_grid, study_from_args
@@ -61,9 +62,15 @@ def test_filter_settings_change_only_the_filtered_runs_keys():
         train_profile="smoke", seeds=1, episodes=10, filter=FilterConfig(slack_weight=10.0)
     )
     b = build_grid(softer, ["racecar-8"], list(grid.METHODS), [1])
+    # the runs behind the QP filter, and the run that trains with it in its loop
+    reached = {*grid.FILTERED, "qp-loop"} - set(grid.PREDICTIVE)
     for x, y in zip(a, b, strict=True):
-        # the filtered runs, and the run that trains with the filter in its loop
-        assert (x.key == y.key) == (x.kind not in (*grid.FILTERED, "qp-loop")), x.kind
+        assert (x.key == y.key) == (x.kind not in reached), x.kind
+    # the predictive filter's settings reach its runs alone
+    c = build_grid(dataclasses.replace(TINY, predictive=PredictiveConfig(horizon=5)), ["racecar-8"],
+                   list(grid.METHODS), [1])  # fmt: skip
+    for x, y in zip(a, c, strict=True):
+        assert (x.key == y.key) == (x.kind not in grid.PREDICTIVE), x.kind
 
 
 def test_study_flags_set_the_profile():

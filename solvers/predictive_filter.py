@@ -1,0 +1,378 @@
+r"""A predictive safety filter on the learned barrier (after Wabersich and Zeilinger).
+
+The CBF-QP of :mod:`solvers.qp_filter` looks one step ahead, and where the policy pushes
+the agent into an obstacle it cancels the push: the agent comes to rest before it, a
+deadlock. This filter plans N steps ahead instead. The agent's and the obstacles'
+dynamics are linear (:mod:`cbfirl.systems`; the obstacles' tracking of their own goals is
+the known drift), so the agent's predicted body is affine in the planned inputs,
+
+    z_k = Phi_k z_0 + Gamma_k U,    U = (u_0, ..., u_{N-1}),
+
+and every obstacle's path is known. Where u_ref held over the horizon keeps the
+discrete-time CBF condition along its own path, u_ref passes unchanged. Elsewhere the
+filter solves
+
+    minimise    |u_0 - u_ref|^2 + beta sum_{k >= 1} |u_k - u_ref|^2
+                + lambda |p_N - p_goal|^2 + rho delta^2
+    subject to  h_j(z_{k+1}, o_{j,k+1}) >= (1 - alpha dt) h_j(z_k, o_{j,k}) - delta,
+                k = 0..N-1, j among the M obstacles nearest at k = 0,
+                -u_max <= u_k <= u_max,   delta >= 0,
+
+and applies u_0. The goal term (lambda) is what keeps the agent moving: where the policy
+pushes into an obstacle, a stop before it is safe, but a plan round it ends nearer the
+goal, so it costs less. The barrier makes the problem non-convex, and a local method
+stays in the basin it starts in (the gap the policy drives into, or the stop), so the
+filter starts from several plans (:meth:`PredictiveFilter.candidates`: u_ref held, the
+last call's plan shifted by one step, a stop, and a detour on either side), refines each
+by ``sqp_iterations`` SQP iterations (each linearises h along the current plan, by exact
+gradients of the network, and solves one QP per state and start, all of them at once by
+the vectorised dual active-set method), and applies the first input of the cheapest
+refined plan whose nonlinear condition holds along its path.
+
+It keeps the barrier's condition, no more: where h >= 0 admits contacts (a learned
+barrier's errors), a filter that drives along h = 0 meets them, and a smaller alpha
+keeps it further inside (``docs/experiments.md``). :meth:`PredictiveFilter.reset`
+forgets the last plans (a filter is built per batch of episodes).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import torch
+
+from cbfirl.barrier import Barrier
+from cbfirl.cli import ConfigError, require
+from cbfirl.systems import FullSystem
+from solvers.qp import BatchProblem, make_backend
+from solvers.qp_filter import filter_inputs
+from solvers.symbolic import pairs_gradient_function
+
+
+@dataclass(frozen=True)
+class PredictiveConfig:
+    """The predictive safety filter's settings (the one place their defaults live)."""
+
+    horizon: int = 10
+    """N, the planned steps: 1 s on every env, about the cars' braking time from top speed."""
+    alpha: float = 5.0
+    """Class-K gain in 1/s of the discrete condition h_{k+1} >= (1 - alpha dt) h_k: the QP
+    filter's gain (FilterConfig.alpha), so that the two ask the same of h."""
+    later_weight: float = 0.5
+    """beta, the weight of the later inputs' distance to u_ref, against 1 for the first."""
+    goal_weight: float = 30.0
+    """lambda, the weight of the plan's final distance to the agent's goal, squared (in
+    1/(map unit^2 s^4)): what makes a plan round an obstacle cost less than stopping
+    before it, where u_ref pushes into it (10-100 all went round a closed gap, 0 did not:
+    ``docs/experiments.md``)."""
+    slack_weight: float = 1e6
+    """rho, the weight of the squared slack: stiff, as the dual active-set method solves
+    exactly; at the QP filter's 1e3 the condition went soft and no agent got round a
+    closed gap (``docs/experiments.md``)."""
+    max_constraints: int = 8
+    """The obstacles nearest at the first step that get condition rows (the QP filter's)."""
+    sqp_iterations: int = 3
+    """Linearisations of h per step and start; the condition's residual along the plan is
+    reported."""
+    detour_radii: float = 4.0
+    """How far ahead the detour starts' waypoints lie, in collision radii (0.28 on the
+    cars): about the width of a pair of obstacles to go round."""
+    detour_angle: float = 60.0
+    """The detour starts' turn from the line to the goal, either side (degrees)."""
+    feasibility_tol: float = 1e-4
+    """A plan is feasible when the condition's worst violation along its path (in h) is
+    within this: three linearisations leave about 1e-5 where the condition is tight."""
+    gradients: str = "torch"
+    """How h and dh/dz are computed, both exact: ``torch`` (autograd of the network, the
+    faster: CasADi's virtual machine took 80% of a step) or ``casadi`` (the barrier
+    embedded in CasADi, :func:`solvers.symbolic.pairs_gradient_function`)."""
+
+    def __post_init__(self) -> None:
+        require(
+            self,
+            positive=("horizon", "alpha", "slack_weight", "max_constraints", "sqp_iterations"),
+            nonnegative=("later_weight", "goal_weight", "feasibility_tol", "detour_radii"),
+        )
+        if self.gradients not in GRADIENTS:
+            raise ConfigError(
+                "gradients", f"must be one of {', '.join(GRADIENTS)}, got {self.gradients!r}"
+            )
+
+
+GRADIENTS = ("torch", "casadi")
+"""The ways the filter linearises the barrier."""
+
+
+class PredictiveFilter:
+    """The predictive safety filter of ``config`` on ``barrier`` for the full system ``system``.
+
+    Called as the QP filter is, ``u, info = flt(x, u_ref)``, so that
+    :class:`cbfirl.policies.FilteredPolicy` runs either.
+    """
+
+    def __init__(self, system: FullSystem, barrier: Barrier, config: PredictiveConfig) -> None:
+        if config.alpha * system.dt > 1:  # past it, h_{k+1} >= a negative multiple of h_k
+            raise ValueError(
+                f"alpha must be at most 1 / dt = {1 / system.dt:g}, got {config.alpha}"
+            )
+        self.system, self.barrier, self.config = system, barrier, config
+        n, nu, nb = config.horizon, system.nu, system.body_dim
+        self.m = min(config.max_constraints, system.num_obstacles)
+        self.decay = 1.0 - config.alpha * system.dt
+        # agent: z_{k+1} = A z_k + B u_k (the Euler step of systems.step); obstacles: Ao
+        a = np.eye(nb) + system.dt * system.F_agent
+        b = system.dt * system.G_agent
+        self._obstacle_step = np.eye(nb) + system.dt * system.F_obstacle
+        powers = [np.linalg.matrix_power(a, k) for k in range(n + 1)]
+        self._phi = np.stack(powers)  # [N + 1, nb, nb]
+        self._gamma = np.zeros((n + 1, nb, n * nu))  # dz_k / dU
+        for k in range(1, n + 1):
+            for j in range(k):
+                self._gamma[k, :, j * nu : (j + 1) * nu] = powers[k - 1 - j] @ b
+        # the cost in U: sum_k w_k |u_k - u_ref|^2 + lambda |p_N - p_goal|^2, with
+        # p_N = E (Phi_N z_0 + Gamma_N U), is 1/2 U' H U + q' U with a state-free H = L L';
+        # in v = L' U it is 1/2 |v|^2 + (L^-1 q)' v, the unit Hessian the dual method takes
+        self._weights = np.r_[np.ones(nu), np.full((n - 1) * nu, config.later_weight)]
+        self._goal_rows = self._gamma[n][list(range(nb))[system.robot.pos]]  # E Gamma_N
+        hessian = 2.0 * (np.diag(np.maximum(self._weights, 1e-4)) + config.goal_weight
+                         * self._goal_rows.T @ self._goal_rows)  # fmt: skip
+        self._inv_lt = np.linalg.inv(np.linalg.cholesky(hessian)).T  # U = L^-T v
+        u_max = np.tile(system.robot.u_max, n)
+        self._u_max = u_max
+        # the input bounds as rows in v; the slack y = sqrt(rho) delta keeps its own bound
+        box = np.concatenate([self._inv_lt, -self._inv_lt])
+        self._box = np.concatenate([box, np.zeros((2 * n * nu, 1))], axis=1)
+        self._box_h = np.r_[u_max, u_max]
+        self._P = np.diag(np.r_[np.ones(n * nu), 2.0])
+        self._lb = np.r_[np.full(n * nu, -np.inf), 0.0]
+        self._ub = np.full(n * nu + 1, np.inf)
+        self._slack_scale = 1.0 / np.sqrt(config.slack_weight)
+        self.backend = make_backend(
+            "goldfarb-idnani", num_vars=n * nu + 1, num_constraints=n * self.m + 2 * n * nu
+        )
+        self._gradients: dict[int, ca.Function] = {}
+        self._last: np.ndarray | None = None  # the last call's plans, for the warm start
+        # the weights as they are now, in double precision (as the CasADi embedding)
+        self._barrier64 = copy.deepcopy(barrier).double().eval()
+
+    @classmethod
+    def from_config(cls, system: FullSystem, barrier: Barrier, config: PredictiveConfig):
+        """The filter of ``config`` (as :meth:`SafetyFilter.from_config`)."""
+        return cls(system, barrier, config)
+
+    def paths(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The agent's body now [B, nb] and the M nearest obstacles' paths [B, N + 1, M, nb]."""
+        system, b = self.system, x.shape[0]
+        z = x.reshape(b, system.num_bodies, system.body_dim)
+        pos = system.robot.pos
+        d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
+        near = np.argsort(d2, axis=1, kind="stable")[:, : self.m]
+        obstacles = np.take_along_axis(z[:, 1:], near[..., None], 1)  # [B, M, nb]
+        path = [obstacles]
+        for _ in range(self.config.horizon):
+            path.append(path[-1] @ self._obstacle_step.T)
+        return z[:, 0], np.stack(path, axis=1)
+
+    def agent_path(self, z0: np.ndarray, plan: np.ndarray) -> np.ndarray:
+        """The agent's predicted bodies [B, N + 1, nb] under inputs ``plan`` [B, N * nu]."""
+        return np.einsum("kij,bj->bki", self._phi, z0) + np.einsum("kiu,bu->bki", self._gamma, plan)
+
+    def barrier_along(self, agent: np.ndarray, obstacles: np.ndarray):
+        """h [B, N + 1, M] along the paths and dh/dz_agent [B, N + 1, M, nb]."""
+        b, k1, m, nb = obstacles.shape
+        za = np.broadcast_to(agent[:, :, None], obstacles.shape).reshape(-1, nb)
+        zo = obstacles.reshape(-1, nb)
+        if self.config.gradients == "torch":
+            z = torch.tensor(za, requires_grad=True)
+            h = self._barrier64.pairs(z, torch.from_numpy(zo))
+            (grad,) = torch.autograd.grad(h.sum(), z)
+            h, grad = h.detach().numpy(), grad.numpy()
+        else:
+            pairs = za.shape[0]
+            if pairs not in self._gradients:
+                self._gradients[pairs] = pairs_gradient_function(self.barrier, nb, pairs)
+            h, grad = self._gradients[pairs](za.T, zo.T)
+            h, grad = np.asarray(h), np.asarray(grad).T
+        return h.reshape(b, k1, m), grad.reshape(b, k1, m, nb)
+
+    def residual(self, x: np.ndarray, plan: np.ndarray) -> np.ndarray:
+        """The worst violation [B] of the (nonlinear) condition along a plan [B, N * nu].
+
+        max over k, j of (1 - alpha dt) h_j(z_k) - h_j(z_{k+1}), clipped at 0.
+        """
+        z0, obstacles = self.paths(x)
+        h, _ = self.barrier_along(self.agent_path(z0, plan), obstacles)
+        violation = self.decay * h[:, :-1] - h[:, 1:]
+        return np.maximum(violation.reshape(len(x), -1).max(axis=1), 0.0)
+
+    def reset(self) -> None:
+        """Forget the last plans: the next call has no warm start."""
+        self._last = None
+
+    def candidates(self, z0: np.ndarray, u_ref: np.ndarray, warm: np.ndarray | None) -> np.ndarray:
+        """The SQP's starting plans [C, B, N * nu]: the candidates of the multi-start.
+
+        u_ref held over the horizon; the last call's plans shifted by one step (when there
+        are any); and closed-loop plans of the robot's LQR towards waypoints: its position
+        now (a stop, the backup plan that is safe wherever the obstacles' own paths keep
+        away), and points ``detour_radii`` collision radii ahead, turned by
+        +-``detour_angle`` from the line to the goal in the horizontal plane (a way round
+        on either side). From u_ref alone the SQP stays in the basin of the gap the
+        policy drives into; from a stop, in the stop's.
+        """
+        n, nu, robot = self.config.horizon, self.system.nu, self.system.robot
+        held = np.clip(np.tile(u_ref, n), -self._u_max, self._u_max)
+        starts = [held]
+        if warm is not None:
+            starts.append(np.concatenate([warm[:, nu:], warm[:, -nu:]], axis=1))
+        pos = robot.pos
+        p, goal = z0[:, pos], z0[:, robot.n :]
+        reach = self.config.detour_radii * self.barrier.collision_radius
+        ahead = (
+            (goal - p) * reach / np.maximum(np.linalg.norm(goal - p, axis=1, keepdims=True), 1e-9)
+        )
+        waypoints = [p]
+        for angle in (self.config.detour_angle, -self.config.detour_angle):
+            c, s = np.cos(np.radians(angle)), np.sin(np.radians(angle))
+            turned = ahead.copy()
+            turned[:, 0] = c * ahead[:, 0] - s * ahead[:, 1]
+            turned[:, 1] = s * ahead[:, 0] + c * ahead[:, 1]
+            waypoints.append(p + turned)
+        a = np.eye(self.system.body_dim) + self.system.dt * self.system.F_agent
+        b = self.system.dt * self.system.G_agent
+        for w in waypoints:
+            z, plan = z0.copy(), []
+            for _ in range(n):
+                u = -(z[:, : robot.n] - w @ robot.P.T) @ robot.K.T
+                u = np.clip(u, -robot.u_max, robot.u_max)
+                plan.append(u)
+                z = z @ a.T + u @ b.T
+            starts.append(np.concatenate(plan, axis=1))
+        return np.stack(starts)
+
+    def cost(self, z0: np.ndarray, u_ref: np.ndarray, plan: np.ndarray) -> np.ndarray:
+        """The objective [B] of plans [B, N * nu], slack aside (module docstring)."""
+        n, pos = self.config.horizon, self.system.robot.pos
+        reference = np.tile(u_ref, n)
+        final = self.agent_path(z0, plan)[:, -1, pos]
+        goal = z0[:, self.system.robot.n :]
+        return (self._weights * (plan - reference) ** 2).sum(1) + self.config.goal_weight * (
+            (final - goal) ** 2
+        ).sum(1)
+
+    def plan(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, dict]:
+        """The plans [B, N * nu] and what the SQP found (module docstring).
+
+        Where u_ref held over the horizon keeps the condition along its own path, the plan
+        is that (u_ref passes unchanged). Elsewhere every candidate start
+        (:meth:`candidates`) is refined by the SQP, and of each state's refined plans the
+        filter takes the cheapest whose nonlinear condition holds along its path (residual
+        within ``feasibility_tol``), or, where none does, the one of least residual.
+        """
+        b, n = x.shape[0], self.config.horizon
+        held = np.clip(np.tile(u_ref, n), -self._u_max, self._u_max)
+        residual = self.residual(x, held)
+        plan = held.copy()
+        stats = {"lie_s": 0.0, "solve_s": 0.0, "slack": np.zeros(b), "found": np.ones(b, bool),
+                 "residual": residual, "start": np.full(b, -1)}  # fmt: skip
+        act = np.flatnonzero(residual > self.config.feasibility_tol)
+        last = self._last
+        if len(act):
+            xa, ua = x[act], u_ref[act]
+            z0, _ = self.paths(xa)
+            warm = last[act] if last is not None and last.shape == held.shape else None
+            starts = self.candidates(z0, ua, warm)
+            c = len(starts)
+            xs, refs = np.tile(xa, (c, 1)), np.tile(ua, (c, 1))
+            plans, sqp = self._sqp(xs, refs, starts.reshape(c * len(act), -1))
+            res = self.residual(xs, plans).reshape(c, -1)
+            cost = self.cost(np.tile(z0, (c, 1)), refs, plans).reshape(c, -1)
+            ok = res <= self.config.feasibility_tol
+            best = np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), res.argmin(0))
+            pick = best * len(act) + np.arange(len(act))
+            plan[act] = plans[pick]
+            stats["lie_s"], stats["solve_s"] = sqp["lie_s"], sqp["solve_s"]
+            stats["slack"][act], stats["found"][act] = sqp["slack"][pick], sqp["found"][pick]
+            stats["residual"][act] = res[best, np.arange(len(act))]
+            stats["start"][act] = best
+        self._last = plan
+        return plan, stats
+
+    def _sqp(self, x: np.ndarray, u_ref: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, dict]:
+        """``sqp_iterations`` SQP iterations from plans [B, N * nu]: plans and slack."""
+        n, nu = self.config.horizon, self.system.nu
+        b = x.shape[0]
+        z0, obstacles = self.paths(x)
+        reference = np.tile(u_ref, n)
+        pos = self.system.robot.pos
+        goal = z0[:, self.system.robot.n :]  # each body carries its goal position
+        drift = np.einsum("ij,bj->bi", self._phi[n], z0)[:, pos]  # p_N under U = 0
+        q_u = -2.0 * (self._weights * reference + self.config.goal_weight
+                      * (goal - drift) @ self._goal_rows)  # fmt: skip
+        q = np.concatenate([q_u @ self._inv_lt, np.zeros((b, 1))], axis=1)
+        box = np.broadcast_to(self._box, (b, *self._box.shape))
+        box_h = np.broadcast_to(self._box_h, (b, len(self._box_h)))
+        found = np.ones(b, dtype=bool)
+        times = {"lie_s": 0.0, "solve_s": 0.0}
+        slack = np.zeros(b)
+        for _ in range(self.config.sqp_iterations):
+            t0 = time.perf_counter()
+            h, grad = self.barrier_along(self.agent_path(z0, plan), obstacles)
+            times["lie_s"] += time.perf_counter() - t0
+            # h_k(U) ~ h_k + g_k Gamma_k (U - plan): rows of the condition in U
+            rows = np.einsum("bkmi,kiu->bkmu", grad, self._gamma)  # [B, N + 1, M, N nu]
+            coeff = rows[:, 1:] - self.decay * rows[:, :-1]  # [B, N, M, N nu]
+            const = h[:, 1:] - self.decay * h[:, :-1] - np.einsum("bkmu,bu->bkm", coeff, plan)
+            coeff, const = coeff.reshape(b, n * self.m, n * nu), const.reshape(b, n * self.m)
+            # coeff U + delta + const >= 0, as G y <= h with y = [v, sqrt(rho) delta]
+            slack_col = np.full((b, n * self.m, 1), -self._slack_scale)
+            rows = np.concatenate([-coeff @ self._inv_lt, slack_col], axis=2)
+            problem = BatchProblem(
+                P=self._P, q=q, G=np.concatenate([rows, box], axis=1),
+                h=np.concatenate([const, box_h], axis=1), lb=self._lb, ub=self._ub,
+            )  # fmt: skip
+            t1 = time.perf_counter()
+            sol = self.backend.solve_batch(problem)
+            times["solve_s"] += time.perf_counter() - t1
+            found &= sol.found
+            plan = np.where(sol.found[:, None], sol.x[:, :-1] @ self._inv_lt.T, plan)
+            slack = np.where(sol.found, sol.x[:, -1] * self._slack_scale, slack)
+        plan = np.clip(plan, -self._u_max, self._u_max)
+        return plan, {**times, "slack": slack, "found": found}
+
+    def __call__(self, x, u_ref):
+        """Filter inputs ``u_ref`` [B, nu] at full states ``x`` [B, nx]: the plans' first inputs.
+
+        Returns ``u`` (torch in, torch out) and per state ``feasible`` (the plan's slack
+        within the tolerance), ``slack``, ``h`` (min over obstacles now), ``intervention``
+        (|u - u_ref|), ``solved`` (every QP solved), ``residual`` (the nonlinear
+        condition's worst violation along the plan) and the batch's times: ``lie_s``
+        (the barrier and its gradient), ``solve_s`` (the QPs) and ``build_s`` (the rest).
+        """
+        as_torch = isinstance(u_ref, torch.Tensor)
+        xs, us = filter_inputs(self.system, x, u_ref)
+        t0 = time.perf_counter()
+        plans, stats = self.plan(xs, us)
+        nu = self.system.nu
+        u = plans[:, :nu]
+        z0, obstacles = self.paths(xs)
+        h_now, _ = self.barrier_along(z0[:, None], obstacles[:, :1])
+        info = {
+            "feasible": stats["residual"] <= self.config.feasibility_tol,
+            "slack": stats["slack"],
+            "h": h_now.reshape(len(xs), -1).min(axis=1),
+            "intervention": np.linalg.norm(u - us, axis=1),
+            "solved": stats["found"],
+            "residual": stats["residual"],
+            "lie_s": stats["lie_s"],
+            "solve_s": stats["solve_s"],
+        }
+        # the rest of the work: predicted paths, condition rows, the residual's check
+        info["build_s"] = time.perf_counter() - t0 - info["lie_s"] - info["solve_s"]
+        if not as_torch:
+            return u, info
+        return torch.as_tensor(u, dtype=u_ref.dtype), info

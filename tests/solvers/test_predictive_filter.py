@@ -1,0 +1,140 @@
+import numpy as np
+import pytest
+import torch
+
+from cbfirl.barrier import Barrier, BarrierConfig, barrier_of_env
+from cbfirl.cli import ConfigError
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import make_env
+from cbfirl.policies import FilteredPolicy
+from cbfirl.rollout import rollout
+from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
+from solvers.qp_filter import SafetyFilter
+
+
+@pytest.fixture(scope="module")
+def scene():
+    torch.manual_seed(0)
+    env = make_env("racecar-16", num_envs=12, seed=2)
+    env.reset()
+    for _ in range(8):
+        env.step(env.system.nominal(env.state))
+    barrier = Barrier(env.system).double()
+    return env, barrier, env.state.double().numpy(), env.system.nominal(env.state).double().numpy()
+
+
+def test_the_predicted_paths_are_the_envs(scene):
+    env, barrier, x, _ = scene
+    flt = PredictiveFilter(env.system, barrier, PredictiveConfig(horizon=6))
+    plan = np.random.default_rng(0).uniform(-2, 2, size=(len(x), 6 * env.system.nu))
+    z0, obstacles = flt.paths(x)
+    agent = flt.agent_path(z0, plan)
+    state = torch.tensor(x)
+    for k in range(6):
+        state = env.system.step(state, torch.tensor(plan[:, 2 * k : 2 * k + 2]))
+        bodies = env.system.bodies(state).numpy()
+        # to the env's float32 constants (the system keeps its matrices in float32)
+        np.testing.assert_allclose(agent[:, k + 1], bodies[:, 0], rtol=1e-6, atol=1e-8)
+        # the obstacles' known drift: each nearest obstacle where the env moves it
+        for b in range(len(x)):
+            for j in range(flt.m):
+                assert np.isclose(bodies[b, 1:], obstacles[b, k + 1, j]).all(axis=1).any()
+
+
+def test_the_plan_keeps_the_condition_along_its_path(learned):
+    torch.manual_seed(0)
+    env = make_env("racecar-8", num_envs=12, seed=2)
+    env.reset()
+    for _ in range(8):
+        env.step(env.system.nominal(env.state))
+    x, u_ref = env.state.double().numpy(), env.system.nominal(env.state).double().numpy()
+    flt = PredictiveFilter(env.system, learned.double(), PredictiveConfig())
+    plans, stats = flt.plan(x, u_ref)
+    assert stats["found"].all()
+    assert (np.abs(plans) <= 2.0 + 1e-9).all()
+    np.testing.assert_allclose(flt.residual(x, plans), stats["residual"], atol=1e-12)
+    feasible = stats["residual"] <= flt.config.feasibility_tol
+    # where u_ref held is safe it passes; elsewhere the SQP finds a plan that keeps the
+    # (nonlinear) condition along its path, or none within the bounds, on a state or two
+    held = stats["start"] < 0
+    assert held.any() and (~held & feasible).any()
+    np.testing.assert_allclose(plans[held], np.clip(np.tile(u_ref, 10), -2, 2)[held])
+    assert feasible.sum() >= 0.75 * len(x)
+
+
+def test_a_safe_reference_passes_unchanged(scene):
+    env, _, x, u_ref = scene
+    barrier = Barrier(env.system).double()
+    with torch.no_grad():
+        barrier.net[-1].bias += 1e3  # every condition holds along u_ref's own path
+    u, info = PredictiveFilter(env.system, barrier, PredictiveConfig())(x, u_ref)
+    np.testing.assert_allclose(u, np.clip(u_ref, -2, 2), atol=1e-6)
+    assert info["feasible"].all() and info["solved"].all()
+
+
+def test_torch_and_casadi_linearise_the_barrier_alike(scene):
+    env, barrier, x, u_ref = scene
+    out = {}
+    for way in ("torch", "casadi"):
+        flt = PredictiveFilter(env.system, barrier, PredictiveConfig(gradients=way))
+        z0, obstacles = flt.paths(x)
+        out[way] = flt.barrier_along(flt.agent_path(z0, np.tile(u_ref, 10)), obstacles)
+    for a, b in zip(out["torch"], out["casadi"], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def learned(tmp_path_factory):
+    """A barrier trained (briefly) on racecar-8's state sets, for scenes of its env."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CBFIRL_CACHE", str(tmp_path_factory.mktemp("cache")))
+        torch.manual_seed(0)
+        data = load_or_generate(DataConfig(env="racecar-8", episodes=30))
+        return barrier_of_env("racecar-8", data, config=BarrierConfig(steps=1000))
+
+
+def _gap(env, offsets, gap=0.10):
+    """The agent at rest before two obstacles at rest whose gap the barrier closes."""
+    system, nb = env.system, env.system.body_dim
+    x = torch.zeros(len(offsets), system.nx)
+    for i, off in enumerate(offsets):
+        z = x[i].view(system.num_bodies, nb)
+        z[0, :2], z[0, 4:] = torch.tensor([0.2, 0.5 + off]), torch.tensor([0.85, 0.5])
+        for j, dy in ((1, gap / 2), (2, -gap / 2)):
+            z[j, :2] = z[j, 4:] = torch.tensor([0.5, 0.5 + dy])
+        for j in range(3, system.num_bodies):  # the others out of the way, at rest
+            z[j, :2] = z[j, 4:] = torch.tensor([0.05 + 0.15 * (j - 3), 0.95])
+    return x
+
+
+def test_where_the_qp_filter_deadlocks_the_predictive_filter_goes_round(learned):
+    offsets = [0.0, 0.02, 0.05]
+    env = make_env("racecar-8", num_envs=len(offsets))
+    x0, system = _gap(env, offsets), env.system
+    qp = rollout(
+        env, FilteredPolicy(system.nominal, SafetyFilter(system, learned)), x0, record=True
+    )
+    speed = system.bodies(qp.states)[:, :, 0, system.robot.vel].norm(dim=-1)
+    # it holds the agent near rest before the gap for 3 s or more, and misses the goal
+    assert not qp.success.any() and ((speed < 0.05).sum(0) >= 30).all()
+    predictive = PredictiveFilter(system, learned, PredictiveConfig())
+    guarded = FilteredPolicy(system.nominal, predictive)
+    r = rollout(env, guarded, x0, record=True)
+    assert r.success.all() and (r.contacts == 0).all()
+    # at every step the plan kept the condition on the barrier itself along its path
+    assert guarded.stats()["states"] == 3 * env.horizon and guarded.stats()["infeasible"] == 0
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("horizon", 0), ("alpha", -1.0), ("later_weight", -0.5), ("gradients", "jax")],
+)
+def test_config_refuses_bad_values(field, value):
+    with pytest.raises(ConfigError, match=field):
+        PredictiveConfig(**{field: value})
+
+
+def test_an_alpha_past_one_over_dt_is_refused(scene):
+    env, barrier, *_ = scene
+    with pytest.raises(ValueError, match="alpha"):
+        PredictiveFilter(env.system, barrier, PredictiveConfig(alpha=11.0))
