@@ -354,40 +354,55 @@ def latex(ops: pd.DataFrame, episodes: int, seeds: int) -> str:
 
 
 def figure(pts: pd.DataFrame, folder: Path) -> None:
-    """Success (x) against collisions per episode (y), a panel per env, a curve per method."""
+    """Success (x) against collisions per episode (y), a column per env, a curve per method.
+
+    The top row holds every curve; the bottom one the filtered methods alone, on axes
+    fitted to them: they crowd one corner of the top row.
+    """
     rep = pts[pts.eval_seed == REPORTED]
     envs = list(dict.fromkeys(rep.env))
-    fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.8), squeeze=False)
+    fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 7.0), squeeze=False)
     colours = dict(zip([c.name for c in CURVES], plt.get_cmap("tab10").colors, strict=False))
-    for ax, env in zip(axes[0], envs, strict=True):
+    filtered = [c for c in CURVES if c.method in FILTERED]
+    for column, env in enumerate(envs):
         p = rep[rep.env == env]
         airl = p[p.curve == AIRL].iloc[0]
-        ax.axvline(airl.success_rate - TOLERANCE, color="0.6", ls="--", lw=0.8)
-        for curve in CURVES:
-            c = p[p.curve == curve.name]
-            if not len(c):
-                continue
-            c = c.set_index("value").loc[list(curve.values)].reset_index()
-            ax.errorbar(
-                c.success_rate, c.collisions_per_episode,
-                xerr=[c.success_rate - c.success_lo, c.success_hi - c.success_rate],
-                yerr=[c.collisions_per_episode - c.collisions_lo,
-                      c.collisions_hi - c.collisions_per_episode],
-                marker="o", ms=3.5, lw=1.2, elinewidth=0.6, capsize=1.5,
-                color=colours[curve.name], label=curve.label,
-            )  # fmt: skip
-            for r in c.itertuples():
-                ax.annotate(f"{r.value:g}", (r.success_rate, r.collisions_per_episode),
-                            fontsize=5.5, xytext=(2, 2), textcoords="offset points")  # fmt: skip
-        ax.plot(airl.success_rate, airl.collisions_per_episode, "k*", ms=9, label="AIRL")
-        ax.set_title(ENV_LABELS.get(env, env), fontsize=10)
-        ax.set_xlabel("success rate")
-        ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("collisions per episode")
+        for ax, curves in ((axes[0][column], CURVES), (axes[1][column], filtered)):
+            ax.axvline(airl.success_rate - TOLERANCE, color="0.6", ls="--", lw=0.8)
+            for curve in curves:
+                c = p[p.curve == curve.name]
+                if len(c):
+                    _curve(ax, c.set_index("value").loc[list(curve.values)].reset_index(),
+                           colours[curve.name], curve.label)  # fmt: skip
+            ax.plot(airl.success_rate, airl.collisions_per_episode, "k*", ms=9, label="AIRL")
+            ax.set_xlabel("success rate")
+            ax.grid(alpha=0.3)
+        axes[0][column].set_title(ENV_LABELS.get(env, env), fontsize=10)
+        zoom = p[p.curve.isin([c.name for c in filtered])]
+        if len(zoom):
+            axes[1][column].set_xlim(min(zoom.success_lo.min(), airl.success_rate) - 0.02, 1.0)
+            axes[1][column].set_ylim(0, zoom.collisions_hi.max() * 1.1 + 0.01)
+            axes[1][column].set_title("the filters", fontsize=9)
+    for row in axes:
+        row[0].set_ylabel("collisions per episode")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=4, frameon=False)
-    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
     save_figure(fig, folder, "frontier")
+
+
+def _curve(ax, c: pd.DataFrame, colour, label: str) -> None:
+    """One curve: its points with both intervals, each labelled with its knob's value."""
+    ax.errorbar(
+        c.success_rate, c.collisions_per_episode,
+        xerr=[c.success_rate - c.success_lo, c.success_hi - c.success_rate],
+        yerr=[c.collisions_per_episode - c.collisions_lo,
+              c.collisions_hi - c.collisions_per_episode],
+        marker="o", ms=3.5, lw=1.2, elinewidth=0.6, capsize=1.5, color=colour, label=label,
+    )  # fmt: skip
+    for r in c.itertuples():
+        ax.annotate(f"{r.value:g}", (r.success_rate, r.collisions_per_episode),
+                    fontsize=5.5, xytext=(2, 2), textcoords="offset points")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -395,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(
         prog="python -m studies.frontier",
         description="Sweep each method's safety knob (CBFIRL's w, with our loss and the "
-        "authors'; the QP filter's alpha and slack weight, behind AIRL and CBFIRL), evaluate "
+        "authors'; the QP filter's alpha and slack weight, behind AIRL, behind CBFIRL and "
+        "behind the policy trained with it; the predictive filter's alpha), evaluate "
         "every point on validation and reported episodes, choose each method's operating "
         "point at AIRL's success on validation and report it (results/frontier.*, "
         "paper/figures/frontier.*, paper/tables/frontier.tex). Runs are cached with the "
