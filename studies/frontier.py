@@ -381,7 +381,8 @@ def figure(pts: pd.DataFrame, folder: Path) -> None:
         zoom = p[p.curve.isin([c.name for c in filtered])]
         if len(zoom):
             axes[1][column].set_xlim(min(zoom.success_lo.min(), airl.success_rate) - 0.02, 1.0)
-            axes[1][column].set_ylim(0, zoom.collisions_hi.max() * 1.1 + 0.01)
+            top = zoom.collisions_hi.max() * 1.1 + 0.01
+            axes[1][column].set_ylim(-0.03 * top, top)  # points at 0 shown whole
             axes[1][column].set_title("the filters", fontsize=9)
     for row in axes:
         row[0].set_ylabel("collisions per episode")
