@@ -13,14 +13,9 @@ from solvers.qp_filter import SafetyFilter
 
 
 @pytest.fixture(scope="module")
-def scene():
-    torch.manual_seed(0)
-    env = make_env("racecar-16", num_envs=12, seed=2)
-    env.reset()
-    for _ in range(8):
-        env.step(env.system.nominal(env.state))
-    barrier = Barrier(env.system).double()
-    return env, barrier, env.state.double().numpy(), env.system.nominal(env.state).double().numpy()
+def scene(nominal_scene):
+    env, x, u_ref = nominal_scene("racecar-16", 12)
+    return env, Barrier(env.system).double(), x, u_ref
 
 
 def test_the_predicted_paths_are_the_envs(scene):
@@ -41,13 +36,8 @@ def test_the_predicted_paths_are_the_envs(scene):
                 assert np.isclose(bodies[b, 1:], obstacles[b, k + 1, j]).all(axis=1).any()
 
 
-def test_the_plan_keeps_the_condition_along_its_path(learned):
-    torch.manual_seed(0)
-    env = make_env("racecar-8", num_envs=12, seed=2)
-    env.reset()
-    for _ in range(8):
-        env.step(env.system.nominal(env.state))
-    x, u_ref = env.state.double().numpy(), env.system.nominal(env.state).double().numpy()
+def test_the_plan_keeps_the_condition_along_its_path(learned, nominal_scene):
+    env, x, u_ref = nominal_scene("racecar-8", 12)
     flt = PredictiveFilter(env.system, learned.double(), PredictiveConfig())
     plans, stats = flt.plan(x, u_ref)
     assert stats["found"].all()

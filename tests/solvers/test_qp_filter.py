@@ -23,14 +23,9 @@ BACKENDS = [
 
 
 @pytest.fixture(scope="module")
-def scene():
-    torch.manual_seed(0)
-    env = make_env("racecar-16", num_envs=24, seed=2)
-    env.reset()
-    for _ in range(8):
-        env.step(env.system.nominal(env.state))
-    barrier = Barrier(env.system).double()
-    return env, barrier, env.state.double().numpy(), env.system.nominal(env.state).double().numpy()
+def scene(nominal_scene):
+    env, x, u_ref = nominal_scene("racecar-16", 24)
+    return env, Barrier(env.system).double(), x, u_ref
 
 
 def test_backends_agree_and_respect_constraints(scene):
