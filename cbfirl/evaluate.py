@@ -106,9 +106,10 @@ def _run(args) -> int:
     check_policy(args.policy, args.env)
     if args.episodes < 1 or args.batch_size < 1 or args.threads < 1:
         raise UsageError("--episodes, --batch-size and --threads must be positive")
-    config = config_from_args(args, FilterConfig, FilterConfig())
     if args.filter == "predictive":
         config = config_from_args(args, PredictiveConfig, PredictiveConfig(), prefix="predictive.")
+    else:
+        config = config_from_args(args, FilterConfig, FilterConfig())
     barrier = None
     if args.filter is not None:
         if args.barrier is None:

@@ -181,23 +181,28 @@ class PredictiveFilter:
         """The agent's predicted bodies [B, N + 1, nb] under inputs ``plan`` [B, N * nu]."""
         return np.einsum("kij,bj->bki", self._phi, z0) + np.einsum("kiu,bu->bki", self._gamma, plan)
 
-    def barrier_along(self, agent: np.ndarray, obstacles: np.ndarray):
-        """h [B, N + 1, M] along the paths and dh/dz_agent [B, N + 1, M, nb]."""
+    def barrier_along(self, agent: np.ndarray, obstacles: np.ndarray, *, gradient: bool = True):
+        """h [B, N + 1, M] along the paths and dh/dz_agent [B, N + 1, M, nb].
+
+        The gradient is None without ``gradient``: the checks of a plan need h alone.
+        """
         b, k1, m, nb = obstacles.shape
         za = np.broadcast_to(agent[:, :, None], obstacles.shape).reshape(-1, nb)
         zo = obstacles.reshape(-1, nb)
         if self.config.gradients == "torch":
-            z = torch.tensor(za, requires_grad=True)
-            h = self._barrier64.pairs(z, torch.from_numpy(zo))
-            (grad,) = torch.autograd.grad(h.sum(), z)
-            h, grad = h.detach().numpy(), grad.numpy()
+            z = torch.tensor(za, requires_grad=gradient)
+            with torch.set_grad_enabled(gradient):
+                h = self._barrier64.pairs(z, torch.from_numpy(zo))
+            grad = torch.autograd.grad(h.sum(), z)[0].numpy() if gradient else None
+            h = h.detach().numpy()
         else:
             pairs = za.shape[0]
             if pairs not in self._gradients:
                 self._gradients[pairs] = pairs_gradient_function(self.barrier, nb, pairs)
             h, grad = self._gradients[pairs](za.T, zo.T)
-            h, grad = np.asarray(h), np.asarray(grad).T
-        return h.reshape(b, k1, m), grad.reshape(b, k1, m, nb)
+            h, grad = np.asarray(h), (np.asarray(grad).T if gradient else None)
+        h = h.reshape(b, k1, m)
+        return h, None if grad is None else grad.reshape(b, k1, m, nb)
 
     def residual(self, x: np.ndarray, plan: np.ndarray) -> np.ndarray:
         """The worst violation [B] of the (nonlinear) condition along a plan [B, N * nu].
@@ -205,7 +210,7 @@ class PredictiveFilter:
         max over k, j of (1 - alpha dt) h_j(z_k) - h_j(z_{k+1}), clipped at 0.
         """
         z0, obstacles = self.paths(x)
-        h, _ = self.barrier_along(self.agent_path(z0, plan), obstacles)
+        h, _ = self.barrier_along(self.agent_path(z0, plan), obstacles, gradient=False)
         violation = self.decay * h[:, :-1] - h[:, 1:]
         return np.maximum(violation.reshape(len(x), -1).max(axis=1), 0.0)
 
@@ -347,9 +352,9 @@ class PredictiveFilter:
     def __call__(self, x, u_ref):
         """Filter inputs ``u_ref`` [B, nu] at full states ``x`` [B, nx]: the plans' first inputs.
 
-        Returns ``u`` (torch in, torch out) and per state ``feasible`` (the plan's slack
-        within the tolerance), ``slack``, ``h`` (min over obstacles now), ``intervention``
-        (|u - u_ref|), ``solved`` (every QP solved), ``residual`` (the nonlinear
+        Returns ``u`` (torch in, torch out) and per state ``feasible`` (the plan's
+        residual within ``feasibility_tol``), ``slack``, ``h`` (min over obstacles now),
+        ``intervention`` (|u - u_ref|), ``solved`` (every QP solved), ``residual`` (the nonlinear
         condition's worst violation along the plan) and the batch's times: ``lie_s``
         (the barrier and its gradient), ``solve_s`` (the QPs) and ``build_s`` (the rest).
         """
@@ -360,7 +365,7 @@ class PredictiveFilter:
         nu = self.system.nu
         u = plans[:, :nu]
         z0, obstacles = self.paths(xs)
-        h_now, _ = self.barrier_along(z0[:, None], obstacles[:, :1])
+        h_now, _ = self.barrier_along(z0[:, None], obstacles[:, :1], gradient=False)
         info = {
             "feasible": stats["residual"] <= self.config.feasibility_tol,
             "slack": stats["slack"],
