@@ -329,6 +329,11 @@ def filter_of(kind: str, profile: StudyProfile) -> FilterConfig | PredictiveConf
     return profile.predictive if kind in PREDICTIVE else profile.filter
 
 
+def _filter_key(kind: str) -> str:
+    """Where a filtered method's node config holds its filter: ``predictive`` or ``filter``."""
+    return "predictive" if kind in PREDICTIVE else "filter"
+
+
 def filtered_node(
     kind: str, evaluation: dict, config: FilterConfig | PredictiveConfig, run: Node, barrier: Node
 ) -> Node:
@@ -336,8 +341,7 @@ def filtered_node(
 
     An evaluation (seconds) is redone when the metrics it reports change.
     """
-    name = "predictive" if isinstance(config, PredictiveConfig) else "filter"
-    cfg = {**evaluation, name: key_content(config), "metrics": METRICS}
+    cfg = {**evaluation, _filter_key(kind): key_content(config), "metrics": METRICS}
     return Node(kind, run.env, run.seed, config=cfg, deps=(run, barrier))
 
 
@@ -496,10 +500,8 @@ def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
     """A filtered method: its run's policy's inputs filtered on the env's barrier."""
     barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
     run = deps[FILTERED[node.kind]]
-    if "predictive" in node.config:
-        config = from_key_content(PredictiveConfig, node.config["predictive"])
-    else:
-        config = from_key_content(FilterConfig, node.config["filter"])
+    config_type = PredictiveConfig if node.kind in PREDICTIVE else FilterConfig
+    config = from_key_content(config_type, node.config[_filter_key(node.kind)])
     make = policy_factory(str(run), barrier=barrier, filter_config=config)
     m, outcomes = evaluate_episodes(
         node.env, make, episodes=node.config["episodes"], seed=node.config["eval_seed"]
