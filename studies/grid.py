@@ -324,14 +324,17 @@ def stage_node(
     return Node(kind, airl.env, seed, config=cfg, deps=(airl, barrier))
 
 
+def _filter_slot(kind: str) -> tuple[str, type[FilterConfig] | type[PredictiveConfig]]:
+    """A filtered method's filter: its name and its config's type.
+
+    The name is both the :class:`StudyProfile` field and the node config's key that hold it.
+    """
+    return ("predictive", PredictiveConfig) if kind in PREDICTIVE else ("filter", FilterConfig)
+
+
 def filter_of(kind: str, profile: StudyProfile) -> FilterConfig | PredictiveConfig:
     """The filter config of a filtered method in ``profile``."""
-    return profile.predictive if kind in PREDICTIVE else profile.filter
-
-
-def _filter_key(kind: str) -> str:
-    """Where a filtered method's node config holds its filter: ``predictive`` or ``filter``."""
-    return "predictive" if kind in PREDICTIVE else "filter"
+    return getattr(profile, _filter_slot(kind)[0])
 
 
 def filtered_node(
@@ -341,7 +344,7 @@ def filtered_node(
 
     An evaluation (seconds) is redone when the metrics it reports change.
     """
-    cfg = {**evaluation, _filter_key(kind): key_content(config), "metrics": METRICS}
+    cfg = {**evaluation, _filter_slot(kind)[0]: key_content(config), "metrics": METRICS}
     return Node(kind, run.env, run.seed, config=cfg, deps=(run, barrier))
 
 
@@ -500,8 +503,8 @@ def _evaluate_filtered(node: Node, deps: dict[str, Path]) -> dict:
     """A filtered method: its run's policy's inputs filtered on the env's barrier."""
     barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
     run = deps[FILTERED[node.kind]]
-    config_type = PredictiveConfig if node.kind in PREDICTIVE else FilterConfig
-    config = from_key_content(config_type, node.config[_filter_key(node.kind)])
+    name, config_type = _filter_slot(node.kind)
+    config = from_key_content(config_type, node.config[name])
     make = policy_factory(str(run), barrier=barrier, filter_config=config)
     m, outcomes = evaluate_episodes(
         node.env, make, episodes=node.config["episodes"], seed=node.config["eval_seed"]
