@@ -155,6 +155,11 @@ class Barrier(nn.Module):
             h, lfh, lgh = h.detach(), lfh.detach(), lgh.detach()
         return h, lfh, lgh
 
+    def observed_pairs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """h_k [B, N] and which obstacles h is the minimum over [B, N] (here: all)."""
+        h = self(x)
+        return h, torch.ones_like(h, dtype=torch.bool)
+
     def h(self, x: torch.Tensor) -> torch.Tensor:
         """h(s) = min over obstacles [B]."""
         return self(x).min(-1).values
@@ -163,12 +168,14 @@ class Barrier(nn.Module):
 class PositionBarrier(Barrier):
     r"""The authors' barrier (their ``network_cbf_vel``): positions only, zero when far.
 
-        phi_k = [dp_k, |dp_k| - r]   (map units, unscaled, as theirs),
-        h_k = MLP(phi_k) 1{|dp_k| <= R_obs},   h = min_k h_k,
+        phi_k = [dp_k, |dp_k|_eps - r],   |dp|_eps = sqrt(|dp|^2 + eps)   (map units, as theirs),
+        h_k = MLP(phi_k) 1{|dp_k|_eps <= R_obs},   h = min over the observed k,
 
     a ReLU MLP 64-128-64-1 (their kernel-1 convolutions; their ``is_self`` input is 0 on
-    every agent-obstacle pair and is left out). As in their code the far obstacles'
-    zeros stay in the minimum, so h <= 0 whenever an obstacle is beyond R_obs, and the
+    every agent-obstacle pair and is left out). The observed obstacles are the ``top_k``
+    nearest (theirs: 12, their demonstrations' ``demo_remove_top_k``); the others are not
+    in the minimum (their h_k is +inf here). As in their code the zeros of observed
+    obstacles beyond R_obs stay in the minimum, so h <= 0 whenever one is, and the
     class-K term alpha h then never asks for a margin. With positions alone L_g h = 0
     for acceleration-controlled robots: the action reaches h only through a look-ahead
     of two or more steps (:func:`cbfirl.cbf_loss.authors_penalties`), and the QP filter
@@ -181,7 +188,11 @@ class PositionBarrier(Barrier):
     hidden
         Hidden widths (theirs: 64, 128, 64).
     observation_radius
-        R_obs, beyond which h_k is 0 (theirs: 1.0, the env's observation radius).
+        R_obs, beyond which h_k is 0 (theirs: 1.0, the cars' observation radius).
+    epsilon
+        eps of the distance |dp|_eps (theirs: 2e-4, 1e-4 per axis of the plane).
+    top_k
+        How many of the nearest obstacles are observed (None: all; theirs: 12).
     """
 
     activation = nn.ReLU
@@ -193,8 +204,12 @@ class PositionBarrier(Barrier):
         collision_radius: float | None = None,
         hidden: tuple[int, ...] = (64, 128, 64),
         observation_radius: float = 1.0,
+        epsilon: float = 1e-12,
+        top_k: int | None = None,
     ) -> None:
         self.observation_radius = float(observation_radius)
+        self.epsilon = float(epsilon)
+        self.top_k = top_k
         super().__init__(system, collision_radius=collision_radius, hidden=hidden)
 
     def feature_width(self) -> int:
@@ -202,10 +217,10 @@ class PositionBarrier(Barrier):
         return self.system.robot.dim + 1
 
     def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
-        """Features [..., dim + 1] of agent-obstacle pairs: [dp, |dp| - r]."""
+        """Features [..., dim + 1] of agent-obstacle pairs: [dp, |dp|_eps - r]."""
         pos = self.system.robot.pos
         dp = z_obstacle[..., pos] - z_agent[..., pos]
-        dist = (dp.square().sum(-1, keepdim=True) + 1e-12).sqrt()
+        dist = (dp.square().sum(-1, keepdim=True) + self.epsilon).sqrt()
         return torch.cat([dp, dist - self.collision_radius], dim=-1)
 
     def pairs(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
@@ -214,16 +229,32 @@ class PositionBarrier(Barrier):
         near = phi[..., -1] + self.collision_radius <= self.observation_radius
         return self.net(phi).squeeze(-1) * near
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """h [B, N] of full states x [B, nx], 0 for the obstacles beyond R_obs."""
+    def observed_pairs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """h_k [B, N] of every obstacle (0 beyond R_obs) and which are observed [B, N]."""
         z = self.system.bodies(x)
-        return self.pairs(z[..., :1, :], z[..., 1:, :])
+        h = self.pairs(z[..., :1, :], z[..., 1:, :])
+        n = h.shape[-1]
+        if self.top_k is None or self.top_k >= n:
+            return h, torch.ones_like(h, dtype=torch.bool)
+        sq = (z[..., 1:, self.system.robot.pos] - z[..., :1, self.system.robot.pos]).square()
+        nearest = sq.sum(-1).topk(self.top_k, dim=-1, largest=False).indices
+        observed = torch.zeros_like(h, dtype=torch.bool).scatter_(-1, nearest, True)
+        return h, observed
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """h [B, N] of full states x [B, nx]: 0 beyond R_obs, +inf for the unobserved."""
+        h, observed = self.observed_pairs(x)
+        return h if bool(observed.all()) else h.masked_fill(~observed, math.inf)
 
 
 BARRIERS = {"relative": Barrier, "positions": PositionBarrier}
 """The barrier variants by name: ours (relative state) and the authors' (positions)."""
 DANGEROUS_SETS = ("ours", "contact")
 """The potentially dangerous sets a barrier trains on: ours, and the authors' contacts."""
+BARRIER_LOSSES = ("ours", "authors")
+"""The barrier losses: ours (on h_min, with margins), and the authors' (per obstacle)."""
+DRAWS = ("random", "cycled")
+"""How a barrier's training draws each step's states: ours, and the authors' schedule."""
 
 
 @dataclass(frozen=True)
@@ -250,11 +281,38 @@ class BarrierConfig:
     """The potentially dangerous states it is trained on: ``ours`` (the dataset's, contacts
     and approaches) or ``contact`` (the authors', :func:`cbfirl.data.contact_states`)."""
     observation_radius: float = field(default=1.0, metadata=neutral(1.0))
-    """``positions``: R_obs, beyond which h_k = 0 (theirs: 1.0)."""
+    """``positions``: R_obs, beyond which h_k = 0 (theirs: 1.0, the cars')."""
+    epsilon: float = field(default=1e-12, metadata=neutral(1e-12))
+    """``positions``: eps of the distance sqrt(|dp|^2 + eps) (theirs: 2e-4); 1e-12 only
+    keeps the gradient finite at dp = 0."""
+    top_k: int = field(default=0, metadata=neutral(0))
+    """``positions``: the nearest obstacles h is the minimum over (0: all; theirs: 12)."""
+    loss: str = field(default="ours", metadata=neutral("ours"))
+    """The barrier loss: ``ours`` (the module docstring's, on h = min over obstacles) or
+    ``authors`` (theirs, per obstacle: :func:`authors_barrier_loss`; needs the labelled
+    ``contact`` set). Ours: the paper's equation 3 on the barrier the filter uses."""
+    weight_decay: float = field(default=0.0, metadata=neutral(0.0))
+    """``authors``: the L2 weight lambda of 10 lambda |w|^2 / 2 (theirs: 1e-8)."""
+    draws: str = field(default="random", metadata=neutral("random"))
+    """How each step's states are drawn: ``random`` (``batch_size`` of each set, with
+    replacement, from every demonstration frame) or ``cycled`` (the authors': the
+    1024-state sets shuffled once, then gone through in order, ``batch_size`` safe states
+    and as large a share of the dangerous ones per step; theirs 50 and 51, 20 steps an
+    epoch)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("hidden", "lr", "steps", "batch_size", "observation_radius"))
-        require(self, nonnegative=("margin",), seeds=("seed",))
+        require(self, nonnegative=("margin", "epsilon", "top_k", "weight_decay"))
+        require(self, seeds=("seed",))
+        for name, allowed in (("loss", BARRIER_LOSSES), ("draws", DRAWS)):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(
+                    name, f"must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
+        if self.loss == "authors" and self.dangerous_set != "contact":
+            raise ConfigError(
+                "loss", "authors needs --dangerous-set contact (its states name their obstacle)"
+            )
         if self.variant not in BARRIERS:
             raise ConfigError(
                 "variant", f"must be one of {', '.join(BARRIERS)}, got {self.variant!r}"
@@ -272,6 +330,48 @@ def barrier_loss(barrier: Barrier, safe: torch.Tensor, dangerous: torch.Tensor, 
     return loss_safe + loss_dangerous
 
 
+AUTHORS_DANGER_MARGIN = 1e-3
+"""Their ``eps[0]``: a dangerous pair is pushed to h_j <= -1e-3."""
+
+
+def authors_barrier_loss(
+    barrier: Barrier,
+    safe: torch.Tensor,
+    dangerous: torch.Tensor,
+    labels: torch.Tensor,
+    *,
+    weight_decay: float = 0.0,
+) -> torch.Tensor:
+    r"""The authors' barrier loss (their ``loss_barrier``), per obstacle, on one step's states.
+
+    A state s has its observed obstacles O(s) and, if dangerous, the obstacle j(s) it was
+    made from (``labels``); with D(s) = {j(s)} (empty for a safe state) and
+    S(s) = O(s) \ D(s),
+
+        l(s) = 2 sum_{D(s)} max(h_j + 1e-3, 0) / (|D(s)| + 1e-5)
+               + sum_{S(s)} max(-h_k, 0) / (|S(s)| + 1e-5),
+
+        L = 10 (mean_s l(s) + lambda |w|^2 / 2),
+
+    the mean over the step's safe and dangerous states together (their gradient is
+    accumulated state by state and averaged). A dangerous state whose obstacle is not
+    observed is left out, as theirs is. The observed obstacles beyond R_obs have h_k = 0
+    and count in |S(s)| with a zero summand.
+    """
+    states = torch.cat([safe, dangerous])
+    label = torch.cat([labels.new_full((safe.shape[0],), -1), labels.long()])
+    h, observed = barrier.observed_pairs(states)
+    own = nn.functional.one_hot(label.clamp_min(0), h.shape[-1]).bool() & (label >= 0)[:, None]
+    keep = (label < 0) | (own & observed).any(-1)
+    h, observed, own = h[keep], observed[keep], own[keep]
+    others = observed & ~own
+    loss_safe = torch.where(others, torch.relu(-h), 0.0).sum(-1) / (others.sum(-1) + 1e-5)
+    loss_dangerous = torch.where(own, torch.relu(h + AUTHORS_DANGER_MARGIN), 0.0).sum(-1)
+    loss_dangerous = loss_dangerous / (own.sum(-1) + 1e-5)
+    l2 = sum(p.square().sum() for p in barrier.parameters()) / 2
+    return 10 * ((2 * loss_dangerous + loss_safe).mean() + weight_decay * l2)
+
+
 @torch.no_grad()
 def satisfaction(barrier: Barrier, safe: torch.Tensor, dangerous: torch.Tensor) -> dict:
     """R1 (h >= 0 on safe states) and R2' (h < 0 on dangerous states) satisfaction rates."""
@@ -287,39 +387,85 @@ def train_barrier(
     safe: torch.Tensor,
     dangerous: torch.Tensor,
     *,
+    labels: torch.Tensor | None = None,
     config: BarrierConfig | None = None,
     progress: bool = False,
 ) -> Barrier:
-    """Fit a :class:`Barrier` to safe and dangerous full states by minimising L_barrier.
+    """Fit a :class:`Barrier` to safe and dangerous full states by minimising its loss.
 
-    The initialisation draws from torch's generator seeded with ``config.seed``, in a fork
-    of it: the caller's stream goes on untouched, so a CBFIRL run that trains its barrier
-    in-process draws what one that loads the same barrier from a file draws.
+    ``labels`` [len(dangerous)]: the obstacle each dangerous state was made from, which the
+    authors' loss needs. The initialisation draws from torch's generator seeded with
+    ``config.seed``, in a fork of it: the caller's stream goes on untouched, so a CBFIRL
+    run that trains its barrier in-process draws what one that loads the same barrier
+    from a file draws. The authors' loss comes with their layers' initialisation
+    (TensorFlow's: Glorot-uniform weights, zero biases).
     """
     config = config or BarrierConfig()
+    if config.loss == "authors" and labels is None:
+        raise ValueError("the authors' barrier loss needs the dangerous states' labels")
     gen = torch.Generator().manual_seed(config.seed)
     with torch.random.fork_rng():
         torch.manual_seed(config.seed)
-        if config.variant == "positions":
-            barrier = PositionBarrier(
-                system,
-                collision_radius=collision_radius,
-                hidden=config.hidden,
-                observation_radius=config.observation_radius,
+        barrier = make_barrier(system, collision_radius, config)
+        if config.loss == "authors":
+            for layer in barrier.net:
+                if isinstance(layer, nn.Linear):
+                    nn.init.xavier_uniform_(layer.weight)
+                    nn.init.zeros_(layer.bias)
+    opt = torch.optim.Adam(barrier.parameters(), lr=config.lr)
+    draw = _cycled_draws if config.draws == "cycled" else _random_draws
+    batches = draw(safe.shape[0], dangerous.shape[0], config, gen)
+    bar = tqdm(batches, total=config.steps, desc="barrier", disable=not progress, leave=False)
+    for i, j in bar:
+        if config.loss == "authors":
+            loss = authors_barrier_loss(
+                barrier, safe[i], dangerous[j], labels[j], weight_decay=config.weight_decay
             )
         else:
-            barrier = Barrier(system, collision_radius=collision_radius, hidden=config.hidden)
-    opt = torch.optim.Adam(barrier.parameters(), lr=config.lr)
-    bar = tqdm(range(config.steps), desc="barrier", disable=not progress, leave=False)
-    for _ in bar:
-        i = torch.randint(safe.shape[0], (config.batch_size,), generator=gen)
-        j = torch.randint(dangerous.shape[0], (config.batch_size,), generator=gen)
-        loss = barrier_loss(barrier, safe[i], dangerous[j], config.margin)
+            loss = barrier_loss(barrier, safe[i], dangerous[j], config.margin)
         opt.zero_grad()
         loss.backward()
         opt.step()
         bar.set_postfix(loss=f"{loss.item():.4f}", refresh=False)
     return barrier.eval()
+
+
+def make_barrier(system: FullSystem, collision_radius: float, config: BarrierConfig) -> Barrier:
+    """An untrained barrier of ``config``'s variant and sizes."""
+    if config.variant == "positions":
+        return PositionBarrier(
+            system,
+            collision_radius=collision_radius,
+            hidden=config.hidden,
+            observation_radius=config.observation_radius,
+            epsilon=config.epsilon,
+            top_k=config.top_k or None,
+        )
+    return Barrier(system, collision_radius=collision_radius, hidden=config.hidden)
+
+
+def _random_draws(n_safe: int, n_dangerous: int, config: BarrierConfig, gen: torch.Generator):
+    """Ours: each step ``batch_size`` indices of each set, with replacement."""
+    for _ in range(config.steps):
+        i = torch.randint(n_safe, (config.batch_size,), generator=gen)
+        yield i, torch.randint(n_dangerous, (config.batch_size,), generator=gen)
+
+
+def _cycled_draws(n_safe: int, n_dangerous: int, config: BarrierConfig, gen: torch.Generator):
+    """The authors' draws: both sets shuffled once, then gone through in chunks.
+
+    As many consecutive chunks as ``batch_size`` safe states fill, the same order every
+    epoch.
+    """
+    safe, dangerous = (
+        torch.randperm(n_safe, generator=gen),
+        torch.randperm(n_dangerous, generator=gen),
+    )
+    chunks = max(1, n_safe // config.batch_size)
+    size_s, size_d = min(config.batch_size, n_safe), max(1, n_dangerous // chunks)
+    for step in range(config.steps):
+        k = step % chunks
+        yield safe[k * size_s : (k + 1) * size_s], dangerous[k * size_d : (k + 1) * size_d]
 
 
 def barrier_of_env(
@@ -328,15 +474,19 @@ def barrier_of_env(
     """:func:`train_barrier` on an env's dataset (its S_s and potentially dangerous states).
 
     With ``dangerous_set = "contact"`` the dangerous states are the authors' (as many as the
-    dataset's, from its demonstration frames, seeded by the config's seed).
+    dataset's, from its demonstration frames, seeded by the config's seed). The safe
+    states are every demonstration frame, or with ``cycled`` draws the dataset's 1024
+    of them (the authors' 1024 shuffled frames).
     """
     config = config or BarrierConfig()
     env = make_env(env_name)
+    dangerous, labels = dangerous_set(env_name, data, config)
     return train_barrier(
         env.system,
         env.setting.collision_radius,
-        data.states,
-        dangerous_set(env_name, data, config),
+        data.safe if config.draws == "cycled" else data.states,
+        dangerous,
+        labels=labels,
         config=config,
         progress=progress,
     )
@@ -344,11 +494,15 @@ def barrier_of_env(
 
 def dangerous_set(
     env_name: str, data: Dataset, config: BarrierConfig, *, heldout: bool = False
-) -> torch.Tensor:
-    """The potentially dangerous states of ``config.dangerous_set`` (training or held out)."""
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The potentially dangerous states of ``config.dangerous_set`` (training or held out).
+
+    Returns the states and, for the authors' ``contact`` set, the obstacle each was made
+    from (None for ours, which the barrier loss does not need).
+    """
     ours = data.dangerous_heldout if heldout else data.dangerous
     if config.dangerous_set == "ours":
-        return ours
+        return ours, None
     frames = data.safe_heldout if heldout else data.states
     gen = torch.Generator().manual_seed(config.seed + (2 if heldout else 1))
     return contact_states(make_env(env_name), frames, ours.shape[0], generator=gen)
@@ -370,7 +524,12 @@ def save_barrier(barrier: Barrier, path: Path, *, env: str, extra: dict | None =
 def variant_record(barrier: Barrier) -> dict:
     """What a checkpoint records of a barrier's variant (nothing for the default one)."""
     if isinstance(barrier, PositionBarrier):
-        return {"variant": "positions", "observation_radius": barrier.observation_radius}
+        return {
+            "variant": "positions",
+            "observation_radius": barrier.observation_radius,
+            "epsilon": barrier.epsilon,
+            "top_k": barrier.top_k,
+        }
     return {}
 
 
@@ -383,6 +542,8 @@ def barrier_from_record(system: FullSystem, record: dict, hidden: tuple[int, ...
             collision_radius=radius,
             hidden=hidden,
             observation_radius=record["observation_radius"],
+            epsilon=record.get("epsilon", 1e-12),  # checkpoints from before the option
+            top_k=record.get("top_k"),
         )
     return Barrier(system, collision_radius=radius, hidden=hidden)
 
@@ -418,7 +579,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def contact_states_heldout(env_name: str, data: Dataset) -> torch.Tensor:
     """The authors' dangerous states on the held-out frames, for R2' on their set."""
-    return dangerous_set(env_name, data, BarrierConfig(dangerous_set="contact"), heldout=True)
+    config = BarrierConfig(dangerous_set="contact")
+    return dangerous_set(env_name, data, config, heldout=True)[0]
 
 
 def _run(args) -> int:

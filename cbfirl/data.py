@@ -221,14 +221,15 @@ CONTACT_PROBS = (0.5, 0.3, 0.2)
 
 def contact_states(
     env: BatchedEnv, frames: torch.Tensor, num: int, *, generator: torch.Generator
-) -> torch.Tensor:
-    """``num`` dangerous full states built the authors' way: every one in contact.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``num`` dangerous full states built the authors' way, and the obstacle of each.
 
     From a random demonstration frame [M, nx], the agent is moved next to one of its 3
     nearest obstacles: per axis, offset d / sqrt(dim) U(-1, 1) with d drawn from
     :data:`CONTACT_OFFSETS` (scaled by r / 0.07 for other collision radii r, so within
     r), and velocity -U v_ref along the same signs (toward the obstacle; v_ref = 1 map
-    unit per second at r = 0.07).
+    unit per second at r = 0.07). Every state is in contact with that obstacle, whose
+    index [num] (0..N-1) labels it: the authors' barrier loss is per obstacle.
     """
     system, r = env.system, env.setting.collision_radius
     robot = system.robot
@@ -245,7 +246,7 @@ def contact_states(
     agent = z[:, 0]
     agent[:, robot.pos] = obstacle[:, robot.pos] + (scale * d / robot.dim**0.5)[:, None] * signs
     agent[:, robot.vel] = -scale * signs
-    return z.reshape(num, system.nx)
+    return z.reshape(num, system.nx), pick
 
 
 def generate(config: DataConfig) -> Dataset:

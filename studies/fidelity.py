@@ -7,23 +7,28 @@ authors' code (``../shared/REFERENCE.md``, "The paper's code, read again"):
   random states per update (theirs: :func:`cbfirl.cbf_loss.authors_penalties`);
 - ``generator``: PPO (ours) / TRPO, 10 steps per iteration in a KL bound of 0.01;
 - ``cloning``: the stage keeps AIRL's behaviour-cloning term (ours) / none (theirs);
-- ``barrier``: ours / theirs (positions only, zero beyond the observation radius, 64-128-64,
-  trained on their all-contact dangerous set).
+- ``barrier``: ours / theirs as they trained it (:data:`AUTHORS_BARRIER`: positions only,
+  zero beyond the observation radius R_obs, the minimum over the 12 nearest, 64-128-64,
+  their per-obstacle loss on their all-contact dangerous set, their optimiser and steps).
 
 The cells are the half fraction 2^(4-1) with barrier = loss x generator x cloning
 (resolution IV: no main effect is confounded with a two-factor interaction), 8 cells, on
 racecar-8 and racecar-16; on drone-32 the decisive two, ours and the authors' (every
-factor at their level). Every cell starts from each seed's AIRL run (the ablation's own,
-from the shared cache) and has its control beside it: the same stage at w = 0, so that
-its effect is told apart from that of training on (at w = 0 neither the loss nor the
-barrier acts, so the two cells that share a generator and a cloning level share one
-control). On racecar-8, ours and the authors' cell also run with the stage's training
-episodes drawn from the demonstrations' scenarios, the pool the paper's protocol evaluates
-on (:data:`POOLED`), and beside this paired design runs the paper's: ours and the
-authors' cell in every respect as fine-tunes of ONE AIRL checkpoint (the first seed's),
-one per seed, compared with the independent AIRL runs and no control. Every run is evaluated on
-the validation episodes (evaluation seed 1, where settings are chosen) and the reported
-ones (seed 0), by our protocol and by the paper's (:mod:`cbfirl.rollout`).
+factor at their level), and the authors' at two further levels (:data:`DRONE_CELLS`):
+R_obs as the cars' 1.0 rather than scaled to the drone's collision radius (``r_obs``), and
+a three-step look-ahead rather than their two (``lookahead``: with positions alone the two
+steps reach only the drone's vertical input, three reach every input). Every cell starts
+from each seed's AIRL run (the ablation's own, from the shared cache) and has its control
+beside it: the same stage at w = 0, so that its effect is told apart from that of training
+on (at w = 0 neither the loss nor the barrier acts, so the cells that share a generator
+and a cloning level share one control). On racecar-8, ours and the authors' cell also run
+with the stage's training episodes drawn from the demonstrations' scenarios, the pool the
+paper's protocol evaluates on (:data:`POOLED`), and beside this paired design runs the
+paper's: ours and the authors' cell in every respect as fine-tunes of ONE AIRL checkpoint
+(the first seed's), one per seed, compared with the independent AIRL runs and no control.
+Every run is evaluated on the validation episodes (evaluation seed 1, where settings are
+chosen) and the reported ones (seed 0), by our protocol and by the paper's
+(:mod:`cbfirl.rollout`).
 
 The effect of a cell is its collisions per episode relative to its control's, and to
 AIRL's; the main effect of a factor is the mean effect of the cells at the authors'
@@ -51,6 +56,8 @@ import pandas as pd
 
 from cbfirl.cbf_loss import AUTHORS_LOSS
 from cbfirl.cli import Parser
+from cbfirl.data import REFERENCE_RADIUS
+from cbfirl.envs import get_setting
 from cbfirl.io import key_content, write_text_atomic
 from studies.grid import (
     TRAIN_PROFILES,
@@ -73,9 +80,17 @@ FACTORS = ("loss", "generator", "cloning", "barrier")
 """The factors, each at level 0 (ours) or 1 (the authors')."""
 CELLS = tuple((a, b, c, a ^ b ^ c) for a, b, c in itertools.product((0, 1), repeat=3))
 """The half fraction: barrier = loss x generator x cloning (in +-1 coding, I = ABCD)."""
-AUTHORS_BARRIER = {"variant": "positions", "dangerous_set": "contact", "hidden": (64, 128, 64)}
-"""The authors' barrier, trained by our optimiser (on the profile's budget) on their
-dangerous set."""
+AUTHORS_BARRIER = {
+    "variant": "positions", "dangerous_set": "contact", "hidden": (64, 128, 64),
+    "loss": "authors", "weight_decay": 1e-8, "lr": 1e-4, "steps": 220, "batch_size": 50,
+    "draws": "cycled", "epsilon": 2e-4, "top_k": 12,
+}  # fmt: skip
+"""The authors' barrier as they trained it (``train_init_CBF_NN_new``): their network and
+observed set, their per-obstacle loss on their labelled contact states, Adam 1e-4 for 220
+steps of 50 safe and 51 dangerous states (11 epochs of their 1024 + 1024), whatever the
+profile's budget; R_obs from :func:`authors_radius`."""
+CARS_RADIUS = 1.0
+"""The authors' R_obs, for their cars (collision radius 0.07)."""
 PROFILES = {
     "paper": StudyProfile(seeds=5, out="."),
     "smoke": StudyProfile(
@@ -90,10 +105,19 @@ LEVELS = {
     "cloning": ("kept", "none"),
     "barrier": ("ours", "authors"),
     "scenarios": ("fresh", "demonstrations"),
+    "r_obs": ("scaled", "1.0"),
+    "lookahead": ("2", "3"),
 }
-"""The names of each factor's levels, ours first."""
+"""The names of each factor's levels, ours first (then the authors' further levels)."""
+EXTRA = ("scenarios", "r_obs", "lookahead")
+"""The levels a cell may carry after the four factors', 0 where left out: where the
+stage's training episodes start, the authors' R_obs (scaled to the env / the cars' 1.0),
+and their look-ahead (two steps / three)."""
 DECISIVE = ((0, 0, 0, 0), (1, 1, 1, 1))
 """Ours and the authors': the cells of the drone (its runs cost 2-3x a car's)."""
+DRONE_CELLS = (*DECISIVE, (1, 1, 1, 1, 0, 1, 0), (1, 1, 1, 1, 0, 0, 1), (1, 1, 1, 1, 0, 1, 1))
+"""The drone's cells: the decisive two, and the authors' at R_obs = 1.0, with a three-step
+look-ahead, and both."""
 POOLED = ((0, 0, 0, 0, 1), (1, 1, 1, 1, 1))
 """Ours and the authors' with the stage's training episodes drawn from the
 demonstrations' scenarios, the pool that the paper's protocol evaluates on (its code)."""
@@ -124,7 +148,7 @@ def cell_stage(base, cell: tuple[int, ...], minibatch: int | None = None):
     change how many states the loss sees (and a TRPO step's line search stays cheap).
     None: no draw (a control, at w = 0, computes no loss).
     """
-    loss, generator, cloning, _, pool = levels(cell)
+    loss, generator, cloning, _, pool, _, lookahead = levels(cell)
     stage = base
     if loss:
         stage = replace(stage, **AUTHORS_LOSS)
@@ -136,12 +160,25 @@ def cell_stage(base, cell: tuple[int, ...], minibatch: int | None = None):
         stage = replace(stage, bc_coef=0.0)
     if pool:
         stage = replace(stage, scenarios="demonstrations")
+    if lookahead:
+        stage = replace(stage, lookahead=3)
     return stage
 
 
 def levels(cell: tuple[int, ...]) -> tuple[int, ...]:
-    """A cell's five levels: the four factors', then the training scenarios' (0: fresh)."""
-    return (*cell, 0) if len(cell) == len(FACTORS) else cell
+    """A cell's seven levels: the four factors', then :data:`EXTRA`'s (0 where left out)."""
+    return (*cell, *(0,) * (len(FACTORS) + len(EXTRA) - len(cell)))
+
+
+def authors_radius(env: str, level: int) -> float:
+    """The authors' R_obs on ``env``.
+
+    Level 0: theirs scaled by the env's collision radius over the cars' (1.0 on the cars,
+    8.6 on the drone, whose collision radius is 0.6); level 1: their 1.0 as it is.
+    """
+    if level:
+        return CARS_RADIUS
+    return CARS_RADIUS * get_setting(env).collision_radius / REFERENCE_RADIUS
 
 
 def control_of(cell: tuple[int, ...]) -> tuple[int, ...]:
@@ -149,22 +186,22 @@ def control_of(cell: tuple[int, ...]) -> tuple[int, ...]:
 
     At w = 0 neither the loss nor the barrier acts, so two cells may share one control.
     """
-    _, generator, cloning, _, pool = levels(cell)
+    _, generator, cloning, _, pool, *_ = levels(cell)
     return (0, generator, cloning, 0, pool) if pool else (0, generator, cloning, 0)
 
 
 def cell_name(cell: tuple[int, ...]) -> str:
     """``loss=authors generator=ppo ...``: the cell's levels, for tables."""
     names = [f"{f}={LEVELS[f][v]}" for f, v in zip(FACTORS, cell[: len(FACTORS)], strict=True)]
-    if levels(cell)[-1]:
-        names.append(f"scenarios={LEVELS['scenarios'][1]}")
+    extra = levels(cell)[len(FACTORS) :]
+    names += [f"{f}={LEVELS[f][1]}" for f, v in zip(EXTRA, extra, strict=True) if v]
     return " ".join(names)
 
 
 def cells_of(env: str) -> tuple[tuple[int, ...], ...]:
-    """The cells an env runs: the half fraction (and the pooled two), or the decisive two."""
+    """The cells an env runs: the half fraction (and the pooled two), or the drone's."""
     if env not in FRACTION_ENVS:
-        return DECISIVE
+        return DRONE_CELLS
     return CELLS + POOLED if env in DESIGN_ENVS else CELLS
 
 
@@ -179,17 +216,25 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
     """
     train = TRAIN_PROFILES[profile.train_profile]
     evaluation = run_evaluation(profile)
-    theirs = replace(train.barrier, **AUTHORS_BARRIER)
     nodes, rows = [], []
     for env in envs:
         data = data_node(profile, env)
-        barriers = {0: barrier_node(data, train.barrier), 1: barrier_node(data, theirs)}
+        radii = sorted({levels(cell)[5] for cell in cells_of(env) if cell[3]})
+        theirs = {
+            level: replace(
+                train.barrier, **AUTHORS_BARRIER, observation_radius=authors_radius(env, level)
+            )
+            for level in radii
+        }
+        barriers = {(0, 0): barrier_node(data, train.barrier)}
+        barriers |= {(1, level): barrier_node(data, config) for level, config in theirs.items()}
         nodes += [data, *barriers.values()]
 
-        def stage(cell, seed, airl, barriers=barriers):
-            extra = {"barrier": key_content(theirs)} if cell[3] else {}
+        def stage(cell, seed, airl, barriers=barriers, theirs=theirs):
+            which = (cell[3], levels(cell)[5] if cell[3] else 0)
+            extra = {"barrier": key_content(theirs[which[1]])} if cell[3] else {}
             cbfirl = cell_stage(train.cbfirl, cell, train.airl.minibatch)
-            return stage_node(evaluation, cbfirl, airl, barriers[cell[3]], seed=seed, extra=extra)
+            return stage_node(evaluation, cbfirl, airl, barriers[which], seed=seed, extra=extra)
 
         airls = {seed: airl_node(evaluation, train.airl, data, seed) for seed in seeds}
         runs = []
@@ -197,7 +242,7 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
             runs.append(((), "airl", seed, airl))
             for cell in cells_of(env):
                 control = replace(cell_stage(train.cbfirl, control_of(cell)), weight=0.0)
-                control = stage_node(evaluation, control, airl, barriers[0])
+                control = stage_node(evaluation, control, airl, barriers[0, 0])
                 runs += [(cell, "cbfirl", seed, stage(cell, seed, airl))]
                 runs += [(cell, "control", seed, control)]
             if env in DESIGN_ENVS:
@@ -226,9 +271,7 @@ def frame(rows, results) -> pd.DataFrame:
                 "success_rate": results[ev]["success_rate"],
                 "collisions_per_episode": results[ev]["collisions_per_episode"],
                 "paper_collisions_per_episode": results[ev]["paper_collisions_per_episode"],
-                **dict(
-                    zip((*FACTORS, "scenarios"), levels(cell) if cell else (-1,) * 5, strict=True)
-                ),
+                **dict(zip((*FACTORS, *EXTRA), levels(cell) if cell else (-1,) * 7, strict=True)),
             }
             for env, cell, role, seed, protocol, eval_seed, ev in rows
         ]
@@ -266,7 +309,7 @@ def effects(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
                 **_interval(c.vs_control.to_numpy(), resamples),
                 **_interval(c.vs_airl.to_numpy(), resamples, "airl_"),
             })  # fmt: skip
-        cells = cells[cells.scenarios == 0]  # the fraction's cells
+        cells = cells[(cells[list(EXTRA)] == 0).all(axis=1)]  # the fraction's cells
         if cells.cell.nunique() < len(CELLS):
             continue
         for f in FACTORS:
@@ -372,6 +415,7 @@ def _ci(lo: float, hi: float) -> str:
 
 
 OURS, THEIRS, THEIRS_POOLED = (0, 0, 0, 0), (1, 1, 1, 1), (1, 1, 1, 1, 1)
+THEIRS_CARS_RADIUS, THEIRS_THREE_STEPS, THEIRS_BOTH = DRONE_CELLS[2:]
 ESTIMATES = (
     ("ours (paired) vs AIRL", "cell", OURS, "vs_airl"),
     ("ours vs its w=0 control", "cell", OURS, "vs_control"),
@@ -380,6 +424,15 @@ ESTIMATES = (
     ("the authors' cell trained on the demonstrations' scenarios vs AIRL", "cell",
      THEIRS_POOLED, "vs_airl"),
     ("the same vs its w=0 control (trained on them too)", "cell", THEIRS_POOLED, "vs_control"),
+    ("the authors' cell at R_obs = 1.0 (the cars') vs AIRL", "cell", THEIRS_CARS_RADIUS,
+     "vs_airl"),
+    ("the same vs its w=0 control", "cell", THEIRS_CARS_RADIUS, "vs_control"),
+    ("the authors' cell with a three-step look-ahead vs AIRL", "cell", THEIRS_THREE_STEPS,
+     "vs_airl"),
+    ("the same vs its w=0 control", "cell", THEIRS_THREE_STEPS, "vs_control"),
+    ("the authors' cell at R_obs = 1.0 with three steps vs AIRL", "cell", THEIRS_BOTH,
+     "vs_airl"),
+    ("the same vs its w=0 control", "cell", THEIRS_BOTH, "vs_control"),
     ("paper's design: that cell, fine-tunes of AIRL seed 1 vs AIRL", "design", THEIRS_POOLED,
      "design_vs_airl"),
     ("paper's design: ours, fine-tunes of AIRL seed 1 vs AIRL", "design", OURS,

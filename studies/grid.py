@@ -37,6 +37,7 @@ from cbfirl.airl import AIRLConfig
 from cbfirl.barrier import (
     BarrierConfig,
     barrier_of_env,
+    dangerous_set,
     load_barrier,
     satisfaction,
     save_barrier,
@@ -439,9 +440,12 @@ def _compute(node: Node, cache: Path) -> dict:
         data = load_or_generate(DataConfig(env=node.env, episodes=budgets.data_episodes))
         config = from_key_content(BarrierConfig, node.config["barrier"])
         barrier = barrier_of_env(node.env, data, config=config)
-        heldout = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
-        save_barrier(barrier, folder / "barrier.pt", env=node.env, extra={"heldout": heldout})
-        result = {"heldout": heldout}
+        heldout = {"heldout": satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)}
+        if config.dangerous_set == "contact":  # and on the held-out set of its own kind
+            contact, _ = dangerous_set(node.env, data, config, heldout=True)
+            heldout["heldout_contact"] = satisfaction(barrier, data.safe_heldout, contact)
+        save_barrier(barrier, folder / "barrier.pt", env=node.env, extra=heldout)
+        result = heldout
     elif node.kind in ("airl", "cbfirl", "cbfirl-w0", "qp-loop"):
         stage = node.config.get("cbfirl")
         if "barrier" in node.config:  # a run on a barrier other than the profile's

@@ -6,14 +6,20 @@ from cbfirl.barrier import (
     Barrier,
     BarrierConfig,
     PositionBarrier,
+    _cycled_draws,
+    authors_barrier_loss,
     barrier_loss,
+    barrier_of_env,
+    dangerous_set,
     load_barrier,
     satisfaction,
     save_barrier,
     train_barrier,
 )
+from cbfirl.cli import ConfigError
 from cbfirl.data import DataConfig, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env, obstacle_distances
+from cbfirl.io import key_content
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
@@ -139,16 +145,84 @@ def test_the_authors_dangerous_states_are_all_in_contact():
     env = make_env("racecar-8", num_envs=8)
     env.reset(seed=1)
     frames = env.state.clone()
-    x = contact_states(env, frames, 500, generator=torch.Generator().manual_seed(0))
+    x, labels = contact_states(env, frames, 500, generator=torch.Generator().manual_seed(0))
     r = env.setting.collision_radius
     assert (obstacle_distances(env.system, x).min(-1).values <= 0.07 * r / 0.07 + 1e-6).all()
-    again = contact_states(env, frames, 500, generator=torch.Generator().manual_seed(0))
+    again, _ = contact_states(env, frames, 500, generator=torch.Generator().manual_seed(0))
     assert torch.equal(x, again)
 
 
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_each_contact_state_is_labelled_with_the_obstacle_it_was_made_from(name):
+    env = make_env(name, num_envs=16)
+    env.reset(seed=3)
+    frames = env.state.clone()
+    x, labels = contact_states(env, frames, 400, generator=torch.Generator().manual_seed(1))
+    dist = obstacle_distances(env.system, x)
+    assert labels.shape == (400,) and labels.dtype == torch.long
+    assert (dist[torch.arange(400), labels] <= env.setting.collision_radius + 1e-6).all()
+    # the obstacles are where the frames had them: only the agent moved, next to `labels`
+    z, z0 = env.system.bodies(x), env.system.bodies(frames)
+    source = (z[:, None, 1:] == z0[None, :, 1:]).all(-1).all(-1)  # [400, 16]
+    assert source.any(-1).all()
+    near = obstacle_distances(env.system, frames).topk(3, largest=False).indices
+    frame = source.float().argmax(-1)
+    assert (near[frame] == labels[:, None]).any(-1).all()  # one of its frame's 3 nearest
+
+
+def test_the_authors_barrier_loss_on_a_hand_computed_example():
+    env = make_env("racecar-8", num_envs=2)
+    env.reset(seed=0)
+
+    class Table(PositionBarrier):  # fixed h_k per state, with the obstacles 5-7 unobserved
+        values = torch.tensor(
+            [[0.2, -0.1, 0.3, 0.0, -0.4, 9.0, 9.0, 9.0], [0.5, 0.02, -0.3, 0.1, 0.0, 9.0, 9.0, 9.0]]
+        )
+
+        def observed_pairs(self, x):
+            observed = torch.arange(8) < 5
+            return self.values[: x.shape[0]] + 0 * x.sum(), observed.expand(x.shape[0], 8)
+
+    barrier = Table(env.system, hidden=(4,))
+    safe, dangerous = env.state[:1], env.state[1:2]
+    loss = authors_barrier_loss(barrier, safe, dangerous, torch.tensor([1]))
+    # safe state: its 5 observed pairs, max(-h, 0) = 0, .1, 0, 0, .4 -> .5 / 5
+    l_safe = 0.5 / (5 + 1e-5)
+    # dangerous state, made from obstacle 1 (h = .02): 2 max(.02 + 1e-3, 0) / 1, and the
+    # other 4 observed: max(-h, 0) = 0, .3, 0, 0 -> .3 / 4
+    l_dangerous = 2 * 0.021 / (1 + 1e-5) + 0.3 / (4 + 1e-5)
+    torch.testing.assert_close(loss, torch.tensor(10 * (l_safe + l_dangerous) / 2))
+    decayed = authors_barrier_loss(barrier, safe, dangerous, torch.tensor([1]), weight_decay=0.1)
+    l2 = sum(p.square().sum() for p in barrier.parameters()) / 2
+    torch.testing.assert_close(decayed - loss, 10 * 0.1 * l2)
+    # a dangerous state whose obstacle is not observed is left out, as in their code
+    alone = authors_barrier_loss(barrier, safe, dangerous, torch.tensor([6]))
+    torch.testing.assert_close(alone, torch.tensor(10 * l_safe))
+
+
+def test_the_authors_observed_set_is_the_12_nearest_within_r_obs():
+    env = make_env("drone-32", num_envs=32, seed=4)
+    env.reset()
+    torch.manual_seed(0)
+    barrier = PositionBarrier(env.system, observation_radius=3.0, epsilon=2e-4, top_k=12)
+    x = env.state.clone()
+    pairs, observed = barrier.observed_pairs(x)
+    dist = obstacle_distances(env.system, x)
+    nearest = dist.argsort(-1)[:, :12]
+    assert torch.equal(observed, torch.zeros_like(observed).scatter_(-1, nearest, True))
+    eps_dist = (dist.square() + 2e-4).sqrt()
+    assert (pairs[eps_dist > 3.0] == 0).all() and (pairs[eps_dist <= 3.0] != 0).any()
+    h = barrier(x)
+    assert torch.isinf(h[~observed]).all() and torch.equal(h[observed], pairs[observed])
+    torch.testing.assert_close(
+        barrier.h(x), pairs.masked_fill(~observed, float("inf")).min(-1).values
+    )
+    every = PositionBarrier(env.system, observation_radius=3.0, epsilon=2e-4)
+    every.load_state_dict(barrier.state_dict())
+    assert torch.equal(every(x), pairs)  # top_k None: every obstacle in the minimum
+
+
 def test_a_run_can_train_the_authors_barrier_on_their_dangerous_set(tmp_path, monkeypatch):
-    from cbfirl.barrier import barrier_of_env, dangerous_set
-    from cbfirl.io import key_content
 
     assert key_content(BarrierConfig()) == key_content(BarrierConfig(variant="relative"))
     assert "variant" not in key_content(BarrierConfig())  # the cached barriers keep their keys
@@ -157,11 +231,36 @@ def test_a_run_can_train_the_authors_barrier_on_their_dangerous_set(tmp_path, mo
     config = BarrierConfig(variant="positions", dangerous_set="contact", steps=50, hidden=(16,))
     barrier = barrier_of_env("racecar-8", data, config=config)
     assert isinstance(barrier, PositionBarrier) and barrier.hidden == (16,)
-    contact = dangerous_set("racecar-8", data, config)
+    contact, labels = dangerous_set("racecar-8", data, config)
     env = make_env("racecar-8")
-    assert contact.shape == data.dangerous.shape
+    assert contact.shape == data.dangerous.shape and labels.shape == contact.shape[:1]
     assert (obstacle_distances(env.system, contact).min(-1).values <= 0.07 + 1e-6).all()
-    assert torch.equal(contact, dangerous_set("racecar-8", data, config))  # seeded
+    assert torch.equal(contact, dangerous_set("racecar-8", data, config)[0])  # seeded
+
+
+def test_the_authors_barrier_training_separates_their_sets(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=8, heldout_episodes=4))
+    config = BarrierConfig(
+        variant="positions", dangerous_set="contact", hidden=(64, 128, 64), loss="authors",
+        lr=1e-4, steps=220, batch_size=50, weight_decay=1e-8, draws="cycled", epsilon=2e-4,
+        top_k=12,
+    )  # fmt: skip
+    barrier = barrier_of_env("racecar-8", data, config=config)
+    held, _ = dangerous_set("racecar-8", data, config, heldout=True)
+    rates = satisfaction(barrier, data.safe_heldout, held)
+    assert rates["r2_dangerous"] > 0.9 and rates["r1_safe"] > 0.9
+    with pytest.raises(ConfigError, match="contact"):
+        BarrierConfig(loss="authors")
+
+
+def test_the_authors_draws_go_through_both_sets_in_fixed_chunks():
+    config = BarrierConfig(batch_size=50, steps=45, draws="cycled")
+    draws = list(_cycled_draws(1024, 1024, config, torch.Generator().manual_seed(0)))
+    assert [(len(i), len(j)) for i, j in draws[:2]] == [(50, 51), (50, 51)]
+    epoch = torch.cat([i for i, _ in draws[:20]])
+    assert len(set(epoch.tolist())) == 1000  # 20 chunks of 50, none repeated
+    assert all(torch.equal(a[0], b[0]) for a, b in zip(draws[:20], draws[20:40], strict=False))
 
 
 @pytest.mark.parametrize(

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from cbfirl import airl, cbf_loss
-from cbfirl.barrier import Barrier
+from cbfirl.barrier import Barrier, PositionBarrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 
@@ -194,3 +194,18 @@ def test_one_step_authors_form_is_equation_4_times_dt(parts):
     with torch.no_grad():
         inside = barrier.h(states) >= 0
     torch.testing.assert_close(theirs[inside], env.system.dt * ours[inside])
+
+
+@pytest.mark.parametrize(("steps", "reached"), [(2, [False, False, True]), (3, [True] * 3)])
+def test_the_drone_inputs_that_reach_a_position_barrier_through_the_look_ahead(steps, reached):
+    # position is three integrators from the tilt inputs u0, u1 and two from u2: the
+    # two-step look-ahead of the authors' loss reaches only u2, three steps reach all
+    env = make_env("drone-32", num_envs=16, seed=0)
+    env.reset()
+    torch.manual_seed(0)
+    barrier = PositionBarrier(env.system, observation_radius=8.6, top_k=12).double()
+    x = env.state.double()
+    u = torch.zeros(16, 3, dtype=torch.float64, requires_grad=True)
+    c = cbf_loss.condition(barrier, env, x, u, 0.5, steps=steps)
+    (grad,) = torch.autograd.grad(c.sum(), u)
+    assert (grad.abs().sum(0) > 0).tolist() == reached

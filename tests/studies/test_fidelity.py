@@ -42,12 +42,13 @@ def _fraction_rows():
                 {"env": "e", "cell": fidelity.cell_name(cell), "role": role, "seed": seed,
                  "protocol": "ours", "eval_seed": 0, "success_rate": 1.0,
                  "collisions_per_episode": collisions, "paper_collisions_per_episode": 0.0,
-                 **dict(zip(FACTORS, cell, strict=True)), "scenarios": 0}
+                 **dict(zip(FACTORS, cell, strict=True)), **dict.fromkeys(fidelity.EXTRA, 0)}
             )  # fmt: skip
         rows.append(
             {"env": "e", "cell": "airl", "role": "airl", "seed": seed, "protocol": "ours",
              "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": 2.0,
-             "paper_collisions_per_episode": 0.0, **dict.fromkeys(FACTORS, -1), "scenarios": -1}
+             "paper_collisions_per_episode": 0.0,
+             **dict.fromkeys((*FACTORS, *fidelity.EXTRA), -1)}
         )  # fmt: skip
     return pd.DataFrame(rows)
 
@@ -82,14 +83,14 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
 
 
-def test_the_drone_runs_the_decisive_cells_and_the_paper_design_one_checkpoint():
+def test_the_drone_runs_its_cells_and_the_paper_design_one_checkpoint():
     profile = fidelity.PROFILES["paper"]
     envs = ["drone-32", "racecar-8", "racecar-16"]
     nodes, rows = fidelity.build_nodes(profile, envs, [1, 2, 3])
     cells = {
         e: {cell for env, cell, role, *_ in rows if env == e and role == "cbfirl"} for e in envs
     }
-    assert cells["drone-32"] == set(fidelity.DECISIVE)
+    assert cells["drone-32"] == set(fidelity.DRONE_CELLS)
     assert cells["racecar-8"] == set(CELLS) | set(fidelity.POOLED)
     assert cells["racecar-16"] == set(CELLS)
     tuned = {env for env, _, role, *_ in rows if role == "finetune"}
@@ -164,3 +165,26 @@ def test_the_fidelity_tables_compile_with_pdflatex(pdflatex):
     df = pd.concat([df, df.assign(protocol="paper")], ignore_index=True)
     eff = fidelity.effects(df, resamples=100)
     pdflatex(t=fidelity.latex(eff, fidelity.paper_design(df, 100)))
+
+
+def test_the_authors_drone_cells_at_both_radii_and_look_aheads_share_one_control():
+    nodes, rows = fidelity.build_nodes(fidelity.PROFILES["paper"], ["drone-32"], [1])
+    runs = {(cell, role): ev.deps[0] for _, cell, role, *_, ev in rows if cell}
+    theirs = [c for c in fidelity.DRONE_CELLS if c[3]]
+    barriers = {c: runs[c, "cbfirl"].deps[1] for c in theirs}
+    radius = {c: barriers[c].config["barrier"].get("observation_radius", 1.0) for c in theirs}
+    assert radius[(1, 1, 1, 1)] == pytest.approx(0.6 / 0.07)  # scaled to the drone
+    assert radius[fidelity.THEIRS_CARS_RADIUS] == radius[fidelity.THEIRS_BOTH] == 1.0
+    assert barriers[(1, 1, 1, 1)] == barriers[fidelity.THEIRS_THREE_STEPS]
+    for c in theirs:
+        config = barriers[c].config["barrier"]
+        assert config["loss"] == "authors" and config["top_k"] == 12
+        assert config["epsilon"] == 2e-4 and config["draws"] == "cycled"
+        lookahead = runs[c, "cbfirl"].config["cbfirl"].get("lookahead", 2)
+        assert lookahead == (3 if c[6:] == (1,) else 2)
+    assert len({runs[c, "control"].key for c in theirs}) == 1  # w = 0: neither acts
+    names = {fidelity.cell_name(c) for c in fidelity.DRONE_CELLS}
+    assert fidelity.cell_name(fidelity.THEIRS_BOTH) == (
+        "loss=authors generator=trpo cloning=none barrier=authors r_obs=1.0 lookahead=3"
+    )
+    assert len(names) == len(fidelity.DRONE_CELLS)
