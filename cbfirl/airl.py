@@ -35,6 +35,13 @@ GENERATORS = ("ppo", "trpo")
 """The policy updates of AIRL and of the CBFIRL stage."""
 SCENARIOS = ("fresh", "demonstrations")
 """Where training episodes may start (``AIRLConfig.scenarios``)."""
+ADVANTAGES = ("global", "per-step")
+"""How TRPO normalises its advantages: over the whole batch, or per time step (garage's)."""
+LINE_SEARCHES = ("fixed", "redrawn")
+"""The random draws of TRPO's line search: fixed for the step, or drawn anew (garage's)."""
+POLICIES = ("squashed", "gaussian")
+"""The policy's distribution (:class:`cbfirl.nets.GaussianPolicy`): tanh-squashed into
+the input box, or an unbounded Gaussian (garage's)."""
 TRPO_NEUTRAL = {
     "max_kl": 0.01,
     "cg_iterations": 10,
@@ -117,6 +124,19 @@ class AIRLConfig:
     or ``demonstrations`` (drawn from the demonstrations' own, whose obstacles then replay
     their recorded paths: the paper's code, trained and tested on one pool). Fresh: a
     policy should not be scored on the episodes it trained on."""
+    advantages: str = field(default="global", metadata=neutral("global"))
+    """TRPO's advantage normalisation: ``global`` ((A - mean) / std over the batch) or
+    ``per-step`` (over the episodes at each time step, garage's ``center_adv``, the
+    paper's code). Global: one scale for the whole batch, as PPO's minibatches have."""
+    line_search: str = field(default="fixed", metadata=neutral("fixed"))
+    """TRPO's line search: ``fixed`` (the objective's random draws, such as the derivative
+    loss's sampled actions, the same at every trial step) or ``redrawn`` (new ones at each
+    evaluation, the paper's code). Fixed: the search then compares like with like."""
+    policy: str = field(default="squashed", metadata=neutral("squashed"))
+    """The policy's distribution: ``squashed`` (u_max tanh(z), inside the input box) or
+    ``gaussian`` (unbounded, around the same mean action, the paper's code; the env clips
+    inputs outside the box). Squashed: its log-probabilities are those of what the robot
+    executes."""
 
     def __post_init__(self) -> None:
         require(
@@ -145,10 +165,14 @@ class AIRLConfig:
             raise ConfigError(
                 "generator", f"must be one of {', '.join(GENERATORS)}, got {self.generator!r}"
             )
-        if self.scenarios not in SCENARIOS:
-            raise ConfigError(
-                "scenarios", f"must be one of {', '.join(SCENARIOS)}, got {self.scenarios!r}"
-            )
+        for name, allowed in (
+            ("scenarios", SCENARIOS), ("advantages", ADVANTAGES),
+            ("line_search", LINE_SEARCHES), ("policy", POLICIES),
+        ):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise ConfigError(
+                    name, f"must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
 
 
 class Discriminator(nn.Module):
@@ -190,7 +214,13 @@ class Agent:
 def make_agent(env: BatchedEnv, data: Dataset, config: AIRLConfig) -> Agent:
     """Fresh networks sized for ``env``, observations scaled by the demonstrations."""
     obs_dim, nu = env.obs_dim, env.system.nu
-    policy = GaussianPolicy(obs_dim, nu, u_max=env.system.u_max, hidden=config.policy_hidden)
+    policy = GaussianPolicy(
+        obs_dim,
+        nu,
+        u_max=env.system.u_max,
+        hidden=config.policy_hidden,
+        squashed=config.policy == "squashed",
+    )
     policy.normalizer.fit(data.obs)
     value = nn.Sequential(
         Normalizer(obs_dim).fit(data.obs), mlp([obs_dim, *config.policy_hidden, 1])
@@ -387,7 +417,7 @@ def trpo_update(
             value_loss.backward()
             nn.utils.clip_grad_norm_(agent.value.parameters(), config.max_grad_norm)
             agent.value_opt.step()
-    adv = (flat["adv"] - flat["adv"].mean()) / (flat["adv"].std() + 1e-8)
+    adv = normalised_advantages(batch["adv"], config.advantages)
     stats: dict = {"regularizer": 0.0}
     diagnostics: dict[str, list[float]] = {}
     for _ in range(config.trpo_steps):
@@ -417,16 +447,31 @@ def trpo_update(
     return stats | {k: sum(v) / len(v) for k, v in diagnostics.items()}
 
 
+def normalised_advantages(adv: torch.Tensor, how: str) -> torch.Tensor:
+    """TRPO's advantages [T * B] from GAE's [T, B]: (A - mean) / std, over all or per step.
+
+    ``per-step``: the moments over the B episodes at each time step, the population std
+    (garage's ``center_advs`` on its [episodes, T] advantages, ``tf.nn.moments`` on axis 0).
+    """
+    if how == "per-step":
+        centred = adv - adv.mean(1, keepdim=True)
+        return (centred / (adv.std(1, keepdim=True, correction=0) + 1e-8)).flatten(0, 1)
+    flat = adv.flatten(0, 1)
+    return (flat - flat.mean()) / (flat.std() + 1e-8)
+
+
 def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
     """The TRPO objective's two parts at the policy's current parameters: a function.
 
-    It returns (policy loss, regulariser or 0), drawing the same random numbers at every
-    call: torch's generator is set back to its state when the function was made.
+    It returns (policy loss, regulariser or 0). With a ``fixed`` line search it draws the
+    same random numbers at every call (torch's generator set back to its state when the
+    function was made); ``redrawn``, new ones each time.
     """
     draws = torch.get_rng_state()
 
     def terms() -> tuple[torch.Tensor, torch.Tensor]:
-        torch.set_rng_state(draws)
+        if config.line_search == "fixed":
+            torch.set_rng_state(draws)
         ratio = (policy.log_prob(flat["obs"], flat["actions"]) - flat["log_pi"]).exp()
         entropy = policy.distribution(flat["obs"]).entropy().sum(-1).mean()
         loss = -(ratio * adv).mean() - config.entropy_coef * entropy

@@ -21,6 +21,12 @@ gamma on both sides (the paper's eq. 3 plus margins):
 
     L_barrier = mean_{S_s} max(gamma - h(s), 0) + mean_{S_pd} max(h(s) + gamma, 0)
 
+The authors' barrier (:class:`PositionBarrier`) can be trained as they trained it
+(``BarrierConfig(loss="authors", ...)``, :func:`authors_barrier_loss`): per obstacle, each
+dangerous state pushing down only the h_j of the obstacle it was made from and every other
+observed pair held at h_k >= 0. On h_min instead, an obstacle masked to 0 beyond R_obs
+leaves the hinge no gradient unless the contact pair is already negative.
+
     python -m cbfirl.barrier --env racecar-8 --out barrier.pt [--steps 3000 ...]
 """
 

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from cbfirl.airl import GENERATORS, SCENARIOS, AIRLConfig
+from cbfirl.airl import ADVANTAGES, GENERATORS, LINE_SEARCHES, POLICIES, SCENARIOS, AIRLConfig
 from cbfirl.barrier import Barrier
 from cbfirl.cli import ConfigError, require
 from cbfirl.envs import BatchedEnv
@@ -85,6 +85,9 @@ class CBFIRLConfig:
     states: int = field(default=0, metadata=neutral(0))
     """States the loss averages over at each update: 0, all of the update's (a PPO
     minibatch, or TRPO's whole batch); n, n of them drawn at random (the authors: 32)."""
+    replacement: bool = field(default=False, metadata=neutral(False))
+    """Whether those n states are drawn with replacement (the authors: yes). Without: n
+    distinct states, each update's loss over as many of them as it asks for."""
     generator: str | None = field(default=None, metadata=neutral(None))
     """The stage's policy update, ``ppo`` or ``trpo`` (None: AIRL's, ``AIRLConfig.generator``;
     the authors: trpo)."""
@@ -95,6 +98,17 @@ class CBFIRLConfig:
     scenarios: str | None = field(default=None, metadata=neutral(None))
     """Where the stage's training episodes start (None: AIRL's, ``AIRLConfig.scenarios``;
     the authors: ``demonstrations``)."""
+    entropy_coef: float | None = field(default=None, metadata=neutral(None))
+    """The stage's entropy bonus (None: AIRL's ``entropy_coef``; the authors: 0.01)."""
+    advantages: str | None = field(default=None, metadata=neutral(None))
+    """The stage's TRPO advantage normalisation (None: AIRL's, ``AIRLConfig.advantages``;
+    the authors: ``per-step``)."""
+    line_search: str | None = field(default=None, metadata=neutral(None))
+    """The stage's TRPO line-search draws (None: AIRL's, ``AIRLConfig.line_search``; the
+    authors: ``redrawn``)."""
+    policy: str | None = field(default=None, metadata=neutral(None))
+    """The stage's policy distribution (None: AIRL's, ``AIRLConfig.policy``; the authors:
+    ``gaussian``, unbounded)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("iterations", "lookahead"))
@@ -109,23 +123,32 @@ class CBFIRLConfig:
             raise ConfigError("loss", f"must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         if self.generator not in (None, *GENERATORS):
             raise ConfigError("generator", f"must be ppo or trpo, got {self.generator!r}")
-        if self.scenarios not in (None, *SCENARIOS):
-            raise ConfigError(
-                "scenarios", f"must be one of {', '.join(SCENARIOS)}, got {self.scenarios!r}"
-            )
+        for name, allowed in (
+            ("scenarios", SCENARIOS), ("advantages", ADVANTAGES),
+            ("line_search", LINE_SEARCHES), ("policy", POLICIES),
+        ):  # fmt: skip
+            if getattr(self, name) not in (None, *allowed):
+                raise ConfigError(
+                    name, f"must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
+        if self.entropy_coef is not None and not (
+            math.isfinite(self.entropy_coef) and self.entropy_coef >= 0
+        ):
+            raise ConfigError("entropy_coef", f"must be non-negative, got {self.entropy_coef}")
         if self.trpo_steps is not None and self.trpo_steps < 1:
             raise ConfigError("trpo_steps", f"must be positive, got {self.trpo_steps}")
         if self.bc_coef is not None and not (math.isfinite(self.bc_coef) and self.bc_coef >= 0):
             raise ConfigError("bc_coef", f"must be non-negative, got {self.bc_coef}")
 
     def stage_airl(self, airl: AIRLConfig) -> AIRLConfig:
-        """AIRL's config as the stage runs it: with the stage's generator and cloning."""
+        """AIRL's config as the stage runs it: with the stage's generator, cloning and so on."""
         changes = {
-            "generator": self.generator,
-            "trpo_steps": self.trpo_steps,
-            "bc_coef": self.bc_coef,
-            "scenarios": self.scenarios,
-        }
+            name: getattr(self, name)
+            for name in (
+                "generator", "trpo_steps", "bc_coef", "scenarios", "entropy_coef", "advantages",
+                "line_search", "policy",
+            )
+        }  # fmt: skip
         changes = {k: v for k, v in changes.items() if v is not None}
         return replace(airl, **changes) if changes else airl
 
@@ -224,7 +247,9 @@ def regularizer(
 
     def term(minibatch: dict) -> torch.Tensor:
         states = minibatch["states"]
-        if 0 < config.states < states.shape[0]:  # drawn from torch's generator
+        if config.states and config.replacement:  # drawn from torch's generator
+            states = states[torch.randint(states.shape[0], (config.states,))]
+        elif 0 < config.states < states.shape[0]:
             states = states[torch.randperm(states.shape[0])[: config.states]]
         if config.loss == "authors":
             penalty = authors_penalties(

@@ -76,9 +76,8 @@ def restore_agent(agent: Agent, ckpt: dict) -> None:
 
 def run_barrier(ckpt: dict, hidden: tuple[int, ...]) -> Barrier:
     """The frozen barrier a CBFIRL run's checkpoint holds."""
-    variant = {
-        k: ckpt[f"barrier_{k}"] for k in ("variant", "observation_radius") if f"barrier_{k}" in ckpt
-    }
+    keys = ("variant", "observation_radius", "epsilon", "top_k")
+    variant = {k: ckpt[f"barrier_{k}"] for k in keys if f"barrier_{k}" in ckpt}
     record = {"collision_radius": ckpt["barrier_radius"], **variant}
     barrier = barrier_from_record(make_env(ckpt["env"]).system, record, hidden)
     load_weights(barrier, ckpt["barrier"], f"the barrier of a {ckpt['env']} run")
@@ -90,6 +89,18 @@ def load_policy(path: Path) -> tuple[GaussianPolicy, str]:
     ckpt = load_run(path)
     env = make_env(ckpt["env"])
     hidden = tuple(ckpt["config"]["airl"]["policy_hidden"])
-    policy = GaussianPolicy(env.obs_dim, env.system.nu, u_max=env.system.u_max, hidden=hidden)
+    squashed = policy_distribution(ckpt["config"]) == "squashed"
+    policy = GaussianPolicy(
+        env.obs_dim, env.system.nu, u_max=env.system.u_max, hidden=hidden, squashed=squashed
+    )
     load_weights(policy, ckpt["policy"], f"policy {path}")
     return policy.eval(), ckpt["env"]
+
+
+def policy_distribution(record: dict) -> str:
+    """The policy distribution a run's record trains: its stage's, else AIRL's.
+
+    Records from before the option hold neither: ``squashed``.
+    """
+    stage = record.get("cbfirl", {}).get("policy") if record["method"] != "airl" else None
+    return stage or record["airl"].get("policy", "squashed")

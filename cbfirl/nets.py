@@ -4,6 +4,12 @@ The policy samples z ~ N(mu(s), sigma) and executes a = u_max tanh(z), so every 
 is inside the input box and its log-probability is that of the executed action:
 
     log pi(a | s) = log N(z; mu, sigma) - sum_j log(u_max_j (1 - tanh(z_j)^2)).
+
+Unsquashed (``squashed=False``, the paper's code: garage's Gaussian MLP policy) it is an
+unbounded Gaussian around the same mean action, a ~ N(u_max tanh(mu(s)), u_max sigma),
+whose samples may leave the box (the env clips them); its mean action, the one
+evaluation executes, is the squashed policy's, so a stage that switches starts from the
+same behaviour.
 """
 
 from __future__ import annotations
@@ -60,24 +66,38 @@ class GaussianPolicy(nn.Module):
         Input bound [act_dim]; actions are u_max tanh(z).
     hidden
         Hidden layer widths.
+    squashed
+        Actions u_max tanh(z) (True) or the unbounded Gaussian of the module docstring.
     """
 
     def __init__(
-        self, obs_dim: int, act_dim: int, *, u_max: torch.Tensor, hidden: tuple[int, ...] = (64, 64)
+        self,
+        obs_dim: int,
+        act_dim: int,
+        *,
+        u_max: torch.Tensor,
+        hidden: tuple[int, ...] = (64, 64),
+        squashed: bool = True,
     ) -> None:
         super().__init__()
+        self.squashed = squashed
         self.normalizer = Normalizer(obs_dim)
         self.mean_net = mlp([obs_dim, *hidden, act_dim])
         self.log_std = nn.Parameter(torch.full((act_dim,), -2.0))
         self.register_buffer("u_max", u_max.clone().float())
 
     def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        """The pre-squash Gaussian N(mu(s), sigma)."""
+        """The pre-squash Gaussian N(mu(s), sigma), or unsquashed the policy itself."""
         mu = self.mean_net(self.normalizer(obs))
-        return torch.distributions.Normal(mu, self.log_std.exp().expand_as(mu))
+        std = self.log_std.exp().expand_as(mu)
+        if not self.squashed:
+            return torch.distributions.Normal(self.u_max * torch.tanh(mu), self.u_max * std)
+        return torch.distributions.Normal(mu, std)
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log pi(a | s) [B] of executed actions a (inside the input box)."""
+        """log pi(a | s) [B] of actions a (squashed: inside the input box)."""
+        if not self.squashed:
+            return self.distribution(obs).log_prob(action).sum(-1)
         y = (action / self.u_max).clamp(-1 + 1e-6, 1 - 1e-6)
         z = torch.atanh(y)
         return self._squashed_log_prob(self.distribution(obs), z)
@@ -91,6 +111,8 @@ class GaussianPolicy(nn.Module):
         """A reparameterised action [B, act_dim] and its log-probability [B]."""
         dist = self.distribution(obs)
         z = dist.mean if deterministic else dist.rsample()
+        if not self.squashed:
+            return z, dist.log_prob(z).sum(-1)
         return self.u_max * torch.tanh(z), self._squashed_log_prob(dist, z)
 
     def act(self, obs: torch.Tensor, *, deterministic: bool = True) -> torch.Tensor:

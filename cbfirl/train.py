@@ -269,6 +269,7 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     term, config, loop = None, run.config.airl, None
     if run.method in STAGES:
         config = run.config.cbfirl.stage_airl(config)  # the stage's generator and cloning
+    t.agent.policy.squashed = config.policy == "squashed"  # the stage may unsquash it
     if run.method == "cbfirl":
         term = regularizer(t.barrier, t.env, t.agent.policy, run.config.cbfirl)
     if run.method == "qp-loop":

@@ -4,8 +4,11 @@ Four two-level factors of the CBFIRL stage, each our choice against the one in t
 authors' code (``../shared/REFERENCE.md``, "The paper's code, read again"):
 
 - ``loss``: equation 4 at w = 1 (ours) / their look-ahead form at w = 1000 over 32
-  random states per update (theirs: :func:`cbfirl.cbf_loss.authors_penalties`);
-- ``generator``: PPO (ours) / TRPO, 10 steps per iteration in a KL bound of 0.01;
+  random states per update, drawn with replacement (theirs:
+  :func:`cbfirl.cbf_loss.authors_penalties`);
+- ``generator``: PPO (ours) / TRPO as garage ran it (:data:`AUTHORS_GENERATOR`): 10 steps
+  per iteration in a KL bound of 0.01, entropy 0.01, advantages centred per time step, the
+  line search's draws redrawn, an unbounded Gaussian policy;
 - ``cloning``: the stage keeps AIRL's behaviour-cloning term (ours) / none (theirs);
 - ``barrier``: ours / theirs as they trained it (:data:`AUTHORS_BARRIER`: positions only,
   zero beyond the observation radius R_obs, the minimum over the 12 nearest, 64-128-64,
@@ -89,6 +92,15 @@ AUTHORS_BARRIER = {
 observed set, their per-obstacle loss on their labelled contact states, Adam 1e-4 for 220
 steps of 50 safe and 51 dangerous states (11 epochs of their 1024 + 1024), whatever the
 profile's budget; R_obs from :func:`authors_radius`."""
+AUTHORS_GENERATOR = {
+    "generator": "trpo", "trpo_steps": 10, "entropy_coef": 0.01, "advantages": "per-step",
+    "line_search": "redrawn", "policy": "gaussian",
+}  # fmt: skip
+"""The CBFIRL stage's generator as the authors' code runs it (garage's TRPO,
+``irl_trpo_comb.py``): ``CBFIRLConfig`` fields."""
+AUTHORS_DRAWS = {"replacement": True}
+"""Their derivative loss's 32 states, drawn with replacement (``irl_npo_comb.py``); kept
+out of :data:`cbfirl.cbf_loss.AUTHORS_LOSS`, whose frontier runs draw without."""
 CARS_RADIUS = 1.0
 """The authors' R_obs, for their cars (collision radius 0.07)."""
 PROFILES = {
@@ -151,9 +163,9 @@ def cell_stage(base, cell: tuple[int, ...], minibatch: int | None = None):
     loss, generator, cloning, _, pool, _, lookahead = levels(cell)
     stage = base
     if loss:
-        stage = replace(stage, **AUTHORS_LOSS)
+        stage = replace(stage, **AUTHORS_LOSS, **AUTHORS_DRAWS)
     if generator:
-        stage = replace(stage, generator="trpo", trpo_steps=10)
+        stage = replace(stage, **AUTHORS_GENERATOR)
         if not loss and minibatch is not None:
             stage = replace(stage, states=minibatch)
     if cloning:
@@ -601,8 +613,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = Parser(
         prog="python -m studies.fidelity",
         description="Train the CBFIRL stage in the 8 cells of the authors' choices (loss, "
-        "generator, behaviour cloning, barrier) with their w=0 controls from the ablation's "
-        "AIRL runs, evaluate every run by our protocol and the paper's, and write each "
+        "generator, behaviour cloning, barrier; on drone-32 ours and the authors', theirs also "
+        "at R_obs 1.0 and with a three-step look-ahead) with their w=0 controls from the "
+        "ablation's AIRL runs, evaluate every run by our protocol and the paper's, and write each "
         "cell's and factor's effect on collisions (results/fidelity.*, "
         "paper/tables/fidelity.tex). Runs are cached with the ablation's.",
     )

@@ -94,10 +94,10 @@ def test_the_training_configs_keep_their_old_cache_keys():
     from cbfirl.cbf_loss import CBFIRLConfig
     from cbfirl.io import key_content
 
-    new = {"generator", "trpo", "trpo_steps", "scenarios"}
+    new = {"generator", "trpo", "trpo_steps", "scenarios", "advantages", "line_search", "policy"}
     assert not new & set(key_content(airl.AIRLConfig()))
     new = {"loss", "lookahead", "gain", "states", "generator", "trpo_steps", "bc_coef"}
-    new |= {"scenarios"}
+    new |= {"scenarios", "replacement", "entropy_coef", "advantages", "line_search", "policy"}
     assert not new & set(key_content(CBFIRLConfig()))
     assert key_content(airl.AIRLConfig(generator="trpo"))["generator"] == "trpo"
 
@@ -160,3 +160,45 @@ def test_the_env_executes_what_the_filter_in_the_loop_returns(tmp_path, monkeypa
     states, actions = batch["states"], batch["actions"]
     torch.testing.assert_close(env.system.step(states[:-1], 0.5 * actions[:-1]), states[1:])
     assert not torch.allclose(env.system.step(states[:-1], actions[:-1]), states[1:])
+
+
+def test_per_step_advantages_are_centred_and_scaled_at_each_time_step():
+    torch.manual_seed(0)
+    adv = torch.randn(7, 50) * torch.arange(1.0, 8.0)[:, None] + torch.arange(7.0)[:, None]
+    per_step = airl.normalised_advantages(adv, "per-step").reshape(7, 50)
+    torch.testing.assert_close(per_step.mean(1), torch.zeros(7), atol=1e-6, rtol=0)
+    torch.testing.assert_close(per_step.std(1, correction=0), torch.ones(7))
+    overall = airl.normalised_advantages(adv, "global")
+    torch.testing.assert_close(overall, (adv.flatten() - adv.mean()) / (adv.std() + 1e-8))
+    assert not torch.allclose(overall, per_step.flatten())
+
+
+@pytest.mark.parametrize(("line_search", "same"), [("fixed", True), ("redrawn", False)])
+def test_the_line_search_redraws_the_objectives_noise_only_when_asked(line_search, same):
+    policy = GaussianPolicy(3, 2, u_max=torch.ones(2), hidden=(4,))
+    flat = {"obs": torch.randn(8, 3), "actions": torch.rand(8, 2) - 0.5}
+    with torch.no_grad():
+        flat["log_pi"] = policy.log_prob(flat["obs"], flat["actions"])
+    config = airl.AIRLConfig(generator="trpo", line_search=line_search)
+
+    def noisy(batch):  # a regulariser that samples, as the derivative loss does
+        return policy.sample(batch["obs"])[0].sum()
+
+    terms = airl._trpo_terms(policy, flat, torch.ones(8), config, None, None, noisy)
+    first, second = terms()[1].item(), terms()[1].item()
+    assert (first == second) is same
+
+
+def test_the_stage_overrides_airls_generator_settings():
+    from cbfirl.cbf_loss import CBFIRLConfig
+
+    stage = CBFIRLConfig(entropy_coef=0.01, advantages="per-step", line_search="redrawn",
+                         policy="gaussian")  # fmt: skip
+    config = stage.stage_airl(airl.AIRLConfig())
+    assert (config.entropy_coef, config.advantages) == (0.01, "per-step")
+    assert (config.line_search, config.policy) == ("redrawn", "gaussian")
+    assert CBFIRLConfig().stage_airl(airl.AIRLConfig()) == airl.AIRLConfig()
+    with pytest.raises(ConfigError, match="policy"):
+        CBFIRLConfig(policy="beta")
+    with pytest.raises(ConfigError, match="advantages"):
+        airl.AIRLConfig(advantages="local")

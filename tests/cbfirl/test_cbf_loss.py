@@ -209,3 +209,27 @@ def test_the_drone_inputs_that_reach_a_position_barrier_through_the_look_ahead(s
     c = cbf_loss.condition(barrier, env, x, u, 0.5, steps=steps)
     (grad,) = torch.autograd.grad(c.sum(), u)
     assert (grad.abs().sum(0) > 0).tolist() == reached
+
+
+@pytest.mark.parametrize(("replacement", "drawn"), [(False, 16), (True, 64)])
+def test_the_authors_states_are_drawn_with_replacement_when_asked(
+    parts, monkeypatch, replacement, drawn
+):
+    env, data, agent, barrier = parts
+    seen = []
+
+    def spy(barrier, env, policy, states, **kw):
+        seen.append(states)
+        return states.new_zeros(states.shape[0])
+
+    monkeypatch.setattr(cbf_loss, "authors_penalties", spy)
+    config = cbf_loss.CBFIRLConfig(loss="authors", weight=1.0, states=64, replacement=replacement)
+    term = cbf_loss.regularizer(barrier, env, agent.policy, config)
+    minibatch = data.states[:16]
+    term({"states": minibatch})
+    (states,) = seen
+    assert states.shape[0] == drawn  # without replacement at most the minibatch's 16
+    rows = (states[:, None] == minibatch[None]).all(-1)
+    assert rows.any(-1).all()  # every drawn state is one of the minibatch's
+    if replacement:
+        assert (rows.sum(0) > 1).any()  # 64 from 16: some drawn twice

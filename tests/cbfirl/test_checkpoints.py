@@ -103,3 +103,47 @@ def test_a_run_keeps_the_variant_of_its_barrier(make, tmp_path):
     assert isinstance(restored, PositionBarrier) and restored.observation_radius == 0.5
     env.reset(seed=1)
     torch.testing.assert_close(restored(env.state), barrier(env.state))
+
+
+@pytest.mark.parametrize(
+    ("method", "stage", "expected"),
+    [("airl", "gaussian", "squashed"), ("cbfirl", "gaussian", "gaussian"),
+     ("qp-loop", None, "squashed"), ("cbfirl", None, "squashed")],
+)  # fmt: skip
+def test_a_runs_policy_distribution_is_its_stages(method, stage, expected):
+    record = {"method": method, "airl": {}, "cbfirl": {"policy": stage}}
+    assert checkpoints.policy_distribution(record) == expected
+
+
+def test_a_stage_with_the_authors_policy_loads_it_unbounded(make, tmp_path):
+    env, agent = make
+    a = agent(0)
+    a.policy.squashed = False
+    path = tmp_path / "checkpoint.pt"
+    record = {**_record(), "cbfirl": {"policy": "gaussian"}}
+    gen = torch.Generator().manual_seed(0)
+    checkpoints.save_run(
+        path, a, config=record, stage_iteration=1, generator=gen, barrier=None, complete=True
+    )
+    policy, _ = checkpoints.load_policy(path)
+    assert policy.squashed is False
+    env.reset(seed=2)
+    obs = env.observe(env.state)
+    torch.manual_seed(3)
+    action, log_pi = policy.sample(obs)
+    torch.testing.assert_close(policy.log_prob(obs, action), log_pi)
+
+
+def test_a_runs_authors_barrier_comes_back_with_its_observed_set(make, tmp_path):
+    env, agent = make
+    barrier = PositionBarrier(env.system, hidden=(8,), epsilon=2e-4, top_k=3)
+    path = tmp_path / "checkpoint.pt"
+    gen = torch.Generator().manual_seed(0)
+    checkpoints.save_run(
+        path, agent(0), config=_record(), stage_iteration=1, generator=gen, barrier=barrier,
+        complete=True,
+    )  # fmt: skip
+    restored = checkpoints.run_barrier(checkpoints.load_run(path), (8,))
+    assert (restored.epsilon, restored.top_k) == (2e-4, 3)
+    env.reset(seed=1)
+    assert torch.equal(restored(env.state), barrier(env.state))

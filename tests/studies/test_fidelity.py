@@ -183,6 +183,11 @@ def test_the_authors_drone_cells_at_both_radii_and_look_aheads_share_one_control
         lookahead = runs[c, "cbfirl"].config["cbfirl"].get("lookahead", 2)
         assert lookahead == (3 if c[6:] == (1,) else 2)
     assert len({runs[c, "control"].key for c in theirs}) == 1  # w = 0: neither acts
+    for role in ("cbfirl", "control"):  # their generator in the cell and in its control
+        stage = runs[(1, 1, 1, 1), role].config["cbfirl"]
+        assert {k: stage[k] for k in fidelity.AUTHORS_GENERATOR} == fidelity.AUTHORS_GENERATOR
+    assert runs[(1, 1, 1, 1), "cbfirl"].config["cbfirl"]["replacement"] is True
+    assert "replacement" not in runs[(0, 0, 0, 0), "cbfirl"].config["cbfirl"]
     names = {fidelity.cell_name(c) for c in fidelity.DRONE_CELLS}
     assert fidelity.cell_name(fidelity.THEIRS_BOTH) == (
         "loss=authors generator=trpo cloning=none barrier=authors r_obs=1.0 lookahead=3"
