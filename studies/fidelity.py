@@ -52,7 +52,7 @@ import itertools
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, fields, replace
 
 import numpy as np
 import pandas as pd
@@ -511,8 +511,69 @@ def reductions(eff: pd.DataFrame, design: pd.DataFrame) -> list[str]:
     return lines
 
 
-def markdown(eff: pd.DataFrame, design: pd.DataFrame, chosen: dict) -> str:
-    """The reductions, the decision, and every cell's effects (reported seed, both protocols)."""
+def deviations(train, envs: list[str]) -> list[tuple[str, str, str]]:
+    """Every setting in which the authors' cell differs from ours: (setting, ours, theirs).
+
+    Read off the two cells' configs: the generator as the stage runs it (AIRL's config
+    with the stage's overrides), the stage's own fields and the barrier's (R_obs per env).
+    """
+    ours, theirs = (cell_stage(train.cbfirl, c, train.airl.minibatch) for c in (OURS, THEIRS))
+    generators = (asdict(c.stage_airl(train.airl)) for c in (ours, theirs))
+    overridden = {f.name for f in fields(train.airl)}
+    stages = ({k: v for k, v in asdict(c).items() if k not in overridden} for c in (ours, theirs))
+    radii = {env: authors_radius(env, 0) for env in envs}
+    barriers = (asdict(train.barrier), asdict(replace(train.barrier, **AUTHORS_BARRIER)))
+    rows = []
+    for prefix, (a, b) in (("training", generators), ("stage", stages), ("barrier", barriers)):
+        rows += [(f"{prefix}.{k}", _setting(a[k]), _setting(b[k])) for k in a if a[k] != b[k]]
+    radius = ", ".join(f"{r:.3g} ({env})" for env, r in radii.items())
+    rows.append(("barrier.observation_radius", _setting(train.barrier.observation_radius), radius))
+    return rows
+
+
+def _setting(value) -> str:
+    return " ".join(map(str, value)) if isinstance(value, tuple | list) else str(value)
+
+
+def barrier_table(nodes, results) -> list[str]:
+    """Markdown: each barrier's R1 and R2' on the held-out states (its barrier node's)."""
+    lines = ["## The barriers on held-out states", ""]
+    lines += [
+        "R1: safe states with h >= 0; R2': dangerous states with h < 0, on our set (contacts",
+        "and approaches) and on the authors' (contacts, each labelled with its obstacle).",
+        "",
+        "| env | barrier | R1 | R2' ours | R2' theirs |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for node in nodes:
+        if node.kind != "barrier":
+            continue
+        config, result = node.config["barrier"], results[node]
+        name = "ours"
+        if config.get("loss") == "authors":
+            name = f"the authors' at R_obs {config.get('observation_radius', 1.0):.3g}"
+        theirs = result.get("heldout_contact", {}).get("r2_dangerous")
+        lines.append(
+            f"| {node.env} | {name} | {result['heldout']['r1_safe']:.3f} | "
+            f"{result['heldout']['r2_dangerous']:.3f} | "
+            f"{'' if theirs is None else f'{theirs:.3f}'} |"
+        )
+    return [*lines, ""]
+
+
+def markdown(
+    eff: pd.DataFrame,
+    design: pd.DataFrame,
+    chosen: dict,
+    settings: tuple | list = (),
+    barriers: tuple | list = (),
+) -> str:
+    """The study's report in markdown.
+
+    The reductions, the decision, what the authors' cell sets (``settings``, from
+    :func:`deviations`), the barriers' held-out rates (``barriers``) and every cell's
+    effects (reported seed, both protocols).
+    """
     lines = ["# CBFIRL as its authors ran it: the factors", ""]
     lines += [
         "Collisions per episode of each cell against its w = 0 control and against AIRL",
@@ -535,6 +596,21 @@ def markdown(eff: pd.DataFrame, design: pd.DataFrame, chosen: dict) -> str:
     else:
         verdict = "No cell passes: our CBFIRL stays the study's."
     lines += [rule, verdict, ""]
+    if settings:
+        lines += ["## What the authors' cell sets, against ours", ""]
+        lines += ["| setting | ours | the authors' |", "| --- | --- | --- |"]
+        lines += [f"| {k} | {a} | {b} |" for k, a, b in settings]
+        lines += [
+            "",
+            "Each factor's level sets its own of these (``loss``: the stage's loss fields;",
+            "``generator``: TRPO and its training settings; ``cloning``: bc_coef; ``barrier``: the",
+            "barrier's). On the drone the authors' cell also runs at R_obs 1.0 and with",
+            "lookahead 3. Inputs outside the box: our env clips them (the squashed policy",
+            "never makes one, the unbounded Gaussian does); the authors' car env applies them",
+            "as they are (it has no input bounds).",
+            "",
+        ]
+    lines += list(barriers)
     for (env, protocol), g in eff[eff.eval_seed == REPORTED].groupby(["env", "protocol"]):
         lines += [f"## {env}, {protocol} protocol", ""]
         lines += ["| cell | success (control) | collisions | vs control [95%] | vs AIRL [95%] |"]
@@ -647,9 +723,13 @@ def _run(args) -> int:
     meta["paper_design"] = json.loads(design.to_json(orient="records"))
     write_text_atomic(out / "results/fidelity.csv", df.to_csv(index=False, float_format="%.6g"))
     write_text_atomic(out / "results/fidelity.json", json.dumps(meta, indent=1, default=str) + "\n")
-    write_text_atomic(out / "results/fidelity.md", markdown(eff, design, chosen) + "\n")
+    text = markdown(
+        eff, design, chosen, deviations(TRAIN_PROFILES[profile.train_profile], envs),
+        barrier_table(nodes, results),
+    )  # fmt: skip
+    write_text_atomic(out / "results/fidelity.md", text + "\n")
     write_text_atomic(out / "paper/tables/fidelity.tex", latex(eff, design))
-    print(markdown(eff, design, chosen))
+    print(text)
     print(f"{len(nodes)} nodes ({len(ran)} run now) -> {out / 'results'}, {out / 'paper'}")
     return 0
 

@@ -193,3 +193,18 @@ def test_the_authors_drone_cells_at_both_radii_and_look_aheads_share_one_control
         "loss=authors generator=trpo cloning=none barrier=authors r_obs=1.0 lookahead=3"
     )
     assert len(names) == len(fidelity.DRONE_CELLS)
+
+
+def test_the_report_lists_every_setting_the_authors_cell_changes():
+    rows = fidelity.deviations(grid.TRAIN_PROFILES["paper"], ["racecar-8", "drone-32"])
+    table = {k: (a, b) for k, a, b in rows}
+    for key, theirs in [
+        ("training.entropy_coef", "0.01"), ("training.advantages", "per-step"),
+        ("training.line_search", "redrawn"), ("training.policy", "gaussian"),
+        ("training.generator", "trpo"), ("training.bc_coef", "0.0"),
+        ("stage.replacement", "True"), ("stage.states", "32"), ("barrier.loss", "authors"),
+        ("barrier.top_k", "12"), ("barrier.epsilon", "0.0002"), ("barrier.draws", "cycled"),
+    ]:  # fmt: skip
+        assert table[key][1] == theirs, key
+    assert table["barrier.observation_radius"] == ("1.0", "1 (racecar-8), 8.57 (drone-32)")
+    assert all(a != b for a, b in table.values())
