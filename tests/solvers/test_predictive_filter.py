@@ -105,12 +105,19 @@ def test_where_the_qp_filter_deadlocks_the_predictive_filter_goes_round(learned)
         env, FilteredPolicy(system.nominal, SafetyFilter(system, learned)), x0, record=True
     )
     speed = system.bodies(qp.states)[:, :, 0, system.robot.vel].norm(dim=-1)
-    # it holds the agent near rest before the gap for 3 s or more, and misses the goal
-    assert not qp.success.any() and ((speed < 0.05).sum(0) >= 30).all()
+    # it holds the agent near rest before the gap for 3 s or more; whether it then slides
+    # past within the episode depends on the platform's rounding in the briefly trained
+    # barrier (it did on one CPU and not on another), so the goal is asked of it below
+    # only against the predictive filter's
+    assert ((speed < 0.05).sum(0) >= 30).all()
     predictive = PredictiveFilter(system, learned, PredictiveConfig())
     guarded = FilteredPolicy(system.nominal, predictive)
     r = rollout(env, guarded, x0, record=True)
     assert r.success.all() and (r.contacts == 0).all()
+    # it goes round without the stall: the goal in every episode, before the QP filter's
+    # (where the QP filter reaches it at all)
+    qp_steps = torch.where(qp.success, qp.steps_to_goal, env.horizon + 1)
+    assert (r.steps_to_goal + 20 <= qp_steps).all(), (r.steps_to_goal, qp.steps_to_goal)
     # at every step the plan kept the condition on the barrier itself along its path
     assert guarded.stats()["states"] == 3 * env.horizon and guarded.stats()["infeasible"] == 0
 
