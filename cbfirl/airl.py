@@ -42,6 +42,11 @@ LINE_SEARCHES = ("fixed", "redrawn")
 POLICIES = ("squashed", "gaussian")
 """The policy's distribution (:class:`cbfirl.nets.GaussianPolicy`): tanh-squashed into
 the input box, or an unbounded Gaussian (garage's)."""
+TRAINING_CHOICES = {
+    "scenarios": SCENARIOS, "advantages": ADVANTAGES, "line_search": LINE_SEARCHES,
+    "policy": POLICIES,
+}  # fmt: skip
+"""The named settings of AIRLConfig that the CBFIRL stage may override, and their values."""
 TRPO_NEUTRAL = {
     "max_kl": 0.01,
     "cg_iterations": 10,
@@ -165,14 +170,7 @@ class AIRLConfig:
             raise ConfigError(
                 "generator", f"must be one of {', '.join(GENERATORS)}, got {self.generator!r}"
             )
-        for name, allowed in (
-            ("scenarios", SCENARIOS), ("advantages", ADVANTAGES),
-            ("line_search", LINE_SEARCHES), ("policy", POLICIES),
-        ):  # fmt: skip
-            if getattr(self, name) not in allowed:
-                raise ConfigError(
-                    name, f"must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
-                )
+        require(self, choices=TRAINING_CHOICES)
 
 
 class Discriminator(nn.Module):

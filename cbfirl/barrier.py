@@ -309,12 +309,7 @@ class BarrierConfig:
     def __post_init__(self) -> None:
         require(self, positive=("hidden", "lr", "steps", "batch_size", "observation_radius"))
         require(self, nonnegative=("margin", "epsilon", "top_k", "weight_decay"))
-        require(self, seeds=("seed",))
-        for name, allowed in (("loss", BARRIER_LOSSES), ("draws", DRAWS)):
-            if getattr(self, name) not in allowed:
-                raise ConfigError(
-                    name, f"must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
-                )
+        require(self, seeds=("seed",), choices={"loss": BARRIER_LOSSES, "draws": DRAWS})
         if self.loss == "authors" and self.dangerous_set != "contact":
             raise ConfigError(
                 "loss", "authors needs --dangerous-set contact (its states name their obstacle)"

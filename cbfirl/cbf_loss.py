@@ -36,7 +36,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
-from cbfirl.airl import ADVANTAGES, GENERATORS, LINE_SEARCHES, POLICIES, SCENARIOS, AIRLConfig
+from cbfirl.airl import GENERATORS, TRAINING_CHOICES, AIRLConfig
 from cbfirl.barrier import Barrier
 from cbfirl.cli import ConfigError, require
 from cbfirl.envs import BatchedEnv
@@ -123,14 +123,7 @@ class CBFIRLConfig:
             raise ConfigError("loss", f"must be one of {', '.join(LOSSES)}, got {self.loss!r}")
         if self.generator not in (None, *GENERATORS):
             raise ConfigError("generator", f"must be ppo or trpo, got {self.generator!r}")
-        for name, allowed in (
-            ("scenarios", SCENARIOS), ("advantages", ADVANTAGES),
-            ("line_search", LINE_SEARCHES), ("policy", POLICIES),
-        ):  # fmt: skip
-            if getattr(self, name) not in (None, *allowed):
-                raise ConfigError(
-                    name, f"must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
-                )
+        require(self, choices={k: (None, *v) for k, v in TRAINING_CHOICES.items()})
         if self.entropy_coef is not None and not (
             math.isfinite(self.entropy_coef) and self.entropy_coef >= 0
         ):

@@ -141,12 +141,17 @@ def require(
     nonnegative: Iterable[str] = (),
     fraction: Iterable[str] = (),
     seeds: Iterable[str] = (),
+    choices: dict[str, tuple] | None = None,
 ) -> None:
     """Raise :class:`ConfigError` unless the named fields of ``config`` hold such values.
 
     A tuple field must hold such values throughout; every number must be finite; a seed
-    is an integer in [0, :data:`MAX_SEED`].
+    is an integer in [0, :data:`MAX_SEED`]; a field of ``choices`` one of its values.
     """
+    for name, allowed in (choices or {}).items():
+        if (value := getattr(config, name)) not in allowed:
+            names = ", ".join(str(a) for a in allowed if a is not None)
+            raise ConfigError(name, f"must be one of {names}, got {value!r}")
     for name in seeds:
         try:
             check_seed(getattr(config, name))
