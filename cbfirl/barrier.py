@@ -292,19 +292,21 @@ class BarrierConfig:
     """``positions``: eps of the distance sqrt(|dp|^2 + eps) (theirs: 2e-4); 1e-12 only
     keeps the gradient finite at dp = 0."""
     top_k: int = field(default=0, metadata=neutral(0))
-    """``positions``: the nearest obstacles h is the minimum over (0: all; theirs: 12)."""
+    """``positions``: the nearest obstacles h is the minimum over (0: all; theirs: 12). All:
+    then h does not jump as obstacles enter and leave the nearest 12."""
     loss: str = field(default="ours", metadata=neutral("ours"))
     """The barrier loss: ``ours`` (the module docstring's, on h = min over obstacles) or
     ``authors`` (theirs, per obstacle: :func:`authors_barrier_loss`; needs the labelled
     ``contact`` set). Ours: the paper's equation 3 on the barrier the filter uses."""
     weight_decay: float = field(default=0.0, metadata=neutral(0.0))
-    """``authors``: the L2 weight lambda of 10 lambda |w|^2 / 2 (theirs: 1e-8)."""
+    """``authors``: the L2 weight lambda of 10 lambda |w|^2 / 2 (theirs: 1e-8; 0: none,
+    as our loss has none)."""
     draws: str = field(default="random", metadata=neutral("random"))
     """How each step's states are drawn: ``random`` (``batch_size`` of each set, with
     replacement, from every demonstration frame) or ``cycled`` (the authors': the
     1024-state sets shuffled once, then gone through in order, ``batch_size`` safe states
     and as large a share of the dangerous ones per step; theirs 50 and 51, 20 steps an
-    epoch)."""
+    epoch). Random: ours trains on every demonstration frame, not on one subset of them."""
 
     def __post_init__(self) -> None:
         require(self, positive=("hidden", "lr", "steps", "batch_size", "observation_radius"))
