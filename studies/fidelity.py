@@ -182,6 +182,11 @@ def levels(cell: tuple[int, ...]) -> tuple[int, ...]:
     return (*cell, *(0,) * (len(FACTORS) + len(EXTRA) - len(cell)))
 
 
+def authors_barrier(base, env: str, level: int):
+    """The authors' barrier config on ``env`` at R_obs level ``level``, from ``base``."""
+    return replace(base, **AUTHORS_BARRIER, observation_radius=authors_radius(env, level))
+
+
 def authors_radius(env: str, level: int) -> float:
     """The authors' R_obs on ``env``.
 
@@ -232,12 +237,7 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
     for env in envs:
         data = data_node(profile, env)
         radii = sorted({levels(cell)[5] for cell in cells_of(env) if cell[3]})
-        theirs = {
-            level: replace(
-                train.barrier, **AUTHORS_BARRIER, observation_radius=authors_radius(env, level)
-            )
-            for level in radii
-        }
+        theirs = {level: authors_barrier(train.barrier, env, level) for level in radii}
         barriers = {(0, 0): barrier_node(data, train.barrier)}
         barriers |= {(1, level): barrier_node(data, config) for level, config in theirs.items()}
         nodes += [data, *barriers.values()]
@@ -522,11 +522,12 @@ def deviations(train, envs: list[str]) -> list[tuple[str, str, str]]:
     overridden = {f.name for f in fields(train.airl)}
     stages = ({k: v for k, v in asdict(c).items() if k not in overridden} for c in (ours, theirs))
     radii = {env: authors_radius(env, 0) for env in envs}
-    barriers = (asdict(train.barrier), asdict(replace(train.barrier, **AUTHORS_BARRIER)))
+    barriers = (asdict(train.barrier), asdict(authors_barrier(train.barrier, envs[0], 0)))
     rows = []
     for prefix, (a, b) in (("training", generators), ("stage", stages), ("barrier", barriers)):
         rows += [(f"{prefix}.{k}", _setting(a[k]), _setting(b[k])) for k in a if a[k] != b[k]]
     radius = ", ".join(f"{r:.3g} ({env})" for env, r in radii.items())
+    rows = [r for r in rows if r[0] != "barrier.observation_radius"]  # per env, below
     rows.append(("barrier.observation_radius", _setting(train.barrier.observation_radius), radius))
     return rows
 
