@@ -32,9 +32,9 @@ from cbfirl.cli import (
     writable_cache,
 )
 from cbfirl.data import DataConfig, load_or_generate
-from cbfirl.envs import ENV_NAMES
+from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.policies import POLICIES, check_policy, policy_factory
-from cbfirl.rollout import evaluate_episodes, evaluate_scenarios
+from cbfirl.rollout import BATCH_SIZE, evaluate_episodes, evaluate_scenarios
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 
@@ -57,7 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         "--seed", type=seed_arg, default=0, help="evaluation seed; same seed, same episodes"
     )
     parser.add_argument(
-        "--batch-size", type=int, default=500, help="episodes simulated at once (default 500)"
+        "--batch-size",
+        type=int,
+        default=BATCH_SIZE,
+        help=f"episodes simulated at once (default {BATCH_SIZE})",
     )
     parser.add_argument(
         "--filter",
@@ -108,6 +111,8 @@ def _run(args) -> int:
         raise UsageError("--episodes, --batch-size and --threads must be positive")
     if args.filter == "predictive":
         config = config_from_args(args, PredictiveConfig, PredictiveConfig(), prefix="predictive.")
+        system = make_env(args.env).system
+        config.check_for(system, min(args.batch_size, args.episodes), prefix="predictive.")
     else:
         config = config_from_args(args, FilterConfig, FilterConfig())
     barrier = None

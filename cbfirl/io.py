@@ -101,6 +101,13 @@ def notice(message: str) -> None:
     print(message, file=sys.stderr)
 
 
+def _umask() -> int:
+    """The process's umask (reading it means setting it: set straight back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path: Path, write: Callable[[BinaryIO], object], *, seal: bool = False) -> None:
     """Call ``write`` on a temporary file beside ``path``, then rename it into place.
 
@@ -110,6 +117,8 @@ def write_atomic(path: Path, write: Callable[[BinaryIO], object], *, seal: bool 
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        # mkstemp makes the file 0600 whatever the umask: give it the mode open() would
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()

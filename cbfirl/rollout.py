@@ -33,6 +33,10 @@ from tqdm import tqdm
 from cbfirl.cli import UsageError, memory_problem
 from cbfirl.envs import BatchedEnv, make_env, sample_episodes
 
+BATCH_SIZE = 500
+"""Episodes simulated at once by default: a few MB of state on every env, and most of the
+speed of a larger batch."""
+
 
 class Policy(Protocol):
     """A policy on full states: x [B, nx] -> u [B, nu].
@@ -174,7 +178,7 @@ def evaluate_scenarios(
     *,
     episodes: int,
     seed: int,
-    batch_size: int = 500,
+    batch_size: int = BATCH_SIZE,
     progress: bool = False,
 ) -> tuple[Metrics, Rollout]:
     """The paper's protocol: ``episodes`` scenarios drawn from a fixed pool [E, nx].
@@ -204,7 +208,7 @@ def evaluate_episodes(
     *,
     episodes: int = 100,
     seed: int = 0,
-    batch_size: int = 500,
+    batch_size: int = BATCH_SIZE,
     progress: bool = False,
     starts: torch.Tensor | None = None,
 ) -> tuple[Metrics, Rollout]:

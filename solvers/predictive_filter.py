@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier
-from cbfirl.cli import ConfigError, require
+from cbfirl.cli import ConfigError, memory_problem, require
 from cbfirl.systems import FullSystem
 from solvers.qp import BatchProblem, make_backend
 from solvers.qp_filter import filter_inputs
@@ -103,6 +103,31 @@ class PredictiveConfig:
             )
 
 
+    def check_for(self, system: FullSystem, batch: int, *, prefix: str = "") -> None:
+        """Raise a :class:`ConfigError` where this config cannot filter ``batch`` states.
+
+        The error's field is named with ``prefix`` (a command's flag prefix).
+        alpha dt <= 1: past it the condition asks h_{k+1} >= a negative multiple of h_k.
+        Memory: the condition's rows of every start's plan, [C B, N + 1, M, N nu] floats
+        (C = :data:`STARTS`), are held about four times over in a step of the SQP.
+        """
+        if self.alpha * system.dt > 1:
+            raise ConfigError(
+                f"{prefix}alpha", f"must be at most 1 / dt = {1 / system.dt:g}, got {self.alpha:g}"
+            )
+        n, m = self.horizon, min(self.max_constraints, system.num_obstacles)
+        rows = STARTS * batch * (n + 1) * m * n * system.nu
+        if (problem := memory_problem(4 * 8 * rows)) is not None:
+            raise ConfigError(
+                f"{prefix}horizon",
+                f"{n} ({m} condition rows per step, {batch} states at once) {problem}",
+            )
+
+
+STARTS = 5
+"""The SQP's starts per state, at most (:meth:`PredictiveFilter.candidates`): u_ref held,
+the last plan shifted, a stop and two detours."""
+
 GRADIENTS = ("torch", "casadi")
 """The ways the filter linearises the barrier."""
 
@@ -116,8 +141,8 @@ class PredictiveFilter:
 
     def __init__(self, system: FullSystem, barrier: Barrier, config: PredictiveConfig) -> None:
         if config.alpha * system.dt > 1:  # past it, h_{k+1} >= a negative multiple of h_k
-            raise ValueError(
-                f"alpha must be at most 1 / dt = {1 / system.dt:g}, got {config.alpha}"
+            raise ConfigError(
+                "alpha", f"must be at most 1 / dt = {1 / system.dt:g}, got {config.alpha:g}"
             )
         self.system, self.barrier, self.config = system, barrier, config
         n, nu, nb = config.horizon, system.nu, system.body_dim

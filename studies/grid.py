@@ -57,7 +57,7 @@ from cbfirl.cli import (
     writable_folder,
 )
 from cbfirl.data import DataConfig, cache_path, load_or_generate
-from cbfirl.envs import ENV_NAMES
+from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.io import (
     CheckpointError,
     check_seal,
@@ -71,7 +71,13 @@ from cbfirl.io import (
     write_text_atomic,
 )
 from cbfirl.policies import policy_factory
-from cbfirl.rollout import Metrics, check_episodes, evaluate_episodes, evaluate_scenarios
+from cbfirl.rollout import (
+    BATCH_SIZE,
+    Metrics,
+    check_episodes,
+    evaluate_episodes,
+    evaluate_scenarios,
+)
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.predictive_filter import PredictiveConfig
@@ -791,4 +797,6 @@ def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
     seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(1, profile.seeds + 1))
     for env in envs:
         check_episodes(env, profile.episodes)
+        batch = min(profile.episodes, BATCH_SIZE)
+        profile.predictive.check_for(make_env(env).system, batch, prefix="predictive.")
     return profile, envs, seeds

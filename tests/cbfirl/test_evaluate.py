@@ -60,6 +60,21 @@ def test_cli_paper_protocol(tmp_path, monkeypatch, capsys):
         ([*BASE, "--max-constraints", "0"], "--max-constraints must be positive"),
         ([*BASE, "--filter", "mpc"], "invalid choice"),
         ([*BASE, "--no-such-flag"], "unrecognized arguments"),
+        (
+            [*BASE, "--filter", "predictive", "--predictive.alpha", "20"],
+            "--predictive.alpha must be at most 1 / dt = 10, got 20",
+        ),
+        (
+            [*BASE, "--filter", "predictive", "--predictive.horizon", "2000"],
+            "--predictive.horizon 2000 (8 condition rows per step, 100 states at once) would "
+            "need about",
+        ),
+        (
+            [*BASE, "--filter", "predictive", "--predictive.max-constraints", "100000",
+             "--predictive.horizon", "400", "--batch-size", "100000", "--episodes", "500"],
+            "GB of memory; this machine has",
+        ),
+        ([*BASE, "--filter", "predictive", "--predictive.horizon", "0"], "must be positive"),
     ],
 )
 def test_cli_bad_input_is_one_line_exit_2(args, message, capsys, exit_code):

@@ -1,4 +1,5 @@
 import os
+import stat
 
 import pytest
 import torch
@@ -119,3 +120,17 @@ def test_neutral_fields_stay_out_of_cache_keys_until_they_change():
     assert io.key_content(changed) == {"old": 0.5, "new": "other", "nested": {"a": 2}}
     for config in (Config(), changed):
         assert io.from_key_content(Config, io.key_content(config)) == config
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o002, 0o664), (0o077, 0o600)])
+def test_written_files_take_the_umask_as_open_does(tmp_path, umask, mode):
+    previous = os.umask(umask)
+    try:
+        io.write_text_atomic(tmp_path / "a.txt", "x")
+        io.write_atomic(tmp_path / "b.bin", lambda f: f.write(b"x"), seal=True)
+        with open(tmp_path / "c.txt", "w") as f:  # what open() gives, to compare
+            f.write("x")
+    finally:
+        os.umask(previous)
+    for name in ("a.txt", "b.bin", "b.bin.sha256", "c.txt"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name

@@ -87,6 +87,9 @@ def test_same_seeds_give_identical_outputs_serial_parallel_and_dask(tiny):
         (["--seeds", f"1,{2**70}"], "each at most 2^32 - 1"),
         (["--episodes", "1000000000"], "GB of memory; this machine has"),
         (["--eval-seed", str(2**70)], "--eval-seed must be an integer in [0, 2^32 - 1]"),
+        (["--predictive.alpha", "20"], "--predictive.alpha must be at most 1 / dt = 10, got 20"),
+        (["--predictive.horizon", "2000"], "GB of memory; this machine has"),
+        (["--predictive.horizon", "0"], "--predictive.horizon must be positive"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(
