@@ -397,6 +397,40 @@ def export_minari(data: Dataset, *, root: Path | None = None):
             raise
 
 
+def minari_root(root: Path | None = None) -> Path:
+    """Where Minari keeps datasets: ``root``, else ``$MINARI_DATASETS_PATH``, else
+    ``~/.minari/datasets`` (Minari's own rule)."""
+    if root is not None:
+        return Path(root)
+    if (path := os.environ.get("MINARI_DATASETS_PATH")) is not None:
+        return Path(path)
+    return Path.home() / ".minari" / "datasets"
+
+
+def check_export_targets(export: str, folder: Path | None, envs: list[str]) -> None:
+    """A UsageError, before any work, where ``export`` cannot write an env's export.
+
+    npz writes ``folder/ENV.npz``; minari the dataset folder of :data:`MINARI_IDS` under
+    :func:`minari_root` of ``folder``.
+    """
+    if export == "npz":
+        writable_folder(folder, "--export-dir")
+        for env in envs:
+            if (folder / f"{env}.npz").is_dir():
+                raise UsageError(f"--export-dir: {folder / f'{env}.npz'} is a folder, not a file")
+        return
+    root = writable_folder(minari_root(folder), "the Minari datasets folder")
+    for env in envs:
+        parts = Path(MINARI_IDS[env]).parts
+        for depth in range(1, len(parts) + 1):
+            path = root.joinpath(*parts[:depth])
+            if path.exists() and not path.is_dir():
+                raise UsageError(
+                    f"the Minari dataset {MINARI_IDS[env]} goes in {root / MINARI_IDS[env]}, "
+                    f"but {path} is a file"
+                )
+
+
 def load_minari(env: str, *, root: Path | None = None) -> dict[str, np.ndarray]:
     """The arrays of :meth:`Dataset.episodes` from the Minari export of ``env``."""
     minari = _minari()
@@ -523,8 +557,8 @@ def _run(args) -> int:
     folder = args.export_dir
     if args.export == "npz" and folder is None:
         folder = Path("exports")
-    if folder is not None:
-        writable_folder(folder, "--export-dir")
+    if args.export is not None:
+        check_export_targets(args.export, folder, [config.env for config in configs])
     torch.set_num_threads(1)
     for config in configs:
         path = cache_path(config, args.cache_dir)

@@ -174,3 +174,32 @@ def test_demonstrations_round_trip_through_minari(dataset, tmp_path):
 
         env = minari.load_dataset("cbfirl/racecar-8/expert-v0").recover_environment()
     assert env.observation_space.shape == mine["observations"].shape[2:]
+
+
+@pytest.mark.parametrize("case", ["npz-folder", "minari-file", "minari-unwritable", "home"])
+def test_cli_export_targets_checked_before_any_work(case, tmp_path, monkeypatch, capsys, exit_code):
+    pytest.importorskip("minari")
+    args = ["--envs", "racecar-8", "--episodes", "3", "--cache-dir", str(tmp_path / "c")]
+    out = tmp_path / "x"
+    if case == "npz-folder":
+        (out / "racecar-8.npz").mkdir(parents=True)
+        args += ["--export", "npz", "--export-dir", str(out)]
+        message = f"--export-dir: {out / 'racecar-8.npz'} is a folder, not a file"
+    elif case == "minari-file":
+        (out / "cbfirl").mkdir(parents=True)
+        (out / "cbfirl" / "racecar-8").write_text("")
+        args += ["--export", "minari", "--export-dir", str(out)]
+        message = f"but {out / 'cbfirl' / 'racecar-8'} is a file"
+    elif case == "minari-unwritable":  # /proc refuses new folders, to root too
+        monkeypatch.setenv("MINARI_DATASETS_PATH", "/proc/cbfirl-datasets")
+        args += ["--export", "minari"]
+        message = "the Minari datasets folder /proc/cbfirl-datasets is not writable"
+    else:
+        monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
+        monkeypatch.setenv("HOME", "/proc/no-home")
+        args += ["--export", "minari"]
+        message = "the Minari datasets folder /proc/no-home/.minari/datasets is not writable"
+    assert exit_code(data.main, args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())  # no work
