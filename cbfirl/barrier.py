@@ -40,7 +40,6 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from cbfirl.cli import (
     ConfigError,
@@ -50,6 +49,7 @@ from cbfirl.cli import (
     check_choice,
     config_from_args,
     guarded,
+    progress_bar,
     require,
     writable_cache,
     writable_folder,
@@ -418,7 +418,7 @@ def train_barrier(
     opt = torch.optim.Adam(barrier.parameters(), lr=config.lr)
     draw = _cycled_draws if config.draws == "cycled" else _random_draws
     batches = draw(safe.shape[0], dangerous.shape[0], config, gen)
-    bar = tqdm(batches, total=config.steps, desc="barrier", disable=not progress, leave=False)
+    bar = progress_bar(batches, total=config.steps, desc="barrier", enabled=progress, leave=False)
     for i, j in bar:
         if config.loss == "authors":
             loss = authors_barrier_loss(
@@ -576,6 +576,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
     parser.add_argument("--out", required=True, type=Path, help="checkpoint path to write")
     add_config_arguments(parser, BarrierConfig)
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
@@ -594,9 +595,9 @@ def _run(args) -> int:
     writable_folder(args.out.parent, "--out's folder")
     writable_cache()
     torch.set_num_threads(1)
-    data = load_or_generate(DataConfig(env=args.env))
+    data = load_or_generate(DataConfig(env=args.env), progress=not args.quiet)
     t0 = time.perf_counter()
-    barrier = barrier_of_env(args.env, data, config=config, progress=sys.stderr.isatty())
+    barrier = barrier_of_env(args.env, data, config=config, progress=not args.quiet)
     rates = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
     theirs = satisfaction(barrier, data.safe_heldout, contact_states_heldout(args.env, data))
     save_barrier(

@@ -26,6 +26,8 @@ import typing
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+from tqdm import tqdm
+
 from cbfirl.io import CheckpointError, default_cache_dir
 
 
@@ -62,6 +64,53 @@ def guarded(main: Callable[[], int]) -> int:
     except (UsageError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+
+
+LINE_INTERVAL = 10.0
+"""Seconds between progress lines where stderr is no terminal: a log a person reads."""
+
+
+class _Lines:
+    """A text stream that passes whole lines on and drops tqdm's bare line-ends."""
+
+    def __init__(self, stream: typing.TextIO) -> None:
+        self.stream = stream
+
+    def write(self, text: str) -> None:
+        if text.strip():
+            self.stream.write(text)
+            self.stream.flush()
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+class _LineBar(tqdm):
+    """tqdm writing whole lines (at most one per ``mininterval``) for a log or a pipe."""
+
+    def display(self, msg: str | None = None, pos: int | None = None) -> bool:
+        """Write the bar's state as one line, unless it is the line written last."""
+        msg = (self.__str__() if msg is None else msg).strip()
+        if msg and msg != getattr(self, "_last_line", None):
+            self.fp.write(msg + "\n")
+            self._last_line = msg
+        return True
+
+
+def progress_bar(iterable=None, *, enabled: bool = True, **kwargs) -> tqdm:
+    """A progress report on stderr: tqdm's bar on a terminal, elsewhere a line every 10 s.
+
+    ``enabled`` False gives a silent bar (``--quiet``, or a study's worker); ``kwargs``
+    are tqdm's.
+    """
+    if not enabled:
+        return tqdm(iterable, disable=True, **kwargs)
+    if sys.stderr.isatty():
+        return tqdm(iterable, file=sys.stderr, **kwargs)
+    kwargs["leave"] = True  # a log keeps its last line
+    kwargs.setdefault("bar_format", "{desc}: {percentage:3.0f}% {n_fmt}/{total_fmt} "
+                      "[{elapsed}<{remaining}{postfix}]")  # fmt: skip
+    return _LineBar(iterable, file=_Lines(sys.stderr), mininterval=LINE_INTERVAL, **kwargs)
 
 
 MAX_SEED = 2**32 - 1

@@ -171,9 +171,11 @@ class Dataset:
         return int(self.step.max()) + 1
 
 
-def expert_rollout(env: BatchedEnv, x0: torch.Tensor, shield: ShieldConfig):
+def expert_rollout(
+    env: BatchedEnv, x0: torch.Tensor, shield: ShieldConfig, *, progress: bool = False
+):
     """Expert rollout from x0 with states and actions recorded."""
-    return rollout(env, Expert.for_env(env, config=shield), x0, record=True)
+    return rollout(env, Expert.for_env(env, config=shield), x0, record=True, progress=progress)
 
 
 def dangerous_states(
@@ -249,18 +251,22 @@ def contact_states(
     return z.reshape(num, system.nx), pick
 
 
-def generate(config: DataConfig) -> Dataset:
-    """Generate the dataset of ``config`` (no caching; see :func:`load_or_generate`)."""
+def generate(config: DataConfig, *, progress: bool = False) -> Dataset:
+    """Generate the dataset of ``config`` (no caching; see :func:`load_or_generate`).
+
+    ``progress``: a progress report of the expert's rollouts on stderr.
+    """
     setting = get_setting(config.env)
     gen = torch.Generator().manual_seed(config.seed)
     env = make_env(config.env, num_envs=config.episodes)
     x0 = sample_episodes(env.system, setting, config.episodes, gen)
-    demo = expert_rollout(env, x0, config.shield)
+    demo = expert_rollout(env, x0, config.shield, progress=progress)
     held_env = make_env(config.env, num_envs=config.heldout_episodes)
     held = expert_rollout(
         held_env,
         sample_episodes(env.system, setting, config.heldout_episodes, gen),
         config.shield,
+        progress=progress,
     )
 
     T, E = demo.actions.shape[:2]
@@ -302,7 +308,9 @@ def cache_path(config: DataConfig, cache_dir: Path | None = None) -> Path:
     return (cache_dir or default_cache_dir()) / "data" / f"{config.env}-{config.key()}.pt"
 
 
-def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Dataset:
+def load_or_generate(
+    config: DataConfig, cache_dir: Path | None = None, *, progress: bool = False
+) -> Dataset:
     """The dataset of ``config``, from the cache when present, else generated and cached.
 
     A cached file that fails its seal (corrupted, truncated, unsealed) is regenerated with
@@ -318,7 +326,7 @@ def load_or_generate(config: DataConfig, cache_dir: Path | None = None) -> Datas
                 except Exception as e:  # sealed by another toolkit version, say
                     problem = f"unreadable ({type(e).__name__})"
             notice(f"cache: {path}: {problem}; regenerating it")
-        data = generate(config)
+        data = generate(config, progress=progress)
         save_atomic(asdict(data), path, seal=True)
     return data
 
@@ -398,8 +406,10 @@ def export_minari(data: Dataset, *, root: Path | None = None):
 
 
 def minari_root(root: Path | None = None) -> Path:
-    """Where Minari keeps datasets: ``root``, else ``$MINARI_DATASETS_PATH``, else
-    ``~/.minari/datasets`` (Minari's own rule)."""
+    """Where Minari keeps datasets (Minari's own rule).
+
+    ``root``, else ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``.
+    """
     if root is not None:
         return Path(root)
     if (path := os.environ.get("MINARI_DATASETS_PATH")) is not None:
@@ -537,6 +547,7 @@ def main(argv: list[str] | None = None) -> int:
         "Minari datasets (default $MINARI_DATASETS_PATH or ~/.minari/datasets)",
     )
     add_config_arguments(parser, DataConfig, defaults=DataConfig(env=ENV_NAMES[0]), exclude=["env"])
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
@@ -564,7 +575,7 @@ def _run(args) -> int:
         path = cache_path(config, args.cache_dir)
         cached = path.exists()
         t0 = time.perf_counter()
-        data = load_or_generate(config, args.cache_dir)
+        data = load_or_generate(config, args.cache_dir, progress=not args.quiet)
         meta = data.metadata
         print(
             f"{config.env}: {data.actions.shape[0]} transitions, "

@@ -100,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
@@ -126,11 +127,11 @@ def _run(args) -> int:
     paper = args.protocol == "paper"
     make = policy_factory(args.policy, barrier=barrier, filter_config=config, stochastic=paper)
     options = {"episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size}
-    options["progress"] = sys.stderr.isatty()
+    options["progress"] = not args.quiet
     if paper:
         writable_cache()
         data = config_from_args(args, DataConfig, DataConfig(env=args.env), prefix="data.")
-        scenarios = load_or_generate(data).scenarios
+        scenarios = load_or_generate(data, progress=not args.quiet).scenarios
         m, outcomes = evaluate_scenarios(args.env, make, scenarios, **options)
     else:
         m, outcomes = evaluate_episodes(args.env, make, **options)

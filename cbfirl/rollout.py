@@ -28,9 +28,8 @@ from dataclasses import dataclass, replace
 from typing import Protocol
 
 import torch
-from tqdm import tqdm
 
-from cbfirl.cli import UsageError, memory_problem
+from cbfirl.cli import UsageError, memory_problem, progress_bar
 from cbfirl.envs import BatchedEnv, make_env, sample_episodes
 
 BATCH_SIZE = 500
@@ -147,7 +146,8 @@ def rollout(
     touching = torch.zeros(b, dtype=torch.bool)  # any obstacle in contact at the last step
     steps_to_goal = torch.full((b,), -1, dtype=torch.long)
     states, actions = [env.state], []
-    for t in tqdm(range(env.horizon), desc=env.setting.name, disable=not progress, leave=False):
+    steps = progress_bar(range(env.horizon), desc=env.setting.name, enabled=progress, leave=False)
+    for t in steps:
         u = env.check_action(policy(env.state))
         _, _, _, _, info = env.step(u)
         steps_to_goal[info["success"] & ~success] = t + 1

@@ -33,7 +33,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from cbfirl import airl
 from cbfirl.airl import Agent, AIRLConfig
@@ -56,6 +55,7 @@ from cbfirl.cli import (
     count_arg,
     given,
     guarded,
+    progress_bar,
     require,
     seed_arg,
     writable_cache,
@@ -195,7 +195,9 @@ def train(run: Run, *, resume: bool = False, progress: bool = False, every: int 
     run.out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(run.seed)
     gen = torch.Generator().manual_seed(TRAIN_SEED_OFFSET + run.seed)
-    data = load_or_generate(DataConfig(env=run.env, episodes=run.config.data_episodes))
+    data = load_or_generate(
+        DataConfig(env=run.env, episodes=run.config.data_episodes), progress=progress
+    )
     horizon = make_env(run.env).horizon
     env = make_env(run.env, num_envs=episodes_per_iteration(run.config.airl, horizon))
     t = _Training(run, airl.make_agent(env, data, run.config.airl), env, data, gen, clock)
@@ -275,9 +277,10 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     if run.method == "qp-loop":
         loop = _LoopFilter(SafetyFilter.from_config(t.env.system, t.barrier, run.config.filter))
     t0 = time.perf_counter()
-    bar = tqdm(
-        total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", disable=not progress
-    )
+    bar = progress_bar(
+        total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", enabled=progress,
+        unit="it",
+    )  # fmt: skip
     board = _tensorboard(run.out)
     for i in range(start + 1, total + 1):
         m = airl.iterate(t.agent, t.env, t.data, config, t.gen, term, loop)
@@ -292,6 +295,8 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
             for k, v in m.items():
                 board.add_scalar(f"{run.method}/{k}", v, i)
         bar.set_postfix(
+            steps=f"{m['agent_steps']:,}",
+            reward=f"{m['reward']:.3f}",
             success=f"{m['success_rate']:.2f}",
             collision=f"{m['collision_rate']:.2f}",
             disc_acc=f"{m['disc_accuracy']:.2f}",
@@ -405,6 +410,7 @@ def main(argv: list[str] | None = None) -> int:
         defaults=PROFILES["paper"],
         aliases={"cbfirl.weight": ["--weight"], "cbfirl.alpha": ["--lam"]},
     )
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
@@ -465,7 +471,7 @@ def _run(args) -> int:
         config=config,
         airl_run=args.airl,
     )
-    r = train(run, resume=args.resume, progress=sys.stderr.isatty())
+    r = train(run, resume=args.resume, progress=not args.quiet)
     print(
         f"{args.method} {args.env} seed {args.seed}: success {r['success_rate']:.3f}, "
         f"collisions per episode {r['collisions_per_episode']:.3f}, "

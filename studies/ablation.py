@@ -31,9 +31,11 @@ from pathlib import Path
 import torch
 
 from cbfirl.cli import Parser, UsageError, writable_cache, writable_folder
+from cbfirl.envs import ENV_NAMES
 from studies import figures, report
 from studies.grid import (
     METHODS,
+    PROFILES,
     ROOT,
     add_study_arguments,
     build_grid,
@@ -45,6 +47,12 @@ from studies.grid import (
     study_from_args,
     with_prerequisites,
 )
+
+
+def reachable(profile: str) -> list:
+    """Every node of the study on profile ``profile``: each env, method and seed of it."""
+    settings = PROFILES[profile]
+    return build_grid(settings, list(ENV_NAMES), list(METHODS), list(range(1, settings.seeds + 1)))
 
 
 def main(argv: list[str] | None = None) -> int:

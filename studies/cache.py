@@ -1,18 +1,19 @@
-"""What the cache holds, and which of it the current code can still reach.
+"""What the cache holds, and which of it the current code's studies still reach.
 
-    python -m studies.cache list            # every entry: kind, size, reached or not
-    python -m studies.cache prune --dry-run # what prune would remove
-    python -m studies.cache prune           # remove the entries no current config reaches
+    python -m studies.cache list               # every entry: kind, size, reached or not
+    python -m studies.cache prune              # what prune would remove (removes nothing)
+    python -m studies.cache prune --delete     # remove the entries no study reaches
 
 An entry is a cached dataset (``data/ENV-KEY.pt``, its seal and lock), a study node's
 folder (``ablation/ENV/KIND-sSEED-KEY``) or a compiled CasADi function
-(``casadi/*.so``). A dataset or node is *reached* when a study of the current code on one
-of its profiles (every env, method and seed of the profile, with the profile's settings)
-would use it: a changed config leaves the old entries unreached, and only unreached ones
-are pruned. Runs made with settings changed on a study's command line (``--filter.alpha
-10``, ``--seeds 20``) are unreached too, so ``list`` first: it names each run's kind, env
-and seed from its ``node.json``. Compiled functions are listed, never pruned (they are
-keyed by the barrier's weights and cost seconds to rebuild).
+(``casadi/*.so``). A dataset or node is *reached* when a study of :data:`STUDIES` (the
+ablation, fidelity and frontier studies) on one of its profiles (every env and seed of
+the profile, with the profile's settings) would use it: a changed config leaves the old
+entries unreached, and only unreached ones are pruned. Runs made with settings changed on
+a study's command line (``--filter.alpha 10``, ``--seeds 20``) are unreached too, so
+prune lists what it would remove unless told ``--delete``. Compiled functions are
+listed, never pruned (they are keyed by the barrier's weights and cost seconds to
+rebuild).
 """
 
 from __future__ import annotations
@@ -23,11 +24,18 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from cbfirl.cli import Parser, guarded
+from cbfirl.cli import Parser, UsageError, guarded, writable_folder
 from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import default_cache_dir
-from studies.grid import METHODS, PROFILES, build_grid, study_cache
+from studies import ablation, fidelity, frontier
+from studies.grid import choose, study_cache
+
+STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
+"""The studies whose nodes prune keeps: each module has ``PROFILES`` (by name) and
+``reachable(profile)``, its nodes on that profile. A new study adds itself here."""
+PROFILE_NAMES = tuple(dict.fromkeys(name for m in STUDIES.values() for name in m.PROFILES))
+"""Every study profile's name."""
 
 
 @dataclass(frozen=True)
@@ -42,19 +50,21 @@ class Entry:
     prunable: bool
 
 
-def reached_paths() -> set[Path]:
-    """What the current code reaches: every profile's full study, each env's default data.
+def reached_paths(profiles: tuple[str, ...] = PROFILE_NAMES) -> set[Path]:
+    """What the current code reaches: every study's nodes on ``profiles``, and more.
 
-    The default datasets are those of ``python -m cbfirl.data`` and ``cbfirl.barrier``.
+    More: each env's default data, that of ``python -m cbfirl.data`` and ``cbfirl.barrier``.
     """
     cache = study_cache()
     reached = {cache_path(DataConfig(env=env)) for env in ENV_NAMES}
-    for profile in PROFILES.values():
-        seeds = list(range(1, profile.seeds + 1))
-        for node in build_grid(profile, list(ENV_NAMES), list(METHODS), seeds):
-            reached.add(node.folder(cache))
-            if node.kind == "data":
-                reached.add(node.artefact(cache))
+    for study in STUDIES.values():
+        for profile in profiles:
+            if profile not in study.PROFILES:
+                continue
+            for node in study.reachable(profile):
+                reached.add(node.folder(cache))
+                if node.kind == "data":
+                    reached.add(node.artefact(cache))
     return {p.resolve() for p in reached}
 
 
@@ -73,10 +83,13 @@ def _describe_node(folder: Path) -> str:
     return f"{record['kind']} {record['env']} seed {record['seed']}, {done}"
 
 
-def entries(root: Path | None = None) -> list[Entry]:
-    """Every entry of the cache at ``root`` (default: the cache folder), sorted by path."""
+def entries(root: Path | None = None, profiles: tuple[str, ...] = PROFILE_NAMES) -> list[Entry]:
+    """Every entry of the cache at ``root`` (default: the cache folder), sorted by path.
+
+    An entry is reached when a study on one of ``profiles`` uses it.
+    """
     root = Path(root or default_cache_dir())
-    reached = reached_paths()
+    reached = reached_paths(profiles)
     found = []
     for data in sorted((root / "data").glob("*.pt")):
         extra = [
@@ -104,14 +117,30 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("action", choices=["list", "prune"], help="list, or prune")
     parser.add_argument(
-        "--dry-run", action="store_true", help="prune: say what would go, remove nothing"
+        "--profiles",
+        default=None,
+        help=f"comma-separated study profiles whose nodes count as reached (default all: "
+        f"{','.join(PROFILE_NAMES)}); a node of none of them is unreached",
+    )
+    parser.add_argument(
+        "--delete", action="store_true", help="prune: remove the unreached entries"
+    )
+    parser.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="prune: say what would go, remove nothing (what prune does without --delete)",
     )
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
 
 def _run(args) -> int:
-    found = entries()
+    if args.delete and args.dry_run:
+        raise UsageError("--delete and --dry-run contradict each other: give one")
+    if args.delete and args.action != "prune":
+        raise UsageError("--delete goes with prune")
+    profiles = tuple(choose(args.profiles, PROFILE_NAMES, "profile"))
+    found = entries(profiles=profiles)
     if args.action == "list":
         for e in found:
             state = "kept" if not e.prunable else "reached" if e.reached else "UNREACHED"
@@ -125,13 +154,23 @@ def _run(args) -> int:
         )
         return 0
     gone = [e for e in found if e.prunable and not e.reached]
-    for e in gone:
-        print(f"{'would remove' if args.dry_run else 'removing'} {e.paths[0]} ({e.description})")
-        if not args.dry_run:
-            for p in e.paths:
-                shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
-    verb = "would free" if args.dry_run else "freed"
+    if args.delete and gone:
+        writable_folder(default_cache_dir(), "the cache folder ($CBFIRL_CACHE)")
+    for i, e in enumerate(gone):
+        print(f"{'removing' if args.delete else 'would remove'} {e.paths[0]} ({e.description})")
+        if args.delete:
+            try:
+                for p in e.paths:
+                    shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+            except OSError as err:
+                raise UsageError(
+                    f"cannot remove {err.filename or e.paths[0]} ({err.strerror}); "
+                    f"{i} of {len(gone)} unreached entries removed before it"
+                ) from None
+    verb = "freed" if args.delete else "would free"
     print(f"{len(gone)} entries, {verb} {sum(e.bytes for e in gone) / 1e6:.1f} MB")
+    if gone and not args.delete:
+        print("nothing removed: prune --delete removes them")
     return 0
 
 

@@ -60,7 +60,7 @@ import pandas as pd
 from cbfirl.cbf_loss import AUTHORS_LOSS
 from cbfirl.cli import Parser
 from cbfirl.data import REFERENCE_RADIUS
-from cbfirl.envs import get_setting
+from cbfirl.envs import ENV_NAMES, get_setting
 from cbfirl.io import key_content, write_text_atomic
 from studies.grid import (
     TRAIN_PROFILES,
@@ -683,6 +683,12 @@ def _num(x: float) -> str:
 
 def _pct(x: float) -> str:
     return "" if np.isnan(x) else f"{x:+.1%}"
+
+
+def reachable(profile: str) -> list:
+    """Every node of the study on profile ``profile``: each env and seed of it."""
+    settings = PROFILES[profile]
+    return build_nodes(settings, list(ENV_NAMES), list(range(1, settings.seeds + 1)))[0]
 
 
 def main(argv: list[str] | None = None) -> int:

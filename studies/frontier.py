@@ -406,6 +406,12 @@ def _curve(ax, c: pd.DataFrame, colour, label: str) -> None:
                     fontsize=5.5, xytext=(2, 2), textcoords="offset points")  # fmt: skip
 
 
+def reachable(profile: str) -> list:
+    """Every node of the study on profile ``profile``: each env and seed of it."""
+    settings = PROFILES[profile]
+    return build_nodes(settings, list(ENV_NAMES), list(range(1, settings.seeds + 1)))[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     parser = Parser(

@@ -31,7 +31,6 @@ from functools import cached_property
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from cbfirl.airl import AIRLConfig
 from cbfirl.barrier import (
@@ -52,6 +51,7 @@ from cbfirl.cli import (
     check_choice,
     config_from_args,
     guarded,
+    progress_bar,
     require,
     writable_cache,
     writable_folder,
@@ -567,10 +567,10 @@ def run_grid(
                 results[n] = r
     todo = [n for n in nodes if n not in results]
     ran: list[Node] = []
-    bar = tqdm(
+    bar = progress_bar(
         total=sum(COST[n.kind] for n in nodes),
         initial=sum(COST[n.kind] for n in results),
-        disable=not progress,
+        enabled=progress,
         desc=desc,
         bar_format="{l_bar}{bar}| {postfix} [{elapsed}<{remaining}]",
         postfix=f"{len(results)}/{len(nodes)} runs",

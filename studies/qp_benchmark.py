@@ -254,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         default=Path("paper/tables/qp_benchmark.tex"),
         help="LaTeX output (default paper/tables/qp_benchmark.tex)",
     )
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
@@ -285,7 +286,7 @@ def _run(args) -> int:
         args.env, args.episodes, args.seed, args.policy, barrier if args.filtered else None
     )
     states, u_ref = states[: args.steps], u_ref[: args.steps]
-    progress = sys.stderr.isatty()
+    progress = not args.quiet
     filters = {
         name: SafetyFilter(
             system,

@@ -131,3 +131,20 @@ def test_writable_folder_is_probed_before_work(tmp_path):
         ro.mkdir(mode=0o555)
         with pytest.raises(cli.UsageError, match="is not writable"):
             cli.writable_folder(ro / "x", "--out")
+
+
+def test_progress_is_whole_lines_in_a_log_and_silent_when_quiet(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "LINE_INTERVAL", 0.0)
+    bar = cli.progress_bar(total=3, desc="airl racecar-8 s1", leave=False)
+    for _ in range(3):
+        bar.set_postfix(reward="0.5", refresh=False)
+        bar.update()
+    bar.close()
+    lines = capsys.readouterr().err.split("\n")
+    assert lines[-1] == "" and "\r" not in "".join(lines)  # whole lines, each ended
+    assert lines[0].startswith("airl racecar-8 s1:   0% 0/3")
+    assert lines[-2].startswith("airl racecar-8 s1: 100% 3/3") and "reward=0.5" in lines[-2]
+    assert len(lines) - 1 == len(set(lines[:-1]))  # no line twice (close repeats none)
+    for _ in cli.progress_bar(range(3), desc="barrier", enabled=False):
+        pass
+    assert capsys.readouterr().err == ""

@@ -4,7 +4,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from cbfirl import airl, train
+from cbfirl import airl, cli, train
 from cbfirl.checkpoints import load_policy, load_run
 from cbfirl.envs import make_env
 
@@ -122,10 +122,18 @@ def test_interrupted_run_resumes_exactly(tmp_path, monkeypatch, method, same_che
     assert walls == sorted(walls)  # the resumed session counts on from the first one
 
 
-def test_configs_are_the_command_line(tmp_path):
+def test_configs_are_the_command_line(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(cli, "LINE_INTERVAL", 0.0)
     out = tmp_path / "o"
     args = ["--method", "airl", "--env", "racecar-8", "--out", str(out), "--profile", "smoke"]
     assert train.main([*args, "--airl.iterations", "2", "--airl.policy-hidden", "16", "8"]) == 0
+    # its progress on stderr, a line per iteration in a log: agent-steps, reward, ETA
+    lines = [x for x in capsys.readouterr().err.splitlines() if x.startswith("airl racecar-8 s1")]
+    assert len(lines) == 3 and "2/2" in lines[-1] and "<00:00" in lines[-1]
+    assert "steps=" in lines[-1] and "reward=" in lines[-1] and "disc_acc=" in lines[-1]
+    quiet = [*args, "--airl.iterations", "1", "--out", str(tmp_path / "q"), "--quiet"]
+    assert train.main(quiet) == 0
+    assert capsys.readouterr().err == ""
     ckpt = load_run(out)
     assert ckpt["config"]["airl"]["iterations"] == 2
     assert ckpt["config"]["airl"]["policy_hidden"] == (16, 8)

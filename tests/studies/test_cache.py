@@ -37,7 +37,10 @@ def test_prune_removes_only_what_no_current_config_reaches(study, capsys, monkey
     assert cache_cli.main(["prune", "--dry-run"]) == 0
     assert stale.exists() and orphan.exists()
     assert "would remove" in capsys.readouterr().out
-    assert cache_cli.main(["prune"]) == 0
+    assert cache_cli.main(["prune"]) == 0  # a dry run unless told --delete
+    assert stale.exists() and orphan.exists()
+    assert "nothing removed: prune --delete removes them" in capsys.readouterr().out
+    assert cache_cli.main(["prune", "--delete"]) == 0
     assert not stale.exists() and not orphan.exists()
     for n in nodes:  # nothing a current config reaches is touched: the study only re-renders
         assert (n.folder(grid.study_cache()) / "result.json").exists()
@@ -46,3 +49,67 @@ def test_prune_removes_only_what_no_current_config_reaches(study, capsys, monkey
     assert cache_cli.main(["list"]) == 0
     assert "0 unreached" in capsys.readouterr().out.splitlines()[-1]
     assert json.loads((nodes[-1].folder(grid.study_cache()) / "node.json").read_text())["seed"] == 1
+
+
+def _fake_nodes(nodes, cache):
+    """Each node's folder with a node.json, as a finished study leaves it (no work done)."""
+    for n in nodes:
+        n.folder(cache).mkdir(parents=True, exist_ok=True)
+        record = {"kind": n.kind, "env": n.env, "seed": n.seed}
+        (n.folder(cache) / "node.json").write_text(json.dumps(record))
+
+
+def test_prune_keeps_every_studys_nodes_on_every_profile(tmp_path, monkeypatch, capsys):
+    from studies import ablation, fidelity, frontier
+
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    cache = grid.study_cache()
+    smoke = [*ablation.reachable("smoke"), *fidelity.reachable("smoke")]
+    smoke += frontier.reachable("smoke")
+    paper = fidelity.reachable("paper")
+    _fake_nodes([*smoke, *paper], cache)
+    stale = cache / "racecar-8" / "stage-s1-0123456789"
+    stale.mkdir()
+    assert cache_cli.main(["prune", "--delete"]) == 0
+    assert "1 entries, freed" in capsys.readouterr().out
+    assert not stale.exists()
+    assert all(n.folder(cache).exists() for n in [*smoke, *paper])
+    # reached at the given profiles only: the paper fidelity nodes are no smoke study's
+    paper_only = {n.folder(cache) for n in paper} - {n.folder(cache) for n in smoke}
+    assert cache_cli.main(["prune", "--profiles", "smoke"]) == 0
+    assert paper_only and f"{len(paper_only)} entries, would free" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["prune", "--delete", "--dry-run"], "--delete and --dry-run contradict each other"),
+        (["list", "--delete"], "--delete goes with prune"),
+        (["prune", "--profiles", "huge"], "unknown profile 'huge'"),
+        (["sweep"], "invalid choice"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(args, message, tmp_path, monkeypatch, capsys, exit_code):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    assert exit_code(cache_cli.main, args) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_prune_on_a_cache_it_cannot_write_is_one_line(tmp_path, monkeypatch, capsys):
+    # root writes into read-only folders, so the refusal of a read-only filesystem is mocked
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    stale = grid.study_cache() / "racecar-8" / "airl-s1-0123456789"
+    stale.mkdir(parents=True)
+
+    def refuse(path, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(cache_cli.shutil, "rmtree", refuse)
+    assert cache_cli.main(["prune", "--delete"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"error: cannot remove {stale} (Permission denied); 0 of 1 unreached entries "
+        "removed before it"
+    )
+    assert stale.exists()
