@@ -1,6 +1,7 @@
 """Inspect the CBF conditions of a learned barrier symbolically and numerically.
 
     python -m solvers.inspect --env racecar-8 [--barrier PATH] [--policy nominal] [--json]
+    python -m solvers.inspect --env racecar-8 --barrier PATH --check   # exit 1 on a violation
 
 Prints the robot's f(x) and g(x) as CasADi expressions, the state components that
 L_f h and L_g h depend on, and the conditions
@@ -205,6 +206,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seed", type=seed_arg, default=0, help="seed of rollouts and starts")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 1, naming each, where a condition is violated (R1 or R2' on a held-out "
+        "state, R3 on a rollout state, or a counterexample to R3 found): for CI",
+    )
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
@@ -229,7 +236,27 @@ def _run(args) -> int:
         print(json.dumps(report, indent=1))
     else:
         print_report(report, args)
+    if args.check and (failed := violations(report)):
+        for line in failed:
+            print(f"violated: {line}", file=sys.stderr)
+        return 1
     return 0
+
+
+def violations(report: dict) -> list[str]:
+    """Each condition the report finds violated, in a line: what ``--check`` fails on."""
+    ho, ro = report["heldout"], report["rollouts"]
+    cs = report["counterexample_search"]
+    failed = []
+    if ho["r1_safe"] < 1:
+        failed.append(f"R1 on {1 - ho['r1_safe']:.4%} of held-out safe states")
+    if ho["r2_dangerous"] < 1:
+        failed.append(f"R2' on {1 - ho['r2_dangerous']:.4%} of held-out dangerous states")
+    if ro["states_with_h_nonneg"] and ro["r3_rate"] < 1:
+        failed.append(f"R3 on {1 - ro['r3_rate']:.4%} of rollout states with h >= 0")
+    if cs.get("found"):
+        failed.append(f"R3: a counterexample, margin {cs['worst_margin']:.4f}")
+    return failed
 
 
 def inspect_barrier(args, data, barrier: Barrier) -> dict:

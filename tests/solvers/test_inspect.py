@@ -86,3 +86,39 @@ def test_bad_input(args, message, capsys, exit_code):
 def test_missing_barrier(small_data, tmp_path, capsys):
     assert inspect_cli.main(["--env", "racecar-8", "--barrier", str(tmp_path / "no.pt")]) == 2
     assert "cannot load barrier" in capsys.readouterr().err
+
+
+CLEAN = {
+    "heldout": {"r1_safe": 1.0, "r2_dangerous": 1.0},
+    "rollouts": {"r3_rate": 1.0, "states_with_h_nonneg": 10},
+    "counterexample_search": {"found": False, "worst_margin": 0.2},
+}
+
+
+def test_violations_name_each_violated_condition():
+    assert inspect_cli.violations(CLEAN) == []
+    bad = {
+        "heldout": {"r1_safe": 0.99, "r2_dangerous": 0.5},
+        "rollouts": {"r3_rate": 0.9, "states_with_h_nonneg": 10},
+        "counterexample_search": {"found": True, "worst_margin": -0.25},
+    }
+    assert inspect_cli.violations(bad) == [
+        "R1 on 1.0000% of held-out safe states",
+        "R2' on 50.0000% of held-out dangerous states",
+        "R3 on 10.0000% of rollout states with h >= 0",
+        "R3: a counterexample, margin -0.2500",
+    ]
+    no_states = {**CLEAN, "rollouts": {"r3_rate": 0.0, "states_with_h_nonneg": 0}}
+    assert inspect_cli.violations(no_states) == []  # no state to check R3 on
+
+
+def test_check_exits_1_on_a_violated_condition(small_data, capsys):
+    args = ["--env", "racecar-8", "--barrier", str(small_data), "--episodes", "2"]
+    args += ["--starts", "2", "--json"]
+    assert inspect_cli.main(args) == 0  # inspection alone reports, whatever it finds
+    report = json.loads(capsys.readouterr().out)
+    failed = inspect_cli.violations(report)
+    assert failed  # an untrained barrier violates R1 or R2' on the held-out sets
+    assert inspect_cli.main([*args, "--check"]) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err == [f"violated: {line}" for line in failed]
