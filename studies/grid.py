@@ -639,12 +639,14 @@ def run_study(
 
 def interruptible(body) -> int:
     """Run a study's command body: ``kill`` stops it as Ctrl-C does, in one line, exit 130."""
-    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     try:
         return guarded(body)
     except KeyboardInterrupt:
         print("interrupted: finished runs are cached; rerun to resume", file=sys.stderr)
         return 130
+    finally:  # the caller's handler back (a test process runs many commands)
+        signal.signal(signal.SIGTERM, previous)
 
 
 def parse_seeds(text: str) -> list[int]:
