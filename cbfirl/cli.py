@@ -70,6 +70,14 @@ LINE_INTERVAL = 10.0
 """Seconds between progress lines where stderr is no terminal: a log a person reads."""
 
 
+LINE_FORMATS = {
+    False: "{desc}: {percentage:3.0f}% {n_fmt}/{total_fmt} [{elapsed}<{remaining}{postfix}]",
+    True: "{desc}: {percentage:3.0f}%{postfix} [{elapsed}<{remaining}]",
+}
+"""A progress line in a log, without and with a format of the caller's (whose count may be
+in units of its own, as a study's weighted runs)."""
+
+
 class _Lines:
     """A text stream that passes whole lines on and drops tqdm's bare line-ends."""
 
@@ -108,8 +116,9 @@ def progress_bar(iterable=None, *, enabled: bool = True, **kwargs) -> tqdm:
     if sys.stderr.isatty():
         return tqdm(iterable, file=sys.stderr, **kwargs)
     kwargs["leave"] = True  # a log keeps its last line
-    kwargs.setdefault("bar_format", "{desc}: {percentage:3.0f}% {n_fmt}/{total_fmt} "
-                      "[{elapsed}<{remaining}{postfix}]")  # fmt: skip
+    # no bar drawn in a log; a caller's own format keeps its postfix, its count is not ours
+    custom = "bar_format" in kwargs
+    kwargs["bar_format"] = LINE_FORMATS[custom]
     return _LineBar(iterable, file=_Lines(sys.stderr), mininterval=LINE_INTERVAL, **kwargs)
 
 
