@@ -150,27 +150,30 @@ MAX_SEEDS = 10_000
 
 PROFILES = {
     "paper": StudyProfile(),
-    "smoke": StudyProfile(train_profile="smoke", seeds=1, out="runs/ablation-smoke"),
+    "smoke": StudyProfile(
+        train_profile="smoke", seeds=1, episodes=20, bootstrap=200, out="runs/ablation-smoke"
+    ),
 }
 
 METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
 """The metrics a run's ``result.json`` holds."""
 
-# Rough single-thread seconds of each node in the paper profile (measured), to weigh the
-# progress bar so its ETA means something; only their ratios matter.
 COST = {
-    "data": 5,
-    "barrier": 40,
-    "airl": 110,
-    "cbfirl": 85,
-    "cbfirl-w0": 40,
-    "qp-loop": 60,
-    "airl+qp": 2,
-    "cbfirl+qp": 2,
-    "airl+qp-loop": 2,
-    "airl+predictive": 20,
-    "evaluation": 2,
-}
+    "paper": {
+        "data": 5, "barrier": 16, "airl": 110, "cbfirl": 85, "cbfirl-w0": 45, "qp-loop": 60,
+        "airl+qp": 2, "cbfirl+qp": 2, "airl+qp-loop": 2, "airl+predictive": 20, "evaluation": 2,
+    },
+    "smoke": {
+        "data": 4, "barrier": 3, "airl": 1.8, "cbfirl": 1.0, "cbfirl-w0": 1.0, "qp-loop": 1.6,
+        "airl+qp": 0.6, "cbfirl+qp": 0.6, "airl+qp-loop": 0.7, "airl+predictive": 7,
+        "evaluation": 0.3,
+    },
+}  # fmt: skip
+"""Single-thread seconds of a node on racecar-8, by training profile and kind (medians of
+cold runs on the 2-core machine): the weights of a study's progress, so that its ETA is
+the known remaining work at the rate seen so far, not the first node's rate."""
+ENV_COST = {"racecar-8": 1.0, "racecar-16": 1.0, "drone-32": 1.4}
+"""A node's cost on each env against racecar-8's (AIRL's seconds, paper profile)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,6 +214,12 @@ class Node:
             "deps": [d.key for d in self.deps],
         }
         return digest(content, length=10)
+
+    @property
+    def cost(self) -> float:
+        """The node's expected seconds on one core (:data:`COST`), for progress and ETAs."""
+        costs = COST.get(self.config.get("train_profile"), COST["paper"])
+        return costs.get(self.kind, 1.0) * ENV_COST.get(self.env, 1.0)
 
     @property
     def name(self) -> str:
@@ -568,8 +577,9 @@ def run_grid(
     todo = [n for n in nodes if n not in results]
     ran: list[Node] = []
     bar = progress_bar(
-        total=sum(COST[n.kind] for n in nodes),
-        initial=sum(COST[n.kind] for n in results),
+        total=sum(n.cost for n in nodes),
+        initial=sum(n.cost for n in results),
+        smoothing=0,  # the mean rate of the work done so far: one slow node moves it little
         enabled=progress,
         desc=desc,
         bar_format="{l_bar}{bar}| {postfix} [{elapsed}<{remaining}]",
@@ -581,7 +591,7 @@ def run_grid(
             ran.append(node)
         results[node] = result
         bar.set_postfix_str(f"{len(results)}/{len(nodes)} runs, last: {node.name}", refresh=False)
-        bar.update(COST[node.kind])
+        bar.update(node.cost)
 
     running: dict[cf.Future, Node] = {}
     try:

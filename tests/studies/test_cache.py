@@ -1,4 +1,5 @@
 import json
+import re
 
 import pytest
 
@@ -113,3 +114,30 @@ def test_prune_on_a_cache_it_cannot_write_is_one_line(tmp_path, monkeypatch, cap
         "removed before it"
     )
     assert stale.exists()
+
+
+@pytest.mark.slow
+def test_every_smoke_study_then_prune_then_again_runs_nothing(tmp_path, monkeypatch, capsys):
+    from studies import ablation, fidelity, frontier
+
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    studies = {
+        ablation: ["--envs", "racecar-8", "--no-figures"],  # the smoke profile on one env
+        fidelity: [],
+        frontier: [],
+    }
+
+    def run_all(tag: str) -> list[str]:
+        lines = []
+        for study, extra in studies.items():
+            out = tmp_path / f"{tag}-{study.__name__}"
+            args = ["--profile", "smoke", "--jobs", "1", "--quiet", "--out", str(out), *extra]
+            assert study.main(args) == 0
+            last = capsys.readouterr().out.strip().splitlines()[-1]
+            lines.append(int(re.search(r"\((\d+) run now", last).group(1)))
+        return lines
+
+    assert all(ran > 0 for ran in run_all("first"))
+    assert cache_cli.main(["prune", "--delete"]) == 0
+    assert capsys.readouterr().out.strip().endswith("0 entries, freed 0.0 MB")
+    assert run_all("again") == [0, 0, 0]  # the prune took nothing any of them uses

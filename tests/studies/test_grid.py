@@ -235,3 +235,18 @@ def test_a_study_killed_in_a_cbfirl_run_resumes_it_exactly(tmp_path, monkeypatch
     assert {k: v for k, v in ra.items() if k not in timing} == {
         k: v for k, v in rb.items() if k not in timing
     }
+
+
+def test_a_nodes_cost_is_its_profiles_and_envs():
+    def airl_on(name):
+        profile = grid.PROFILES[name]
+        budgets = grid.TRAIN_PROFILES[profile.train_profile]
+        data = grid.data_node(profile, "drone-32")
+        return grid.airl_node(grid.run_evaluation(profile), budgets.airl, data, 1)
+
+    assert airl_on("paper").cost == grid.COST["paper"]["airl"] * grid.ENV_COST["drone-32"]
+    assert airl_on("smoke").cost == grid.COST["smoke"]["airl"] * grid.ENV_COST["drone-32"]
+    # every kind the ablation's grid makes has a cost of its own, on every profile
+    for name, prof in grid.PROFILES.items():
+        kinds = {n.kind for n in grid.build_grid(prof, ["racecar-8"], list(grid.METHODS), [1])}
+        assert kinds <= set(grid.COST[prof.train_profile]), name
