@@ -55,6 +55,7 @@ from cbfirl.io import write_text_atomic  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.grid import (  # noqa: E402
     FILTERED,
+    SMOKE_PREDICTIVE,
     TRAIN_PROFILES,
     StudyProfile,
     add_own_profile_arguments,
@@ -118,8 +119,9 @@ VALIDATION, REPORTED = 1, 0
 PROFILES = {
     "paper": StudyProfile(seeds=5, out="."),
     "smoke": StudyProfile(
-        train_profile="smoke", seeds=1, episodes=20, bootstrap=200, out="runs/frontier-smoke"
-    ),
+        train_profile="smoke", seeds=1, episodes=20, predictive=SMOKE_PREDICTIVE,
+        bootstrap=200, out="runs/frontier-smoke",
+    ),  # fmt: skip
 }
 ENVS = {"paper": ENV_NAMES, "smoke": ("racecar-8",)}
 """The envs of each profile (the smoke profile's one env keeps it under two minutes)."""

@@ -148,11 +148,16 @@ class StudyProfile:
 MAX_SEEDS = 10_000
 """The most seeds one study takes (each is a full set of training runs)."""
 
+SMOKE_PREDICTIVE = PredictiveConfig(horizon=5)
+"""The smoke profiles' predictive filter: half the horizon, about half the time of a
+state, where the weak smoke policies keep it planning on most states."""
+
 PROFILES = {
     "paper": StudyProfile(),
     "smoke": StudyProfile(
-        train_profile="smoke", seeds=1, episodes=20, bootstrap=200, out="runs/ablation-smoke"
-    ),
+        train_profile="smoke", seeds=1, episodes=20, predictive=SMOKE_PREDICTIVE,
+        bootstrap=200, out="runs/ablation-smoke",
+    ),  # fmt: skip
 }
 
 METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
