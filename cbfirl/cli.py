@@ -301,13 +301,16 @@ def add_config_arguments(
     prefix: str = "",
     exclude: Iterable[str] = (),
     aliases: dict[str, Sequence[str]] | None = None,
+    deprecated: dict[str, str] | None = None,
     title: str | None = None,
 ) -> None:
     """One flag per field of dataclass ``cls`` (nested dataclasses under ``prefix.name.``).
 
     Flags are left out of the namespace unless given, so :func:`config_from_args` changes
     only what the command line names; ``defaults`` (an instance) is what --help shows.
-    ``aliases`` maps a field's dotted name (``"cbfirl.weight"``) to further flags for it.
+    ``aliases`` maps a field's dotted name (``"cbfirl.weight"``) to further flags for it;
+    ``deprecated`` maps a field's dotted name to its old flag, kept (hidden from --help)
+    for one release: it sets the field with a one-line notice on stderr.
     """
     defaults = defaults if defaults is not None else cls()
     hints = typing.get_type_hints(cls)
@@ -322,8 +325,9 @@ def add_config_arguments(
         kind, value = hints[f.name], getattr(defaults, f.name)
         if dataclasses.is_dataclass(kind):
             add_config_arguments(
-                parser, kind, defaults=value, prefix=f"{prefix}{f.name}.", aliases=aliases
-            )
+                parser, kind, defaults=value, prefix=f"{prefix}{f.name}.", aliases=aliases,
+                deprecated=deprecated,
+            )  # fmt: skip
             continue
         flags = [_flag(prefix, f.name), *(aliases or {}).get(f"{prefix}{f.name}", ())]
         options: dict = {
@@ -341,6 +345,49 @@ def add_config_arguments(
         shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
         help_text = docs.get(f.name, "").replace("%", "%%")
         group.add_argument(*flags, help=f"{help_text} (default: {shown})", **options)
+        if (old := (deprecated or {}).get(f"{prefix}{f.name}")) is not None:
+            add_deprecated_flag(group, old, flags[0], **options)
+
+
+def add_deprecated_flag(parser, old: str, new: str, **options) -> None:
+    """``old``, hidden from --help, as flag ``new`` (same ``options``), with a notice.
+
+    For one release after a flag is renamed: it sets what ``new`` sets and says on stderr,
+    in one line, that it is now ``new``.
+    """
+    boolean = options.get("action") is argparse.BooleanOptionalAction
+    options["action"] = _DeprecatedBool if boolean else _Deprecated
+    parser.add_argument(old, help=argparse.SUPPRESS, new=new, **options)
+
+
+class _Deprecated(argparse.Action):
+    """A field's old flag: sets it as the new flag does, with a one-line notice."""
+
+    def __init__(self, option_strings, dest, *, new: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        _notice_renamed(option_string, self.new)
+        setattr(namespace, self.dest, values)
+
+
+class _DeprecatedBool(argparse.BooleanOptionalAction):
+    """A boolean field's old ``--flag`` / ``--no-flag``, with a one-line notice."""
+
+    def __init__(self, option_strings, dest, *, new: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        negated = option_string.startswith("--no-")
+        _notice_renamed(option_string, "--no-" + self.new[2:] if negated else self.new)
+        super().__call__(parser, namespace, values, option_string)
+
+
+def _notice_renamed(old: str, new: str) -> None:
+    print(f"notice: {old} is now {new}; the old spelling goes in the next release",
+          file=sys.stderr)  # fmt: skip
 
 
 def given(args: argparse.Namespace, name: str) -> bool:

@@ -4,18 +4,20 @@
     python -m cbfirl.evaluate --env racecar-8 --policy RUN --filter qp --barrier PATH
     python -m cbfirl.evaluate --env racecar-8 --policy RUN --filter predictive --barrier PATH
 
-Prints the metrics of :mod:`cbfirl.rollout` (success rate, collision rate, collisions per
-episode, mean time to goal) and, for a filtered policy, the filter's statistics. The
-QP filter's flags are the fields of :class:`solvers.qp_filter.FilterConfig`, the predictive
-filter's those of :class:`solvers.predictive_filter.PredictiveConfig` (``--predictive.*``),
-with the defaults the ablation study uses.
+RUN is a training run's folder (``cbfirl.train --out``). Prints the metrics of
+:mod:`cbfirl.rollout` (success rate, collision rate, collisions per episode, mean time to
+goal) and, for a filtered policy, the filter's statistics. ``--filter`` takes any filter
+of :mod:`solvers.filters`, and its config's fields are flags under its slot: the QP
+filter's ``--filter.*`` (:class:`solvers.qp_filter.FilterConfig`; the unprefixed
+``--alpha`` and the rest are its old spelling, kept for one release), the predictive
+filter's ``--predictive.*``, with the defaults the ablation study uses.
 """
 
 from __future__ import annotations
 
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import torch
@@ -27,6 +29,7 @@ from cbfirl.cli import (
     add_config_arguments,
     check_choice,
     config_from_args,
+    given,
     guarded,
     seed_arg,
     writable_cache,
@@ -35,7 +38,7 @@ from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.policies import POLICIES, check_policy, policy_factory
 from cbfirl.rollout import BATCH_SIZE, evaluate_episodes, evaluate_scenarios
-from solvers.predictive_filter import PredictiveConfig
+from solvers.filters import FILTERS, filter_named
 from solvers.qp_filter import FilterConfig
 
 
@@ -64,10 +67,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--filter",
-        choices=["qp", "predictive"],
+        choices=list(FILTERS),
         default=None,
-        help="wrap the policy in a safety filter on --barrier: qp (the CBF-QP) or predictive "
-        "(the predictive safety filter, N steps ahead)",
+        help="wrap the policy in a safety filter on --barrier: qp (the CBF-QP), predictive "
+        "(the predictive safety filter, N steps ahead), or another of solvers.filters",
     )
     parser.add_argument(
         "--barrier",
@@ -85,11 +88,13 @@ def main(argv: list[str] | None = None) -> int:
         "as we do and as the paper's code does (one per contiguous contact with any "
         "obstacle, none inside the goal radius)",
     )
-    add_config_arguments(parser, FilterConfig, title="the QP filter (with --filter qp)")
-    add_config_arguments(
-        parser, PredictiveConfig, prefix="predictive.",
-        title="--predictive.*: the predictive filter (with --filter predictive)",
-    )  # fmt: skip
+    for spec in FILTERS.values():
+        old = {f"filter.{f.name}": "--" + f.name.replace("_", "-") for f in fields(FilterConfig)}
+        add_config_arguments(
+            parser, spec.config, prefix=f"{spec.slot}.",
+            deprecated=old if spec.config is FilterConfig else None,
+            title=f"--{spec.slot}.*: the {spec.name} filter (with --filter {spec.name})",
+        )  # fmt: skip
     add_config_arguments(
         parser,
         DataConfig,
@@ -110,19 +115,23 @@ def _run(args) -> int:
     check_policy(args.policy, args.env)
     if args.episodes < 1 or args.batch_size < 1 or args.threads < 1:
         raise UsageError("--episodes, --batch-size and --threads must be positive")
-    if args.filter == "predictive":
-        config = config_from_args(args, PredictiveConfig, PredictiveConfig(), prefix="predictive.")
-        system = make_env(args.env).system
-        config.check_for(system, min(args.batch_size, args.episodes), prefix="predictive.")
-    else:
-        config = config_from_args(args, FilterConfig, FilterConfig())
+    for other in FILTERS.values():  # a filter's flags without that filter do nothing: say so
+        set_here = [f.name for f in fields(other.config) if given(args, f"{other.slot}.{f.name}")]
+        if other.name != args.filter and set_here:
+            flag = f"--{other.slot}.{set_here[0].replace('_', '-')}"
+            raise UsageError(f"{flag} needs --filter {other.name}")
+    spec = filter_named(args.filter or "qp")
+    config = config_from_args(args, spec.config, spec.config(), prefix=f"{spec.slot}.")
+    if hasattr(config, "check_for"):  # a filter whose config it can check against the env
+        batch = min(args.batch_size, args.episodes)
+        config.check_for(make_env(args.env).system, batch, prefix=f"{spec.slot}.")
     barrier = None
     if args.filter is not None:
         if args.barrier is None:
             raise UsageError(f"--filter {args.filter} needs --barrier PATH")
         barrier, _ = load_barrier(args.barrier, env=args.env)
     elif args.barrier is not None:
-        raise UsageError("--barrier needs --filter qp or --filter predictive")
+        raise UsageError(f"--barrier needs --filter ({', '.join(FILTERS)})")
     torch.set_num_threads(args.threads)
     paper = args.protocol == "paper"
     make = policy_factory(args.policy, barrier=barrier, filter_config=config, stochastic=paper)

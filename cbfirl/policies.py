@@ -2,10 +2,10 @@
 
 A spec is ``nominal`` (the LQR of :meth:`cbfirl.systems.FullSystem.nominal`), ``expert``
 (:class:`cbfirl.expert.Expert`) or the path of a training run (its policy, on its mean
-action). With a barrier, :func:`policy_factory` wraps the policy in the QP safety filter
-(:class:`solvers.qp_filter.SafetyFilter`), which is how AIRL + QP is evaluated, or in the
-predictive safety filter (:class:`solvers.predictive_filter.PredictiveFilter`, AIRL +
-predictive) when its config is a ``PredictiveConfig``.
+action). With a barrier, :func:`policy_factory` wraps the policy in the safety filter of its
+config, as :mod:`solvers.filters` registers them: the QP safety filter
+(:class:`solvers.qp_filter.SafetyFilter`), which is how AIRL + QP is evaluated, the
+predictive safety filter (AIRL + predictive), or a researcher's own.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from cbfirl.envs import BatchedEnv
 from cbfirl.expert import Expert
 from cbfirl.nets import GaussianPolicy
 from cbfirl.rollout import Policy
-from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
-from solvers.qp_filter import FilterConfig, SafetyFilter
+from solvers.filters import make_filter
+from solvers.qp_filter import FilterConfig
 
 POLICIES = ("nominal", "expert")
 """The named policies; any other spec is a training run's path."""
@@ -50,7 +50,7 @@ class FilteredPolicy:
     unsolved fraction, the mean intervention |u - u_ref| and the time per filtered state.
     """
 
-    def __init__(self, policy, safety_filter: SafetyFilter) -> None:
+    def __init__(self, policy, safety_filter) -> None:
         self.policy, self.filter = policy, safety_filter
         self.states = self.infeasible = self.unsolved = 0
         self.intervention = self.seconds = 0.0
@@ -91,15 +91,16 @@ def policy_factory(
     spec: str,
     *,
     barrier: Barrier | None = None,
-    filter_config: FilterConfig | PredictiveConfig | None = None,
+    filter_config: object | None = None,
     stochastic: bool = False,
 ) -> Callable[[BatchedEnv], Policy]:
     """The policy of ``spec`` for any env; with a ``barrier``, behind a safety filter.
 
-    The filter is ``filter_config``'s: a ``FilterConfig`` (default: its defaults) for the
-    QP filter, a ``PredictiveConfig`` for the predictive one. A run's checkpoint is read
-    once, here; the returned function builds the policy for each batch of episodes from
-    its env. ``stochastic``: a run's policy samples its actions (:func:`observing`).
+    The filter is the registered one whose config ``filter_config`` is
+    (:mod:`solvers.filters`; default: the QP filter's ``FilterConfig()``). A run's
+    checkpoint is read once, here; the returned function builds the policy for each batch
+    of episodes from its env. ``stochastic``: a run's policy samples its actions
+    (:func:`observing`).
     """
     learned = None if spec in POLICIES else load_policy(Path(spec))[0]
     config = filter_config or FilterConfig()
@@ -113,7 +114,6 @@ def policy_factory(
             policy = observing(learned, env, stochastic=stochastic)
         if barrier is None:
             return policy
-        kind = PredictiveFilter if isinstance(config, PredictiveConfig) else SafetyFilter
-        return FilteredPolicy(policy, kind.from_config(env.system, barrier, config))
+        return FilteredPolicy(policy, make_filter(env.system, barrier, config))
 
     return make

@@ -34,6 +34,7 @@ from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
 from cbfirl.cli import (
     Parser,
     UsageError,
+    add_deprecated_flag,
     check_choice,
     finite_float,
     guarded,
@@ -190,13 +191,14 @@ def main(argv: list[str] | None = None) -> int:
         help="policy whose rollouts are checked for R3: nominal (default), expert, or a "
         "training checkpoint (PATH)",
     )
+    alpha = {"dest": "alpha", "type": finite_float, "default": FilterConfig.alpha}
     parser.add_argument(
-        "--alpha",
-        type=finite_float,
-        default=FilterConfig.alpha,
+        "--filter.alpha",
         help="class-K gain of alpha(h) = alpha h in 1/s (default: the QP filter's, "
-        f"{FilterConfig.alpha})",
+        f"{FilterConfig.alpha}; the QP filter's flag)",
+        **alpha,
     )
+    add_deprecated_flag(parser, "--alpha", "--filter.alpha", **alpha)
     parser.add_argument("--episodes", type=int, default=50, help="rollout episodes (default 50)")
     parser.add_argument(
         "--starts",
@@ -222,7 +224,7 @@ def _run(args) -> int:
     if args.episodes < 1 or args.starts < 1 or args.seed < 0:
         raise UsageError("--episodes and --starts must be positive, --seed non-negative")
     if args.alpha <= 0:
-        raise UsageError(f"--alpha must be positive, got {args.alpha}")
+        raise UsageError(f"--filter.alpha must be positive, got {args.alpha}")
     check_episodes(args.env, args.episodes, steps=make_env(args.env).horizon)
     writable_cache()
     torch.set_num_threads(1)

@@ -80,6 +80,7 @@ from cbfirl.rollout import (
 )
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
+from solvers.filters import FILTERS
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 
@@ -106,9 +107,12 @@ FILTERED = {
     "airl+predictive": "airl",
 }  # fmt: skip
 """The filtered methods, and the method whose run's policy each puts behind the filter."""
-PREDICTIVE = ("airl+predictive",)
-"""The filtered methods whose filter is the predictive one (``StudyProfile.predictive``);
-the others' is the QP filter (``StudyProfile.filter``)."""
+FILTER_OF_METHOD = {
+    "airl+qp": "qp", "cbfirl+qp": "qp", "airl+qp-loop": "qp", "airl+predictive": "predictive",
+}  # fmt: skip
+"""Each filtered method's safety filter, by its name in :mod:`solvers.filters`; the
+profile field and node key of its config are the filter's slot (``StudyProfile.filter``
+for the QP filter, ``.predictive`` for the predictive one)."""
 ROOT = Path(__file__).resolve().parents[1]
 """The repository root: the default output folder of the paper profile."""
 
@@ -350,7 +354,8 @@ def _filter_slot(kind: str) -> tuple[str, type[FilterConfig] | type[PredictiveCo
 
     The name is both the :class:`StudyProfile` field and the node config's key that hold it.
     """
-    return ("predictive", PredictiveConfig) if kind in PREDICTIVE else ("filter", FilterConfig)
+    spec = FILTERS[FILTER_OF_METHOD[kind]]
+    return spec.slot, spec.config
 
 
 def filter_of(kind: str, profile: StudyProfile) -> FilterConfig | PredictiveConfig:

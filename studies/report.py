@@ -32,7 +32,8 @@ import pandas as pd
 from cbfirl.io import versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
-from studies.grid import FILTERED, LABELS, PREDICTIVE, ROOT, filter_of
+from solvers.filters import FILTERS
+from studies.grid import FILTER_OF_METHOD, FILTERED, LABELS, ROOT, filter_of
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
@@ -322,7 +323,7 @@ def reproduce(nodes, cache: Path, settings) -> str:
 
     def flags(kind: str) -> str:
         config = filter_of(kind, settings)
-        prefix = "predictive." if kind in PREDICTIVE else ""
+        prefix = f"{FILTERS[FILTER_OF_METHOD[kind]].slot}."
         return "".join(
             f" --{prefix}{name.replace('_', '-')} {value}"
             for name, value in asdict(config).items()
@@ -343,7 +344,7 @@ def reproduce(nodes, cache: Path, settings) -> str:
             deps = n.dep_folders(cache)
             policy = (
                 f"--policy {deps[FILTERED[n.kind]]} "
-                f"--filter {'predictive' if n.kind in PREDICTIVE else 'qp'} "
+                f"--filter {FILTER_OF_METHOD[n.kind]} "
                 f"--barrier {deps['barrier'] / 'barrier.pt'}{flags(n.kind)}"
             )
         else:

@@ -24,6 +24,7 @@ def test_cli_json(capsys):
 
 
 BASE = ["--env", "racecar-8", "--policy", "nominal"]
+QP = [*BASE, "--filter", "qp"]
 
 
 def test_cli_barrier_of_other_layer_sizes(tmp_path, barrier_path, capsys):
@@ -54,10 +55,12 @@ def test_cli_paper_protocol(tmp_path, monkeypatch, capsys):
         ([*BASE, "--episodes", "0"], "positive"),
         ([*BASE, "--threads", "0"], "positive"),
         ([*BASE, "--episodes", "many"], "invalid int value"),
-        ([*BASE, "--alpha", "nan"], "invalid finite float value"),
-        ([*BASE, "--alpha", "-1"], "--alpha must be positive"),
-        ([*BASE, "--qp-backend", "gurobi"], "installed: osqp, cvxpy"),
-        ([*BASE, "--max-constraints", "0"], "--max-constraints must be positive"),
+        ([*BASE, "--filter.alpha", "nan"], "invalid finite float value"),
+        ([*QP, "--filter.alpha", "-1"], "--filter.alpha must be positive"),
+        ([*QP, "--filter.qp-backend", "gurobi"], "installed: osqp, cvxpy"),
+        ([*QP, "--filter.max-constraints", "0"], "--filter.max-constraints must be positive"),
+        ([*BASE, "--filter.alpha", "2"], "--filter.alpha needs --filter qp"),
+        ([*QP, "--predictive.horizon", "2"], "--predictive.horizon needs --filter predictive"),
         ([*BASE, "--filter", "mpc"], "invalid choice"),
         ([*BASE, "--no-such-flag"], "unrecognized arguments"),
         (
@@ -87,13 +90,13 @@ def test_cli_filter_needs_a_valid_barrier(tmp_path, barrier_path, capsys):
     assert main([*BASE, "--filter", "qp"]) == 2
     assert "--filter qp needs --barrier" in capsys.readouterr().err
     assert main([*BASE, "--barrier", str(barrier_path)]) == 2
-    assert "--barrier needs --filter qp" in capsys.readouterr().err
+    assert "--barrier needs --filter (qp, predictive)" in capsys.readouterr().err
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     args = [*BASE, "--filter", "qp", "--barrier", str(bad)]
     assert main(args) == 2
     assert "cannot load barrier" in capsys.readouterr().err
-    assert main([*args, "--slack-weight", "0"]) == 2
+    assert main([*args, "--filter.slack-weight", "0"]) == 2
     assert "must be positive" in capsys.readouterr().err
     other = ["--env", "racecar-16", "--policy", "nominal", "--filter", "qp"]
     assert main([*other, "--barrier", str(barrier_path)]) == 2
@@ -107,3 +110,16 @@ def test_cli_filter_reports_filter_statistics(barrier_path, capsys):
     assert 0.0 <= out["infeasible_fraction"] <= 1.0
     assert out["unsolved_fraction"] == 0.0
     assert out["filter_us_per_step"] > 0
+
+
+def test_the_qp_filters_old_flags_still_work_with_a_notice(barrier_path, capsys):
+    args = [*BASE, "--filter", "qp", "--barrier", str(barrier_path), "--episodes", "3", "--json"]
+    assert main([*args, "--filter.alpha", "2", "--no-filter.compiled"]) == 0
+    new = json.loads(capsys.readouterr().out)
+    assert main([*args, "--alpha", "2", "--no-compiled"]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {**new, "filter_us_per_step": json.loads(out)["filter_us_per_step"]}
+    assert "notice: --alpha is now --filter.alpha" in err
+    assert "notice: --no-compiled is now --no-filter.compiled" in err
+    assert main([*QP, "--alpha", "-1"]) == 2
+    assert "error: --filter.alpha must be positive" in capsys.readouterr().err

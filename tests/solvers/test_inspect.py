@@ -72,8 +72,8 @@ def test_report(small_data, capsys):
         (["--env", "boat"], "valid: racecar-8"),
         (["--env", "racecar-8", "--policy", "magic"], "unknown policy"),
         (["--env", "racecar-8", "--starts", "0"], "positive"),
-        (["--env", "racecar-8", "--alpha", "-1"], "--alpha must be positive"),
-        (["--env", "racecar-8", "--alpha", "nan"], "invalid finite float value"),
+        (["--env", "racecar-8", "--filter.alpha", "-1"], "--filter.alpha must be positive"),
+        (["--env", "racecar-8", "--filter.alpha", "nan"], "invalid finite float value"),
         (["--env", "racecar-8", "--episodes", "x"], "invalid int value"),
     ],
 )
@@ -122,3 +122,12 @@ def test_check_exits_1_on_a_violated_condition(small_data, capsys):
     assert inspect_cli.main([*args, "--check"]) == 1
     err = capsys.readouterr().err.splitlines()
     assert err == [f"violated: {line}" for line in failed]
+
+
+def test_the_old_alpha_flag_still_works_with_a_notice(capsys, exit_code):
+    assert exit_code(inspect_cli.main, ["--env", "racecar-8", "--alpha", "-1"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err == [
+        "notice: --alpha is now --filter.alpha; the old spelling goes in the next release",
+        "error: --filter.alpha must be positive, got -1.0",
+    ]

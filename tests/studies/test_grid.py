@@ -63,14 +63,15 @@ def test_filter_settings_change_only_the_filtered_runs_keys():
     )
     b = build_grid(softer, ["racecar-8"], list(grid.METHODS), [1])
     # the runs behind the QP filter, and the run that trains with it in its loop
-    reached = {*grid.FILTERED, "qp-loop"} - set(grid.PREDICTIVE)
+    predictive = {k for k, name in grid.FILTER_OF_METHOD.items() if name == "predictive"}
+    reached = {*grid.FILTERED, "qp-loop"} - predictive
     for x, y in zip(a, b, strict=True):
         assert (x.key == y.key) == (x.kind not in reached), x.kind
     # the predictive filter's settings reach its runs alone
     c = build_grid(dataclasses.replace(TINY, predictive=PredictiveConfig(horizon=5)), ["racecar-8"],
                    list(grid.METHODS), [1])  # fmt: skip
     for x, y in zip(a, c, strict=True):
-        assert (x.key == y.key) == (x.kind not in grid.PREDICTIVE), x.kind
+        assert (x.key == y.key) == (x.kind not in predictive), x.kind
 
 
 def test_study_flags_set_the_profile():
