@@ -12,7 +12,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def _commands() -> list[str]:
     """The ``python -m`` lines of the README's code blocks, continuation lines joined."""
-    blocks = re.findall(r"```\n(.*?)```", README.read_text(), flags=re.S)
+    blocks = re.findall(r"```[a-z]*\n(.*?)```", README.read_text(), flags=re.S)
     text = "\n".join(blocks).replace("\\\n", " ")
     lines = text.splitlines()
     return [line.split("#")[0].strip() for line in lines if line.startswith("python -m")]
