@@ -28,21 +28,24 @@ def scene(nominal_scene):
     return env, Barrier(env.system).double(), x, u_ref
 
 
-def test_backends_agree_and_respect_constraints(scene):
+@pytest.fixture(scope="module")
+def reference_inputs(scene):
     env, barrier, x, u_ref = scene
-    out = {}
-    for name in BACKENDS:
-        flt = SafetyFilter(env.system, barrier, backend=name, compiled=False)
-        u, info = flt(x, u_ref)
-        out[name] = u
-        assert info["solved"].all()
-        assert (np.abs(u) <= env.system.robot.u_max + 1e-7).all()
-        h, lfh, lgh = flt.lie_derivatives(x)
-        margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + flt.alpha * h
-        feas = info["feasible"]
-        assert (margin[feas] >= -1e-6).all()
-    for name, u in out.items():
-        np.testing.assert_allclose(u, out["cvxpy"], atol=1e-5, err_msg=name)
+    return SafetyFilter(env.system, barrier, backend="cvxpy", compiled=False)(x, u_ref)[0]
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_backends_agree_and_respect_constraints(scene, reference_inputs, name):
+    env, barrier, x, u_ref = scene
+    flt = SafetyFilter(env.system, barrier, backend=name, compiled=False)
+    u, info = flt(x, u_ref)
+    assert info["solved"].all()
+    assert (np.abs(u) <= env.system.robot.u_max + 1e-7).all()
+    h, lfh, lgh = flt.lie_derivatives(x)
+    margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + flt.alpha * h
+    feas = info["feasible"]
+    assert (margin[feas] >= -1e-6).all()
+    np.testing.assert_allclose(u, reference_inputs, atol=1e-5)
 
 
 def test_safe_reference_passes_unchanged(scene):
@@ -111,7 +114,8 @@ def test_bad_input(scene):
         flt(x, bad)
 
 
-def test_backend_on_a_textbook_qp():
+@pytest.mark.parametrize("name", BACKENDS)
+def test_backend_on_a_textbook_qp(name):
     # min (y0 - 1)^2 + (y1 - 1)^2  s.t.  y0 + y1 <= 1,  0 <= y <= 1  ->  y = (0.5, 0.5)
     qp = Problem(
         P=2 * np.eye(2),
@@ -121,10 +125,9 @@ def test_backend_on_a_textbook_qp():
         lb=np.zeros(2),
         ub=np.ones(2),
     )
-    for name in BACKENDS:
-        sol = make_backend(name, num_vars=2, num_constraints=1).solve(qp)
-        assert sol.found
-        np.testing.assert_allclose(sol.x, [0.5, 0.5], atol=1e-6, err_msg=name)
+    sol = make_backend(name, num_vars=2, num_constraints=1).solve(qp)
+    assert sol.found
+    np.testing.assert_allclose(sol.x, [0.5, 0.5], atol=1e-6)
 
 
 def test_lie_derivatives_by_torch_equal_casadi(scene):

@@ -40,10 +40,15 @@ def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
     rows = list(csv.DictReader(out.open()))
     configurations = {"osqp", "qpsolvers:daqp", "cvxpy", "goldfarb-idnani"}
     assert {r["backend"] for r in rows} == configurations | {"goldfarb-idnani + torch"}
+    reference = next(float(r["total_us"]) for r in rows if r["backend"] == "cvxpy")
     for r in rows:
         assert float(r["max_dev"]) <= 1e-5  # every configuration agrees with the reference
-        assert float(r["speedup"]) > 0
-    assert next(float(r["speedup"]) for r in rows if r["backend"] == "cvxpy") == 1.0
+        parts = sum(float(r[k]) for k in ("lie_us", "build_us", "solve_us"))
+        assert float(r["total_us"]) == pytest.approx(parts, rel=1e-6)  # the time's split
+        # the speedup is the reference's time over the row's, as its header says
+        assert float(r["speedup"]) == pytest.approx(reference / float(r["total_us"]), rel=1e-6)
+    totals = [float(r["total_us"]) for r in rows]
+    assert totals == sorted(totals)  # fastest first
     text = table.read_text()
     assert "\\toprule" in text and "\\textbf{" in text and "daqp" in text
 
