@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 REF := .venv-reference
 REF_STAMP := $(REF)/.installed
 
-.PHONY: ablation test lint benchmark reference paper clean
+.PHONY: ablation test test-all lint benchmark reference paper clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -18,7 +18,11 @@ $(STAMP): pyproject.toml constraints.txt
 ablation: $(STAMP)
 	$(BIN)/python -m studies.ablation
 
+# the suite without the slow end-to-end tests (marked slow); test-all runs them too, as CI does
 test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 # ruff, and the import contracts of pyproject.toml (the layers of ARCHITECTURE.md)

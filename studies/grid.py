@@ -732,11 +732,14 @@ def _ignore_cancelled_future_race() -> None:
     traceback over the one-line message of a stopped study; nothing is lost by it.
     """
     previous = threading.excepthook
+    if getattr(previous, "ignores_cancelled_futures", False):
+        return  # installed by an earlier stop: one hook, not a chain of them
 
     def hook(args: threading.ExceptHookArgs) -> None:
         if not issubclass(args.exc_type, cf.InvalidStateError):
             previous(args)
 
+    hook.ignores_cancelled_futures = True
     threading.excepthook = hook
 
 

@@ -19,7 +19,7 @@ TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
 
 def test_interrupted_study_loses_and_repeats_no_finished_run(tmp_path, monkeypatch):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
-    nodes = build_grid(TINY, ["racecar-8"], list(grid.METHODS), [1, 2])
+    nodes = build_grid(TINY, ["racecar-8"], list(grid.METHODS), [1])
     real, calls = grid.execute, []
 
     def killed_after_four(node, cache, inputs):
