@@ -38,6 +38,7 @@ from cbfirl.cli import (
     check_choice,
     finite_float,
     guarded,
+    progress_bar,
     seed_arg,
     writable_cache,
 )
@@ -116,6 +117,8 @@ def search_counterexamples(
     starts: np.ndarray,
     box: tuple[np.ndarray, np.ndarray],
     alpha: float,
+    *,
+    progress: bool = False,
 ) -> dict:
     """Minimise the best admissible margin m over pairs with h >= 0 (ipopt, many starts).
 
@@ -147,7 +150,7 @@ def search_counterexamples(
     ubx = np.r_[hi, np.full(nu, np.inf)]
     evaluate = ca.Function("margin", [z], [objective_at(z, h, lfh, lgh, u_max, alpha), h])
     best = None
-    for z0 in starts:
+    for z0 in progress_bar(starts, desc="counterexample search", enabled=progress, leave=False):
         t0 = np.abs(np.asarray(ca.Function("lgh", [z], [lgh])(z0)).ravel())
         sol = solver(x0=np.r_[z0, t0], lbx=lbx, ubx=ubx, lbg=0.0, ubg=np.inf)
         zs = np.asarray(sol["x"]).ravel()[: 2 * nb]
@@ -199,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         **alpha,
     )
     add_deprecated_flag(parser, "--alpha", "--filter.alpha", **alpha)
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     parser.add_argument("--episodes", type=int, default=50, help="rollout episodes (default 50)")
     parser.add_argument(
         "--starts",
@@ -288,7 +292,9 @@ def inspect_barrier(args, data, barrier: Barrier) -> dict:
         args.env, barrier, args.policy, args.episodes, args.alpha, args.seed
     )
     starts, box = search_starts(env, barrier, torch.cat([safe, danger]), args.starts, args.seed)
-    report["counterexample_search"] = search_counterexamples(env, barrier, starts, box, args.alpha)
+    report["counterexample_search"] = search_counterexamples(
+        env, barrier, starts, box, args.alpha, progress=not args.quiet
+    )
     return report
 
 

@@ -34,7 +34,7 @@ import sys
 import torch
 
 from cbfirl.barrier import load_barrier
-from cbfirl.cli import Parser, UsageError, guarded
+from cbfirl.cli import Parser, UsageError, guarded, progress_bar
 from cbfirl.envs import make_env, squared_distances
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import initial_states, rollout
@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help=f"comma-separated filtered methods to diagnose, of {','.join(FILTERED)} (default all)",
     )
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
 
@@ -154,6 +155,8 @@ def _run(args) -> int:
         for n in nodes
         if n.kind == "barrier"
     }
+    replays = [n for n in nodes if n.kind in (*methods, "airl", "cbfirl")]
+    bar = progress_bar(total=len(replays), desc="diagnose", enabled=not args.quiet, leave=False)
     print(
         f"{'env':<11} {'method':<10} {'episodes':>8} "
         + " ".join(f"{k:>13}" for k in KINDS)
@@ -166,6 +169,7 @@ def _run(args) -> int:
             for node in filtered:
                 for k, v in failures(node, cache, settings, barriers[env]).items():
                     total[k] += v
+                bar.update()
             n = sum(total.values())
             cells = " ".join(f"{total[k]:>6} ({total[k] / max(n, 1):4.0%})" for k in KINDS)
             rates = {
@@ -189,18 +193,16 @@ def _run(args) -> int:
     )
     for env in envs:
         for kind in ("airl", "cbfirl"):
-            leads = torch.tensor(
-                [
-                    k
-                    for n in nodes
-                    if n.env == env and n.kind == kind
-                    for k in contact_leads(n, cache, settings, barriers[env])
-                ],
-                dtype=torch.float,
-            )
+            runs = [n for n in nodes if n.env == env and n.kind == kind]
+            found = []
+            for n in runs:
+                found += contact_leads(n, cache, settings, barriers[env])
+                bar.update()
+            leads = torch.tensor(found, dtype=torch.float)
             safe_before = (leads == 0).float().mean().item() if len(leads) else float("nan")
             median = leads.median().item() if len(leads) else float("nan")
             print(f"{env:<11} {kind:<7} {len(leads):>8} {safe_before:>19.0%} {median:>31.0f}")
+    bar.close()
     return 0
 
 

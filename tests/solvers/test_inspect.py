@@ -114,7 +114,7 @@ def test_violations_name_each_violated_condition():
 
 def test_check_exits_1_on_a_violated_condition(small_data, capsys):
     args = ["--env", "racecar-8", "--barrier", str(small_data), "--episodes", "2"]
-    args += ["--starts", "2", "--json"]
+    args += ["--starts", "2", "--json", "--quiet"]
     assert inspect_cli.main(args) == 0  # inspection alone reports, whatever it finds
     report = json.loads(capsys.readouterr().out)
     failed = inspect_cli.violations(report)
