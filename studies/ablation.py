@@ -23,26 +23,24 @@ paper's Table 1, with the command that reproduces each method's run),
 
 from __future__ import annotations
 
-import os
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-from cbfirl.cli import Parser, UsageError, writable_cache, writable_folder
+from cbfirl.cli import Parser
 from cbfirl.envs import ENV_NAMES
 from studies import figures, report
 from studies.grid import (
     METHODS,
     PROFILES,
-    ROOT,
+    add_run_arguments,
     add_study_arguments,
     build_grid,
     choose,
-    connect,
     interruptible,
     run_study,
+    run_target,
     study_cache,
     study_from_args,
     with_prerequisites,
@@ -72,29 +70,10 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated subset of {','.join(METHODS)} (default all; airl always runs, "
         "and the run a filtered method filters)",
     )
-    parser.add_argument(
-        "--jobs",
-        type=int,
-        default=os.cpu_count() or 1,
-        help="parallel worker processes, one torch thread each (default: the CPU count)",
-    )
-    parser.add_argument(
-        "--scheduler",
-        default=None,
-        help="address of a dask.distributed scheduler (e.g. tcp://host:8786) to run the grid "
-        "on instead of local processes; workers need this package and a shared cache folder",
-    )
-    parser.add_argument(
-        "--out",
-        type=Path,
-        default=None,
-        help="folder for results/ and paper/ (default: the repository root for paper, "
-        "runs/ablation-smoke for smoke)",
-    )
+    add_run_arguments(parser, PROFILES["smoke"].out)
     parser.add_argument(
         "--no-figures", action="store_true", help="write the CSV, JSON and tables only"
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     return interruptible(lambda: _run(args))
 
@@ -102,15 +81,10 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     profile, envs, seeds = study_from_args(args)
     methods = with_prerequisites(choose(args.methods, METHODS, "method"))
-    if args.jobs < 1:
-        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
-    out = args.out if args.out is not None else ROOT / profile.out
+    out, client = run_target(args, profile)
     # the figures evaluate networks here: with several threads float32 products vary in
     # their last bits from run to run, and the figures' bytes with them
     torch.set_num_threads(1)
-    client = connect(args.scheduler) if args.scheduler else None  # before anything is written
-    writable_folder(out, "--out")  # outputs probed before the work, not after it
-    writable_cache()
     cache = study_cache()
     nodes = build_grid(profile, envs, methods, seeds)
     t0 = time.perf_counter()

@@ -51,7 +51,6 @@ from __future__ import annotations
 import itertools
 import json
 import sys
-import time
 from dataclasses import asdict, fields, replace
 
 import numpy as np
@@ -71,11 +70,9 @@ from studies.grid import (
     data_node,
     evaluation_node,
     interruptible,
-    own_profile_from_args,
     run_evaluation,
-    run_study,
+    run_own_study,
     stage_node,
-    study_cache,
 )
 from studies.report import provenance
 
@@ -708,18 +705,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
-    profile, envs, seeds, out, client = own_profile_from_args(args, PROFILES, ENVS)
-    nodes, rows = build_nodes(profile, envs, seeds)
-    t0 = time.perf_counter()
-    results, ran = run_study(
-        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet,
-        desc="fidelity",
-    )  # fmt: skip
+    study = run_own_study(args, PROFILES, ENVS, build_nodes, "fidelity")
+    profile, envs, seeds, out = study.profile, study.envs, study.seeds, study.out
+    nodes, rows, results = study.nodes, study.rows, study.results
     df = frame(rows, results)
     eff = effects(df, profile.bootstrap)
     design = paper_design(df, profile.bootstrap)
     chosen = decision(eff)
-    meta = provenance(profile, args.profile, nodes, results, time.perf_counter() - t0, len(ran))
+    meta = provenance(profile, args.profile, nodes, results, study.seconds, len(study.ran))
     meta["design"] = {
         "factors": FACTORS,
         "cells": {env: [cell_name(c) for c in cells_of(env)] for env in envs},
@@ -737,7 +730,7 @@ def _run(args) -> int:
     write_text_atomic(out / "results/fidelity.md", text + "\n")
     write_text_atomic(out / "paper/tables/fidelity.tex", latex(eff, design))
     print(text)
-    print(f"{len(nodes)} nodes ({len(ran)} run now) -> {out / 'results'}, {out / 'paper'}")
+    print(study.summary())
     return 0
 
 

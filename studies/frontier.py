@@ -37,7 +37,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -67,11 +66,9 @@ from studies.grid import (  # noqa: E402
     filtered_node,
     interruptible,
     loop_node,
-    own_profile_from_args,
     run_evaluation,
-    run_study,
+    run_own_study,
     stage_node,
-    study_cache,
 )
 from studies.report import ENV_LABELS, bootstrap_interval, provenance  # noqa: E402
 
@@ -432,18 +429,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
-    profile, envs, seeds, out, client = own_profile_from_args(args, PROFILES, ENVS)
-    nodes, rows = build_nodes(profile, envs, seeds)
-    t0 = time.perf_counter()
-    results, ran = run_study(
-        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet,
-        desc="frontier",
-    )  # fmt: skip
+    study = run_own_study(args, PROFILES, ENVS, build_nodes, "frontier")
+    profile, rows, results, out, seeds = (
+        study.profile, study.rows, study.results, study.out, study.seeds
+    )
     df = frame(rows, results)
     pts = points(rows, results, profile.bootstrap)
     ops = operating_points(pts)
-    meta = provenance(profile, args.profile, nodes, results, time.perf_counter() - t0, len(ran))
-    meta["envs"], meta["seeds"] = envs, seeds
+    meta = provenance(
+        profile, args.profile, study.nodes, results, study.seconds, len(study.ran)
+    )
+    meta["envs"], meta["seeds"] = study.envs, seeds
     meta["curves"] = [
         {"name": c.name, "method": c.method, "knob": c.knob, "values": c.values, "stage": c.stage}
         for c in CURVES
@@ -455,7 +451,7 @@ def _run(args) -> int:
     write_text_atomic(out / "paper/tables/frontier.tex", latex(ops, profile.episodes, len(seeds)))
     figure(pts, out / "paper" / "figures")
     print(markdown(pts, ops))
-    print(f"{len(nodes)} nodes ({len(ran)} run now) -> {out / 'results'}, {out / 'paper'}")
+    print(study.summary())
     return 0
 
 

@@ -749,7 +749,7 @@ def add_study_arguments(parser: Parser) -> None:
         "--profile",
         default="paper",
         help="paper (default: full budgets, 10 seeds, about 65 minutes on 2 cores) or smoke "
-        "(1 seed, tiny budgets, about 40 s); the settings below start from its values",
+        "(1 seed, tiny budgets, 70-90 s on one core); the settings below start from its values",
     )
     parser.add_argument(
         "--envs",
@@ -781,37 +781,83 @@ def add_own_profile_arguments(
     parser.add_argument(
         "--seeds", default=None, help="N for seeds 1..N, or a list (default: the profile's)"
     )
+    add_run_arguments(parser, profiles["smoke"].out)
+
+
+def add_run_arguments(parser: Parser, smoke_out: str) -> None:
+    """The flags of how a study runs and where it writes: --jobs, --scheduler, --out, --quiet."""
     parser.add_argument(
         "--jobs", type=int, default=multiprocessing.cpu_count(),
         help="parallel worker processes, one torch thread each (default: the CPU count)",
     )  # fmt: skip
-    parser.add_argument("--scheduler", default=None, help="a dask.distributed scheduler address")
+    parser.add_argument(
+        "--scheduler", default=None,
+        help="address of a dask.distributed scheduler (e.g. tcp://host:8786) to run the nodes "
+        "on instead of local processes; workers need this package and a shared cache folder",
+    )  # fmt: skip
     parser.add_argument(
         "--out", type=Path, default=None,
         help=f"folder for results/ and paper/ (default: the repository root for paper, "
-        f"{profiles['smoke'].out} for smoke)",
+        f"{smoke_out} for smoke)",
     )  # fmt: skip
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
 
 
-def own_profile_from_args(
-    args, profiles: dict[str, StudyProfile], envs: dict[str, tuple[str, ...]]
-) -> tuple[StudyProfile, list[str], list[int], Path, object]:
-    """Profile, envs, seeds, output folder and dask client (or None) of those flags.
+def run_target(args, profile: StudyProfile) -> tuple[Path, object]:
+    """The output folder and dask client (or None) of :func:`add_run_arguments`' flags.
 
-    Everything is checked, and the outputs and the cache probed writable, before any work.
+    Checked before any work: ``--jobs``, the scheduler reached, the outputs and the cache
+    probed writable.
+    """
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+    out = args.out if args.out is not None else ROOT / profile.out
+    client = connect(args.scheduler) if args.scheduler else None  # before anything is written
+    writable_folder(out, "--out")
+    writable_cache()
+    return out, client
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """A study with profiles of its own, run: what its flags chose and what came back."""
+
+    profile: StudyProfile
+    envs: list[str]
+    seeds: list[int]
+    out: Path
+    nodes: list
+    rows: list
+    results: dict
+    ran: list
+    seconds: float
+
+    def summary(self) -> str:
+        """The command's last line: how many nodes, how many run now, where the outputs went."""
+        return (
+            f"{len(self.nodes)} nodes ({len(self.ran)} run now) -> {self.out / 'results'}, "
+            f"{self.out / 'paper'}"
+        )
+
+
+def run_own_study(args, profiles, envs, build_nodes, desc: str) -> StudyRun:
+    """Run a study with profiles of its own, from :func:`add_own_profile_arguments`' flags.
+
+    The flags are checked before any work; ``build_nodes(profile, envs, seeds)`` gives the
+    nodes and rows, which run cached and resumable.
     """
     check_choice(args.profile, tuple(profiles), "profile")
     profile = profiles[args.profile]
     chosen = choose(args.envs, ENV_NAMES, "env") if args.envs else list(envs[args.profile])
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, profile.seeds + 1))
-    if args.jobs < 1:
-        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
-    out = args.out if args.out is not None else ROOT / profile.out
-    client = connect(args.scheduler) if args.scheduler else None
-    writable_folder(out, "--out")
-    writable_cache()
-    return profile, chosen, seeds, out, client
+    out, client = run_target(args, profile)
+    nodes, rows = build_nodes(profile, chosen, seeds)
+    t0 = time.perf_counter()
+    results, ran = run_study(
+        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet, desc=desc
+    )
+    seconds = time.perf_counter() - t0
+    return StudyRun(profile, chosen, seeds, out, nodes, rows, results, ran, seconds)
 
 
 def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
