@@ -57,19 +57,18 @@ import numpy as np
 import pandas as pd
 
 from cbfirl.cbf_loss import AUTHORS_LOSS
-from cbfirl.cli import Parser
 from cbfirl.data import REFERENCE_RADIUS
-from cbfirl.envs import ENV_NAMES, get_setting
+from cbfirl.envs import get_setting
 from cbfirl.io import key_content, write_text_atomic
 from studies.grid import (
     TRAIN_PROFILES,
     StudyProfile,
-    add_own_profile_arguments,
     airl_node,
     barrier_node,
     data_node,
     evaluation_node,
-    interruptible,
+    every_node,
+    own_study_main,
     run_evaluation,
     run_own_study,
     stage_node,
@@ -683,14 +682,14 @@ def _pct(x: float) -> str:
 
 
 def reachable(profile: str) -> list:
-    """Every node of the study on profile ``profile``: each env and seed of it."""
-    settings = PROFILES[profile]
-    return build_nodes(settings, list(ENV_NAMES), list(range(1, settings.seeds + 1)))[0]
+    """Every node of the study on profile ``profile`` (:mod:`studies.cache` keeps them)."""
+    return every_node(PROFILES, build_nodes, profile)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
-    parser = Parser(
+    return own_study_main(
+        argv,
         prog="python -m studies.fidelity",
         description="Train the CBFIRL stage in the 8 cells of the authors' choices (loss, "
         "generator, behaviour cloning, barrier; on drone-32 ours and the authors', theirs also "
@@ -698,10 +697,10 @@ def main(argv: list[str] | None = None) -> int:
         "ablation's AIRL runs, evaluate every run by our protocol and the paper's, and write each "
         "cell's and factor's effect on collisions (results/fidelity.*, "
         "paper/tables/fidelity.tex). Runs are cached with the ablation's.",
+        profiles=PROFILES,
+        envs=ENVS,
+        run=_run,
     )
-    add_own_profile_arguments(parser, PROFILES, ENVS)
-    args = parser.parse_args(argv)
-    return interruptible(lambda: _run(args))
 
 
 def _run(args) -> int:

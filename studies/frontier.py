@@ -48,7 +48,6 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
-from cbfirl.cli import Parser  # noqa: E402
 from cbfirl.envs import ENV_NAMES  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
@@ -57,15 +56,15 @@ from studies.grid import (  # noqa: E402
     SMOKE_PREDICTIVE,
     TRAIN_PROFILES,
     StudyProfile,
-    add_own_profile_arguments,
     airl_node,
     barrier_node,
     data_node,
     evaluation_node,
+    every_node,
     filter_of,
     filtered_node,
-    interruptible,
     loop_node,
+    own_study_main,
     run_evaluation,
     run_own_study,
     stage_node,
@@ -406,14 +405,14 @@ def _curve(ax, c: pd.DataFrame, colour, label: str) -> None:
 
 
 def reachable(profile: str) -> list:
-    """Every node of the study on profile ``profile``: each env and seed of it."""
-    settings = PROFILES[profile]
-    return build_nodes(settings, list(ENV_NAMES), list(range(1, settings.seeds + 1)))[0]
+    """Every node of the study on profile ``profile`` (:mod:`studies.cache` keeps them)."""
+    return every_node(PROFILES, build_nodes, profile)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
-    parser = Parser(
+    return own_study_main(
+        argv,
         prog="python -m studies.frontier",
         description="Sweep each method's safety knob (CBFIRL's w, with our loss and the "
         "authors'; the QP filter's alpha and slack weight, behind AIRL, behind CBFIRL and "
@@ -422,10 +421,10 @@ def main(argv: list[str] | None = None) -> int:
         "point at AIRL's success on validation and report it (results/frontier.*, "
         "paper/figures/frontier.*, paper/tables/frontier.tex). Runs are cached with the "
         "ablation's and reused from it.",
+        profiles=PROFILES,
+        envs=ENVS,
+        run=_run,
     )
-    add_own_profile_arguments(parser, PROFILES, ENVS)
-    args = parser.parse_args(argv)
-    return interruptible(lambda: _run(args))
 
 
 def _run(args) -> int:

@@ -784,6 +784,23 @@ def add_own_profile_arguments(
     add_run_arguments(parser, profiles["smoke"].out)
 
 
+def own_study_main(argv, *, prog: str, description: str, profiles, envs, run) -> int:
+    """The command line of a study with profiles of its own: its flags, then ``run(args)``.
+
+    A kill stops it as Ctrl-C does (:func:`interruptible`).
+    """
+    parser = Parser(prog=prog, description=description)
+    add_own_profile_arguments(parser, profiles, envs)
+    args = parser.parse_args(argv)
+    return interruptible(lambda: run(args))
+
+
+def every_node(profiles: dict[str, StudyProfile], build_nodes, profile: str) -> list:
+    """Every node of a study on profile ``profile``: each env and seed of it."""
+    settings = profiles[profile]
+    return build_nodes(settings, list(ENV_NAMES), list(range(1, settings.seeds + 1)))[0]
+
+
 def add_run_arguments(parser: Parser, smoke_out: str) -> None:
     """The flags of how a study runs and where it writes: --jobs, --scheduler, --out, --quiet."""
     parser.add_argument(
