@@ -25,7 +25,7 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# ruff, and the import contracts of pyproject.toml (the layers of ARCHITECTURE.md)
+# ruff, and the import contracts of pyproject.toml (the layers of docs/architecture.md)
 lint: $(STAMP)
 	$(BIN)/ruff check cbfirl solvers studies tests
 	$(BIN)/lint-imports

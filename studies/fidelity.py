@@ -1,7 +1,7 @@
 r"""Why our CBFIRL's reductions differ from the paper's: the authors' choices, one by one.
 
 Four two-level factors of the CBFIRL stage, each our choice against the one in the
-authors' code (``../shared/REFERENCE.md``, "The paper's code, read again"):
+authors' public code (YY-GX/CBFIRL at 16e85a1):
 
 - ``loss``: equation 4 at w = 1 (ours) / their look-ahead form at w = 1000 over 32
   random states per update, drawn with replacement (theirs:
