@@ -243,8 +243,16 @@ finite_float.__name__ = "finite float"  # argparse names the type in its error
 
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of dataclass ``cls``, on one line."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    """The docstring under each field of dataclass ``cls``, on one line.
+
+    Empty for a class whose source Python cannot find (defined in a REPL or a notebook, or
+    in a module another of the same name shadows): its flags have no help then.
+    """
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):
+        return {}
+    tree = ast.parse(textwrap.dedent(source))
     body = tree.body[0].body
     docs = {}
     for stmt, after in zip(body, body[1:], strict=False):

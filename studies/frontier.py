@@ -90,7 +90,7 @@ class Curve:
     """Changes of the CBFIRL stage beyond the knob (the authors' loss)."""
 
 
-CURVES = (
+CURVES = [
     Curve("cbfirl", "CBFIRL", "cbfirl", "weight", (0.0, 0.3, 1.0, 3.0, 10.0, 30.0)),
     Curve("cbfirl-authors", "CBFIRL, authors' loss", "cbfirl", "weight", (10.0, 100.0, 1000.0),
           stage={k: v for k, v in AUTHORS_LOSS.items() if k != "weight"}),
@@ -100,8 +100,21 @@ CURVES = (
     Curve("cbfirl+qp", "CBFIRL+QP", "cbfirl+qp", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
     Curve("airl+qp-loop", "AIRL+QP-loop", "airl+qp-loop", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
     Curve("airl+predictive", "AIRL+predictive", "airl+predictive", "alpha", (1.0, 2.0, 5.0, 10.0)),
-)  # fmt: skip
-"""The frontier's curves."""
+]  # fmt: skip
+"""The frontier's curves; a method's own is added with :func:`register_curve`."""
+
+
+def register_curve(curve: Curve) -> None:
+    """Add a curve to the frontier: a method's knob swept.
+
+    The method is one of the ablation's, or one registered with
+    :func:`studies.grid.register_filtered_method`.
+    """
+    if curve.name in {c.name for c in CURVES}:
+        raise ValueError(f"the frontier already has a curve {curve.name!r}")
+    CURVES.append(curve)
+
+
 SYMBOLS = {"weight": "w", "alpha": "alpha", "slack_weight": "rho"}
 """How a knob is written in tables."""
 AIRL = "airl"
@@ -258,7 +271,7 @@ OPERATING_COLUMNS = (
 
 def _knob(curve: str, value: float) -> str:
     spec = next(c for c in CURVES if c.name == curve)
-    return f"{SYMBOLS[spec.knob]} = {value:g}"
+    return f"{SYMBOLS.get(spec.knob, spec.knob)} = {value:g}"
 
 
 def _label(curve: str) -> str:

@@ -80,14 +80,14 @@ from cbfirl.rollout import (
 )
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
-from solvers.filters import FILTERS
+from solvers.filters import FILTERS, filter_named
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 
-METHODS = (
+METHODS = [
     "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp", "cbfirl+qp", "airl+qp-loop",
     "airl+predictive",
-)  # fmt: skip
+]  # fmt: skip
 LABELS = {
     "airl": "AIRL",
     "cbfirl-w0": "CBFIRL w=0",
@@ -358,9 +358,51 @@ def _filter_slot(kind: str) -> tuple[str, type[FilterConfig] | type[PredictiveCo
     return spec.slot, spec.config
 
 
-def filter_of(kind: str, profile: StudyProfile) -> FilterConfig | PredictiveConfig:
-    """The filter config of a filtered method in ``profile``."""
-    return getattr(profile, _filter_slot(kind)[0])
+def filter_of(kind: str, profile: StudyProfile):
+    """The filter config of a filtered method in ``profile``.
+
+    A filter the profile has no field for (a researcher's own) runs on its config's
+    defaults.
+    """
+    slot, config = _filter_slot(kind)
+    return getattr(profile, slot) if hasattr(profile, slot) else config()
+
+
+@dataclass(frozen=True)
+class FilteredMethod:
+    """A filtered method of the studies: a method's run, its policy behind a safety filter."""
+
+    name: str
+    """How the studies name it (``--methods``, the results' rows): ``POLICY+FILTER``."""
+    label: str
+    """How tables and figures name it."""
+    policy: str
+    """The method whose run's policy it filters (``airl``, ``cbfirl``, ``qp-loop``)."""
+    filter: str
+    """The safety filter, by its name in :mod:`solvers.filters`."""
+    cost: dict[str, float] = field(default_factory=lambda: {"paper": 20.0, "smoke": 7.0})
+    """Its evaluation's seconds on one core, by training profile (progress and ETAs;
+    default: the predictive filter's)."""
+
+
+def register_filtered_method(method: FilteredMethod) -> None:
+    """Add a filtered method to the studies, in one place.
+
+    The ablation's grid then has it (``--methods``), the tables label it, its nodes put
+    its policy behind its filter, and the progress weighs it. Its filter's config is the
+    study profile's field of the filter's slot, or the config's defaults where the profile
+    has none.
+    """
+    filter_named(method.filter)  # a UsageError unless registered
+    if method.policy not in ("airl", "cbfirl", "qp-loop"):
+        raise ValueError(f"{method.name}: no run of method {method.policy!r} to filter")
+    if method.name not in METHODS:
+        METHODS.append(method.name)
+    LABELS[method.name] = method.label
+    FILTERED[method.name] = method.policy
+    FILTER_OF_METHOD[method.name] = method.filter
+    for profile, seconds in method.cost.items():
+        COST.setdefault(profile, {})[method.name] = seconds
 
 
 def filtered_node(

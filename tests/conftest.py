@@ -1,7 +1,10 @@
 import os
 import shutil
 import subprocess
+import time
+from dataclasses import dataclass
 
+import numpy as np
 import pytest
 import torch
 
@@ -74,3 +77,48 @@ def pdflatex(tmp_path):
         return (tmp_path / "doc.log").read_text()
 
     return compile_tables
+
+
+@dataclass(frozen=True)
+class SlowConfig:
+    """Slower near obstacles: the input scaled down where the barrier is near its edge."""
+
+    margin: float = 0.5
+    """Where h(x) is below this, the input is scaled."""
+    scale: float = 0.25
+    """What the input is scaled by there."""
+
+
+class SlowFilter:
+    """The input times ``scale`` where min h(x) < ``margin``: a toy that is not a CBF."""
+
+    def __init__(self, barrier, config: SlowConfig) -> None:
+        self.barrier, self.config = barrier, config
+
+    @classmethod
+    def from_config(cls, system, barrier, config: SlowConfig):
+        return cls(barrier, config)
+
+    def __call__(self, x, u_ref):
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            h = self.barrier(x).min(dim=1).values
+        near = h < self.config.margin
+        u = torch.where(near[:, None], self.config.scale * u_ref, u_ref)
+        n = len(x)
+        info = {
+            "feasible": np.ones(n, bool), "solved": np.ones(n, bool), "slack": np.zeros(n),
+            "intervention": (u - u_ref).norm(dim=1).numpy(), "lie_s": 0.0, "solve_s": 0.0,
+            "build_s": time.perf_counter() - t0, "near": near.numpy(),
+        }  # fmt: skip
+        return u, info
+
+
+@pytest.fixture
+def slow_filter():
+    """A researcher's own filter, registered as ``slow`` for the test (its spec)."""
+    from solvers import filters
+
+    spec = filters.register_filter("slow", SlowConfig, SlowFilter)
+    yield spec
+    del filters.FILTERS["slow"]
