@@ -126,7 +126,13 @@ def test_cli_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys, exit_
 def test_cli_reports_a_generated_dataset(tmp_path, capsys):
     args = ["--envs", "racecar-8", "--episodes", "3", "--heldout-episodes", "2"]
     assert data.main([*args, "--num-states", "16", "--cache-dir", str(tmp_path)]) == 0
-    assert "racecar-8: 300 transitions, generated" in capsys.readouterr().out
+    out, err = capsys.readouterr()
+    assert "racecar-8: 300 transitions, generated" in out
+    # the expert's rollouts report their progress, a whole line each in a log
+    assert "racecar-8: 100% 100/100" in err and "\r" not in err
+    quiet = [*args, "--num-states", "17", "--cache-dir", str(tmp_path), "--quiet"]
+    assert data.main(quiet) == 0
+    assert capsys.readouterr().err == ""
 
 
 def test_demonstrations_exported_episode_by_episode_round_trip(dataset, tmp_path, capsys):

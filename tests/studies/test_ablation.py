@@ -90,6 +90,11 @@ def test_same_seeds_give_identical_outputs_serial_parallel_and_dask(tiny):
         (["--predictive.alpha", "20"], "--predictive.alpha must be at most 1 / dt = 10, got 20"),
         (["--predictive.horizon", "2000"], "GB of memory; this machine has"),
         (["--predictive.horizon", "0"], "--predictive.horizon must be positive"),
+        (
+            ["--envs", "drone-32", "--predictive.max-constraints", "100000",
+             "--predictive.horizon", "200"],
+            "(32 condition rows per step, 100 states at once) would need about",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(
