@@ -17,8 +17,7 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import asdict, fields
-from pathlib import Path
+from dataclasses import asdict
 
 import torch
 
@@ -29,7 +28,6 @@ from cbfirl.cli import (
     add_config_arguments,
     check_choice,
     config_from_args,
-    given,
     guarded,
     seed_arg,
     writable_cache,
@@ -38,8 +36,7 @@ from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.policies import POLICIES, check_policy, policy_factory
 from cbfirl.rollout import BATCH_SIZE, evaluate_episodes, evaluate_scenarios
-from solvers.filters import FILTERS, filter_named
-from solvers.qp_filter import FilterConfig
+from solvers.filters import FILTERS, add_filter_arguments, filter_config_from_args
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,19 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         default=BATCH_SIZE,
         help=f"episodes simulated at once (default {BATCH_SIZE})",
     )
-    parser.add_argument(
-        "--filter",
-        choices=list(FILTERS),
-        default=None,
-        help="wrap the policy in a safety filter on --barrier: qp (the CBF-QP), predictive "
-        "(the predictive safety filter, N steps ahead), or another of solvers.filters",
-    )
-    parser.add_argument(
-        "--barrier",
-        type=Path,
-        default=None,
-        help="barrier checkpoint for --filter (python -m cbfirl.barrier)",
-    )
+    add_filter_arguments(parser)
     parser.add_argument(
         "--protocol",
         choices=["ours", "paper"],
@@ -88,13 +73,6 @@ def main(argv: list[str] | None = None) -> int:
         "as we do and as the paper's code does (one per contiguous contact with any "
         "obstacle, none inside the goal radius)",
     )
-    for spec in FILTERS.values():
-        old = {f"filter.{f.name}": "--" + f.name.replace("_", "-") for f in fields(FilterConfig)}
-        add_config_arguments(
-            parser, spec.config, prefix=f"{spec.slot}.",
-            deprecated=old if spec.config is FilterConfig else None,
-            title=f"--{spec.slot}.*: the {spec.name} filter (with --filter {spec.name})",
-        )  # fmt: skip
     add_config_arguments(
         parser,
         DataConfig,
@@ -115,16 +93,8 @@ def _run(args) -> int:
     check_policy(args.policy, args.env)
     if args.episodes < 1 or args.batch_size < 1 or args.threads < 1:
         raise UsageError("--episodes, --batch-size and --threads must be positive")
-    for other in FILTERS.values():  # a filter's flags without that filter do nothing: say so
-        set_here = [f.name for f in fields(other.config) if given(args, f"{other.slot}.{f.name}")]
-        if other.name != args.filter and set_here:
-            flag = f"--{other.slot}.{set_here[0].replace('_', '-')}"
-            raise UsageError(f"{flag} needs --filter {other.name}")
-    spec = filter_named(args.filter or "qp")
-    config = config_from_args(args, spec.config, spec.config(), prefix=f"{spec.slot}.")
-    if hasattr(config, "check_for"):  # a filter whose config it can check against the env
-        batch = min(args.batch_size, args.episodes)
-        config.check_for(make_env(args.env).system, batch, prefix=f"{spec.slot}.")
+    system = make_env(args.env).system
+    config = filter_config_from_args(args, system, min(args.batch_size, args.episodes))
     barrier = None
     if args.filter is not None:
         if args.barrier is None:

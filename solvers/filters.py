@@ -21,10 +21,11 @@ flags ``--SLOT.FIELD``; the slot is the name, but for the QP filter's, ``filter`
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from pathlib import Path
 
 from cbfirl.barrier import Barrier
-from cbfirl.cli import UsageError
+from cbfirl.cli import UsageError, add_config_arguments, config_from_args, given
 from cbfirl.systems import FullSystem
 from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
 from solvers.qp_filter import FilterConfig, SafetyFilter
@@ -78,6 +79,52 @@ def filter_of(config: object) -> FilterSpec:
 def make_filter(system: FullSystem, barrier: Barrier, config: object):
     """The filter of ``config`` (its registered type) on ``barrier`` for ``system``."""
     return filter_of(config).filter.from_config(system, barrier, config)
+
+
+def add_filter_arguments(parser) -> None:
+    """``--filter NAME``, ``--barrier PATH`` and every registered filter's ``--SLOT.FIELD``.
+
+    The QP filter's fields also take their old unprefixed flags (``--alpha``), for one
+    release, with a notice.
+    """
+    parser.add_argument(
+        "--filter",
+        choices=list(FILTERS),
+        default=None,
+        help="wrap the policy in a safety filter on --barrier: qp (the CBF-QP), predictive "
+        "(the predictive safety filter, N steps ahead), or another of solvers.filters",
+    )
+    parser.add_argument(
+        "--barrier",
+        type=Path,
+        default=None,
+        help="barrier checkpoint for --filter (python -m cbfirl.barrier)",
+    )
+    old = {f"filter.{f.name}": "--" + f.name.replace("_", "-") for f in fields(FilterConfig)}
+    for spec in FILTERS.values():
+        add_config_arguments(
+            parser, spec.config, prefix=f"{spec.slot}.",
+            deprecated=old if spec.config is FilterConfig else None,
+            title=f"--{spec.slot}.*: the {spec.name} filter (with --filter {spec.name})",
+        )  # fmt: skip
+
+
+def filter_config_from_args(args, system: FullSystem, batch: int):
+    """The config of ``--filter`` (default: the QP filter's) from :func:`add_filter_arguments`.
+
+    A flag of a filter not chosen is a UsageError, not ignored; a config that can check
+    itself against the env (``check_for``) is checked for ``batch`` states at once.
+    """
+    for other in FILTERS.values():
+        set_here = [f.name for f in fields(other.config) if given(args, f"{other.slot}.{f.name}")]
+        if other.name != args.filter and set_here:
+            flag = f"--{other.slot}.{set_here[0].replace('_', '-')}"
+            raise UsageError(f"{flag} needs --filter {other.name}")
+    spec = filter_named(args.filter or "qp")
+    config = config_from_args(args, spec.config, spec.config(), prefix=f"{spec.slot}.")
+    if hasattr(config, "check_for"):
+        config.check_for(system, batch, prefix=f"{spec.slot}.")
+    return config
 
 
 register_filter("qp", FilterConfig, SafetyFilter, slot="filter")

@@ -157,6 +157,15 @@ def _run(args) -> int:
     }
     replays = [n for n in nodes if n.kind in (*methods, "airl", "cbfirl")]
     bar = progress_bar(total=len(replays), desc="diagnose", enabled=not args.quiet, leave=False)
+    _failure_table(nodes, cache, settings, barriers, envs, methods, bar)
+    print()
+    _contact_table(nodes, cache, settings, barriers, envs, bar)
+    bar.close()
+    return 0
+
+
+def _failure_table(nodes, cache, settings, barriers, envs, methods, bar) -> None:
+    """Print how each filtered method's missed episodes end, per env and method."""
     print(
         f"{'env':<11} {'method':<10} {'episodes':>8} "
         + " ".join(f"{k:>13}" for k in KINDS)
@@ -186,7 +195,10 @@ def _run(args) -> int:
                     f"{rates['unsolved_fraction']:.2%} of the filtered states",
                     file=sys.stderr,
                 )
-    print()
+
+
+def _contact_table(nodes, cache, settings, barriers, envs, bar) -> None:
+    """Print, for AIRL's and CBFIRL's contacts, the steps with h(s) < 0 before each began."""
     print(
         f"{'env':<11} {'method':<7} {'contacts':>8} {'h >= 0 just before':>19} "
         f"{'median steps with h < 0 before':>31}"
@@ -202,8 +214,6 @@ def _run(args) -> int:
             safe_before = (leads == 0).float().mean().item() if len(leads) else float("nan")
             median = leads.median().item() if len(leads) else float("nan")
             print(f"{env:<11} {kind:<7} {len(leads):>8} {safe_before:>19.0%} {median:>31.0f}")
-    bar.close()
-    return 0
 
 
 if __name__ == "__main__":

@@ -580,19 +580,7 @@ def markdown(
         "",
     ]
     lines += reductions(eff, design)
-    lines += ["## The decision (validation episodes, our protocol)", ""]
-    rule = (
-        f"A cell that cuts collisions per episode by at least {chosen['reduction']:.0%} against "
-        f"its w=0 control on {chosen['env']} with success within {chosen['success']} of the "
-        "control's and of AIRL's replaces our CBFIRL."
-    )
-    if not chosen["evaluated"]:
-        verdict = f"{chosen['env']} was not in this run: no decision."
-    elif chosen["replaces_our_cbfirl"]:
-        verdict = f"Passing: {', '.join(chosen['passing'])}; best: {chosen['replaces_our_cbfirl']}."
-    else:
-        verdict = "No cell passes: our CBFIRL stays the study's."
-    lines += [rule, verdict, ""]
+    lines += _decision_lines(chosen)
     if settings:
         lines += ["## What the authors' cell sets, against ours", ""]
         lines += ["| setting | ours | the authors' |", "| --- | --- | --- |"]
@@ -623,6 +611,22 @@ def markdown(
             )
         lines.append("")
     return "\n".join(lines)
+
+
+def _decision_lines(chosen: dict) -> list[str]:
+    """The report's decision section: the rule, and what passed it (:func:`decision`)."""
+    rule = (
+        f"A cell that cuts collisions per episode by at least {chosen['reduction']:.0%} against "
+        f"its w=0 control on {chosen['env']} with success within {chosen['success']} of the "
+        "control's and of AIRL's replaces our CBFIRL."
+    )
+    if not chosen["evaluated"]:
+        verdict = f"{chosen['env']} was not in this run: no decision."
+    elif chosen["replaces_our_cbfirl"]:
+        verdict = f"Passing: {', '.join(chosen['passing'])}; best: {chosen['replaces_our_cbfirl']}."
+    else:
+        verdict = "No cell passes: our CBFIRL stays the study's."
+    return ["## The decision (validation episodes, our protocol)", "", rule, verdict, ""]
 
 
 def latex(eff: pd.DataFrame, design: pd.DataFrame) -> str:

@@ -194,13 +194,8 @@ def write_table(rows: list[dict], path: Path, env: str, states: int) -> None:
     write_text_atomic(path, caption + "\n".join(lines) + "\n")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point."""
-    parser = Parser(
-        prog="python -m studies.qp_benchmark",
-        description="Time every configuration (QP backend, Lie derivatives) of the safety "
-        "filter on states from real rollouts and check each against the cvxpy reference.",
-    )
+def _add_state_arguments(parser: Parser) -> None:
+    """The flags of the states the filter is timed on: env, barrier, rollouts."""
     parser.add_argument("--env", default="racecar-16", help="environment (default racecar-16)")
     parser.add_argument(
         "--barrier",
@@ -213,15 +208,6 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=100,
         help="rollout episodes; states = episodes x horizon (default 100)",
-    )
-    parser.add_argument(
-        "--backends", nargs="+", default=None, help="backends to time (default: all installed)"
-    )
-    parser.add_argument(
-        "--max-constraints",
-        type=count_arg,
-        default=FilterConfig.max_constraints,
-        help=f"nearest obstacles with a CBF row (default {FilterConfig.max_constraints})",
     )
     parser.add_argument(
         "--policy",
@@ -242,6 +228,25 @@ def main(argv: list[str] | None = None) -> int:
         help="time only the first STEPS time steps of the rollouts (default: all)",
     )
     parser.add_argument("--seed", type=seed_arg, default=0, help="evaluation seed of the rollouts")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = Parser(
+        prog="python -m studies.qp_benchmark",
+        description="Time every configuration (QP backend, Lie derivatives) of the safety "
+        "filter on states from real rollouts and check each against the cvxpy reference.",
+    )
+    _add_state_arguments(parser)
+    parser.add_argument(
+        "--backends", nargs="+", default=None, help="backends to time (default: all installed)"
+    )
+    parser.add_argument(
+        "--max-constraints",
+        type=count_arg,
+        default=FilterConfig.max_constraints,
+        help=f"nearest obstacles with a CBF row (default {FilterConfig.max_constraints})",
+    )
     parser.add_argument(
         "--out",
         type=Path,
