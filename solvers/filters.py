@@ -1,9 +1,9 @@
 """The safety filters by name: a config type and the filter type built from it.
 
-    from solvers.filters import FILTERS, register_filter, make_filter
-    register_filter("slow", SlowConfig, SlowFilter)   # a researcher's own, in their module
-    flt = make_filter(env.system, barrier, SlowConfig())
-    u, info = flt(x, u_ref)
+    >>> from solvers.filters import register_filter, make_filter
+    >>> register_filter("slow", SlowConfig, SlowFilter)  # a researcher's own, in their module
+    >>> flt = make_filter(env.system, barrier, SlowConfig())
+    >>> u, info = flt(x, u_ref)
 
 A filter type is built by ``from_config(system, barrier, config)`` and called as the QP
 filter is, ``u, info = flt(x, u_ref)``: x [B, nx] and u_ref [B, nu] in (torch or NumPy),

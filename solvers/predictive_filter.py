@@ -102,19 +102,25 @@ class PredictiveConfig:
                 "gradients", f"must be one of {', '.join(GRADIENTS)}, got {self.gradients!r}"
             )
 
+    def check_gain(self, system: FullSystem, *, prefix: str = "") -> None:
+        """Raise a :class:`ConfigError` unless alpha dt <= 1 on ``system``.
 
-    def check_for(self, system: FullSystem, batch: int, *, prefix: str = "") -> None:
-        """Raise a :class:`ConfigError` where this config cannot filter ``batch`` states.
-
-        The error's field is named with ``prefix`` (a command's flag prefix).
-        alpha dt <= 1: past it the condition asks h_{k+1} >= a negative multiple of h_k.
-        Memory: the condition's rows of every start's plan, [C B, N + 1, M, N nu] floats
-        (C = :data:`STARTS`), are held about four times over in a step of the SQP.
+        Past it the condition asks h_{k+1} >= a negative multiple of h_k.
         """
         if self.alpha * system.dt > 1:
             raise ConfigError(
                 f"{prefix}alpha", f"must be at most 1 / dt = {1 / system.dt:g}, got {self.alpha:g}"
             )
+
+    def check_for(self, system: FullSystem, batch: int, *, prefix: str = "") -> None:
+        """Raise a :class:`ConfigError` where this config cannot filter ``batch`` states.
+
+        The error's field is named with ``prefix`` (a command's flag prefix). The gain
+        (:meth:`check_gain`), and memory: the condition's rows of every start's plan,
+        [C B, N + 1, M, N nu] floats (C = :data:`STARTS`), are held about four times over
+        in a step of the SQP.
+        """
+        self.check_gain(system, prefix=prefix)
         n, m = self.horizon, min(self.max_constraints, system.num_obstacles)
         rows = STARTS * batch * (n + 1) * m * n * system.nu
         if (problem := memory_problem(4 * 8 * rows)) is not None:
@@ -140,10 +146,7 @@ class PredictiveFilter:
     """
 
     def __init__(self, system: FullSystem, barrier: Barrier, config: PredictiveConfig) -> None:
-        if config.alpha * system.dt > 1:  # past it, h_{k+1} >= a negative multiple of h_k
-            raise ConfigError(
-                "alpha", f"must be at most 1 / dt = {1 / system.dt:g}, got {config.alpha:g}"
-            )
+        config.check_gain(system)
         self.system, self.barrier, self.config = system, barrier, config
         n, nu, nb = config.horizon, system.nu, system.body_dim
         self.m = min(config.max_constraints, system.num_obstacles)

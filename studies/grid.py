@@ -349,7 +349,7 @@ def stage_node(
     return Node(kind, airl.env, seed, config=cfg, deps=(airl, barrier))
 
 
-def _filter_slot(kind: str) -> tuple[str, type[FilterConfig] | type[PredictiveConfig]]:
+def _filter_slot(kind: str) -> tuple[str, type]:
     """A filtered method's filter: its name and its config's type.
 
     The name is both the :class:`StudyProfile` field and the node config's key that hold it.
@@ -927,6 +927,9 @@ def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
     seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(1, profile.seeds + 1))
     for env in envs:
         check_episodes(env, profile.episodes)
-        batch = min(profile.episodes, BATCH_SIZE)
-        profile.predictive.check_for(make_env(env).system, batch, prefix="predictive.")
+        batch, system = min(profile.episodes, BATCH_SIZE), make_env(env).system
+        for spec in FILTERS.values():  # the profile's filters that can check themselves
+            config = getattr(profile, spec.slot, None)
+            if hasattr(config, "check_for"):
+                config.check_for(system, batch, prefix=f"{spec.slot}.")
     return profile, envs, seeds
