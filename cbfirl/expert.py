@@ -14,7 +14,7 @@ Why shooting rather than a CBF QP or MPC: the drone's position has mixed relativ
 whenever the agent and an obstacle fly at one height, and a nonlinear MPC solved with
 ipopt per state costs milliseconds, hours for the 10^5 states of a demonstration set.
 The shield uses the exact input bounds and the exact obstacle motion on both robots,
-and on 500 episodes per env it meets the calibration targets (see the README).
+and on 500 episodes per env it meets the calibration targets (`docs/results.md`).
 """
 
 from __future__ import annotations

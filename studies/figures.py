@@ -10,7 +10,7 @@
   runs). The episode is the first one in which AIRL collides and AIRL + QP does not,
   so the picture shows the difference the methods make (episode 0 if there is none).
 
-Both are written as PDF (for the paper) and PNG (for the README).
+Both are written as PDF (for the paper) and PNG (for the docs).
 """
 
 from __future__ import annotations

@@ -238,7 +238,7 @@ def terminal_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> 
 
 
 def markdown_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> str:
-    """Our results beside the paper's Table 1, as Markdown (for the README)."""
+    """Our results beside the paper's Table 1, as Markdown (for docs/results.md)."""
     lines = [
         "| env | method | success (ours) | success (paper) | collisions / episode (ours) "
         "| collisions / episode (paper) | change vs AIRL (ours) | (paper) |",

@@ -1,4 +1,4 @@
-"""Every command of the README's code blocks is one its module accepts as written."""
+"""Every command of the README's and docs' code blocks is one its module accepts as written."""
 
 import importlib
 import re
@@ -7,12 +7,15 @@ from pathlib import Path
 
 import pytest
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+"""What a user reads: every command in them must run as written."""
 
 
 def _commands() -> list[str]:
-    """The ``python -m`` lines of the README's code blocks, continuation lines joined."""
-    blocks = re.findall(r"```[a-z]*\n(.*?)```", README.read_text(), flags=re.S)
+    """The ``python -m`` lines of the documents' code blocks, continuation lines joined."""
+    text = "\n".join(path.read_text() for path in DOCUMENTS)
+    blocks = re.findall(r"```[a-z]*\n(.*?)```", text, flags=re.S)
     text = "\n".join(blocks).replace("\\\n", " ")
     lines = text.splitlines()
     return [line.split("#")[0].strip() for line in lines if line.startswith("python -m")]
