@@ -31,20 +31,11 @@ import torch
 from cbfirl.cli import Parser
 from cbfirl.envs import ENV_NAMES
 from studies import figures, report
-from studies.grid import (
-    METHODS,
-    PROFILES,
-    add_run_arguments,
-    add_study_arguments,
-    build_grid,
-    choose,
-    interruptible,
-    run_study,
-    run_target,
-    study_cache,
-    study_from_args,
-    with_prerequisites,
-)
+from studies.command import add_run_arguments, choose, run_target
+from studies.grid import add_study_arguments, build_grid, study_from_args
+from studies.methods import METHODS, with_prerequisites
+from studies.profiles import PROFILES
+from studies.runner import interruptible, run_study, study_cache
 
 
 def reachable(profile: str) -> list:
@@ -80,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     profile, envs, seeds = study_from_args(args)
-    methods = with_prerequisites(choose(args.methods, METHODS, "method"))
+    methods = with_prerequisites(choose(args.methods, tuple(METHODS), "method"))
     out, client = run_target(args, profile)
     # the figures evaluate networks here: with several threads float32 products vary in
     # their last bits from run to run, and the figures' bytes with them

@@ -29,7 +29,8 @@ from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import default_cache_dir
 from studies import ablation, fidelity, frontier
-from studies.grid import choose, study_cache
+from studies.command import choose
+from studies.runner import study_cache
 
 STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
 """The studies whose nodes prune keeps: each module has ``PROFILES`` (by name) and
@@ -63,8 +64,8 @@ def reached_paths(profiles: tuple[str, ...] = PROFILE_NAMES) -> set[Path]:
                 continue
             for node in study.reachable(profile):
                 reached.add(node.folder(cache))
-                if node.kind == "data":
-                    reached.add(node.artefact(cache))
+                if (artefact := node.artefact(cache)) is not None:  # a dataset is elsewhere
+                    reached.add(artefact)
     return {p.resolve() for p in reached}
 
 

@@ -2,7 +2,7 @@
 
 **How a filtered method misses goals that its policy alone reaches** (AIRL + QP against
 AIRL, CBFIRL + QP against CBFIRL, AIRL + QP-loop against its policy alone: every method of
-:data:`studies.grid.FILTERED`). Every such episode is replayed and its end
+:func:`studies.methods.filtered_methods`). Every such episode is replayed and its end
 classified:
 
 - ``deadlock``: the agent is at rest and the filter is holding it there (|u - u_ref| is
@@ -38,17 +38,11 @@ from cbfirl.cli import Parser, UsageError, guarded, progress_bar
 from cbfirl.envs import make_env, squared_distances
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import initial_states, rollout
-from studies.grid import (
-    FILTERED,
-    LABELS,
-    add_study_arguments,
-    build_grid,
-    choose,
-    filter_of,
-    load_result,
-    study_cache,
-    study_from_args,
-)
+from studies.command import choose
+from studies.grid import add_study_arguments, build_grid, study_from_args
+from studies.methods import METHODS, filtered_methods
+from studies.nodes import BarrierSpec
+from studies.runner import load_result, study_cache
 
 AT_REST = 0.02
 """Speed below which the agent counts as at rest (map units per second)."""
@@ -70,15 +64,14 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
     Only the episodes that the run it filters reaches count (AIRL's for AIRL + QP,
     CBFIRL's for CBFIRL + QP).
     """
-    run = next(d for d in node.deps if d.kind == FILTERED[node.kind])
+    run = next(d for d in node.deps if d.kind == node.spec.policy)
     reached = torch.tensor(load_result(run, cache)["per_episode"]["success"], dtype=bool)
     missed = ~torch.tensor(load_result(node, cache)["per_episode"]["success"], dtype=bool)
     episodes = (reached & missed).nonzero().flatten()
     counts = dict.fromkeys(KINDS, 0)
     if not len(episodes):
         return counts
-    config = filter_of(node.kind, settings)
-    make = policy_factory(str(run.folder(cache)), barrier=barrier, filter_config=config)
+    make = policy_factory(str(run.folder(cache)), barrier=barrier, filter_config=node.spec.config)
     x0 = initial_states(node.env, settings.episodes, settings.eval_seed)[episodes]
     env = make_env(node.env, num_envs=len(episodes))
     policy = make(env)
@@ -131,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--methods",
         default=None,
-        help=f"comma-separated filtered methods to diagnose, of {','.join(FILTERED)} (default all)",
+        help="comma-separated filtered methods to diagnose, of "
+        f"{','.join(filtered_methods())} (default all)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
     args = parser.parse_args(argv)
@@ -140,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     settings, envs, seeds = study_from_args(args)
-    methods = choose(args.methods, tuple(FILTERED), "method")
+    methods = choose(args.methods, filtered_methods(), "method")
     cache = study_cache()
     nodes = build_grid(settings, envs, ["airl", "cbfirl", *methods], seeds)
     missing = [n.name for n in nodes if n.seed and load_result(n, cache) is None]
@@ -153,7 +147,7 @@ def _run(args) -> int:
     barriers = {
         n.env: load_barrier(n.folder(cache) / "barrier.pt", env=n.env)[0]
         for n in nodes
-        if n.kind == "barrier"
+        if isinstance(n.spec, BarrierSpec)
     }
     replays = [n for n in nodes if n.kind in (*methods, "airl", "cbfirl")]
     bar = progress_bar(total=len(replays), desc="diagnose", enabled=not args.quiet, leave=False)
@@ -186,12 +180,12 @@ def _failure_table(nodes, cache, settings, barriers, envs, methods, bar) -> None
                 for k in ("infeasible_fraction", "unsolved_fraction")
             }
             print(
-                f"{env:<11} {LABELS[kind]:<10} {n:>8} {cells} "
+                f"{env:<11} {METHODS[kind].label:<10} {n:>8} {cells} "
                 f"{rates['infeasible_fraction']:>10.2%} {rates['unsolved_fraction']:>9.2%}"
             )
             if rates["unsolved_fraction"] > 0:
                 print(
-                    f"warning: {env} {LABELS[kind]}: the QP backend failed on "
+                    f"warning: {env} {METHODS[kind].label}: the QP backend failed on "
                     f"{rates['unsolved_fraction']:.2%} of the filtered states",
                     file=sys.stderr,
                 )

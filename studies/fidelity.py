@@ -59,20 +59,19 @@ import pandas as pd
 from cbfirl.cbf_loss import AUTHORS_LOSS
 from cbfirl.data import REFERENCE_RADIUS
 from cbfirl.envs import get_setting
-from cbfirl.io import key_content, write_text_atomic
-from studies.grid import (
-    TRAIN_PROFILES,
-    StudyProfile,
+from cbfirl.io import write_text_atomic
+from cbfirl.train import PROFILES as TRAIN_PROFILES
+from studies.command import every_node, own_study_main, run_own_study
+from studies.nodes import (
+    BarrierSpec,
     airl_node,
     barrier_node,
     data_node,
     evaluation_node,
-    every_node,
-    own_study_main,
     run_evaluation,
-    run_own_study,
     stage_node,
 )
+from studies.profiles import StudyProfile
 from studies.report import provenance
 
 FACTORS = ("loss", "generator", "cloning", "barrier")
@@ -240,9 +239,11 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
 
         def stage(cell, seed, airl, barriers=barriers, theirs=theirs):
             which = (cell[3], levels(cell)[5] if cell[3] else 0)
-            extra = {"barrier": key_content(theirs[which[1]])} if cell[3] else {}
+            own = theirs[which[1]] if cell[3] else None  # a barrier other than the profile's
             cbfirl = cell_stage(train.cbfirl, cell, train.airl.minibatch)
-            return stage_node(evaluation, cbfirl, airl, barriers[which], seed=seed, extra=extra)
+            return stage_node(
+                evaluation, cbfirl, airl, barriers[which], seed=seed, barrier_config=own
+            )
 
         airls = {seed: airl_node(evaluation, train.airl, data, seed) for seed in seeds}
         runs = []
@@ -543,12 +544,12 @@ def barrier_table(nodes, results) -> list[str]:
         "| --- | --- | --- | --- | --- |",
     ]
     for node in nodes:
-        if node.kind != "barrier":
+        if not isinstance(node.spec, BarrierSpec):
             continue
-        config, result = node.config["barrier"], results[node]
+        config, result = node.spec.barrier, results[node]
         name = "ours"
-        if config.get("loss") == "authors":
-            name = f"the authors' at R_obs {config.get('observation_radius', 1.0):.3g}"
+        if config.loss == "authors":
+            name = f"the authors' at R_obs {config.observation_radius:.3g}"
         theirs = result.get("heldout_contact", {}).get("r2_dangerous")
         lines.append(
             f"| {node.env} | {name} | {result['heldout']['r1_safe']:.3f} | "

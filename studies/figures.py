@@ -9,6 +9,9 @@
   evaluation episode with the agent paths of AIRL, CBFIRL and AIRL + QP (seed 1's
   runs). The episode is the first one in which AIRL collides and AIRL + QP does not,
   so the picture shows the difference the methods make (episode 0 if there is none).
+  Each contact is marked where it began, with the obstacle it touched at that moment;
+  a ring marks where a method reached its goal; the legend, below the map, gives each
+  method's contacts and outcome.
 
 Both are written as PDF (for the paper) and PNG (for the docs).
 """
@@ -25,11 +28,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from cbfirl.barrier import load_barrier  # noqa: E402
-from cbfirl.envs import make_env  # noqa: E402
+from cbfirl.envs import make_env, squared_distances  # noqa: E402
 from cbfirl.io import write_atomic  # noqa: E402
 from cbfirl.policies import policy_factory  # noqa: E402
 from cbfirl.rollout import initial_states, rollout  # noqa: E402
-from studies.grid import LABELS  # noqa: E402
+from studies.methods import METHODS  # noqa: E402
+from studies.nodes import BarrierSpec, FilteredSpec  # noqa: E402
 
 COLOURS = {"airl": "tab:red", "cbfirl": "tab:blue", "airl+qp": "tab:green"}
 HEATMAP_STEP = 20
@@ -115,20 +119,32 @@ def environment_panel(
         paths[method] = rollout(env, make(env), x0, record=True)
     first = next(iter(paths.values()))
     all_pos = system.positions(first.states[:, 0]).numpy()  # [T + 1, N + 1, dim]
-    for k in range(1, all_pos.shape[1]):
-        ax.plot(all_pos[:, k, 0], all_pos[:, k, 1], color="0.6", lw=0.7)
-        ax.add_patch(
-            plt.Circle(all_pos[0, k, :2], setting.collision_radius, color="0.6", alpha=0.5)
-        )
+    radius = setting.collision_radius
+    for k in range(1, all_pos.shape[1]):  # the obstacles: path, start disc, end point
+        ax.plot(all_pos[:, k, 0], all_pos[:, k, 1], color="0.6", lw=0.7, zorder=1)
+        ax.add_patch(plt.Circle(all_pos[0, k, :2], radius, color="0.6", alpha=0.5, zorder=1))
+        ax.plot(*all_pos[-1, k, :2], ".", color="0.45", ms=3, zorder=1)
     for method, r in paths.items():
-        p = system.positions(r.states[:, 0])[:, 0].numpy()
-        label = f"{LABELS[method]} ({int(r.contacts[0])} collisions)"
-        ax.plot(p[:, 0], p[:, 1], color=COLOURS[method], lw=1.5, label=label)
+        colour = COLOURS[method]
+        pos = system.positions(r.states[:, 0]).numpy()
+        ax.plot(pos[:, 0, 0], pos[:, 0, 1], color=colour, lw=1.5, zorder=3,
+                label=_outcome(METHODS[method].label, r))  # fmt: skip
+        for t, k in contact_starts(system, r.states[:, 0], radius):
+            # the agent where the contact began, and the obstacle it touched, then
+            ax.plot(*pos[t, 0, :2], "x", color=colour, ms=7, mew=2, zorder=4)
+            ax.add_patch(plt.Circle(pos[t, k, :2], radius, fill=False, ec=colour, lw=1.2,
+                                    ls="--", zorder=4))  # fmt: skip
+        if r.success[0]:
+            t = int(r.steps_to_goal[0])
+            ax.plot(*pos[t, 0, :2], "o", mfc="none", mec=colour, ms=9, mew=1.5, zorder=4)
     z = system.bodies(x0[0])[0]
     goal = z[system.robot.n : system.robot.n + 2].numpy()
     start = z[system.robot.pos].numpy()
-    ax.plot(*start[:2], "ko", ms=6, label="start")
-    ax.plot(*goal[:2], "k*", ms=12, label="goal")
+    ax.plot(*start[:2], "ko", ms=6, label="start", zorder=5)
+    ax.plot(*goal[:2], "k*", ms=12, label="goal", zorder=5)
+    ax.plot([], [], "x", color="0.2", ms=7, mew=2, label="contact (dashed: the obstacle then)")
+    ax.plot([], [], "o", mfc="none", mec="0.2", ms=9, label="goal reached")
+    ax.plot([], [], color="0.6", label="obstacles (disc: start, dot: end)")
     side = setting.map_size
     ax.set_xlim(-0.05 * side, 1.05 * side)
     ax.set_ylim(-0.05 * side, 1.05 * side)
@@ -136,19 +152,42 @@ def environment_panel(
     ax.set_title(f"{env_name}, evaluation episode {episode}")
     ax.set_xlabel("x")
     ax.set_ylabel("y")
-    ax.legend(fontsize=6, loc="upper right")
+    # below the map, so that it covers none of it
+    ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
+
+
+def contact_starts(system, states: torch.Tensor, radius: float) -> list[tuple[int, int]]:
+    """``(step, obstacle)`` of every contact event of one episode's states [T + 1, nx].
+
+    An event begins where an obstacle comes within ``radius`` of the agent, as the env
+    counts contacts; obstacles are numbered as in :meth:`positions` (1..N).
+    """
+    contact = squared_distances(system, states) < radius**2  # [T + 1, N]
+    began = contact.clone()
+    began[1:] &= ~contact[:-1]
+    began[0] = False  # episodes start clear of every obstacle
+    return [(int(t), int(k) + 1) for t, k in began.nonzero()]
+
+
+def _outcome(label: str, r) -> str:
+    """``AIRL: 2 contacts, goal reached``: a method's line in the legend."""
+    n = int(r.contacts[0])
+    reached = "goal reached" if r.success[0] else "goal missed"
+    return f"{label}: {n} contact{'' if n == 1 else 's'}, {reached}"
 
 
 def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> None:
     """Both figures for every env of the study whose runs are all present."""
     envs = list(dict.fromkeys(n.env for n in nodes))
-    barriers = {n.env: n.folder(cache) / "barrier.pt" for n in nodes if n.kind == "barrier"}
+    barriers = {n.env: n.artefact(cache) for n in nodes if isinstance(n.spec, BarrierSpec)}
     first_seed = min(n.seed for n in nodes if n.seed)
     shown = [n for n in nodes if n.seed == first_seed and n.kind in COLOURS]
-    # AIRL+QP runs no policy of its own: it filters the AIRL run it depends on
+    # a filtered method runs no policy of its own: it filters the run it depends on
     runs = {
         env: {
-            n.kind: n.dep_folders(cache)["airl"] if n.kind == "airl+qp" else n.folder(cache)
+            n.kind: n.dep_folders(cache)[n.spec.policy]
+            if isinstance(n.spec, FilteredSpec)
+            else n.folder(cache)
             for n in shown
             if n.env == env
         }
@@ -168,7 +207,7 @@ def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> Non
     save_figure(fig, folder, "barrier_heatmap")
 
     fig, axes = plt.subplots(
-        1, len(envs), figsize=(4 * len(envs), 4), squeeze=False, layout="constrained"
+        1, len(envs), figsize=(4 * len(envs), 4.9), squeeze=False, layout="constrained"
     )
     for ax, env in zip(axes[0], envs, strict=True):
         contacts = {n.kind: results[n]["per_episode"]["contacts"] for n in shown if n.env == env}

@@ -50,25 +50,20 @@ import pandas as pd  # noqa: E402
 from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
 from cbfirl.envs import ENV_NAMES  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
+from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
+from studies.command import every_node, own_study_main, run_own_study  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
-from studies.grid import (  # noqa: E402
-    FILTERED,
-    SMOKE_PREDICTIVE,
-    TRAIN_PROFILES,
-    StudyProfile,
+from studies.methods import METHODS, FilteredMethod  # noqa: E402
+from studies.nodes import (  # noqa: E402
     airl_node,
     barrier_node,
     data_node,
     evaluation_node,
-    every_node,
-    filter_of,
-    filtered_node,
     loop_node,
-    own_study_main,
     run_evaluation,
-    run_own_study,
     stage_node,
 )
+from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
 from studies.report import ENV_LABELS, bootstrap_interval, provenance  # noqa: E402
 
 
@@ -108,7 +103,7 @@ def register_curve(curve: Curve) -> None:
     """Add a curve to the frontier: a method's knob swept.
 
     The method is one of the ablation's, or one registered with
-    :func:`studies.grid.register_filtered_method`.
+    :func:`studies.methods.register_method`.
     """
     if curve.name in {c.name for c in CURVES}:
         raise ValueError(f"the frontier already has a curve {curve.name!r}")
@@ -161,17 +156,18 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
                             (curve.name, value, stage_node(evaluation, stage, airl, barrier))
                         )
                         continue
-                    flt = replace(filter_of(curve.method, profile), **{curve.knob: value})
+                    method = METHODS[curve.method]
+                    flt = replace(method.config(profile), **{curve.knob: value})
                     policy = {
                         "airl": airl,
                         "cbfirl": stage_node(evaluation, train.cbfirl, airl, barrier),
                         # trained with the filter it is evaluated behind
                         "qp-loop": loop_node(train, evaluation, flt, airl, barrier),
-                    }[FILTERED[curve.method]]
+                    }[method.policy]
                     nodes.append(policy)
                     for eval_seed in (VALIDATION, REPORTED):
-                        cfg = {**evaluation, "eval_seed": eval_seed}
-                        node = filtered_node(curve.method, cfg, flt, policy, barrier)
+                        on = replace(evaluation, eval_seed=eval_seed)
+                        node = method.node_for(flt, on, policy, barrier)
                         nodes.append(node)
                         rows.append((env, curve.name, value, seed, eval_seed, node))
             for curve, value, run in runs:
@@ -374,17 +370,20 @@ def figure(pts: pd.DataFrame, folder: Path) -> None:
     envs = list(dict.fromkeys(rep.env))
     fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 7.0), squeeze=False)
     colours = dict(zip([c.name for c in CURVES], plt.get_cmap("tab10").colors, strict=False))
-    filtered = [c for c in CURVES if c.method in FILTERED]
+    filtered = [c for c in CURVES if isinstance(METHODS[c.method], FilteredMethod)]
+    knob_labels = {}  # per axes, placed once the layout is final
     for column, env in enumerate(envs):
         p = rep[rep.env == env]
         airl = p[p.curve == AIRL].iloc[0]
         for ax, curves in ((axes[0][column], CURVES), (axes[1][column], filtered)):
-            ax.axvline(airl.success_rate - TOLERANCE, color="0.6", ls="--", lw=0.8)
+            bar = f"AIRL's success - {TOLERANCE:g} (the least an operating point keeps)"
+            ax.axvline(airl.success_rate - TOLERANCE, color="0.6", ls="--", lw=0.8, label=bar)
+            knob_labels[ax] = []
             for curve in curves:
                 c = p[p.curve == curve.name]
                 if len(c):
-                    _curve(ax, c.set_index("value").loc[list(curve.values)].reset_index(),
-                           colours[curve.name], curve.label)  # fmt: skip
+                    points = c.set_index("value").loc[list(curve.values)].reset_index()
+                    knob_labels[ax] += _curve(ax, points, colours[curve.name], curve.label)
             ax.plot(airl.success_rate, airl.collisions_per_episode, "k*", ms=9, label="AIRL")
             ax.set_xlabel("success rate")
             ax.grid(alpha=0.3)
@@ -397,14 +396,17 @@ def figure(pts: pd.DataFrame, folder: Path) -> None:
             axes[1][column].set_title("the filters", fontsize=9)
     for row in axes:
         row[0].set_ylabel("collisions per episode")
-    handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=4, frameon=False)
-    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    handles, names = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, names, fontsize=7, loc="lower center", ncol=4, frameon=False)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.canvas.draw()  # the final layout, in whose display units the labels are kept apart
+    for ax, labels in knob_labels.items():
+        _place_labels(ax, labels)
     save_figure(fig, folder, "frontier")
 
 
-def _curve(ax, c: pd.DataFrame, colour, label: str) -> None:
-    """One curve: its points with both intervals, each labelled with its knob's value."""
+def _curve(ax, c: pd.DataFrame, colour, label: str) -> list[tuple[float, float, str]]:
+    """One curve: its points with both intervals; returns its knob values' labels."""
     ax.errorbar(
         c.success_rate, c.collisions_per_episode,
         xerr=[c.success_rate - c.success_lo, c.success_hi - c.success_rate],
@@ -412,9 +414,34 @@ def _curve(ax, c: pd.DataFrame, colour, label: str) -> None:
               c.collisions_hi - c.collisions_per_episode],
         marker="o", ms=3.5, lw=1.2, elinewidth=0.6, capsize=1.5, color=colour, label=label,
     )  # fmt: skip
-    for r in c.itertuples():
-        ax.annotate(f"{r.value:g}", (r.success_rate, r.collisions_per_episode),
-                    fontsize=5.5, xytext=(2, 2), textcoords="offset points")  # fmt: skip
+    return [(r.success_rate, r.collisions_per_episode, f"{r.value:g}") for r in c.itertuples()]
+
+
+LABEL_OFFSETS = [(3, 3), (3, -9), (-14, 3), (-14, -9), (3, 10), (-14, 10), (8, -2), (-20, -2)]
+"""Where a knob value's label may go, in points from its point, in order of preference."""
+LABEL_GAP = 9.0
+"""The least distance, in points, between two labels' anchors: about a label's height."""
+
+
+def _place_labels(ax, labels: list[tuple[float, float, str]]) -> None:
+    """Write each knob value beside its point, at the first offset clear of the others.
+
+    Greedy, in the order given: a label takes the first of :data:`LABEL_OFFSETS` whose
+    anchor is at least :data:`LABEL_GAP` from every label placed before it (else the first
+    offset). Points in display units, so that the rule holds at any axis scale.
+    """
+    scale = ax.figure.dpi / 72  # points to pixels
+    placed: list[np.ndarray] = []
+    for x, y, text in labels:
+        base = ax.transData.transform((x, y))
+        chosen = LABEL_OFFSETS[0]
+        for dx, dy in LABEL_OFFSETS:
+            anchor = base + scale * np.array([dx, dy])
+            if all(np.hypot(*(anchor - q)) >= LABEL_GAP * scale for q in placed):
+                chosen = (dx, dy)
+                break
+        placed.append(base + scale * np.array(chosen))
+        ax.annotate(text, (x, y), fontsize=5.5, xytext=chosen, textcoords="offset points")
 
 
 def reachable(profile: str) -> list:

@@ -33,7 +33,9 @@ from cbfirl.io import versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
-from studies.grid import FILTER_OF_METHOD, FILTERED, LABELS, ROOT, filter_of
+from studies.methods import METHODS
+from studies.nodes import FilteredSpec
+from studies.profiles import ROOT
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
@@ -74,10 +76,10 @@ def runs_frame(nodes, results) -> pd.DataFrame:
             **{k: results[n].get(k) for k in COLUMNS[3:]},
         }
         for n in nodes
-        if n.kind in LABELS
+        if n.kind in METHODS
     ]
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
-    order = {m: i for i, m in enumerate(LABELS)}
+    order = {m: i for i, m in enumerate(METHODS)}
     envs = {e: i for i, e in enumerate(ENV_LABELS)}
     return frame.sort_values(
         ["env", "method", "seed"], key=lambda c: c.map(order | envs) if c.name != "seed" else c
@@ -120,13 +122,13 @@ def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: st
         rf" & \multicolumn{{{k}}}{{c}}{{Collisions per episode (std)}}"
     )
     rules = rf"\cmidrule(lr){{2-{k + 1}}} \cmidrule(lr){{{k + 3}-{2 * k + 2}}}"
-    names = " & ".join(LABELS[m] for m in methods)
+    names = " & ".join(METHODS[m].label for m in methods)
     sub = f"Environment & {names} & & {names}"
     if others:
         head += rf" & & \multicolumn{{{len(others)}}}{{c}}{{Improvement}}"
         first = 2 * k + 4
         rules += rf" \cmidrule(lr){{{first}-{first + len(others) - 1}}}"
-        sub += " & & " + " & ".join(LABELS[m] for m in others)
+        sub += " & & " + " & ".join(METHODS[m].label for m in others)
     lines = [
         r"\begin{table}[t]",
         r"\centering",
@@ -194,7 +196,7 @@ def ci_table(
     for i, env in enumerate(envs):
         for j, m in enumerate(methods):
             runs = [results[n]["per_episode"] for n in nodes if n.env == env and n.kind == m]
-            cells = [ENV_LABELS[env] if j == 0 else "", LABELS[m]]
+            cells = [ENV_LABELS[env] if j == 0 else "", METHODS[m].label]
             for f in fields:
                 values = np.array([r[f] for r in runs], dtype=float)
                 lo, hi = bootstrap_interval(values, resamples)
@@ -222,7 +224,7 @@ def terminal_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> 
             rows.append(
                 {
                     "env": env,
-                    "method": LABELS[m],
+                    "method": METHODS[m].label,
                     "seeds": int(r["seeds"]),
                     "success": _plain(r["success_rate"], r["success_rate_std"]),
                     "collision rate": _plain(r["collision_rate"], r["collision_rate_std"]),
@@ -254,8 +256,9 @@ def markdown_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> 
             paper_change = (
                 f"{change(paper['airl'][2], p[2]):+.1f}%" if p is not None and m != "airl" else ""
             )
+            label = METHODS[m].label
             lines.append(
-                f"| {env} | {LABELS[m]} | {_fmt(r['success_rate'], r['success_rate_std'])} | "
+                f"| {env} | {label} | {_fmt(r['success_rate'], r['success_rate_std'])} | "
                 f"{_fmt(p[0], p[1]) if p else 'n/a'} | "
                 f"{_fmt(r['collisions_per_episode'], r['collisions_per_episode_std'])} | "
                 f"{_fmt(p[2], p[3]) if p else 'n/a'} | "
@@ -321,9 +324,9 @@ def reproduce(nodes, cache: Path, settings) -> str:
     """
     first = min(n.seed for n in nodes if n.seed)
 
-    def flags(kind: str) -> str:
-        config = filter_of(kind, settings)
-        prefix = f"{FILTERS[FILTER_OF_METHOD[kind]].slot}."
+    def flags(spec: FilteredSpec) -> str:
+        config = spec.config
+        prefix = f"{FILTERS[spec.filter].slot}."
         return "".join(
             f" --{prefix}{name.replace('_', '-')} {value}"
             for name, value in asdict(config).items()
@@ -335,21 +338,22 @@ def reproduce(nodes, cache: Path, settings) -> str:
         "reproduced from the study's cache by:",
         "",
     ]
-    order = {kind: i for i, kind in enumerate(LABELS)}
+    order = {kind: i for i, kind in enumerate(METHODS)}
     envs = list(dict.fromkeys(n.env for n in nodes))
-    shown = [n for n in nodes if n.seed == first and n.kind in LABELS]
+    shown = [n for n in nodes if n.seed == first and n.kind in METHODS]
     for n in sorted(shown, key=lambda n: (envs.index(n.env), order[n.kind])):
         common = f"--env {n.env} --episodes {settings.episodes} --seed {settings.eval_seed}"
-        if n.kind in FILTERED:
+        if isinstance(n.spec, FilteredSpec):
             deps = n.dep_folders(cache)
             policy = (
-                f"--policy {deps[FILTERED[n.kind]]} "
-                f"--filter {FILTER_OF_METHOD[n.kind]} "
-                f"--barrier {deps['barrier'] / 'barrier.pt'}{flags(n.kind)}"
+                f"--policy {deps[n.spec.policy]} "
+                f"--filter {n.spec.filter} "
+                f"--barrier {deps['barrier'] / 'barrier.pt'}{flags(n.spec)}"
             )
         else:
             policy = f"--policy {n.folder(cache)}"
-        lines.append(f"- {n.env}, {LABELS[n.kind]}: `python -m cbfirl.evaluate {common} {policy}`")
+        label = METHODS[n.kind].label
+        lines.append(f"- {n.env}, {label}: `python -m cbfirl.evaluate {common} {policy}`")
     return "\n".join(lines) + "\n"
 
 

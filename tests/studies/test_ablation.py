@@ -2,8 +2,9 @@ import json
 
 import pytest
 
-from studies import ablation, grid
-from studies.grid import StudyProfile
+from studies import ablation, runner
+from studies.methods import METHODS
+from studies.profiles import PROFILES, StudyProfile
 
 TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
 OUTPUTS = ("results/ablation.csv", "paper/tables/ablation.tex", "paper/tables/ablation_ci.tex")
@@ -11,7 +12,7 @@ OUTPUTS = ("results/ablation.csv", "paper/tables/ablation.tex", "paper/tables/ab
 
 @pytest.fixture()
 def tiny(monkeypatch, tmp_path):
-    monkeypatch.setitem(grid.PROFILES, "tiny", TINY)
+    monkeypatch.setitem(PROFILES, "tiny", TINY)
 
     def study(name, *extra):
         monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / f"cache-{name}"))
@@ -33,7 +34,7 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
         assert (out / "paper/figures" / f"{name}.png").exists()
     rows = (out / "results/ablation.csv").read_text().splitlines()
     assert rows[0].startswith("env,method,seed,success_rate")
-    methods = list(grid.METHODS)
+    methods = list(METHODS)
     assert [r.split(",")[1] for r in rows[1:]] == methods
     # Table 1 is the paper's (and the filter's); the w = 0 control is in the others
     assert "w=0" not in (out / "paper/tables/ablation.tex").read_text()
@@ -41,14 +42,14 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
     meta = json.loads((out / "results/ablation.json").read_text())
     assert meta["profile"] == "tiny" and len(meta["git_commit"]) in (40, 7)
     assert {"torch", "casadi", "qpsolvers"} <= set(meta["versions"])
-    assert meta["runs_executed_now"] == 2 + len(grid.METHODS)  # data, barrier, the methods
+    assert meta["runs_executed_now"] == 2 + len(METHODS)  # data, barrier, the methods
     assert "AIRL+QP" in capsys.readouterr().out  # the terminal table
 
     # a finished study only re-renders: nothing may run again
     def must_not_run(node, cache, inputs):
         raise AssertionError(f"{node.name} ran again")
 
-    monkeypatch.setattr(grid, "execute", must_not_run)
+    monkeypatch.setattr(runner, "execute", must_not_run)
     again = tiny("a", "--jobs", "1", "--no-figures")
     for name in OUTPUTS:
         assert (again / name).read_bytes() == (out / name).read_bytes()

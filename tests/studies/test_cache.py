@@ -4,8 +4,9 @@ import re
 import pytest
 
 from studies import cache as cache_cli
-from studies import grid
-from studies.grid import StudyProfile, build_grid, run_grid
+from studies.grid import build_grid
+from studies.profiles import PROFILES, StudyProfile
+from studies.runner import run_grid, study_cache
 
 TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
 
@@ -14,9 +15,9 @@ TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
 def study(tmp_path, monkeypatch):
     """A finished tiny study (the smoke profile's nodes) in an empty cache."""
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
-    monkeypatch.setitem(grid.PROFILES, "smoke", TINY)
+    monkeypatch.setitem(PROFILES, "smoke", TINY)
     nodes = build_grid(TINY, ["racecar-8"], ["airl", "airl+qp"], [1])
-    run_grid(nodes, grid.study_cache(), None, progress=False)
+    run_grid(nodes, study_cache(), None, progress=False)
     return tmp_path, nodes
 
 
@@ -32,7 +33,7 @@ def test_prune_removes_only_what_no_current_config_reaches(study, capsys, monkey
     listed = {e.paths[0]: e for e in cache_cli.entries()}
     assert not listed[stale].reached and not listed[orphan].reached
     for n in nodes:
-        path = n.folder(grid.study_cache())
+        path = n.folder(study_cache())
         assert listed[path].reached, n.name
         assert f"{n.kind} racecar-8" in listed[path].description  # from its node.json
     assert cache_cli.main(["prune", "--dry-run"]) == 0
@@ -44,12 +45,12 @@ def test_prune_removes_only_what_no_current_config_reaches(study, capsys, monkey
     assert cache_cli.main(["prune", "--delete"]) == 0
     assert not stale.exists() and not orphan.exists()
     for n in nodes:  # nothing a current config reaches is touched: the study only re-renders
-        assert (n.folder(grid.study_cache()) / "result.json").exists()
-    results, ran = run_grid(nodes, grid.study_cache(), None, progress=False)
+        assert (n.folder(study_cache()) / "result.json").exists()
+    results, ran = run_grid(nodes, study_cache(), None, progress=False)
     assert ran == [] and set(results) == set(nodes)
     assert cache_cli.main(["list"]) == 0
     assert "0 unreached" in capsys.readouterr().out.splitlines()[-1]
-    assert json.loads((nodes[-1].folder(grid.study_cache()) / "node.json").read_text())["seed"] == 1
+    assert json.loads((nodes[-1].folder(study_cache()) / "node.json").read_text())["seed"] == 1
 
 
 def _fake_nodes(nodes, cache):
@@ -64,7 +65,7 @@ def test_prune_keeps_every_studys_nodes_on_every_profile(tmp_path, monkeypatch, 
     from studies import ablation, fidelity, frontier
 
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
-    cache = grid.study_cache()
+    cache = study_cache()
     smoke = [*ablation.reachable("smoke"), *fidelity.reachable("smoke")]
     smoke += frontier.reachable("smoke")
     paper = fidelity.reachable("paper")
@@ -100,7 +101,7 @@ def test_bad_input_is_one_line_exit_2(args, message, tmp_path, monkeypatch, caps
 def test_prune_on_a_cache_it_cannot_write_is_one_line(tmp_path, monkeypatch, capsys):
     # root writes into read-only folders, so the refusal of a read-only filesystem is mocked
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
-    stale = grid.study_cache() / "racecar-8" / "airl-s1-0123456789"
+    stale = study_cache() / "racecar-8" / "airl-s1-0123456789"
     stale.mkdir(parents=True)
 
     def refuse(path, *args, **kwargs):

@@ -3,8 +3,9 @@ import json
 import pytest
 
 from cbfirl.barrier import load_barrier
-from studies import ablation, diagnose, grid
-from studies.grid import StudyProfile, build_grid
+from studies import ablation, diagnose
+from studies.grid import build_grid
+from studies.profiles import PROFILES, StudyProfile
 
 SMALL = StudyProfile(train_profile="smoke", seeds=1, episodes=40, bootstrap=100)
 
@@ -42,7 +43,7 @@ def test_bad_input_is_one_line_exit_2(args, message, tmp_path, monkeypatch, caps
 @pytest.mark.slow
 def test_every_missed_episode_is_classified(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setitem(grid.PROFILES, "small", SMALL)
+    monkeypatch.setitem(PROFILES, "small", SMALL)
     args = ["--profile", "small", "--envs", "racecar-8", "--methods", "airl+qp,cbfirl+qp"]
     assert ablation.main([*args, "--out", str(tmp_path), "--quiet", "--no-figures"]) == 0
     nodes = {n.kind: n for n in build_grid(SMALL, ["racecar-8"], ["airl+qp"], [1])}

@@ -4,8 +4,12 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from studies import fidelity, grid
+from cbfirl.train import PROFILES as TRAIN_PROFILES
+from studies import fidelity, runner
 from studies.fidelity import CELLS, FACTORS
+from studies.grid import build_grid
+from studies.methods import METHODS
+from studies.profiles import PROFILES
 
 
 def test_the_cells_are_a_resolution_iv_half_fraction():
@@ -20,7 +24,7 @@ def test_the_default_cell_and_airl_are_the_ablations_own_runs():
     nodes, rows = fidelity.build_nodes(profile, ["racecar-8"], [1])
     ablation = {
         (n.kind, n.seed): n.key
-        for n in grid.build_grid(grid.PROFILES["paper"], ["racecar-8"], list(grid.METHODS), [1])
+        for n in build_grid(PROFILES["paper"], ["racecar-8"], list(METHODS), [1])
     }
     ours = {(cell, role): ev.deps[0] for _, cell, role, *_, ev in rows}
     assert ours[((0, 0, 0, 0), "cbfirl")].key == ablation[("cbfirl", 1)]
@@ -78,7 +82,7 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     def must_not_run(node, cache, inputs):
         raise AssertionError(f"{node.name} ran again")
 
-    monkeypatch.setattr(grid, "execute", must_not_run)
+    monkeypatch.setattr(runner, "execute", must_not_run)
     assert fidelity.main([*args, "--out", str(tmp_path / "b")]) == 0
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
 
@@ -196,7 +200,7 @@ def test_the_authors_drone_cells_at_both_radii_and_look_aheads_share_one_control
 
 
 def test_the_report_lists_every_setting_the_authors_cell_changes():
-    rows = fidelity.deviations(grid.TRAIN_PROFILES["paper"], ["racecar-8", "drone-32"])
+    rows = fidelity.deviations(TRAIN_PROFILES["paper"], ["racecar-8", "drone-32"])
     table = {k: (a, b) for k, a, b in rows}
     for key, theirs in [
         ("training.entropy_coef", "0.01"), ("training.advantages", "per-step"),

@@ -3,15 +3,18 @@ import math
 import pandas as pd
 import pytest
 
-from studies import frontier, grid
+from studies import frontier, runner
 from studies.frontier import AIRL, REPORTED, VALIDATION
+from studies.grid import build_grid
+from studies.methods import METHODS
+from studies.profiles import PROFILES
 
 
 def test_the_ablations_points_are_its_own_runs():
     nodes, rows = frontier.build_nodes(frontier.PROFILES["paper"], ["racecar-8"], [1])
     ablation = {
         n.kind: n.key
-        for n in grid.build_grid(grid.PROFILES["paper"], ["racecar-8"], list(grid.METHODS), [1])
+        for n in build_grid(PROFILES["paper"], ["racecar-8"], list(METHODS), [1])
     }
     reported = {(curve, value): node for _, curve, value, _, s, node in rows if s == REPORTED}
     assert reported[(AIRL, next(v for c, v in reported if c == AIRL))].key == ablation["airl"]
@@ -102,6 +105,24 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     def must_not_run(node, cache, inputs):
         raise AssertionError(f"{node.name} ran again")
 
-    monkeypatch.setattr(grid, "execute", must_not_run)
+    monkeypatch.setattr(runner, "execute", must_not_run)
     assert frontier.main([*args, "--out", str(tmp_path / "b")]) == 0
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
+
+
+def test_knob_labels_of_nearby_points_do_not_overlap():
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots()
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    fig.canvas.draw()
+    # three curves whose points coincide, as the QP curves' do at alpha = 1
+    frontier._place_labels(ax, [(0.5, 0.5, "1"), (0.5, 0.5, "2"), (0.501, 0.5, "5")])
+    offsets = [np.array(a.xyann) for a in ax.texts]
+    assert len(offsets) == 3
+    for i in range(3):
+        for j in range(i):
+            assert np.hypot(*(offsets[i] - offsets[j])) >= frontier.LABEL_GAP - 1
+    plt.close(fig)

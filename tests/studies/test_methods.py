@@ -2,47 +2,69 @@
 
 import copy
 import csv
+import dataclasses
 
 import pytest
 
-from studies import ablation, frontier, grid
+from cbfirl.cli import UsageError
+from studies import ablation, frontier, grid, methods, nodes, profiles
+from studies.methods import FilteredMethod, TrainedMethod, register_method
+from studies.runner import study_cache
 
 
 @pytest.fixture
 def registered(slow_filter):
     """``airl+slow`` (AIRL behind the ``slow`` filter) in the studies, and its frontier
     curve; everything put back after the test."""
-    kept = {name: copy.deepcopy(getattr(grid, name))
-            for name in ("METHODS", "LABELS", "FILTERED", "FILTER_OF_METHOD", "COST")}  # fmt: skip
+    kept = dict(methods.METHODS), copy.deepcopy(nodes.COST)
     curves = list(frontier.CURVES)
-    grid.register_filtered_method(
-        grid.FilteredMethod("airl+slow", "AIRL+slow", "airl", "slow", {"smoke": 0.3})
-    )
+    register_method(FilteredMethod("airl+slow", "AIRL+slow", "airl", "slow", {"smoke": 0.3}))
     frontier.register_curve(frontier.Curve("airl+slow", "AIRL+slow", "airl+slow", "scale",
                                            (0.25, 1.0)))  # fmt: skip
     yield
-    for name, value in kept.items():
-        container = getattr(grid, name)
-        container.clear()
-        container.extend(value) if isinstance(container, list) else container.update(value)
+    for registry, value in zip((methods.METHODS, nodes.COST), kept, strict=True):
+        registry.clear()
+        registry.update(value)
     frontier.CURVES[:] = curves
 
 
 def test_registering_rejects_what_the_studies_cannot_run(slow_filter):
-    with pytest.raises(grid.UsageError, match="unknown filter 'mpc'"):
-        grid.register_filtered_method(grid.FilteredMethod("airl+mpc", "AIRL+MPC", "airl", "mpc"))
-    with pytest.raises(ValueError, match="no run of method 'ppo' to filter"):
-        grid.register_filtered_method(grid.FilteredMethod("ppo+slow", "x", "ppo", "slow"))
+    with pytest.raises(UsageError, match="unknown filter 'mpc'"):
+        register_method(FilteredMethod("airl+mpc", "AIRL+MPC", "airl", "mpc"))
+    with pytest.raises(ValueError, match="no method 'ppo' to start from"):
+        register_method(FilteredMethod("ppo+slow", "x", "ppo", "slow"))
+    with pytest.raises(ValueError, match="'airl\\+qp' is not a trained method"):
+        register_method(FilteredMethod("airl+qp+slow", "x", "airl+qp", "slow"))
     with pytest.raises(ValueError, match="already has a curve 'airl\\+qp'"):
         frontier.register_curve(frontier.CURVES[2])
 
 
 def test_the_grid_has_a_registered_method_and_its_filter(registered):
-    nodes = grid.build_grid(grid.PROFILES["smoke"], ["racecar-8"], ["airl+slow"], [1])
-    (slow,) = [n for n in nodes if n.kind == "airl+slow"]
+    built = grid.build_grid(profiles.PROFILES["smoke"], ["racecar-8"], ["airl+slow"], [1])
+    (slow,) = [n for n in built if n.kind == "airl+slow"]
     assert slow.config["slow"] == {"margin": 0.5, "scale": 0.25}  # its config's defaults
     assert [d.kind for d in slow.deps] == ["airl", "barrier"]
-    assert slow.cost == 0.3 and slow.artefact(grid.study_cache()) is None
+    assert slow.cost == 0.3 and slow.artefact(study_cache()) is None
+
+
+def test_a_trained_method_of_ones_own_builds_on_the_methods_it_needs(registered):
+    """A method of its own kind of run: here, the CBFIRL stage at w = 3 on AIRL's run."""
+
+    def stage(scope, runs):
+        config = dataclasses.replace(scope.train.cbfirl, weight=3.0)
+        return nodes.stage_node(scope.evaluation, config, runs["airl"], scope.barrier)
+
+    register_method(TrainedMethod("cbfirl-w3", "CBFIRL w=3", build=stage))
+    register_method(FilteredMethod("cbfirl-w3+slow", "CBFIRL w=3+slow", "cbfirl-w3", "slow"))
+    built = grid.build_grid(profiles.PROFILES["smoke"], ["racecar-8"], ["cbfirl-w3+slow"], [1])
+    kinds = ["data", "barrier", "airl", "cbfirl-w3", "cbfirl-w3+slow"]
+    assert [n.kind for n in built] == kinds
+    trained, filtered = built[-2:]
+    assert trained.spec.cbfirl.weight == 3.0 and filtered.deps[0] is trained
+    assert trained.cost == 1.0 and trained.artefact(study_cache()).name == "checkpoint.pt"
+    # a run of its own: not the ablation's CBFIRL run at w = 3, which another study may hold
+    ablation_run = nodes.stage_node(trained.spec.evaluation, trained.spec.cbfirl, *trained.deps)
+    assert ablation_run.kind == "cbfirl" and ablation_run.key != trained.key
 
 
 @pytest.mark.slow

@@ -58,12 +58,12 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
 def test_generated_tables_compile_with_pdflatex(pdflatex):
     stats = report.summary(frame())
     t1 = report.table1(stats, ["racecar-8"], list(report.TABLE_1), "c")
-    nodes = [_Node(m, s) for m in report.LABELS for s in (1, 2)]
+    nodes = [_Node(m, s) for m in report.METHODS for s in (1, 2)]
     results = {
         n: {"per_episode": {k: [1, 0, 1] for k in ("success", "collided", "contacts")}}
         for n in nodes
     }
-    t2 = report.ci_table(nodes, results, ["racecar-8"], list(report.LABELS), 50, "c")
+    t2 = report.ci_table(nodes, results, ["racecar-8"], list(report.METHODS), 50, "c")
     assert "Overfull" not in pdflatex(t1=t1, t2=t2)
 
 

@@ -1,0 +1,162 @@
+"""The command line every study shares: seeds, envs, how it runs and where it writes.
+
+``studies.ablation`` and ``studies.diagnose`` take the ablation's profile flags
+(:mod:`studies.grid`); ``studies.fidelity`` and ``studies.frontier`` have profiles of their
+own and run through :func:`own_study_main` and :func:`run_own_study`.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from cbfirl.cli import MAX_SEED, Parser, UsageError, check_choice, writable_cache, writable_folder
+from cbfirl.envs import ENV_NAMES
+from studies.profiles import MAX_SEEDS, ROOT, StudyProfile
+from studies.runner import connect, interruptible, run_study, study_cache
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``--seeds``: a count N (seeds 1..N) or a comma-separated list of seeds."""
+    try:
+        count = None if "," in text else int(text)
+        if count is not None and count > MAX_SEEDS:  # before building a list of them
+            raise UsageError(f"--seeds takes at most {MAX_SEEDS} seeds, got {text!r}")
+        seeds = [int(s) for s in text.split(",")] if count is None else list(range(1, count + 1))
+    except ValueError:
+        raise UsageError(f"--seeds must be a count or a list like 1,2,3, got {text!r}") from None
+    if not seeds or any(s < 1 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise UsageError(f"--seeds must be a positive count or distinct seeds >= 1, got {text!r}")
+    if len(seeds) > MAX_SEEDS or max(seeds) > MAX_SEED:
+        raise UsageError(
+            f"--seeds takes at most {MAX_SEEDS} seeds, each at most 2^32 - 1, got {text!r}"
+        )
+    return seeds
+
+
+def choose(text: str | None, valid: tuple[str, ...], what: str) -> list[str]:
+    """``--envs``/``--methods``: a comma-separated subset of ``valid``, in its order."""
+    if text is None:
+        return list(valid)
+    chosen = [t.strip() for t in text.split(",") if t.strip()]
+    for c in chosen:
+        if c not in valid:
+            raise UsageError(f"unknown {what} {c!r}; valid: {', '.join(valid)}")
+    if not chosen:
+        raise UsageError(f"--{what}s names none")
+    return [v for v in valid if v in chosen]
+
+
+def add_own_profile_arguments(
+    parser: Parser, profiles: dict[str, StudyProfile], envs: dict[str, tuple[str, ...]]
+) -> None:
+    """The flags of a study with profiles of its own (``studies.fidelity``, ``.frontier``)."""
+    parser.add_argument(
+        "--profile", default="paper",
+        help=f"paper (default, {profiles['paper'].seeds} seeds) or smoke "
+        f"({profiles['smoke'].seeds} seed, tiny budgets)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--envs", default=None,
+        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default: "
+        f"{','.join(envs['paper'])} for paper, {','.join(envs['smoke'])} for smoke)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--seeds", default=None, help="N for seeds 1..N, or a list (default: the profile's)"
+    )
+    add_run_arguments(parser, profiles["smoke"].out)
+
+
+def own_study_main(argv, *, prog: str, description: str, profiles, envs, run) -> int:
+    """The command line of a study with profiles of its own: its flags, then ``run(args)``.
+
+    A kill stops it as Ctrl-C does (:func:`interruptible`).
+    """
+    parser = Parser(prog=prog, description=description)
+    add_own_profile_arguments(parser, profiles, envs)
+    args = parser.parse_args(argv)
+    return interruptible(lambda: run(args))
+
+
+def every_node(profiles: dict[str, StudyProfile], build_nodes, profile: str) -> list:
+    """Every node of a study on profile ``profile``: each env and seed of it."""
+    settings = profiles[profile]
+    return build_nodes(settings, list(ENV_NAMES), list(range(1, settings.seeds + 1)))[0]
+
+
+def add_run_arguments(parser: Parser, smoke_out: str) -> None:
+    """The flags of how a study runs and where it writes: --jobs, --scheduler, --out, --quiet."""
+    parser.add_argument(
+        "--jobs", type=int, default=multiprocessing.cpu_count(),
+        help="parallel worker processes, one torch thread each (default: the CPU count)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--scheduler", default=None,
+        help="address of a dask.distributed scheduler (e.g. tcp://host:8786) to run the nodes "
+        "on instead of local processes; workers need this package and a shared cache folder",
+    )  # fmt: skip
+    parser.add_argument(
+        "--out", type=Path, default=None,
+        help=f"folder for results/ and paper/ (default: the repository root for paper, "
+        f"{smoke_out} for smoke)",
+    )  # fmt: skip
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
+
+
+def run_target(args, profile: StudyProfile) -> tuple[Path, object]:
+    """The output folder and dask client (or None) of :func:`add_run_arguments`' flags.
+
+    Checked before any work: ``--jobs``, the scheduler reached, the outputs and the cache
+    probed writable.
+    """
+    if args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+    out = args.out if args.out is not None else ROOT / profile.out
+    client = connect(args.scheduler) if args.scheduler else None  # before anything is written
+    writable_folder(out, "--out")
+    writable_cache()
+    return out, client
+
+
+@dataclass(frozen=True)
+class StudyRun:
+    """A study with profiles of its own, run: what its flags chose and what came back."""
+
+    profile: StudyProfile
+    envs: list[str]
+    seeds: list[int]
+    out: Path
+    nodes: list
+    rows: list
+    results: dict
+    ran: list
+    seconds: float
+
+    def summary(self) -> str:
+        """The command's last line: how many nodes, how many run now, where the outputs went."""
+        return (
+            f"{len(self.nodes)} nodes ({len(self.ran)} run now) -> {self.out / 'results'}, "
+            f"{self.out / 'paper'}"
+        )
+
+
+def run_own_study(args, profiles, envs, build_nodes, desc: str) -> StudyRun:
+    """Run a study with profiles of its own, from :func:`add_own_profile_arguments`' flags.
+
+    The flags are checked before any work; ``build_nodes(profile, envs, seeds)`` gives the
+    nodes and rows, which run cached and resumable.
+    """
+    check_choice(args.profile, tuple(profiles), "profile")
+    profile = profiles[args.profile]
+    chosen = choose(args.envs, ENV_NAMES, "env") if args.envs else list(envs[args.profile])
+    seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, profile.seeds + 1))
+    out, client = run_target(args, profile)
+    nodes, rows = build_nodes(profile, chosen, seeds)
+    t0 = time.perf_counter()
+    results, ran = run_study(
+        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet, desc=desc
+    )
+    seconds = time.perf_counter() - t0
+    return StudyRun(profile, chosen, seeds, out, nodes, rows, results, ran, seconds)

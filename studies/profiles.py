@@ -1,0 +1,68 @@
+"""The study profiles: the budgets and settings a study runs on, by name.
+
+A profile names a training profile of :mod:`cbfirl.train` (the budgets of the data, the
+barrier, AIRL and CBFIRL), the seeds, the evaluation episodes and the safety filters of
+the filtered methods. ``paper`` is what the committed results ran on; ``smoke`` runs
+every node on tiny budgets in a minute or two, for tests and a first look.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cbfirl.cli import ConfigError, require
+from cbfirl.train import PROFILES as TRAIN_PROFILES
+from solvers.predictive_filter import PredictiveConfig
+from solvers.qp_filter import FilterConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+"""The repository root: the default output folder of the paper profile."""
+MAX_SEEDS = 10_000
+"""The most seeds one study takes (each is a full set of training runs)."""
+
+
+@dataclass(frozen=True)
+class StudyProfile:
+    """Budgets and settings of one study profile."""
+
+    train_profile: str = "paper"
+    """Profile of ``cbfirl.train`` (AIRL, CBFIRL, barrier and data budgets)."""
+    seeds: int = 10
+    """Training seeds 1..seeds."""
+    episodes: int = 100
+    """Evaluation episodes per run, shared by every method."""
+    eval_seed: int = 0
+    """Seed of the evaluation episodes (training episodes never use it)."""
+    filter: FilterConfig = field(default_factory=FilterConfig)
+    """The QP filter of AIRL + QP (and of CBFIRL + QP, and in AIRL + QP-loop's loop)."""
+    predictive: PredictiveConfig = field(default_factory=PredictiveConfig)
+    """The predictive safety filter of AIRL + predictive."""
+    bootstrap: int = 2000
+    """Bootstrap resamples of the confidence-interval table."""
+    out: str = "."
+    """Default output folder (relative to the repository root)."""
+
+    def __post_init__(self) -> None:
+        if self.train_profile not in TRAIN_PROFILES:
+            raise ConfigError(
+                "train_profile",
+                f"must be one of {', '.join(TRAIN_PROFILES)}, got {self.train_profile!r}",
+            )
+        require(self, positive=("seeds", "episodes", "bootstrap"), seeds=("eval_seed",))
+        if self.seeds > MAX_SEEDS:
+            raise ConfigError("seeds", f"must be at most {MAX_SEEDS}, got {self.seeds}")
+
+
+SMOKE_PREDICTIVE = PredictiveConfig(horizon=5)
+"""The smoke profiles' predictive filter: half the horizon, about half the time of a
+state, where the weak smoke policies keep it planning on most states."""
+
+PROFILES = {
+    "paper": StudyProfile(),
+    "smoke": StudyProfile(
+        train_profile="smoke", seeds=1, episodes=20, predictive=SMOKE_PREDICTIVE,
+        bootstrap=200, out="runs/ablation-smoke",
+    ),  # fmt: skip
+}
+"""The ablation's profiles (``studies.fidelity`` and ``studies.frontier`` have their own)."""
