@@ -27,7 +27,6 @@ from torch import nn
 from cbfirl.cli import ConfigError, require
 from cbfirl.data import Dataset
 from cbfirl.envs import BatchedEnv, sample_episodes
-from cbfirl.io import neutral
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 from cbfirl.trpo import TRPOConfig, trpo_step
 
@@ -47,14 +46,6 @@ TRAINING_CHOICES = {
     "policy": POLICIES,
 }  # fmt: skip
 """The named settings of AIRLConfig that the CBFIRL stage may override, and their values."""
-TRPO_NEUTRAL = {
-    "max_kl": 0.01,
-    "cg_iterations": 10,
-    "cg_damping": 1e-5,
-    "backtrack_ratio": 0.8,
-    "max_backtracks": 15,
-}
-"""The TRPO settings the cache keys of runs from before the TRPO generator leave out."""
 
 
 @dataclass(frozen=True)
@@ -115,29 +106,29 @@ class AIRLConfig:
     the success radius (validation episodes, ``docs/experiments.md``)."""
     bc_steps: int = 500
     """Behaviour-cloning warm start of the policy mean (0 for pure AIRL)."""
-    generator: str = field(default="ppo", metadata=neutral("ppo"))
+    generator: str = "ppo"
     """The policy update: ``ppo`` (clipped surrogate, Adam, the KL stop) or ``trpo`` (the
     paper's: a natural-gradient step in a hard KL bound, :mod:`cbfirl.trpo`). PPO: it
     trained our AIRL to the success the paper reports (``docs/experiments.md``)."""
-    trpo: TRPOConfig = field(default_factory=TRPOConfig, metadata=neutral(TRPO_NEUTRAL))
+    trpo: TRPOConfig = field(default_factory=TRPOConfig)
     """The TRPO step, with ``generator = "trpo"`` (garage's defaults, as the paper ran)."""
-    trpo_steps: int = field(default=1, metadata=neutral(1))
+    trpo_steps: int = 1
     """TRPO steps per iteration, each from the current policy, with ``generator = "trpo"``
     (one, as garage's AIRL; the authors' CBFIRL stage took 10)."""
-    scenarios: str = field(default="fresh", metadata=neutral("fresh"))
+    scenarios: str = "fresh"
     """Where training episodes start: ``fresh`` (drawn anew from the env, as evaluation's)
     or ``demonstrations`` (drawn from the demonstrations' own, whose obstacles then replay
     their recorded paths: the paper's code, trained and tested on one pool). Fresh: a
     policy should not be scored on the episodes it trained on."""
-    advantages: str = field(default="global", metadata=neutral("global"))
+    advantages: str = "global"
     """TRPO's advantage normalisation: ``global`` ((A - mean) / std over the batch) or
     ``per-step`` (over the episodes at each time step, garage's ``center_adv``, the
     paper's code). Global: one scale for the whole batch, as PPO's minibatches have."""
-    line_search: str = field(default="fixed", metadata=neutral("fixed"))
+    line_search: str = "fixed"
     """TRPO's line search: ``fixed`` (the objective's random draws, such as the derivative
     loss's sampled actions, the same at every trial step) or ``redrawn`` (new ones at each
     evaluation, the paper's code). Fixed: the search then compares like with like."""
-    policy: str = field(default="squashed", metadata=neutral("squashed"))
+    policy: str = "squashed"
     """The policy's distribution: ``squashed`` (u_max tanh(z), inside the input box) or
     ``gaussian`` (unbounded, around the same mean action, the paper's code; the env clips
     inputs outside the box). Squashed: its log-probabilities are those of what the robot

@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -56,7 +56,7 @@ from cbfirl.cli import (
 )
 from cbfirl.data import DataConfig, Dataset, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, SETTINGS, make_env
-from cbfirl.io import CheckpointError, load_checkpoint, neutral, save_checkpoint
+from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
 from cbfirl.nets import load_weights
 from cbfirl.systems import FullSystem
 
@@ -279,29 +279,29 @@ class BarrierConfig:
     """States of each set per step."""
     seed: int = 0
     """Seed of the initialisation and the batches."""
-    variant: str = field(default="relative", metadata=neutral("relative"))
+    variant: str = "relative"
     """The network: ``relative`` (ours, :class:`Barrier`) or ``positions`` (the authors',
     :class:`PositionBarrier`; theirs had ``hidden`` 64 128 64). Ours: with velocities in
     it, L_g h != 0, which the QP filter needs."""
-    dangerous_set: str = field(default="ours", metadata=neutral("ours"))
+    dangerous_set: str = "ours"
     """The potentially dangerous states it is trained on: ``ours`` (the dataset's, contacts
     and approaches) or ``contact`` (the authors', :func:`cbfirl.data.contact_states`)."""
-    observation_radius: float = field(default=1.0, metadata=neutral(1.0))
+    observation_radius: float = 1.0
     """``positions``: R_obs, beyond which h_k = 0 (theirs: 1.0, the cars')."""
-    epsilon: float = field(default=1e-12, metadata=neutral(1e-12))
+    epsilon: float = 1e-12
     """``positions``: eps of the distance sqrt(|dp|^2 + eps) (theirs: 2e-4); 1e-12 only
     keeps the gradient finite at dp = 0."""
-    top_k: int = field(default=0, metadata=neutral(0))
+    top_k: int = 0
     """``positions``: the nearest obstacles h is the minimum over (0: all; theirs: 12). All:
     then h does not jump as obstacles enter and leave the nearest 12."""
-    loss: str = field(default="ours", metadata=neutral("ours"))
+    loss: str = "ours"
     """The barrier loss: ``ours`` (the module docstring's, on h = min over obstacles) or
     ``authors`` (theirs, per obstacle: :func:`authors_barrier_loss`; needs the labelled
     ``contact`` set). Ours: the paper's equation 3 on the barrier the filter uses."""
-    weight_decay: float = field(default=0.0, metadata=neutral(0.0))
+    weight_decay: float = 0.0
     """``authors``: the L2 weight lambda of 10 lambda |w|^2 / 2 (theirs: 1e-8; 0: none,
     as our loss has none)."""
-    draws: str = field(default="random", metadata=neutral("random"))
+    draws: str = "random"
     """How each step's states are drawn: ``random`` (``batch_size`` of each set, with
     replacement, from every demonstration frame) or ``cycled`` (the authors': the
     1024-state sets shuffled once, then gone through in order, ``batch_size`` safe states

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -40,7 +40,6 @@ from cbfirl.airl import GENERATORS, TRAINING_CHOICES, AIRLConfig
 from cbfirl.barrier import Barrier
 from cbfirl.cli import ConfigError, require
 from cbfirl.envs import BatchedEnv
-from cbfirl.io import neutral
 from cbfirl.nets import GaussianPolicy
 
 LOSSES = ("eq4", "authors")
@@ -69,44 +68,44 @@ class CBFIRLConfig:
     unsafe_margin: float = 0.01
     """eps: at states with h < 0, h must rise by this much per second (the code's 1e-3 per
     step of dt = 0.1)."""
-    loss: str = field(default="eq4", metadata=neutral("eq4"))
+    loss: str = "eq4"
     """The derivative loss: ``eq4`` (the paper's equation 4, the fields above) or
     ``authors`` (their code's form, the fields below; module docstring). eq4: it is the
     paper's method as written."""
-    lookahead: int = field(default=2, metadata=neutral(2))
+    lookahead: int = 2
     """``authors``: k, the steps of the look-ahead (theirs: 2, since their h saw positions)."""
-    gain: float = field(default=0.5, metadata=neutral(0.5))
+    gain: float = 0.5
     """``authors``: gamma, the class-K gain in 1/s (theirs: 0.5, their 0.1 h over 0.2 s)."""
-    authors_unsafe_weight: float = field(default=2.0, metadata=neutral(2.0))
+    authors_unsafe_weight: float = 2.0
     """``authors``: k_u, the weight of their h < 0 term (theirs: 2)."""
-    authors_unsafe_margin: float = field(default=1e-3, metadata=neutral(1e-3))
+    authors_unsafe_margin: float = 1e-3
     """``authors``: m, the rise of h over the look-ahead asked for where h < 0 (theirs:
     1e-3)."""
-    states: int = field(default=0, metadata=neutral(0))
+    states: int = 0
     """States the loss averages over at each update: 0, all of the update's (a PPO
     minibatch, or TRPO's whole batch); n, n of them drawn at random (the authors: 32)."""
-    replacement: bool = field(default=False, metadata=neutral(False))
+    replacement: bool = False
     """Whether those n states are drawn with replacement (the authors: yes). Without: n
     distinct states, each update's loss over as many of them as it asks for."""
-    generator: str | None = field(default=None, metadata=neutral(None))
+    generator: str | None = None
     """The stage's policy update, ``ppo`` or ``trpo`` (None: AIRL's, ``AIRLConfig.generator``;
     the authors: trpo)."""
-    trpo_steps: int | None = field(default=None, metadata=neutral(None))
+    trpo_steps: int | None = None
     """The stage's TRPO steps per iteration (None: AIRL's; the authors: 10)."""
-    bc_coef: float | None = field(default=None, metadata=neutral(None))
+    bc_coef: float | None = None
     """The stage's behaviour-cloning weight (None: AIRL's ``bc_coef``; the authors: 0)."""
-    scenarios: str | None = field(default=None, metadata=neutral(None))
+    scenarios: str | None = None
     """Where the stage's training episodes start (None: AIRL's, ``AIRLConfig.scenarios``;
     the authors: ``demonstrations``)."""
-    entropy_coef: float | None = field(default=None, metadata=neutral(None))
+    entropy_coef: float | None = None
     """The stage's entropy bonus (None: AIRL's ``entropy_coef``; the authors: 0.01)."""
-    advantages: str | None = field(default=None, metadata=neutral(None))
+    advantages: str | None = None
     """The stage's TRPO advantage normalisation (None: AIRL's, ``AIRLConfig.advantages``;
     the authors: ``per-step``)."""
-    line_search: str | None = field(default=None, metadata=neutral(None))
+    line_search: str | None = None
     """The stage's TRPO line-search draws (None: AIRL's, ``AIRLConfig.line_search``; the
     authors: ``redrawn``)."""
-    policy: str | None = field(default=None, metadata=neutral(None))
+    policy: str | None = None
     """The stage's policy distribution (None: AIRL's, ``AIRLConfig.policy``; the authors:
     ``gaussian``, unbounded)."""
 

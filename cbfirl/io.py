@@ -14,7 +14,6 @@ the same way. :func:`locked` serialises the processes that build one cached arte
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import fcntl
 import hashlib
 import importlib.metadata
@@ -22,7 +21,6 @@ import json
 import os
 import sys
 import tempfile
-import typing
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -47,53 +45,6 @@ def digest(content: bytes | object, length: int = 16) -> str:
     if not isinstance(content, bytes):
         content = json.dumps(content, sort_keys=True).encode()
     return hashlib.sha256(content).hexdigest()[:length]
-
-
-KEY_NEUTRAL = "key_neutral"
-"""Field metadata: the value a field added to a config later had implicitly before."""
-
-
-def neutral(value: object) -> dict:
-    """Metadata of a config field added after results were cached under the config's key.
-
-    ``value`` is the behaviour those results were computed with, written as a literal
-    (a dict for a nested config): :func:`key_content` leaves the field out of the key
-    while it holds that value, so adding the field keeps the cache, and any other value,
-    a changed default included, gets a key of its own.
-    """
-    return {KEY_NEUTRAL: value}
-
-
-def key_content(config: object) -> dict:
-    """What a cache key hashes of a config dataclass: ``asdict``, less neutral fields.
-
-    A field with :func:`neutral` metadata is left out while it holds its neutral value.
-    """
-    out = {}
-    for f in dataclasses.fields(config):
-        value = getattr(config, f.name)
-        content = key_content(value) if dataclasses.is_dataclass(value) else value
-        if KEY_NEUTRAL in f.metadata and content == f.metadata[KEY_NEUTRAL]:
-            continue
-        out[f.name] = content
-    return out
-
-
-def from_key_content(cls: type, content: dict) -> object:
-    """The config of :func:`key_content` ``content``: left-out fields at their neutral value."""
-    hints = typing.get_type_hints(cls)
-    values = {}
-    for f in dataclasses.fields(cls):
-        if f.name in content:
-            value = content[f.name]
-        elif KEY_NEUTRAL in f.metadata:
-            value = f.metadata[KEY_NEUTRAL]
-        else:
-            continue  # a field the content never had: its default
-        if dataclasses.is_dataclass(hints[f.name]) and isinstance(value, dict):
-            value = from_key_content(hints[f.name], value)
-        values[f.name] = value
-    return cls(**values)
 
 
 def notice(message: str) -> None:

@@ -45,7 +45,7 @@ class FilterConfig:
     qp_backend: str = "goldfarb-idnani"
     """QP backend: ``goldfarb-idnani``, ``proxqp-batch``, ``osqp``, ``cvxpy`` or
     ``qpsolvers:<solver>``; the vectorised dual active-set method is the fastest and
-    agrees with DAQP, the earlier default, on the study's states (docs/experiments.md)."""
+    agrees with DAQP on the study's states (docs/experiments.md)."""
     slack_weight: float = 1e3
     """rho, the weight of the squared slack; smaller is a softer filter (1e3 as cbfpy's
     barrier rows; at 1e4 OSQP stalls on the states that need a large slack)."""

@@ -117,7 +117,7 @@ AIRL = "airl"
 TABLE_1 = ("airl+qp", 5.0)
 """AIRL + QP at Table 1's point (the filter's default alpha and slack weight)."""
 TOLERANCE = 0.02
-"""A method's operating point keeps success at least AIRL's minus this (issue 13)."""
+"""A method's operating point keeps success at least AIRL's minus this: within noise of it."""
 VALIDATION, REPORTED = 1, 0
 """Evaluation seeds: operating points are chosen on 1, the tables report 0."""
 PROFILES = {

@@ -35,12 +35,13 @@ from cbfirl.barrier import (
 )
 from cbfirl.cbf_loss import CBFIRLConfig
 from cbfirl.data import DataConfig, cache_path, load_or_generate
-from cbfirl.io import digest, key_content
+from cbfirl.io import digest
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import Metrics, evaluate_episodes, evaluate_scenarios
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.filters import FILTERS
+from studies.keys import key_content
 from studies.profiles import StudyProfile
 
 METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")

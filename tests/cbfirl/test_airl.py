@@ -90,18 +90,6 @@ def test_kl_stop(shift, updates):
         assert stats["kl"] == pytest.approx(math.e - 2, rel=1e-5)
 
 
-def test_the_training_configs_keep_their_old_cache_keys():
-    from cbfirl.cbf_loss import CBFIRLConfig
-    from cbfirl.io import key_content
-
-    new = {"generator", "trpo", "trpo_steps", "scenarios", "advantages", "line_search", "policy"}
-    assert not new & set(key_content(airl.AIRLConfig()))
-    new = {"loss", "lookahead", "gain", "states", "generator", "trpo_steps", "bc_coef"}
-    new |= {"scenarios", "replacement", "entropy_coef", "advantages", "line_search", "policy"}
-    assert not new & set(key_content(CBFIRLConfig()))
-    assert key_content(airl.AIRLConfig(generator="trpo"))["generator"] == "trpo"
-
-
 def test_a_trpo_iteration_stays_inside_its_trust_region(tmp_path, monkeypatch):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
     data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))

@@ -19,7 +19,6 @@ from cbfirl.barrier import (
 from cbfirl.cli import ConfigError
 from cbfirl.data import DataConfig, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env, obstacle_distances
-from cbfirl.io import key_content
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
@@ -224,8 +223,6 @@ def test_the_authors_observed_set_is_the_12_nearest_within_r_obs():
 
 def test_a_run_can_train_the_authors_barrier_on_their_dangerous_set(tmp_path, monkeypatch):
 
-    assert key_content(BarrierConfig()) == key_content(BarrierConfig(variant="relative"))
-    assert "variant" not in key_content(BarrierConfig())  # the cached barriers keep their keys
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
     data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))
     config = BarrierConfig(variant="positions", dangerous_set="contact", steps=50, hidden=(16,))

@@ -102,26 +102,6 @@ def _append_twice(lock, log, i):
             time.sleep(0.05)
 
 
-def test_neutral_fields_stay_out_of_cache_keys_until_they_change():
-    from dataclasses import dataclass, field, replace
-
-    @dataclass(frozen=True)
-    class Inner:
-        a: int = 1
-
-    @dataclass(frozen=True)
-    class Config:
-        old: float = 0.5
-        new: str = field(default="same", metadata=io.neutral("same"))
-        nested: Inner = field(default_factory=Inner, metadata=io.neutral({"a": 1}))
-
-    assert io.key_content(Config()) == {"old": 0.5}  # the key of before the fields existed
-    changed = replace(Config(), new="other", nested=Inner(a=2))
-    assert io.key_content(changed) == {"old": 0.5, "new": "other", "nested": {"a": 2}}
-    for config in (Config(), changed):
-        assert io.from_key_content(Config, io.key_content(config)) == config
-
-
 @pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o002, 0o664), (0o077, 0o600)])
 def test_written_files_take_the_umask_as_open_does(tmp_path, umask, mode):
     previous = os.umask(umask)

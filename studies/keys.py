@@ -1,0 +1,57 @@
+"""What a study node's cache key hashes of a config, with the history that keeps keys valid.
+
+A config field added after runs were cached would change every key it enters, and
+every finished run would count as unfinished. :data:`NEUTRAL` records, per config type,
+the value each such field had implicitly before it existed; :func:`key_content` leaves a
+field out while it holds that value, so the old runs keep their keys and any other
+value, a changed default included, gets a key of its own. A field added to a config that
+study keys hash gets its entry here, at the behaviour the cached runs were computed with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from cbfirl.airl import AIRLConfig
+from cbfirl.barrier import BarrierConfig
+from cbfirl.cbf_loss import CBFIRLConfig
+
+TRPO_BEFORE = {
+    "max_kl": 0.01, "cg_iterations": 10, "cg_damping": 1e-5, "backtrack_ratio": 0.8,
+    "max_backtracks": 15,
+}  # fmt: skip
+"""The TRPO settings of AIRL runs from before the TRPO generator (they never used them)."""
+NEUTRAL: dict[type, dict[str, object]] = {
+    AIRLConfig: {
+        "generator": "ppo", "trpo": TRPO_BEFORE, "trpo_steps": 1, "scenarios": "fresh",
+        "advantages": "global", "line_search": "fixed", "policy": "squashed",
+    },
+    BarrierConfig: {
+        "variant": "relative", "dangerous_set": "ours", "observation_radius": 1.0,
+        "epsilon": 1e-12, "top_k": 0, "loss": "ours", "weight_decay": 0.0, "draws": "random",
+    },
+    CBFIRLConfig: {
+        "loss": "eq4", "lookahead": 2, "gain": 0.5, "authors_unsafe_weight": 2.0,
+        "authors_unsafe_margin": 1e-3, "states": 0, "replacement": False, "generator": None,
+        "trpo_steps": None, "bc_coef": None, "scenarios": None, "entropy_coef": None,
+        "advantages": None, "line_search": None, "policy": None,
+    },
+}  # fmt: skip
+"""Per config type, each field added after cached runs and the value they were run with."""
+
+
+def key_content(config: object) -> dict:
+    """What a cache key hashes of a config dataclass: ``asdict``, less neutral fields.
+
+    A field of :data:`NEUTRAL` is left out while it holds its value there; a nested
+    config counts by its own key content.
+    """
+    neutral = NEUTRAL.get(type(config), {})
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        content = key_content(value) if dataclasses.is_dataclass(value) else value
+        if f.name in neutral and content == neutral[f.name]:
+            continue
+        out[f.name] = content
+    return out

@@ -1,0 +1,52 @@
+import hashlib
+
+import pytest
+
+from studies import ablation, fidelity, frontier
+from studies.nodes import DataSpec, EvaluationSpec, FilteredSpec, TrainingSpec
+
+COMMITTED_KEYS = {
+    ("ablation", "paper"): (246, "4a28d765c7e3ae6c"),
+    ("ablation", "smoke"): (30, "d606d492b4f033a2"),
+    ("fidelity", "paper"): (1000, "c78293408dd79f5f"),
+    ("fidelity", "smoke"): (200, "63b8b10e1af1b8fc"),
+    ("frontier", "paper"): (1041, "1cacaf2528eaec72"),
+    ("frontier", "smoke"): (213, "1ee2d8e3dfbd334c"),
+}
+"""Each study's node count and the digest of its sorted node keys, as the cached and
+committed results have them (measured at 2989d3f, before the node specs were typed)."""
+STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
+
+
+@pytest.mark.parametrize("study, profile", list(COMMITTED_KEYS))
+def test_every_node_keeps_the_key_its_cached_result_has(study, profile):
+    nodes = STUDIES[study].reachable(profile)
+    count, expected = COMMITTED_KEYS[study, profile]
+    keys = "\n".join(sorted(n.key for n in nodes))
+    assert (len(nodes), hashlib.sha256(keys.encode()).hexdigest()[:16]) == (count, expected)
+
+
+def test_a_few_nodes_keep_their_folders():
+    nodes = {(n.name, n.key) for n in ablation.reachable("paper")}
+    for name, key in [
+        ("barrier racecar-8", "cdea1b5bb0"),
+        ("airl racecar-8 s1", "bcfe38218b"),
+        ("airl+qp racecar-8 s1", "e74ca0d9c1"),
+        ("airl+predictive drone-32 s1", "a88d510c3e"),
+        ("cbfirl drone-32 s3", "ce26f610d8"),
+    ]:
+        assert (name, key) in nodes
+
+
+def test_each_node_is_a_typed_spec_whose_dependencies_it_names():
+    nodes = ablation.reachable("smoke")
+    specs = {type(n.spec) for n in nodes}
+    assert {DataSpec, TrainingSpec, FilteredSpec} <= specs
+    for n in nodes:
+        if isinstance(n.spec, FilteredSpec):
+            assert {d.kind for d in n.deps} == {n.spec.policy, "barrier"}
+        if isinstance(n.spec, TrainingSpec) and n.spec.method == "cbfirl":
+            assert n.kind == ("cbfirl-w0" if n.spec.cbfirl.weight == 0 else "cbfirl")
+    evaluations = [n for n in fidelity.reachable("smoke") if isinstance(n.spec, EvaluationSpec)]
+    assert evaluations and all(len(n.deps) == 1 for n in evaluations)
+    assert {n.spec.protocol for n in evaluations} == {"ours", "paper"}
