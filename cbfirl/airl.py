@@ -20,32 +20,28 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 from torch import nn
 
-from cbfirl.cli import ConfigError, require
+from cbfirl.config import require
 from cbfirl.data import Dataset
 from cbfirl.envs import BatchedEnv, sample_episodes
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 from cbfirl.trpo import TRPOConfig, trpo_step
 
-GENERATORS = ("ppo", "trpo")
+Generator = Literal["ppo", "trpo"]
 """The policy updates of AIRL and of the CBFIRL stage."""
-SCENARIOS = ("fresh", "demonstrations")
+Scenarios = Literal["fresh", "demonstrations"]
 """Where training episodes may start (``AIRLConfig.scenarios``)."""
-ADVANTAGES = ("global", "per-step")
+Advantages = Literal["global", "per-step"]
 """How TRPO normalises its advantages: over the whole batch, or per time step (garage's)."""
-LINE_SEARCHES = ("fixed", "redrawn")
+LineSearch = Literal["fixed", "redrawn"]
 """The random draws of TRPO's line search: fixed for the step, or drawn anew (garage's)."""
-POLICIES = ("squashed", "gaussian")
+PolicyDistribution = Literal["squashed", "gaussian"]
 """The policy's distribution (:class:`cbfirl.nets.GaussianPolicy`): tanh-squashed into
 the input box, or an unbounded Gaussian (garage's)."""
-TRAINING_CHOICES = {
-    "scenarios": SCENARIOS, "advantages": ADVANTAGES, "line_search": LINE_SEARCHES,
-    "policy": POLICIES,
-}  # fmt: skip
-"""The named settings of AIRLConfig that the CBFIRL stage may override, and their values."""
 
 
 @dataclass(frozen=True)
@@ -106,7 +102,7 @@ class AIRLConfig:
     the success radius (validation episodes, ``docs/experiments.md``)."""
     bc_steps: int = 500
     """Behaviour-cloning warm start of the policy mean (0 for pure AIRL)."""
-    generator: str = "ppo"
+    generator: Generator = "ppo"
     """The policy update: ``ppo`` (clipped surrogate, Adam, the KL stop) or ``trpo`` (the
     paper's: a natural-gradient step in a hard KL bound, :mod:`cbfirl.trpo`). PPO: it
     trained our AIRL to the success the paper reports (``docs/experiments.md``)."""
@@ -115,20 +111,20 @@ class AIRLConfig:
     trpo_steps: int = 1
     """TRPO steps per iteration, each from the current policy, with ``generator = "trpo"``
     (one, as garage's AIRL; the authors' CBFIRL stage took 10)."""
-    scenarios: str = "fresh"
+    scenarios: Scenarios = "fresh"
     """Where training episodes start: ``fresh`` (drawn anew from the env, as evaluation's)
     or ``demonstrations`` (drawn from the demonstrations' own, whose obstacles then replay
     their recorded paths: the paper's code, trained and tested on one pool). Fresh: a
     policy should not be scored on the episodes it trained on."""
-    advantages: str = "global"
+    advantages: Advantages = "global"
     """TRPO's advantage normalisation: ``global`` ((A - mean) / std over the batch) or
     ``per-step`` (over the episodes at each time step, garage's ``center_adv``, the
     paper's code). Global: one scale for the whole batch, as PPO's minibatches have."""
-    line_search: str = "fixed"
+    line_search: LineSearch = "fixed"
     """TRPO's line search: ``fixed`` (the objective's random draws, such as the derivative
     loss's sampled actions, the same at every trial step) or ``redrawn`` (new ones at each
     evaluation, the paper's code). Fixed: the search then compares like with like."""
-    policy: str = "squashed"
+    policy: PolicyDistribution = "squashed"
     """The policy's distribution: ``squashed`` (u_max tanh(z), inside the input box) or
     ``gaussian`` (unbounded, around the same mean action, the paper's code; the env clips
     inputs outside the box). Squashed: its log-probabilities are those of what the robot
@@ -157,11 +153,6 @@ class AIRLConfig:
             fraction=("gamma", "gae_lambda"),
         )
         require(self, nonnegative=("bc_steps",), positive=("trpo_steps",))
-        if self.generator not in GENERATORS:
-            raise ConfigError(
-                "generator", f"must be one of {', '.join(GENERATORS)}, got {self.generator!r}"
-            )
-        require(self, choices=TRAINING_CHOICES)
 
 
 class Discriminator(nn.Module):

@@ -37,23 +37,22 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 from torch import nn
 
 from cbfirl.cli import (
-    ConfigError,
     Parser,
-    UsageError,
     add_config_arguments,
     check_choice,
     config_from_args,
     guarded,
     progress_bar,
-    require,
     writable_cache,
     writable_folder,
 )
+from cbfirl.config import ConfigError, UsageError, require
 from cbfirl.data import DataConfig, Dataset, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, SETTINGS, make_env
 from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
@@ -255,12 +254,6 @@ class PositionBarrier(Barrier):
 
 BARRIERS = {"relative": Barrier, "positions": PositionBarrier}
 """The barrier variants by name: ours (relative state) and the authors' (positions)."""
-DANGEROUS_SETS = ("ours", "contact")
-"""The potentially dangerous sets a barrier trains on: ours, and the authors' contacts."""
-BARRIER_LOSSES = ("ours", "authors")
-"""The barrier losses: ours (on h_min, with margins), and the authors' (per obstacle)."""
-DRAWS = ("random", "cycled")
-"""How a barrier's training draws each step's states: ours, and the authors' schedule."""
 
 
 @dataclass(frozen=True)
@@ -283,7 +276,7 @@ class BarrierConfig:
     """The network: ``relative`` (ours, :class:`Barrier`) or ``positions`` (the authors',
     :class:`PositionBarrier`; theirs had ``hidden`` 64 128 64). Ours: with velocities in
     it, L_g h != 0, which the QP filter needs."""
-    dangerous_set: str = "ours"
+    dangerous_set: Literal["ours", "contact"] = "ours"
     """The potentially dangerous states it is trained on: ``ours`` (the dataset's, contacts
     and approaches) or ``contact`` (the authors', :func:`cbfirl.data.contact_states`)."""
     observation_radius: float = 1.0
@@ -294,14 +287,14 @@ class BarrierConfig:
     top_k: int = 0
     """``positions``: the nearest obstacles h is the minimum over (0: all; theirs: 12). All:
     then h does not jump as obstacles enter and leave the nearest 12."""
-    loss: str = "ours"
+    loss: Literal["ours", "authors"] = "ours"
     """The barrier loss: ``ours`` (the module docstring's, on h = min over obstacles) or
     ``authors`` (theirs, per obstacle: :func:`authors_barrier_loss`; needs the labelled
     ``contact`` set). Ours: the paper's equation 3 on the barrier the filter uses."""
     weight_decay: float = 0.0
     """``authors``: the L2 weight lambda of 10 lambda |w|^2 / 2 (theirs: 1e-8; 0: none,
     as our loss has none)."""
-    draws: str = "random"
+    draws: Literal["random", "cycled"] = "random"
     """How each step's states are drawn: ``random`` (``batch_size`` of each set, with
     replacement, from every demonstration frame) or ``cycled`` (the authors': the
     1024-state sets shuffled once, then gone through in order, ``batch_size`` safe states
@@ -311,7 +304,7 @@ class BarrierConfig:
     def __post_init__(self) -> None:
         require(self, positive=("hidden", "lr", "steps", "batch_size", "observation_radius"))
         require(self, nonnegative=("margin", "epsilon", "top_k", "weight_decay"))
-        require(self, seeds=("seed",), choices={"loss": BARRIER_LOSSES, "draws": DRAWS})
+        require(self, seeds=("seed",))
         if self.loss == "authors" and self.dangerous_set != "contact":
             raise ConfigError(
                 "loss", "authors needs --dangerous-set contact (its states name their obstacle)"
@@ -319,10 +312,6 @@ class BarrierConfig:
         if self.variant not in BARRIERS:
             raise ConfigError(
                 "variant", f"must be one of {', '.join(BARRIERS)}, got {self.variant!r}"
-            )
-        if self.dangerous_set not in DANGEROUS_SETS:
-            raise ConfigError(
-                "dangerous_set", f"must be ours or contact, got {self.dangerous_set!r}"
             )
 
 

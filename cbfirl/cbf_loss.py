@@ -33,17 +33,23 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import torch
 
-from cbfirl.airl import GENERATORS, TRAINING_CHOICES, AIRLConfig
+from cbfirl.airl import (
+    Advantages,
+    AIRLConfig,
+    Generator,
+    LineSearch,
+    PolicyDistribution,
+    Scenarios,
+)
 from cbfirl.barrier import Barrier
-from cbfirl.cli import ConfigError, require
+from cbfirl.config import ConfigError, require
 from cbfirl.envs import BatchedEnv
 from cbfirl.nets import GaussianPolicy
 
-LOSSES = ("eq4", "authors")
-"""The forms of the derivative loss."""
 AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
 """The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form
 at w = 1000, over 32 random states of each update."""
@@ -68,7 +74,7 @@ class CBFIRLConfig:
     unsafe_margin: float = 0.01
     """eps: at states with h < 0, h must rise by this much per second (the code's 1e-3 per
     step of dt = 0.1)."""
-    loss: str = "eq4"
+    loss: Literal["eq4", "authors"] = "eq4"
     """The derivative loss: ``eq4`` (the paper's equation 4, the fields above) or
     ``authors`` (their code's form, the fields below; module docstring). eq4: it is the
     paper's method as written."""
@@ -87,25 +93,25 @@ class CBFIRLConfig:
     replacement: bool = False
     """Whether those n states are drawn with replacement (the authors: yes). Without: n
     distinct states, each update's loss over as many of them as it asks for."""
-    generator: str | None = None
+    generator: Generator | None = None
     """The stage's policy update, ``ppo`` or ``trpo`` (None: AIRL's, ``AIRLConfig.generator``;
     the authors: trpo)."""
     trpo_steps: int | None = None
     """The stage's TRPO steps per iteration (None: AIRL's; the authors: 10)."""
     bc_coef: float | None = None
     """The stage's behaviour-cloning weight (None: AIRL's ``bc_coef``; the authors: 0)."""
-    scenarios: str | None = None
+    scenarios: Scenarios | None = None
     """Where the stage's training episodes start (None: AIRL's, ``AIRLConfig.scenarios``;
     the authors: ``demonstrations``)."""
     entropy_coef: float | None = None
     """The stage's entropy bonus (None: AIRL's ``entropy_coef``; the authors: 0.01)."""
-    advantages: str | None = None
+    advantages: Advantages | None = None
     """The stage's TRPO advantage normalisation (None: AIRL's, ``AIRLConfig.advantages``;
     the authors: ``per-step``)."""
-    line_search: str | None = None
+    line_search: LineSearch | None = None
     """The stage's TRPO line-search draws (None: AIRL's, ``AIRLConfig.line_search``; the
     authors: ``redrawn``)."""
-    policy: str | None = None
+    policy: PolicyDistribution | None = None
     """The stage's policy distribution (None: AIRL's, ``AIRLConfig.policy``; the authors:
     ``gaussian``, unbounded)."""
 
@@ -118,11 +124,6 @@ class CBFIRLConfig:
                 "authors_unsafe_weight", "authors_unsafe_margin", "states",
             ),
         )  # fmt: skip
-        if self.loss not in LOSSES:
-            raise ConfigError("loss", f"must be one of {', '.join(LOSSES)}, got {self.loss!r}")
-        if self.generator not in (None, *GENERATORS):
-            raise ConfigError("generator", f"must be ppo or trpo, got {self.generator!r}")
-        require(self, choices={k: (None, *v) for k, v in TRAINING_CHOICES.items()})
         if self.entropy_coef is not None and not (
             math.isfinite(self.entropy_coef) and self.entropy_coef >= 0
         ):

@@ -4,7 +4,8 @@ Every config of the toolkit is a frozen dataclass whose fields carry a docstring
 command line adds them with :func:`add_config_arguments` (one flag per field, the
 docstring as its help, nested configs under a dotted prefix: ``--airl.bc-coef``) and
 builds the config with :func:`config_from_args`, so a new field needs no CLI code. A
-config checks its own values in ``__post_init__`` with :func:`require`; a bad value, a
+config checks its own values in ``__post_init__`` with :func:`cbfirl.config.require`, and
+a ``Literal`` field's flag takes its values alone; a bad value, a
 bad flag or a bad file is reported as one line ``error: ...`` with exit status 2, never
 a traceback.
 """
@@ -17,7 +18,6 @@ import dataclasses
 import functools
 import inspect
 import math
-import os
 import sys
 import tempfile
 import textwrap
@@ -28,19 +28,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from cbfirl.config import ConfigError, UsageError, check_seed, literal_values
 from cbfirl.io import CheckpointError, default_cache_dir
-
-
-class UsageError(Exception):
-    """Bad input: reported as one line on stderr with exit code 2, never a traceback."""
-
-
-class ConfigError(ValueError):
-    """A config field with a value it cannot take."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field} {message}")
-        self.field, self.message = field, message
 
 
 class Parser(argparse.ArgumentParser):
@@ -122,17 +111,6 @@ def progress_bar(iterable=None, *, enabled: bool = True, **kwargs) -> tqdm:
     return _LineBar(iterable, file=_Lines(sys.stderr), mininterval=LINE_INTERVAL, **kwargs)
 
 
-MAX_SEED = 2**32 - 1
-"""The largest seed: every random stream of the toolkit takes seeds in [0, 2^32 - 1]."""
-
-
-def check_seed(seed: int) -> int:
-    """``seed`` if it is an integer in [0, :data:`MAX_SEED`], else a ValueError."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-        raise ValueError(f"seed must be an integer in [0, 2^32 - 1], got {seed!r}")
-    return seed
-
-
 def seed_arg(text: str) -> int:
     """A ``--seed`` flag's value (argparse type)."""
     return check_seed(int(text))
@@ -150,16 +128,6 @@ def count_arg(text: str) -> int:
 
 
 count_arg.__name__ = "positive integer"
-
-
-def memory_problem(nbytes: float) -> str | None:
-    """Why tensors of ``nbytes`` cannot be held (over half this machine's memory), or None."""
-    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    if nbytes <= total / 2:
-        return None
-    return (
-        f"would need about {nbytes / 1e9:.3g} GB of memory; this machine has {total / 1e9:.3g} GB"
-    )
 
 
 def writable_cache() -> Path:
@@ -190,44 +158,6 @@ def check_choice(value: str, valid: Sequence[str], what: str) -> str:
     if value not in valid:
         raise UsageError(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
     return value
-
-
-def require(
-    config: object,
-    *,
-    positive: Iterable[str] = (),
-    nonnegative: Iterable[str] = (),
-    fraction: Iterable[str] = (),
-    seeds: Iterable[str] = (),
-    choices: dict[str, tuple] | None = None,
-) -> None:
-    """Raise :class:`ConfigError` unless the named fields of ``config`` hold such values.
-
-    A tuple field must hold such values throughout; every number must be finite; a seed
-    is an integer in [0, :data:`MAX_SEED`]; a field of ``choices`` one of its values.
-    """
-    for name, allowed in (choices or {}).items():
-        if (value := getattr(config, name)) not in allowed:
-            names = ", ".join(str(a) for a in allowed if a is not None)
-            raise ConfigError(name, f"must be one of {names}, got {value!r}")
-    for name in seeds:
-        try:
-            check_seed(getattr(config, name))
-        except ValueError:
-            raise ConfigError(
-                name, f"must be an integer in [0, 2^32 - 1], got {getattr(config, name)!r}"
-            ) from None
-    rules = (
-        (positive, lambda v: v > 0, "positive"),
-        (nonnegative, lambda v: v >= 0, "non-negative"),
-        (fraction, lambda v: 0 <= v <= 1, "in [0, 1]"),
-    )
-    for names, ok, what in rules:
-        for name in names:
-            value = getattr(config, name)
-            values = value if isinstance(value, tuple) else (value,)
-            if not values or not all(math.isfinite(v) and ok(v) for v in values):
-                raise ConfigError(name, f"must be {what}, got {value!r}")
 
 
 def finite_float(text: str) -> float:
@@ -285,6 +215,18 @@ def _optional(kind: object) -> object | None:
 
 
 def _parse_type(kind: object) -> Callable[[str], object]:
+    values = literal_values(kind)
+    if values is not None:
+        named = {str(v).lower(): v for v in values}  # None is written none
+
+        def choice(text: str):
+            if text not in named:
+                raise argparse.ArgumentTypeError(
+                    f"must be one of {', '.join(named)}, got {text!r}"
+                )
+            return named[text]
+
+        return choice
     if kind is float:
         return finite_float
     if kind in (int, str):
@@ -350,6 +292,8 @@ def add_config_arguments(
             options.update(nargs="+", type=_parse_type(typing.get_args(kind)[0]))
         else:
             options["type"] = _parse_type(kind)
+            if (values := literal_values(kind)) is not None:  # its values, in --help
+                options["metavar"] = "{" + ",".join(str(v).lower() for v in values) + "}"
         shown = " ".join(map(str, value)) if isinstance(value, tuple) else value
         help_text = docs.get(f.name, "").replace("%", "%%")
         group.add_argument(*flags, help=f"{help_text} (default: {shown})", **options)

@@ -38,18 +38,15 @@ import numpy as np
 import torch
 
 from cbfirl.cli import (
-    ConfigError,
     Parser,
-    UsageError,
     add_config_arguments,
     check_choice,
     config_from_args,
     guarded,
-    memory_problem,
-    require,
     writable_cache,
     writable_folder,
 )
+from cbfirl.config import ConfigError, UsageError, memory_problem, require
 from cbfirl.envs import (
     ENV_NAMES,
     GYM_ID,

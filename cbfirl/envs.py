@@ -29,7 +29,7 @@ import gymnasium
 import numpy as np
 import torch
 
-from cbfirl.cli import UsageError, check_seed
+from cbfirl.config import UsageError, check_seed
 from cbfirl.systems import FullSystem, make_system
 
 

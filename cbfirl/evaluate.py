@@ -24,7 +24,6 @@ import torch
 from cbfirl.barrier import load_barrier
 from cbfirl.cli import (
     Parser,
-    UsageError,
     add_config_arguments,
     check_choice,
     config_from_args,
@@ -32,6 +31,7 @@ from cbfirl.cli import (
     seed_arg,
     writable_cache,
 )
+from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.policies import POLICIES, check_policy, policy_factory

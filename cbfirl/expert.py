@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from cbfirl.cli import require
+from cbfirl.config import require
 from cbfirl.envs import BatchedEnv, EnvSetting
 from cbfirl.systems import FullSystem, make_system
 

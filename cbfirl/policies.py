@@ -17,7 +17,7 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.checkpoints import load_policy
-from cbfirl.cli import UsageError
+from cbfirl.config import UsageError
 from cbfirl.envs import BatchedEnv
 from cbfirl.expert import Expert
 from cbfirl.nets import GaussianPolicy

@@ -29,7 +29,8 @@ from typing import Protocol
 
 import torch
 
-from cbfirl.cli import UsageError, memory_problem, progress_bar
+from cbfirl.cli import progress_bar
+from cbfirl.config import UsageError, memory_problem
 from cbfirl.envs import BatchedEnv, make_env, sample_episodes
 
 BATCH_SIZE = 500

@@ -48,7 +48,6 @@ from cbfirl.cbf_loss import CBFIRLConfig, regularizer
 from cbfirl.checkpoints import load_run, restore_agent, run_barrier, save_run
 from cbfirl.cli import (
     Parser,
-    UsageError,
     add_config_arguments,
     check_choice,
     config_from_args,
@@ -56,11 +55,11 @@ from cbfirl.cli import (
     given,
     guarded,
     progress_bar,
-    require,
     seed_arg,
     writable_cache,
     writable_folder,
 )
+from cbfirl.config import UsageError, require
 from cbfirl.data import DataConfig, Dataset, load_or_generate
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
 from cbfirl.io import CheckpointError, write_text_atomic

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from cbfirl.cli import require
+from cbfirl.config import require
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from cbfirl.barrier import Barrier
-from cbfirl.cli import UsageError, add_config_arguments, config_from_args, given
+from cbfirl.cli import add_config_arguments, config_from_args, given
+from cbfirl.config import UsageError
 from cbfirl.systems import FullSystem
 from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
 from solvers.qp_filter import FilterConfig, SafetyFilter

@@ -33,7 +33,6 @@ import torch
 from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
 from cbfirl.cli import (
     Parser,
-    UsageError,
     add_deprecated_flag,
     check_choice,
     finite_float,
@@ -42,6 +41,7 @@ from cbfirl.cli import (
     seed_arg,
     writable_cache,
 )
+from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
 from cbfirl.policies import check_policy, policy_factory

@@ -40,13 +40,14 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier
-from cbfirl.cli import ConfigError, memory_problem, require
+from cbfirl.config import ConfigError, memory_problem, require
 from cbfirl.systems import FullSystem
 from solvers.qp import BatchProblem, make_backend
 from solvers.qp_filter import filter_inputs
@@ -86,7 +87,7 @@ class PredictiveConfig:
     feasibility_tol: float = 1e-4
     """A plan is feasible when the condition's worst violation along its path (in h) is
     within this: three linearisations leave about 1e-5 where the condition is tight."""
-    gradients: str = "torch"
+    gradients: Literal["torch", "casadi"] = "torch"
     """How h and dh/dz are computed, both exact: ``torch`` (autograd of the network, the
     faster: CasADi's virtual machine took 80% of a step) or ``casadi`` (the barrier
     embedded in CasADi, :func:`solvers.symbolic.pairs_gradient_function`)."""
@@ -97,10 +98,6 @@ class PredictiveConfig:
             positive=("horizon", "alpha", "slack_weight", "max_constraints", "sqp_iterations"),
             nonnegative=("later_weight", "goal_weight", "feasibility_tol", "detour_radii"),
         )
-        if self.gradients not in GRADIENTS:
-            raise ConfigError(
-                "gradients", f"must be one of {', '.join(GRADIENTS)}, got {self.gradients!r}"
-            )
 
     def check_gain(self, system: FullSystem, *, prefix: str = "") -> None:
         """Raise a :class:`ConfigError` unless alpha dt <= 1 on ``system``.
@@ -134,8 +131,6 @@ STARTS = 5
 """The SQP's starts per state, at most (:meth:`PredictiveFilter.candidates`): u_ref held,
 the last plan shifted, a stop and two detours."""
 
-GRADIENTS = ("torch", "casadi")
-"""The ways the filter linearises the barrier."""
 
 
 class PredictiveFilter:

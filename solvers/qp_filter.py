@@ -19,20 +19,18 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import casadi as ca
 import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier
-from cbfirl.cli import ConfigError, require
+from cbfirl.config import ConfigError, require
 from cbfirl.systems import FullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
 from solvers.qp.goldfarb_idnani import active_set_solution, project, projection
 from solvers.symbolic import compile_function, pairs_lie_function
-
-LIE_DERIVATIVES = ("casadi", "torch")
-"""The ways the filter computes its Lie derivatives."""
 
 
 @dataclass(frozen=True)
@@ -58,7 +56,7 @@ class FilterConfig:
     distances on racecar-16)."""
     feasibility_tol: float = 1e-6
     """A state is feasible when its input meets every CBF row to within this."""
-    lie_derivatives: str = "torch"
+    lie_derivatives: Literal["casadi", "torch"] = "torch"
     """How L_f h and L_g h are computed, both exact: ``torch`` (autograd of the network,
     the faster) or ``casadi`` (the barrier embedded in CasADi, one evaluation over all
     the batch's agent-obstacle pairs; they agree to rounding)."""
@@ -70,11 +68,6 @@ class FilterConfig:
         require(self, positive=("alpha", "slack_weight", "feasibility_tol", "qp_threads"))
         if self.max_constraints is not None:
             require(self, positive=("max_constraints",))
-        if self.lie_derivatives not in LIE_DERIVATIVES:
-            raise ConfigError(
-                "lie_derivatives",
-                f"must be one of {', '.join(LIE_DERIVATIVES)}, got {self.lie_derivatives!r}",
-            )
         if self.qp_backend not in available_backends():
             raise ConfigError(
                 "qp_backend",

@@ -24,7 +24,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from cbfirl.cli import Parser, UsageError, guarded, writable_folder
+from cbfirl.cli import Parser, guarded, writable_folder
+from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import default_cache_dir
@@ -123,9 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         help=f"comma-separated study profiles whose nodes count as reached (default all: "
         f"{','.join(PROFILE_NAMES)}); a node of none of them is unreached",
     )
-    parser.add_argument(
-        "--delete", action="store_true", help="prune: remove the unreached entries"
-    )
+    parser.add_argument("--delete", action="store_true", help="prune: remove the unreached entries")
     parser.add_argument(
         "--dry-run",
         action="store_true",

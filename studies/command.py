@@ -12,7 +12,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from cbfirl.cli import MAX_SEED, Parser, UsageError, check_choice, writable_cache, writable_folder
+from cbfirl.cli import Parser, check_choice, writable_cache, writable_folder
+from cbfirl.config import MAX_SEED, UsageError
 from cbfirl.envs import ENV_NAMES
 from studies.profiles import MAX_SEEDS, ROOT, StudyProfile
 from studies.runner import connect, interruptible, run_study, study_cache

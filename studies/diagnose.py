@@ -34,7 +34,8 @@ import sys
 import torch
 
 from cbfirl.barrier import load_barrier
-from cbfirl.cli import Parser, UsageError, guarded, progress_bar
+from cbfirl.cli import Parser, guarded, progress_bar
+from cbfirl.config import UsageError
 from cbfirl.envs import make_env, squared_distances
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import initial_states, rollout

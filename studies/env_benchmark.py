@@ -21,7 +21,8 @@ import time
 import numpy as np
 import torch
 
-from cbfirl.cli import Parser, UsageError, guarded
+from cbfirl.cli import Parser, guarded
+from cbfirl.config import UsageError
 from cbfirl.envs import ENV_NAMES, BatchedEnv, GymVectorEnv, make_env, sample_episodes
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cbfirl.cli import ConfigError, require
+from cbfirl.config import ConfigError, require
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
@@ -61,8 +61,12 @@ state, where the weak smoke policies keep it planning on most states."""
 PROFILES = {
     "paper": StudyProfile(),
     "smoke": StudyProfile(
-        train_profile="smoke", seeds=1, episodes=20, predictive=SMOKE_PREDICTIVE,
-        bootstrap=200, out="runs/ablation-smoke",
+        train_profile="smoke",
+        seeds=1,
+        episodes=20,
+        predictive=SMOKE_PREDICTIVE,
+        bootstrap=200,
+        out="runs/ablation-smoke",
     ),  # fmt: skip
 }
 """The ablation's profiles (``studies.fidelity`` and ``studies.frontier`` have their own)."""

@@ -33,7 +33,6 @@ from tqdm import tqdm
 from cbfirl.barrier import Barrier, barrier_of_env, load_barrier
 from cbfirl.cli import (
     Parser,
-    UsageError,
     check_choice,
     count_arg,
     guarded,
@@ -41,6 +40,7 @@ from cbfirl.cli import (
     writable_cache,
     writable_folder,
 )
+from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.io import write_text_atomic

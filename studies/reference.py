@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cbfirl.cli import Parser, UsageError, check_choice, guarded, writable_folder
+from cbfirl.cli import Parser, check_choice, guarded, writable_folder
+from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate, to_trajectories
 from cbfirl.envs import GymEnv, make_env
 from cbfirl.io import write_text_atomic

@@ -22,7 +22,8 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from cbfirl.cli import UsageError, guarded, progress_bar
+from cbfirl.cli import guarded, progress_bar
+from cbfirl.config import UsageError
 from cbfirl.io import (
     CheckpointError,
     check_seal,

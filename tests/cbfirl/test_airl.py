@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from cbfirl import airl
-from cbfirl.cli import ConfigError
+from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp

@@ -16,7 +16,7 @@ from cbfirl.barrier import (
     save_barrier,
     train_barrier,
 )
-from cbfirl.cli import ConfigError
+from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env, obstacle_distances
 
@@ -264,7 +264,7 @@ def test_the_authors_draws_go_through_both_sets_in_fixed_chunks():
     ("flag", "value", "message"),
     [
         ("--variant", "cones", "--variant must be one of relative, positions"),
-        ("--dangerous-set", "all", "--dangerous-set must be ours or contact"),
+        ("--dangerous-set", "all", "--dangerous-set: must be one of ours, contact, got 'all'"),
     ],
 )
 def test_cli_bad_variants(flag, value, message, tmp_path, capsys, exit_code):

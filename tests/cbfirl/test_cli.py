@@ -1,9 +1,10 @@
 import os
 from dataclasses import dataclass, field
+from typing import Literal
 
 import pytest
 
-from cbfirl import cli
+from cbfirl import cli, config
 
 
 @dataclass(frozen=True)
@@ -14,7 +15,7 @@ class Inner:
     """A rate in [0, 1]."""
 
     def __post_init__(self):
-        cli.require(self, fraction=("rate",))
+        config.require(self, fraction=("rate",))
 
 
 @dataclass(frozen=True)
@@ -32,11 +33,13 @@ class Outer:
     """Go fast."""
     name: str = "x"
     """A name."""
+    mode: Literal["fast", "exact"] | None = None
+    """A mode, or none."""
     inner: Inner = field(default_factory=Inner)
     """The inner one."""
 
     def __post_init__(self):
-        cli.require(self, positive=("steps", "widths"))
+        config.require(self, positive=("steps", "widths"))
 
 
 def parser():
@@ -51,6 +54,19 @@ def test_field_docs_are_the_help():
     for flag in ("--steps", "--iterations", "--widths", "--limit", "--fast", "--no-fast"):
         assert flag in text
     assert "--inner.rate" in text and "A rate in [0, 1]. (default: 0.5)" in " ".join(text.split())
+
+
+def test_a_literal_field_takes_its_values_alone(capsys):
+    args = parser().parse_args(["--mode", "exact"])
+    assert cli.config_from_args(args, Outer, Outer()).mode == "exact"
+    args = parser().parse_args(["--mode", "none"])
+    assert cli.config_from_args(args, Outer, Outer()).mode is None
+    with pytest.raises(SystemExit):
+        parser().parse_args(["--mode", "slow"])
+    assert "--mode: must be one of fast, exact, none, got 'slow'" in capsys.readouterr().err
+    assert "--mode {fast,exact,none}" in parser().format_help()
+    with pytest.raises(config.ConfigError, match="mode must be one of fast, exact, got 'slow'"):
+        Outer(mode="slow")
 
 
 def test_only_given_flags_change_the_config():
@@ -72,7 +88,7 @@ def test_only_given_flags_change_the_config():
 )
 def test_a_bad_value_names_its_flag(argv, message):
     args = parser().parse_args(argv)
-    with pytest.raises(cli.UsageError, match=message.replace("[", r"\[").replace("]", r"\]")):
+    with pytest.raises(config.UsageError, match=message.replace("[", r"\[").replace("]", r"\]")):
         cli.config_from_args(args, Outer, Outer())
 
 
@@ -87,13 +103,13 @@ def test_a_bad_command_line_is_one_line_and_exit_2(argv, capsys):
 
 def test_require_rejects_nan_and_infinity():
     for bad in (float("nan"), float("inf")):
-        with pytest.raises(cli.ConfigError):
+        with pytest.raises(config.ConfigError):
             Inner(rate=bad)
 
 
 def test_guarded_turns_usage_errors_into_exit_2(capsys):
     def body():
-        raise cli.UsageError("no good")
+        raise config.UsageError("no good")
 
     assert cli.guarded(body) == 2
     assert capsys.readouterr().err == "error: no good\n"
@@ -115,21 +131,21 @@ def test_seed_arguments_take_32_bit_seeds():
 
 
 def test_memory_problem_names_what_it_needs():
-    assert cli.memory_problem(1e6) is None
-    assert "GB of memory; this machine has" in cli.memory_problem(1e15)
+    assert config.memory_problem(1e6) is None
+    assert "GB of memory; this machine has" in config.memory_problem(1e15)
 
 
 def test_writable_folder_is_probed_before_work(tmp_path):
     assert cli.writable_folder(tmp_path / "a" / "b", "--out").is_dir()
     (tmp_path / "f").write_text("")
-    with pytest.raises(cli.UsageError, match="--out .* is a file, or inside one"):
+    with pytest.raises(config.UsageError, match="--out .* is a file, or inside one"):
         cli.writable_folder(tmp_path / "f", "--out")
-    with pytest.raises(cli.UsageError, match="is a file, or inside one"):
+    with pytest.raises(config.UsageError, match="is a file, or inside one"):
         cli.writable_folder(tmp_path / "f" / "sub", "--out")
     if os.geteuid() != 0:  # root writes into read-only folders
         ro = tmp_path / "ro"
         ro.mkdir(mode=0o555)
-        with pytest.raises(cli.UsageError, match="is not writable"):
+        with pytest.raises(config.UsageError, match="is not writable"):
             cli.writable_folder(ro / "x", "--out")
 
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from cbfirl.barrier import Barrier
-from cbfirl.cli import UsageError
+from cbfirl.config import UsageError
 from cbfirl.envs import make_env
 from cbfirl.expert import Expert
 from cbfirl.nets import GaussianPolicy

@@ -305,15 +305,15 @@ def test_the_authors_stage_resumes_exactly(tmp_path, monkeypatch, same_checkpoin
 @pytest.mark.parametrize(
     ("flag", "value", "message"),
     [
-        ("--airl.generator", "sgd", "--airl.generator must be one of ppo, trpo"),
-        ("--cbfirl.loss", "l2", "--cbfirl.loss must be one of eq4, authors"),
-        ("--cbfirl.generator", "sgd", "--cbfirl.generator must be ppo or trpo"),
+        ("--airl.generator", "sgd", "--airl.generator: must be one of ppo, trpo, got 'sgd'"),
+        ("--cbfirl.loss", "l2", "--cbfirl.loss: must be one of eq4, authors, got 'l2'"),
+        ("--cbfirl.generator", "sgd", "--cbfirl.generator: must be one of ppo, trpo, none"),
         ("--airl.trpo.max-kl", "0", "--airl.trpo.max-kl must be positive"),
         ("--cbfirl.bc-coef", "-1", "--cbfirl.bc-coef must be non-negative"),
     ],
 )
-def test_bad_choices_of_the_authors_options(flag, value, message, tmp_path, capsys):
+def test_bad_choices_of_the_authors_options(flag, value, message, tmp_path, capsys, exit_code):
     args = ["--method", "cbfirl", *ARGS, "--profile", "smoke", "--out", str(tmp_path / "o")]
-    assert train.main([*args, flag, value]) == 2
+    assert exit_code(train.main, [*args, flag, value]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1

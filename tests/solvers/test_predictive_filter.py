@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from cbfirl.barrier import Barrier, BarrierConfig, barrier_of_env
-from cbfirl.cli import ConfigError
+from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.policies import FilteredPolicy

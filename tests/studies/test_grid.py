@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from cbfirl import airl, io
-from cbfirl.cli import Parser, UsageError
+from cbfirl.cli import Parser
+from cbfirl.config import UsageError
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
