@@ -93,6 +93,21 @@ def active_set_solution(y0, a, b, active):
     return y0 - (n_rows.transpose(1, 2) @ lam[..., None])[..., 0]
 
 
+def _pursued_row(a, y, b, active, pending, tol):
+    """The row each problem pursues, its violation, and whether the problem is solved.
+
+    The pending row of a partial step, else the most violated inactive one; a problem
+    with no pending row and no row violated beyond ``tol`` is optimal.
+    """
+    idx, n = np.arange(len(a)), active.shape[1]
+    viol = np.einsum("wmn,wn->wm", a, y) - b
+    occupied = active >= 0
+    viol[idx[:, None].repeat(n, 1)[occupied], active[occupied]] = -np.inf
+    p = np.where(pending >= 0, pending, viol.argmax(1))
+    worst = viol[idx, p]
+    return p, worst, (pending < 0) & (worst <= tol)
+
+
 def project(y0, a, b, tol, max_iter: int | None = None):
     """Goldfarb-Idnani iterations (module docstring) for y0 [B, n] and unit rows a, b."""
     size, rows, n = a.shape
@@ -108,14 +123,7 @@ def project(y0, a, b, tol, max_iter: int | None = None):
         if not len(work):
             break
         aw, yw, act = a[work], y[work], active[work]
-        idx = np.arange(len(work))
-        viol = np.einsum("wmn,wn->wm", aw, yw) - b[work]
-        occupied = act >= 0
-        viol[idx[:, None].repeat(n, 1)[occupied], act[occupied]] = -np.inf
-        pend = pending[work]
-        p = np.where(pend >= 0, pend, viol.argmax(1))
-        worst = viol[idx, p]
-        optimal = (pend < 0) & (worst <= tol)
+        p, worst, optimal = _pursued_row(aw, yw, b[work], act, pending[work], tol)
         done[work[optimal]] = found[work[optimal]] = True
         keep = ~optimal
         if not keep.any():
