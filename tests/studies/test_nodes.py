@@ -2,8 +2,22 @@ import hashlib
 
 import pytest
 
+from cbfirl.train import PROFILES as TRAIN_PROFILES
 from studies import ablation, fidelity, frontier
-from studies.nodes import DataSpec, EvaluationSpec, FilteredSpec, TrainingSpec
+from studies.grid import build_grid
+from studies.methods import METHODS
+from studies.nodes import (
+    COST,
+    ENV_COST,
+    DataSpec,
+    EvaluationSpec,
+    FilteredSpec,
+    TrainingSpec,
+    airl_node,
+    data_node,
+    run_evaluation,
+)
+from studies.profiles import PROFILES
 
 COMMITTED_KEYS = {
     ("ablation", "paper"): (246, "4a28d765c7e3ae6c"),
@@ -50,3 +64,18 @@ def test_each_node_is_a_typed_spec_whose_dependencies_it_names():
     evaluations = [n for n in fidelity.reachable("smoke") if isinstance(n.spec, EvaluationSpec)]
     assert evaluations and all(len(n.deps) == 1 for n in evaluations)
     assert {n.spec.protocol for n in evaluations} == {"ours", "paper"}
+
+
+def test_a_nodes_cost_is_its_profiles_and_envs():
+    def airl_on(name):
+        profile = PROFILES[name]
+        budgets = TRAIN_PROFILES[profile.train_profile]
+        data = data_node(profile, "drone-32")
+        return airl_node(run_evaluation(profile), budgets.airl, data, 1)
+
+    assert airl_on("paper").cost == COST["paper"]["airl"] * ENV_COST["drone-32"]
+    assert airl_on("smoke").cost == COST["smoke"]["airl"] * ENV_COST["drone-32"]
+    # every kind the ablation's grid makes has a cost of its own, on every profile
+    for name, prof in PROFILES.items():
+        kinds = {n.kind for n in build_grid(prof, ["racecar-8"], list(METHODS), [1])}
+        assert kinds <= set(COST[prof.train_profile]), name
