@@ -405,7 +405,7 @@ def figure(pts: pd.DataFrame, folder: Path) -> None:
     save_figure(fig, folder, "frontier")
 
 
-def _curve(ax, c: pd.DataFrame, colour, label: str) -> list[tuple[float, float, str]]:
+def _curve(ax, c: pd.DataFrame, colour, label: str) -> list[tuple]:
     """One curve: its points with both intervals; returns its knob values' labels."""
     ax.errorbar(
         c.success_rate, c.collisions_per_episode,
@@ -414,34 +414,48 @@ def _curve(ax, c: pd.DataFrame, colour, label: str) -> list[tuple[float, float, 
               c.collisions_hi - c.collisions_per_episode],
         marker="o", ms=3.5, lw=1.2, elinewidth=0.6, capsize=1.5, color=colour, label=label,
     )  # fmt: skip
-    return [(r.success_rate, r.collisions_per_episode, f"{r.value:g}") for r in c.itertuples()]
+    return [(r.success_rate, r.collisions_per_episode, f"{r.value:g}", colour)
+            for r in c.itertuples()]  # fmt: skip
 
 
-LABEL_OFFSETS = [(3, 3), (3, -9), (-14, 3), (-14, -9), (3, 10), (-14, 10), (8, -2), (-20, -2)]
-"""Where a knob value's label may go, in points from its point, in order of preference."""
-LABEL_GAP = 9.0
-"""The least distance, in points, between two labels' anchors: about a label's height."""
+LABEL_OFFSETS = [(3, 3), (3, -8), (-3, 3), (-3, -8), (3, 10), (-3, 10), (3, -15), (-3, -15),
+                 (10, -2), (-10, -2), (12, 8), (-12, 8), (12, -12), (-12, -12)]  # fmt: skip
+"""Where a knob value's label may go, in points from its point, in order of preference
+(a negative x offset puts the label's right edge there)."""
+LABEL_SIZE = 5.5
+"""The labels' font size in points; a label is taken as 0.6 of it wide per character."""
 
 
-def _place_labels(ax, labels: list[tuple[float, float, str]]) -> None:
-    """Write each knob value beside its point, at the first offset clear of the others.
+def _place_labels(ax, labels: list[tuple]) -> None:
+    """Write each knob value beside its point, in its curve's colour, clear of the others.
 
-    Greedy, in the order given: a label takes the first of :data:`LABEL_OFFSETS` whose
-    anchor is at least :data:`LABEL_GAP` from every label placed before it (else the first
-    offset). Points in display units, so that the rule holds at any axis scale.
+    Greedy, in the order given: a label takes the first of :data:`LABEL_OFFSETS` whose box
+    overlaps no label placed before it (else the first offset). Boxes in display units,
+    so that the rule holds at any axis scale.
     """
     scale = ax.figure.dpi / 72  # points to pixels
-    placed: list[np.ndarray] = []
-    for x, y, text in labels:
-        base = ax.transData.transform((x, y))
-        chosen = LABEL_OFFSETS[0]
+    placed: list[tuple[float, float, float, float]] = []
+    for x, y, text, colour in labels:
+        base = ax.transData.transform((x, y)) / scale  # in points
+        width, height = 0.6 * LABEL_SIZE * len(text), LABEL_SIZE
+        chosen, box = LABEL_OFFSETS[0], None
         for dx, dy in LABEL_OFFSETS:
-            anchor = base + scale * np.array([dx, dy])
-            if all(np.hypot(*(anchor - q)) >= LABEL_GAP * scale for q in placed):
-                chosen = (dx, dy)
+            left = base[0] + dx - (width if dx < 0 else 0)
+            candidate = (left, base[1] + dy, left + width, base[1] + dy + height)
+            if not any(_overlap(candidate, other) for other in placed):
+                chosen, box = (dx, dy), candidate
                 break
-        placed.append(base + scale * np.array(chosen))
-        ax.annotate(text, (x, y), fontsize=5.5, xytext=chosen, textcoords="offset points")
+        if box is None:
+            left = base[0] + chosen[0]
+            box = (left, base[1] + chosen[1], left + width, base[1] + chosen[1] + height)
+        placed.append(box)
+        ax.annotate(text, (x, y), fontsize=LABEL_SIZE, xytext=chosen, textcoords="offset points",
+                    ha="right" if chosen[0] < 0 else "left", color=colour)  # fmt: skip
+
+
+def _overlap(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    """Whether two boxes (left, bottom, right, top) overlap."""
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
 def reachable(profile: str) -> list:

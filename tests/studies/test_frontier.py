@@ -112,17 +112,18 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
 
 def test_knob_labels_of_nearby_points_do_not_overlap():
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, ax = plt.subplots()
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     fig.canvas.draw()
-    # three curves whose points coincide, as the QP curves' do at alpha = 1
-    frontier._place_labels(ax, [(0.5, 0.5, "1"), (0.5, 0.5, "2"), (0.501, 0.5, "5")])
-    offsets = [np.array(a.xyann) for a in ax.texts]
-    assert len(offsets) == 3
-    for i in range(3):
+    # four curves whose points coincide, as the QP curves' do at alpha = 1
+    labels = [(0.5, 0.5, "1"), (0.5, 0.5, "2"), (0.501, 0.5, "10000"), (0.5, 0.501, "0.3")]
+    frontier._place_labels(ax, [(*label, "k") for label in labels])
+    renderer = fig.canvas.get_renderer()
+    boxes = [t.get_window_extent(renderer) for t in ax.texts]
+    assert len(boxes) == 4
+    for i in range(4):
         for j in range(i):
-            assert np.hypot(*(offsets[i] - offsets[j])) >= frontier.LABEL_GAP - 1
+            assert not boxes[i].overlaps(boxes[j]), (ax.texts[i].get_text(), ax.texts[j].get_text())
     plt.close(fig)
