@@ -77,6 +77,7 @@ class DataSpec:
 
     kind: ClassVar[str] = "data"
     train_profile: str
+    """The :mod:`cbfirl.train` profile whose data budget it is."""
     data_episodes: int
     """Expert episodes of the demonstrations."""
 
@@ -100,7 +101,9 @@ class BarrierSpec:
 
     kind: ClassVar[str] = "barrier"
     train_profile: str
+    """The :mod:`cbfirl.train` profile of its data node."""
     barrier: BarrierConfig
+    """How the barrier is trained."""
 
     def content(self) -> dict:
         """The key content: the training profile and the barrier config."""
@@ -255,7 +258,9 @@ class EvaluationSpec:
 
     kind: ClassVar[str] = "evaluation"
     protocol: Literal["ours", "paper"]
+    """How the episodes are drawn and the actions taken (the class docstring)."""
     evaluation: Evaluation
+    """Which episodes."""
 
     @property
     def train_profile(self) -> str:
