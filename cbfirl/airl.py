@@ -405,22 +405,22 @@ def trpo_update(
         if config.bc_coef > 0 and data is not None:
             expert = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
         terms = _trpo_terms(agent.policy, flat, adv, config, data, expert, policy_regularizer)
-        with torch.no_grad():
-            now = agent.policy.distribution(flat["obs"])
-            before = torch.distributions.Normal(now.mean.clone(), now.stddev.clone())
-
-        def kl(before=before) -> torch.Tensor:
-            after = agent.policy.distribution(flat["obs"])
-            return torch.distributions.kl_divergence(before, after).sum(-1).mean()
-
+        loss_before = None
         if policy_regularizer is not None:
             policy_loss, reg = terms()
+            loss_before = policy_loss + reg
             stats["regularizer"] = reg.item()
             for k, v in getattr(policy_regularizer, "diagnostics", {}).items():
                 diagnostics.setdefault(f"derivative_{k}", []).append(v)
             if "regularizer_grad_ratio" not in stats:
                 stats |= gradient_comparison(agent.policy, reg, policy_loss)
-        step = trpo_step(agent.policy, lambda terms=terms: sum(terms()), kl, config.trpo)
+        step = trpo_step(
+            agent.policy,
+            lambda terms=terms: sum(terms()),
+            lambda: agent.policy.distribution(flat["obs"]),
+            config.trpo,
+            loss_before=loss_before,
+        )
         stats |= {"policy_loss": step["loss_after"], "kl": step["kl"]}
         stats["trpo_step_fraction"] = step["step_fraction"]
     stats["value_loss"] = value_loss.item()

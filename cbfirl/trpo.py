@@ -15,6 +15,9 @@ On the quadratic model of the KL (its Fisher matrix F at theta_old) the step is
 with k the first backtrack (beta = 0.8) at which the loss decreases and the true KL is
 within delta; no step is taken when none is. Because the step length is set by delta, a
 large weight on a regulariser mostly sets the step's direction, not its size.
+
+The policy is a diagonal Gaussian N(mu_theta(s), sigma_theta(s)), so F is exact in closed
+form (:func:`gaussian_fisher`) rather than the Hessian of the KL by double backward.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.distributions import Normal, kl_divergence
 
 from cbfirl.config import require
 
@@ -68,17 +72,51 @@ def conjugate_gradient(
     return x
 
 
+def gaussian_fisher(
+    distribution: Normal, params: list[nn.Parameter], damping: float
+) -> Callable[[torch.Tensor], torch.Tensor]:
+    r"""v -> (F + damping I) v, F the Fisher matrix of a diagonal Gaussian policy's mean KL.
+
+    With the batch's means mu and standard deviations sigma [M, A] and J their Jacobian
+    with respect to the parameters, the mean over the M states of KL(pi_old || pi_theta)
+    has at theta_old (where its gradient is zero) the Hessian
+
+        F = J^T diag(1 / sigma^2, 2 / sigma^2) J / M,
+
+    which is applied as J v by the transpose of J^T u (a backward pass differentiated in
+    u), then J^T by one backward pass, all on the graph of one forward pass. It equals the
+    KL's double-backward Hessian up to rounding at half that cost.
+    """
+    moments = torch.cat([distribution.mean, distribution.stddev], dim=-1)
+    variance = distribution.stddev.detach().square()
+    curvature = torch.cat([1 / variance, 2 / variance], dim=-1) / distribution.mean[..., 0].numel()
+    u = torch.zeros_like(moments, requires_grad=True)
+    jt_u = torch.cat(
+        [g.reshape(-1) for g in torch.autograd.grad(moments, params, u, create_graph=True)]
+    )
+
+    def fisher_vector(v: torch.Tensor) -> torch.Tensor:
+        (jv,) = torch.autograd.grad(jt_u, u, v, retain_graph=True)
+        fv = torch.autograd.grad(moments, params, curvature * jv, retain_graph=True)
+        return torch.cat([x.reshape(-1) for x in fv]) + damping * v
+
+    return fisher_vector
+
+
 def trpo_step(
     module: nn.Module,
     loss: Callable[[], torch.Tensor],
-    kl: Callable[[], torch.Tensor],
+    distribution: Callable[[], Normal],
     config: TRPOConfig,
+    *,
+    loss_before: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """One TRPO step on ``module``'s parameters; returns what it did.
 
-    ``loss()`` is the objective to minimise and ``kl()`` the mean KL from the sampling
-    policy, both recomputed at the module's current parameters (the sampling policy's
-    log-probabilities held fixed inside them).
+    ``loss()`` is the objective to minimise (the sampling policy's log-probabilities held
+    fixed inside it) and ``distribution()`` the policy's Gaussian over the batch, both at
+    the module's current parameters; the KL is from the Gaussian at the start of the
+    step. ``loss_before``: ``loss()`` already evaluated there, with its graph, to reuse.
 
     Returns
     -------
@@ -88,19 +126,17 @@ def trpo_step(
     """
     params = [p for p in module.parameters() if p.requires_grad]
     old = nn.utils.parameters_to_vector(params).detach()
-    loss_before = loss()
+    loss_before = loss() if loss_before is None else loss_before
     grad = torch.autograd.grad(loss_before, params)
     g = -torch.cat([x.reshape(-1) for x in grad]).detach()
 
-    kl_now = kl()
-    kl_grad = torch.cat(
-        [x.reshape(-1) for x in torch.autograd.grad(kl_now, params, create_graph=True)]
-    )
+    now = distribution()
+    before = Normal(now.mean.detach(), now.stddev.detach())
 
-    def fisher_vector(v: torch.Tensor) -> torch.Tensor:
-        # F v is the gradient of (grad KL . v) at theta_old, where grad KL itself is zero
-        hv = torch.autograd.grad(kl_grad @ v, params, retain_graph=True)
-        return torch.cat([x.reshape(-1) for x in hv]).detach() + config.cg_damping * v
+    def kl() -> torch.Tensor:
+        return kl_divergence(before, distribution()).sum(-1).mean()
+
+    fisher_vector = gaussian_fisher(now, params, config.cg_damping)
 
     stats = {"loss_before": loss_before.item(), "backtracks": 0, "step_fraction": 0.0}
     if not torch.isfinite(g).all() or g.norm() == 0:

@@ -6,6 +6,8 @@ the value each such field had implicitly before it existed; :func:`key_content` 
 field out while it holds that value, so the old runs keep their keys and any other
 value, a changed default included, gets a key of its own. A field added to a config that
 study keys hash gets its entry here, at the behaviour the cached runs were computed with.
+A change of code that moves some runs' numbers with no field to show it gets a mark in
+:data:`GENERATOR_REVISIONS`, so those runs get new keys and a warm cache recomputes them.
 """
 
 from __future__ import annotations
@@ -38,6 +40,13 @@ NEUTRAL: dict[type, dict[str, object]] = {
     },
 }  # fmt: skip
 """Per config type, each field added after cached runs and the value they were run with."""
+
+
+GENERATOR_REVISIONS: dict[str, str] = {"trpo": "closed-form-fisher"}
+"""Per policy generator, the mark of the last change of its code that moved its runs'
+numbers: TRPO's Fisher-vector products in closed form rather than by double backward
+(the same matrix, other rounding). A training run whose policy updates use the generator
+carries the mark in its key."""
 
 
 def key_content(config: object) -> dict:

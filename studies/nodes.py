@@ -41,7 +41,7 @@ from cbfirl.rollout import Metrics, evaluate_episodes, evaluate_scenarios
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.filters import FILTERS
-from studies.keys import key_content
+from studies.keys import GENERATOR_REVISIONS, key_content
 from studies.profiles import StudyProfile
 
 METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
@@ -174,7 +174,14 @@ class TrainingSpec:
             content["barrier"] = key_content(self.barrier)
         if self.filter is not None:
             content["filter"] = key_content(self.filter)
+        if (revision := GENERATOR_REVISIONS.get(self.generator())) is not None:
+            content["generator_revision"] = revision
         return content
+
+    def generator(self) -> str:
+        """The generator of the run's policy updates (the stage's, for a stage)."""
+        airl = self.airl or TRAIN_PROFILES[self.train_profile].airl
+        return (self.cbfirl.stage_airl(airl) if self.method != "airl" else airl).generator
 
     def artefact(self, node: Node, folder: Path) -> Path:
         """The run's sealed checkpoint."""

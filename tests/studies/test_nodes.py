@@ -22,13 +22,14 @@ from studies.profiles import PROFILES
 COMMITTED_KEYS = {
     ("ablation", "paper"): (246, "4a28d765c7e3ae6c"),
     ("ablation", "smoke"): (30, "d606d492b4f033a2"),
-    ("fidelity", "paper"): (1000, "c78293408dd79f5f"),
-    ("fidelity", "smoke"): (200, "63b8b10e1af1b8fc"),
+    ("fidelity", "paper"): (1000, "a770788a0ac4c05e"),
+    ("fidelity", "smoke"): (200, "f14d220ff77d7326"),
     ("frontier", "paper"): (1041, "1cacaf2528eaec72"),
     ("frontier", "smoke"): (213, "1ee2d8e3dfbd334c"),
 }
 """Each study's node count and the digest of its sorted node keys, as the cached and
-committed results have them (measured at 2989d3f, before the node specs were typed)."""
+committed results have them (measured at 2989d3f, before the node specs were typed; the
+fidelity study's since its TRPO runs carry the generator's revision mark)."""
 STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
 
 
