@@ -1,10 +1,12 @@
 import hashlib
+from dataclasses import replace
 
 import pytest
 
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from studies import ablation, fidelity, frontier
 from studies.grid import build_grid
+from studies.keys import GENERATOR_REVISIONS
 from studies.methods import METHODS
 from studies.nodes import (
     COST,
@@ -80,3 +82,22 @@ def test_a_nodes_cost_is_its_profiles_and_envs():
     for name, prof in PROFILES.items():
         kinds = {n.kind for n in build_grid(prof, ["racecar-8"], list(METHODS), [1])}
         assert kinds <= set(COST[prof.train_profile]), name
+
+
+
+def test_runs_trained_by_a_revised_generator_carry_its_mark_in_their_keys():
+    profile = PROFILES["smoke"]
+    budgets = TRAIN_PROFILES[profile.train_profile]
+    airl = airl_node(run_evaluation(profile), budgets.airl, data_node(profile, "racecar-8"), 1)
+
+    def mark(spec):
+        return spec.content().get("generator_revision")
+
+    def stage(generator):
+        cbfirl = replace(budgets.cbfirl, generator=generator)
+        return TrainingSpec(method="cbfirl", evaluation=airl.spec.evaluation, cbfirl=cbfirl)
+
+    assert mark(airl.spec) is None and mark(stage("ppo")) is None  # PPO's keys stay
+    assert mark(stage("trpo")) == GENERATOR_REVISIONS["trpo"]  # the stage's generator counts
+    trpo_airl = replace(airl.spec, airl=replace(airl.spec.airl, generator="trpo"))
+    assert mark(trpo_airl) == GENERATOR_REVISIONS["trpo"]  # and so does AIRL's own
