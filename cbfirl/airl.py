@@ -405,9 +405,10 @@ def trpo_update(
         if config.bc_coef > 0 and data is not None:
             expert = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
         terms = _trpo_terms(agent.policy, flat, adv, config, data, expert, policy_regularizer)
+        start = agent.policy.distribution(flat["obs"])
         loss_before = None
         if policy_regularizer is not None:
-            policy_loss, reg = terms()
+            policy_loss, reg = terms(start)
             loss_before = policy_loss + reg
             stats["regularizer"] = reg.item()
             for k, v in getattr(policy_regularizer, "diagnostics", {}).items():
@@ -416,9 +417,10 @@ def trpo_update(
                 stats |= gradient_comparison(agent.policy, reg, policy_loss)
         step = trpo_step(
             agent.policy,
-            lambda terms=terms: sum(terms()),
+            lambda dist, terms=terms: sum(terms(dist)),
             lambda: agent.policy.distribution(flat["obs"]),
             config.trpo,
+            start=start,
             loss_before=loss_before,
         )
         stats |= {"policy_loss": step["loss_after"], "kl": step["kl"]}
@@ -441,7 +443,7 @@ def normalised_advantages(adv: torch.Tensor, how: str) -> torch.Tensor:
 
 
 def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
-    """The TRPO objective's two parts at the policy's current parameters: a function.
+    """The TRPO objective's two parts given the policy's Gaussian over the batch: a function.
 
     It returns (policy loss, regulariser or 0). With a ``fixed`` line search it draws the
     same random numbers at every call (torch's generator set back to its state when the
@@ -449,12 +451,11 @@ def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
     """
     draws = torch.get_rng_state()
 
-    def terms() -> tuple[torch.Tensor, torch.Tensor]:
+    def terms(dist: torch.distributions.Normal) -> tuple[torch.Tensor, torch.Tensor]:
         if config.line_search == "fixed":
             torch.set_rng_state(draws)
-        ratio = (policy.log_prob(flat["obs"], flat["actions"]) - flat["log_pi"]).exp()
-        entropy = policy.distribution(flat["obs"]).entropy().sum(-1).mean()
-        loss = -(ratio * adv).mean() - config.entropy_coef * entropy
+        ratio = (policy.log_prob_under(dist, flat["actions"]) - flat["log_pi"]).exp()
+        loss = -(ratio * adv).mean() - config.entropy_coef * dist.entropy().sum(-1).mean()
         if expert is not None:
             loss = (
                 loss

@@ -96,11 +96,17 @@ class GaussianPolicy(nn.Module):
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) [B] of actions a (squashed: inside the input box)."""
+        return self.log_prob_under(self.distribution(obs), action)
+
+    def log_prob_under(
+        self, dist: torch.distributions.Normal, action: torch.Tensor
+    ) -> torch.Tensor:
+        """log pi(a | s) [B] given the policy's :meth:`distribution` at the states s."""
         if not self.squashed:
-            return self.distribution(obs).log_prob(action).sum(-1)
+            return dist.log_prob(action).sum(-1)
         y = (action / self.u_max).clamp(-1 + 1e-6, 1 - 1e-6)
         z = torch.atanh(y)
-        return self._squashed_log_prob(self.distribution(obs), z)
+        return self._squashed_log_prob(dist, z)
 
     def _squashed_log_prob(self, dist: torch.distributions.Normal, z: torch.Tensor):
         # log(1 - tanh(z)^2) = 2 (log 2 - z - softplus(-2 z)), stable for large |z|

@@ -105,18 +105,20 @@ def gaussian_fisher(
 
 def trpo_step(
     module: nn.Module,
-    loss: Callable[[], torch.Tensor],
+    objective: Callable[[Normal], torch.Tensor],
     distribution: Callable[[], Normal],
     config: TRPOConfig,
     *,
+    start: Normal | None = None,
     loss_before: torch.Tensor | None = None,
 ) -> dict[str, float]:
     """One TRPO step on ``module``'s parameters; returns what it did.
 
-    ``loss()`` is the objective to minimise (the sampling policy's log-probabilities held
-    fixed inside it) and ``distribution()`` the policy's Gaussian over the batch, both at
-    the module's current parameters; the KL is from the Gaussian at the start of the
-    step. ``loss_before``: ``loss()`` already evaluated there, with its graph, to reuse.
+    ``distribution()`` is the policy's Gaussian over the batch at the module's current
+    parameters and ``objective(dist)`` the loss to minimise given it (the sampling
+    policy's log-probabilities held fixed inside it), so one forward pass serves the
+    loss and the KL of every trial step. ``start``: ``distribution()`` already evaluated
+    at the step's start, and ``loss_before`` the objective there, with their graphs.
 
     Returns
     -------
@@ -126,16 +128,12 @@ def trpo_step(
     """
     params = [p for p in module.parameters() if p.requires_grad]
     old = nn.utils.parameters_to_vector(params).detach()
-    loss_before = loss() if loss_before is None else loss_before
-    grad = torch.autograd.grad(loss_before, params)
+    now = distribution() if start is None else start
+    loss_before = objective(now) if loss_before is None else loss_before
+    # the graph is kept: the Fisher-vector products run on the same forward pass
+    grad = torch.autograd.grad(loss_before, params, retain_graph=True)
     g = -torch.cat([x.reshape(-1) for x in grad]).detach()
-
-    now = distribution()
     before = Normal(now.mean.detach(), now.stddev.detach())
-
-    def kl() -> torch.Tensor:
-        return kl_divergence(before, distribution()).sum(-1).mean()
-
     fisher_vector = gaussian_fisher(now, params, config.cg_damping)
 
     stats = {"loss_before": loss_before.item(), "backtracks": 0, "step_fraction": 0.0}
@@ -148,7 +146,9 @@ def trpo_step(
         for k in range(config.max_backtracks):
             fraction = config.backtrack_ratio**k
             nn.utils.vector_to_parameters(old + fraction * full, params)
-            new_loss, new_kl = loss().item(), kl().item()
+            dist = distribution()
+            new_loss = objective(dist).item()
+            new_kl = kl_divergence(before, dist).sum(-1).mean().item()
             if new_loss < stats["loss_before"] and new_kl <= config.max_kl:
                 accepted = {"backtracks": k, "step_fraction": fraction}
                 return {**stats, **accepted, "loss_after": new_loss, "kl": new_kl}

@@ -27,10 +27,10 @@ def _problem(seed=0, weight=0.0):
         actions, log_pi_old = policy.sample(obs)
     adv = actions[:, 0] - actions[:, 1] + 0.1 * torch.randn(512, generator=gen)
 
-    def loss():
-        ratio = (policy.log_prob(obs, actions) - log_pi_old).exp()
-        surrogate = -(ratio * adv).mean()
-        return surrogate + weight * policy.distribution(obs).mean[:, 0].square().mean()
+    def loss(dist=None):
+        dist = policy.distribution(obs) if dist is None else dist
+        ratio = (policy.log_prob_under(dist, actions) - log_pi_old).exp()
+        return -(ratio * adv).mean() + weight * dist.mean[:, 0].square().mean()
 
     def distribution():
         return policy.distribution(obs)
@@ -83,7 +83,7 @@ def test_without_an_improving_step_the_policy_stays():
     policy, _, distribution, _ = _problem()
     before = [p.detach().clone() for p in policy.parameters()]
 
-    def flat():  # an objective with no descent direction
+    def flat(dist):  # an objective with no descent direction
         return sum((p * 0).sum() for p in policy.parameters())
 
     stats = trpo_step(policy, flat, distribution, TRPOConfig())
