@@ -85,7 +85,8 @@ def gaussian_fisher(
 
     which is applied as J v by the transpose of J^T u (a backward pass differentiated in
     u), then J^T by one backward pass, all on the graph of one forward pass. It equals the
-    KL's double-backward Hessian up to rounding at half that cost.
+    KL's Hessian by double backward (garage's Pearlmutter product) up to rounding, and
+    costs less: it never differentiates through the KL (``docs/experiments.md``).
     """
     moments = torch.cat([distribution.mean, distribution.stddev], dim=-1)
     variance = distribution.stddev.detach().square()
