@@ -173,7 +173,8 @@ def test_the_line_search_redraws_the_objectives_noise_only_when_asked(line_searc
         return policy.sample(batch["obs"])[0].sum()
 
     terms = airl._trpo_terms(policy, flat, torch.ones(8), config, None, None, noisy)
-    first, second = terms()[1].item(), terms()[1].item()
+    dist = policy.distribution(flat["obs"])
+    first, second = terms(dist)[1].item(), terms(dist)[1].item()
     assert (first == second) is same
 
 
