@@ -45,8 +45,8 @@ NEUTRAL: dict[type, dict[str, object]] = {
 GENERATOR_REVISIONS: dict[str, str] = {"trpo": "closed-form-fisher"}
 """Per policy generator, the mark of the last change of its code that moved its runs'
 numbers: TRPO's Fisher-vector products in closed form rather than by double backward
-(the same matrix, other rounding). A training run whose policy updates use the generator
-carries the mark in its key."""
+(the same matrix, other rounding), and one forward pass per line-search trial. A
+training run whose policy updates use the generator carries the mark in its key."""
 
 
 def key_content(config: object) -> dict:
