@@ -127,10 +127,15 @@ class PredictiveConfig:
             )
 
 
+PARTS = ("check", "starts", "linearise", "rows", "solve", "accept", "rest")
+"""Where a call's time goes (``info["parts_s"]``): the check of u_ref held along its own
+path, the SQP's starting plans, the barrier and its gradient along the plans (its
+linearisation), the QPs' rows, their solve, the acceptance of a refined plan (its
+residual and cost), and the rest (the nearest obstacles' paths, h now)."""
+
 STARTS = 5
 """The SQP's starts per state, at most (:meth:`PredictiveFilter.candidates`): u_ref held,
 the last plan shifted, a stop and two detours."""
-
 
 
 class PredictiveFilter:
@@ -302,36 +307,45 @@ class PredictiveFilter:
         within ``feasibility_tol``), or, where none does, the one of least residual.
         """
         b, n = x.shape[0], self.config.horizon
+        t0 = time.perf_counter()
         held = np.clip(np.tile(u_ref, n), -self._u_max, self._u_max)
         residual = self.residual(x, held)
         plan = held.copy()
-        stats = {"lie_s": 0.0, "solve_s": 0.0, "slack": np.zeros(b), "found": np.ones(b, bool),
-                 "residual": residual, "start": np.full(b, -1)}  # fmt: skip
+        stats = {"slack": np.zeros(b), "found": np.ones(b, bool), "residual": residual,
+                 "start": np.full(b, -1), "refined": np.zeros(b, bool)}  # fmt: skip
+        times = dict.fromkeys(PARTS, 0.0)
+        times["check"] = time.perf_counter() - t0
         act = np.flatnonzero(residual > self.config.feasibility_tol)
         last = self._last
         if len(act):
+            t1 = time.perf_counter()
             xa, ua = x[act], u_ref[act]
             z0, _ = self.paths(xa)
             warm = last[act] if last is not None and last.shape == held.shape else None
             starts = self.candidates(z0, ua, warm)
             c = len(starts)
             xs, refs = np.tile(xa, (c, 1)), np.tile(ua, (c, 1))
+            times["starts"] = time.perf_counter() - t1
             plans, sqp = self._sqp(xs, refs, starts.reshape(c * len(act), -1))
+            t2 = time.perf_counter()
             res = self.residual(xs, plans).reshape(c, -1)
             cost = self.cost(np.tile(z0, (c, 1)), refs, plans).reshape(c, -1)
             ok = res <= self.config.feasibility_tol
             best = np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), res.argmin(0))
             pick = best * len(act) + np.arange(len(act))
             plan[act] = plans[pick]
-            stats["lie_s"], stats["solve_s"] = sqp["lie_s"], sqp["solve_s"]
+            for part in ("linearise", "rows", "solve"):
+                times[part] = sqp[part]
             stats["slack"][act], stats["found"][act] = sqp["slack"][pick], sqp["found"][pick]
             stats["residual"][act] = res[best, np.arange(len(act))]
-            stats["start"][act] = best
+            stats["start"][act], stats["refined"][act] = best, True
+            times["accept"] = time.perf_counter() - t2
         self._last = plan
-        return plan, stats
+        return plan, stats | {"times": times}
 
     def _sqp(self, x: np.ndarray, u_ref: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, dict]:
         """``sqp_iterations`` SQP iterations from plans [B, N * nu]: plans and slack."""
+        start = time.perf_counter()
         n, nu = self.config.horizon, self.system.nu
         b = x.shape[0]
         z0, obstacles = self.paths(x)
@@ -345,12 +359,12 @@ class PredictiveFilter:
         box = np.broadcast_to(self._box, (b, *self._box.shape))
         box_h = np.broadcast_to(self._box_h, (b, len(self._box_h)))
         found = np.ones(b, dtype=bool)
-        times = {"lie_s": 0.0, "solve_s": 0.0}
+        times = {"linearise": 0.0, "solve": 0.0}
         slack = np.zeros(b)
         for _ in range(self.config.sqp_iterations):
             t0 = time.perf_counter()
             h, grad = self.barrier_along(self.agent_path(z0, plan), obstacles)
-            times["lie_s"] += time.perf_counter() - t0
+            times["linearise"] += time.perf_counter() - t0
             # h_k(U) ~ h_k + g_k Gamma_k (U - plan): rows of the condition in U
             rows = np.einsum("bkmi,kiu->bkmu", grad, self._gamma)  # [B, N + 1, M, N nu]
             coeff = rows[:, 1:] - self.decay * rows[:, :-1]  # [B, N, M, N nu]
@@ -365,11 +379,12 @@ class PredictiveFilter:
             )  # fmt: skip
             t1 = time.perf_counter()
             sol = self.backend.solve_batch(problem)
-            times["solve_s"] += time.perf_counter() - t1
+            times["solve"] += time.perf_counter() - t1
             found &= sol.found
             plan = np.where(sol.found[:, None], sol.x[:, :-1] @ self._inv_lt.T, plan)
             slack = np.where(sol.found, sol.x[:, -1] * self._slack_scale, slack)
         plan = np.clip(plan, -self._u_max, self._u_max)
+        times["rows"] = time.perf_counter() - start - times["linearise"] - times["solve"]
         return plan, {**times, "slack": slack, "found": found}
 
     def __call__(self, x, u_ref):
@@ -378,8 +393,10 @@ class PredictiveFilter:
         Returns ``u`` (torch in, torch out) and per state ``feasible`` (the plan's
         residual within ``feasibility_tol``), ``slack``, ``h`` (min over obstacles now),
         ``intervention`` (|u - u_ref|), ``solved`` (every QP solved), ``residual`` (the nonlinear
-        condition's worst violation along the plan) and the batch's times: ``lie_s``
-        (the barrier and its gradient), ``solve_s`` (the QPs) and ``build_s`` (the rest).
+        condition's worst violation along the plan), ``refined`` (u_ref held failed its
+        check, so the SQP ran) and the batch's times: ``lie_s`` (the barrier and its
+        gradient along the plans), ``solve_s`` (the QPs), ``build_s`` (the rest), and the
+        same seconds split by :data:`PARTS` in ``parts_s``.
         """
         as_torch = isinstance(u_ref, torch.Tensor)
         xs, us = filter_inputs(self.system, x, u_ref)
@@ -396,11 +413,13 @@ class PredictiveFilter:
             "intervention": np.linalg.norm(u - us, axis=1),
             "solved": stats["found"],
             "residual": stats["residual"],
-            "lie_s": stats["lie_s"],
-            "solve_s": stats["solve_s"],
+            "refined": stats["refined"],
         }
-        # the rest of the work: predicted paths, condition rows, the residual's check
-        info["build_s"] = time.perf_counter() - t0 - info["lie_s"] - info["solve_s"]
+        parts = stats["times"]
+        parts["rest"] = time.perf_counter() - t0 - sum(parts.values())
+        info["parts_s"] = parts
+        info["lie_s"], info["solve_s"] = parts["linearise"], parts["solve"]
+        info["build_s"] = sum(parts.values()) - info["lie_s"] - info["solve_s"]
         if not as_torch:
             return u, info
         return torch.as_tensor(u, dtype=u_ref.dtype), info

@@ -8,7 +8,7 @@ from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.policies import FilteredPolicy
 from cbfirl.rollout import rollout
-from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
+from solvers.predictive_filter import PARTS, PredictiveConfig, PredictiveFilter
 from solvers.qp_filter import SafetyFilter
 
 
@@ -50,6 +50,23 @@ def test_the_plan_keeps_the_condition_along_its_path(learned, nominal_scene):
     assert held.any() and (~held & feasible).any()
     np.testing.assert_allclose(plans[held], np.clip(np.tile(u_ref, 10), -2, 2)[held])
     assert feasible.sum() >= 0.75 * len(x)
+
+
+def test_a_call_splits_its_time_by_part_and_says_which_states_it_planned_for(
+    learned, nominal_scene
+):
+    env, x, u_ref = nominal_scene("racecar-8", 12)
+    config = PredictiveConfig()
+    _, info = PredictiveFilter(env.system, learned.double(), config)(x, u_ref)
+    parts = info["parts_s"]
+    assert tuple(parts) == PARTS and min(parts.values()) >= 0
+    assert sum(parts.values()) == pytest.approx(info["lie_s"] + info["build_s"] + info["solve_s"])
+    assert info["lie_s"] == parts["linearise"] and info["solve_s"] == parts["solve"]
+    # refined: where u_ref held fails its check along its own path, as plan() decides
+    held = np.clip(np.tile(u_ref, config.horizon), -2, 2)
+    check = PredictiveFilter(env.system, learned.double(), config).residual(x, held)
+    np.testing.assert_array_equal(info["refined"], check > config.feasibility_tol)
+    assert info["refined"].any() and not info["refined"].all()
 
 
 def test_a_safe_reference_passes_unchanged(scene):
