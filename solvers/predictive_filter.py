@@ -232,12 +232,13 @@ class PredictiveFilter:
         h = h.reshape(b, k1, m)
         return h, None if grad is None else grad.reshape(b, k1, m, nb)
 
-    def residual(self, x: np.ndarray, plan: np.ndarray) -> np.ndarray:
+    def residual(self, x: np.ndarray, plan: np.ndarray, *, paths=None) -> np.ndarray:
         """The worst violation [B] of the (nonlinear) condition along a plan [B, N * nu].
 
-        max over k, j of (1 - alpha dt) h_j(z_k) - h_j(z_{k+1}), clipped at 0.
+        max over k, j of (1 - alpha dt) h_j(z_k) - h_j(z_{k+1}), clipped at 0. ``paths``:
+        :meth:`paths` of ``x``, where the caller has them.
         """
-        z0, obstacles = self.paths(x)
+        z0, obstacles = self.paths(x) if paths is None else paths
         h, _ = self.barrier_along(self.agent_path(z0, plan), obstacles, gradient=False)
         violation = self.decay * h[:, :-1] - h[:, 1:]
         return np.maximum(violation.reshape(len(x), -1).max(axis=1), 0.0)
@@ -309,7 +310,8 @@ class PredictiveFilter:
         b, n = x.shape[0], self.config.horizon
         t0 = time.perf_counter()
         held = np.clip(np.tile(u_ref, n), -self._u_max, self._u_max)
-        residual = self.residual(x, held)
+        bodies = self.paths(x)  # once per call: every start of a state shares its paths
+        residual = self.residual(x, held, paths=bodies)
         plan = held.copy()
         stats = {"slack": np.zeros(b), "found": np.ones(b, bool), "residual": residual,
                  "start": np.full(b, -1), "refined": np.zeros(b, bool)}  # fmt: skip
@@ -320,16 +322,17 @@ class PredictiveFilter:
         if len(act):
             t1 = time.perf_counter()
             xa, ua = x[act], u_ref[act]
-            z0, _ = self.paths(xa)
+            z0 = bodies[0][act]
             warm = last[act] if last is not None and last.shape == held.shape else None
             starts = self.candidates(z0, ua, warm)
             c = len(starts)
             xs, refs = np.tile(xa, (c, 1)), np.tile(ua, (c, 1))
+            tiled = np.tile(z0, (c, 1)), np.tile(bodies[1][act], (c, 1, 1, 1))
             times["starts"] = time.perf_counter() - t1
-            plans, sqp = self._sqp(xs, refs, starts.reshape(c * len(act), -1))
+            plans, sqp = self._sqp(xs, refs, starts.reshape(c * len(act), -1), paths=tiled)
             t2 = time.perf_counter()
-            res = self.residual(xs, plans).reshape(c, -1)
-            cost = self.cost(np.tile(z0, (c, 1)), refs, plans).reshape(c, -1)
+            res = self.residual(xs, plans, paths=tiled).reshape(c, -1)
+            cost = self.cost(tiled[0], refs, plans).reshape(c, -1)
             ok = res <= self.config.feasibility_tol
             best = np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), res.argmin(0))
             pick = best * len(act) + np.arange(len(act))
@@ -341,14 +344,17 @@ class PredictiveFilter:
             stats["start"][act], stats["refined"][act] = best, True
             times["accept"] = time.perf_counter() - t2
         self._last = plan
-        return plan, stats | {"times": times}
+        return plan, stats | {"times": times, "paths": bodies}
 
-    def _sqp(self, x: np.ndarray, u_ref: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, dict]:
-        """``sqp_iterations`` SQP iterations from plans [B, N * nu]: plans and slack."""
+    def _sqp(self, x: np.ndarray, u_ref: np.ndarray, plan: np.ndarray, *, paths=None):
+        """``sqp_iterations`` SQP iterations from plans [B, N * nu]: plans and slack.
+
+        ``paths``: :meth:`paths` of ``x``, where the caller has them.
+        """
         start = time.perf_counter()
         n, nu = self.config.horizon, self.system.nu
         b = x.shape[0]
-        z0, obstacles = self.paths(x)
+        z0, obstacles = self.paths(x) if paths is None else paths
         reference = np.tile(u_ref, n)
         pos = self.system.robot.pos
         goal = z0[:, self.system.robot.n :]  # each body carries its goal position
@@ -404,7 +410,7 @@ class PredictiveFilter:
         plans, stats = self.plan(xs, us)
         nu = self.system.nu
         u = plans[:, :nu]
-        z0, obstacles = self.paths(xs)
+        z0, obstacles = stats["paths"]
         h_now, _ = self.barrier_along(z0[:, None], obstacles[:, :1], gradient=False)
         info = {
             "feasible": stats["residual"] <= self.config.feasibility_tol,

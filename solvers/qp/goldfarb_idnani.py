@@ -122,17 +122,19 @@ def project(y0, a, b, tol, max_iter: int | None = None):
         work = np.flatnonzero(~done)
         if not len(work):
             break
-        aw, yw, act = a[work], y[work], active[work]
-        p, worst, optimal = _pursued_row(aw, yw, b[work], act, pending[work], tol)
+        act = active[work]
+        p, worst, optimal = _pursued_row(a[work], y[work], b[work], act, pending[work], tol)
         done[work[optimal]] = found[work[optimal]] = True
         keep = ~optimal
         if not keep.any():
             continue
-        work, aw, yw, act, p, worst = (v[keep] for v in (work, aw, yw, act, p, worst))
+        # the rows the step needs are read from a itself: a second copy of every working
+        # problem's rows cost more than the step's arithmetic
+        work, act, p, worst = (v[keep] for v in (work, act, p, worst))
         idx = np.arange(len(work))
         occupied = act >= 0
-        n_rows = aw[idx[:, None], np.maximum(act, 0)] * occupied[..., None]  # [w, n, n]
-        ap = aw[idx, p]
+        n_rows = a[work[:, None], np.maximum(act, 0)] * occupied[..., None]  # [w, n, n]
+        ap = a[work, p]
         gram = n_rows @ n_rows.transpose(0, 2, 1) + np.eye(n) * ~occupied[:, None, :]
         r = np.linalg.solve(gram, (n_rows @ ap[..., None]))[..., 0] * occupied
         z = ap - np.einsum("wkn,wk->wn", n_rows, r)
