@@ -129,9 +129,9 @@ class PredictiveConfig:
 
 PARTS = ("check", "starts", "linearise", "rows", "solve", "accept", "rest")
 """Where a call's time goes (``info["parts_s"]``): the check of u_ref held along its own
-path, the SQP's starting plans, the barrier and its gradient along the plans (its
-linearisation), the QPs' rows, their solve, the acceptance of a refined plan (its
-residual and cost), and the rest (the nearest obstacles' paths, h now)."""
+path (with the nearest obstacles' paths, found once a call), the SQP's starting plans,
+the barrier and its gradient along the plans (its linearisation), the QPs' rows, their
+solve, the acceptance of a refined plan (its residual and cost), and the rest (h now)."""
 
 STARTS = 5
 """The SQP's starts per state, at most (:meth:`PredictiveFilter.candidates`): u_ref held,
