@@ -329,7 +329,7 @@ class PredictiveFilter:
             xs, refs = np.tile(xa, (c, 1)), np.tile(ua, (c, 1))
             tiled = np.tile(z0, (c, 1)), np.tile(bodies[1][act], (c, 1, 1, 1))
             times["starts"] = time.perf_counter() - t1
-            plans, sqp = self._sqp(xs, refs, starts.reshape(c * len(act), -1), paths=tiled)
+            plans, sqp = self._sqp(tiled, refs, starts.reshape(c * len(act), -1))
             t2 = time.perf_counter()
             res = self.residual(xs, plans, paths=tiled).reshape(c, -1)
             cost = self.cost(tiled[0], refs, plans).reshape(c, -1)
@@ -346,15 +346,15 @@ class PredictiveFilter:
         self._last = plan
         return plan, stats | {"times": times, "paths": bodies}
 
-    def _sqp(self, x: np.ndarray, u_ref: np.ndarray, plan: np.ndarray, *, paths=None):
+    def _sqp(self, paths, u_ref: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, dict]:
         """``sqp_iterations`` SQP iterations from plans [B, N * nu]: plans and slack.
 
-        ``paths``: :meth:`paths` of ``x``, where the caller has them.
+        ``paths``: the states' :meth:`paths`, the agent's body and the obstacles' paths.
         """
         start = time.perf_counter()
         n, nu = self.config.horizon, self.system.nu
-        b = x.shape[0]
-        z0, obstacles = self.paths(x) if paths is None else paths
+        z0, obstacles = paths
+        b = z0.shape[0]
         reference = np.tile(u_ref, n)
         pos = self.system.robot.pos
         goal = z0[:, self.system.robot.n :]  # each body carries its goal position

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from cbfirl.barrier import load_barrier
+from cbfirl.barrier import Barrier, load_barrier
 from cbfirl.cli import (
     Parser,
     count_arg,
@@ -56,8 +56,8 @@ ALPHAS = (1.0, 2.0, 5.0, 10.0)
 """The frontier's alphas of the predictive filter (each at most 1 / dt on every env)."""
 
 
-def trained_run(profile: StudyProfile, env: str, seed: int, progress: bool) -> tuple[Path, Path]:
-    """The folder of the ablation's AIRL run of ``seed`` on ``env`` and its barrier's file.
+def trained_policy(profile: StudyProfile, env: str, seed: int, progress: bool):
+    """The ablation's AIRL run of ``seed`` on ``env`` (its policy factory) and its barrier.
 
     Read from the study cache, or trained into it first (as ``studies.ablation`` would).
     """
@@ -65,11 +65,12 @@ def trained_run(profile: StudyProfile, env: str, seed: int, progress: bool) -> t
     cache = study_cache()
     run_study(nodes, cache, jobs=1, progress=progress, desc=f"AIRL run {env}")
     by_kind = {n.kind: n for n in nodes}
-    return by_kind["airl"].folder(cache), by_kind["barrier"].artefact(cache)
+    barrier, _ = load_barrier(by_kind["barrier"].artefact(cache), env=env)
+    return policy_factory(str(by_kind["airl"].folder(cache))), barrier
 
 
 def time_filters(
-    env_name: str, run: Path, barrier_path: Path, profile: StudyProfile, alpha: float, *,
+    env_name: str, make_policy, barrier: Barrier, profile: StudyProfile, alpha: float, *,
     episodes: int, steps: int, eval_seed: int,
 ) -> dict:  # fmt: skip
     """One run: both filters at ``alpha`` on the same states; seconds and states of each.
@@ -78,8 +79,7 @@ def time_filters(
     predictive filter's seconds per part and its refined states.
     """
     env = make_env(env_name, num_envs=episodes)
-    barrier, _ = load_barrier(barrier_path, env=env_name)
-    policy = policy_factory(str(run))(env)
+    policy = make_policy(env)
     qp = make_filter(env.system, barrier, replace(profile.filter, alpha=alpha))
     predictive = make_filter(env.system, barrier, replace(profile.predictive, alpha=alpha))
     seconds = {"qp": 0.0, "predictive": 0.0}
@@ -201,7 +201,7 @@ def _run(args) -> int:
     writable_cache()
     torch.set_num_threads(1)
     progress = not args.quiet
-    runs = {env_name: trained_run(profile, env_name, args.seed, progress) for env_name in envs}
+    runs = {env_name: trained_policy(profile, env_name, args.seed, progress) for env_name in envs}
     jobs = [(e, a) for e in envs for a in args.alphas]
     bar = progress_bar(total=len(jobs) * args.repeats, desc="predictive benchmark",
                        enabled=progress, unit="run")  # fmt: skip
