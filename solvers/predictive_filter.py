@@ -49,7 +49,7 @@ import torch
 from cbfirl.barrier import Barrier
 from cbfirl.config import ConfigError, memory_problem, require
 from cbfirl.systems import FullSystem
-from solvers.qp import BatchProblem, make_backend
+from solvers.qp import BatchProblem, available_backends, make_backend
 from solvers.qp_filter import filter_inputs
 from solvers.symbolic import pairs_gradient_function
 
@@ -79,6 +79,10 @@ class PredictiveConfig:
     sqp_iterations: int = 3
     """Linearisations of h per step and start; the condition's residual along the plan is
     reported."""
+    warm_iterations: int = 1
+    """Linearisations of h of the last plan, shifted, tried before the multi-start (0: the
+    multi-start at once): one, as near an obstacle most states need no more, and each
+    iteration costs as much as a check of all five starts (``BENCHMARKS.md``)."""
     detour_radii: float = 4.0
     """How far ahead the detour starts' waypoints lie, in collision radii (0.28 on the
     cars): about the width of a pair of obstacles to go round."""
@@ -87,6 +91,11 @@ class PredictiveConfig:
     feasibility_tol: float = 1e-4
     """A plan is feasible when the condition's worst violation along its path (in h) is
     within this: three linearisations leave about 1e-5 where the condition is tight."""
+    qp_backend: str = "daqp"
+    """The horizon QPs' solver (:func:`solvers.qp.make_backend`): DAQP, called once per
+    QP, solved them 4-6 times as fast as the vectorised ``goldfarb-idnani`` (the reference,
+    which takes diagonal Hessians only, as here) and agrees with it to about 1e-8
+    (``BENCHMARKS.md``)."""
     gradients: Literal["torch", "casadi"] = "torch"
     """How h and dh/dz are computed, both exact: ``torch`` (autograd of the network, the
     faster: CasADi's virtual machine took 80% of a step) or ``casadi`` (the barrier
@@ -96,8 +105,19 @@ class PredictiveConfig:
         require(
             self,
             positive=("horizon", "alpha", "slack_weight", "max_constraints", "sqp_iterations"),
-            nonnegative=("later_weight", "goal_weight", "feasibility_tol", "detour_radii"),
+            nonnegative=(
+                "later_weight",
+                "goal_weight",
+                "feasibility_tol",
+                "detour_radii",
+                "warm_iterations",
+            ),
         )
+        if self.qp_backend not in available_backends():
+            raise ConfigError(
+                "qp_backend",
+                f"{self.qp_backend!r} unknown; installed: {', '.join(available_backends())}",
+            )
 
     def check_gain(self, system: FullSystem, *, prefix: str = "") -> None:
         """Raise a :class:`ConfigError` unless alpha dt <= 1 on ``system``.
@@ -131,7 +151,12 @@ PARTS = ("check", "starts", "linearise", "rows", "solve", "accept", "rest")
 """Where a call's time goes (``info["parts_s"]``): the check of u_ref held along its own
 path (with the nearest obstacles' paths, found once a call), the SQP's starting plans,
 the barrier and its gradient along the plans (its linearisation), the QPs' rows, their
-solve, the acceptance of a refined plan (its residual and cost), and the rest (h now)."""
+solve, the acceptance of a refined plan (its residual and cost), and the rest (h now).
+``info["stages_s"]`` splits the same seconds by :data:`STAGES`."""
+
+STAGES = ("check", "warm", "multi-start", "rest")
+"""The stages of a call (:meth:`PredictiveFilter.plan`): the check of u_ref held, the
+warm start tried first, the multi-start where it was not taken, and the rest."""
 
 STARTS = 5
 """The SQP's starts per state, at most (:meth:`PredictiveFilter.candidates`): u_ref held,
@@ -169,6 +194,7 @@ class PredictiveFilter:
         hessian = 2.0 * (np.diag(np.maximum(self._weights, 1e-4)) + config.goal_weight
                          * self._goal_rows.T @ self._goal_rows)  # fmt: skip
         self._inv_lt = np.linalg.inv(np.linalg.cholesky(hessian)).T  # U = L^-T v
+        self._gamma_v = self._gamma[1:] @ self._inv_lt  # dz_k / dv, k >= 1
         u_max = np.tile(system.robot.u_max, n)
         self._u_max = u_max
         # the input bounds as rows in v; the slack y = sqrt(rho) delta keeps its own bound
@@ -180,7 +206,7 @@ class PredictiveFilter:
         self._ub = np.full(n * nu + 1, np.inf)
         self._slack_scale = 1.0 / np.sqrt(config.slack_weight)
         self.backend = make_backend(
-            "goldfarb-idnani", num_vars=n * nu + 1, num_constraints=n * self.m + 2 * n * nu
+            config.qp_backend, num_vars=n * nu + 1, num_constraints=n * self.m + 2 * n * nu
         )
         self._gradients: dict[int, ca.Function] = {}
         self._last: np.ndarray | None = None  # the last call's plans, for the warm start
@@ -247,6 +273,11 @@ class PredictiveFilter:
         """Forget the last plans: the next call has no warm start."""
         self._last = None
 
+    def shifted(self, plans: np.ndarray) -> np.ndarray:
+        """Plans [B, N * nu] one step on: their inputs from the second, the last held."""
+        nu = self.system.nu
+        return np.concatenate([plans[:, nu:], plans[:, -nu:]], axis=1)
+
     def candidates(self, z0: np.ndarray, u_ref: np.ndarray, warm: np.ndarray | None) -> np.ndarray:
         """The SQP's starting plans [C, B, N * nu]: the candidates of the multi-start.
 
@@ -258,11 +289,11 @@ class PredictiveFilter:
         on either side). From u_ref alone the SQP stays in the basin of the gap the
         policy drives into; from a stop, in the stop's.
         """
-        n, nu, robot = self.config.horizon, self.system.nu, self.system.robot
+        n, robot = self.config.horizon, self.system.robot
         held = np.clip(np.tile(u_ref, n), -self._u_max, self._u_max)
         starts = [held]
         if warm is not None:
-            starts.append(np.concatenate([warm[:, nu:], warm[:, -nu:]], axis=1))
+            starts.append(self.shifted(warm))
         pos = robot.pos
         p, goal = z0[:, pos], z0[:, robot.n :]
         reach = self.config.detour_radii * self.barrier.collision_radius
@@ -301,11 +332,15 @@ class PredictiveFilter:
     def plan(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, dict]:
         """The plans [B, N * nu] and what the SQP found (module docstring).
 
-        Where u_ref held over the horizon keeps the condition along its own path, the plan
-        is that (u_ref passes unchanged). Elsewhere every candidate start
-        (:meth:`candidates`) is refined by the SQP, and of each state's refined plans the
-        filter takes the cheapest whose nonlinear condition holds along its path (residual
-        within ``feasibility_tol``), or, where none does, the one of least residual.
+        The cheapest checks first. Where u_ref held over the horizon keeps the condition
+        along its own path, the plan is that (u_ref passes unchanged). Elsewhere the last
+        call's plan, shifted by one step, is refined by ``warm_iterations`` SQP iterations
+        and taken where it keeps the condition along its path and ends nearer the goal
+        than the agent is now (:meth:`_warm`). Elsewhere every candidate start
+        (:meth:`candidates`) is refined by ``sqp_iterations``, and of each state's refined
+        plans the filter takes the cheapest whose nonlinear condition holds along its path
+        (residual within ``feasibility_tol``), or, where none does, the one of least
+        residual.
         """
         b, n = x.shape[0], self.config.horizon
         t0 = time.perf_counter()
@@ -315,44 +350,97 @@ class PredictiveFilter:
         plan = held.copy()
         stats = {"slack": np.zeros(b), "found": np.ones(b, bool), "residual": residual,
                  "start": np.full(b, -1), "refined": np.zeros(b, bool)}  # fmt: skip
-        times = dict.fromkeys(PARTS, 0.0)
-        times["check"] = time.perf_counter() - t0
+        times, stages = dict.fromkeys(PARTS, 0.0), dict.fromkeys(STAGES, 0.0)
+        times["check"] = stages["check"] = time.perf_counter() - t0
         act = np.flatnonzero(residual > self.config.feasibility_tol)
+        stats["refined"][act] = True
         last = self._last
+        warm = last[act] if last is not None and last.shape == held.shape else None
+        if len(act) and warm is not None and self.config.warm_iterations:
+            t1 = time.perf_counter()
+            taken = self._warm(bodies, act, x, u_ref, warm, plan, stats, times)
+            stages["warm"] = time.perf_counter() - t1
+            act, warm = act[~taken], warm[~taken]
         if len(act):
             t1 = time.perf_counter()
-            xa, ua = x[act], u_ref[act]
-            z0 = bodies[0][act]
-            warm = last[act] if last is not None and last.shape == held.shape else None
-            starts = self.candidates(z0, ua, warm)
-            c = len(starts)
-            xs, refs = np.tile(xa, (c, 1)), np.tile(ua, (c, 1))
-            tiled = np.tile(z0, (c, 1)), np.tile(bodies[1][act], (c, 1, 1, 1))
-            times["starts"] = time.perf_counter() - t1
-            plans, sqp = self._sqp(tiled, refs, starts.reshape(c * len(act), -1))
-            t2 = time.perf_counter()
-            res = self.residual(xs, plans, paths=tiled).reshape(c, -1)
-            cost = self.cost(tiled[0], refs, plans).reshape(c, -1)
-            ok = res <= self.config.feasibility_tol
-            best = np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), res.argmin(0))
-            pick = best * len(act) + np.arange(len(act))
-            plan[act] = plans[pick]
-            for part in ("linearise", "rows", "solve"):
-                times[part] = sqp[part]
-            stats["slack"][act], stats["found"][act] = sqp["slack"][pick], sqp["found"][pick]
-            stats["residual"][act] = res[best, np.arange(len(act))]
-            stats["start"][act], stats["refined"][act] = best, True
-            times["accept"] = time.perf_counter() - t2
+            self._multi_start(bodies, act, x, u_ref, warm, plan, stats, times)
+            stages["multi-start"] = time.perf_counter() - t1
         self._last = plan
-        return plan, stats | {"times": times, "paths": bodies}
+        return plan, stats | {"times": times, "stages": stages, "paths": bodies}
 
-    def _sqp(self, paths, u_ref: np.ndarray, plan: np.ndarray) -> tuple[np.ndarray, dict]:
-        """``sqp_iterations`` SQP iterations from plans [B, N * nu]: plans and slack.
+    def _refine(self, bodies, act, u_ref, starts, times, iterations):
+        """Every start [C, A, N * nu] of the states ``act`` refined: plans, SQP, paths.
+
+        Returns the refined plans [C A, N * nu] (start-major), the SQP's slack and found,
+        and the states' paths tiled to match; adds the SQP's seconds to ``times``.
+        """
+        t0 = time.perf_counter()
+        c = len(starts)
+        refs = np.tile(u_ref[act], (c, 1))
+        tiled = np.tile(bodies[0][act], (c, 1)), np.tile(bodies[1][act], (c, 1, 1, 1))
+        times["starts"] += time.perf_counter() - t0
+        plans, sqp = self._sqp(tiled, refs, starts.reshape(c * len(act), -1), iterations)
+        for part in ("linearise", "rows", "solve"):
+            times[part] += sqp[part]
+        return plans, sqp, tiled, refs
+
+    def _warm(self, bodies, act, x, u_ref, warm, plan, stats, times) -> np.ndarray:
+        """The warm start tried first on the states ``act``: which of them it settled.
+
+        One start and ``warm_iterations`` iterations instead of every start's
+        ``sqp_iterations``. A plan that keeps the condition but makes no way towards the
+        goal (a stop) is not taken from it, so that the multi-start can look for a way
+        round, as it would have without the warm start.
+        """
+        plans, sqp, tiled, _ = self._refine(
+            bodies, act, u_ref, self.shifted(warm)[None], times, self.config.warm_iterations
+        )
+        t0 = time.perf_counter()
+        res = self.residual(x[act], plans, paths=tiled)
+        pos, goal = self.system.robot.pos, tiled[0][:, self.system.robot.n :]
+        final = self.agent_path(tiled[0], plans)[:, -1, pos]
+        nearer = np.linalg.norm(final - goal, axis=1) < np.linalg.norm(
+            tiled[0][:, pos] - goal, axis=1
+        )
+        taken = sqp["found"] & (res <= self.config.feasibility_tol) & nearer
+        done = act[taken]
+        plan[done], stats["residual"][done], stats["start"][done] = plans[taken], res[taken], 1
+        stats["slack"][done], stats["found"][done] = sqp["slack"][taken], True
+        times["accept"] += time.perf_counter() - t0
+        return taken
+
+    def _multi_start(self, bodies, act, x, u_ref, warm, plan, stats, times) -> None:
+        """Every candidate start refined on the states ``act``; the best plan of each taken."""
+        t0 = time.perf_counter()
+        starts = self.candidates(bodies[0][act], u_ref[act], warm)
+        times["starts"] += time.perf_counter() - t0
+        plans, sqp, tiled, refs = self._refine(
+            bodies, act, u_ref, starts, times, self.config.sqp_iterations
+        )
+        t1 = time.perf_counter()
+        c = len(starts)
+        res = self.residual(np.tile(x[act], (c, 1)), plans, paths=tiled).reshape(c, -1)
+        cost = self.cost(tiled[0], refs, plans).reshape(c, -1)
+        ok = res <= self.config.feasibility_tol
+        best = np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), res.argmin(0))
+        pick = best * len(act) + np.arange(len(act))
+        plan[act] = plans[pick]
+        stats["slack"][act], stats["found"][act] = sqp["slack"][pick], sqp["found"][pick]
+        stats["residual"][act] = res[best, np.arange(len(act))]
+        stats["start"][act] = best
+        times["accept"] += time.perf_counter() - t1
+
+    def _sqp(
+        self, paths, u_ref: np.ndarray, plan: np.ndarray, iterations: int
+    ) -> tuple[np.ndarray, dict]:
+        """``iterations`` SQP iterations from plans [B, N * nu]: plans and slack.
 
         ``paths``: the states' :meth:`paths`, the agent's body and the obstacles' paths.
+        Each iteration linearises h_k(U) ~ h_k + g_k Gamma_k (U - plan) at steps k >= 1
+        (z_0 is fixed: Gamma_0 = 0, and h_0 does not move with the plan).
         """
         start = time.perf_counter()
-        n, nu = self.config.horizon, self.system.nu
+        n, nu, m = self.config.horizon, self.system.nu, self.m
         z0, obstacles = paths
         b = z0.shape[0]
         reference = np.tile(u_ref, n)
@@ -362,27 +450,36 @@ class PredictiveFilter:
         q_u = -2.0 * (self._weights * reference + self.config.goal_weight
                       * (goal - drift) @ self._goal_rows)  # fmt: skip
         q = np.concatenate([q_u @ self._inv_lt, np.zeros((b, 1))], axis=1)
-        box = np.broadcast_to(self._box, (b, *self._box.shape))
-        box_h = np.broadcast_to(self._box_h, (b, len(self._box_h)))
+        # coeff U + delta + const >= 0, as G y <= h with y = [v, sqrt(rho) delta]: the
+        # bounds' rows and the slack's column are the same at every iteration
+        rows = n * m
+        G = np.zeros((b, rows + len(self._box_h), n * nu + 1))
+        G[:, rows:] = self._box
+        G[:, :rows, -1] = -self._slack_scale
+        h_rows = np.empty((b, rows + len(self._box_h)))
+        h_rows[:, rows:] = self._box_h
+        problem = BatchProblem(P=self._P, q=q, G=G, h=h_rows, lb=self._lb, ub=self._ub)
+        h0, _ = self.barrier_along(z0[:, None], obstacles[:, :1], gradient=False)
         found = np.ones(b, dtype=bool)
         times = {"linearise": 0.0, "solve": 0.0}
         slack = np.zeros(b)
-        for _ in range(self.config.sqp_iterations):
+        for _ in range(iterations):
             t0 = time.perf_counter()
-            h, grad = self.barrier_along(self.agent_path(z0, plan), obstacles)
+            moved = np.einsum("kiu,bu->bki", self._gamma[1:], plan)  # Gamma_k U, k >= 1
+            agent = np.einsum("kij,bj->bki", self._phi[1:], z0) + moved
+            h, grad = self.barrier_along(agent, obstacles[:, 1:])  # [B, N, M (, nb)]
             times["linearise"] += time.perf_counter() - t0
-            # h_k(U) ~ h_k + g_k Gamma_k (U - plan): rows of the condition in U
-            rows = np.einsum("bkmi,kiu->bkmu", grad, self._gamma)  # [B, N + 1, M, N nu]
-            coeff = rows[:, 1:] - self.decay * rows[:, :-1]  # [B, N, M, N nu]
-            const = h[:, 1:] - self.decay * h[:, :-1] - np.einsum("bkmu,bu->bkm", coeff, plan)
-            coeff, const = coeff.reshape(b, n * self.m, n * nu), const.reshape(b, n * self.m)
-            # coeff U + delta + const >= 0, as G y <= h with y = [v, sqrt(rho) delta]
-            slack_col = np.full((b, n * self.m, 1), -self._slack_scale)
-            rows = np.concatenate([-coeff @ self._inv_lt, slack_col], axis=2)
-            problem = BatchProblem(
-                P=self._P, q=q, G=np.concatenate([rows, box], axis=1),
-                h=np.concatenate([const, box_h], axis=1), lb=self._lb, ub=self._ub,
-            )  # fmt: skip
+            # in v: the rows g_k Gamma_k L^-T, and h_k - g_k Gamma_k plan at the plan
+            g_v = np.matmul(grad.transpose(1, 0, 2, 3).reshape(n, b * m, -1), self._gamma_v)
+            g_v = g_v.reshape(n, b, m, -1).transpose(1, 0, 2, 3)  # [B, N, M, N nu]
+            level = h - np.einsum("bkmi,bki->bkm", grad, moved)
+            coeff = g_v.copy()
+            coeff[:, 1:] -= self.decay * g_v[:, :-1]
+            const = level.copy()
+            const[:, 0] -= self.decay * h0[:, 0]
+            const[:, 1:] -= self.decay * level[:, :-1]
+            G[:, :rows, :-1] = -coeff.reshape(b, rows, -1)
+            h_rows[:, :rows] = const.reshape(b, rows)
             t1 = time.perf_counter()
             sol = self.backend.solve_batch(problem)
             times["solve"] += time.perf_counter() - t1
@@ -402,7 +499,7 @@ class PredictiveFilter:
         condition's worst violation along the plan), ``refined`` (u_ref held failed its
         check, so the SQP ran) and the batch's times: ``lie_s`` (the barrier and its
         gradient along the plans), ``solve_s`` (the QPs), ``build_s`` (the rest), and the
-        same seconds split by :data:`PARTS` in ``parts_s``.
+        same seconds split by :data:`PARTS` in ``parts_s`` and by :data:`STAGES` in ``stages_s``.
         """
         as_torch = isinstance(u_ref, torch.Tensor)
         xs, us = filter_inputs(self.system, x, u_ref)
@@ -421,9 +518,11 @@ class PredictiveFilter:
             "residual": stats["residual"],
             "refined": stats["refined"],
         }
-        parts = stats["times"]
-        parts["rest"] = time.perf_counter() - t0 - sum(parts.values())
-        info["parts_s"] = parts
+        parts, stages = stats["times"], stats["stages"]
+        total = time.perf_counter() - t0
+        parts["rest"] = total - sum(parts.values())
+        stages["rest"] = total - sum(stages.values())
+        info["parts_s"], info["stages_s"] = parts, stages
         info["lie_s"], info["solve_s"] = parts["linearise"], parts["solve"]
         info["build_s"] = sum(parts.values()) - info["lie_s"] - info["solve_s"]
         if not as_torch:

@@ -41,7 +41,7 @@ class FilterConfig:
     """Class-K gain of alpha(h) = alpha h in 1/s: 5 is where the success the filter costs
     levels off (validation episodes, ``docs/experiments.md``)."""
     qp_backend: str = "goldfarb-idnani"
-    """QP backend: ``goldfarb-idnani``, ``proxqp-batch``, ``osqp``, ``cvxpy`` or
+    """QP backend: ``goldfarb-idnani``, ``proxqp-batch``, ``daqp``, ``osqp``, ``cvxpy`` or
     ``qpsolvers:<solver>``; the vectorised dual active-set method is the fastest and
     agrees with DAQP on the study's states (docs/experiments.md)."""
     slack_weight: float = 1e3

@@ -9,8 +9,9 @@ inequality duals ``z``, ``found``); ``solve_batch`` solves a :class:`BatchProble
 such problems. Backends are named ``"osqp"`` (one persistent problem, updated in place
 and warm-started), ``"cvxpy"`` (a parametrised reference), ``"qpsolvers:<name>"`` for
 any solver that qpsolvers finds installed, and two that take the whole batch at once:
-``"goldfarb-idnani"`` (an exact dual active-set method vectorised in NumPy) and
-``"proxqp-batch"`` (proxsuite's ``BatchQP`` with ``solve_in_parallel``).
+``"goldfarb-idnani"`` (an exact dual active-set method vectorised in NumPy),
+``"proxqp-batch"`` (proxsuite's ``BatchQP`` with ``solve_in_parallel``) and ``"daqp"``
+(DAQP's C solver called once per problem, without qpsolvers' conversions).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from qpsolvers import Problem, Solution
 
 from solvers.qp.batch import BatchProblem, BatchSolution
 from solvers.qp.cvxpy_backend import CvxpyBackend
+from solvers.qp.daqp_backend import DaqpBackend
 from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend
 from solvers.qp.osqp_backend import OSQPBackend
 from solvers.qp.proxqp_batch_backend import ProxQPBatchBackend
@@ -37,7 +39,7 @@ __all__ = [
     "make_backend",
 ]
 
-BATCH_BACKENDS = (GoldfarbIdnaniBackend.name, ProxQPBatchBackend.name)
+BATCH_BACKENDS = (GoldfarbIdnaniBackend.name, ProxQPBatchBackend.name, DaqpBackend.name)
 """The backends that solve a whole batch in one call."""
 
 
@@ -80,6 +82,8 @@ def make_backend(name: str, *, num_vars: int, num_constraints: int, threads: int
         )
     if name == GoldfarbIdnaniBackend.name:
         return GoldfarbIdnaniBackend(num_vars=num_vars, num_constraints=num_constraints)
+    if name == DaqpBackend.name:
+        return DaqpBackend(num_vars=num_vars, num_constraints=num_constraints)
     if name.startswith("qpsolvers:") and name.split(":", 1)[1] in installed_qpsolvers():
         return QpsolversBackend(solver=name.split(":", 1)[1])
     raise ValueError(f"unknown QP backend {name!r}; installed: {', '.join(available_backends())}")

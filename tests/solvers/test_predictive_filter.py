@@ -8,7 +8,7 @@ from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.policies import FilteredPolicy
 from cbfirl.rollout import rollout
-from solvers.predictive_filter import PARTS, PredictiveConfig, PredictiveFilter
+from solvers.predictive_filter import PARTS, STAGES, PredictiveConfig, PredictiveFilter
 from solvers.qp_filter import SafetyFilter
 
 
@@ -58,15 +58,62 @@ def test_a_call_splits_its_time_by_part_and_says_which_states_it_planned_for(
     env, x, u_ref = nominal_scene("racecar-8", 12)
     config = PredictiveConfig()
     _, info = PredictiveFilter(env.system, learned.double(), config)(x, u_ref)
-    parts = info["parts_s"]
+    parts, stages = info["parts_s"], info["stages_s"]
     assert tuple(parts) == PARTS and min(parts.values()) >= 0
-    assert sum(parts.values()) == pytest.approx(info["lie_s"] + info["build_s"] + info["solve_s"])
+    assert tuple(stages) == STAGES and min(stages.values()) >= 0
+    total = info["lie_s"] + info["build_s"] + info["solve_s"]
+    assert sum(parts.values()) == pytest.approx(total) == sum(stages.values())
     assert info["lie_s"] == parts["linearise"] and info["solve_s"] == parts["solve"]
     # refined: where u_ref held fails its check along its own path, as plan() decides
     held = np.clip(np.tile(u_ref, config.horizon), -2, 2)
     check = PredictiveFilter(env.system, learned.double(), config).residual(x, held)
     np.testing.assert_array_equal(info["refined"], check > config.feasibility_tol)
     assert info["refined"].any() and not info["refined"].all()
+
+
+@pytest.mark.parametrize("env_name", ["racecar-8", "racecar-16", "drone-32"])
+def test_daqp_and_the_dense_reference_solve_choose_the_same_first_input(nominal_scene, env_name):
+    """The fast path (DAQP) against the reference (the exact vectorised dual active-set
+    method) on the same QPs: the multi-start on the first call, the warm start after."""
+    env, x, u_ref = nominal_scene(env_name, 24)
+    barrier = Barrier(env.system).double()
+    with torch.no_grad():
+        barrier.net[-1].bias += 0.2  # h > 0 at a few states; most are refined
+    fast = PredictiveFilter(env.system, barrier, PredictiveConfig())
+    reference = PredictiveFilter(
+        env.system, barrier, PredictiveConfig(qp_backend="goldfarb-idnani")
+    )
+    for _ in range(2):
+        u, info = fast(x, u_ref)
+        u_dense, info_dense = reference(x, u_ref)
+        assert info["refined"].any()
+        np.testing.assert_array_equal(info["refined"], info_dense["refined"])
+        np.testing.assert_allclose(u, u_dense, atol=1e-6, rtol=0)
+        np.testing.assert_allclose(info["residual"], info_dense["residual"], atol=1e-8)
+
+
+def test_the_warm_start_settles_a_state_once_it_keeps_the_condition_and_makes_way(
+    learned, nominal_scene
+):
+    env, x, u_ref = nominal_scene("racecar-8", 12)
+    flt = PredictiveFilter(env.system, learned.double(), PredictiveConfig())
+    _, first = flt.plan(x, u_ref)
+    assert first["stages"]["warm"] == 0  # no plan yet to start from: the multi-start
+    plans, second = flt.plan(x, u_ref)
+    refined = second["refined"]
+    warm = refined & (second["start"] == 1)
+    assert warm.any() and second["stages"]["warm"] > 0
+    # what the warm start settled keeps the condition and ends nearer the goal
+    assert (second["residual"][warm] <= flt.config.feasibility_tol).all()
+    z0, _ = flt.paths(x)
+    goal, pos = z0[:, env.system.robot.n :], env.system.robot.pos
+    final = flt.agent_path(z0, plans)[:, -1, pos]
+    nearer = np.linalg.norm(final - goal, axis=1) < np.linalg.norm(z0[:, pos] - goal, axis=1)
+    assert nearer[warm].all()
+    # without it, every refined state goes through the multi-start
+    cold = PredictiveFilter(env.system, learned.double(), PredictiveConfig(warm_iterations=0))
+    cold.plan(x, u_ref)
+    assert cold.plan(x, u_ref)[1]["stages"]["warm"] == 0
 
 
 def test_a_safe_reference_passes_unchanged(scene):
@@ -141,7 +188,14 @@ def test_where_the_qp_filter_deadlocks_the_predictive_filter_goes_round(learned)
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("horizon", 0), ("alpha", -1.0), ("later_weight", -0.5), ("gradients", "jax")],
+    [
+        ("horizon", 0),
+        ("alpha", -1.0),
+        ("later_weight", -0.5),
+        ("gradients", "jax"),
+        ("warm_iterations", -1),
+        ("qp_backend", "gurobi"),
+    ],  # fmt: skip
 )
 def test_config_refuses_bad_values(field, value):
     with pytest.raises(ConfigError, match=field):

@@ -13,6 +13,7 @@ BACKENDS = [
     "cvxpy",
     "goldfarb-idnani",
     "proxqp-batch",
+    "daqp",
     *[
         b
         for b in available_backends()
