@@ -21,13 +21,15 @@ filter solves
 and applies u_0. The goal term (lambda) is what keeps the agent moving: where the policy
 pushes into an obstacle, a stop before it is safe, but a plan round it ends nearer the
 goal, so it costs less. The barrier makes the problem non-convex, and a local method
-stays in the basin it starts in (the gap the policy drives into, or the stop), so the
-filter starts from several plans (:meth:`PredictiveFilter.candidates`: u_ref held, the
-last call's plan shifted by one step, a stop, and a detour on either side), refines each
-by ``sqp_iterations`` SQP iterations (each linearises h along the current plan, by exact
-gradients of the network, and solves one QP per state and start, all of them at once by
-the vectorised dual active-set method), and applies the first input of the cheapest
-refined plan whose nonlinear condition holds along its path.
+stays in the basin it starts in (the gap the policy drives into, or the stop). An SQP
+iteration linearises h along the current plan, by exact gradients of the network, and
+solves one QP per state and start (DAQP by default). The cheapest way first: the last
+call's plan, shifted by one step, gets ``warm_iterations`` iterations and is applied where
+it keeps the condition and makes way to the goal; elsewhere the filter starts from
+several plans (:meth:`PredictiveFilter.candidates`: u_ref held, the last plan shifted, a
+stop, and a detour on either side), gives each ``start_iterations`` iterations and the
+best of them the rest of ``sqp_iterations``, and applies the first input of the
+cheapest refined plan whose nonlinear condition holds along its path.
 
 It keeps the barrier's condition, no more: where h >= 0 admits contacts (a learned
 barrier's errors), a filter that drives along h = 0 meets them, and a smaller alpha
@@ -79,6 +81,9 @@ class PredictiveConfig:
     sqp_iterations: int = 3
     """Linearisations of h per step and start; the condition's residual along the plan is
     reported."""
+    start_iterations: int = 1
+    """Linearisations of h per start before each state's best start is chosen; the chosen
+    one gets the rest of ``sqp_iterations`` (``sqp_iterations``: every start gets all)."""
     warm_iterations: int = 1
     """Linearisations of h of the last plan, shifted, tried before the multi-start (0: the
     multi-start at once): one, as near an obstacle most states need no more, and each
@@ -104,7 +109,14 @@ class PredictiveConfig:
     def __post_init__(self) -> None:
         require(
             self,
-            positive=("horizon", "alpha", "slack_weight", "max_constraints", "sqp_iterations"),
+            positive=(
+                "horizon",
+                "alpha",
+                "slack_weight",
+                "max_constraints",
+                "sqp_iterations",
+                "start_iterations",
+            ),
             nonnegative=(
                 "later_weight",
                 "goal_weight",
@@ -209,7 +221,7 @@ class PredictiveFilter:
             config.qp_backend, num_vars=n * nu + 1, num_constraints=n * self.m + 2 * n * nu
         )
         self._gradients: dict[int, ca.Function] = {}
-        self._last: np.ndarray | None = None  # the last call's plans, for the warm start
+        self._last = None, None  # the last call's plans and residuals, for the warm start
         # the weights as they are now, in double precision (as the CasADi embedding)
         self._barrier64 = copy.deepcopy(barrier).double().eval()
 
@@ -271,7 +283,7 @@ class PredictiveFilter:
 
     def reset(self) -> None:
         """Forget the last plans: the next call has no warm start."""
-        self._last = None
+        self._last = None, None
 
     def shifted(self, plans: np.ndarray) -> np.ndarray:
         """Plans [B, N * nu] one step on: their inputs from the second, the last held."""
@@ -335,12 +347,12 @@ class PredictiveFilter:
         The cheapest checks first. Where u_ref held over the horizon keeps the condition
         along its own path, the plan is that (u_ref passes unchanged). Elsewhere the last
         call's plan, shifted by one step, is refined by ``warm_iterations`` SQP iterations
-        and taken where it keeps the condition along its path and ends nearer the goal
-        than the agent is now (:meth:`_warm`). Elsewhere every candidate start
-        (:meth:`candidates`) is refined by ``sqp_iterations``, and of each state's refined
-        plans the filter takes the cheapest whose nonlinear condition holds along its path
-        (residual within ``feasibility_tol``), or, where none does, the one of least
-        residual.
+        and taken where it keeps the condition along its path (or violates it no more than
+        the plan it continues) and ends nearer the goal than the agent is now
+        (:meth:`_warm`). Elsewhere every candidate start (:meth:`candidates`) is refined,
+        and of each state's refined plans the filter takes the cheapest whose nonlinear
+        condition holds along its path (residual within ``feasibility_tol``), or, where
+        none does, the one of least residual (:meth:`_multi_start`).
         """
         b, n = x.shape[0], self.config.horizon
         t0 = time.perf_counter()
@@ -349,23 +361,25 @@ class PredictiveFilter:
         residual = self.residual(x, held, paths=bodies)
         plan = held.copy()
         stats = {"slack": np.zeros(b), "found": np.ones(b, bool), "residual": residual,
-                 "start": np.full(b, -1), "refined": np.zeros(b, bool)}  # fmt: skip
+                 "start": np.full(b, -1), "refined": np.zeros(b, bool),
+                 "warm": np.zeros(b, bool)}  # fmt: skip
         times, stages = dict.fromkeys(PARTS, 0.0), dict.fromkeys(STAGES, 0.0)
         times["check"] = stages["check"] = time.perf_counter() - t0
         act = np.flatnonzero(residual > self.config.feasibility_tol)
         stats["refined"][act] = True
-        last = self._last
+        last, last_residual = self._last
         warm = last[act] if last is not None and last.shape == held.shape else None
         if len(act) and warm is not None and self.config.warm_iterations:
             t1 = time.perf_counter()
-            taken = self._warm(bodies, act, x, u_ref, warm, plan, stats, times)
+            bound = np.maximum(last_residual[act], self.config.feasibility_tol)
+            taken = self._warm(bodies, act, x, u_ref, warm, bound, plan, stats, times)
             stages["warm"] = time.perf_counter() - t1
             act, warm = act[~taken], warm[~taken]
         if len(act):
             t1 = time.perf_counter()
             self._multi_start(bodies, act, x, u_ref, warm, plan, stats, times)
             stages["multi-start"] = time.perf_counter() - t1
-        self._last = plan
+        self._last = plan, stats["residual"].copy()
         return plan, stats | {"times": times, "stages": stages, "paths": bodies}
 
     def _refine(self, bodies, act, u_ref, starts, times, iterations):
@@ -384,13 +398,16 @@ class PredictiveFilter:
             times[part] += sqp[part]
         return plans, sqp, tiled, refs
 
-    def _warm(self, bodies, act, x, u_ref, warm, plan, stats, times) -> np.ndarray:
+    def _warm(self, bodies, act, x, u_ref, warm, bound, plan, stats, times) -> np.ndarray:
         """The warm start tried first on the states ``act``: which of them it settled.
 
-        One start and ``warm_iterations`` iterations instead of every start's
-        ``sqp_iterations``. A plan that keeps the condition but makes no way towards the
-        goal (a stop) is not taken from it, so that the multi-start can look for a way
-        round, as it would have without the warm start.
+        One start and ``warm_iterations`` iterations instead of the multi-start's five
+        starts. Its plan is taken where its residual is within ``bound`` (the larger of
+        ``feasibility_tol`` and the residual of the plan it continues: where no plan kept
+        the condition, the multi-start's least violation is not to grow) and it ends
+        nearer the goal: a plan that keeps the condition but makes no way (a stop) is not
+        taken from it, so that the multi-start can look for a way round, as it would
+        have without the warm start.
         """
         plans, sqp, tiled, _ = self._refine(
             bodies, act, u_ref, self.shifted(warm)[None], times, self.config.warm_iterations
@@ -402,33 +419,56 @@ class PredictiveFilter:
         nearer = np.linalg.norm(final - goal, axis=1) < np.linalg.norm(
             tiled[0][:, pos] - goal, axis=1
         )
-        taken = sqp["found"] & (res <= self.config.feasibility_tol) & nearer
+        taken = sqp["found"] & (res <= bound) & nearer
         done = act[taken]
         plan[done], stats["residual"][done], stats["start"][done] = plans[taken], res[taken], 1
+        stats["warm"][done] = True
         stats["slack"][done], stats["found"][done] = sqp["slack"][taken], True
         times["accept"] += time.perf_counter() - t0
         return taken
 
     def _multi_start(self, bodies, act, x, u_ref, warm, plan, stats, times) -> None:
-        """Every candidate start refined on the states ``act``; the best plan of each taken."""
+        """Every candidate start refined on the states ``act``; the best plan of each taken.
+
+        Every start gets ``start_iterations`` SQP iterations; each state's best plan then
+        (:meth:`_best`) gets the rest of ``sqp_iterations``, and is taken where that keeps
+        the condition, or violates it less than before.
+        """
         t0 = time.perf_counter()
         starts = self.candidates(bodies[0][act], u_ref[act], warm)
         times["starts"] += time.perf_counter() - t0
-        plans, sqp, tiled, refs = self._refine(
-            bodies, act, u_ref, starts, times, self.config.sqp_iterations
-        )
+        first = min(self.config.start_iterations, self.config.sqp_iterations)
+        plans, sqp, tiled, refs = self._refine(bodies, act, u_ref, starts, times, first)
         t1 = time.perf_counter()
-        c = len(starts)
+        c, a = len(starts), np.arange(len(act))
         res = self.residual(np.tile(x[act], (c, 1)), plans, paths=tiled).reshape(c, -1)
-        cost = self.cost(tiled[0], refs, plans).reshape(c, -1)
-        ok = res <= self.config.feasibility_tol
-        best = np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), res.argmin(0))
-        pick = best * len(act) + np.arange(len(act))
-        plan[act] = plans[pick]
+        best = self._best(res, self.cost(tiled[0], refs, plans).reshape(c, -1))
+        pick = best * len(act) + a
+        plan[act], res = plans[pick], res[best, a]
         stats["slack"][act], stats["found"][act] = sqp["slack"][pick], sqp["found"][pick]
-        stats["residual"][act] = res[best, np.arange(len(act))]
-        stats["start"][act] = best
+        stats["residual"][act], stats["start"][act] = res, best
         times["accept"] += time.perf_counter() - t1
+        if first == self.config.sqp_iterations:
+            return
+        more, sqp, tiled, _ = self._refine(
+            bodies, act, u_ref, plan[act][None], times, self.config.sqp_iterations - first
+        )
+        t2 = time.perf_counter()
+        res_more = self.residual(x[act], more, paths=tiled)
+        better = (res_more <= np.maximum(res, self.config.feasibility_tol)) & sqp["found"]
+        done = act[better]
+        plan[done], stats["residual"][done] = more[better], res_more[better]
+        stats["slack"][done] = sqp["slack"][better]
+        times["accept"] += time.perf_counter() - t2
+
+    def _best(self, residual: np.ndarray, cost: np.ndarray) -> np.ndarray:
+        """Each state's best of its refined plans [C, A] (residuals and costs).
+
+        The cheapest that keeps the condition (residual within ``feasibility_tol``), or
+        the one of least residual.
+        """
+        ok = residual <= self.config.feasibility_tol
+        return np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), residual.argmin(0))
 
     def _sqp(
         self, paths, u_ref: np.ndarray, plan: np.ndarray, iterations: int
