@@ -98,9 +98,9 @@ class PredictiveConfig:
     within this: three linearisations leave about 1e-5 where the condition is tight."""
     qp_backend: str = "daqp"
     """The horizon QPs' solver (:func:`solvers.qp.make_backend`): DAQP, called once per
-    QP, solved them 4-6 times as fast as the vectorised ``goldfarb-idnani`` (the reference,
-    which takes diagonal Hessians only, as here) and agrees with it to about 1e-8
-    (``BENCHMARKS.md``)."""
+    QP, solved them 7-8 times as fast as the vectorised ``goldfarb-idnani`` (the exact
+    reference, which takes diagonal Hessians only, as here) and agrees with it to about
+    1e-8 (``docs/experiments.md``)."""
     gradients: Literal["torch", "casadi"] = "torch"
     """How h and dh/dz are computed, both exact: ``torch`` (autograd of the network, the
     faster: CasADi's virtual machine took 80% of a step) or ``casadi`` (the barrier

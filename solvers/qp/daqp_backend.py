@@ -26,7 +26,7 @@ class DaqpBackend(WholeBatch):
     primal_tol
         The largest violation of a row DAQP accepts. 1e-9 rather than its 1e-6, so that
         its solutions agree with the exact dual active-set method's to about 1e-8 (at 1e-6
-        a few horizon QPs differed by 1e-3) for the same time.
+        a few horizon QPs differed by up to 2e-3) for the same time.
     """
 
     name = "daqp"
