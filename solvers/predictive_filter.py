@@ -83,11 +83,13 @@ class PredictiveConfig:
     reported."""
     start_iterations: int = 1
     """Linearisations of h per start before each state's best start is chosen; the chosen
-    one gets the rest of ``sqp_iterations`` (``sqp_iterations``: every start gets all)."""
+    one gets the rest of ``sqp_iterations`` (``sqp_iterations``: every start gets all).
+    One: 7 linearisations and QPs a state instead of 15, and the deadlock scene still goes
+    round (``docs/experiments.md``)."""
     warm_iterations: int = 1
     """Linearisations of h of the last plan, shifted, tried before the multi-start (0: the
-    multi-start at once): one, as near an obstacle most states need no more, and each
-    iteration costs as much as a check of all five starts (``BENCHMARKS.md``)."""
+    multi-start at once). One: it settled 63% of racecar-8's refined states; two or three
+    settled no more of the drone's, at more cost (``docs/experiments.md``)."""
     detour_radii: float = 4.0
     """How far ahead the detour starts' waypoints lie, in collision radii (0.28 on the
     cars): about the width of a pair of obstacles to go round."""
