@@ -19,6 +19,7 @@ import hashlib
 import importlib.metadata
 import json
 import os
+import platform
 import sys
 import tempfile
 from collections.abc import Callable, Iterator
@@ -158,6 +159,27 @@ def versions(*extra: str) -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             found[name] = "not installed"
     return {**found, "python": sys.version.split()[0]}
+
+
+def machine() -> dict:
+    """The machine a result was computed on: platform, CPU model, torch's kernels, cores.
+
+    Training amplifies the last bits of floating-point kernels, and torch picks its kernels
+    (and MKL its code path) by CPU, so a run is bit-identical on the same CPU model and
+    package versions, not across CPUs; the CPU model says which machines can reproduce it.
+    """
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return {
+        "platform": platform.platform(),
+        "processor": model,
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "cpus": os.cpu_count(),
+    }
 
 
 def save_checkpoint(path: Path, kind: str, payload: dict) -> None:

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
 import subprocess
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -29,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from cbfirl.io import versions, write_text_atomic
+from cbfirl.io import machine, versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
@@ -291,11 +289,7 @@ def provenance(settings, profile: str, nodes, results, study_seconds: float, ran
             "study": asdict(settings),
             "training": json.loads(json.dumps(asdict(TRAIN_PROFILES[settings.train_profile]))),
         },
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-        },
+        "machine": machine(),
         "study_wall_seconds": study_seconds,
         "runs_executed_now": ran,
         "runs": [

@@ -1,5 +1,6 @@
 import os
 import stat
+from pathlib import Path
 
 import pytest
 import torch
@@ -114,3 +115,14 @@ def test_written_files_take_the_umask_as_open_does(tmp_path, umask, mode):
         os.umask(previous)
     for name in ("a.txt", "b.bin", "b.bin.sha256", "c.txt"):
         assert stat.S_IMODE((tmp_path / name).stat().st_mode) == mode, name
+
+
+def test_machine_names_the_cpu_and_torchs_kernels():
+    # a run reproduces bit for bit only on the same CPU model: provenance must name it
+    found = io.machine()
+    assert set(found) == {"platform", "processor", "torch_cpu_capability", "cpus"}
+    cpuinfo = Path("/proc/cpuinfo")
+    models = [line for line in cpuinfo.read_text().splitlines() if line.startswith("model name")]
+    if models:
+        assert found["processor"] == models[0].split(":", 1)[1].strip()
+    assert found["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
