@@ -23,13 +23,14 @@ pushes into an obstacle, a stop before it is safe, but a plan round it ends near
 goal, so it costs less. The barrier makes the problem non-convex, and a local method
 stays in the basin it starts in (the gap the policy drives into, or the stop). An SQP
 iteration linearises h along the current plan, by exact gradients of the network, and
-solves one QP per state and start (DAQP by default). The cheapest way first: the last
-call's plan, shifted by one step, gets ``warm_iterations`` iterations and is applied where
-it keeps the condition and makes way to the goal; elsewhere the filter starts from
-several plans (:meth:`PredictiveFilter.candidates`: u_ref held, the last plan shifted, a
-stop, and a detour on either side), gives each ``start_iterations`` iterations and the
-best of them the rest of ``sqp_iterations``, and applies the first input of the
-cheapest refined plan whose nonlinear condition holds along its path.
+solves one QP per state and start (DAQP by default). The filter starts from several
+plans (:meth:`PredictiveFilter.candidates`: u_ref held, the last plan shifted, a stop,
+and a detour on either side), refines each by ``sqp_iterations`` iterations, and applies
+the first input of the cheapest refined plan whose nonlinear condition holds along its
+path. Two options buy time with answers (both off by default, as both let the agent stop
+before a gap it could go round): the last plan, shifted, refined first and applied where
+it keeps the condition and makes way to the goal (``warm_iterations``), and the choice
+among the starts made after ``start_iterations`` iterations.
 
 It keeps the barrier's condition, no more: where h >= 0 admits contacts (a learned
 barrier's errors), a filter that drives along h = 0 meets them, and a smaller alpha
@@ -62,9 +63,10 @@ class PredictiveConfig:
 
     horizon: int = 10
     """N, the planned steps: 1 s on every env, about the cars' braking time from top speed."""
-    alpha: float = 5.0
-    """Class-K gain in 1/s of the discrete condition h_{k+1} >= (1 - alpha dt) h_k: the QP
-    filter's gain (FilterConfig.alpha), so that the two ask the same of h."""
+    alpha: float = 2.0
+    """Class-K gain in 1/s of the discrete condition h_{k+1} >= (1 - alpha dt) h_k: the
+    frontier's choice on validation episodes on all three envs (the fewest collisions at
+    AIRL's success; ``docs/experiments.md``)."""
     later_weight: float = 0.5
     """beta, the weight of the later inputs' distance to u_ref, against 1 for the first."""
     goal_weight: float = 30.0
@@ -81,15 +83,15 @@ class PredictiveConfig:
     sqp_iterations: int = 3
     """Linearisations of h per step and start; the condition's residual along the plan is
     reported."""
-    start_iterations: int = 1
+    start_iterations: int = 3
     """Linearisations of h per start before each state's best start is chosen; the chosen
-    one gets the rest of ``sqp_iterations`` (``sqp_iterations``: every start gets all).
-    One: 7 linearisations and QPs a state instead of 15, and the deadlock scene still goes
-    round (``docs/experiments.md``)."""
-    warm_iterations: int = 1
-    """Linearisations of h of the last plan, shifted, tried before the multi-start (0: the
-    multi-start at once). One: it settled 63% of racecar-8's refined states; two or three
-    settled no more of the drone's, at more cost (``docs/experiments.md``)."""
+    one gets the rest of ``sqp_iterations``. All of them by default: with one, the choice
+    is made too early and the agent stops before the closed gap at alpha 1 and 2, where
+    every start iterated to the end goes round (``docs/experiments.md``)."""
+    warm_iterations: int = 0
+    """Linearisations of h of the last plan, shifted, tried before the multi-start. None
+    by default: at alpha 1 the warm plan, creeping towards the goal, is kept where the
+    multi-start goes round the closed gap (``docs/experiments.md``)."""
     detour_radii: float = 4.0
     """How far ahead the detour starts' waypoints lie, in collision radii (0.28 on the
     cars): about the width of a pair of obstacles to go round."""

@@ -71,17 +71,21 @@ def test_a_call_splits_its_time_by_part_and_says_which_states_it_planned_for(
     assert info["refined"].any() and not info["refined"].all()
 
 
+@pytest.mark.parametrize("options", [{}, {"warm_iterations": 1, "start_iterations": 1}])
 @pytest.mark.parametrize("env_name", ["racecar-8", "racecar-16", "drone-32"])
-def test_daqp_and_the_dense_reference_solve_choose_the_same_first_input(nominal_scene, env_name):
+def test_daqp_and_the_dense_reference_solve_choose_the_same_first_input(
+    nominal_scene, env_name, options
+):
     """The fast path (DAQP) against the reference (the exact vectorised dual active-set
-    method) on the same QPs: the multi-start on the first call, the warm start after."""
+    method) on the same QPs: the defaults, and the options that trade answers for time
+    (the multi-start on the first call, the warm start after)."""
     env, x, u_ref = nominal_scene(env_name, 24)
     barrier = Barrier(env.system).double()
     with torch.no_grad():
         barrier.net[-1].bias += 0.2  # h > 0 at a few states; most are refined
-    fast = PredictiveFilter(env.system, barrier, PredictiveConfig())
+    fast = PredictiveFilter(env.system, barrier, PredictiveConfig(**options))
     reference = PredictiveFilter(
-        env.system, barrier, PredictiveConfig(qp_backend="goldfarb-idnani")
+        env.system, barrier, PredictiveConfig(qp_backend="goldfarb-idnani", **options)
     )
     for _ in range(2):
         u, info = fast(x, u_ref)
@@ -96,7 +100,7 @@ def test_the_warm_start_settles_a_state_once_it_keeps_the_condition_and_makes_wa
     learned, nominal_scene
 ):
     env, x, u_ref = nominal_scene("racecar-8", 12)
-    flt = PredictiveFilter(env.system, learned.double(), PredictiveConfig())
+    flt = PredictiveFilter(env.system, learned.double(), PredictiveConfig(warm_iterations=1))
     _, first = flt.plan(x, u_ref)
     assert first["stages"]["warm"] == 0  # no plan yet to start from: the multi-start
     plans, second = flt.plan(x, u_ref)
@@ -113,8 +117,8 @@ def test_the_warm_start_settles_a_state_once_it_keeps_the_condition_and_makes_wa
     final = flt.agent_path(z0, plans)[:, -1, pos]
     nearer = np.linalg.norm(final - goal, axis=1) < np.linalg.norm(z0[:, pos] - goal, axis=1)
     assert nearer[warm].all()
-    # without it, every refined state goes through the multi-start
-    cold = PredictiveFilter(env.system, learned.double(), PredictiveConfig(warm_iterations=0))
+    # without it (the default), every refined state goes through the multi-start
+    cold = PredictiveFilter(env.system, learned.double(), PredictiveConfig())
     cold.plan(x, u_ref)
     assert cold.plan(x, u_ref)[1]["stages"]["warm"] == 0
 
@@ -164,7 +168,8 @@ def _gap(env, offsets, gap=0.10):
     return x
 
 
-def test_where_the_qp_filter_deadlocks_the_predictive_filter_goes_round(learned):
+@pytest.mark.parametrize("alpha", [1.0, 2.0, 5.0])
+def test_where_the_qp_filter_deadlocks_the_predictive_filter_goes_round(learned, alpha):
     offsets = [0.0, 0.02, 0.05]
     env = make_env("racecar-8", num_envs=len(offsets))
     x0, system = _gap(env, offsets), env.system
@@ -177,7 +182,7 @@ def test_where_the_qp_filter_deadlocks_the_predictive_filter_goes_round(learned)
     # barrier (it did on one CPU and not on another), so the goal is asked of it below
     # only against the predictive filter's
     assert ((speed < 0.05).sum(0) >= 30).all()
-    predictive = PredictiveFilter(system, learned, PredictiveConfig())
+    predictive = PredictiveFilter(system, learned, PredictiveConfig(alpha=alpha))
     guarded = FilteredPolicy(system.nominal, predictive)
     r = rollout(env, guarded, x0, record=True)
     assert r.success.all() and (r.contacts == 0).all()

@@ -22,18 +22,18 @@ from studies.nodes import (
 from studies.profiles import PROFILES
 
 COMMITTED_KEYS = {
-    ("ablation", "paper"): (246, "03e19130e02c46f1"),
-    ("ablation", "smoke"): (30, "e8981bc385f2225d"),
+    ("ablation", "paper"): (246, "9df4efc1f53ced08"),
+    ("ablation", "smoke"): (30, "19801af7471994c6"),
     ("fidelity", "paper"): (1000, "a770788a0ac4c05e"),
     ("fidelity", "smoke"): (200, "f14d220ff77d7326"),
-    ("frontier", "paper"): (1041, "1df325cdf5e25dc8"),
-    ("frontier", "smoke"): (213, "79cf6df2d7cd9a9b"),
+    ("frontier", "paper"): (1041, "114d9140093f72dd"),
+    ("frontier", "smoke"): (213, "f8060ca9f2b80bc6"),
 }
 """Each study's node count and the digest of its sorted node keys, as the cached and
 committed results have them (measured at 2989d3f, before the node specs were typed; the
 fidelity study's since its TRPO runs carry the generator's revision mark; the ablation's
 and the frontier's since the predictive filter's config gained ``qp_backend``,
-``start_iterations`` and ``warm_iterations``, whose new defaults change its answers, so
+``start_iterations`` and ``warm_iterations`` and its default alpha became 2, so that
 its runs get new keys)."""
 STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
 
@@ -52,7 +52,7 @@ def test_a_few_nodes_keep_their_folders():
         ("barrier racecar-8", "cdea1b5bb0"),
         ("airl racecar-8 s1", "bcfe38218b"),
         ("airl+qp racecar-8 s1", "e74ca0d9c1"),
-        ("airl+predictive drone-32 s1", "478cd700de"),
+        ("airl+predictive drone-32 s1", "5d752d6f26"),
         ("cbfirl drone-32 s3", "ce26f610d8"),
     ]:
         assert (name, key) in nodes
