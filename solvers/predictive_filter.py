@@ -65,8 +65,9 @@ class PredictiveConfig:
     """N, the planned steps: 1 s on every env, about the cars' braking time from top speed."""
     alpha: float = 2.0
     """Class-K gain in 1/s of the discrete condition h_{k+1} >= (1 - alpha dt) h_k: the
-    frontier's choice on validation episodes on all three envs (the fewest collisions at
-    AIRL's success; ``docs/experiments.md``)."""
+    frontier's choice on validation episodes on both racecars (the fewest collisions at
+    AIRL's success); on the drone no alpha keeps that success, and one value serves every
+    env (``docs/experiments.md``)."""
     later_weight: float = 0.5
     """beta, the weight of the later inputs' distance to u_ref, against 1 for the first."""
     goal_weight: float = 30.0
