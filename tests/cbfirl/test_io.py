@@ -121,8 +121,9 @@ def test_machine_names_the_cpu_and_torchs_kernels():
     # a run reproduces bit for bit only on the same CPU model: provenance must name it
     found = io.machine()
     assert set(found) == {"platform", "processor", "torch_cpu_capability", "cpus"}
-    cpuinfo = Path("/proc/cpuinfo")
-    models = [line for line in cpuinfo.read_text().splitlines() if line.startswith("model name")]
+    cpuinfo = Path("/proc/cpuinfo")  # Linux only; elsewhere the platform's processor name
+    lines = cpuinfo.read_text().splitlines() if cpuinfo.exists() else []
+    models = [line for line in lines if line.startswith("model name")]
     if models:
         assert found["processor"] == models[0].split(":", 1)[1].strip()
     assert found["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
