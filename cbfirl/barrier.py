@@ -1,12 +1,14 @@
 """The learned control barrier function h_w and its barrier loss (the paper's eq. 3).
 
 One network is shared by all obstacles and sees one agent-obstacle pair at a time, in
-relative coordinates (obstacle minus agent), scaled to the robot:
+relative coordinates of the bodies' readouts (obstacle minus agent; the state itself for
+the linear robots, position and velocity in the workspace for the unicycle), scaled to
+the robot:
 
     phi_k = [dp_k / r, dv_k / v_ref, da_k / u_max, (|dp_k| - r) / r]
 
 where r is the collision radius, v_ref = sqrt(2 u_max r) (a speed that takes about r
-to brake from) and da are the remaining state components (the drone's tilt terms). The
+to brake from) and da are the remaining readout components (the drone's tilt terms). The
 velocities must be there: for acceleration-controlled robots h(p) alone has L_g h = 0.
 Then h_k(x) = MLP(phi_k) per obstacle, and h(x) = min_k h_k(x).
 
@@ -84,13 +86,19 @@ class Barrier(nn.Module):
         robot = system.robot
         if collision_radius is None:
             radii = {s.collision_radius for s in SETTINGS.values() if s.robot == robot.name}
-            collision_radius = radii.pop() if len(radii) == 1 else 1.0
+            if len(radii) != 1:
+                raise ValueError(
+                    f"the settings of robot {robot.name!r} have "
+                    f"{'no' if not radii else 'several'} collision radii "
+                    f"{sorted(radii) if radii else ''}; give collision_radius".replace("  ", " ")
+                )
+            collision_radius = radii.pop()
         self.system = system
         self.collision_radius = float(collision_radius)
         self.hidden = tuple(hidden)
         u_max = float(robot.u_max.max())
         v_ref = math.sqrt(2 * u_max * self.collision_radius)
-        scale = torch.full((robot.n,), 1.0 / u_max)
+        scale = torch.full((robot.feature_dim,), 1.0 / u_max)
         scale[robot.pos] = 1.0 / self.collision_radius
         scale[robot.vel] = 1.0 / v_ref
         self.register_buffer("scale", scale)
@@ -107,12 +115,12 @@ class Barrier(nn.Module):
 
     def feature_width(self) -> int:
         """Size of phi_k: the relative body state and the distance term."""
-        return self.system.robot.n + 1
+        return self.system.robot.feature_dim + 1
 
     def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
         """Features phi [..., n + 1] of agent-obstacle pairs of bodies z [..., body_dim]."""
-        robot = self.system.robot
-        rel = z_obstacle[..., : robot.n] - z_agent[..., : robot.n]
+        robot, readout = self.system.robot, self.system.body_readout
+        rel = readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True)
         dist = (rel[..., robot.pos].square().sum(-1, keepdim=True) + 1e-12).sqrt()
         r = self.collision_radius
         return torch.cat([rel * self.scale, (dist - r) / r], dim=-1)
@@ -135,12 +143,13 @@ class Barrier(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """h, L_f h [P] and L_g h [P, nu] of P agent-obstacle pairs [P, body_dim], by autograd.
 
-            L_f h_k = dh_k/dz_a . F_a z_a + dh_k/dz_o . F_o z_o,   L_g h_k = dh_k/dz_a . G_a
+            L_f h_k = dh_k/dz_a . f_a(z_a) + dh_k/dz_o . f_o(z_o),   L_g h_k = dh_k/dz_a . g_a(z_a)
 
-        with the agent's and the obstacle's linear drifts (an obstacle tracks its goal with
-        the nominal LQR). h_k depends on its own pair alone, so one backward pass of sum h_k
-        gives every pair's gradient. ``create_graph`` keeps them differentiable (in the
-        barrier's parameters and the states), for a filter in a training loop.
+        with the agent's and the obstacle's drifts (an obstacle tracks its goal with the
+        nominal controller) and the agent's input matrix. h_k depends on its own pair
+        alone, so one backward pass of sum h_k gives every pair's gradient.
+        ``create_graph`` keeps them differentiable (in the barrier's parameters and the
+        states), for a filter in a training loop.
         """
         system = self.system
 
@@ -152,10 +161,8 @@ class Barrier(nn.Module):
             za, zo = leaf(z_agent), leaf(z_obstacle)
             h = self.pairs(za, zo)
             ga, go = torch.autograd.grad(h.sum(), (za, zo), create_graph=create_graph)
-        fa = torch.as_tensor(system.F_agent, dtype=za.dtype)
-        fo = torch.as_tensor(system.F_obstacle, dtype=za.dtype)
-        lfh = (ga * (za @ fa.T)).sum(-1) + (go * (zo @ fo.T)).sum(-1)
-        lgh = ga @ torch.as_tensor(system.G_agent, dtype=za.dtype)
+        drift = (ga * system.agent_drift(za)).sum(-1) + (go * system.obstacle_drift(zo)).sum(-1)
+        lfh, lgh = drift, system.input_gradient(ga, za)
         if not create_graph:
             h, lfh, lgh = h.detach(), lfh.detach(), lgh.detach()
         return h, lfh, lgh

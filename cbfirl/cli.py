@@ -16,8 +16,11 @@ import argparse
 import ast
 import dataclasses
 import functools
+import importlib
+import importlib.util
 import inspect
 import math
+import os
 import sys
 import tempfile
 import textwrap
@@ -33,11 +36,76 @@ from cbfirl.io import CheckpointError, default_cache_dir
 
 
 class Parser(argparse.ArgumentParser):
-    """An ArgumentParser whose errors are one line, ``error: ...``, with exit status 2."""
+    """An ArgumentParser whose errors are one line, ``error: ...``, with exit status 2.
+
+    Every command builds one first, so building it imports the plugins
+    (:func:`load_plugins`): their settings are then valid names in its flags and help.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        try:
+            load_plugins()
+        except UsageError as e:
+            self.exit(2, f"error: {e}\n")
 
     def error(self, message: str) -> typing.NoReturn:
         """Report a bad command line in one line and exit 2."""
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
+PLUGINS_VARIABLE = "CBFIRL_PLUGINS"
+"""The environment variable naming the plugins every command and worker imports first."""
+
+
+def load_plugins(spec: str | None = None) -> list[str]:
+    """Import the plugins named in ``$CBFIRL_PLUGINS`` (or ``spec``), once each.
+
+    A plugin is a module that registers robots and env settings
+    (:func:`cbfirl.systems.register_robot`, :func:`cbfirl.envs.register_setting`): a file
+    path ending in ``.py`` or an importable module name, several separated by
+    ``os.pathsep`` (``:``). Every command imports them before it reads its flags, and so
+    does every study worker, so that a plugin's settings are valid ``--env`` names
+    everywhere. Returns the module names; a plugin that fails to import or to register
+    is a :class:`UsageError` of one line naming it.
+    """
+    spec = os.environ.get(PLUGINS_VARIABLE, "") if spec is None else spec
+    names = []
+    for item in (part.strip() for part in spec.split(os.pathsep)):
+        if not item:
+            continue
+        try:
+            names.append(_import_plugin(item))
+        except UsageError:
+            raise
+        except Exception as e:  # a plugin's own error, reported as the one line it is
+            message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise UsageError(f"plugin {item}: {message}") from e
+    return names
+
+
+def _import_plugin(item: str) -> str:
+    if not item.endswith(".py"):
+        if item not in sys.modules:
+            importlib.import_module(item)
+        return item
+    path = Path(item).resolve()
+    if not path.is_file():
+        raise UsageError(f"plugin {item}: no such file")
+    # the module name is the file's, stable across runs, so its source keys the cache
+    name = "cbfirl_plugin_" + "".join(c if c.isalnum() else "_" for c in path.stem)
+    loaded = sys.modules.get(name)
+    if loaded is not None and Path(getattr(loaded, "__file__", "")).resolve() == path:
+        return name
+    module_spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(module_spec)
+    sys.modules[name] = module
+    try:
+        module_spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return name
 
 
 def guarded(main: Callable[[], int]) -> int:

@@ -50,7 +50,9 @@ from cbfirl.config import ConfigError, UsageError, memory_problem, require
 from cbfirl.envs import (
     ENV_NAMES,
     GYM_ID,
+    PAPER_ENVS,
     BatchedEnv,
+    env_key,
     get_setting,
     make_env,
     obstacle_distances,
@@ -108,8 +110,8 @@ class DataConfig:
             raise ConfigError("episodes", f"{self.episodes} on {self.env} {problem}")
 
     def key(self) -> str:
-        """Hash of the config and :data:`DATA_VERSION`."""
-        return digest({"version": DATA_VERSION, **asdict(self)})
+        """Hash of the config and :data:`DATA_VERSION` (a plugin's env by its definition)."""
+        return digest({"version": DATA_VERSION, **asdict(self), "env": env_key(self.env)})
 
 
 @dataclass
@@ -189,7 +191,7 @@ def dangerous_states(
     """
     system, r = env.system, env.setting.collision_radius
     robot = system.robot
-    pos, vel = robot.pos, robot.vel
+    pos = robot.pos
     x = frames[torch.randint(frames.shape[0], (num,), generator=generator)].clone()
     near = obstacle_distances(system, x).topk(3, largest=False).indices
     pick = near[torch.arange(num), torch.randint(3, (num,), generator=generator)]
@@ -208,8 +210,12 @@ def dangerous_states(
     approach = d >= r
     ttc = approach_time * (0.2 + 0.8 * torch.rand(num, generator=generator))
     speed = (d - 0.9 * r) / ttc
-    head_on = obstacle[:, vel] - speed[:, None] * direction
-    agent[:, vel] = torch.where(approach[:, None], head_on, agent[:, vel])
+    obstacle_velocity = system.velocities(z.reshape(num, system.nx))[torch.arange(num), pick + 1]
+    head_on = obstacle_velocity - speed[:, None] * direction
+    velocity = system.velocities(z.reshape(num, system.nx))[:, 0]
+    agent[:, : robot.n] = robot.with_velocity(
+        agent[:, : robot.n], torch.where(approach[:, None], head_on, velocity)
+    )
     return z.reshape(num, system.nx)
 
 
@@ -244,7 +250,7 @@ def contact_states(
     signs = 2 * torch.rand(num, robot.dim, generator=generator) - 1
     agent = z[:, 0]
     agent[:, robot.pos] = obstacle[:, robot.pos] + (scale * d / robot.dim**0.5)[:, None] * signs
-    agent[:, robot.vel] = -scale * signs
+    agent[:, : robot.n] = robot.with_velocity(agent[:, : robot.n], -scale * signs)
     return z.reshape(num, system.nx), pick
 
 
@@ -346,14 +352,16 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 
 EXPORTS = ("npz", "minari")
 """The formats of ``--export``."""
-MINARI_IDS = {env: f"cbfirl/{env}/expert-v0" for env in ENV_NAMES}
+def minari_id(env: str) -> str:
+    """The Minari dataset id of an env's expert demonstrations."""
+    return f"cbfirl/{env}/expert-v0"
 """The Minari dataset id of each env's demonstrations."""
 
 
 def export_minari(data: Dataset, *, root: Path | None = None):
     """Write the demonstrations of ``data`` as a Minari dataset, one episode each.
 
-    The dataset is :data:`MINARI_IDS` of the env, under ``root`` (default: Minari's own
+    The dataset is :func:`minari_id` of the env, under ``root`` (default: Minari's own
     store, ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``), replacing an earlier
     export; its env spec is the gymnasium id of :mod:`cbfirl.envs`, so that
     ``recover_environment()`` makes the env. Each episode holds the arrays of
@@ -365,7 +373,7 @@ def export_minari(data: Dataset, *, root: Path | None = None):
     from minari.data_collector import EpisodeBuffer
 
     config = data.metadata["config"]
-    dataset_id = MINARI_IDS[config["env"]]
+    dataset_id = minari_id(config["env"])
     arrays = data.episodes()
     buffers = [
         EpisodeBuffer(
@@ -417,7 +425,7 @@ def minari_root(root: Path | None = None) -> Path:
 def check_export_targets(export: str, folder: Path | None, envs: list[str]) -> None:
     """A UsageError, before any work, where ``export`` cannot write an env's export.
 
-    npz writes ``folder/ENV.npz``; minari the dataset folder of :data:`MINARI_IDS` under
+    npz writes ``folder/ENV.npz``; minari the dataset folder of :func:`minari_id` under
     :func:`minari_root` of ``folder``.
     """
     if export == "npz":
@@ -428,12 +436,12 @@ def check_export_targets(export: str, folder: Path | None, envs: list[str]) -> N
         return
     root = writable_folder(minari_root(folder), "the Minari datasets folder")
     for env in envs:
-        parts = Path(MINARI_IDS[env]).parts
+        parts = Path(minari_id(env)).parts
         for depth in range(1, len(parts) + 1):
             path = root.joinpath(*parts[:depth])
             if path.exists() and not path.is_dir():
                 raise UsageError(
-                    f"the Minari dataset {MINARI_IDS[env]} goes in {root / MINARI_IDS[env]}, "
+                    f"the Minari dataset {minari_id(env)} goes in {root / minari_id(env)}, "
                     f"but {path} is a file"
                 )
 
@@ -442,7 +450,7 @@ def load_minari(env: str, *, root: Path | None = None) -> dict[str, np.ndarray]:
     """The arrays of :meth:`Dataset.episodes` from the Minari export of ``env``."""
     minari = _minari()
     with _minari_root(root):
-        dataset = minari.load_dataset(MINARI_IDS[env])
+        dataset = minari.load_dataset(minari_id(env))
         episodes = list(dataset.iterate_episodes())
     return {
         "observations": np.stack([e.observations for e in episodes]),
@@ -516,9 +524,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--envs",
         nargs="+",
-        default=list(ENV_NAMES),
+        default=list(PAPER_ENVS),
         metavar="ENV",
-        help=f"environments (default: all of {', '.join(ENV_NAMES)})",
+        help=f"environments among {', '.join(ENV_NAMES)} (default: the paper's)",
     )
     parser.add_argument(
         "--cache-dir",

@@ -22,15 +22,19 @@ slots, when N < K, are zero with m_k = 0).
 
 from __future__ import annotations
 
+import inspect
 import math
-from dataclasses import dataclass
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 
 import gymnasium
 import numpy as np
 import torch
 
 from cbfirl.config import UsageError, check_seed
-from cbfirl.systems import FullSystem, make_system
+from cbfirl.io import digest
+from cbfirl.systems import ROBOTS, FullSystem, make_system
 
 
 @dataclass(frozen=True)
@@ -124,9 +128,86 @@ _SETTINGS = (
         start_separation=0.9,
         clearance=1.2,
     ),
+    # The unicycle: the cars' map, radii and observation, so that its rows compare with
+    # theirs; it turns before it accelerates, so its episodes are half as long again.
+    EnvSetting(
+        name="unicycle-8",
+        robot="unicycle",
+        num_obstacles=8,
+        horizon=150,
+        collision_radius=0.07,
+        success_radius=0.1,
+        observation_radius=1.0,
+        num_observed=12,
+        map_size=1.0,
+        goal_offset=0.5,
+        min_agent_travel=0.5,
+        min_obstacle_travel=0.3,
+        start_separation=0.105,
+        clearance=0.15,
+    ),
+    EnvSetting(
+        name="unicycle-16",
+        robot="unicycle",
+        num_obstacles=16,
+        horizon=150,
+        collision_radius=0.07,
+        success_radius=0.1,
+        observation_radius=1.0,
+        num_observed=12,
+        map_size=1.1,
+        goal_offset=0.5,
+        min_agent_travel=0.5,
+        min_obstacle_travel=0.3,
+        start_separation=0.105,
+        clearance=0.15,
+    ),
+    # The planar quadrotor in the vertical (x, z) plane: a 4 m square, 0.25 m bodies
+    # (safe-control-gym's Crazyflie is 0.1 m across; a margin for the attitude swing),
+    # 6 s episodes at dt 0.02.
+    EnvSetting(
+        name="quadrotor-16",
+        robot="quadrotor",
+        num_obstacles=16,
+        horizon=300,
+        collision_radius=0.25,
+        success_radius=0.25,
+        observation_radius=2.0,
+        num_observed=8,
+        map_size=4.0,
+        goal_offset=2.0,
+        min_agent_travel=2.0,
+        min_obstacle_travel=1.0,
+        start_separation=0.4,
+        clearance=0.5,
+    ),
 )
-SETTINGS: dict[str, EnvSetting] = {s.name: s for s in _SETTINGS}
-ENV_NAMES: tuple[str, ...] = tuple(SETTINGS)
+SETTINGS: dict[str, EnvSetting] = {}
+"""Every registered setting by name: the built-in ones, then any a plugin registers."""
+BUILT_IN: tuple[str, ...] = tuple(s.name for s in _SETTINGS)
+"""The settings this package ships."""
+PAPER_ENVS: tuple[str, ...] = ("racecar-8", "racecar-16", "drone-32")
+"""The paper's settings: the studies' default envs."""
+
+
+class _SettingNames(Sequence[str]):
+    """The names of the registered settings, read when used (a plugin may add some)."""
+
+    def __getitem__(self, i):
+        return tuple(SETTINGS)[i]
+
+    def __len__(self) -> int:
+        return len(SETTINGS)
+
+    def __contains__(self, name: object) -> bool:
+        return name in SETTINGS
+
+    def __repr__(self) -> str:
+        return repr(tuple(SETTINGS))
+
+
+ENV_NAMES: Sequence[str] = _SettingNames()
+"""Every registered setting's name, in registration order (a live view of SETTINGS)."""
 
 
 def get_setting(name: str) -> EnvSetting:
@@ -136,6 +217,78 @@ def get_setting(name: str) -> EnvSetting:
     return SETTINGS[name]
 
 
+def _check_setting(setting: EnvSetting) -> None:
+    where = f"env setting {setting.name!r}"
+    if not setting.name or any(c.isspace() or c == "," for c in setting.name):
+        raise ValueError(f"{where}: a name must be non-empty, without spaces or commas")
+    if setting.robot not in ROBOTS:
+        raise ValueError(
+            f"{where}: robot {setting.robot!r} is not registered; valid: {', '.join(ROBOTS)}"
+        )
+    for name in ("num_obstacles", "horizon", "num_observed"):
+        value = getattr(setting, name)
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{where}: {name} must be a positive integer, got {value!r}")
+    for name in ("collision_radius", "success_radius", "observation_radius", "map_size"):
+        value = getattr(setting, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{where}: {name} must be a positive number, got {value!r}")
+    if ROBOTS[setting.robot].dim == 3 and setting.map_height <= 0:
+        raise ValueError(f"{where}: a 3-D robot needs a positive map_height")
+
+
+def gym_id(name: str) -> str:
+    """The gymnasium id of a setting: ``racecar-16`` is ``cbfirl/Racecar16-v0``."""
+    return "cbfirl/" + "".join(part.capitalize() for part in name.split("-")) + "-v0"
+
+
+def register_setting(setting: EnvSetting, *, replace: bool = False) -> EnvSetting:
+    """Check a setting and register it, and its gymnasium id; returns it.
+
+    Raises a one-line ``ValueError`` naming what is wrong, or when the name is taken by
+    another setting and ``replace`` is off.
+    """
+    if not isinstance(setting, EnvSetting):
+        raise ValueError(f"a setting must be an EnvSetting, got {type(setting).__name__}")
+    if setting.name in SETTINGS and SETTINGS[setting.name] != setting and not replace:
+        raise ValueError(f"an env setting named {setting.name!r} is already registered")
+    _check_setting(setting)
+    SETTINGS[setting.name] = setting
+    GYM_ID[setting.name] = gym_id(setting.name)
+    if GYM_ID[setting.name] not in gymnasium.registry:
+        # entry points as strings, so that a spec serialises (Minari stores it with a dataset)
+        gymnasium.register(
+            id=GYM_ID[setting.name],
+            entry_point="cbfirl.envs:GymEnv",
+            vector_entry_point="cbfirl.envs:GymVectorEnv",
+            kwargs={"name": setting.name},
+        )
+    return setting
+
+
+def env_key(name: str) -> str | dict:
+    """What a cache key holds of an env: a built-in setting's name, else its definition.
+
+    A researcher's setting may change between runs under one name, so its key content is
+    the setting's fields, its robot's definition and the source of the module defining it.
+    """
+    if name in BUILT_IN:
+        return name
+    setting = get_setting(name)
+    robot = ROBOTS[setting.robot]
+    module = sys.modules.get(type(robot).__module__)
+    try:
+        source = inspect.getsource(module) if module is not None else ""
+    except (OSError, TypeError):
+        source = ""
+    return {
+        "name": name,
+        "setting": asdict(setting),
+        "robot": repr(robot),
+        "source": digest(source.encode()),
+    }
+
+
 def observe(
     system: FullSystem, setting: EnvSetting, x: torch.Tensor, sq_dist: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -143,9 +296,9 @@ def observe(
 
     ``sq_dist`` [B, N], the squared agent-obstacle distances, saves recomputing them.
     """
-    n = system.robot.n
-    z = system.bodies(x)
-    agent = z[..., 0, :n]
+    n = system.robot.readout_dim
+    z = system.readouts(x)
+    agent = z[..., 0, :]
     own = system.agent_error(x)
     if sq_dist is None:
         sq_dist = squared_distances(system, x)
@@ -153,7 +306,7 @@ def observe(
     nearest, order = torch.sort(sq_dist, dim=-1)
     nearest, order = nearest[..., :k], order[..., :k]
     rows = order.unsqueeze(-1).expand(*order.shape, n)
-    rel = torch.gather(z[..., 1:, :n], -2, rows) - agent.unsqueeze(-2)
+    rel = torch.gather(z[..., 1:, :], -2, rows) - agent.unsqueeze(-2)
     mask = (nearest < setting.observation_radius**2).to(x.dtype).unsqueeze(-1)
     slots = torch.cat([rel * mask, mask], dim=-1)
     if k < setting.num_observed:
@@ -166,7 +319,7 @@ def squared_distances(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
     """Squared distance [B, N] from the agent to every obstacle."""
     z = system.bodies(x)
     total = None
-    for i in system.robot.position:  # per coordinate: ~2x faster than a reduction over 2-3
+    for i in range(system.robot.dim):  # per coordinate: ~2x faster than a reduction over 2-3
         d = z[..., 1:, i] - z[..., :1, i]
         total = d * d if total is None else total + d * d
     return total
@@ -259,7 +412,8 @@ class BatchedEnv:
         self.system = make_system(setting.robot, num_obstacles=setting.num_obstacles)
         self.num_envs = num_envs
         self.device = torch.device(device)
-        self.obs_dim = self.system.robot.n + setting.num_observed * (self.system.robot.n + 1)
+        r = self.system.robot.readout_dim
+        self.obs_dim = r + setting.num_observed * (r + 1)
         self.horizon = setting.horizon
         self._generator = torch.Generator().manual_seed(seed)
         self.state: torch.Tensor | None = None
@@ -439,19 +593,7 @@ class GymVectorEnv(gymnasium.vector.VectorEnv):
         return obs.numpy(), reward.numpy(), terminated.numpy(), truncated.numpy(), info
 
 
-GYM_ID = {
-    "racecar-8": "cbfirl/Racecar8-v0",
-    "racecar-16": "cbfirl/Racecar16-v0",
-    "drone-32": "cbfirl/Drone32-v0",
-}
-"""The gymnasium id of each setting."""
-GYM_IDS: tuple[str, ...] = tuple(GYM_ID.values())
-for _name, _id in GYM_ID.items():
-    if _id not in gymnasium.registry:
-        # entry points as strings, so that a spec serialises (Minari stores it with a dataset)
-        gymnasium.register(
-            id=_id,
-            entry_point="cbfirl.envs:GymEnv",
-            vector_entry_point="cbfirl.envs:GymVectorEnv",
-            kwargs={"name": _name},
-        )
+GYM_ID: dict[str, str] = {}
+"""The gymnasium id of each registered setting (:func:`gym_id`)."""
+for _setting in _SETTINGS:
+    register_setting(_setting)

@@ -58,14 +58,19 @@ def body_symbols(env: BatchedEnv, prefix: str) -> ca.SX:
 
 
 def dynamics_text(env: BatchedEnv) -> dict[str, str]:
-    """f and g of the agent and an obstacle's drift, as CasADi prints them."""
+    """f and g of the agent and an obstacle's drift, as CasADi prints them.
+
+    From the body-level CasADi forms of :class:`cbfirl.systems.FullSystem`: the robot's
+    one definition, so nonlinear terms (sin theta, ...) print as they are.
+    """
     system = env.system
     za, zo = body_symbols(env, "a."), body_symbols(env, "o.")
     n = system.robot.n
+    g = system.g_casadi(ca.vertcat(za, ca.SX.zeros(system.nx - system.body_dim)))
     return {
-        "agent_f": str(ca.simplify(ca.mtimes(ca.DM(system.F_agent), za))[:n]),
-        "agent_g": str(ca.DM(system.G_agent)[:n, :]),
-        "obstacle_f": str(ca.simplify(ca.mtimes(ca.DM(system.F_obstacle), zo))[:n]),
+        "agent_f": str(ca.simplify(system.agent_drift_casadi(za))[:n]),
+        "agent_g": str(ca.simplify(g[:n, :])),
+        "obstacle_f": str(ca.simplify(system.obstacle_drift_casadi(zo))[:n]),
     }
 
 

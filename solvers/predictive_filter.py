@@ -2,15 +2,16 @@ r"""A predictive safety filter on the learned barrier (after Wabersich and Zeili
 
 The CBF-QP of :mod:`solvers.qp_filter` looks one step ahead, and where the policy pushes
 the agent into an obstacle it cancels the push: the agent comes to rest before it, a
-deadlock. This filter plans N steps ahead instead. The agent's and the obstacles'
-dynamics are linear (:mod:`cbfirl.systems`; the obstacles' tracking of their own goals is
-the known drift), so the agent's predicted body is affine in the planned inputs,
+deadlock. This filter plans N steps ahead instead. Every obstacle's path is known (its
+tracking of its own goal is the known drift of :mod:`cbfirl.systems`), and where the
+robot is linear the agent's predicted body is affine in the planned inputs,
 
-    z_k = Phi_k z_0 + Gamma_k U,    U = (u_0, ..., u_{N-1}),
+    z_k = Phi_k z_0 + Gamma_k U,    U = (u_0, ..., u_{N-1});
 
-and every obstacle's path is known. Where u_ref held over the horizon keeps the
-discrete-time CBF condition along its own path, u_ref passes unchanged. Elsewhere the
-filter solves
+a nonlinear robot's is so to first order about the current plan (Gamma_k = dz_k/dU
+there, chained through the Euler step's Jacobians), relinearised at every SQP iteration.
+Where u_ref held over the horizon keeps the discrete-time CBF condition along its own
+path, u_ref passes unchanged. Elsewhere the filter solves
 
     minimise    |u_0 - u_ref|^2 + beta sum_{k >= 1} |u_k - u_ref|^2
                 + lambda |p_N - p_goal|^2 + rho delta^2
@@ -51,7 +52,7 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.config import ConfigError, memory_problem, require
-from cbfirl.systems import FullSystem
+from cbfirl.systems import TORCH, FullSystem, LinearFullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
 from solvers.qp_filter import filter_inputs
 from solvers.symbolic import pairs_gradient_function
@@ -190,9 +191,32 @@ class PredictiveFilter:
     def __init__(self, system: FullSystem, barrier: Barrier, config: PredictiveConfig) -> None:
         config.check_gain(system)
         self.system, self.barrier, self.config = system, barrier, config
-        n, nu, nb = config.horizon, system.nu, system.body_dim
+        n, nu = config.horizon, system.nu
         self.m = min(config.max_constraints, system.num_obstacles)
         self.decay = 1.0 - config.alpha * system.dt
+        # a linear robot's path is affine in the plan with constant coefficients, built
+        # once here; any other robot's is linearised along each plan (_nonlinear_path)
+        self.linear = isinstance(system, LinearFullSystem)
+        self._weights = np.r_[np.ones(nu), np.full((n - 1) * nu, config.later_weight)]
+        self._u_max = np.tile(system.robot.u_max, n)
+        self._P = np.diag(np.r_[np.ones(n * nu), 2.0])
+        self._lb = np.r_[np.full(n * nu, -np.inf), 0.0]
+        self._ub = np.full(n * nu + 1, np.inf)
+        self._slack_scale = 1.0 / np.sqrt(config.slack_weight)
+        self.backend = make_backend(
+            config.qp_backend, num_vars=n * nu + 1, num_constraints=n * self.m + 2 * n * nu
+        )
+        self._gradients: dict[int, ca.Function] = {}
+        self._last = None, None  # the last call's plans and residuals, for the warm start
+        # the weights as they are now, in double precision (as the CasADi embedding)
+        self._barrier64 = copy.deepcopy(barrier).double().eval()
+        if self.linear:
+            self._linear_model()
+
+    def _linear_model(self) -> None:
+        """Phi, Gamma and the cost's factor of a linear robot (module docstring)."""
+        system, config = self.system, self.config
+        n, nu, nb = config.horizon, system.nu, system.body_dim
         # agent: z_{k+1} = A z_k + B u_k (the Euler step of systems.step); obstacles: Ao
         a = np.eye(nb) + system.dt * system.F_agent
         b = system.dt * system.G_agent
@@ -206,29 +230,25 @@ class PredictiveFilter:
         # the cost in U: sum_k w_k |u_k - u_ref|^2 + lambda |p_N - p_goal|^2, with
         # p_N = E (Phi_N z_0 + Gamma_N U), is 1/2 U' H U + q' U with a state-free H = L L';
         # in v = L' U it is 1/2 |v|^2 + (L^-1 q)' v, the unit Hessian the dual method takes
-        self._weights = np.r_[np.ones(nu), np.full((n - 1) * nu, config.later_weight)]
         self._goal_rows = self._gamma[n][list(range(nb))[system.robot.pos]]  # E Gamma_N
-        hessian = 2.0 * (np.diag(np.maximum(self._weights, 1e-4)) + config.goal_weight
-                         * self._goal_rows.T @ self._goal_rows)  # fmt: skip
-        self._inv_lt = np.linalg.inv(np.linalg.cholesky(hessian)).T  # U = L^-T v
+        self._inv_lt, self._box = self._factor(self._goal_rows)
         self._gamma_v = self._gamma[1:] @ self._inv_lt  # dz_k / dv, k >= 1
-        u_max = np.tile(system.robot.u_max, n)
-        self._u_max = u_max
-        # the input bounds as rows in v; the slack y = sqrt(rho) delta keeps its own bound
-        box = np.concatenate([self._inv_lt, -self._inv_lt])
-        self._box = np.concatenate([box, np.zeros((2 * n * nu, 1))], axis=1)
-        self._box_h = np.r_[u_max, u_max]
-        self._P = np.diag(np.r_[np.ones(n * nu), 2.0])
-        self._lb = np.r_[np.full(n * nu, -np.inf), 0.0]
-        self._ub = np.full(n * nu + 1, np.inf)
-        self._slack_scale = 1.0 / np.sqrt(config.slack_weight)
-        self.backend = make_backend(
-            config.qp_backend, num_vars=n * nu + 1, num_constraints=n * self.m + 2 * n * nu
-        )
-        self._gradients: dict[int, ca.Function] = {}
-        self._last = None, None  # the last call's plans and residuals, for the warm start
-        # the weights as they are now, in double precision (as the CasADi embedding)
-        self._barrier64 = copy.deepcopy(barrier).double().eval()
+
+    def _factor(self, goal_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """L^-T of the cost's Hessian and the input bounds' rows in v, from E Gamma_N.
+
+        ``goal_rows`` [..., dim, N nu] (one per state for a nonlinear robot): the Hessian
+        2 (W + lambda (E Gamma_N)' E Gamma_N) = L L'. The bounds' rows are U = L^-T v
+        within u_max; the slack y = sqrt(rho) delta keeps its own bound.
+        """
+        weights = np.diag(np.maximum(self._weights, 1e-4))
+        gram = np.swapaxes(goal_rows, -1, -2) @ goal_rows
+        inv_lt = np.swapaxes(
+            np.linalg.inv(np.linalg.cholesky(2.0 * (weights + self.config.goal_weight * gram))),
+            -1, -2,
+        )  # fmt: skip
+        box = np.concatenate([inv_lt, -inv_lt], axis=-2)
+        return inv_lt, np.concatenate([box, np.zeros((*box.shape[:-1], 1))], axis=-1)
 
     @classmethod
     def from_config(cls, system: FullSystem, barrier: Barrier, config: PredictiveConfig):
@@ -243,6 +263,12 @@ class PredictiveFilter:
         d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
         near = np.argsort(d2, axis=1, kind="stable")[:, : self.m]
         obstacles = np.take_along_axis(z[:, 1:], near[..., None], 1)  # [B, M, nb]
+        if not self.linear:  # each obstacle tracks its goal: the known drift, stepped
+            path = [torch.from_numpy(np.ascontiguousarray(obstacles))]
+            with torch.no_grad():
+                for _ in range(self.config.horizon):
+                    path.append(path[-1] + system.dt * system.obstacle_drift(path[-1]))
+            return z[:, 0], torch.stack(path, dim=1).numpy()
         path = [obstacles]
         for _ in range(self.config.horizon):
             path.append(path[-1] @ self._obstacle_step.T)
@@ -250,7 +276,59 @@ class PredictiveFilter:
 
     def agent_path(self, z0: np.ndarray, plan: np.ndarray) -> np.ndarray:
         """The agent's predicted bodies [B, N + 1, nb] under inputs ``plan`` [B, N * nu]."""
+        if not self.linear:
+            return self._nonlinear_path(z0, plan, jacobian=False)[0]
         return np.einsum("kij,bj->bki", self._phi, z0) + np.einsum("kiu,bu->bki", self._gamma, plan)
+
+    # ---- a nonlinear robot: its path and Gamma along a plan (torch, double precision) ---
+    def _agent_step(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The agent body's Euler step z + dt (f(z) + g(z) u), as in ``FullSystem.step``."""
+        system = self.system
+        rate = system.agent_drift(z) + (system.agent_input(z) @ u.unsqueeze(-1)).squeeze(-1)
+        return z + system.dt * rate
+
+    def _step_jacobian(self, z: torch.Tensor, u: torch.Tensor) -> np.ndarray:
+        """dz_{k+1} / dz_k [B, nb, nb] of the agent's step at bodies z [B, nb], inputs u.
+
+        One backward pass: the batch copied once per output, each copy's output summed.
+        """
+        nb = z.shape[-1]
+        with torch.enable_grad():
+            zr = z.detach().expand(nb, *z.shape).clone().requires_grad_(True)
+            out = self._agent_step(zr, u.expand(nb, *u.shape))
+            rows = torch.autograd.grad(torch.diagonal(out, dim1=0, dim2=2).sum(), zr)[0]
+        return rows.transpose(0, 1).numpy()
+
+    def _nonlinear_path(self, z0: np.ndarray, plan: np.ndarray, *, jacobian: bool):
+        """The agent's bodies [B, N + 1, nb] under ``plan`` [B, N nu], and Gamma.
+
+        Gamma [B, N + 1, nb, N nu] = dz_k / dU along the path (None without
+        ``jacobian``), chained as Gamma_{k+1} = A_k Gamma_k + [0 .. dt g(z_k) .. 0].
+        """
+        n, nu, dt = self.config.horizon, self.system.nu, self.system.dt
+        b, nb = z0.shape
+        z = torch.from_numpy(np.ascontiguousarray(z0))
+        u = torch.from_numpy(np.ascontiguousarray(plan)).reshape(b, n, nu)
+        path, gamma = [z], np.zeros((b, n + 1, nb, n * nu)) if jacobian else None
+        with torch.no_grad():
+            for k in range(n):
+                if jacobian:
+                    gamma[:, k + 1] = self._step_jacobian(z, u[:, k]) @ gamma[:, k]
+                    gamma[:, k + 1, :, k * nu : (k + 1) * nu] = dt * self.system.agent_input(z)
+                z = self._agent_step(z, u[:, k])
+                path.append(z)
+        return torch.stack(path, dim=1).numpy(), gamma
+
+    def _towards(self, z: np.ndarray, waypoint: np.ndarray) -> np.ndarray:
+        """The robot's nominal input [B, nu] at bodies z towards ``waypoint`` [B, dim]."""
+        robot = self.system.robot
+        if self.linear:
+            u = -(z[:, : robot.n] - waypoint @ robot.P.T) @ robot.K.T
+        else:
+            s, w = torch.from_numpy(z[:, : robot.n]), torch.from_numpy(waypoint)
+            parts = robot.controller(list(s.unbind(-1)), list(w.unbind(-1)), TORCH)
+            u = np.stack([np.broadcast_to(np.asarray(c, dtype=float), len(z)) for c in parts], 1)
+        return np.clip(u, -robot.u_max, robot.u_max)
 
     def barrier_along(self, agent: np.ndarray, obstacles: np.ndarray, *, gradient: bool = True):
         """h [B, N + 1, M] along the paths and dh/dz_agent [B, N + 1, M, nb].
@@ -324,17 +402,22 @@ class PredictiveFilter:
             turned[:, 0] = c * ahead[:, 0] - s * ahead[:, 1]
             turned[:, 1] = s * ahead[:, 0] + c * ahead[:, 1]
             waypoints.append(p + turned)
-        a = np.eye(self.system.body_dim) + self.system.dt * self.system.F_agent
-        b = self.system.dt * self.system.G_agent
         for w in waypoints:
             z, plan = z0.copy(), []
             for _ in range(n):
-                u = -(z[:, : robot.n] - w @ robot.P.T) @ robot.K.T
-                u = np.clip(u, -robot.u_max, robot.u_max)
+                u = self._towards(z, w)
                 plan.append(u)
-                z = z @ a.T + u @ b.T
+                z = self._step(z, u)
             starts.append(np.concatenate(plan, axis=1))
         return np.stack(starts)
+
+    def _step(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The agent's bodies [B, nb] one Euler step on under inputs u [B, nu]."""
+        if not self.linear:
+            with torch.no_grad():
+                return self._agent_step(torch.from_numpy(z), torch.from_numpy(u)).numpy()
+        a = np.eye(self.system.body_dim) + self.system.dt * self.system.F_agent
+        return z @ a.T + u @ (self.system.dt * self.system.G_agent).T
 
     def cost(self, z0: np.ndarray, u_ref: np.ndarray, plan: np.ndarray) -> np.ndarray:
         """The objective [B] of plans [B, N * nu], slack aside (module docstring)."""
@@ -482,7 +565,9 @@ class PredictiveFilter:
 
         ``paths``: the states' :meth:`paths`, the agent's body and the obstacles' paths.
         Each iteration linearises h_k(U) ~ h_k + g_k Gamma_k (U - plan) at steps k >= 1
-        (z_0 is fixed: Gamma_0 = 0, and h_0 does not move with the plan).
+        (z_0 is fixed: Gamma_0 = 0, and h_0 does not move with the plan). A nonlinear
+        robot's path is linearised along the plan too, z_k(U) ~ z_k + Gamma_k (U - plan),
+        and so is its goal term, each iteration: Gamma, L and the bounds' rows per state.
         """
         start = time.perf_counter()
         n, nu, m = self.config.horizon, self.system.nu, self.m
@@ -491,18 +576,21 @@ class PredictiveFilter:
         reference = np.tile(u_ref, n)
         pos = self.system.robot.pos
         goal = z0[:, self.system.robot.n :]  # each body carries its goal position
-        drift = np.einsum("ij,bj->bi", self._phi[n], z0)[:, pos]  # p_N under U = 0
-        q_u = -2.0 * (self._weights * reference + self.config.goal_weight
-                      * (goal - drift) @ self._goal_rows)  # fmt: skip
-        q = np.concatenate([q_u @ self._inv_lt, np.zeros((b, 1))], axis=1)
+        q = np.zeros((b, n * nu + 1))
         # coeff U + delta + const >= 0, as G y <= h with y = [v, sqrt(rho) delta]: the
-        # bounds' rows and the slack's column are the same at every iteration
-        rows = n * m
-        G = np.zeros((b, rows + len(self._box_h), n * nu + 1))
-        G[:, rows:] = self._box
+        # slack's column is the same at every iteration, and so, for a linear robot, are
+        # the bounds' rows and q
+        rows, bounds = n * m, 2 * n * nu
+        G = np.zeros((b, rows + bounds, n * nu + 1))
+        if self.linear:
+            drift = np.einsum("ij,bj->bi", self._phi[n], z0)[:, pos]  # p_N under U = 0
+            q_u = -2.0 * (self._weights * reference + self.config.goal_weight
+                          * (goal - drift) @ self._goal_rows)  # fmt: skip
+            q[:, :-1] = q_u @ self._inv_lt
+            G[:, rows:] = self._box
         G[:, :rows, -1] = -self._slack_scale
-        h_rows = np.empty((b, rows + len(self._box_h)))
-        h_rows[:, rows:] = self._box_h
+        h_rows = np.empty((b, rows + bounds))
+        h_rows[:, rows:] = np.r_[self._u_max, self._u_max]
         problem = BatchProblem(P=self._P, q=q, G=G, h=h_rows, lb=self._lb, ub=self._ub)
         h0, _ = self.barrier_along(z0[:, None], obstacles[:, :1], gradient=False)
         found = np.ones(b, dtype=bool)
@@ -510,13 +598,26 @@ class PredictiveFilter:
         slack = np.zeros(b)
         for _ in range(iterations):
             t0 = time.perf_counter()
-            moved = np.einsum("kiu,bu->bki", self._gamma[1:], plan)  # Gamma_k U, k >= 1
-            agent = np.einsum("kij,bj->bki", self._phi[1:], z0) + moved
+            if self.linear:
+                moved = np.einsum("kiu,bu->bki", self._gamma[1:], plan)  # Gamma_k U, k >= 1
+                agent = np.einsum("kij,bj->bki", self._phi[1:], z0) + moved
+            else:
+                path, gamma = self._nonlinear_path(z0, plan, jacobian=True)
+                agent, moved = path[:, 1:], np.einsum("bkiu,bu->bki", gamma[:, 1:], plan)
+                goal_rows = gamma[:, n][:, list(range(z0.shape[1]))[pos]]  # E Gamma_N
+                inv_lt, G[:, rows:] = self._factor(goal_rows)
+                drift = path[:, n, pos] - np.einsum("bdu,bu->bd", goal_rows, plan)
+                q_u = -2.0 * (self._weights * reference + self.config.goal_weight
+                              * np.einsum("bd,bdu->bu", goal - drift, goal_rows))  # fmt: skip
+                q[:, :-1] = np.einsum("bu,buv->bv", q_u, inv_lt)
             h, grad = self.barrier_along(agent, obstacles[:, 1:])  # [B, N, M (, nb)]
             times["linearise"] += time.perf_counter() - t0
             # in v: the rows g_k Gamma_k L^-T, and h_k - g_k Gamma_k plan at the plan
-            g_v = np.matmul(grad.transpose(1, 0, 2, 3).reshape(n, b * m, -1), self._gamma_v)
-            g_v = g_v.reshape(n, b, m, -1).transpose(1, 0, 2, 3)  # [B, N, M, N nu]
+            if self.linear:
+                g_v = np.matmul(grad.transpose(1, 0, 2, 3).reshape(n, b * m, -1), self._gamma_v)
+                g_v = g_v.reshape(n, b, m, -1).transpose(1, 0, 2, 3)  # [B, N, M, N nu]
+            else:
+                g_v = np.einsum("bkmi,bkiv->bkmv", grad, gamma[:, 1:] @ inv_lt[:, None])
             level = h - np.einsum("bkmi,bki->bkm", grad, moved)
             coeff = g_v.copy()
             coeff[:, 1:] -= self.decay * g_v[:, :-1]
@@ -529,7 +630,12 @@ class PredictiveFilter:
             sol = self.backend.solve_batch(problem)
             times["solve"] += time.perf_counter() - t1
             found &= sol.found
-            plan = np.where(sol.found[:, None], sol.x[:, :-1] @ self._inv_lt.T, plan)
+            solved = (
+                sol.x[:, :-1] @ self._inv_lt.T
+                if self.linear
+                else np.einsum("buv,bv->bu", inv_lt, sol.x[:, :-1])
+            )
+            plan = np.where(sol.found[:, None], solved, plan)
             slack = np.where(sol.found, sol.x[:, -1] * self._slack_scale, slack)
         plan = np.clip(plan, -self._u_max, self._u_max)
         times["rows"] = time.perf_counter() - start - times["linearise"] - times["solve"]

@@ -1,6 +1,6 @@
 """CasADi models of the full systems and exact Lie derivatives of a learned barrier.
 
-The drift and input matrix come from the same coefficients as the torch form
+The drift and input matrix come from the robot's one definition, as the torch form does
 (:meth:`cbfirl.systems.FullSystem.f_casadi`). A trained :class:`cbfirl.barrier.Barrier`
 is embedded from its torch weights, and CasADi's algorithmic differentiation gives, for
 every obstacle k,
@@ -44,10 +44,11 @@ def barrier_expression(barrier: Barrier, z_agent, z_obstacle):
             f"a {type(barrier).__name__} cannot be embedded in CasADi; use the torch Lie "
             "derivatives (FilterConfig.lie_derivatives='torch')"
         )
-    robot = barrier.system.robot
-    n, r = robot.n, barrier.collision_radius
+    system = barrier.system
+    robot, r = system.robot, barrier.collision_radius
     m = z_agent.shape[1]
-    rel = z_obstacle[:n, :] - z_agent[:n, :]
+    readout = system.body_readout_casadi
+    rel = readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True)
     p = rel[robot.pos.start : robot.pos.stop, :]
     dist = ca.sqrt(ca.sum1(p * p) + 1e-12)
     scale = ca.DM(barrier.scale.detach().double().numpy())
@@ -74,11 +75,11 @@ def pairs_lie_function(system: FullSystem, barrier: Barrier, pairs: int) -> ca.F
     za, zo = ca.MX.sym("z_agent", nb, pairs), ca.MX.sym("z_obstacle", nb, pairs)
     h = barrier_expression(barrier, za, zo)
     ga, go = ca.gradient(ca.sum2(h), za), ca.gradient(ca.sum2(h), zo)
-    # sparse coefficients keep the structural dependencies exact (solvers.inspect reads them)
-    fa = ca.mtimes(ca.sparsify(ca.DM(system.F_agent)), za)
-    fo = ca.mtimes(ca.sparsify(ca.DM(system.F_obstacle)), zo)
+    # the linear robots' sparse coefficients keep the structural dependencies exact
+    # (solvers.inspect reads them)
+    fa, fo = system.agent_drift_casadi(za), system.obstacle_drift_casadi(zo)
     lfh = ca.sum1(ga * fa) + ca.sum1(go * fo)
-    lgh = ca.mtimes(ca.sparsify(ca.DM(system.G_agent)).T, ga)
+    lgh = system.input_gradient_casadi(ga, za)
     return ca.Function("barrier_pairs_lie", [za, zo], [h, lfh, lgh])
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Sequence
 
 import torch
 
@@ -38,10 +39,14 @@ from studies.profiles import PROFILES
 from studies.runner import interruptible, run_study, study_cache
 
 
-def reachable(profile: str) -> list:
-    """Every node of the study on profile ``profile``: each env, method and seed of it."""
+def reachable(profile: str, envs: Sequence[str] | None = None) -> list:
+    """Every node of the study on profile ``profile`` on ``envs`` (default: every setting).
+
+    Each env, method and seed of it.
+    """
     settings = PROFILES[profile]
-    return build_grid(settings, list(ENV_NAMES), list(METHODS), list(range(1, settings.seeds + 1)))
+    envs = list(ENV_NAMES if envs is None else envs)
+    return build_grid(settings, envs, list(METHODS), list(range(1, settings.seeds + 1)))
 
 
 def main(argv: list[str] | None = None) -> int:

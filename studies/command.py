@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,10 +38,16 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def choose(text: str | None, valid: tuple[str, ...], what: str) -> list[str]:
-    """``--envs``/``--methods``: a comma-separated subset of ``valid``, in its order."""
+def choose(
+    text: str | None, valid: Sequence[str], what: str, default: Sequence[str] | None = None
+) -> list[str]:
+    """``--envs``/``--methods``: a comma-separated subset of ``valid``, in its order.
+
+    No text chooses ``default`` (all of ``valid`` if none).
+    """
+    valid = tuple(valid)
     if text is None:
-        return list(valid)
+        return list(valid if default is None else default)
     chosen = [t.strip() for t in text.split(",") if t.strip()]
     for c in chosen:
         if c not in valid:
@@ -81,10 +88,13 @@ def own_study_main(argv, *, prog: str, description: str, profiles, envs, run) ->
     return interruptible(lambda: run(args))
 
 
-def every_node(profiles: dict[str, StudyProfile], build_nodes, profile: str) -> list:
-    """Every node of a study on profile ``profile``: each env and seed of it."""
+def every_node(
+    profiles: dict[str, StudyProfile], build_nodes, profile: str, envs: Sequence[str] | None = None
+) -> list:
+    """Every node of a study on profile ``profile`` on ``envs`` (default: every setting)."""
     settings = profiles[profile]
-    return build_nodes(settings, list(ENV_NAMES), list(range(1, settings.seeds + 1)))[0]
+    envs = list(ENV_NAMES if envs is None else envs)
+    return build_nodes(settings, envs, list(range(1, settings.seeds + 1)))[0]
 
 
 def add_run_arguments(parser: Parser, smoke_out: str) -> None:

@@ -77,9 +77,8 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
     env = make_env(node.env, num_envs=len(episodes))
     policy = make(env)
     r = rollout(env, policy, x0, record=True)
-    robot = env.system.robot
     last = r.states[-1]
-    speed = env.system.bodies(last)[:, 0, robot.vel].norm(dim=-1)
+    speed = env.system.velocities(last)[:, 0].norm(dim=-1)
     _, info = policy.filter(last, policy.policy(last))
     for s, i in zip(speed.tolist(), info["intervention"].tolist(), strict=True):
         counts[classify(s, i)] += 1

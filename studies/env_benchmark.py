@@ -23,7 +23,7 @@ import torch
 
 from cbfirl.cli import Parser, guarded
 from cbfirl.config import UsageError
-from cbfirl.envs import ENV_NAMES, BatchedEnv, GymVectorEnv, make_env, sample_episodes
+from cbfirl.envs import ENV_NAMES, PAPER_ENVS, BatchedEnv, GymVectorEnv, make_env, sample_episodes
 
 
 def torch_steps_per_second(env: BatchedEnv, steps: int) -> float:
@@ -146,9 +146,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--envs",
         nargs="+",
-        default=list(ENV_NAMES),
-        choices=ENV_NAMES,
-        help="environments to time (default: all)",
+        default=list(PAPER_ENVS),
+        choices=list(ENV_NAMES),
+        help="environments to time (default: the paper's)",
     )
     parser.add_argument(
         "--batch-sizes",

@@ -51,6 +51,7 @@ from __future__ import annotations
 import itertools
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, fields, replace
 
 import numpy as np
@@ -686,9 +687,9 @@ def _pct(x: float) -> str:
     return "" if np.isnan(x) else f"{x:+.1%}"
 
 
-def reachable(profile: str) -> list:
+def reachable(profile: str, envs: Sequence[str] | None = None) -> list:
     """Every node of the study on profile ``profile`` (:mod:`studies.cache` keeps them)."""
-    return every_node(PROFILES, build_nodes, profile)
+    return every_node(PROFILES, build_nodes, profile, envs)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -68,7 +68,7 @@ def barrier_heatmap(ax, env_name: str, barrier, state: torch.Tensor, resolution:
     pos = list(range(robot.pos.start, robot.pos.stop))
     b[:, 0, pos[0]] = torch.tensor(gx.ravel(), dtype=grid.dtype)
     b[:, 0, pos[1]] = torch.tensor(gy.ravel(), dtype=grid.dtype)
-    b[:, 0, robot.vel] = 0.0
+    b[:, 0, : robot.n] = robot.with_velocity(b[:, 0, : robot.n], torch.zeros(len(b), robot.dim))
     with torch.no_grad():
         h = barrier.h(grid).reshape(resolution, resolution).numpy()
     limit = np.abs(h).max()
@@ -80,8 +80,9 @@ def barrier_heatmap(ax, env_name: str, barrier, state: torch.Tensor, resolution:
     near = torch.ones(obstacles.shape[0], dtype=torch.bool)
     if len(pos) == 3:  # drone: the slice at the agent's altitude
         near = (obstacles[:, pos[2]] - agent_pos[2]).abs() < setting.collision_radius
-    for o in obstacles[near]:
-        p, v = o[robot.pos].numpy(), o[robot.vel].numpy()
+    velocities = system.velocities(state[None])[0, 1:]
+    for o, v in zip(obstacles[near], velocities[near].numpy(), strict=True):
+        p = o[robot.pos].numpy()
         ax.add_patch(plt.Circle(p[:2], setting.collision_radius, fill=False, color="k", lw=1))
         ax.arrow(p[0], p[1], 0.3 * v[0], 0.3 * v[1], color="k", width=side * 0.002)
     ax.set_xlim(0, side)

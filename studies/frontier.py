@@ -37,6 +37,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -48,7 +49,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
-from cbfirl.envs import ENV_NAMES  # noqa: E402
+from cbfirl.envs import ENV_NAMES, PAPER_ENVS  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
 from studies.command import every_node, own_study_main, run_own_study  # noqa: E402
@@ -127,7 +128,7 @@ PROFILES = {
         bootstrap=200, out="runs/frontier-smoke",
     ),  # fmt: skip
 }
-ENVS = {"paper": ENV_NAMES, "smoke": ("racecar-8",)}
+ENVS = {"paper": PAPER_ENVS, "smoke": ("racecar-8",)}
 """The envs of each profile (the smoke profile's one env keeps it under two minutes)."""
 
 
@@ -458,9 +459,9 @@ def _overlap(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
     return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
 
 
-def reachable(profile: str) -> list:
+def reachable(profile: str, envs: Sequence[str] | None = None) -> list:
     """Every node of the study on profile ``profile`` (:mod:`studies.cache` keeps them)."""
-    return every_node(PROFILES, build_nodes, profile)
+    return every_node(PROFILES, build_nodes, profile, envs)
 
 
 def main(argv: list[str] | None = None) -> int:

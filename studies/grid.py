@@ -9,7 +9,7 @@ are the ablation profile's flags, which ``studies.diagnose`` shares.
 from __future__ import annotations
 
 from cbfirl.cli import Parser, add_config_arguments, check_choice, config_from_args
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.envs import ENV_NAMES, PAPER_ENVS, make_env
 from cbfirl.rollout import BATCH_SIZE, check_episodes
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
@@ -55,7 +55,8 @@ def add_study_arguments(parser: Parser) -> None:
     parser.add_argument(
         "--envs",
         default=None,
-        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default all)",
+        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default: the paper's "
+        f"{','.join(PAPER_ENVS)})",
     )
     parser.add_argument(
         "--seeds",
@@ -69,7 +70,7 @@ def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
     """The study profile, envs and seeds that :func:`add_study_arguments`'s flags chose."""
     check_choice(args.profile, tuple(PROFILES), "profile")
     profile = config_from_args(args, StudyProfile, PROFILES[args.profile])
-    envs = choose(args.envs, ENV_NAMES, "env")
+    envs = choose(args.envs, ENV_NAMES, "env", default=PAPER_ENVS)
     seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(1, profile.seeds + 1))
     for env in envs:
         check_episodes(env, profile.episodes)

@@ -35,6 +35,7 @@ from cbfirl.barrier import (
 )
 from cbfirl.cbf_loss import CBFIRLConfig
 from cbfirl.data import DataConfig, cache_path, load_or_generate
+from cbfirl.envs import env_key
 from cbfirl.io import digest
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import Metrics, evaluate_episodes, evaluate_scenarios
@@ -55,7 +56,7 @@ COST = {
 cold runs on the 2-core machine): the weights of a study's progress, so that its ETA is
 the known remaining work at the rate seen so far, not the first node's rate. Each method
 adds its own when it is registered (:func:`studies.methods.register_method`)."""
-ENV_COST = {"racecar-8": 1.0, "racecar-16": 1.0, "drone-32": 1.4}
+ENV_COST = {"racecar-8": 1.0, "racecar-16": 1.0, "drone-32": 1.4, "quadrotor-16": 1.5}
 """A node's cost on each env against racecar-8's (AIRL's seconds, paper profile)."""
 
 
@@ -352,7 +353,7 @@ class Node:
         """Hash of everything the node's result depends on (its deps by their keys)."""
         content = {
             "kind": self.kind,
-            "env": self.env,
+            "env": env_key(self.env),
             "seed": self.seed,
             **self.config,
             "deps": [d.key for d in self.deps],

@@ -41,7 +41,7 @@ from cbfirl.cli import (
     writable_folder,
 )
 from cbfirl.config import ConfigError, UsageError
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.envs import ENV_NAMES, PAPER_ENVS, make_env
 from cbfirl.io import write_text_atomic
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import check_episodes, initial_states
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--envs", default=None,
-        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default: all)",
+        help=f"comma-separated subset of {','.join(ENV_NAMES)} (default: the paper's)",
     )  # fmt: skip
     parser.add_argument(
         "--alphas", type=float, nargs="+", default=list(ALPHAS),
@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
-    envs = choose(args.envs, ENV_NAMES, "env")
+    envs = choose(args.envs, ENV_NAMES, "env", default=PAPER_ENVS)
     profile = PROFILES[args.profile]
     for env_name in envs:
         check_episodes(env_name, args.episodes)

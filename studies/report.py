@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from cbfirl.envs import ENV_NAMES
 from cbfirl.io import machine, versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
@@ -41,6 +42,9 @@ ENV_LABELS = {
     "racecar-8": "2D racecar -- 8 obstacles",
     "racecar-16": "2D racecar -- 16 obstacles",
     "drone-32": "3D drone -- 32 obstacles",
+    "unicycle-8": "Unicycle -- 8 obstacles",
+    "unicycle-16": "Unicycle -- 16 obstacles",
+    "quadrotor-16": "Planar quadrotor -- 16 obstacles",
 }
 COLUMNS = (
     "env",
@@ -78,7 +82,7 @@ def runs_frame(nodes, results) -> pd.DataFrame:
     ]
     frame = pd.DataFrame(rows, columns=list(COLUMNS))
     order = {m: i for i, m in enumerate(METHODS)}
-    envs = {e: i for i, e in enumerate(ENV_LABELS)}
+    envs = {e: i for i, e in enumerate([*ENV_LABELS, *ENV_NAMES])}
     return frame.sort_values(
         ["env", "method", "seed"], key=lambda c: c.map(order | envs) if c.name != "seed" else c
     ).reset_index(drop=True)
@@ -149,7 +153,7 @@ def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: st
         }
         best_s = max(round(v[0], 2) for v in succ.values())
         best_c = min(round(v[0], 2) for v in coll.values())
-        cells = [ENV_LABELS[env]]
+        cells = [ENV_LABELS.get(env, env)]
         cells += [_fmt(*succ[m], bold=round(succ[m][0], 2) == best_s) for m in methods]
         cells.append("")
         cells += [_fmt(*coll[m], bold=round(coll[m][0], 2) == best_c) for m in methods]
@@ -194,7 +198,7 @@ def ci_table(
     for i, env in enumerate(envs):
         for j, m in enumerate(methods):
             runs = [results[n]["per_episode"] for n in nodes if n.env == env and n.kind == m]
-            cells = [ENV_LABELS[env] if j == 0 else "", METHODS[m].label]
+            cells = [ENV_LABELS.get(env, env) if j == 0 else "", METHODS[m].label]
             for f in fields:
                 values = np.array([r[f] for r in runs], dtype=float)
                 lo, hi = bootstrap_interval(values, resamples)

@@ -22,7 +22,7 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from cbfirl.cli import guarded, progress_bar
+from cbfirl.cli import guarded, load_plugins, progress_bar
 from cbfirl.config import UsageError
 from cbfirl.io import (
     CheckpointError,
@@ -55,8 +55,10 @@ def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
     ``inputs`` are the digests of its deps' artefacts (:func:`inputs_of`). Under the
     node's lock: a result another process finished meanwhile is returned as it is; a
     folder left by other inputs, or holding a stale result or a corrupted file, is
-    emptied first, so only a clean interrupted run is resumed.
+    emptied first, so only a clean interrupted run is resumed. The plugins are imported
+    first (a dask worker has no other occasion to).
     """
+    load_plugins()
     folder = node.folder(cache)
     folder.mkdir(parents=True, exist_ok=True)
     with locked(folder / ".lock"):
@@ -189,7 +191,9 @@ def run_study(
             executor = client.get_executor(pure=False)
         elif jobs > 1:
             context = multiprocessing.get_context("spawn")
-            executor = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=context)
+            executor = cf.ProcessPoolExecutor(
+                max_workers=jobs, mp_context=context, initializer=load_plugins
+            )
         else:
             executor = None
         try:

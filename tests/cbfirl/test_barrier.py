@@ -18,10 +18,10 @@ from cbfirl.barrier import (
 )
 from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, contact_states, load_or_generate
-from cbfirl.envs import ENV_NAMES, make_env, obstacle_distances
+from cbfirl.envs import BUILT_IN, make_env, obstacle_distances
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_barrier_shapes(name):
     env = make_env(name, num_envs=5)
     env.reset()
@@ -151,7 +151,7 @@ def test_the_authors_dangerous_states_are_all_in_contact():
     assert torch.equal(x, again)
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_each_contact_state_is_labelled_with_the_obstacle_it_was_made_from(name):
     env = make_env(name, num_envs=16)
     env.reset(seed=3)

@@ -9,8 +9,9 @@ import torch
 from gymnasium.utils.env_checker import check_env
 
 from cbfirl.envs import (
+    BUILT_IN,
     ENV_NAMES,
-    GYM_IDS,
+    GYM_ID,
     GymVectorEnv,
     make_env,
     obstacle_distances,
@@ -18,15 +19,15 @@ from cbfirl.envs import (
 )
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_every_name_makes_its_setting(name):
     env = make_env(name, num_envs=2)
     assert env.setting.name == name
     assert env.system.num_obstacles == int(name.split("-")[1])
-    assert len(GYM_IDS) == len(ENV_NAMES)  # one gymnasium id per setting
+    assert len(GYM_ID) == len(ENV_NAMES)  # one gymnasium id per setting
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_shapes(name):
     env = make_env(name, num_envs=4, seed=0)
     obs = env.reset()
@@ -41,7 +42,7 @@ def test_shapes(name):
         assert info[key].shape == (4,) and info[key].dtype == torch.bool
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_same_seed_same_episodes(name):
     a = make_env(name, num_envs=3, seed=7).reset()
     b = make_env(name, num_envs=3, seed=7).reset()
@@ -50,7 +51,7 @@ def test_same_seed_same_episodes(name):
     assert not torch.allclose(a, c)
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_initial_states_are_valid(name):
     env = make_env(name, num_envs=200, seed=1)
     env.reset()
@@ -147,7 +148,7 @@ def _plain_rejection(system, setting, num, generator):
         goal[bad] = (start[bad] + offset).clamp(torch.zeros(d), extent)
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_sampling_draws_the_episodes_of_the_plain_rejection_loop(name):
     # checking only the episodes still invalid is faster and must not change one draw
     env = make_env(name)
@@ -191,7 +192,7 @@ def test_actions_are_clipped_to_bounds():
     torch.testing.assert_close(dv, torch.tensor([2.0, -2.0]))
 
 
-@pytest.mark.parametrize("gym_id", GYM_IDS)
+@pytest.mark.parametrize("gym_id", [GYM_ID[name] for name in BUILT_IN])
 def test_gymnasium_check_env(gym_id):
     env = gymnasium.make(gym_id)
     check_env(env.unwrapped, skip_render_check=True)

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from cbfirl.barrier import Barrier, PositionBarrier
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.envs import BUILT_IN, make_env
 from solvers.symbolic import compiler_available, evaluate_batch, lie_derivatives
 
 
@@ -27,7 +27,7 @@ def _torch_lie(env, barrier, x):
     return h.detach(), torch.stack(lf, 1), torch.stack(lg, 1)
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 @pytest.mark.parametrize("method", ["mapped", "full"])
 def test_lie_derivatives_match_torch_autograd(name, method):
     torch.manual_seed(1)
@@ -42,7 +42,7 @@ def test_lie_derivatives_match_torch_autograd(name, method):
     assert np.abs(lgh).max() > 0  # velocities reach h, so the input reaches it too
 
 
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_lie_derivatives_match_central_differences(name):
     torch.manual_seed(2)
     env, x = _states(name, b=3)
@@ -51,14 +51,13 @@ def test_lie_derivatives_match_central_differences(name):
     fn = lie_derivatives(sys_, barrier, compiled=False)
     h, lfh, lgh = evaluate_batch(fn, x.numpy())
     eps = 1e-6
-    f = sys_.A_full @ x.numpy().T  # [nx, B]
     with torch.no_grad():
-        # L_f h = d/dt h(x + t f(x)) at t = 0; L_g h e_j = d/dt h(x + t g e_j)
-        hp = barrier(x + eps * torch.from_numpy(f.T)).numpy()
-        hm = barrier(x - eps * torch.from_numpy(f.T)).numpy()
+        f, g = sys_.f(x), sys_.g(x)  # [B, nx], [B, nx, nu] at these states
+        # L_f h = d/dt h(x + t f(x)) at t = 0; L_g h e_j = d/dt h(x + t g(x) e_j)
+        hp, hm = barrier(x + eps * f).numpy(), barrier(x - eps * f).numpy()
         np.testing.assert_allclose(lfh, (hp - hm) / (2 * eps), rtol=1e-4, atol=1e-6)
         for j in range(sys_.nu):
-            gj = torch.from_numpy(sys_.B_full[:, j]).expand_as(x)
+            gj = g[..., j]
             d = (barrier(x + eps * gj) - barrier(x - eps * gj)).numpy() / (2 * eps)
             np.testing.assert_allclose(lgh[..., j], d, rtol=1e-4, atol=1e-6)
 

@@ -3,6 +3,7 @@ from dataclasses import replace
 
 import pytest
 
+from cbfirl.envs import PAPER_ENVS
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from studies import ablation, fidelity, frontier
 from studies.grid import build_grid
@@ -40,7 +41,7 @@ STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
 
 @pytest.mark.parametrize("study, profile", list(COMMITTED_KEYS))
 def test_every_node_keeps_the_key_its_cached_result_has(study, profile):
-    nodes = STUDIES[study].reachable(profile)
+    nodes = STUDIES[study].reachable(profile, PAPER_ENVS)
     count, expected = COMMITTED_KEYS[study, profile]
     keys = "\n".join(sorted(n.key for n in nodes))
     assert (len(nodes), hashlib.sha256(keys.encode()).hexdigest()[:16]) == (count, expected)
