@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+import casadi as ca
 import torch
 from torch import nn
 
@@ -62,81 +63,64 @@ from cbfirl.nets import load_weights
 from cbfirl.systems import FullSystem
 
 
-class Barrier(nn.Module):
-    """h_w(x): one value per obstacle, from a network shared by all obstacles.
+def settings_radius(system: FullSystem) -> float:
+    """The collision radius of the settings of ``system``'s robot, where they share one.
+
+    Raises a one-line ``ValueError`` where they have none or several: then a barrier
+    must be given its radius.
+    """
+    robot = system.robot
+    radii = {s.collision_radius for s in SETTINGS.values() if s.robot == robot.name}
+    if len(radii) != 1:
+        raise ValueError(
+            f"the settings of robot {robot.name!r} have "
+            f"{'no' if not radii else 'several'} collision radii "
+            f"{sorted(radii) if radii else ''}; give collision_radius".replace("  ", " ")
+        )
+    return radii.pop()
+
+
+class PairBarrier(nn.Module):
+    """A barrier h(x) = min_k h(z_agent, z_obstacle_k): subclass it and write :meth:`pairs`.
+
+    Everything the losses, the filters and the Lie derivatives ask of a barrier follows
+    from the pair function h_k of one agent body and one obstacle body (each
+    ``[s, p_goal]``, :class:`cbfirl.systems.FullSystem`). A barrier that also writes
+    :meth:`pairs_casadi`, the same function as a CasADi expression, gets CasADi's exact
+    Lie derivatives (:mod:`solvers.symbolic`); any other gets torch autograd's.
 
     Parameters
     ----------
     system
-        The full system; sizes the network and supplies the scales.
+        The full system the barrier is of.
     collision_radius
-        The env's collision radius r (feature scale and distance offset).
-    hidden
-        Hidden layer widths.
+        The env's collision radius r (None: that of the settings of the system's robot,
+        :func:`settings_radius`).
     """
 
-    def __init__(
-        self,
-        system: FullSystem,
-        *,
-        collision_radius: float | None = None,
-        hidden: tuple[int, ...] = (32, 32),
-    ) -> None:
+    def __init__(self, system: FullSystem, *, collision_radius: float | None = None) -> None:
         super().__init__()
-        robot = system.robot
-        if collision_radius is None:
-            radii = {s.collision_radius for s in SETTINGS.values() if s.robot == robot.name}
-            if len(radii) != 1:
-                raise ValueError(
-                    f"the settings of robot {robot.name!r} have "
-                    f"{'no' if not radii else 'several'} collision radii "
-                    f"{sorted(radii) if radii else ''}; give collision_radius".replace("  ", " ")
-                )
-            collision_radius = radii.pop()
         self.system = system
-        self.collision_radius = float(collision_radius)
-        self.hidden = tuple(hidden)
-        u_max = float(robot.u_max.max())
-        v_ref = math.sqrt(2 * u_max * self.collision_radius)
-        scale = torch.full((robot.feature_dim,), 1.0 / u_max)
-        scale[robot.pos] = 1.0 / self.collision_radius
-        scale[robot.vel] = 1.0 / v_ref
-        self.register_buffer("scale", scale)
-        layers: list[nn.Module] = []
-        width = self.feature_width()
-        for h in hidden:
-            layers += [nn.Linear(width, h), self.activation()]
-            width = h
-        layers.append(nn.Linear(width, 1))
-        self.net = nn.Sequential(*layers)
-
-    activation: type[nn.Module] = nn.Tanh
-    """The hidden layers' activation: tanh, so that h and its Lie derivatives are smooth."""
-
-    def feature_width(self) -> int:
-        """Size of phi_k: the relative body state and the distance term."""
-        return self.system.robot.feature_dim + 1
-
-    def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
-        """Features phi [..., n + 1] of agent-obstacle pairs of bodies z [..., body_dim]."""
-        robot, readout = self.system.robot, self.system.body_readout
-        rel = readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True)
-        dist = (rel[..., robot.pos].square().sum(-1, keepdim=True) + 1e-12).sqrt()
-        r = self.collision_radius
-        return torch.cat([rel * self.scale, (dist - r) / r], dim=-1)
+        radius = settings_radius(system) if collision_radius is None else collision_radius
+        self.collision_radius = float(radius)
 
     def pairs(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
-        """h_k of agent-obstacle pairs [...] (the value for obstacle k, in isolation)."""
-        return self.net(self.pair_features(z_agent, z_obstacle)).squeeze(-1)
+        """h_k of agent-obstacle pairs of bodies [..., body_dim]: [...]."""
+        raise NotImplementedError(f"{type(self).__name__} must define pairs(z_agent, z_obstacle)")
 
-    def features(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-obstacle features phi [B, N, n + 1] of full states x [B, nx]."""
-        z = self.system.bodies(x)
-        return self.pair_features(z[..., :1, :], z[..., 1:, :])
+    def pairs_casadi(self, z_agent: ca.MX, z_obstacle: ca.MX) -> ca.MX:
+        """h_k as a CasADi expression [1, M] of pairs [body_dim, M] (one per column)."""
+        raise NotImplementedError(f"a {type(self).__name__} has no CasADi form")
+
+    @property
+    def has_casadi_form(self) -> bool:
+        """Whether :meth:`pairs_casadi` is written: CasADi Lie derivatives need it."""
+        return type(self).pairs_casadi is not PairBarrier.pairs_casadi
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """h [B, N] of full states x [B, nx], one value per obstacle."""
-        return self.net(self.features(x)).squeeze(-1)
+        z = self.system.bodies(x)
+        return self.pairs(z[..., :1, :], z[..., 1:, :])
 
     def pair_lie_derivatives(
         self, z_agent: torch.Tensor, z_obstacle: torch.Tensor, *, create_graph: bool = False
@@ -177,6 +161,97 @@ class Barrier(nn.Module):
         return self(x).min(-1).values
 
 
+class Barrier(PairBarrier):
+    """h_w(x): one value per obstacle, from a network shared by all obstacles.
+
+    Parameters
+    ----------
+    system
+        The full system; sizes the network and supplies the scales.
+    collision_radius
+        The env's collision radius r (feature scale and distance offset).
+    hidden
+        Hidden layer widths.
+    """
+
+    def __init__(
+        self,
+        system: FullSystem,
+        *,
+        collision_radius: float | None = None,
+        hidden: tuple[int, ...] = (32, 32),
+    ) -> None:
+        super().__init__(system, collision_radius=collision_radius)
+        robot = system.robot
+        self.hidden = tuple(hidden)
+        u_max = float(robot.u_max.max())
+        v_ref = math.sqrt(2 * u_max * self.collision_radius)
+        scale = torch.full((robot.feature_dim,), 1.0 / u_max)
+        scale[robot.pos] = 1.0 / self.collision_radius
+        scale[robot.vel] = 1.0 / v_ref
+        self.register_buffer("scale", scale)
+        layers: list[nn.Module] = []
+        width = self.feature_width()
+        for h in hidden:
+            layers += [nn.Linear(width, h), self.activation()]
+            width = h
+        layers.append(nn.Linear(width, 1))
+        self.net = nn.Sequential(*layers)
+
+    activation: type[nn.Module] = nn.Tanh
+    """The hidden layers' activation: tanh, so that h and its Lie derivatives are smooth."""
+
+    def feature_width(self) -> int:
+        """Size of phi_k: the relative body state and the distance term."""
+        return self.system.robot.feature_dim + 1
+
+    def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
+        """Features phi [..., n + 1] of agent-obstacle pairs of bodies z [..., body_dim]."""
+        robot, readout = self.system.robot, self.system.body_readout
+        rel = readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True)
+        dist = (rel[..., robot.pos].square().sum(-1, keepdim=True) + 1e-12).sqrt()
+        r = self.collision_radius
+        return torch.cat([rel * self.scale, (dist - r) / r], dim=-1)
+
+    def pairs(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
+        """h_k of agent-obstacle pairs [...] (the value for obstacle k, in isolation)."""
+        return self.net(self.pair_features(z_agent, z_obstacle)).squeeze(-1)
+
+    def pairs_casadi(self, z_agent: ca.MX, z_obstacle: ca.MX) -> ca.MX:
+        """h_k as CasADi [1, M] of pairs [body_dim, M], from the weights as they are now.
+
+        The features of :meth:`pair_features` written out; in MX each layer stays one
+        dense matrix product over all pairs.
+        """
+        system = self.system
+        robot, r, m = system.robot, self.collision_radius, z_agent.shape[1]
+        readout = system.body_readout_casadi
+        rel = readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True)
+        p = rel[robot.pos.start : robot.pos.stop, :]
+        dist = ca.sqrt(ca.sum1(p * p) + 1e-12)
+        scale = ca.DM(self.scale.detach().double().numpy())
+        a = ca.vertcat(rel * ca.repmat(scale, 1, m), (dist - r) / r)
+        for layer in self.net:
+            if isinstance(layer, nn.Linear):
+                w = ca.DM(layer.weight.detach().double().numpy())
+                b = ca.DM(layer.bias.detach().double().numpy())
+                a = ca.mtimes(w, a) + ca.repmat(b, 1, m)
+            elif isinstance(layer, nn.Tanh):
+                a = ca.tanh(a)
+            else:
+                raise TypeError(f"cannot embed layer {layer!r} in CasADi")
+        return a
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-obstacle features phi [B, N, n + 1] of full states x [B, nx]."""
+        z = self.system.bodies(x)
+        return self.pair_features(z[..., :1, :], z[..., 1:, :])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """h [B, N] of full states x [B, nx], one value per obstacle."""
+        return self.net(self.features(x)).squeeze(-1)
+
+
 class PositionBarrier(Barrier):
     r"""The authors' barrier (their ``network_cbf_vel``): positions only, zero when far.
 
@@ -208,6 +283,7 @@ class PositionBarrier(Barrier):
     """
 
     activation = nn.ReLU
+    pairs_casadi = PairBarrier.pairs_casadi  # its features are not those of Barrier's form
 
     def __init__(
         self,

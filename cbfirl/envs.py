@@ -169,7 +169,7 @@ _SETTINGS = (
         name="quadrotor-16",
         robot="quadrotor",
         num_obstacles=16,
-        horizon=300,
+        horizon=120,
         collision_radius=0.25,
         success_radius=0.25,
         observation_radius=2.0,
@@ -500,9 +500,18 @@ class BatchedEnv:
         return obs, reward, terminated, truncated, info
 
 
-def make_env(name: str, *, num_envs: int = 1, seed: int = 0, device: str = "cpu") -> BatchedEnv:
-    """Build the batched environment of a named setting (one of :data:`ENV_NAMES`)."""
-    return BatchedEnv(get_setting(name), num_envs=num_envs, seed=seed, device=device)
+def make_env(
+    env: str | EnvSetting, *, num_envs: int = 1, seed: int = 0, device: str = "cpu"
+) -> BatchedEnv:
+    """Build the batched environment of a setting: a name of :data:`ENV_NAMES`, or one.
+
+    A setting given as itself need not be registered (its robot must be); it is checked
+    as :func:`register_setting` checks one.
+    """
+    if isinstance(env, EnvSetting):
+        _check_setting(env)
+        return BatchedEnv(env, num_envs=num_envs, seed=seed, device=device)
+    return BatchedEnv(get_setting(env), num_envs=num_envs, seed=seed, device=device)
 
 
 class GymEnv(gymnasium.Env):

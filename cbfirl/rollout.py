@@ -31,7 +31,7 @@ import torch
 
 from cbfirl.cli import progress_bar
 from cbfirl.config import UsageError, memory_problem
-from cbfirl.envs import BatchedEnv, make_env, sample_episodes
+from cbfirl.envs import BatchedEnv, EnvSetting, make_env, sample_episodes
 
 BATCH_SIZE = 500
 """Episodes simulated at once by default: a few MB of state on every env, and most of the
@@ -109,17 +109,17 @@ def summarize(r: Rollout) -> Metrics:
     )
 
 
-def check_episodes(env_name: str, episodes: int, *, steps: int = 1) -> None:
+def check_episodes(env_name: str | EnvSetting, episodes: int, *, steps: int = 1) -> None:
     """UsageError unless ``episodes`` of ``env_name``, ``steps`` states each, fit in memory.
 
     Sampling and simulating hold several state-sized tensors at once: 8 is a safe count.
     """
-    nx = make_env(env_name).system.nx
-    if (problem := memory_problem(8 * 4 * episodes * steps * nx)) is not None:
-        raise UsageError(f"--episodes {episodes} on {env_name} {problem}")
+    env = make_env(env_name)
+    if (problem := memory_problem(8 * 4 * episodes * steps * env.system.nx)) is not None:
+        raise UsageError(f"--episodes {episodes} on {env.setting.name} {problem}")
 
 
-def initial_states(env_name: str, episodes: int, seed: int) -> torch.Tensor:
+def initial_states(env_name: str | EnvSetting, episodes: int, seed: int) -> torch.Tensor:
     """The ``episodes`` initial full states of evaluation seed ``seed`` (shared by methods)."""
     check_episodes(env_name, episodes)
     env = make_env(env_name)
@@ -173,7 +173,7 @@ def rollout(
 
 
 def evaluate_scenarios(
-    env_name: str,
+    env_name: str | EnvSetting,
     make_policy: Callable[[BatchedEnv], Policy],
     scenarios: torch.Tensor,
     *,
@@ -198,13 +198,15 @@ def evaluate_scenarios(
         )
 
 
-def evaluate(env_name: str, make_policy: Callable[[BatchedEnv], Policy], **options) -> Metrics:
+def evaluate(
+    env_name: str | EnvSetting, make_policy: Callable[[BatchedEnv], Policy], **options
+) -> Metrics:
     """Metrics of :func:`evaluate_episodes` (same arguments), without the episodes."""
     return evaluate_episodes(env_name, make_policy, **options)[0]
 
 
 def evaluate_episodes(
-    env_name: str,
+    env_name: str | EnvSetting,
     make_policy: Callable[[BatchedEnv], Policy],
     *,
     episodes: int = 100,
@@ -214,6 +216,8 @@ def evaluate_episodes(
     starts: torch.Tensor | None = None,
 ) -> tuple[Metrics, Rollout]:
     """Metrics over ``episodes`` episodes of evaluation seed ``seed``, and their outcomes.
+
+    ``env_name``: a setting's name, or the :class:`~cbfirl.envs.EnvSetting` itself.
 
     ``make_policy`` builds the policy for each batch of episodes from its env. The
     episodes do not depend on ``batch_size``. ``starts`` [E, nx]: these episodes instead.

@@ -486,11 +486,12 @@ def _unicycle() -> Unicycle:
 
 
 def _quadrotor() -> PlanarQuadrotor:
-    # Thrust about hover of +-4 m/s^2 per rotor (0.18-1.8 times hover); dt 0.02 keeps the
-    # Euler step of the attitude (omega' up to 80 rad/s^2) accurate.
+    # Thrust about hover of +-4 m/s^2 per rotor (0.18-1.8 times hover). dt 0.05, so that
+    # the predictive filter's 10 steps look 0.5 s ahead; the Euler step's closed loop under
+    # the LQR stays stable (its slowest pole 0.95).
     return PlanarQuadrotor(
         name="quadrotor",
-        dt=0.02,
+        dt=0.05,
         u_max=np.array([4.0, 4.0]),
         dim=2,
         lqr_q=np.diag([1.0, 1.0, 1.0, 1.0, 0.1, 0.1]),

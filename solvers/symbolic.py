@@ -2,8 +2,9 @@
 
 The drift and input matrix come from the robot's one definition, as the torch form does
 (:meth:`cbfirl.systems.FullSystem.f_casadi`). A trained :class:`cbfirl.barrier.Barrier`
-is embedded from its torch weights, and CasADi's algorithmic differentiation gives, for
-every obstacle k,
+is embedded from its torch weights (any other barrier gives its own CasADi form,
+:meth:`cbfirl.barrier.PairBarrier.pairs_casadi`), and CasADi's algorithmic
+differentiation gives, for every obstacle k,
 
     L_f h_k(x) = dh_k/dx . f(x),        L_g h_k(x) = dh_k/dx . g(x),
 
@@ -26,46 +27,27 @@ from pathlib import Path
 
 import casadi as ca
 import numpy as np
-import torch
 
-from cbfirl.barrier import Barrier
+from cbfirl.barrier import PairBarrier
 from cbfirl.io import default_cache_dir, digest
 from cbfirl.systems import FullSystem
 
 
-def barrier_expression(barrier: Barrier, z_agent, z_obstacle):
-    """h of agent-obstacle pairs as a CasADi expression, from the torch weights.
+def barrier_expression(barrier: PairBarrier, z_agent, z_obstacle):
+    """h of agent-obstacle pairs as a CasADi expression (the barrier's own CasADi form).
 
-    ``z_agent`` and ``z_obstacle`` are [nb, M] (one pair per column, SX or MX); the
-    result is [1, M]. In MX each layer stays one dense matrix product over all pairs.
+    ``z_agent`` and ``z_obstacle`` are [nb, M] (one pair per column); the result is
+    [1, M]. A learned :class:`cbfirl.barrier.Barrier` embeds its weights as they are.
     """
-    if type(barrier) is not Barrier:  # its features are written out below, for this one only
+    if not barrier.has_casadi_form:
         raise TypeError(
-            f"a {type(barrier).__name__} cannot be embedded in CasADi; use the torch Lie "
-            "derivatives (FilterConfig.lie_derivatives='torch')"
+            f"a {type(barrier).__name__} has no CasADi form (pairs_casadi); use the torch "
+            "Lie derivatives (FilterConfig.lie_derivatives='torch')"
         )
-    system = barrier.system
-    robot, r = system.robot, barrier.collision_radius
-    m = z_agent.shape[1]
-    readout = system.body_readout_casadi
-    rel = readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True)
-    p = rel[robot.pos.start : robot.pos.stop, :]
-    dist = ca.sqrt(ca.sum1(p * p) + 1e-12)
-    scale = ca.DM(barrier.scale.detach().double().numpy())
-    a = ca.vertcat(rel * ca.repmat(scale, 1, m), (dist - r) / r)
-    for layer in barrier.net:
-        if isinstance(layer, torch.nn.Linear):
-            w = ca.DM(layer.weight.detach().double().numpy())
-            b = ca.DM(layer.bias.detach().double().numpy())
-            a = ca.mtimes(w, a) + ca.repmat(b, 1, m)
-        elif isinstance(layer, torch.nn.Tanh):
-            a = ca.tanh(a)
-        else:
-            raise TypeError(f"cannot embed layer {layer!r} in CasADi")
-    return a
+    return barrier.pairs_casadi(z_agent, z_obstacle)
 
 
-def pairs_lie_function(system: FullSystem, barrier: Barrier, pairs: int) -> ca.Function:
+def pairs_lie_function(system: FullSystem, barrier: PairBarrier, pairs: int) -> ca.Function:
     """(Z_agent, Z_obstacle) [nb, M] -> (h, L_f h [1, M], L_g h [nu, M]) for M pairs.
 
     h_k depends on column k alone, so one reverse sweep of sum_k h_k yields every
@@ -83,7 +65,7 @@ def pairs_lie_function(system: FullSystem, barrier: Barrier, pairs: int) -> ca.F
     return ca.Function("barrier_pairs_lie", [za, zo], [h, lfh, lgh])
 
 
-def pairs_gradient_function(barrier: Barrier, body_dim: int, pairs: int) -> ca.Function:
+def pairs_gradient_function(barrier: PairBarrier, body_dim: int, pairs: int) -> ca.Function:
     """(Z_agent, Z_obstacle) [nb, M] -> (h [1, M], dh/dz_agent [nb, M]) for M pairs.
 
     The linearisation of h along a planned path (:mod:`solvers.predictive_filter`): one
@@ -94,7 +76,7 @@ def pairs_gradient_function(barrier: Barrier, body_dim: int, pairs: int) -> ca.F
     return ca.Function("barrier_pairs_gradient", [za, zo], [h, ca.gradient(ca.sum2(h), za)])
 
 
-def _mapped(system: FullSystem, barrier: Barrier) -> ca.Function:
+def _mapped(system: FullSystem, barrier: PairBarrier) -> ca.Function:
     nb, n_obs = system.body_dim, system.num_obstacles
     x = ca.MX.sym("x", system.nx)
     pairs = pairs_lie_function(system, barrier, n_obs)
@@ -102,7 +84,7 @@ def _mapped(system: FullSystem, barrier: Barrier) -> ca.Function:
     return ca.Function("barrier_lie", [x], [h.T, lfh.T, lgh.T], ["x"], ["h", "Lfh", "Lgh"])
 
 
-def _full(system: FullSystem, barrier: Barrier) -> ca.Function:
+def _full(system: FullSystem, barrier: PairBarrier) -> ca.Function:
     nb = system.body_dim
     x = ca.MX.sym("x", system.nx)
     h = ca.vertcat(
@@ -150,7 +132,7 @@ def compile_function(fn: ca.Function, cache_dir: Path | None = None) -> ca.Funct
 
 def lie_derivatives(
     system: FullSystem,
-    barrier: Barrier,
+    barrier: PairBarrier,
     *,
     method: str = "mapped",
     compiled: bool = False,
