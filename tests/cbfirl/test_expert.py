@@ -14,6 +14,16 @@ def test_expert_is_safe_and_reaches_the_goal(name, episodes):
     assert m.success_rate >= 0.9
 
 
+@pytest.mark.parametrize("name", ["unicycle-8", "unicycle-16", "quadrotor-16"])
+def test_expert_is_collision_free_on_the_nonlinear_robots(name):
+    # it reaches fewer goals than on the linear robots (0.76-0.90 over 500 episodes, the
+    # README's calibration): its held manoeuvres find fewer ways round parked obstacles
+    expert = evaluate(name, policy_factory("expert"), episodes=100, seed=123)
+    nominal = evaluate(name, policy_factory("nominal"), episodes=100, seed=123)
+    assert expert.collisions_per_episode == 0.0 and expert.success_rate >= 0.7
+    assert nominal.collision_rate >= 0.3
+
+
 def test_nominal_collides_where_expert_does_not():
     nominal = evaluate("racecar-16", policy_factory("nominal"), episodes=40, seed=123)
     expert = evaluate("racecar-16", policy_factory("expert"), episodes=40, seed=123)

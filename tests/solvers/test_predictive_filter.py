@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from cbfirl.barrier import Barrier, BarrierConfig, barrier_of_env
+from cbfirl.barrier import Barrier, BarrierConfig, PairBarrier, barrier_of_env
 from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
@@ -214,3 +214,68 @@ def test_an_alpha_past_one_over_dt_is_refused(scene):
     env, barrier, *_ = scene
     with pytest.raises(ValueError, match="alpha"):
         PredictiveFilter(env.system, barrier, PredictiveConfig(alpha=11.0))
+
+
+class _ClosingSpeed(PairBarrier):
+    """h = |dp| - r + tau dp.dv / |dp|: keeps clear, and more so when closing in."""
+
+    tau = 0.5
+
+    def pairs(self, z_agent, z_obstacle):
+        robot, read = self.system.robot, self.system.body_readout
+        rel = read(z_obstacle) - read(z_agent)
+        dp, dv = rel[..., robot.pos], rel[..., robot.dim : 2 * robot.dim]
+        dist = (dp.square().sum(-1) + 1e-12).sqrt()
+        return dist - self.collision_radius + self.tau * (dp * dv).sum(-1) / dist
+
+
+def test_the_linearised_path_equals_the_linear_one_where_the_robot_is_linear(scene):
+    env, barrier, x, u_ref = scene
+    linear = PredictiveFilter(env.system, barrier, PredictiveConfig())
+    generic = PredictiveFilter(env.system, barrier, PredictiveConfig())
+    generic.linear = False  # the nonlinear robots' path: rollouts and Jacobians along plans
+    u_linear, info_linear = linear(x, u_ref)
+    u_generic, info_generic = generic(x, u_ref)
+    np.testing.assert_allclose(u_generic, u_linear, atol=1e-9)
+    np.testing.assert_allclose(info_generic["residual"], info_linear["residual"], atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["unicycle-8", "quadrotor-16"])
+def test_a_nonlinear_robots_predicted_paths_are_the_envs_and_gamma_its_derivative(
+    nominal_scene, name
+):
+    env, x, _ = nominal_scene(name, 6)
+    system, n = env.system, 6
+    flt = PredictiveFilter(system, Barrier(system).double(), PredictiveConfig(horizon=n))
+    assert not flt.linear
+    rng = np.random.default_rng(0)
+    plan = rng.uniform(-1, 1, size=(len(x), n * system.nu)) * np.tile(system.robot.u_max, n)
+    z0, obstacles = flt.paths(x)
+    agent, gamma = flt._nonlinear_path(z0, plan, jacobian=True)
+    state = torch.tensor(x)
+    for k in range(n):
+        state = system.step(state, torch.tensor(plan[:, k * system.nu : (k + 1) * system.nu]))
+        bodies = system.bodies(state).numpy()
+        np.testing.assert_allclose(agent[:, k + 1], bodies[:, 0], rtol=1e-12, atol=1e-12)
+        for b in range(len(x)):
+            for j in range(flt.m):
+                assert np.isclose(bodies[b, 1:], obstacles[b, k + 1, j]).all(axis=1).any()
+    d, eps = rng.normal(size=plan.shape), 1e-6
+    central = (flt.agent_path(z0, plan + eps * d) - flt.agent_path(z0, plan - eps * d)) / (2 * eps)
+    np.testing.assert_allclose(np.einsum("bkiu,bu->bki", gamma, d), central, atol=1e-7)
+
+
+@pytest.mark.parametrize("name", ["unicycle-8", "quadrotor-16"])
+def test_the_plan_keeps_the_condition_along_a_nonlinear_robots_path(nominal_scene, name):
+    env, x, u_ref = nominal_scene(name, 16)
+    flt = PredictiveFilter(env.system, _ClosingSpeed(env.system).double(), PredictiveConfig())
+    plans, stats = flt.plan(x, u_ref)
+    assert stats["found"].all()
+    assert (np.abs(plans) <= np.tile(env.system.robot.u_max, 10) + 1e-9).all()
+    np.testing.assert_allclose(flt.residual(x, plans), stats["residual"], atol=1e-12)
+    refined = stats["start"] >= 0
+    held = flt.residual(x, np.clip(np.tile(u_ref, 10), -flt._u_max, flt._u_max))
+    # where u_ref held breaks the condition, the SQP's plan breaks it less
+    assert refined.any()
+    assert (stats["residual"][refined] <= held[refined] + 1e-9).all()
+    assert (stats["residual"][refined] < held[refined] - 1e-6).any()

@@ -227,3 +227,20 @@ def test_parameters_it_cannot_take_are_refused(scene, option, value):
     env, barrier, _, _ = scene
     with pytest.raises(ValueError, match=f"{option} must be positive"):
         SafetyFilter(env.system, barrier, **{option: value})
+
+
+@pytest.mark.parametrize("name", ["unicycle-8", "quadrotor-16"])
+@pytest.mark.parametrize("lie", ["torch", "casadi"])
+def test_the_filter_keeps_the_cbf_condition_on_the_nonlinear_robots(nominal_scene, name, lie):
+    # L_g h(x) depends on the state here (the unicycle's heading, the quadrotor's tilt)
+    env, x, u_ref = nominal_scene(name, 24)
+    barrier = Barrier(env.system).double()
+    flt = SafetyFilter(env.system, barrier, lie_derivatives=lie, compiled=False)
+    u, info = flt(x, u_ref)
+    assert info["solved"].all()
+    assert (np.abs(u) <= env.system.robot.u_max + 1e-7).all()
+    h, lfh, lgh = flt.lie_derivatives(x)
+    margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + flt.alpha * h
+    assert (margin.min(axis=1) >= -info["slack"] - 1e-6).all()  # >= -delta, every row
+    assert (margin[info["feasible"]] >= -1e-6).all()
+    assert (info["intervention"] > 1e-3).any()  # it acts on some states, not all pass
