@@ -323,7 +323,7 @@ def print_report(report: dict, args) -> None:
     print(f"== {args.env}: robot {env.system.robot.name}, dt = {env.system.dt}")
     d = report["dynamics"]
     print(f"agent    f(x) = {d['agent_f']}\n         g(x) = {d['agent_g']}")
-    print(f"obstacle f(x) = {d['obstacle_f']}   (nominal LQR towards its goal)")
+    print(f"obstacle f(x) = {d['obstacle_f']}   (its nominal controller towards its goal)")
     print(f"L_f h_k depends on: {', '.join(report['depends_on']['Lfh'])}")
     print(f"L_g h_k depends on: {', '.join(report['depends_on']['Lgh'])}")
     for k, v in report["conditions"].items():
