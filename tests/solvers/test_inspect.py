@@ -131,3 +131,21 @@ def test_the_old_alpha_flag_still_works_with_a_notice(capsys, exit_code):
         "notice: --alpha is now --filter.alpha; the old spelling goes in the next release",
         "error: --filter.alpha must be positive, got -1.0",
     ]
+
+
+def test_report_on_the_unicycle_shows_its_nonlinear_model(tmp_path, monkeypatch, capsys):
+    small = DataConfig(env="unicycle-8", episodes=8, heldout_episodes=4, num_states=128)
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(inspect_cli, "DataConfig", lambda env: small)
+    torch.manual_seed(0)
+    path = tmp_path / "b.pt"
+    save_barrier(Barrier(make_env("unicycle-8").system), path, env="unicycle-8")
+    args = ["--env", "unicycle-8", "--barrier", str(path), "--episodes", "2", "--starts", "2"]
+    assert inspect_cli.main([*args, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert "cos(a.theta)" in report["dynamics"]["agent_f"]
+    # the heading turns the input's effect on h: L_g h depends on theta
+    assert "agent.theta" in report["depends_on"]["Lgh"]
+    assert "obstacle.goal_x" in report["depends_on"]["Lfh"]
+    for key in ("r1_safe", "r2_dangerous", "r3_admissible_rate"):
+        assert 0.0 <= report["heldout"][key] <= 1.0
