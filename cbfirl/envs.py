@@ -26,7 +26,7 @@ import inspect
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import gymnasium
 import numpy as np
@@ -128,43 +128,18 @@ _SETTINGS = (
         start_separation=0.9,
         clearance=1.2,
     ),
-    # The unicycle: the cars' map, radii and observation, so that its rows compare with
-    # theirs; it turns before it accelerates, so its episodes are half as long again.
-    EnvSetting(
-        name="unicycle-8",
-        robot="unicycle",
-        num_obstacles=8,
-        horizon=150,
-        collision_radius=0.07,
-        success_radius=0.1,
-        observation_radius=1.0,
-        num_observed=12,
-        map_size=1.0,
-        goal_offset=0.5,
-        min_agent_travel=0.5,
-        min_obstacle_travel=0.3,
-        start_separation=0.105,
-        clearance=0.15,
-    ),
-    EnvSetting(
-        name="unicycle-16",
-        robot="unicycle",
-        num_obstacles=16,
-        horizon=150,
-        collision_radius=0.07,
-        success_radius=0.1,
-        observation_radius=1.0,
-        num_observed=12,
-        map_size=1.1,
-        goal_offset=0.5,
-        min_agent_travel=0.5,
-        min_obstacle_travel=0.3,
-        start_separation=0.105,
-        clearance=0.15,
-    ),
-    # The planar quadrotor in the vertical (x, z) plane: a 4 m square, 0.25 m bodies
-    # (safe-control-gym's Crazyflie is 0.1 m across; a margin for the attitude swing),
-    # 6 s episodes at dt 0.02.
+)
+# The unicycle: the cars' settings (map, radii, observation), so that its rows compare with
+# theirs; it turns before it accelerates, so its episodes are half as long again.
+_SETTINGS += tuple(
+    replace(car, name=car.name.replace("racecar", "unicycle"), robot="unicycle", horizon=150)
+    for car in _SETTINGS
+    if car.robot == "racecar"
+)
+# The planar quadrotor in the vertical (x, z) plane: a 4 m square, 0.25 m bodies
+# (safe-control-gym's Crazyflie is 0.1 m across; a margin for the attitude swing),
+# 6 s episodes (120 steps of 0.05 s).
+_SETTINGS += (
     EnvSetting(
         name="quadrotor-16",
         robot="quadrotor",

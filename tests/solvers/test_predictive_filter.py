@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from cbfirl.barrier import Barrier, BarrierConfig, PairBarrier, barrier_of_env
+from cbfirl.barrier import Barrier, BarrierConfig, barrier_of_env
 from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
@@ -216,19 +216,6 @@ def test_an_alpha_past_one_over_dt_is_refused(scene):
         PredictiveFilter(env.system, barrier, PredictiveConfig(alpha=11.0))
 
 
-class _ClosingSpeed(PairBarrier):
-    """h = |dp| - r + tau dp.dv / |dp|: keeps clear, and more so when closing in."""
-
-    tau = 0.5
-
-    def pairs(self, z_agent, z_obstacle):
-        robot, read = self.system.robot, self.system.body_readout
-        rel = read(z_obstacle) - read(z_agent)
-        dp, dv = rel[..., robot.pos], rel[..., robot.dim : 2 * robot.dim]
-        dist = (dp.square().sum(-1) + 1e-12).sqrt()
-        return dist - self.collision_radius + self.tau * (dp * dv).sum(-1) / dist
-
-
 def test_the_linearised_path_equals_the_linear_one_where_the_robot_is_linear(scene):
     env, barrier, x, u_ref = scene
     linear = PredictiveFilter(env.system, barrier, PredictiveConfig())
@@ -266,9 +253,12 @@ def test_a_nonlinear_robots_predicted_paths_are_the_envs_and_gamma_its_derivativ
 
 
 @pytest.mark.parametrize("name", ["unicycle-8", "quadrotor-16"])
-def test_the_plan_keeps_the_condition_along_a_nonlinear_robots_path(nominal_scene, name):
+def test_the_plan_keeps_the_condition_along_a_nonlinear_robots_path(
+    nominal_scene, closing_speed, name
+):
     env, x, u_ref = nominal_scene(name, 16)
-    flt = PredictiveFilter(env.system, _ClosingSpeed(env.system).double(), PredictiveConfig())
+    barrier = closing_speed[0](env.system).double()
+    flt = PredictiveFilter(env.system, barrier, PredictiveConfig())
     plans, stats = flt.plan(x, u_ref)
     assert stats["found"].all()
     assert (np.abs(plans) <= np.tile(env.system.robot.u_max, 10) + 1e-9).all()

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from cbfirl.barrier import Barrier, PairBarrier, PositionBarrier
+from cbfirl.barrier import Barrier, PositionBarrier
 from cbfirl.envs import BUILT_IN, make_env
 from solvers.symbolic import compiler_available, evaluate_batch, lie_derivatives
 
@@ -87,35 +87,14 @@ def test_only_the_relative_state_barrier_embeds_in_casadi():
         lie_derivatives(system, PositionBarrier(system))
 
 
-class _ClosingSpeed(PairBarrier):
-    """A barrier of one's own, no network: h = |dp| - r + tau dp.dv / |dp| (both forms)."""
-
-    tau = 0.5
-
-    def pairs(self, z_agent, z_obstacle):
-        robot, read = self.system.robot, self.system.body_readout
-        rel = read(z_obstacle) - read(z_agent)
-        dp, dv = rel[..., robot.pos], rel[..., robot.dim : 2 * robot.dim]
-        dist = (dp.square().sum(-1) + 1e-12).sqrt()
-        return dist - self.collision_radius + self.tau * (dp * dv).sum(-1) / dist
-
-
-class _WithCasadi(_ClosingSpeed):
-    def pairs_casadi(self, z_agent, z_obstacle):
-        import casadi as ca
-
-        robot, read = self.system.robot, self.system.body_readout_casadi
-        rel = read(z_obstacle) - read(z_agent)
-        dp, dv = rel[: robot.dim, :], rel[robot.dim : 2 * robot.dim, :]
-        dist = ca.sqrt(ca.sum1(dp * dp) + 1e-12)
-        return dist - self.collision_radius + self.tau * ca.sum1(dp * dv) / dist
-
-
 @pytest.mark.parametrize("name", ["unicycle-8", "quadrotor-16"])
-def test_a_barrier_of_ones_own_gets_casadi_lie_derivatives_from_its_casadi_form(name):
+def test_a_barrier_of_ones_own_gets_casadi_lie_derivatives_from_its_casadi_form(
+    name, closing_speed
+):
     env, x = _states(name)
-    barrier = _WithCasadi(env.system)
-    assert barrier.has_casadi_form and not _ClosingSpeed(env.system).has_casadi_form
+    torch_only, with_casadi = closing_speed
+    barrier = with_casadi(env.system)
+    assert barrier.has_casadi_form and not torch_only(env.system).has_casadi_form
     h, lfh, lgh = evaluate_batch(lie_derivatives(env.system, barrier, compiled=False), x.numpy())
     th, tlf, tlg = _torch_lie(env, barrier, x)
     np.testing.assert_allclose(h, th.numpy(), rtol=1e-9, atol=1e-9)
@@ -124,12 +103,12 @@ def test_a_barrier_of_ones_own_gets_casadi_lie_derivatives_from_its_casadi_form(
     assert np.abs(lgh).max() > 0
 
 
-def test_a_barrier_of_ones_own_without_a_casadi_form_is_refused_by_casadi_alone():
+def test_a_barrier_of_ones_own_without_a_casadi_form_is_refused_by_casadi_alone(closing_speed):
     from solvers.qp_filter import SafetyFilter
 
     env, x = _states("unicycle-8")
-    barrier = _ClosingSpeed(env.system)
-    with pytest.raises(TypeError, match="_ClosingSpeed has no CasADi form"):
+    barrier = closing_speed[0](env.system)
+    with pytest.raises(TypeError, match="ClosingSpeed has no CasADi form"):
         lie_derivatives(env.system, barrier)
     u_ref = env.system.nominal(env.state).double().numpy()
     u, info = SafetyFilter(env.system, barrier, lie_derivatives="torch")(x.numpy(), u_ref)
