@@ -22,11 +22,12 @@ slots, when N < K, are zero with m_k = 0).
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 
 import gymnasium
 import numpy as np
@@ -34,7 +35,7 @@ import torch
 
 from cbfirl.config import UsageError, check_seed
 from cbfirl.io import digest
-from cbfirl.systems import ROBOTS, FullSystem, make_system
+from cbfirl.systems import BUILT_IN_ROBOTS, ROBOTS, FullSystem, make_system
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,9 @@ _SETTINGS = (
 # The unicycle: the cars' settings (map, radii, observation), so that its rows compare with
 # theirs; it turns before it accelerates, so its episodes are half as long again.
 _SETTINGS += tuple(
-    replace(car, name=car.name.replace("racecar", "unicycle"), robot="unicycle", horizon=150)
+    dataclasses.replace(
+        car, name=car.name.replace("racecar", "unicycle"), robot="unicycle", horizon=150
+    )
     for car in _SETTINGS
     if car.robot == "racecar"
 )
@@ -161,6 +164,7 @@ SETTINGS: dict[str, EnvSetting] = {}
 """Every registered setting by name: the built-in ones, then any a plugin registers."""
 BUILT_IN: tuple[str, ...] = tuple(s.name for s in _SETTINGS)
 """The settings this package ships."""
+_SHIPPED = {s.name: s for s in _SETTINGS}
 PAPER_ENVS: tuple[str, ...] = ("racecar-8", "racecar-16", "drone-32")
 """The paper's settings: the studies' default envs."""
 
@@ -244,13 +248,14 @@ def register_setting(setting: EnvSetting, *, replace: bool = False) -> EnvSettin
 def env_key(name: str) -> str | dict:
     """What a cache key holds of an env: a built-in setting's name, else its definition.
 
-    A researcher's setting may change between runs under one name, so its key content is
-    the setting's fields, its robot's definition and the source of the module defining it.
+    A researcher's setting (or a built-in one a plugin replaced) may change between runs
+    under one name, so its key content is the setting's fields, its robot's definition
+    and the source of the module defining the robot.
     """
-    if name in BUILT_IN:
-        return name
     setting = get_setting(name)
     robot = ROBOTS[setting.robot]
+    if setting == _SHIPPED.get(name) and robot is BUILT_IN_ROBOTS.get(setting.robot):
+        return name
     module = sys.modules.get(type(robot).__module__)
     try:
         source = inspect.getsource(module) if module is not None else ""

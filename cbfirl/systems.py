@@ -519,8 +519,11 @@ def register_robot(robot: ControlAffineRobot, *, replace: bool = False) -> Contr
     return robot
 
 
-for _robot in (_racecar(), _drone(), _unicycle(), _quadrotor()):
-    ROBOTS[_robot.name] = _robot
+BUILT_IN_ROBOTS: dict[str, ControlAffineRobot] = {
+    r.name: r for r in (_racecar(), _drone(), _unicycle(), _quadrotor())
+}
+"""The robots this package ships, as it ships them."""
+ROBOTS.update(BUILT_IN_ROBOTS)
 
 
 # ---- the full system ------------------------------------------------------------------

@@ -63,7 +63,8 @@ class PredictiveConfig:
     """The predictive safety filter's settings (the one place their defaults live)."""
 
     horizon: int = 10
-    """N, the planned steps: 1 s on every env, about the cars' braking time from top speed."""
+    """N, the planned steps: 1 s on the cars (dt 0.1), about their braking time from top
+    speed; 0.5 s on the drone and the quadrotor (dt 0.05)."""
     alpha: float = 2.0
     """Class-K gain in 1/s of the discrete condition h_{k+1} >= (1 - alpha dt) h_k: the
     frontier's choice on validation episodes on both racecars (the fewest collisions at

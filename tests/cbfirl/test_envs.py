@@ -297,3 +297,37 @@ def test_the_vector_env_is_reproducible_through_its_autoresets():
     a, b, c = episodes(1), episodes(1), episodes(2)
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+
+
+@pytest.fixture
+def restore_settings():
+    """The settings' registry (and gymnasium ids) as they were, after the test."""
+    from cbfirl import envs
+
+    before, ids = dict(envs.SETTINGS), dict(envs.GYM_ID)
+    yield envs
+    envs.SETTINGS.clear()
+    envs.SETTINGS.update(before)
+    envs.GYM_ID.clear()
+    envs.GYM_ID.update(ids)
+
+
+def test_a_registered_setting_is_checked_and_keyed_by_its_definition(restore_settings):
+    from dataclasses import replace
+
+    envs = restore_settings
+    assert envs.env_key("racecar-8") == "racecar-8"  # what the committed caches hold
+    longer = replace(envs.get_setting("racecar-8"), name="racecar-8-long", horizon=200)
+    envs.register_setting(longer)
+    assert "racecar-8-long" in envs.ENV_NAMES and envs.make_env(longer).setting == longer
+    key = envs.env_key("racecar-8-long")
+    assert key["setting"]["horizon"] == 200 and "source" in key
+    # a built-in name a plugin redefines is keyed by its new definition, not its name
+    envs.register_setting(replace(envs.get_setting("racecar-8"), horizon=50), replace=True)
+    assert envs.env_key("racecar-8") != "racecar-8"
+    with pytest.raises(ValueError, match="already registered"):
+        envs.register_setting(replace(longer, horizon=300))
+    with pytest.raises(ValueError, match="robot 'boat' is not registered"):
+        envs.register_setting(replace(longer, name="boat-8", robot="boat"))
+    with pytest.raises(ValueError, match="num_obstacles must be a positive integer"):
+        envs.register_setting(replace(longer, name="empty", num_obstacles=0))
