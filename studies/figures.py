@@ -53,6 +53,12 @@ def save_figure(fig, folder: Path, name: str) -> None:
     plt.close(fig)
 
 
+def label_position_axes(ax, robot) -> None:
+    """Name a map's axes after the robot's first two position states (the quadrotor's z)."""
+    ax.set_xlabel(robot.state_names[robot.pos.start])
+    ax.set_ylabel(robot.state_names[robot.pos.start + 1])
+
+
 def barrier_heatmap(ax, env_name: str, barrier, state: torch.Tensor, resolution: int = 160):
     """Draw h over the agent's position (agent at rest, obstacles as in ``state``)."""
     env = make_env(env_name)
@@ -89,8 +95,7 @@ def barrier_heatmap(ax, env_name: str, barrier, state: torch.Tensor, resolution:
     ax.set_ylim(0, side)
     ax.set_aspect("equal")
     ax.set_title(env_name)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    label_position_axes(ax, robot)
     return mesh
 
 
@@ -151,8 +156,7 @@ def environment_panel(
     ax.set_ylim(-0.05 * side, 1.05 * side)
     ax.set_aspect("equal")
     ax.set_title(f"{env_name}, evaluation episode {episode}")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
+    label_position_axes(ax, system.robot)
     # below the map, so that it covers none of it
     ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2, frameon=False)
 

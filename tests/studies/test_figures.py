@@ -1,7 +1,9 @@
 from types import SimpleNamespace
 
 import torch
+from matplotlib.figure import Figure
 
+from cbfirl.barrier import Barrier
 from cbfirl.envs import make_env
 from cbfirl.rollout import initial_states, rollout
 from studies import figures
@@ -26,3 +28,11 @@ def test_the_legend_says_contacts_and_outcome_in_words():
     two = SimpleNamespace(contacts=torch.tensor([2]), success=torch.tensor([False]))
     assert figures._outcome("AIRL", one) == "AIRL: 1 contact, goal reached"
     assert figures._outcome("AIRL+QP", two) == "AIRL+QP: 2 contacts, goal missed"
+
+
+def test_a_map_names_its_axes_after_the_robots_position():
+    env = make_env("quadrotor-16")
+    env.reset()
+    ax = Figure().subplots()
+    figures.barrier_heatmap(ax, "quadrotor-16", Barrier(env.system), env.state[:1], resolution=4)
+    assert (ax.get_xlabel(), ax.get_ylabel()) == ("x", "z")  # the planar quadrotor flies in x-z
