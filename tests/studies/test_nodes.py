@@ -1,4 +1,5 @@
 import hashlib
+import json
 from dataclasses import replace
 
 import pytest
@@ -20,7 +21,7 @@ from studies.nodes import (
     data_node,
     run_evaluation,
 )
-from studies.profiles import PROFILES
+from studies.profiles import PROFILES, ROOT
 
 COMMITTED_KEYS = {
     ("ablation", "paper"): (246, "9df4efc1f53ced08"),
@@ -105,3 +106,19 @@ def test_runs_trained_by_a_revised_generator_carry_its_mark_in_their_keys():
     assert mark(stage("trpo")) == GENERATOR_REVISIONS["trpo"]  # the stage's generator counts
     trpo_airl = replace(airl.spec, airl=replace(airl.spec.airl, generator="trpo"))
     assert mark(trpo_airl) == GENERATOR_REVISIONS["trpo"]  # and so does AIRL's own
+
+
+ROBOT_ENVS, ROBOT_SEEDS = ["unicycle-8", "quadrotor-16"], [1, 2, 3, 4, 5]
+
+
+@pytest.mark.parametrize("study", ["ablation", "frontier"])
+def test_the_robots_committed_results_keep_their_keys(study):
+    # results/robots/ was rendered from runs under these keys: a change to them orphans it
+    meta = json.loads((ROOT / f"results/robots/{study}.json").read_text())
+    if study == "ablation":
+        nodes = build_grid(PROFILES["paper"], ROBOT_ENVS, list(METHODS), ROBOT_SEEDS)
+    else:
+        assert (meta["envs"], meta["seeds"]) == (ROBOT_ENVS, ROBOT_SEEDS)
+        nodes = frontier.build_nodes(frontier.PROFILES["paper"], ROBOT_ENVS, ROBOT_SEEDS)[0]
+    committed = sorted((r["kind"], r["env"], r["seed"], r["key"]) for r in meta["runs"])
+    assert sorted((n.kind, n.env, n.seed, n.key) for n in nodes) == committed
