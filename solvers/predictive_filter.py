@@ -153,16 +153,17 @@ class PredictiveConfig:
 
         The error's field is named with ``prefix`` (a command's flag prefix). The gain
         (:meth:`check_gain`), and memory: the condition's rows of every start's plan,
-        [C B, N + 1, M, N nu] floats (C = :data:`STARTS`), are held about four times over
-        in a step of the SQP.
+        [C B', N + 1, M, N nu] floats (C = :data:`STARTS`, B' the states refined at once,
+        at most :data:`REFINE_CHUNK`), are held about four times over in a step of the SQP.
         """
         self.check_gain(system, prefix=prefix)
         n, m = self.horizon, min(self.max_constraints, system.num_obstacles)
-        rows = STARTS * batch * (n + 1) * m * n * system.nu
+        rows = STARTS * min(batch, REFINE_CHUNK) * (n + 1) * m * n * system.nu
         if (problem := memory_problem(4 * 8 * rows)) is not None:
             raise ConfigError(
                 f"{prefix}horizon",
-                f"{n} ({m} condition rows per step, {batch} states at once) {problem}",
+                f"{n} ({m} condition rows per step, {min(batch, REFINE_CHUNK)} states at "
+                f"once) {problem}",
             )
 
 
@@ -180,6 +181,12 @@ warm start tried first, the multi-start where it was not taken, and the rest."""
 STARTS = 5
 """The SQP's starts per state, at most (:meth:`PredictiveFilter.candidates`): u_ref held,
 the last plan shifted, a stop and two detours."""
+
+REFINE_CHUNK = 128
+"""States refined at once, at most: a larger batch is refined in chunks of this many, as
+each state's plans are its own. Above a study evaluation's 100 episodes, so that those
+are refined in one pass, and small enough that a chunk's barrier pairs stay in cache: at
+1024 states in one pass the linearisation cost 3-6 times more per state (BENCHMARKS.md)."""
 
 
 class PredictiveFilter:
@@ -454,20 +461,23 @@ class PredictiveFilter:
                  "warm": np.zeros(b, bool)}  # fmt: skip
         times, stages = dict.fromkeys(PARTS, 0.0), dict.fromkeys(STAGES, 0.0)
         times["check"] = stages["check"] = time.perf_counter() - t0
-        act = np.flatnonzero(residual > self.config.feasibility_tol)
-        stats["refined"][act] = True
+        refined = np.flatnonzero(residual > self.config.feasibility_tol)
+        stats["refined"][refined] = True
         last, last_residual = self._last
-        warm = last[act] if last is not None and last.shape == held.shape else None
-        if len(act) and warm is not None and self.config.warm_iterations:
-            t1 = time.perf_counter()
-            bound = np.maximum(last_residual[act], self.config.feasibility_tol)
-            taken = self._warm(bodies, act, x, u_ref, warm, bound, plan, stats, times)
-            stages["warm"] = time.perf_counter() - t1
-            act, warm = act[~taken], warm[~taken]
-        if len(act):
-            t1 = time.perf_counter()
-            self._multi_start(bodies, act, x, u_ref, warm, plan, stats, times)
-            stages["multi-start"] = time.perf_counter() - t1
+        has_last = last is not None and last.shape == held.shape
+        for first in range(0, len(refined), REFINE_CHUNK):
+            act = refined[first : first + REFINE_CHUNK]
+            warm = last[act] if has_last else None
+            if warm is not None and self.config.warm_iterations:
+                t1 = time.perf_counter()
+                bound = np.maximum(last_residual[act], self.config.feasibility_tol)
+                taken = self._warm(bodies, act, x, u_ref, warm, bound, plan, stats, times)
+                stages["warm"] += time.perf_counter() - t1
+                act, warm = act[~taken], warm[~taken]
+            if len(act):
+                t1 = time.perf_counter()
+                self._multi_start(bodies, act, x, u_ref, warm, plan, stats, times)
+                stages["multi-start"] += time.perf_counter() - t1
         self._last = plan, stats["residual"].copy()
         return plan, stats | {"times": times, "stages": stages, "paths": bodies}
 

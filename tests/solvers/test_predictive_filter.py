@@ -8,6 +8,7 @@ from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.policies import FilteredPolicy
 from cbfirl.rollout import rollout
+from solvers import predictive_filter
 from solvers.predictive_filter import PARTS, STAGES, PredictiveConfig, PredictiveFilter
 from solvers.qp_filter import SafetyFilter
 
@@ -121,6 +122,24 @@ def test_the_warm_start_settles_a_state_once_it_keeps_the_condition_and_makes_wa
     cold = PredictiveFilter(env.system, learned.double(), PredictiveConfig())
     cold.plan(x, u_ref)
     assert cold.plan(x, u_ref)[1]["stages"]["warm"] == 0
+
+
+@pytest.mark.parametrize("options", [{}, {"warm_iterations": 1}])
+def test_a_batch_refined_in_chunks_gets_the_plans_of_one_pass(
+    learned, nominal_scene, monkeypatch, options
+):
+    env, x, u_ref = nominal_scene("racecar-8", 24)
+    config = PredictiveConfig(**options)
+    one_pass = PredictiveFilter(env.system, learned.double(), config)
+    chunked = PredictiveFilter(env.system, learned.double(), config)
+    for _ in range(2):  # the second call tries the warm start, where it is on
+        whole, stats = one_pass.plan(x, u_ref)
+        with monkeypatch.context() as m:
+            m.setattr(predictive_filter, "REFINE_CHUNK", 5)
+            parts, chunk_stats = chunked.plan(x, u_ref)
+        assert stats["refined"].sum() > 5  # more refined states than a chunk
+        np.testing.assert_allclose(parts, whole, atol=1e-6)
+        np.testing.assert_array_equal(chunk_stats["start"], stats["start"])
 
 
 def test_a_safe_reference_passes_unchanged(scene):
