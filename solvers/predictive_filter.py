@@ -186,7 +186,8 @@ REFINE_CHUNK = 128
 """States refined at once, at most: a larger batch is refined in chunks of this many, as
 each state's plans are its own. Above a study evaluation's 100 episodes, so that those
 are refined in one pass, and small enough that a chunk's barrier pairs stay in cache: at
-1024 states in one pass the linearisation cost 3-6 times more per state (BENCHMARKS.md)."""
+1024 states in one pass the linearisation cost about twice as much per refined state
+(BENCHMARKS.md)."""
 
 
 class PredictiveFilter:
