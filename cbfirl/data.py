@@ -210,11 +210,10 @@ def dangerous_states(
     approach = d >= r
     ttc = approach_time * (0.2 + 0.8 * torch.rand(num, generator=generator))
     speed = (d - 0.9 * r) / ttc
-    obstacle_velocity = system.velocities(z.reshape(num, system.nx))[torch.arange(num), pick + 1]
-    head_on = obstacle_velocity - speed[:, None] * direction
-    velocity = system.velocities(z.reshape(num, system.nx))[:, 0]
+    velocities = system.velocities(z.reshape(num, system.nx))
+    head_on = velocities[torch.arange(num), pick + 1] - speed[:, None] * direction
     agent[:, : robot.n] = robot.with_velocity(
-        agent[:, : robot.n], torch.where(approach[:, None], head_on, velocity)
+        agent[:, : robot.n], torch.where(approach[:, None], head_on, velocities[:, 0])
     )
     return z.reshape(num, system.nx)
 
@@ -352,10 +351,11 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 
 EXPORTS = ("npz", "minari")
 """The formats of ``--export``."""
+
+
 def minari_id(env: str) -> str:
     """The Minari dataset id of an env's expert demonstrations."""
     return f"cbfirl/{env}/expert-v0"
-"""The Minari dataset id of each env's demonstrations."""
 
 
 def export_minari(data: Dataset, *, root: Path | None = None):

@@ -252,6 +252,10 @@ class ControlAffineRobot:
         f, g = self.dynamics([s[i] for i in range(self.n)], CASADI)
         return _stack_casadi(f, 1), ca.horzcat(*[_stack_casadi(c, 1) for c in zip(*g, strict=True)])
 
+    def controller_torch(self, s: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """k(s, goal) [..., m] of states s [..., n] and goal positions [..., dim]."""
+        return _stack_torch(self.controller(list(s.unbind(-1)), list(goal.unbind(-1)), TORCH), s)
+
     def dynamics_numpy(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """f [n] and g [n, m] of one state s [n] (float64, through the torch form)."""
         f, g = self.dynamics_torch(torch.as_tensor(s, dtype=torch.float64))
@@ -286,8 +290,7 @@ class ControlAffineRobot:
         if len(read) < 2 * self.dim:
             raise ValueError(f"{where}: the readout must hold position and velocity first")
         rest = torch.zeros(1, self.n, dtype=torch.float64)
-        goal = list(torch.full((1, self.dim), 0.5, dtype=torch.float64).unbind(-1))
-        u = _stack_torch(self.controller(list(rest.unbind(-1)), goal, TORCH), rest)
+        u = self.controller_torch(rest, torch.full((1, self.dim), 0.5, dtype=torch.float64))
         if u.shape[-1] != self.m or not torch.isfinite(u).all():
             raise ValueError(f"{where}: the controller must give {self.m} finite inputs")
         if (u.abs() > torch.as_tensor(u_max) + 1e-9).any():
@@ -577,6 +580,10 @@ class FullSystem:
         _, g = self.robot.dynamics_torch(z[..., : self.robot.n])
         return torch.cat([g, g.new_zeros(*g.shape[:-2], self.robot.dim, self.nu)], dim=-2)
 
+    def agent_rate(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The agent body's rate [f(s) + g(s) u, 0] [..., body_dim] under inputs u [..., nu]."""
+        return self.agent_drift(z) + (self.agent_input(z) @ u.unsqueeze(-1)).squeeze(-1)
+
     def input_gradient(self, grad: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """grad [..., body_dim] times the agent's input matrix at z: L_g of a pair [..., nu]."""
         return (grad.unsqueeze(-1) * self.agent_input(z)).sum(-2)
@@ -586,9 +593,7 @@ class FullSystem:
         robot = self.robot
         s, goal = z[..., : robot.n], z[..., robot.n :]
         f, g = robot.dynamics_torch(s)
-        u = _stack_torch(
-            robot.controller(list(s.unbind(-1)), list(goal.unbind(-1)), TORCH), s[..., : self.nu]
-        )
+        u = robot.controller_torch(s, goal)
         return self._with_goal_rate(f + (g @ u.unsqueeze(-1)).squeeze(-1))
 
     # ---- torch form, full state -------------------------------------------------------------
@@ -609,8 +614,7 @@ class FullSystem:
     def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Euler step x + dt (f(x) + g(x) u); differentiable in x and u."""
         z = self.bodies(x)
-        za = z[..., 0, :]
-        agent = self.agent_drift(za) + (self.agent_input(za) @ u.unsqueeze(-1)).squeeze(-1)
+        agent = self.agent_rate(z[..., 0, :], u)
         dz = torch.cat([agent.unsqueeze(-2), self.obstacle_drift(z[..., 1:, :])], dim=-2)
         return x + self.dt * dz.reshape(x.shape)
 
@@ -656,10 +660,7 @@ class FullSystem:
     def nominal(self, x: torch.Tensor) -> torch.Tensor:
         """The agent's nominal command k(s, goal), clipped to the input bounds."""
         robot, z = self.robot, x[..., : self.body_dim]
-        s, goal = z[..., : robot.n], z[..., robot.n :]
-        u = _stack_torch(
-            robot.controller(list(s.unbind(-1)), list(goal.unbind(-1)), TORCH), s[..., : self.nu]
-        )
+        u = robot.controller_torch(z[..., : robot.n], z[..., robot.n :])
         return torch.maximum(torch.minimum(u, self.u_max.to(x.dtype)), self.u_min.to(x.dtype))
 
     # ---- CasADi form, per body (columns of Z [body_dim, M] are bodies) ------------------------

@@ -52,7 +52,7 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.config import ConfigError, memory_problem, require
-from cbfirl.systems import TORCH, FullSystem, LinearFullSystem
+from cbfirl.systems import FullSystem, LinearFullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
 from solvers.qp_filter import filter_inputs
 from solvers.symbolic import pairs_gradient_function
@@ -227,8 +227,8 @@ class PredictiveFilter:
         system, config = self.system, self.config
         n, nu, nb = config.horizon, system.nu, system.body_dim
         # agent: z_{k+1} = A z_k + B u_k (the Euler step of systems.step); obstacles: Ao
-        a = np.eye(nb) + system.dt * system.F_agent
-        b = system.dt * system.G_agent
+        a = self._agent_a = np.eye(nb) + system.dt * system.F_agent
+        b = self._agent_b = system.dt * system.G_agent
         self._obstacle_step = np.eye(nb) + system.dt * system.F_obstacle
         powers = [np.linalg.matrix_power(a, k) for k in range(n + 1)]
         self._phi = np.stack(powers)  # [N + 1, nb, nb]
@@ -292,9 +292,7 @@ class PredictiveFilter:
     # ---- a nonlinear robot: its path and Gamma along a plan (torch, double precision) ---
     def _agent_step(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """The agent body's Euler step z + dt (f(z) + g(z) u), as in ``FullSystem.step``."""
-        system = self.system
-        rate = system.agent_drift(z) + (system.agent_input(z) @ u.unsqueeze(-1)).squeeze(-1)
-        return z + system.dt * rate
+        return z + self.system.dt * self.system.agent_rate(z, u)
 
     def _step_jacobian(self, z: torch.Tensor, u: torch.Tensor) -> np.ndarray:
         """dz_{k+1} / dz_k [B, nb, nb] of the agent's step at bodies z [B, nb], inputs u.
@@ -335,8 +333,7 @@ class PredictiveFilter:
             u = -(z[:, : robot.n] - waypoint @ robot.P.T) @ robot.K.T
         else:
             s, w = torch.from_numpy(z[:, : robot.n]), torch.from_numpy(waypoint)
-            parts = robot.controller(list(s.unbind(-1)), list(w.unbind(-1)), TORCH)
-            u = np.stack([np.broadcast_to(np.asarray(c, dtype=float), len(z)) for c in parts], 1)
+            u = robot.controller_torch(s, w).numpy()
         return np.clip(u, -robot.u_max, robot.u_max)
 
     def barrier_along(self, agent: np.ndarray, obstacles: np.ndarray, *, gradient: bool = True):
@@ -425,8 +422,7 @@ class PredictiveFilter:
         if not self.linear:
             with torch.no_grad():
                 return self._agent_step(torch.from_numpy(z), torch.from_numpy(u)).numpy()
-        a = np.eye(self.system.body_dim) + self.system.dt * self.system.F_agent
-        return z @ a.T + u @ (self.system.dt * self.system.G_agent).T
+        return z @ self._agent_a.T + u @ self._agent_b.T
 
     def cost(self, z0: np.ndarray, u_ref: np.ndarray, plan: np.ndarray) -> np.ndarray:
         """The objective [B] of plans [B, N * nu], slack aside (module docstring)."""
