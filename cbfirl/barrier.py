@@ -34,6 +34,7 @@ leaves the hinge no gradient unless the contact pair is already negative.
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import time
@@ -60,6 +61,7 @@ from cbfirl.data import DataConfig, Dataset, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, SETTINGS, make_env
 from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
 from cbfirl.nets import load_weights
+from cbfirl.obstacles import KNOWN, ObstacleModel
 from cbfirl.systems import FullSystem
 
 
@@ -104,6 +106,24 @@ class PairBarrier(nn.Module):
         radius = settings_radius(system) if collision_radius is None else collision_radius
         self.collision_radius = float(radius)
 
+    def on(self, system: FullSystem) -> PairBarrier:
+        """The barrier on another full system of its robot: a scene of other N.
+
+        The pair function h_k, and so every weight, is shared; h(x) is the minimum over
+        the other system's obstacles. Itself when the system is its own.
+        """
+        own = self.system
+        same = system.robot is own.robot and system.num_obstacles == own.num_obstacles
+        if system is own or same:
+            return self
+        if system.robot.name != own.robot.name:
+            raise ValueError(
+                f"a barrier of the {own.robot.name} holds on no {system.robot.name}'s scene"
+            )
+        other = copy.copy(self)  # the same parameters, another system
+        other.system = system
+        return other
+
     def pairs(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
         """h_k of agent-obstacle pairs of bodies [..., body_dim]: [...]."""
         raise NotImplementedError(f"{type(self).__name__} must define pairs(z_agent, z_obstacle)")
@@ -123,17 +143,24 @@ class PairBarrier(nn.Module):
         return self.pairs(z[..., :1, :], z[..., 1:, :])
 
     def pair_lie_derivatives(
-        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor, *, create_graph: bool = False
+        self,
+        z_agent: torch.Tensor,
+        z_obstacle: torch.Tensor,
+        *,
+        create_graph: bool = False,
+        obstacles: ObstacleModel = KNOWN,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """h, L_f h [P] and L_g h [P, nu] of P agent-obstacle pairs [P, body_dim], by autograd.
 
-            L_f h_k = dh_k/dz_a . f_a(z_a) + dh_k/dz_o . f_o(z_o),   L_g h_k = dh_k/dz_a . g_a(z_a)
+            L_f h_k = dh_k/dz_a . f_a(z_a) + dh_k/dz_o . f_o(z_o) - a_max |dh_k/dv_o|,
+            L_g h_k = dh_k/dz_a . g_a(z_a)
 
-        with the agent's and the obstacle's drifts (an obstacle tracks its goal with the
-        nominal controller) and the agent's input matrix. h_k depends on its own pair
-        alone, so one backward pass of sum h_k gives every pair's gradient.
-        ``create_graph`` keeps them differentiable (in the barrier's parameters and the
-        states), for a filter in a training loop.
+        with the agent's drift and input matrix and the obstacle's drift f_o of the
+        obstacle model ``obstacles`` (:mod:`cbfirl.obstacles`; by default the known one, an
+        obstacle tracking its goal). The last term, the worst acceleration's, is there for
+        the bounded model alone. h_k depends on its own pair alone, so one backward pass of
+        sum h_k gives every pair's gradient. ``create_graph`` keeps them differentiable (in
+        the barrier's parameters and the states), for a filter in a training loop.
         """
         system = self.system
 
@@ -145,11 +172,37 @@ class PairBarrier(nn.Module):
             za, zo = leaf(z_agent), leaf(z_obstacle)
             h = self.pairs(za, zo)
             ga, go = torch.autograd.grad(h.sum(), (za, zo), create_graph=create_graph)
-        drift = (ga * system.agent_drift(za)).sum(-1) + (go * system.obstacle_drift(zo)).sum(-1)
+        fo = obstacles.drift(system, zo)
+        drift = (ga * system.agent_drift(za)).sum(-1) + (go * fo).sum(-1)
+        if obstacles.robust:
+            _, dv = self.obstacle_gradients(za, zo)
+            drift = drift - obstacles.acceleration * dv.norm(dim=-1)
         lfh, lgh = drift, system.input_gradient(ga, za)
         if not create_graph:
             h, lfh, lgh = h.detach(), lfh.detach(), lgh.detach()
         return h, lfh, lgh
+
+    def obstacle_gradients(
+        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """dh_k/dp_o and dh_k/dv_o [P, dim] of pairs: in the obstacle's position and velocity.
+
+        The rest of what the barrier sees of the obstacle is held. What the bounded obstacle
+        model's worst case needs (:mod:`cbfirl.obstacles`). Here through the robot's
+        ``with_velocity`` (for a robot whose readout is its state, the state's velocity
+        slice); a barrier on readouts gives them directly.
+        """
+        robot = self.system.robot
+        n = robot.n
+        with torch.enable_grad():
+            zo = z_obstacle.detach()
+            p = zo[..., robot.pos].clone().requires_grad_(True)
+            v = self.system.body_readout(zo)[..., robot.vel].detach().requires_grad_(True)
+            s = robot.with_velocity(torch.cat([p, zo[..., robot.dim : n]], dim=-1), v)
+            h = self.pairs(z_agent.detach(), torch.cat([s, zo[..., n:]], dim=-1))
+            dp, dv = torch.autograd.grad(h.sum(), (p, v))
+        # a body at rest has no heading to turn (the unicycle's atan2 of zero)
+        return dp, torch.nan_to_num(dv, nan=0.0, posinf=0.0, neginf=0.0)
 
     def observed_pairs(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """h_k [B, N] and which obstacles h is the minimum over [B, N] (here: all)."""
@@ -207,15 +260,34 @@ class Barrier(PairBarrier):
 
     def pair_features(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
         """Features phi [..., n + 1] of agent-obstacle pairs of bodies z [..., body_dim]."""
-        robot, readout = self.system.robot, self.system.body_readout
-        rel = readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True)
-        dist = (rel[..., robot.pos].square().sum(-1, keepdim=True) + 1e-12).sqrt()
+        readout = self.system.body_readout
+        return self._features(readout(z_obstacle, barrier=True) - readout(z_agent, barrier=True))
+
+    def _features(self, rel: torch.Tensor) -> torch.Tensor:
+        """phi [..., n + 1] of the relative readouts [..., feature_dim] of pairs."""
+        dist = (rel[..., self.system.robot.pos].square().sum(-1, keepdim=True) + 1e-12).sqrt()
         r = self.collision_radius
         return torch.cat([rel * self.scale, (dist - r) / r], dim=-1)
 
     def pairs(self, z_agent: torch.Tensor, z_obstacle: torch.Tensor) -> torch.Tensor:
         """h_k of agent-obstacle pairs [...] (the value for obstacle k, in isolation)."""
         return self.net(self.pair_features(z_agent, z_obstacle)).squeeze(-1)
+
+    def obstacle_gradients(
+        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """dh_k/dp_o and dh_k/dv_o [P, dim] (:meth:`PairBarrier.obstacle_gradients`).
+
+        The features are of the readouts, so these are their gradients in the obstacle's
+        readout position and velocity, its other readout components held.
+        """
+        robot, readout = self.system.robot, self.system.body_readout
+        with torch.enable_grad():
+            mine = readout(z_agent.detach(), barrier=True)
+            theirs = readout(z_obstacle.detach(), barrier=True).requires_grad_(True)
+            h = self.net(self._features(theirs - mine)).squeeze(-1)
+            (grad,) = torch.autograd.grad(h.sum(), theirs)
+        return grad[..., robot.pos], grad[..., robot.vel]
 
     def pairs_casadi(self, z_agent: ca.MX, z_obstacle: ca.MX) -> ca.MX:
         """h_k as CasADi [1, M] of pairs [body_dim, M], from the weights as they are now.
@@ -284,6 +356,7 @@ class PositionBarrier(Barrier):
 
     activation = nn.ReLU
     pairs_casadi = PairBarrier.pairs_casadi  # its features are not those of Barrier's form
+    obstacle_gradients = PairBarrier.obstacle_gradients
 
     def __init__(
         self,

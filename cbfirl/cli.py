@@ -222,9 +222,16 @@ def writable_folder(path: Path, what: str) -> Path:
 
 
 def check_choice(value: str, valid: Sequence[str], what: str) -> str:
-    """``value`` if it is one of ``valid``, else a UsageError naming the valid ones."""
+    """``value`` if it is one of ``valid``, else a UsageError naming the valid ones.
+
+    Where ``valid`` says what is wrong with a value (its ``problem``, as the env names'
+    do of a variant's), the error says that.
+    """
     if value not in valid:
-        raise UsageError(f"unknown {what} {value!r}; valid: {', '.join(valid)}")
+        problem = getattr(valid, "problem", None)
+        raise UsageError(
+            problem(value) if problem else f"unknown {what} {value!r}; valid: {', '.join(valid)}"
+        )
     return value
 
 

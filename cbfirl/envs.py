@@ -18,6 +18,26 @@ Observation of the agent (computed from the full state x alone)::
 
 where m_k = 1 when obstacle k is within the observation radius and 0 otherwise (absent
 slots, when N < K, are zero with m_k = 0).
+
+How the obstacles move is a setting's ``behaviour`` (:data:`BEHAVIOURS`)::
+
+    lqr-to-goal     each tracks its goal with the nominal LQR (the known drift; training's)
+    goal-switching  as lqr-to-goal, but each draws a new goal at random times, on average
+                    ``goal_switches`` times an episode (a Poisson process of the steps)
+    noisy           as lqr-to-goal, plus Gaussian noise on each obstacle's input, of std
+                    ``obstacle_noise`` times the input bound (an acceleration noise)
+    pursuit         a share ``pursuers`` of the obstacles steer at the agent's position
+                    with the nominal controller, their input clipped to the input bound
+
+Only ``lqr-to-goal`` is the drift of :class:`~cbfirl.systems.FullSystem`: under the others
+a mechanism that assumes the known drift is wrong about the obstacles' futures.
+
+A *variant* of a setting is named ``BASE:field=value:...``, any field of
+:class:`EnvSetting` but the name and the robot, and ``density=D``: the map's side scaled
+so that the bodies per unit of area (of volume, for the drone) are D times the base's.
+``racecar-8:num_obstacles=32:density=1`` is racecar-8 with 32 obstacles on a map of its
+density; ``racecar-8:behaviour=pursuit`` its obstacles chasing the agent. A variant is
+valid wherever a setting's name is (:func:`get_setting`), unregistered.
 """
 
 from __future__ import annotations
@@ -28,6 +48,7 @@ import math
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import Literal, get_args
 
 import gymnasium
 import numpy as np
@@ -72,7 +93,28 @@ class EnvSetting:
     """Bodies start at least this far apart."""
     clearance: float = 0.0
     """No obstacle's goal lies within this distance of the agent's goal."""
+    behaviour: Behaviour = "lqr-to-goal"
+    """How the obstacles move (the module docstring): ``lqr-to-goal`` (training's),
+    ``goal-switching``, ``noisy`` or ``pursuit``."""
+    goal_switches: float = 1.0
+    """``goal-switching``: new goals per obstacle per episode, on average (MACBF's goals
+    are fixed; one a run is the least that makes a goal unknowable)."""
+    obstacle_noise: float = 0.25
+    """``noisy``: the std of the noise on each obstacle input, a fraction of its bound
+    (a quarter: a disturbance the LQR's tracking does not hide)."""
+    pursuers: float = 0.25
+    """``pursuit``: the share of obstacles that chase the agent (at least one; a quarter
+    leaves the scene mostly as trained)."""
 
+
+Behaviour = Literal["lqr-to-goal", "goal-switching", "noisy", "pursuit"]
+"""The obstacle behaviours' names (the module docstring)."""
+BEHAVIOURS: tuple[str, ...] = get_args(Behaviour)
+"""Every obstacle behaviour, training's first."""
+MAX_PACKING = 0.3
+"""The largest share of the map the bodies' start discs (of diameter ``start_separation``)
+may cover: random sequential addition jams near 0.55 in the plane, and redraws grow long
+well before it."""
 
 _SETTINGS = (
     # MACBF cars: safety radius 0.07, success radius 0.1, observation radius 1.0,
@@ -179,27 +221,137 @@ class _SettingNames(Sequence[str]):
         return len(SETTINGS)
 
     def __contains__(self, name: object) -> bool:
-        return name in SETTINGS
+        return name in SETTINGS or self.problem(name) is None
+
+    def problem(self, name: object) -> str | None:
+        """What is wrong with an env's name (a variant's); None when it is valid."""
+        try:
+            get_setting(name)
+        except ValueError as e:
+            return str(e)
+        return None
 
     def __repr__(self) -> str:
         return repr(tuple(SETTINGS))
 
 
 ENV_NAMES: Sequence[str] = _SettingNames()
-"""Every registered setting's name, in registration order (a live view of SETTINGS)."""
+"""Every registered setting's name, in registration order (a live view of SETTINGS).
+
+A variant's name is ``in`` it when it is valid (the module docstring); ``problem`` says
+what is wrong with one that is not."""
 
 
 def get_setting(name: str) -> EnvSetting:
-    """Return the named setting, or raise ``ValueError`` naming the valid ones."""
-    if name not in SETTINGS:
+    """Return the named setting or variant, or raise ``ValueError`` saying what is wrong."""
+    if name in SETTINGS:
+        return SETTINGS[name]
+    if not isinstance(name, str) or VARIANT not in name:
         raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
-    return SETTINGS[name]
+    return _variant(name)
+
+
+VARIANT = ":"
+"""What separates a variant's base setting and its options (the module docstring)."""
+_FIXED = ("name", "robot")
+_FIELDS = {f.name: f for f in dataclasses.fields(EnvSetting) if f.name not in _FIXED}
+
+
+def _value(setting: EnvSetting, key: str, text: str):
+    """An option's value, of its field's type (that of the base setting's value)."""
+    kind = type(getattr(setting, key))
+    try:
+        value = kind(text) if kind is not int else int(text, 10)
+    except ValueError:
+        raise ValueError(f"env option {key}={text!r} is not a {kind.__name__}") from None
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"env option {key}={text!r} must be finite")
+    return value
+
+
+def _format(value) -> str:
+    return f"{value:.12g}" if isinstance(value, float) else str(value)
+
+
+def _variant(name: str) -> EnvSetting:
+    """The setting of a variant's name.
+
+    Named canonically: options in field order, density last, those that change nothing
+    left out.
+    """
+    base_name, *options = name.split(VARIANT)
+    if base_name not in SETTINGS:
+        raise ValueError(f"unknown env {base_name!r} in {name!r}; valid: {', '.join(ENV_NAMES)}")
+    base = SETTINGS[base_name]
+    changes, density = {}, None
+    for option in options:
+        key, sep, text = option.partition("=")
+        if not sep or not text:
+            raise ValueError(f"env option {option!r} of {name!r} is not field=value")
+        if key in changes or (key == "density" and density is not None):
+            raise ValueError(f"env option {key} is given twice in {name!r}")
+        if key == "density":
+            density = _value(base, "map_size", text)
+            if not density > 0:
+                raise ValueError(f"env option density={text} must be positive")
+        elif key in _FIELDS:
+            changes[key] = _value(base, key, text)
+        else:
+            valid = ", ".join([*_FIELDS, "density"])
+            raise ValueError(f"unknown env option {key!r} in {name!r}; valid: {valid}")
+    if density is not None:
+        if "map_size" in changes:
+            raise ValueError(f"{name!r}: give density or map_size, not both")
+        bodies = changes.get("num_obstacles", base.num_obstacles) + 1
+        # bodies per area (per volume at a fixed height) scale as 1 / side^2
+        changes["map_size"] = base.map_size * math.sqrt(
+            bodies / (base.num_obstacles + 1) / density
+        )
+    kept = [k for k in _FIELDS if k in changes and changes[k] != getattr(base, k)]
+    words = [f"{k}={_format(changes[k])}" for k in kept if k != "map_size" or density is None]
+    if density is not None and "map_size" in kept:
+        words.append(f"density={_format(density)}")
+    canonical = VARIANT.join([base_name, *words])
+    setting = dataclasses.replace(base, name=canonical, **{k: changes[k] for k in kept})
+    _check_setting(setting)
+    return setting
+
+
+def variant(base: str, **options) -> str:
+    """The canonical name of a variant of setting ``base`` with ``options``.
+
+    ``variant("racecar-8", num_obstacles=32, density=1)`` is
+    ``racecar-8:num_obstacles=32:density=1``.
+    """
+    words = [f"{k}={_format(v)}" for k, v in options.items()]
+    return get_setting(VARIANT.join([base, *words])).name
+
+
+def base_setting(name: str) -> str:
+    """The registered setting a variant (or a setting itself) is of."""
+    return name.split(VARIANT)[0]
+
+
+def density(setting: EnvSetting) -> float:
+    """Bodies (agent and obstacles) per unit of map area, or of volume for a 3-D robot."""
+    d = ROBOTS[setting.robot].dim
+    return (setting.num_obstacles + 1) / setting.map_size**2 / (setting.map_height if d == 3 else 1)
 
 
 def _check_setting(setting: EnvSetting) -> None:
     where = f"env setting {setting.name!r}"
     if not setting.name or any(c.isspace() or c == "," for c in setting.name):
         raise ValueError(f"{where}: a name must be non-empty, without spaces or commas")
+    if setting.behaviour not in BEHAVIOURS:
+        raise ValueError(
+            f"{where}: behaviour must be one of {', '.join(BEHAVIOURS)}, got {setting.behaviour!r}"
+        )
+    for name in ("goal_switches", "obstacle_noise", "start_separation", "clearance"):
+        value = getattr(setting, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"{where}: {name} must be a non-negative number, got {value!r}")
+    if not 0 <= setting.pursuers <= 1:
+        raise ValueError(f"{where}: pursuers must be a share in [0, 1], got {setting.pursuers!r}")
     if setting.robot not in ROBOTS:
         raise ValueError(
             f"{where}: robot {setting.robot!r} is not registered; valid: {', '.join(ROBOTS)}"
@@ -214,6 +366,13 @@ def _check_setting(setting: EnvSetting) -> None:
             raise ValueError(f"{where}: {name} must be a positive number, got {value!r}")
     if ROBOTS[setting.robot].dim == 3 and setting.map_height <= 0:
         raise ValueError(f"{where}: a 3-D robot needs a positive map_height")
+    d, r = ROBOTS[setting.robot].dim, setting.start_separation / 2
+    ball = math.pi * r**2 if d == 2 else 4 / 3 * math.pi * r**3
+    if (packing := density(setting) * ball) > MAX_PACKING:
+        raise ValueError(
+            f"{where}: the bodies' start discs would cover {packing:.0%} of the map, more "
+            f"than {MAX_PACKING:.0%} (the starts could not be drawn); use a larger map"
+        )
 
 
 def gym_id(name: str) -> str:
@@ -231,6 +390,8 @@ def register_setting(setting: EnvSetting, *, replace: bool = False) -> EnvSettin
         raise ValueError(f"a setting must be an EnvSetting, got {type(setting).__name__}")
     if setting.name in SETTINGS and SETTINGS[setting.name] != setting and not replace:
         raise ValueError(f"an env setting named {setting.name!r} is already registered")
+    if VARIANT in setting.name:
+        raise ValueError(f"a setting's name may not hold {VARIANT!r} (it names variants)")
     _check_setting(setting)
     SETTINGS[setting.name] = setting
     GYM_ID[setting.name] = gym_id(setting.name)
@@ -253,9 +414,10 @@ def env_key(name: str) -> str | dict:
     and the source of the module defining the robot.
     """
     setting = get_setting(name)
-    robot = ROBOTS[setting.robot]
-    if setting == _SHIPPED.get(name) and robot is BUILT_IN_ROBOTS.get(setting.robot):
-        return name
+    robot, base = ROBOTS[setting.robot], base_setting(setting.name)
+    shipped = SETTINGS.get(base) == _SHIPPED.get(base)
+    if shipped and robot is BUILT_IN_ROBOTS.get(setting.robot):
+        return setting.name  # a variant of a shipped setting is its canonical name
     module = sys.modules.get(type(robot).__module__)
     try:
         source = inspect.getsource(module) if module is not None else ""
@@ -367,6 +529,71 @@ def sample_episodes(
     return body.reshape(num, system.nx)
 
 
+class ObstacleMotion:
+    """The obstacles' steps under a behaviour other than ``lqr-to-goal`` (the module docstring).
+
+    Its random draws come from a generator of its own, seeded from the env's seed, and
+    are the same in number at every step, so that a seed gives the same episodes.
+    ``goal_switches`` [B] counts each episode's new goals.
+    """
+
+    def __init__(self, system: FullSystem, setting: EnvSetting, num_envs: int, seed: int) -> None:
+        self.system, self.setting = system, setting
+        robot = system.robot
+        self.extent = torch.tensor([setting.map_size] * 2 + [setting.map_height])[: robot.dim]
+        self.switch_probability = min(1.0, setting.goal_switches / setting.horizon)
+        pursuers = max(1, round(setting.pursuers * system.num_obstacles))
+        self.pursuers = pursuers if setting.pursuers > 0 else 0
+        self.generator = torch.Generator()
+        self.reseed(seed)
+        self.goal_switches = torch.zeros(num_envs, dtype=torch.long)
+
+    def reseed(self, seed: int) -> None:
+        """Seed the draws from the env's seed (a stream apart from the episodes')."""
+        self.generator.manual_seed(int(np.random.SeedSequence([seed, 1]).generate_state(1)[0]))
+
+    def reset(self, num_envs: int) -> None:
+        """Count the goal switches of new episodes from zero."""
+        self.goal_switches = torch.zeros(num_envs, dtype=torch.long)
+
+    def step(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The next full state [B, nx] under the agent's inputs u [B, nu]."""
+        system, setting, robot = self.system, self.setting, self.system.robot
+        n, pos = robot.n, robot.pos
+        z = system.bodies(x).clone()
+        if setting.behaviour == "goal-switching":
+            b, m = z.shape[0], system.num_obstacles
+            switch = torch.rand(b, m, generator=self.generator) < self.switch_probability
+            offset = 2 * torch.rand(b, m, robot.dim, generator=self.generator) - 1
+            goal = (z[:, 1:, pos] + offset * setting.goal_offset).clamp(
+                torch.zeros(robot.dim), self.extent
+            )
+            # the agent's goal stays free, as at the start (sample_episodes); a draw that
+            # the map's edge clamps back onto the old goal is no switch
+            switch &= (goal - z[:, :1, n:]).norm(dim=-1) >= setting.clearance
+            switch &= (goal != z[:, 1:, n:]).any(-1)
+            z[:, 1:, n:] = torch.where(switch[..., None], goal, z[:, 1:, n:])
+            self.goal_switches += switch.sum(-1)
+        elif setting.behaviour == "pursuit":
+            z[:, 1 : 1 + self.pursuers, n:] = z[:, :1, pos]
+        nxt = system.bodies(system.step(z.reshape(x.shape), u)).clone()
+        if setting.behaviour == "pursuit":  # the pursuers' inputs within the bound
+            chase = z[:, 1 : 1 + self.pursuers]
+            s = chase[..., :n]
+            f, g = robot.dynamics_torch(s)
+            command = robot.controller_torch(s, chase[..., n:])
+            command = torch.maximum(torch.minimum(command, system.u_max), system.u_min)
+            rate = f + (g @ command.unsqueeze(-1)).squeeze(-1)
+            nxt[:, 1 : 1 + self.pursuers, :n] = s + system.dt * rate
+        elif setting.behaviour == "noisy":
+            s = z[:, 1:, :n]
+            _, g = robot.dynamics_torch(s)
+            w = torch.randn(*s.shape[:-1], system.nu, generator=self.generator)
+            w = w * setting.obstacle_noise * system.u_max
+            nxt[:, 1:, :n] += system.dt * (g @ w.unsqueeze(-1)).squeeze(-1)
+        return nxt.reshape(x.shape)
+
+
 class BatchedEnv:
     """B episodes of one setting, simulated as one tensor.
 
@@ -378,6 +605,7 @@ class BatchedEnv:
         Number of episodes B simulated together.
     seed
         Seed of the episode generator; :meth:`reset` draws the next B episodes from it.
+        It seeds the obstacles' random behaviours too (:class:`ObstacleMotion`).
     device
         Torch device of the state.
     """
@@ -396,6 +624,9 @@ class BatchedEnv:
         self.obs_dim = r + setting.num_observed * (r + 1)
         self.horizon = setting.horizon
         self._generator = torch.Generator().manual_seed(seed)
+        self.motion = None
+        if setting.behaviour != "lqr-to-goal":
+            self.motion = ObstacleMotion(self.system, setting, num_envs, seed)
         self.state: torch.Tensor | None = None
         self.t = 0
 
@@ -414,6 +645,8 @@ class BatchedEnv:
         """
         if seed is not None:
             self._generator.manual_seed(check_seed(seed))
+            if self.motion is not None:
+                self.motion.reseed(seed)
         if state is None:
             state = sample_episodes(self.system, self.setting, self.num_envs, self._generator)
         elif state.shape != (self.num_envs, self.system.nx):
@@ -425,6 +658,8 @@ class BatchedEnv:
             raise ValueError("state contains NaN or infinite values")
         self.state = state.to(self.device, torch.float32)
         self.t = 0
+        if self.motion is not None:
+            self.motion.reset(self.num_envs)
         # a contact present at the start counts as one event, at the first step
         self._contact = torch.zeros(self.num_envs, self.system.num_obstacles, dtype=torch.bool)
         return self.observe(self.state)
@@ -461,7 +696,10 @@ class BatchedEnv:
         if self.t >= self.horizon:
             raise RuntimeError(f"episodes ended at the horizon ({self.horizon}); call reset()")
         u = self.check_action(action)
-        self.state = self.system.step(self.state, u)
+        if self.motion is None:
+            self.state = self.system.step(self.state, u)
+        else:
+            self.state = self.motion.step(self.state, u)
         self.t += 1
         sq_dist = squared_distances(self.system, self.state)
         contact = sq_dist < self.setting.collision_radius**2

@@ -33,7 +33,7 @@ from cbfirl.cli import (
 )
 from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.envs import ENV_NAMES, base_setting, make_env
 from cbfirl.policies import POLICIES, check_policy, policy_factory
 from cbfirl.rollout import BATCH_SIZE, evaluate_episodes, evaluate_scenarios
 from solvers.filters import FILTERS, add_filter_arguments, filter_config_from_args
@@ -46,7 +46,14 @@ def main(argv: list[str] | None = None) -> int:
         description="Evaluate a policy on a moving-obstacle environment and print its "
         "success rate, collision rate, collisions per episode and mean time to goal.",
     )
-    parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
+    parser.add_argument(
+        "--env",
+        required=True,
+        help=f"environment: {', '.join(ENV_NAMES)}, or a variant of one: BASE:field=value:..., "
+        "e.g. racecar-8:num_obstacles=32:density=1 (32 obstacles at racecar-8's density) or "
+        "racecar-8:behaviour=goal-switching (behaviours: lqr-to-goal, goal-switching, noisy, "
+        "pursuit); a run or barrier of BASE is evaluated on its variants",
+    )
     parser.add_argument(
         "--policy",
         required=True,
@@ -99,7 +106,7 @@ def _run(args) -> int:
     if args.filter is not None:
         if args.barrier is None:
             raise UsageError(f"--filter {args.filter} needs --barrier PATH")
-        barrier, _ = load_barrier(args.barrier, env=args.env)
+        barrier, _ = load_barrier(args.barrier, env=base_setting(args.env))
     elif args.barrier is not None:
         raise UsageError(f"--barrier needs --filter ({', '.join(FILTERS)})")
     torch.set_num_threads(args.threads)

@@ -1,8 +1,9 @@
 """The safe expert: the nominal LQR controller behind a model-based shooting shield.
 
-At every step the shield predicts the obstacles over a horizon of H steps with their
-known drift and scores C candidate manoeuvres of the agent, each "hold the input u_c for
-the first ``hold`` steps, then follow the nominal LQR": a candidate is safe when its
+At every step the shield predicts the obstacles over a horizon of H steps, by default
+with their known drift (the other obstacle models are those of :mod:`cbfirl.obstacles`),
+and scores C candidate manoeuvres of the agent, each "hold the input u_c for the first
+``hold`` steps, then follow the nominal LQR": a candidate is safe when its
 predicted distance to every obstacle stays above ``collision_radius + margin``. The
 expert applies the nominal input when its own candidate (u_c = u_nom) is safe, else the
 safe candidate closest to the nominal input (minimal intervention, as a CBF-QP would),
@@ -27,6 +28,7 @@ import torch
 
 from cbfirl.config import require
 from cbfirl.envs import BatchedEnv, EnvSetting
+from cbfirl.obstacles import DEFAULT_ACCELERATION, ObstacleModel, ObstacleModelName
 from cbfirl.systems import FullSystem, make_system
 
 
@@ -44,10 +46,17 @@ class ShieldConfig:
     """Candidate input directions (in the plane for 2-D robots, around each axis for 3-D)."""
     magnitudes: tuple[float, ...] = (0.5, 1.0)
     """Candidate input magnitudes as fractions of the input bound."""
+    obstacle_model: ObstacleModelName = "known"
+    """How the shield predicts the obstacles (:mod:`cbfirl.obstacles`): ``known`` (their
+    drift to their goals, the oracle the demonstrations were made with),
+    ``constant-velocity``, or ``bounded`` (a clearance kept from a tube about the
+    constant-velocity paths, of radius a_max t^2 / 2)."""
+    obstacle_acceleration: float = DEFAULT_ACCELERATION
+    """a_max of the ``bounded`` model, map units per s^2 (the agent's own input bound)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("horizon_s", "hold_s", "directions"), nonnegative=("margin",))
-        require(self, fraction=("magnitudes",))
+        require(self, fraction=("magnitudes",), nonnegative=("obstacle_acceleration",))
 
 
 def candidate_inputs(u_max: torch.Tensor, config: ShieldConfig) -> torch.Tensor:
@@ -92,6 +101,11 @@ class Expert:
         self.hold = max(1, round(self.config.hold_s / system.dt))
         self.candidates = candidate_inputs(system.u_max, self.config)
         self.safe_distance = setting.collision_radius * (1 + self.config.margin)
+        config = self.config
+        self.obstacles = ObstacleModel(config.obstacle_model, config.obstacle_acceleration)
+        # the bounded model's tube radius at each predicted step (zero for the others)
+        steps = torch.arange(1, self.horizon + 1, dtype=torch.float32)
+        self.tube = self.obstacles.tube(system.dt * steps)[0]
 
     @classmethod
     def for_env(cls, env: BatchedEnv, *, config: ShieldConfig | None = None) -> Expert:
@@ -100,9 +114,15 @@ class Expert:
 
     @torch.no_grad()
     def predict_obstacles(self, x: torch.Tensor) -> torch.Tensor:
-        """Obstacle positions [H, B, N, dim] over the horizon (they ignore the agent)."""
-        system, out = self.system, []
-        u = torch.zeros(x.shape[0], system.nu)
+        """Obstacle positions [H, B, N, dim] over the horizon, by the shield's obstacle model.
+
+        They ignore the agent.
+        """
+        system = self.system
+        if self.obstacles.kind != "known":
+            bodies = system.bodies(x)[:, 1:]
+            return self.obstacles.paths(system, bodies, self.horizon)[1:, ..., system.robot.pos]
+        out, u = [], torch.zeros(x.shape[0], system.nu)
         for _ in range(self.horizon):
             x = system.step(x, u)
             out.append(system.positions(x)[:, 1:])
@@ -112,14 +132,17 @@ class Expert:
     def clearance(
         self, x: torch.Tensor, u_first: torch.Tensor, obstacles: torch.Tensor
     ) -> torch.Tensor:
-        """Predicted minimum distance [B, C] to any obstacle for candidate inputs [B, C, nu]."""
+        """Predicted minimum distance [B, C] to any obstacle for candidate inputs [B, C, nu].
+
+        Under the bounded model, to the nearest point of each obstacle's tube.
+        """
         agent, pos = self.agent, self.system.robot.pos
         za = x[:, None, : self.system.body_dim].expand(-1, u_first.shape[1], -1)
         nearest = torch.full(u_first.shape[:2], math.inf)
         for t in range(self.horizon):
             u = u_first if t < self.hold else agent.nominal(za)
             za = agent.step(za, u)
-            d = (za[..., None, pos] - obstacles[t][:, None]).norm(dim=-1)
+            d = (za[..., None, pos] - obstacles[t][:, None]).norm(dim=-1) - self.tube[t]
             nearest = torch.minimum(nearest, d.min(-1).values)
         return nearest
 

@@ -18,7 +18,7 @@ import torch
 from cbfirl.barrier import Barrier
 from cbfirl.checkpoints import load_policy
 from cbfirl.config import UsageError
-from cbfirl.envs import BatchedEnv
+from cbfirl.envs import BatchedEnv, base_setting
 from cbfirl.expert import Expert
 from cbfirl.nets import GaussianPolicy
 from cbfirl.rollout import Policy
@@ -77,13 +77,16 @@ class FilteredPolicy:
 
 
 def check_policy(spec: str, env: str) -> None:
-    """Raise a UsageError unless ``spec`` is a named policy or a training run on ``env``."""
+    """Raise a UsageError unless ``spec`` is a named policy or a training run on ``env``.
+
+    A run may be evaluated on a variant of its setting (:mod:`cbfirl.envs`).
+    """
     if spec in POLICIES:
         return
     if not Path(spec).exists():
         raise UsageError(f"unknown policy {spec!r}; valid: {', '.join(POLICIES)} or a checkpoint")
     _, policy_env = load_policy(Path(spec))
-    if policy_env != env:
+    if policy_env != base_setting(env):
         raise UsageError(f"policy {spec} was trained on {policy_env}, not {env}")
 
 
@@ -114,6 +117,7 @@ def policy_factory(
             policy = observing(learned, env, stochastic=stochastic)
         if barrier is None:
             return policy
-        return FilteredPolicy(policy, make_filter(env.system, barrier, config))
+        # the barrier of the run's setting, on the scene's obstacles (a variant may have more)
+        return FilteredPolicy(policy, make_filter(env.system, barrier.on(env.system), config))
 
     return make

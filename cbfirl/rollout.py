@@ -27,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
+import numpy as np
 import torch
 
 from cbfirl.cli import progress_bar
@@ -220,12 +221,15 @@ def evaluate_episodes(
     ``env_name``: a setting's name, or the :class:`~cbfirl.envs.EnvSetting` itself.
 
     ``make_policy`` builds the policy for each batch of episodes from its env. The
-    episodes do not depend on ``batch_size``. ``starts`` [E, nx]: these episodes instead.
+    episodes do not depend on ``batch_size``, but for the random draws of the obstacles'
+    behaviours (:class:`cbfirl.envs.ObstacleMotion`): those of each batch are seeded from
+    ``seed`` and its first episode. ``starts`` [E, nx]: these episodes instead.
     """
     x0 = initial_states(env_name, episodes, seed) if starts is None else starts
     parts, filter_stats = [], []
-    for chunk in x0.split(batch_size):
-        env = make_env(env_name, num_envs=chunk.shape[0])
+    for i, chunk in enumerate(x0.split(batch_size)):
+        draws = int(np.random.SeedSequence([seed, i * batch_size]).generate_state(1)[0])
+        env = make_env(env_name, num_envs=chunk.shape[0], seed=draws)
         policy = make_policy(env)
         parts.append(rollout(env, policy, chunk, progress=progress))
         if hasattr(policy, "stats"):

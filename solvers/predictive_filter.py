@@ -2,8 +2,9 @@ r"""A predictive safety filter on the learned barrier (after Wabersich and Zeili
 
 The CBF-QP of :mod:`solvers.qp_filter` looks one step ahead, and where the policy pushes
 the agent into an obstacle it cancels the push: the agent comes to rest before it, a
-deadlock. This filter plans N steps ahead instead. Every obstacle's path is known (its
-tracking of its own goal is the known drift of :mod:`cbfirl.systems`), and where the
+deadlock. This filter plans N steps ahead instead. Every obstacle's path is predicted
+by the obstacle model of ``obstacle_model`` (:mod:`cbfirl.obstacles`: by default the
+known drift of :mod:`cbfirl.systems`, its tracking of its own goal), and where the
 robot is linear the agent's predicted body is affine in the planned inputs,
 
     z_k = Phi_k z_0 + Gamma_k U,    U = (u_0, ..., u_{N-1});
@@ -52,6 +53,7 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.config import ConfigError, memory_problem, require
+from cbfirl.obstacles import DEFAULT_ACCELERATION, ObstacleModel, ObstacleModelName
 from cbfirl.systems import FullSystem, LinearFullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
 from solvers.qp_filter import filter_inputs
@@ -112,6 +114,13 @@ class PredictiveConfig:
     """How h and dh/dz are computed, both exact: ``torch`` (autograd of the network, the
     faster: CasADi's virtual machine took 80% of a step) or ``casadi`` (the barrier
     embedded in CasADi, :func:`solvers.symbolic.pairs_gradient_function`)."""
+    obstacle_model: ObstacleModelName = "known"
+    """What the plans assume of the obstacles' paths (:mod:`cbfirl.obstacles`): ``known``
+    (their drift to their goals, the oracle every result before it used),
+    ``constant-velocity``, or ``bounded`` (the condition kept on a tube about the
+    constant-velocity paths, of the worst acceleration up to ``obstacle_acceleration``)."""
+    obstacle_acceleration: float = DEFAULT_ACCELERATION
+    """a_max of the ``bounded`` model, map units per s^2 (the agent's own input bound)."""
 
     def __post_init__(self) -> None:
         require(
@@ -130,8 +139,14 @@ class PredictiveConfig:
                 "feasibility_tol",
                 "detour_radii",
                 "warm_iterations",
+                "obstacle_acceleration",
             ),
         )
+        if self.obstacle_model == "bounded" and self.gradients == "casadi":
+            raise ConfigError(
+                "gradients", "must be torch for the bounded obstacle model (its tube takes the"
+                " barrier's gradient in the obstacle's position and velocity)"
+            )  # fmt: skip
         if self.qp_backend not in available_backends():
             raise ConfigError(
                 "qp_backend",
@@ -203,6 +218,9 @@ class PredictiveFilter:
         n, nu = config.horizon, system.nu
         self.m = min(config.max_constraints, system.num_obstacles)
         self.decay = 1.0 - config.alpha * system.dt
+        self.obstacles = ObstacleModel(config.obstacle_model, config.obstacle_acceleration)
+        # the tube's radii at steps 0..N of the plan (zero but for the bounded model)
+        self._tube = self.obstacles.tube(system.dt * np.arange(n + 1))
         # a linear robot's path is affine in the plan with constant coefficients, built
         # once here; any other robot's is linearised along each plan (_nonlinear_path)
         self.linear = isinstance(system, LinearFullSystem)
@@ -272,12 +290,10 @@ class PredictiveFilter:
         d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
         near = np.argsort(d2, axis=1, kind="stable")[:, : self.m]
         obstacles = np.take_along_axis(z[:, 1:], near[..., None], 1)  # [B, M, nb]
-        if not self.linear:  # each obstacle tracks its goal: the known drift, stepped
-            path = [torch.from_numpy(np.ascontiguousarray(obstacles))]
-            with torch.no_grad():
-                for _ in range(self.config.horizon):
-                    path.append(path[-1] + system.dt * system.obstacle_drift(path[-1]))
-            return z[:, 0], torch.stack(path, dim=1).numpy()
+        if not self.linear or self.obstacles.kind != "known":  # the model's drift, stepped
+            start = torch.from_numpy(np.ascontiguousarray(obstacles))
+            path = self.obstacles.paths(system, start, self.config.horizon)
+            return z[:, 0], path.movedim(0, 1).numpy()
         path = [obstacles]
         for _ in range(self.config.horizon):
             path.append(path[-1] @ self._obstacle_step.T)
@@ -336,10 +352,19 @@ class PredictiveFilter:
             u = robot.controller_torch(s, w).numpy()
         return np.clip(u, -robot.u_max, robot.u_max)
 
-    def barrier_along(self, agent: np.ndarray, obstacles: np.ndarray, *, gradient: bool = True):
-        """h [B, N + 1, M] along the paths and dh/dz_agent [B, N + 1, M, nb].
+    def barrier_along(
+        self, agent: np.ndarray, obstacles: np.ndarray, *, gradient: bool = True, first: int = 0
+    ):
+        """h [B, K, M] along the paths and dh/dz_agent [B, K, M, nb], at steps first.. of the plan.
 
         The gradient is None without ``gradient``: the checks of a plan need h alone.
+        Under the bounded obstacle model h is its worst case on the tube of radii r_k, w_k
+        about each obstacle's path, to first order in them,
+
+            h_k - r_k |dh/dp_o| - w_k |dh/dv_o|,
+
+        and the gradient is h's own (the SQP linearises the margin as a constant; the
+        acceptance of a plan checks the worst case itself).
         """
         b, k1, m, nb = obstacles.shape
         za = np.broadcast_to(agent[:, :, None], obstacles.shape).reshape(-1, nb)
@@ -357,6 +382,11 @@ class PredictiveFilter:
             h, grad = self._gradients[pairs](za.T, zo.T)
             h, grad = np.asarray(h), (np.asarray(grad).T if gradient else None)
         h = h.reshape(b, k1, m)
+        if self.obstacles.robust:
+            dp, dv = self._barrier64.obstacle_gradients(torch.from_numpy(za), torch.from_numpy(zo))
+            r, w = (radius[first : first + k1, None] for radius in self._tube)
+            h = h - r * dp.norm(dim=-1).numpy().reshape(b, k1, m)
+            h = h - w * dv.norm(dim=-1).numpy().reshape(b, k1, m)
         return h, None if grad is None else grad.reshape(b, k1, m, nb)
 
     def residual(self, x: np.ndarray, plan: np.ndarray, *, paths=None) -> np.ndarray:
@@ -618,7 +648,7 @@ class PredictiveFilter:
                 q_u = -2.0 * (self._weights * reference + self.config.goal_weight
                               * np.einsum("bd,bdu->bu", goal - drift, goal_rows))  # fmt: skip
                 q[:, :-1] = np.einsum("bu,buv->bv", q_u, inv_lt)
-            h, grad = self.barrier_along(agent, obstacles[:, 1:])  # [B, N, M (, nb)]
+            h, grad = self.barrier_along(agent, obstacles[:, 1:], first=1)  # [B, N, M (, nb)]
             times["linearise"] += time.perf_counter() - t0
             # in v: the rows g_k Gamma_k L^-T, and h_k - g_k Gamma_k plan at the plan
             if self.linear:

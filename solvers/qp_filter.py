@@ -6,6 +6,11 @@ For each state, with the exact Lie derivatives of :mod:`solvers.symbolic`,
     subject to  L_f h_k(x) + L_g h_k(x) u + alpha h_k(x) >= -delta   (obstacles in range)
                 u_min <= u <= u_max,   delta >= 0.
 
+L_f h is of the obstacle model of ``obstacle_model`` (:mod:`cbfirl.obstacles`): the
+obstacles' known drift by default, or only what a sensor gives, their positions and
+velocities now (``constant-velocity``), with the robust term -a_max |dh/dv_o| of the worst
+acceleration (``bounded``).
+
 The slack delta keeps every state solvable: where no admissible input meets the CBF
 condition the filter still returns the least-violating bounded input (rho is large)
 and flags the state infeasible; it never raises. The obstacles in range are the
@@ -27,6 +32,7 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.config import ConfigError, require
+from cbfirl.obstacles import DEFAULT_ACCELERATION, ObstacleModel, ObstacleModelName
 from cbfirl.systems import FullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
 from solvers.qp.goldfarb_idnani import active_set_solution, project, projection
@@ -63,9 +69,21 @@ class FilterConfig:
     compiled: bool = False
     """Compile CasADi's Lie derivatives to C; off, as it is no faster than CasADi's
     virtual machine on these products (BENCHMARKS.md)."""
+    obstacle_model: ObstacleModelName = "known"
+    """What L_f h assumes of the obstacles (:mod:`cbfirl.obstacles`): ``known`` (their
+    drift to their goals, the oracle every result before it used), ``constant-velocity``
+    or ``bounded`` (the worst acceleration up to ``obstacle_acceleration``)."""
+    obstacle_acceleration: float = DEFAULT_ACCELERATION
+    """a_max of the ``bounded`` model, map units per s^2 (the agent's own input bound)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("alpha", "slack_weight", "feasibility_tol", "qp_threads"))
+        require(self, nonnegative=("obstacle_acceleration",))
+        if self.obstacle_model == "bounded" and self.lie_derivatives == "casadi":
+            raise ConfigError(
+                "lie_derivatives", "must be torch for the bounded obstacle model (its worst case"
+                " takes the barrier's gradient in the obstacle's velocity)"
+            )  # fmt: skip
         if self.max_constraints is not None:
             require(self, positive=("max_constraints",))
         if self.qp_backend not in available_backends():
@@ -85,7 +103,7 @@ class SafetyFilter:
     barrier
         The (trained) barrier h_w.
     alpha, backend, slack_weight, qp_threads, max_constraints, feasibility_tol, lie_derivatives,
-    compiled
+    compiled, obstacle_model, obstacle_acceleration
         As the fields of :class:`FilterConfig` (``backend`` is its ``qp_backend``),
         whose defaults they take.
 
@@ -107,6 +125,8 @@ class SafetyFilter:
         feasibility_tol: float = FilterConfig.feasibility_tol,
         lie_derivatives: str = FilterConfig.lie_derivatives,
         compiled: bool = FilterConfig.compiled,
+        obstacle_model: str = FilterConfig.obstacle_model,
+        obstacle_acceleration: float = FilterConfig.obstacle_acceleration,
     ) -> None:
         # checks every value (a ConfigError is a ValueError)
         self.config = FilterConfig(
@@ -118,7 +138,10 @@ class SafetyFilter:
             feasibility_tol=feasibility_tol,
             lie_derivatives=lie_derivatives,
             compiled=compiled,
+            obstacle_model=obstacle_model,
+            obstacle_acceleration=obstacle_acceleration,
         )
+        self.obstacles = ObstacleModel(obstacle_model, obstacle_acceleration)
         self.system, self.barrier = system, barrier
         # the Lie derivatives see the weights as they are now, in double precision (as the
         # CasADi embedding does); a copy, so that no parameter is created anew
@@ -168,14 +191,16 @@ class SafetyFilter:
         b, m, nb = zo.shape
         if self.config.lie_derivatives == "torch":
             h, lfh, lgh = self._barrier64.pair_lie_derivatives(
-                torch.tensor(za.reshape(-1, nb)), torch.tensor(zo.reshape(-1, nb))
+                torch.tensor(za.reshape(-1, nb)),
+                torch.tensor(zo.reshape(-1, nb)),
+                obstacles=self.obstacles,
             )
             nu = self.system.nu
             return h.numpy().reshape(b, m), lfh.numpy().reshape(b, m), lgh.numpy().reshape(b, m, nu)
         pairs = b * m
         if pairs not in self._lie_functions:
             # one function over all pairs of the batch: each layer is one matrix product
-            fn = pairs_lie_function(self.system, self.barrier, pairs)
+            fn = pairs_lie_function(self.system, self.barrier, pairs, obstacles=self.obstacles)
             self._lie_functions[pairs] = compile_function(fn) if self.config.compiled else fn
         h, lfh, lgh = self._lie_functions[pairs](za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
         h = np.asarray(h).reshape(b, m)
@@ -267,8 +292,9 @@ class SafetyFilter:
         za_t = bodies[:, :1].expand_as(zo_t)
         b, m = near.shape
         h, lfh, lgh = self.barrier.pair_lie_derivatives(
-            za_t.reshape(-1, nb), zo_t.reshape(-1, nb), create_graph=True
-        )
+            za_t.reshape(-1, nb), zo_t.reshape(-1, nb), create_graph=True,
+            obstacles=self.obstacles,
+        )  # fmt: skip
         h, lfh, lgh = h.reshape(b, m), lfh.reshape(b, m), lgh.reshape(b, m, -1)
         y0, rows, rhs, scale = projection(
             self._P, self._lb, self._ub, *self.qp_data(u_ref, h, lfh, lgh)

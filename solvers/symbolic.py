@@ -30,6 +30,7 @@ import numpy as np
 
 from cbfirl.barrier import PairBarrier
 from cbfirl.io import default_cache_dir, digest
+from cbfirl.obstacles import KNOWN, ObstacleModel
 from cbfirl.systems import FullSystem
 
 
@@ -47,19 +48,25 @@ def barrier_expression(barrier: PairBarrier, z_agent, z_obstacle):
     return barrier.pairs_casadi(z_agent, z_obstacle)
 
 
-def pairs_lie_function(system: FullSystem, barrier: PairBarrier, pairs: int) -> ca.Function:
+def pairs_lie_function(
+    system: FullSystem, barrier: PairBarrier, pairs: int, *, obstacles: ObstacleModel = KNOWN
+) -> ca.Function:
     """(Z_agent, Z_obstacle) [nb, M] -> (h, L_f h [1, M], L_g h [nu, M]) for M pairs.
 
     h_k depends on column k alone, so one reverse sweep of sum_k h_k yields every
-    pair's gradient (column k of each result is dh_k / dz).
+    pair's gradient (column k of each result is dh_k / dz). L_f h is of the obstacle
+    model ``obstacles``, the known or the constant-velocity one (the bounded model's worst
+    case is torch's, :meth:`cbfirl.barrier.PairBarrier.pair_lie_derivatives`).
     """
+    if obstacles.robust:
+        raise ValueError("the bounded obstacle model's Lie derivatives are torch's")
     nb = system.body_dim
     za, zo = ca.MX.sym("z_agent", nb, pairs), ca.MX.sym("z_obstacle", nb, pairs)
     h = barrier_expression(barrier, za, zo)
     ga, go = ca.gradient(ca.sum2(h), za), ca.gradient(ca.sum2(h), zo)
     # the linear robots' sparse coefficients keep the structural dependencies exact
     # (solvers.inspect reads them)
-    fa, fo = system.agent_drift_casadi(za), system.obstacle_drift_casadi(zo)
+    fa, fo = system.agent_drift_casadi(za), obstacles.drift_casadi(system, zo)
     lfh = ca.sum1(ga * fa) + ca.sum1(go * fo)
     lgh = system.input_gradient_casadi(ga, za)
     return ca.Function("barrier_pairs_lie", [za, zo], [h, lfh, lgh])

@@ -43,18 +43,19 @@ def choose(
 ) -> list[str]:
     """``--envs``/``--methods``: a comma-separated subset of ``valid``, in its order.
 
-    No text chooses ``default`` (all of ``valid`` if none).
+    No text chooses ``default`` (all of ``valid`` if none). A value that is ``in`` valid
+    without being one of its items (an env's variant, :mod:`cbfirl.envs`) comes after
+    them, in the order given.
     """
-    valid = tuple(valid)
     if text is None:
         return list(valid if default is None else default)
     chosen = [t.strip() for t in text.split(",") if t.strip()]
     for c in chosen:
-        if c not in valid:
-            raise UsageError(f"unknown {what} {c!r}; valid: {', '.join(valid)}")
+        check_choice(c, valid, what)
     if not chosen:
         raise UsageError(f"--{what}s names none")
-    return [v for v in valid if v in chosen]
+    items = tuple(valid)
+    return [v for v in items if v in chosen] + [c for c in dict.fromkeys(chosen) if c not in items]
 
 
 def add_own_profile_arguments(

@@ -17,12 +17,17 @@ import dataclasses
 from cbfirl.airl import AIRLConfig
 from cbfirl.barrier import BarrierConfig
 from cbfirl.cbf_loss import CBFIRLConfig
+from cbfirl.obstacles import DEFAULT_ACCELERATION
+from solvers.predictive_filter import PredictiveConfig
+from solvers.qp_filter import FilterConfig
 
 TRPO_BEFORE = {
     "max_kl": 0.01, "cg_iterations": 10, "cg_damping": 1e-5, "backtrack_ratio": 0.8,
     "max_backtracks": 15,
 }  # fmt: skip
 """The TRPO settings of AIRL runs from before the TRPO generator (they never used them)."""
+ORACLE = {"obstacle_model": "known", "obstacle_acceleration": DEFAULT_ACCELERATION}
+"""The filters' obstacle model of every run before the models: the known one."""
 NEUTRAL: dict[type, dict[str, object]] = {
     AIRLConfig: {
         "generator": "ppo", "trpo": TRPO_BEFORE, "trpo_steps": 1, "scenarios": "fresh",
@@ -38,6 +43,8 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "trpo_steps": None, "bc_coef": None, "scenarios": None, "entropy_coef": None,
         "advantages": None, "line_search": None, "policy": None,
     },
+    FilterConfig: ORACLE,
+    PredictiveConfig: ORACLE,
 }  # fmt: skip
 """Per config type, each field added after cached runs and the value they were run with."""
 

@@ -272,3 +272,27 @@ def test_cli_bad_variants(flag, value, message, tmp_path, capsys, exit_code):
     assert exit_code(barrier_cli.main, ["--env", "racecar-8", "--out", str(out), flag, value]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+def test_a_barrier_holds_on_a_scene_of_more_obstacles_of_its_robot():
+    from cbfirl.policies import policy_factory
+    from cbfirl.rollout import evaluate_episodes
+
+    torch.manual_seed(0)
+    trained_on = make_env("racecar-8").system
+    barrier = Barrier(trained_on)
+    dense = make_env("racecar-8:num_obstacles=32:density=1", num_envs=4, seed=1)
+    dense.reset()
+    other = barrier.on(dense.system)
+    assert barrier.on(trained_on) is barrier and other.system is dense.system
+    assert other.net is barrier.net  # the same weights
+    h = other(dense.state)
+    assert h.shape == (4, 32)
+    z = dense.system.bodies(dense.state)
+    torch.testing.assert_close(h, barrier.pairs(z[:, :1].expand(-1, 32, -1), z[:, 1:]))
+    with pytest.raises(ValueError, match="drone"):
+        barrier.on(make_env("drone-32").system)
+    # a filtered run of racecar-8 evaluated on the denser scene, its barrier on its obstacles
+    make = policy_factory("nominal", barrier=barrier.double())
+    m, _ = evaluate_episodes("racecar-8:num_obstacles=32:density=1", make, episodes=4)
+    assert m.infeasible_fraction is not None

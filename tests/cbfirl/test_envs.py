@@ -1,3 +1,4 @@
+import dataclasses
 import math
 import subprocess
 import sys
@@ -8,14 +9,19 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 
+from cbfirl import envs
 from cbfirl.envs import (
     BUILT_IN,
     ENV_NAMES,
     GYM_ID,
     GymVectorEnv,
+    env_key,
+    get_setting,
     make_env,
     obstacle_distances,
+    register_setting,
     sample_episodes,
+    variant,
 )
 
 
@@ -331,3 +337,126 @@ def test_a_registered_setting_is_checked_and_keyed_by_its_definition(restore_set
         envs.register_setting(replace(longer, name="boat-8", robot="boat"))
     with pytest.raises(ValueError, match="num_obstacles must be a positive integer"):
         envs.register_setting(replace(longer, name="empty", num_obstacles=0))
+
+
+def _run(name, steps, *, num_envs=200, seed=3, act=None):
+    """The states [steps + 1, B, nx] of ``name`` under the nominal agent (or ``act``)."""
+    env = make_env(name, num_envs=num_envs, seed=seed)
+    env.reset()
+    states = [env.state]
+    for _ in range(steps):
+        env.step(env.system.nominal(env.state) if act is None else act(env))
+        states.append(env.state)
+    return env, torch.stack(states)
+
+
+def test_goal_switches_are_counted_and_come_at_the_stated_rate():
+    env, states = _run("racecar-8:behaviour=goal-switching:goal_switches=2", 100)
+    n = env.system.robot.n
+    goals = env.system.bodies(states)[..., 1:, n:]
+    changed = (goals[1:] != goals[:-1]).any(-1).sum((0, 2))  # per episode
+    torch.testing.assert_close(changed, env.motion.goal_switches)
+    per_obstacle = env.motion.goal_switches.float().mean() / 8
+    assert 1.7 <= per_obstacle <= 2.1  # 2 asked; a goal by the agent's is not taken
+    # new goals stay in the map and off the agent's goal
+    assert (goals >= 0).all() and (goals <= env.setting.map_size).all()
+    agent_goal = env.system.bodies(states)[..., :1, n:]
+    fresh = (goals[1:] != goals[:-1]).any(-1)
+    assert ((goals[1:] - agent_goal[1:]).norm(dim=-1)[fresh] >= env.setting.clearance).all()
+    # under training's behaviour no goal moves
+    _, still = _run("racecar-8", 100)
+    fixed = env.system.bodies(still)[..., 1:, n:]
+    assert (fixed == fixed[0]).all()
+
+
+def test_pursuers_close_in_on_the_agent_within_the_input_bound():
+    def rest(env):  # the agent holds still, so that the closing is the pursuers' own
+        return torch.zeros(env.num_envs, env.system.nu)
+
+    env, chased = _run("racecar-8:behaviour=pursuit:pursuers=0.25", 20, act=rest)
+    _, calm = _run("racecar-8", 20, act=rest)
+    assert env.motion.pursuers == 2
+    gap = env.system.positions(chased)[..., 1:, :] - env.system.positions(chased)[..., :1, :]
+    still = env.system.positions(calm)[..., 1:, :] - env.system.positions(calm)[..., :1, :]
+    d, d_calm = gap.norm(dim=-1), still.norm(dim=-1)
+    torch.testing.assert_close(d[0], d_calm[0])  # the same episodes
+    assert (d[-1, :, :2] < 0.6 * d[0, :, :2]).float().mean() > 0.9  # the pursuers close in
+    torch.testing.assert_close(d[..., 2:], d_calm[..., 2:])  # the rest move as trained
+    speed = env.system.bodies(chased)[..., 1:3, 2:4]
+    acceleration = (speed[1:] - speed[:-1]).norm(dim=-1) / env.system.dt
+    assert acceleration.max() <= 2.0 * 2**0.5 + 1e-4  # each input within its bound
+
+
+def test_noise_perturbs_the_obstacles_by_its_stated_size():
+    env, noisy = _run("racecar-8:behaviour=noisy:obstacle_noise=0.5", 1, num_envs=500)
+    _, calm = _run("racecar-8", 1, num_envs=500)
+    bodies, calm_bodies = env.system.bodies(noisy[1]), env.system.bodies(calm[1])
+    dv = bodies[:, 1:, 2:4] - calm_bodies[:, 1:, 2:4]  # an acceleration noise, one step
+    assert abs(dv.std().item() / (env.system.dt * 0.5 * 2.0) - 1) < 0.05
+    torch.testing.assert_close(bodies[:, :, :2], calm_bodies[:, :, :2])  # positions next
+    torch.testing.assert_close(bodies[:, 0], calm_bodies[:, 0])  # the agent untouched
+    # a seed gives the same draws
+    torch.testing.assert_close(_run("racecar-8:behaviour=noisy", 5, seed=4)[1],
+                               _run("racecar-8:behaviour=noisy", 5, seed=4)[1])  # fmt: skip
+    assert not torch.equal(_run("racecar-8:behaviour=noisy", 5, seed=4)[1],
+                           _run("racecar-8:behaviour=noisy", 5, seed=5)[1][:, :200])  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("base", "obstacles", "density"),
+    [("racecar-8", 16, 1), ("racecar-8", 32, 1), ("racecar-8", 64, 1), ("racecar-8", 32, 2),
+     ("racecar-8", 64, 2), ("drone-32", 64, 1)],
+)  # fmt: skip
+def test_denser_scenes_keep_their_stated_density(base, obstacles, density):
+    name = variant(base, num_obstacles=obstacles, density=density)
+    assert name == f"{base}:num_obstacles={obstacles}:density={density}"
+    assert name in ENV_NAMES and env_key(name) == name
+    setting = get_setting(name)
+    assert setting.num_obstacles == obstacles
+    ratio = envs.density(setting) / envs.density(get_setting(base))
+    assert ratio == pytest.approx(density, rel=1e-12)
+    env = make_env(name, num_envs=50, seed=1)
+    env.reset()
+    p = env.system.positions(env.state)
+    assert (p >= 0).all() and (p[..., :2] <= setting.map_size).all()
+    # the bodies fill the map: the mean start spacing scales with 1 / sqrt(density)
+    assert p[..., 0].max() > 0.9 * setting.map_size
+
+
+def test_a_variant_is_named_canonically_and_a_bad_one_says_why():
+    assert (
+        variant("racecar-8", density=1, num_obstacles=32) == "racecar-8:num_obstacles=32:density=1"
+    )
+    assert get_setting("racecar-8:behaviour=lqr-to-goal").name == "racecar-8"  # no change
+    assert get_setting("racecar-8:horizon=50").horizon == 50
+    bad = {
+        "racecar-8:speed=2": "unknown env option 'speed'",
+        "racecar-8:horizon=5.5": "is not a int",
+        "racecar-8:behaviour=dancing": "behaviour must be one of",
+        "racecar-8:num_obstacles=64:density=10": "would cover",
+        "racecar-8:density=1:map_size=2": "density or map_size",
+        "racecar-9:density=1": "unknown env 'racecar-9'",
+        "racecar-8:pursuers=2": "pursuers must be a share",
+        "racecar-8:horizon": "is not field=value",
+    }
+    for name, message in bad.items():
+        assert name not in ENV_NAMES
+        assert message in ENV_NAMES.problem(name)
+        with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+            make_env(name)
+    with pytest.raises(ValueError, match="may not hold"):
+        register_setting(dataclasses.replace(get_setting("racecar-8"), name="mine:8"))
+
+
+def test_the_evaluation_takes_a_variant_and_a_run_of_its_base(exit_code, capsys):
+    from cbfirl import evaluate
+
+    scene = "racecar-8:num_obstacles=16:density=1:behaviour=pursuit"
+    args = ["--env", scene, "--policy", "expert", "--episodes", "4", "--json", "--quiet"]
+    code = exit_code(evaluate.main, args)
+    assert code == 0
+    assert (
+        '"env": "racecar-8:num_obstacles=16:density=1:behaviour=pursuit"' in capsys.readouterr().out
+    )
+    assert exit_code(evaluate.main, ["--env", "racecar-8:fast=1", "--policy", "expert"]) == 2
+    assert "unknown env option 'fast'" in capsys.readouterr().err

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from cbfirl.envs import make_env
-from cbfirl.expert import Expert
+from cbfirl.expert import Expert, ShieldConfig
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import evaluate
 
@@ -49,3 +49,33 @@ def test_expert_inputs_within_bounds():
         u = expert(env.state)
         assert (u.abs() <= env.system.u_max + 1e-6).all()
         env.step(u)
+
+
+@pytest.mark.parametrize("name", ["racecar-8", "unicycle-8", "drone-32"])
+def test_the_oracle_free_shields_use_no_obstacle_goal(name):
+    env = make_env(name, num_envs=64, seed=3)
+    env.reset()
+    for _ in range(10):
+        env.step(env.system.nominal(env.state))
+    x = env.state
+    z = env.system.bodies(x).clone()
+    n = env.system.robot.n
+    z[:, 1:, n:] += torch.rand(z[:, 1:, n:].shape, generator=torch.Generator().manual_seed(0))
+    moved = z.reshape(x.shape)
+    for model in ("constant-velocity", "bounded"):
+        expert = Expert.for_env(env, config=ShieldConfig(obstacle_model=model))
+        u = expert(x)
+        assert (u - env.system.nominal(x)).abs().max() > 1e-3  # the shield acts somewhere
+        torch.testing.assert_close(expert(moved), u, rtol=0, atol=0)
+    known = Expert.for_env(env)
+    assert (known(x) - known(moved)).abs().max() > 1e-3
+
+
+def test_the_bounded_shield_keeps_clear_of_the_tube():
+    env = make_env("racecar-8", num_envs=1)
+    expert = Expert.for_env(env, config=ShieldConfig(obstacle_model="bounded"))
+    dt = env.system.dt
+    # radius a t^2 / 2 after each predicted step, a the agent's own input bound
+    torch.testing.assert_close(expert.tube[:3], torch.tensor([1.0, 4.0, 9.0]) * dt**2)
+    assert ShieldConfig().obstacle_model == "known"
+    assert (Expert.for_env(env).tube == 0).all()

@@ -288,3 +288,50 @@ def test_the_plan_keeps_the_condition_along_a_nonlinear_robots_path(
     assert refined.any()
     assert (stats["residual"][refined] <= held[refined] + 1e-9).all()
     assert (stats["residual"][refined] < held[refined] - 1e-6).any()
+
+
+@pytest.mark.parametrize("name", ["racecar-8", "unicycle-8", "drone-32"])
+def test_the_oracle_free_models_plan_without_the_obstacles_goals(
+    nominal_scene, closing_speed, name
+):
+    env, x, u_ref = nominal_scene(name, 16)
+    barrier = closing_speed[0](env.system).double()
+    z = env.system.bodies(torch.tensor(x)).clone()
+    n = env.system.robot.n
+    z[:, 1:, n:] += torch.from_numpy(
+        np.random.default_rng(0).uniform(-0.5, 0.5, (16, z.shape[1] - 1, z.shape[2] - n))
+    )
+    moved = z.reshape(x.shape).numpy()
+
+    def first_inputs(model, states):  # a filter of its own: a call warm-starts the next
+        config = PredictiveConfig(obstacle_model=model)
+        return PredictiveFilter(env.system, barrier, config)(states, u_ref)[0]
+
+    for model in ("constant-velocity", "bounded"):
+        u = first_inputs(model, x)
+        assert np.abs(u - u_ref).max() > 1e-3  # it acts, so that the goals could tell
+        np.testing.assert_array_equal(first_inputs(model, moved), u)
+    assert np.abs(first_inputs("known", x) - first_inputs("known", moved)).max() > 1e-3
+
+
+def test_the_bounded_plan_keeps_the_condition_on_the_tube(learned, nominal_scene):
+    env, x, u_ref = nominal_scene("racecar-8", 12)
+    barrier = learned.double()
+    # a small bound: the tube's radius a t^2 / 2 is 0.125 after the horizon's 1 s (at 2,
+    # the racecar's input bound, it is 1, the map's side, and no plan keeps it)
+    config = PredictiveConfig(obstacle_model="bounded", obstacle_acceleration=0.25)
+    flt = PredictiveFilter(env.system, barrier, config)
+    plans, stats = flt.plan(x, u_ref)
+    z0, obstacles = flt.paths(x)
+    agent = flt.agent_path(z0, plans)
+    # the worst case on the tube lowers h below its value on the constant-velocity path
+    worst, _ = flt.barrier_along(agent, obstacles, gradient=False)
+    cv = PredictiveFilter(env.system, barrier, PredictiveConfig(obstacle_model="constant-velocity"))
+    centre, _ = cv.barrier_along(agent, obstacles, gradient=False)
+    np.testing.assert_array_equal(worst[:, 0], centre[:, 0])  # no tube at the start
+    assert (worst[:, 1:] < centre[:, 1:]).all()
+    np.testing.assert_allclose(flt.residual(x, plans), stats["residual"], atol=1e-12)
+    kept = stats["residual"] <= config.feasibility_tol
+    assert kept.sum() >= 3
+    # a plan that keeps the condition on the tube keeps it on the path at its centre
+    assert (cv.residual(x, plans)[kept] <= config.feasibility_tol).all()

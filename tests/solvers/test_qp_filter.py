@@ -244,3 +244,84 @@ def test_the_filter_keeps_the_cbf_condition_on_the_nonlinear_robots(nominal_scen
     assert (margin.min(axis=1) >= -info["slack"] - 1e-6).all()  # >= -delta, every row
     assert (margin[info["feasible"]] >= -1e-6).all()
     assert (info["intervention"] > 1e-3).any()  # it acts on some states, not all pass
+
+
+def _other_goals(env, x: np.ndarray) -> np.ndarray:
+    """The states x with every obstacle's goal moved (its body and velocity kept)."""
+    z = env.system.bodies(torch.tensor(x)).clone()
+    n = env.system.robot.n
+    shift = np.random.default_rng(0).uniform(-0.5, 0.5, z[:, 1:, n:].shape)
+    z[:, 1:, n:] += torch.from_numpy(shift)
+    return z.reshape(x.shape).numpy()
+
+
+@pytest.mark.parametrize("name", ["racecar-8", "unicycle-8", "drone-32"])
+def test_the_oracle_free_models_use_no_obstacle_goal(nominal_scene, closing_speed, name):
+    env, x, u_ref = nominal_scene(name, 32)
+    barrier = closing_speed[0](env.system).double()
+    moved = _other_goals(env, x)
+    for model in ("constant-velocity", "bounded"):
+        flt = SafetyFilter(env.system, barrier, obstacle_model=model)
+        u, info = flt(x, u_ref)
+        assert (info["intervention"] > 1e-3).any()  # it acts, so that the goals could tell
+        np.testing.assert_array_equal(flt(moved, u_ref)[0], u)
+    # the oracle reads them: the same change moves its inputs
+    known = SafetyFilter(env.system, barrier)
+    assert np.abs(known(x, u_ref)[0] - known(moved, u_ref)[0]).max() > 1e-3
+
+
+def test_the_bounded_filter_keeps_the_condition_for_the_worst_obstacle_acceleration(
+    closing_speed,
+):
+    # the agent, at the origin, drives at two obstacles ahead that move about; six far off
+    env = make_env("racecar-8", num_envs=64)
+    system, nb = env.system, env.system.body_dim
+    rng = np.random.default_rng(1)
+    z = np.zeros((64, system.num_bodies, nb))
+    z[:, 0, 2:4] = rng.uniform(0.3, 0.8, (64, 1)) * [1.0, 0.0] + rng.uniform(-0.2, 0.2, (64, 2))
+    z[:, 1:3, 0:2] = rng.uniform(0.3, 0.5, (64, 2, 1)) * [[1.0, 0.2], [0.9, -0.4]]
+    z[:, 3:, 0:2] = rng.uniform(3.0, 5.0, (64, 6, 2))
+    z[:, 1:, 2:4] = rng.uniform(-0.3, 0.3, (64, 8, 2))
+    z[:, :, 4:] = rng.uniform(0.0, 1.0, (64, system.num_bodies, 2))
+    x = z.reshape(64, -1)
+    u_ref = np.tile([1.0, 0.0], (64, 1))
+    barrier = closing_speed[0](system).double()
+    a_max = 2.0
+    flt = SafetyFilter(system, barrier, obstacle_model="bounded", obstacle_acceleration=a_max)
+    u, info = flt(x, u_ref)
+    assert (info["intervention"] > 1e-2).sum() >= 32
+    # dh_k/dt for the constant-velocity drift plus an obstacle acceleration a, by autograd
+    # of h_k alone: its minimum over |a| <= a_max is at a = -a_max dh/dv_o / |dh/dv_o|
+    za = torch.tensor(z[:, :1]).expand(-1, 8, -1).reshape(-1, nb).requires_grad_(True)
+    zo = torch.tensor(z[:, 1:]).reshape(-1, nb).requires_grad_(True)
+    h = barrier.pairs(za, zo)
+    ga, go = torch.autograd.grad(h.sum(), (za, zo))
+    ua = torch.tensor(u).repeat_interleave(8, 0)
+    agent = (ga * system.agent_rate(za.detach(), ua)).sum(-1)
+    coast = (go[:, 0:2] * zo.detach()[:, 2:4]).sum(-1)
+    dv = go[:, 2:4]
+    angles = torch.linspace(0, 2 * np.pi, 73)
+    a = a_max * torch.stack([angles.cos(), angles.sin()], -1)  # [A, 2], every direction
+    worst = torch.cat([(-a_max * dv / dv.norm(dim=-1, keepdim=True)).unsqueeze(0),
+                       a.unsqueeze(1).expand(-1, len(dv), -1)])  # fmt: skip
+    rate = agent + coast + (dv * worst).sum(-1)  # [1 + A, pairs]
+    margin = (rate + flt.alpha * h.detach()).reshape(-1, 64, 8)
+    # every obstacle is among the 8 in range, so every row is the filter's: each holds,
+    # to the filter's slack delta, for every acceleration
+    slack = torch.from_numpy(info["slack"])
+    assert (margin >= -slack[:, None] - 1e-6).all()
+    assert (margin[0] <= -slack[:, None] + 1e-6).any(-1).sum() >= 32  # the worst case binds
+    # the constant-velocity filter's inputs break it on some of the same states
+    cv, cv_info = SafetyFilter(system, barrier, obstacle_model="constant-velocity")(x, u_ref)
+    ua = torch.tensor(cv).repeat_interleave(8, 0)
+    agent = (ga * system.agent_rate(za.detach(), ua)).sum(-1)
+    worst_cv = (agent + coast + (dv * worst[0]).sum(-1) + flt.alpha * h.detach()).reshape(64, 8)
+    assert (worst_cv < -torch.from_numpy(cv_info["slack"])[:, None] - 0.1).any()
+
+
+def test_the_bounded_model_needs_torchs_lie_derivatives(scene):
+    env, barrier, _, _ = scene
+    with pytest.raises(ValueError, match="must be torch"):
+        SafetyFilter(env.system, barrier, obstacle_model="bounded", lie_derivatives="casadi")
+    with pytest.raises(ValueError, match="obstacle_model"):
+        SafetyFilter(env.system, barrier, obstacle_model="psychic")
