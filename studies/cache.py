@@ -7,11 +7,11 @@
 An entry is a cached dataset (``data/ENV-KEY.pt``, its seal and lock), a study node's
 folder (``ablation/ENV/KIND-sSEED-KEY``) or a compiled CasADi function
 (``casadi/*.so``). A dataset or node is *reached* when a study of :data:`STUDIES` (the
-ablation, fidelity and frontier studies) on one of its profiles (every env and seed of
-the profile, with the profile's settings) would use it: a changed config leaves the old
-entries unreached, and only unreached ones are pruned. Runs made with settings changed on
-a study's command line (``--filter.alpha 10``, ``--seeds 20``) are unreached too, so
-prune lists what it would remove unless told ``--delete``. Compiled functions are
+ablation, fidelity, frontier and robustness studies) on one of its profiles (every env
+and seed of the profile, with the profile's settings) would use it: a changed config
+leaves the old entries unreached, and only unreached ones are pruned. Runs made with
+settings changed on a study's command line (``--filter.alpha 10``, ``--seeds 20``) are
+unreached too, so prune lists what it would remove unless told ``--delete``. Compiled functions are
 listed, never pruned (they are keyed by the barrier's weights and cost seconds to
 rebuild).
 """
@@ -29,11 +29,12 @@ from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import default_cache_dir
-from studies import ablation, fidelity, frontier
+from studies import ablation, fidelity, frontier, robustness
 from studies.command import choose
 from studies.runner import study_cache
 
-STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
+STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier,
+           "robustness": robustness}  # fmt: skip
 """The studies whose nodes prune keeps: each module has ``PROFILES`` (by name) and
 ``reachable(profile)``, its nodes on that profile. A new study adds itself here."""
 PROFILE_NAMES = tuple(dict.fromkeys(name for m in STUDIES.values() for name in m.PROFILES))

@@ -36,6 +36,7 @@ from cbfirl.barrier import (
 from cbfirl.cbf_loss import CBFIRLConfig
 from cbfirl.data import DataConfig, cache_path, load_or_generate
 from cbfirl.envs import env_key
+from cbfirl.expert import Expert
 from cbfirl.io import digest
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import Metrics, evaluate_episodes, evaluate_scenarios
@@ -306,7 +307,69 @@ class EvaluationSpec:
         }
 
 
-Spec = DataSpec | BarrierSpec | TrainingSpec | FilteredSpec | EvaluationSpec
+@dataclass(frozen=True)
+class SceneSpec:
+    """A policy evaluated on a *scene* of its env: a variant it was not trained on.
+
+    Another behaviour of the obstacles or more of them (:mod:`cbfirl.envs`). The policy is
+    a run's, alone or behind a safety filter of ``config`` (an obstacle model among its
+    fields), or the expert with a shield of ``config``. The barrier of the run's env holds
+    on the scene's obstacles (:meth:`cbfirl.barrier.PairBarrier.on`).
+    """
+
+    kind: ClassVar[str] = "scene"
+    scene: str
+    """The scene: a variant's canonical name (:func:`cbfirl.envs.variant`)."""
+    method: str
+    """The method evaluated (``airl``, ``airl+qp``, ``expert``, ...): its cost."""
+    policy: str
+    """The kind of the dependency whose policy is evaluated, or ``expert``."""
+    filter: str | None
+    """The safety filter, by its name in :mod:`solvers.filters`, or None."""
+    config: object
+    """The filter's config, or the expert's :class:`cbfirl.expert.ShieldConfig` (or None)."""
+    evaluation: Evaluation
+
+    @property
+    def train_profile(self) -> str:
+        """The training profile of the evaluated run."""
+        return self.evaluation.train_profile
+
+    @property
+    def cost_kind(self) -> str:
+        """The method whose evaluation's cost it has (:data:`COST`)."""
+        return self.method if self.filter is not None else "evaluation"
+
+    def content(self) -> dict:
+        """The key content: the scene by its definition, the policy, its filter, the metrics."""
+        config = None if self.config is None else key_content(self.config)
+        return {**asdict(self.evaluation), "scene": env_key(self.scene), "method": self.method,
+                "policy": self.policy, "filter": self.filter, "config": config,
+                "metrics": METRICS}  # fmt: skip
+
+    def artefact(self, node: Node, folder: Path) -> None:
+        """None: an evaluation leaves only its result."""
+        return None
+
+    def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
+        """Evaluate the policy on the scene."""
+        if self.policy == "expert":
+            config = self.config
+
+            def make(env):
+                return Expert.for_env(env, config=config)
+        else:
+            barrier = None
+            if self.filter is not None:
+                barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+            run = str(deps[self.policy])
+            make = policy_factory(run, barrier=barrier, filter_config=self.config)
+        e = self.evaluation
+        m, outcomes = evaluate_episodes(self.scene, make, episodes=e.episodes, seed=e.eval_seed)
+        return {**{k: asdict(m)[k] for k in METRICS}, "per_episode": outcomes.per_episode()}
+
+
+Spec = DataSpec | BarrierSpec | TrainingSpec | FilteredSpec | EvaluationSpec | SceneSpec
 """What a node does. Each spec type has a ``kind``, its key ``content()``, its
 ``artefact(node, folder)`` (the sealed file its dependants use, or None) and its
 ``compute(node, folder, deps)``; a new kind of work is a new spec type."""
@@ -364,7 +427,8 @@ class Node:
     def cost(self) -> float:
         """The node's expected seconds on one core (:data:`COST`), for progress and ETAs."""
         costs = COST.get(self.spec.train_profile, COST["paper"])
-        return costs.get(self.kind, 1.0) * ENV_COST.get(self.env, 1.0)
+        kind = getattr(self.spec, "cost_kind", self.kind)
+        return costs.get(kind, 1.0) * ENV_COST.get(self.env, 1.0)
 
     @property
     def name(self) -> str:
@@ -465,3 +529,25 @@ def filtered_node(
     """Method ``method``: ``run``'s policy (of kind ``policy``) behind ``filter`` of ``config``."""
     spec = FilteredSpec(method, policy, filter, config, evaluation)
     return Node(spec, run.env, run.seed, deps=(run, barrier))
+
+
+def scene_node(
+    scene: str,
+    method: str,
+    evaluation: Evaluation,
+    *,
+    env: str,
+    run: Node | None = None,
+    barrier: Node | None = None,
+    filter: str | None = None,
+    config=None,
+) -> Node:
+    """``method`` on scene ``scene`` of ``env``.
+
+    ``run``'s policy, behind ``filter`` of ``config`` with ``barrier``, or (no run) the
+    expert with a shield of ``config``.
+    """
+    policy = "expert" if run is None else run.kind
+    spec = SceneSpec(scene, method, policy, filter, config, evaluation)
+    deps = tuple(d for d in (run, barrier if filter is not None else None) if d is not None)
+    return Node(spec, env, 0 if run is None else run.seed, deps=deps)
