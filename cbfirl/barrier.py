@@ -82,6 +82,11 @@ def settings_radius(system: FullSystem) -> float:
     return radii.pop()
 
 
+def _differentiable(t: torch.Tensor) -> torch.Tensor:
+    """``t`` itself where it is in a graph, else a leaf of its values that asks for a gradient."""
+    return t if t.requires_grad else t.detach().requires_grad_(True)
+
+
 class PairBarrier(nn.Module):
     """A barrier h(x) = min_k h(z_agent, z_obstacle_k): subclass it and write :meth:`pairs`.
 
@@ -175,7 +180,7 @@ class PairBarrier(nn.Module):
         fo = obstacles.drift(system, zo)
         drift = (ga * system.agent_drift(za)).sum(-1) + (go * fo).sum(-1)
         if obstacles.robust:
-            _, dv = self.obstacle_gradients(za, zo)
+            _, dv = self.obstacle_gradients(za, zo, create_graph=create_graph)
             drift = drift - obstacles.acceleration * dv.norm(dim=-1)
         lfh, lgh = drift, system.input_gradient(ga, za)
         if not create_graph:
@@ -183,24 +188,25 @@ class PairBarrier(nn.Module):
         return h, lfh, lgh
 
     def obstacle_gradients(
-        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor
+        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor, *, create_graph: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """dh_k/dp_o and dh_k/dv_o [P, dim] of pairs: in the obstacle's position and velocity.
 
         The rest of what the barrier sees of the obstacle is held. What the bounded obstacle
         model's worst case needs (:mod:`cbfirl.obstacles`). Here through the robot's
         ``with_velocity`` (for a robot whose readout is its state, the state's velocity
-        slice); a barrier on readouts gives them directly.
+        slice); a barrier on readouts gives them directly. ``create_graph`` keeps them
+        differentiable, as :meth:`pair_lie_derivatives` does.
         """
         robot = self.system.robot
         n = robot.n
         with torch.enable_grad():
-            zo = z_obstacle.detach()
-            p = zo[..., robot.pos].clone().requires_grad_(True)
-            v = self.system.body_readout(zo)[..., robot.vel].detach().requires_grad_(True)
+            za, zo = (z if create_graph else z.detach() for z in (z_agent, z_obstacle))
+            p = _differentiable(zo[..., robot.pos])
+            v = _differentiable(self.system.body_readout(zo)[..., robot.vel])
             s = robot.with_velocity(torch.cat([p, zo[..., robot.dim : n]], dim=-1), v)
-            h = self.pairs(z_agent.detach(), torch.cat([s, zo[..., n:]], dim=-1))
-            dp, dv = torch.autograd.grad(h.sum(), (p, v))
+            h = self.pairs(za, torch.cat([s, zo[..., n:]], dim=-1))
+            dp, dv = torch.autograd.grad(h.sum(), (p, v), create_graph=create_graph)
         # a body at rest has no heading to turn (the unicycle's atan2 of zero)
         return dp, torch.nan_to_num(dv, nan=0.0, posinf=0.0, neginf=0.0)
 
@@ -274,7 +280,7 @@ class Barrier(PairBarrier):
         return self.net(self.pair_features(z_agent, z_obstacle)).squeeze(-1)
 
     def obstacle_gradients(
-        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor
+        self, z_agent: torch.Tensor, z_obstacle: torch.Tensor, *, create_graph: bool = False
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """dh_k/dp_o and dh_k/dv_o [P, dim] (:meth:`PairBarrier.obstacle_gradients`).
 
@@ -283,10 +289,10 @@ class Barrier(PairBarrier):
         """
         robot, readout = self.system.robot, self.system.body_readout
         with torch.enable_grad():
-            mine = readout(z_agent.detach(), barrier=True)
-            theirs = readout(z_obstacle.detach(), barrier=True).requires_grad_(True)
-            h = self.net(self._features(theirs - mine)).squeeze(-1)
-            (grad,) = torch.autograd.grad(h.sum(), theirs)
+            za, zo = (z if create_graph else z.detach() for z in (z_agent, z_obstacle))
+            theirs = _differentiable(readout(zo, barrier=True))
+            h = self.net(self._features(theirs - readout(za, barrier=True))).squeeze(-1)
+            (grad,) = torch.autograd.grad(h.sum(), theirs, create_graph=create_graph)
         return grad[..., robot.pos], grad[..., robot.vel]
 
     def pairs_casadi(self, z_agent: ca.MX, z_obstacle: ca.MX) -> ca.MX:

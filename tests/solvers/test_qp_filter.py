@@ -161,17 +161,19 @@ def trained_scene():
     return env, barrier, x, env.system.nominal(x).double()
 
 
-def test_differentiable_filter_equals_the_filter(trained_scene):
+@pytest.mark.parametrize("model", ["known", "bounded"])
+def test_differentiable_filter_equals_the_filter(trained_scene, model):
     env, barrier, x, u_ref = trained_scene
-    flt = SafetyFilter(env.system, barrier, backend="goldfarb-idnani")
+    flt = SafetyFilter(env.system, barrier, backend="goldfarb-idnani", obstacle_model=model)
     u, info = flt(x.numpy(), u_ref.numpy())
     assert (info["intervention"] > 1e-3).any()  # the filter acts on some of these states
     np.testing.assert_allclose(flt.differentiable(x, u_ref).detach().numpy(), u, atol=1e-9)
 
 
-def test_differentiable_filter_gradients_match_finite_differences(trained_scene):
+@pytest.mark.parametrize("model", ["known", "bounded"])
+def test_differentiable_filter_gradients_match_finite_differences(trained_scene, model):
     env, barrier, x, u_ref = trained_scene
-    flt = SafetyFilter(env.system, barrier, backend="goldfarb-idnani")
+    flt = SafetyFilter(env.system, barrier, backend="goldfarb-idnani", obstacle_model=model)
     w = torch.randn(x.shape[0], env.system.nu, dtype=torch.float64)
     u = u_ref.clone().requires_grad_(True)
     (flt.differentiable(x, u) * w).sum().backward()
