@@ -263,7 +263,8 @@ def _value(setting: EnvSetting, key: str, text: str):
     try:
         value = kind(text) if kind is not int else int(text, 10)
     except ValueError:
-        raise ValueError(f"env option {key}={text!r} is not a {kind.__name__}") from None
+        article = "an" if kind is int else "a"
+        raise ValueError(f"env option {key}={text!r} must be {article} {kind.__name__}") from None
     if isinstance(value, float) and not math.isfinite(value):
         raise ValueError(f"env option {key}={text!r} must be finite")
     return value
@@ -283,34 +284,34 @@ def _variant(name: str) -> EnvSetting:
     if base_name not in SETTINGS:
         raise ValueError(f"unknown env {base_name!r} in {name!r}; valid: {', '.join(ENV_NAMES)}")
     base = SETTINGS[base_name]
-    changes, density = {}, None
+    changes, ratio = {}, None
     for option in options:
         key, sep, text = option.partition("=")
         if not sep or not text:
             raise ValueError(f"env option {option!r} of {name!r} is not field=value")
-        if key in changes or (key == "density" and density is not None):
+        if key in changes or (key == "density" and ratio is not None):
             raise ValueError(f"env option {key} is given twice in {name!r}")
         if key == "density":
-            density = _value(base, "map_size", text)
-            if not density > 0:
+            ratio = _value(base, "map_size", text)
+            if not ratio > 0:
                 raise ValueError(f"env option density={text} must be positive")
         elif key in _FIELDS:
             changes[key] = _value(base, key, text)
         else:
             valid = ", ".join([*_FIELDS, "density"])
             raise ValueError(f"unknown env option {key!r} in {name!r}; valid: {valid}")
-    if density is not None:
+    if ratio is not None:
         if "map_size" in changes:
             raise ValueError(f"{name!r}: give density or map_size, not both")
         bodies = changes.get("num_obstacles", base.num_obstacles) + 1
         # bodies per area (per volume at a fixed height) scale as 1 / side^2
         changes["map_size"] = base.map_size * math.sqrt(
-            bodies / (base.num_obstacles + 1) / density
+            bodies / (base.num_obstacles + 1) / ratio
         )
     kept = [k for k in _FIELDS if k in changes and changes[k] != getattr(base, k)]
-    words = [f"{k}={_format(changes[k])}" for k in kept if k != "map_size" or density is None]
-    if density is not None and "map_size" in kept:
-        words.append(f"density={_format(density)}")
+    words = [f"{k}={_format(changes[k])}" for k in kept if k != "map_size" or ratio is None]
+    if ratio is not None and "map_size" in kept:
+        words.append(f"density={_format(ratio)}")
     canonical = VARIANT.join([base_name, *words])
     setting = dataclasses.replace(base, name=canonical, **{k: changes[k] for k in kept})
     _check_setting(setting)

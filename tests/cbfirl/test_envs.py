@@ -431,7 +431,7 @@ def test_a_variant_is_named_canonically_and_a_bad_one_says_why():
     assert get_setting("racecar-8:horizon=50").horizon == 50
     bad = {
         "racecar-8:speed=2": "unknown env option 'speed'",
-        "racecar-8:horizon=5.5": "is not a int",
+        "racecar-8:horizon=5.5": "must be an int",
         "racecar-8:behaviour=dancing": "behaviour must be one of",
         "racecar-8:num_obstacles=64:density=10": "would cover",
         "racecar-8:density=1:map_size=2": "density or map_size",
