@@ -17,7 +17,7 @@ Observation of the agent (computed from the full state x alone)::
          (s_obs_k - s_agent) * m_k, m_k  for k < K]  K nearest obstacles, sorted  (K (n + 1))
 
 where m_k = 1 when obstacle k is within the observation radius and 0 otherwise (absent
-slots, when N < K, are zero with m_k = 0).
+slots, when N < K or beyond ``observed_limit``, are zero with m_k = 0).
 
 How the obstacles move is a setting's ``behaviour`` (:data:`BEHAVIOURS`)::
 
@@ -105,6 +105,10 @@ class EnvSetting:
     pursuers: float = 0.25
     """``pursuit``: the share of obstacles that chase the agent (at least one; a quarter
     leaves the scene mostly as trained)."""
+    observed_limit: int = 0
+    """At most this many of the K slots are filled, the nearest obstacles' (0: all K). A
+    policy trained with N < K obstacles never saw more than N; on a denser scene this
+    shows it what it was trained on."""
 
 
 Behaviour = Literal["lqr-to-goal", "goal-switching", "noisy", "pursuit"]
@@ -351,6 +355,9 @@ def _check_setting(setting: EnvSetting) -> None:
         value = getattr(setting, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
             raise ValueError(f"{where}: {name} must be a non-negative number, got {value!r}")
+    if not isinstance(setting.observed_limit, int) or setting.observed_limit < 0:
+        limit = setting.observed_limit
+        raise ValueError(f"{where}: observed_limit must be a non-negative integer, got {limit!r}")
     if not 0 <= setting.pursuers <= 1:
         raise ValueError(f"{where}: pursuers must be a share in [0, 1], got {setting.pursuers!r}")
     if setting.robot not in ROBOTS:
@@ -445,7 +452,7 @@ def observe(
     own = system.agent_error(x)
     if sq_dist is None:
         sq_dist = squared_distances(system, x)
-    k = min(setting.num_observed, system.num_obstacles)
+    k = min(setting.num_observed, system.num_obstacles, setting.observed_limit or math.inf)
     nearest, order = torch.sort(sq_dist, dim=-1)
     nearest, order = nearest[..., :k], order[..., :k]
     rows = order.unsqueeze(-1).expand(*order.shape, n)

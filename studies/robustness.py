@@ -88,7 +88,10 @@ class Scenes:
         ("drone-32", 64, 1.0),
     )  # fmt: skip
     """(env, obstacles, density relative to the env's): the denser scenes, each under the
-    training behaviour. MACBF's test of scale: the same policy and barrier, more bodies."""
+    training behaviour. MACBF's test of scale: the same policy and barrier, more bodies.
+    Where the env has fewer obstacles than observation slots (racecar-8: 8 of 12) the
+    scene fills no more slots than training did (``observed_limit``): the policy never saw
+    the others filled (docs/results.md)."""
     models: tuple[tuple[str, tuple[str, ...]], ...] = (
         ("airl+qp", OBSTACLE_MODELS),
         ("airl+predictive", ("known", "constant-velocity")),
@@ -124,10 +127,18 @@ ENVS = {"paper": PAPER_ENVS, "smoke": ("racecar-8",)}
 
 
 def scenes_of(profile: RobustnessProfile, env: str) -> list[str]:
-    """The scenes of ``env``: its behaviours, then its denser maps (canonical names)."""
-    s = profile.scenes
+    """The scenes of ``env``: its behaviours, then its denser maps (canonical names).
+
+    A denser map fills as many observation slots as the env's own did (:class:`Scenes`).
+    """
+    s, setting = profile.scenes, get_setting(env)
     names = [variant(env, behaviour=b) for b in s.behaviours]
-    names += [variant(env, num_obstacles=n, density=d) for e, n, d in s.denser if e == env]
+    seen = (
+        {"observed_limit": setting.num_obstacles}
+        if setting.num_obstacles < setting.num_observed
+        else {}
+    )
+    names += [variant(env, num_obstacles=n, density=d, **seen) for e, n, d in s.denser if e == env]
     return list(dict.fromkeys(names))
 
 

@@ -460,3 +460,16 @@ def test_the_evaluation_takes_a_variant_and_a_run_of_its_base(exit_code, capsys)
     )
     assert exit_code(evaluate.main, ["--env", "racecar-8:fast=1", "--policy", "expert"]) == 2
     assert "unknown env option 'fast'" in capsys.readouterr().err
+
+
+def test_an_observed_limit_fills_only_the_nearest_slots():
+    limited = make_env("racecar-8:num_obstacles=16:density=1:observed_limit=8", num_envs=5)
+    full = make_env("racecar-8:num_obstacles=16:density=1", num_envs=5)
+    obs = limited.reset(seed=2)
+    every = full.reset(seed=2)
+    assert obs.shape == every.shape == (5, 4 + 12 * 5)  # the slots K, as trained
+    cut = 4 + 8 * 5
+    torch.testing.assert_close(obs[:, :cut], every[:, :cut])  # the 8 nearest, sorted
+    assert (obs[:, cut:] == 0).all() and (every[:, cut:].reshape(5, 4, 5)[..., 4] == 1).any()
+    with pytest.raises(ValueError, match="observed_limit must be a non-negative"):
+        make_env("racecar-8:observed_limit=-1")
