@@ -45,7 +45,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
@@ -65,7 +64,7 @@ from studies.nodes import (  # noqa: E402
     stage_node,
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
-from studies.report import ENV_LABELS, bootstrap_interval, provenance  # noqa: E402
+from studies.report import ENV_LABELS, outcome_intervals, provenance  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -196,18 +195,11 @@ def points(rows, results, resamples: int) -> pd.DataFrame:
     groups: dict[tuple, list] = {}
     for env, curve, value, _, eval_seed, node in rows:
         groups.setdefault((env, curve, value, eval_seed), []).append(results[node]["per_episode"])
-    out = []
-    for (env, curve, value, eval_seed), episodes in groups.items():
-        success = np.array([e["success"] for e in episodes], dtype=float)
-        contacts = np.array([e["contacts"] for e in episodes], dtype=float)
-        s_lo, s_hi = bootstrap_interval(success, resamples)
-        c_lo, c_hi = bootstrap_interval(contacts, resamples)
-        out.append({
-            "env": env, "curve": curve, "value": value, "eval_seed": eval_seed,
-            "seeds": len(episodes), "success_rate": success.mean(), "success_lo": s_lo,
-            "success_hi": s_hi, "collisions_per_episode": contacts.mean(),
-            "collisions_lo": c_lo, "collisions_hi": c_hi,
-        })  # fmt: skip
+    out = [
+        {"env": env, "curve": curve, "value": value, "eval_seed": eval_seed,
+         **outcome_intervals(episodes, resamples)}
+        for (env, curve, value, eval_seed), episodes in groups.items()
+    ]  # fmt: skip
     # envs as ENV_NAMES, curves as CURVES, knob values in their curve's order
     order = {name: i for i, name in enumerate([*ENV_NAMES, AIRL, *(c.name for c in CURVES)])}
     pts = pd.DataFrame(out).sort_values(["env", "curve"], key=lambda c: c.map(order), kind="stable")

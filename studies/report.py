@@ -109,6 +109,22 @@ def bootstrap_interval(
     return float(lo), float(hi)
 
 
+def outcome_intervals(episodes: list[dict], resamples: int) -> dict:
+    """Success and collisions per episode of one cell: means and 95% bootstrap intervals.
+
+    ``episodes``: one run's ``per_episode`` outcomes per seed
+    (:meth:`cbfirl.rollout.Rollout.per_episode`), resampled seeds first, then episodes
+    (:func:`bootstrap_interval`).
+    """
+    success = np.array([e["success"] for e in episodes], dtype=float)
+    contacts = np.array([e["contacts"] for e in episodes], dtype=float)
+    s_lo, s_hi = bootstrap_interval(success, resamples)
+    c_lo, c_hi = bootstrap_interval(contacts, resamples)
+    return {"seeds": len(episodes), "success_rate": success.mean(), "success_lo": s_lo,
+            "success_hi": s_hi, "collisions_per_episode": contacts.mean(),
+            "collisions_lo": c_lo, "collisions_hi": c_hi}  # fmt: skip
+
+
 def _fmt(mean: float, std: float, bold: bool = False) -> str:
     text = f"{mean:.2f} ({std:.2f})" if not math.isnan(std) else f"{mean:.2f} (--)"
     return rf"\textbf{{{text}}}" if bold else text

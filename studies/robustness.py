@@ -41,7 +41,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from cbfirl.envs import BEHAVIOURS, PAPER_ENVS, density, get_setting, variant  # noqa: E402
@@ -61,7 +60,7 @@ from studies.nodes import (  # noqa: E402
     stage_node,
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
-from studies.report import ENV_LABELS, bootstrap_interval, provenance  # noqa: E402
+from studies.report import ENV_LABELS, outcome_intervals, provenance  # noqa: E402
 
 ALONE = "-"
 """The model column of a method with no safety mechanism of its own (AIRL, CBFIRL)."""
@@ -219,18 +218,11 @@ def cells(rows, results, resamples: int) -> pd.DataFrame:
     groups: dict[tuple, list] = {}
     for env, scene, method, model, _, node in rows:
         groups.setdefault((env, scene, method, model), []).append(results[node]["per_episode"])
-    out = []
-    for (env, scene, method, model), episodes in groups.items():
-        success = np.array([e["success"] for e in episodes], dtype=float)
-        contacts = np.array([e["contacts"] for e in episodes], dtype=float)
-        s_lo, s_hi = bootstrap_interval(success, resamples)
-        c_lo, c_hi = bootstrap_interval(contacts, resamples)
-        out.append({
-            "env": env, "scene": scene, **describe(scene, env), "method": method,
-            "model": model, "seeds": len(episodes), "success_rate": success.mean(),
-            "success_lo": s_lo, "success_hi": s_hi, "collisions_per_episode": contacts.mean(),
-            "collisions_lo": c_lo, "collisions_hi": c_hi,
-        })  # fmt: skip
+    out = [
+        {"env": env, "scene": scene, **describe(scene, env), "method": method, "model": model,
+         **outcome_intervals(episodes, resamples)}
+        for (env, scene, method, model), episodes in groups.items()
+    ]  # fmt: skip
     return pd.DataFrame(out)
 
 

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from studies import ablation, runner
+from studies import ablation
 from studies.methods import METHODS
 from studies.profiles import PROFILES, StudyProfile
 
@@ -25,7 +25,7 @@ def tiny(monkeypatch, tmp_path):
 
 
 @pytest.mark.slow
-def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, capsys):
+def test_study_writes_every_output_and_reruns_from_cache(tiny, capsys, nothing_runs):
     out = tiny("a", "--jobs", "1")
     for name in (*OUTPUTS, "results/ablation.json"):
         assert (out / name).stat().st_size > 0
@@ -45,11 +45,7 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, monkeypatch, caps
     assert meta["runs_executed_now"] == 2 + len(METHODS)  # data, barrier, the methods
     assert "AIRL+QP" in capsys.readouterr().out  # the terminal table
 
-    # a finished study only re-renders: nothing may run again
-    def must_not_run(node, cache, inputs):
-        raise AssertionError(f"{node.name} ran again")
-
-    monkeypatch.setattr(runner, "execute", must_not_run)
+    nothing_runs()  # a finished study only re-renders
     again = tiny("a", "--jobs", "1", "--no-figures")
     for name in OUTPUTS:
         assert (again / name).read_bytes() == (out / name).read_bytes()

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 
 from cbfirl.train import PROFILES as TRAIN_PROFILES
-from studies import fidelity, runner
+from studies import fidelity
 from studies.fidelity import CELLS, FACTORS
 from studies.grid import build_grid
 from studies.methods import METHODS
@@ -68,7 +68,7 @@ def test_main_effects_are_the_difference_of_the_levels_means():
 
 
 @pytest.mark.slow
-def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch):
+def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch, nothing_runs):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
     args = ["--profile", "smoke", "--quiet", "--jobs", "1"]
     assert fidelity.main([*args, "--out", str(tmp_path / "a")]) == 0
@@ -79,10 +79,7 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     assert set(csv.role) == {"airl", "cbfirl", "control", "finetune"}
     assert set(csv.protocol) == {"ours", "paper"}
 
-    def must_not_run(node, cache, inputs):
-        raise AssertionError(f"{node.name} ran again")
-
-    monkeypatch.setattr(runner, "execute", must_not_run)
+    nothing_runs()
     assert fidelity.main([*args, "--out", str(tmp_path / "b")]) == 0
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
 

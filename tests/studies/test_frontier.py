@@ -3,7 +3,7 @@ import math
 import pandas as pd
 import pytest
 
-from studies import frontier, runner
+from studies import frontier
 from studies.frontier import AIRL, REPORTED, VALIDATION
 from studies.grid import build_grid
 from studies.methods import METHODS
@@ -89,7 +89,7 @@ def test_the_frontier_table_compiles_with_pdflatex(pdflatex):
 
 
 @pytest.mark.slow
-def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch):
+def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch, nothing_runs):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
     args = ["--profile", "smoke", "--quiet", "--jobs", "1"]
     assert frontier.main([*args, "--out", str(tmp_path / "a")]) == 0
@@ -102,10 +102,7 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     assert set(csv.curve) == {AIRL, *(c.name for c in frontier.CURVES)}
     assert set(csv.eval_seed) == {VALIDATION, REPORTED}
 
-    def must_not_run(node, cache, inputs):
-        raise AssertionError(f"{node.name} ran again")
-
-    monkeypatch.setattr(runner, "execute", must_not_run)
+    nothing_runs()
     assert frontier.main([*args, "--out", str(tmp_path / "b")]) == 0
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
 

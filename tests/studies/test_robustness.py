@@ -2,7 +2,7 @@ import pandas as pd
 import pytest
 
 from cbfirl.envs import get_setting
-from studies import robustness, runner
+from studies import robustness
 from studies.grid import build_grid
 from studies.methods import METHODS
 from studies.profiles import PROFILES
@@ -90,7 +90,7 @@ def test_the_robustness_table_compiles_with_pdflatex(pdflatex):
 
 
 @pytest.mark.slow
-def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch):
+def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch, nothing_runs):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
     args = ["--profile", "smoke", "--quiet", "--jobs", "2"]
     assert robustness.main([*args, "--out", str(tmp_path / "a")]) == 0
@@ -104,9 +104,6 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     assert set(csv.obstacles) == {8, 16, 32}
     assert set(csv.method) == {"airl", "cbfirl", "airl+qp", "airl+predictive", "expert"}
 
-    def must_not_run(node, cache, inputs):
-        raise AssertionError(f"{node.name} ran again")
-
-    monkeypatch.setattr(runner, "execute", must_not_run)
+    nothing_runs()
     assert robustness.main([*args, "--out", str(tmp_path / "b")]) == 0
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)

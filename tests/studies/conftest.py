@@ -1,0 +1,19 @@
+import pytest
+
+from studies import runner
+
+
+@pytest.fixture
+def nothing_runs(monkeypatch):
+    """Call it, and from then on any node the runner would execute fails the test.
+
+    For the rerun of a finished study, which must only re-render from the cache.
+    """
+
+    def forbid() -> None:
+        def must_not_run(node, cache, inputs):
+            raise AssertionError(f"{node.name} ran again")
+
+        monkeypatch.setattr(runner, "execute", must_not_run)
+
+    return forbid
