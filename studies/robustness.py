@@ -46,7 +46,7 @@ import pandas as pd  # noqa: E402
 from cbfirl.envs import BEHAVIOURS, PAPER_ENVS, density, get_setting, variant  # noqa: E402
 from cbfirl.expert import ShieldConfig  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
-from cbfirl.obstacles import OBSTACLE_MODELS  # noqa: E402
+from cbfirl.obstacles import DEFAULT_ACCELERATION, OBSTACLE_MODELS  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
 from studies.command import every_node, own_study_main, run_own_study  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
@@ -71,8 +71,16 @@ INTENT = "goal-switching"
 LABELS = {"airl": "AIRL", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP",
           "airl+predictive": "AIRL+predictive", "expert": "expert"}  # fmt: skip
 """How tables and the figure name the methods."""
-MODEL_LABELS = {"known": "known", "constant-velocity": "const. velocity", "bounded": "bounded",
-                ALONE: ""}  # fmt: skip
+MODEL_LABELS = {"known": "known", "constant-velocity": "const. velocity",
+                "bounded": f"bounded, a_max = {DEFAULT_ACCELERATION:g}", ALONE: ""}  # fmt: skip
+BOUNDED = "bounded-"
+"""The model name of the bounded QP filter at another a_max: ``bounded-0.5``."""
+
+
+def _model_label(model: str) -> str:
+    if model.startswith(BOUNDED):
+        return f"bounded, a_max = {model.removeprefix(BOUNDED)}"
+    return MODEL_LABELS[model]
 
 
 @dataclass(frozen=True)
@@ -99,6 +107,9 @@ class Scenes:
     """Each mechanism's obstacle models. The predictive filter's bounded model is left out:
     its tube, a_max t^2 / 2, is 1 map unit wide after its 1 s horizon at a_max = 2, and no
     plan keeps the condition on it (docs/results.md)."""
+    bounds: tuple[float, ...] = (0.25, 0.5, 1.0)
+    """Other a_max of the bounded QP filter than its default, on the training scene and the
+    goal-switching one: what the robust filter costs in success as its bound shrinks."""
 
 
 @dataclass(frozen=True)
@@ -189,6 +200,17 @@ def build_nodes(profile: RobustnessProfile, envs: list[str], seeds: list[int]):
                             )  # fmt: skip
                         nodes.append(node)
                         rows.append((env, scene, name, model, seed, node))
+                if scene not in (env, variant(env, behaviour=INTENT)):
+                    continue
+                for a_max in profile.scenes.bounds:  # the robust QP filter's price in success
+                    flt = replace(profile.filter, obstacle_model="bounded",
+                                  obstacle_acceleration=a_max)  # fmt: skip
+                    node = scene_node(
+                        scene, "airl+qp", evaluation, env=env, run=airl, barrier=barrier,
+                        filter="qp", config=flt,
+                    )  # fmt: skip
+                    nodes.append(node)
+                    rows.append((env, scene, "airl+qp", f"{BOUNDED}{a_max:g}", seed, node))
     return list(dict.fromkeys(nodes)), rows  # each node once (Node equality is by key)
 
 
@@ -238,15 +260,21 @@ def _cell(r) -> str:
 
 
 def _name(method: str, model: str) -> str:
-    return LABELS[method] + (f" ({MODEL_LABELS[model]})" if model != ALONE else "")
+    return LABELS[method] + (f" ({_model_label(model)})" if model != ALONE else "")
 
 
 def _lines(c: pd.DataFrame) -> list[tuple[str, str]]:
     """The (method, model) pairs of the cells, in the order of the tables."""
     order = {m: i for i, m in enumerate(LABELS)}
     models = {m: i for i, m in enumerate([ALONE, *OBSTACLE_MODELS])}
+
+    def rank(model: str) -> tuple:  # the other bounds after the default, largest first
+        if model.startswith(BOUNDED):
+            return (len(models), -float(model.removeprefix(BOUNDED)))
+        return (models[model], 0.0)
+
     pairs = dict.fromkeys(zip(c.method, c.model, strict=True))
-    return sorted(pairs, key=lambda p: (order[p[0]], models[p[1]]))
+    return sorted(pairs, key=lambda p: (order[p[0]], *rank(p[1])))
 
 
 def answers(c: pd.DataFrame) -> pd.DataFrame:
@@ -305,7 +333,7 @@ def markdown(c: pd.DataFrame, ans: pd.DataFrame, episodes: int, seeds: int) -> s
     for r in ans.itertuples():
         ratio = "" if math.isnan(r.ratio_to_known) else f"{r.ratio_to_known:.2f}"
         lines.append(
-            f"| {r.env} | {LABELS[r.method]} | {MODEL_LABELS[r.model]} | "
+            f"| {r.env} | {LABELS[r.method]} | {_model_label(r.model)} | "
             f"{r.collisions_per_episode:.2f} [{r.collisions_lo:.2f}, {r.collisions_hi:.2f}] | "
             f"{r.success_rate:.2f} | {ratio} |"
         )
@@ -331,7 +359,7 @@ def markdown(c: pd.DataFrame, ans: pd.DataFrame, episodes: int, seeds: int) -> s
             cells_ = [_cell(row.loc[b]) if b in row.index else "" for b in behaviours]
             lines.append(f"| {_name(method, model)} | " + " | ".join(cells_) + " |")
         lines.append("")
-        dense = c[(c.env == env) & (c.behaviour == TRAINING)]
+        dense = c[(c.env == env) & (c.behaviour == TRAINING) & ~c.model.str.startswith(BOUNDED)]
         if dense.obstacles.nunique() > 1:
             order = sorted(dict.fromkeys(zip(dense.density, dense.obstacles, strict=True)))
             lines += [f"## {env}: denser scenes ({TRAINING} obstacles)", ""]
@@ -363,7 +391,8 @@ def latex(c: pd.DataFrame, episodes: int, seeds: int) -> str:
                 f"{row.loc[b].collisions_per_episode:.2f} ({row.loc[b].success_rate:.2f})"
                 if b in row.index else "" for b in behaviours
             ]  # fmt: skip
-            rows.append(f"{_name(method, model)} & " + " & ".join(values) + " \\\\")
+            name = _name(method, model).replace("a_max", "$a_{\\max}$")
+            rows.append(f"{name} & " + " & ".join(values) + " \\\\")
     body = "\n".join(rows)
     head = " & ".join(b.replace("-", "\\mbox{-}") for b in behaviours)
     return (
@@ -388,7 +417,7 @@ def figure(c: pd.DataFrame, folder: Path) -> None:
     One line per method and model, training's behaviour; the training scene is each
     line's first point. No figure where no env has a denser scene.
     """
-    trained = c[c.behaviour == TRAINING]
+    trained = c[(c.behaviour == TRAINING) & ~c.model.str.startswith(BOUNDED)]
     panels = []  # (env, density, its cells): the training scene opens every panel of its env
     for env in dict.fromkeys(trained.env):
         e = trained[trained.env == env]

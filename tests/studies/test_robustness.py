@@ -45,7 +45,13 @@ def test_every_env_has_its_behaviours_and_the_denser_scenes_the_issue_names():
     assert len(experts) == 5 * 3 and all(n.seed == 0 and n.deps == () for n in experts)
     # a cell per scene, method and model, per seed; every node once
     learned = [r for r in rows if r[2] != "expert"]
-    assert len(learned) == 2 * 5 * (2 + 3 + 2)
+    # and the bounded QP filter at three other a_max, on the training and intent scenes
+    assert len(learned) == 2 * (5 * (2 + 3 + 2) + 2 * 3)
+    bounds = {(r[1], r[3]): r[5].config["config"] for r in learned if r[3].startswith("bounded-")}
+    assert (
+        bounds[("drone-32:behaviour=goal-switching", "bounded-0.5")]["obstacle_acceleration"] == 0.5
+    )
+    assert {scene for scene, _ in bounds} == {"drone-32", "drone-32:behaviour=goal-switching"}
     assert len(nodes) == len(set(nodes))
     scene_nodes = [n for n in nodes if n.kind == "scene"]
     assert {n.config["scene"] for n in scene_nodes} == set(robustness.scenes_of(PAPER, "drone-32"))
@@ -67,7 +73,7 @@ CELLS = _cells({
     ("airl", ALONE, TRAINING): (0.5, 0.95), ("airl", ALONE, INTENT): (0.8, 0.9),
     ("airl+qp", "known", TRAINING): (0.04, 0.95), ("airl+qp", "known", INTENT): (0.2, 0.9),
     ("airl+qp", "constant-velocity", INTENT): (0.3, 0.9),
-    ("airl+qp", "bounded", INTENT): (0.05, 0.6),
+    ("airl+qp", "bounded", INTENT): (0.05, 0.6), ("airl+qp", "bounded-0.5", INTENT): (0.1, 0.8),
     ("expert", "known", INTENT): (0.0, 1.0), ("expert", "constant-velocity", INTENT): (0.1, 1.0),
 })  # fmt: skip
 
@@ -79,9 +85,16 @@ def test_the_answers_compare_each_model_with_the_known_one_and_table_1():
     assert ans.loc[("airl+qp", "bounded")].table_1_collisions == 0.04
     assert pd.isna(ans.loc[("expert", "constant-velocity")].ratio_to_known)  # known's is 0
     assert ("airl", ALONE) not in ans.index  # no mechanism, no model
+    assert list(ans.loc["airl+qp"].index) == [
+        "known",
+        "constant-velocity",
+        "bounded",
+        "bounded-0.5",
+    ]
     md = robustness.markdown(CELLS, robustness.answers(CELLS), episodes=100, seeds=5)
     assert "| racecar-8 | AIRL+QP | const. velocity | 0.30 [0.20, 0.40] | 0.90 | 1.50 |" in md
     assert "Table 1's AIRL+QP (known model, lqr-to-goal obstacles): 0.04" in md
+    assert "| racecar-8 | AIRL+QP | bounded, a_max = 0.5 | 0.10 [0.00, 0.20] | 0.80 | 0.50 |" in md
 
 
 def test_the_robustness_table_compiles_with_pdflatex(pdflatex):
