@@ -68,7 +68,7 @@ from cbfirl.io import (
     seal_problem,
     write_atomic,
 )
-from cbfirl.obstacles import DEFAULT_ACCELERATION
+from cbfirl.obstacles import ORACLE_FIELDS
 from cbfirl.rollout import rollout
 
 DATA_VERSION = 1
@@ -77,8 +77,6 @@ DATA_VERSION = 1
 OFFSETS = (0.01, 0.03, 0.07, 0.1, 0.125, 0.15, 0.2)
 OFFSET_PROBS = (0.3, 0.225, 0.175, 0.1, 0.1, 0.05, 0.05)
 REFERENCE_RADIUS = 0.07
-SHIELD_NEUTRAL = {"obstacle_model": "known", "obstacle_acceleration": DEFAULT_ACCELERATION}
-"""The expert's shield fields added after datasets were cached, at the value they had."""
 
 
 @dataclass(frozen=True)
@@ -116,12 +114,13 @@ class DataConfig:
         """Hash of the config and :data:`DATA_VERSION` (a plugin's env by its definition).
 
         The shield's fields added after datasets were cached count only away from the
-        value those datasets were made with (:data:`SHIELD_NEUTRAL`), so they keep their keys.
+        value those datasets were made with (:data:`cbfirl.obstacles.ORACLE_FIELDS`), so
+        they keep their keys.
         """
         shield = {
             k: v
             for k, v in asdict(self.shield).items()
-            if k not in SHIELD_NEUTRAL or SHIELD_NEUTRAL[k] != v
+            if k not in ORACLE_FIELDS or ORACLE_FIELDS[k] != v
         }
         content = {"version": DATA_VERSION, **asdict(self), "shield": shield}
         return digest({**content, "env": env_key(self.env)})

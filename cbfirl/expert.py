@@ -119,7 +119,7 @@ class Expert:
         They ignore the agent.
         """
         system = self.system
-        if self.obstacles.kind != "known":
+        if not self.obstacles.uses_goal:
             bodies = system.bodies(x)[:, 1:]
             return self.obstacles.paths(system, bodies, self.horizon)[1:, ..., system.robot.pos]
         out, u = [], torch.zeros(x.shape[0], system.nu)

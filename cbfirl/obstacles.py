@@ -110,3 +110,6 @@ class ObstacleModel:
 
 KNOWN = ObstacleModel()
 """The oracle: every mechanism's model unless told otherwise."""
+ORACLE_FIELDS = {"obstacle_model": KNOWN.kind, "obstacle_acceleration": KNOWN.acceleration}
+"""A mechanism's obstacle-model fields at the oracle: what every cached dataset and run
+before the models was made with, so that cache keys leave them out at these values."""

@@ -19,7 +19,7 @@ from cbfirl.barrier import Barrier
 from cbfirl.checkpoints import load_policy
 from cbfirl.config import UsageError
 from cbfirl.envs import BatchedEnv, base_setting
-from cbfirl.expert import Expert
+from cbfirl.expert import Expert, ShieldConfig
 from cbfirl.nets import GaussianPolicy
 from cbfirl.rollout import Policy
 from solvers.filters import make_filter
@@ -96,6 +96,7 @@ def policy_factory(
     barrier: Barrier | None = None,
     filter_config: object | None = None,
     stochastic: bool = False,
+    shield: ShieldConfig | None = None,
 ) -> Callable[[BatchedEnv], Policy]:
     """The policy of ``spec`` for any env; with a ``barrier``, behind a safety filter.
 
@@ -103,7 +104,7 @@ def policy_factory(
     (:mod:`solvers.filters`; default: the QP filter's ``FilterConfig()``). A run's
     checkpoint is read once, here; the returned function builds the policy for each batch
     of episodes from its env. ``stochastic``: a run's policy samples its actions
-    (:func:`observing`).
+    (:func:`observing`). ``shield``: the expert's (default: ``ShieldConfig()``).
     """
     learned = None if spec in POLICIES else load_policy(Path(spec))[0]
     config = filter_config or FilterConfig()
@@ -112,7 +113,7 @@ def policy_factory(
         if spec == "nominal":
             policy = env.system.nominal
         elif spec == "expert":
-            policy = Expert.for_env(env)
+            policy = Expert.for_env(env, config=shield)
         else:
             policy = observing(learned, env, stochastic=stochastic)
         if barrier is None:

@@ -290,7 +290,7 @@ class PredictiveFilter:
         d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
         near = np.argsort(d2, axis=1, kind="stable")[:, : self.m]
         obstacles = np.take_along_axis(z[:, 1:], near[..., None], 1)  # [B, M, nb]
-        if not self.linear or self.obstacles.kind != "known":  # the model's drift, stepped
+        if not self.linear or not self.obstacles.uses_goal:  # the model's drift, stepped
             start = torch.from_numpy(np.ascontiguousarray(obstacles))
             path = self.obstacles.paths(system, start, self.config.horizon)
             return z[:, 0], path.movedim(0, 1).numpy()

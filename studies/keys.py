@@ -17,7 +17,7 @@ import dataclasses
 from cbfirl.airl import AIRLConfig
 from cbfirl.barrier import BarrierConfig
 from cbfirl.cbf_loss import CBFIRLConfig
-from cbfirl.obstacles import DEFAULT_ACCELERATION
+from cbfirl.obstacles import ORACLE_FIELDS
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 
@@ -26,8 +26,6 @@ TRPO_BEFORE = {
     "max_backtracks": 15,
 }  # fmt: skip
 """The TRPO settings of AIRL runs from before the TRPO generator (they never used them)."""
-ORACLE = {"obstacle_model": "known", "obstacle_acceleration": DEFAULT_ACCELERATION}
-"""The filters' obstacle model of every run before the models: the known one."""
 NEUTRAL: dict[type, dict[str, object]] = {
     AIRLConfig: {
         "generator": "ppo", "trpo": TRPO_BEFORE, "trpo_steps": 1, "scenarios": "fresh",
@@ -43,8 +41,8 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "trpo_steps": None, "bc_coef": None, "scenarios": None, "entropy_coef": None,
         "advantages": None, "line_search": None, "policy": None,
     },
-    FilterConfig: ORACLE,
-    PredictiveConfig: ORACLE,
+    FilterConfig: ORACLE_FIELDS,
+    PredictiveConfig: ORACLE_FIELDS,
 }  # fmt: skip
 """Per config type, each field added after cached runs and the value they were run with."""
 

@@ -36,7 +36,6 @@ from cbfirl.barrier import (
 from cbfirl.cbf_loss import CBFIRLConfig
 from cbfirl.data import DataConfig, cache_path, load_or_generate
 from cbfirl.envs import env_key
-from cbfirl.expert import Expert
 from cbfirl.io import digest
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import Metrics, evaluate_episodes, evaluate_scenarios
@@ -353,17 +352,15 @@ class SceneSpec:
 
     def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
         """Evaluate the policy on the scene."""
-        if self.policy == "expert":
-            config = self.config
-
-            def make(env):
-                return Expert.for_env(env, config=config)
-        else:
-            barrier = None
-            if self.filter is not None:
-                barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
-            run = str(deps[self.policy])
-            make = policy_factory(run, barrier=barrier, filter_config=self.config)
+        barrier, expert = None, self.policy == "expert"
+        if self.filter is not None:
+            barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+        make = policy_factory(
+            self.policy if expert else str(deps[self.policy]),
+            barrier=barrier,
+            filter_config=self.config if self.filter is not None else None,
+            shield=self.config if expert else None,
+        )
         e = self.evaluation
         m, outcomes = evaluate_episodes(self.scene, make, episodes=e.episodes, seed=e.eval_seed)
         return {**{k: asdict(m)[k] for k in METRICS}, "per_episode": outcomes.per_episode()}
