@@ -12,19 +12,29 @@ held failed its check along its own path) and where its time went, in microsecon
 state (:data:`solvers.predictive_filter.PARTS`). The AIRL run and the barrier are the
 study cache's nodes, trained there first where no study has left them.
 
+A second table gives the floor of what the filter computes: per state, the barrier's
+agent-obstacle pairs it evaluates (with their gradient in the SQP's linearisations, the
+value alone in its checks) and the QPs it solves, the pairs priced at the cheapest rate
+torch gives them here (float32, 8 192 pairs at once; the filter's own are float64) and the
+QPs at DAQP's own solve time as it reports it (its set-up and the call from Python
+aside). No implementation of the same plans with that barrier and that solver costs less,
+so a floor ratio over 5 says that within 5 times of the QP filter needs fewer pairs or QPs.
+
     python -m studies.predictive_benchmark                   # 3 envs, alpha 1 2 5 10, B = 100
     python -m studies.predictive_benchmark --episodes 1024 --steps 10 --repeats 1
     python -m studies.predictive_benchmark --profile smoke --envs racecar-8    # a first look
 
-Writes ``--out`` (CSV) and prints the table as markdown (``BENCHMARKS.md``'s form).
+Writes ``--out`` (CSV) and prints both tables as markdown (``BENCHMARKS.md``'s form).
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import math
 import statistics
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -84,6 +94,7 @@ def time_filters(
     predictive = make_filter(env.system, barrier, replace(profile.predictive, alpha=alpha))
     seconds = {"qp": 0.0, "predictive": 0.0}
     parts = dict.fromkeys(PARTS, 0.0)
+    counts = counted_work(predictive)
     refined = states = 0
     env.reset(state=initial_states(env_name, episodes, eval_seed))
     for _ in range(min(steps, env.horizon)):
@@ -98,13 +109,70 @@ def time_filters(
         refined += int(info["refined"].sum())
         states += len(x)
         env.step(env.check_action(u))
-    return {**seconds, "parts": parts, "refined": refined, "states": states}
+    daqp_s = getattr(predictive.backend, "reported_s", math.nan)
+    return {**seconds, "parts": parts, "refined": refined, "states": states, **counts,
+            "daqp_s": daqp_s}  # fmt: skip
+
+
+def counted_work(predictive) -> dict[str, int]:
+    """Counters of the barrier's pairs and the QPs in ``predictive``'s calls from now on.
+
+    Wraps this filter's ``barrier_along`` and its backend's ``solve_batch``: pairs with
+    the gradient (the SQP's linearisations), pairs of the value alone (the checks), QPs.
+    """
+    counts = {"gradient_pairs": 0, "value_pairs": 0, "qps": 0}
+    along, solve = predictive.barrier_along, predictive.backend.solve_batch
+
+    def barrier_along(agent, obstacles, *, gradient=True, first=0):
+        counts["gradient_pairs" if gradient else "value_pairs"] += math.prod(obstacles.shape[:3])
+        return along(agent, obstacles, gradient=gradient, first=first)
+
+    def solve_batch(problem):
+        counts["qps"] += len(problem)
+        return solve(problem)
+
+    predictive.barrier_along, predictive.backend.solve_batch = barrier_along, solve_batch
+    return counts
+
+
+def pair_seconds(
+    barrier: Barrier, *, sizes: tuple[int, ...] = (2048, 8192, 16384), repeats: int = 7
+) -> tuple[float, float]:
+    """Seconds per pair of the barrier's value, and of its value and gradient in the agent.
+
+    In float32 torch on random pairs, at the cheaper of the batch ``sizes``, the least of
+    ``repeats`` timed passes after an untimed one (a floor: a shared machine's noise only
+    adds to it). The cheapest way torch computes them here; the filter's own double
+    precision costs about twice as much (``BENCHMARKS.md``).
+    """
+    nb = barrier.system.body_dim
+    generator = torch.Generator().manual_seed(0)
+    best = math.inf, math.inf
+    for pairs in sizes:
+        agent, obstacle = (torch.randn(pairs, nb, generator=generator) for _ in range(2))
+        value, both = [], []
+        for _ in range(repeats + 1):
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                barrier.pairs(agent, obstacle)
+            t1 = time.perf_counter()
+            z = agent.clone().requires_grad_(True)
+            torch.autograd.grad(barrier.pairs(z, obstacle).sum(), z)
+            t2 = time.perf_counter()
+            value.append((t1 - t0) / pairs)
+            both.append((t2 - t1) / pairs)
+        best = min(best[0], *value[1:]), min(best[1], *both[1:])
+    return best
 
 
 def benchmark_row(
-    env_name: str, alpha: float, runs: list[dict], *, episodes: int, steps: int
-) -> dict:
-    """One row of the table: medians over ``runs`` of microseconds per state."""
+    env_name: str, alpha: float, runs: list[dict], *, episodes: int, steps: int,
+    pair_s: tuple[float, float],
+) -> dict:  # fmt: skip
+    """One row of the tables: medians over ``runs`` of microseconds per state.
+
+    ``pair_s``: :func:`pair_seconds` of the env's barrier, which prices the floor.
+    """
 
     def us(values) -> float:
         return 1e6 * statistics.median(values)
@@ -119,6 +187,16 @@ def benchmark_row(
     }  # fmt: skip
     for part in PARTS:
         row[f"{part}_us"] = us(r["parts"][part] / n for r, n in zip(runs, per, strict=True))
+    # the work is the same in every run (the same states and plans); its time is not
+    for work in ("gradient_pairs", "value_pairs", "qps"):
+        row[work] = runs[0][work] / per[0]
+    value_s, gradient_s = pair_s
+    row["pair_value_us"], row["pair_gradient_us"] = 1e6 * value_s, 1e6 * gradient_s
+    barrier_s = row["gradient_pairs"] * gradient_s + row["value_pairs"] * value_s
+    row["barrier_floor_us"] = 1e6 * barrier_s
+    row["daqp_own_us"] = us(r["daqp_s"] / n for r, n in zip(runs, per, strict=True))
+    row["floor_us"] = row["barrier_floor_us"] + row["daqp_own_us"]
+    row["floor_ratio"] = row["floor_us"] / qp
     return row
 
 
@@ -130,6 +208,20 @@ def markdown(rows: list[dict]) -> str:
         cells = [r["env"], f"{r['alpha']:g}", f"{r['qp_us']:,.0f}", f"{r['predictive_us']:,.0f}",
                  f"{r['ratio']:.1f}x", f"{r['refined']:.0%}",
                  *(f"{r[f'{p}_us']:,.0f}" for p in PARTS)]  # fmt: skip
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def floor_markdown(rows: list[dict]) -> str:
+    """The floor of the rows' work (module docstring), per filtered state."""
+    head = ["env", "alpha", "QP", "predictive", "pairs with gradient", "pairs, value", "QPs",
+            "barrier floor", "DAQP own", "floor", "floor ratio"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for r in rows:
+        cells = [r["env"], f"{r['alpha']:g}", f"{r['qp_us']:,.0f}", f"{r['predictive_us']:,.0f}",
+                 f"{r['gradient_pairs']:,.0f}", f"{r['value_pairs']:,.0f}", f"{r['qps']:.2f}",
+                 f"{r['barrier_floor_us']:,.0f}", f"{r['daqp_own_us']:,.0f}",
+                 f"{r['floor_us']:,.0f}", f"{r['floor_ratio']:.1f}x"]  # fmt: skip
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -202,6 +294,7 @@ def _run(args) -> int:
     torch.set_num_threads(1)
     progress = not args.quiet
     runs = {env_name: trained_policy(profile, env_name, args.seed, progress) for env_name in envs}
+    pair_s = {env_name: pair_seconds(runs[env_name][1]) for env_name in envs}
     jobs = [(e, a) for e in envs for a in args.alphas]
     bar = progress_bar(total=len(jobs) * args.repeats, desc="predictive benchmark",
                        enabled=progress, unit="run")  # fmt: skip
@@ -215,7 +308,9 @@ def _run(args) -> int:
             ))  # fmt: skip
             bar.update()
         steps = timed[0]["states"] // args.episodes
-        rows.append(benchmark_row(env_name, alpha, timed, episodes=args.episodes, steps=steps))
+        rows.append(benchmark_row(
+            env_name, alpha, timed, episodes=args.episodes, steps=steps, pair_s=pair_s[env_name]
+        ))  # fmt: skip
     bar.close()
     text = io.StringIO(newline="")
     writer = csv.DictWriter(text, fieldnames=list(rows[0]))
@@ -225,6 +320,9 @@ def _run(args) -> int:
     print(f"us per filtered state, B = {args.episodes}, one thread; refined: states the "
           "predictive filter planned for")  # fmt: skip
     print(markdown(rows), end="")
+    print("\nThe floor of the same work, us per filtered state: the barrier's pairs at torch's "
+          "float32 rate, the QPs at DAQP's own solve time")  # fmt: skip
+    print(floor_markdown(rows), end="")
     return 0
 
 

@@ -33,6 +33,10 @@ class DaqpBackend(WholeBatch):
 
     def __init__(self, *, num_vars: int = 0, num_constraints: int = 0, primal_tol: float = 1e-9):
         self.primal_tol = primal_tol
+        self.reported_s = 0.0
+        """DAQP's own solve seconds over every problem solved so far, as it reports them
+        (its set-up and the call from Python aside): the QPs' floor that
+        ``studies.predictive_benchmark`` reads."""
 
     def solve_batch(self, batch: BatchProblem) -> BatchSolution:
         """Solve every problem; ``found`` where DAQP reports an optimum (exit flag > 0)."""
@@ -45,9 +49,10 @@ class DaqpBackend(WholeBatch):
         found = np.zeros(len(batch), dtype=bool)
         for i in range(len(batch)):
             upper[len(batch.lb) :] = batch.h[i]
-            xi, _, flag, _ = daqp.solve(
+            xi, _, flag, info = daqp.solve(
                 batch.P, batch.q[i], batch.G[i], upper, lower, primal_tol=self.primal_tol
             )
+            self.reported_s += info["solve_time"]
             if flag > 0:
                 x[i], found[i] = xi, True
         return BatchSolution(x=x, found=found)
