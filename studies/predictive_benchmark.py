@@ -15,10 +15,11 @@ study cache's nodes, trained there first where no study has left them.
 A second table gives the floor of what the filter computes: per state, the barrier's
 agent-obstacle pairs it evaluates (with their gradient in the SQP's linearisations, the
 value alone in its checks) and the QPs it solves, the pairs priced at the cheapest rate
-torch gives them here (float32, 8 192 pairs at once; the filter's own are float64) and the
-QPs at DAQP's own solve time as it reports it (its set-up and the call from Python
-aside). No implementation of the same plans with that barrier and that solver costs less,
-so a floor ratio over 5 says that within 5 times of the QP filter needs fewer pairs or QPs.
+torch gives them here (:func:`pair_seconds`, float32; the filter's own are float64) and
+the QPs at DAQP's own solve time as it reports it (its set-up and the call from Python
+aside; NaN where the filter's backend is not DAQP). The same plans cost less only with a
+barrier evaluated faster than torch does here or QPs solved faster than DAQP, so a floor
+ratio over 5 says that within 5 times of the QP filter takes fewer pairs or QPs, or those.
 
     python -m studies.predictive_benchmark                   # 3 envs, alpha 1 2 5 10, B = 100
     python -m studies.predictive_benchmark --episodes 1024 --steps 10 --repeats 1
@@ -56,7 +57,7 @@ from cbfirl.io import write_text_atomic
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import check_episodes, initial_states
 from solvers.filters import make_filter
-from solvers.predictive_filter import PARTS
+from solvers.predictive_filter import PARTS, PredictiveFilter
 from studies.command import choose
 from studies.grid import build_grid
 from studies.profiles import PROFILES, StudyProfile
@@ -114,7 +115,7 @@ def time_filters(
             "daqp_s": daqp_s}  # fmt: skip
 
 
-def counted_work(predictive) -> dict[str, int]:
+def counted_work(predictive: PredictiveFilter) -> dict[str, int]:
     """Counters of the barrier's pairs and the QPs in ``predictive``'s calls from now on.
 
     Wraps this filter's ``barrier_along`` and its backend's ``solve_batch``: pairs with
