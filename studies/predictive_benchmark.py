@@ -201,30 +201,35 @@ def benchmark_row(
     return row
 
 
+def _table(head: list[str], rows: list[dict], cells) -> str:
+    """A markdown table: env, alpha, QP, predictive, then ``head``, a line per row.
+
+    ``cells(row)`` gives a row's cells under ``head``.
+    """
+    lines = ["| " + " | ".join(["env", "alpha", "QP", "predictive", *head]) + " |",
+             "|" + " --- |" * (4 + len(head))]  # fmt: skip
+    for r in rows:
+        first = [r["env"], f"{r['alpha']:g}", f"{r['qp_us']:,.0f}", f"{r['predictive_us']:,.0f}"]
+        lines.append("| " + " | ".join([*first, *cells(r)]) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def markdown(rows: list[dict]) -> str:
     """The rows as ``BENCHMARKS.md``'s table: times in microseconds per filtered state."""
-    head = ["env", "alpha", "QP", "predictive", "ratio", "refined", *PARTS]
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    for r in rows:
-        cells = [r["env"], f"{r['alpha']:g}", f"{r['qp_us']:,.0f}", f"{r['predictive_us']:,.0f}",
-                 f"{r['ratio']:.1f}x", f"{r['refined']:.0%}",
-                 *(f"{r[f'{p}_us']:,.0f}" for p in PARTS)]  # fmt: skip
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return _table(["ratio", "refined", *PARTS], rows, lambda r: [
+        f"{r['ratio']:.1f}x", f"{r['refined']:.0%}", *(f"{r[f'{p}_us']:,.0f}" for p in PARTS)
+    ])  # fmt: skip
 
 
 def floor_markdown(rows: list[dict]) -> str:
     """The floor of the rows' work (module docstring), per filtered state."""
-    head = ["env", "alpha", "QP", "predictive", "pairs with gradient", "pairs, value", "QPs",
-            "barrier floor", "DAQP own", "floor", "floor ratio"]  # fmt: skip
-    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
-    for r in rows:
-        cells = [r["env"], f"{r['alpha']:g}", f"{r['qp_us']:,.0f}", f"{r['predictive_us']:,.0f}",
-                 f"{r['gradient_pairs']:,.0f}", f"{r['value_pairs']:,.0f}", f"{r['qps']:.2f}",
-                 f"{r['barrier_floor_us']:,.0f}", f"{r['daqp_own_us']:,.0f}",
-                 f"{r['floor_us']:,.0f}", f"{r['floor_ratio']:.1f}x"]  # fmt: skip
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    head = ["pairs with gradient", "pairs, value", "QPs", "barrier floor", "DAQP own", "floor",
+            "floor ratio"]  # fmt: skip
+    return _table(head, rows, lambda r: [
+        f"{r['gradient_pairs']:,.0f}", f"{r['value_pairs']:,.0f}", f"{r['qps']:.2f}",
+        f"{r['barrier_floor_us']:,.0f}", f"{r['daqp_own_us']:,.0f}", f"{r['floor_us']:,.0f}",
+        f"{r['floor_ratio']:.1f}x",
+    ])  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
