@@ -32,7 +32,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from cbfirl.config import ConfigError, UsageError, check_seed, literal_values
-from cbfirl.io import CheckpointError, default_cache_dir
+from cbfirl.io import CheckpointError, default_cache_dir, mark_cache
 
 
 class Parser(argparse.ArgumentParser):
@@ -198,9 +198,22 @@ def count_arg(text: str) -> int:
 count_arg.__name__ = "positive integer"
 
 
+CACHE_PARTS = ("data", "ablation", "casadi")
+"""The cache's folders: a file of one of these names would fail a study after its work."""
+
+
 def writable_cache() -> Path:
-    """The cache folder, checked writable (:func:`writable_folder`) before any work."""
-    return writable_folder(default_cache_dir(), "the cache folder ($CBFIRL_CACHE)")
+    """The cache folder, checked writable (:func:`writable_folder`) before any work.
+
+    Its folders are checked to be folders, and its root tagged as the toolkit's
+    (:func:`cbfirl.io.mark_cache`), the tag prune requires before it removes anything.
+    """
+    root = writable_folder(default_cache_dir(), "the cache folder ($CBFIRL_CACHE)")
+    for part in (root / name for name in CACHE_PARTS):
+        if part.exists() and not part.is_dir():
+            raise UsageError(f"the cache's {part} is a file, not a folder: move it away")
+    mark_cache(root)
+    return root
 
 
 def writable_folder(path: Path, what: str) -> Path:
@@ -296,9 +309,7 @@ def _parse_type(kind: object) -> Callable[[str], object]:
 
         def choice(text: str):
             if text not in named:
-                raise argparse.ArgumentTypeError(
-                    f"must be one of {', '.join(named)}, got {text!r}"
-                )
+                raise argparse.ArgumentTypeError(f"must be one of {', '.join(named)}, got {text!r}")
             return named[text]
 
         return choice
@@ -422,6 +433,25 @@ def given(args: argparse.Namespace, name: str) -> bool:
     return f"{_DEST}{name}" in vars(args)
 
 
+def given_flags(args: argparse.Namespace, prefix: str = "") -> list[str]:
+    """The generated flags the command line set whose field's dotted name starts ``prefix``."""
+    start = f"{_DEST}{prefix}"
+    return [
+        "--" + key[len(_DEST) :].replace("_", "-") for key in vars(args) if key.startswith(start)
+    ]
+
+
+def refuse_flags(args: argparse.Namespace, prefixes: Iterable[str], why: str) -> None:
+    """A UsageError naming the first generated flag under ``prefixes`` the command line set.
+
+    For the flags of a mode or method not in use, which would otherwise be ignored
+    silently; ``why`` ends the message (``"are for --method cbfirl"``).
+    """
+    for prefix in prefixes:
+        if found := given_flags(args, prefix):
+            raise UsageError(f"{found[0]} {why}")
+
+
 def config_from_args(args: argparse.Namespace, cls: type, base: object, prefix: str = ""):
     """``base`` with the fields that the command line set; a bad value is a UsageError."""
     given = vars(args)
@@ -439,6 +469,13 @@ def config_from_args(args: argparse.Namespace, cls: type, base: object, prefix: 
             value = given[key]
             changes[f.name] = tuple(value) if isinstance(value, list) else value
     try:
-        return dataclasses.replace(base, **changes)
+        config = dataclasses.replace(base, **changes)
     except ConfigError as e:
         raise UsageError(f"{_flag(prefix, e.field)} {e.message}") from None
+    # a field only another's value reads (FLAG_NEEDS), set without it, would be ignored
+    for name, (other, value) in getattr(cls, "FLAG_NEEDS", {}).items():
+        if f"{_DEST}{prefix}{name}" in given and getattr(config, other) != value:
+            raise UsageError(
+                f"{_flag(prefix, name)} is read only with {_flag(prefix, other)} {value}"
+            )
+    return config

@@ -63,6 +63,7 @@ from cbfirl.io import (
     default_cache_dir,
     digest,
     locked,
+    mark_cache,
     notice,
     save_atomic,
     seal_problem,
@@ -342,6 +343,7 @@ def load_or_generate(
             notice(f"cache: {path}: {problem}; regenerating it")
         data = generate(config, progress=progress)
         save_atomic(asdict(data), path, seal=True)
+        mark_cache(path.parent.parent)
     return data
 
 

@@ -54,7 +54,7 @@ import gymnasium
 import numpy as np
 import torch
 
-from cbfirl.config import UsageError, check_seed
+from cbfirl.config import UsageError, check_seed, memory_problem
 from cbfirl.io import digest
 from cbfirl.systems import BUILT_IN_ROBOTS, ROBOTS, FullSystem, make_system
 
@@ -115,6 +115,9 @@ Behaviour = Literal["lqr-to-goal", "goal-switching", "noisy", "pursuit"]
 """The obstacle behaviours' names (the module docstring)."""
 BEHAVIOURS: tuple[str, ...] = get_args(Behaviour)
 """Every obstacle behaviour, training's first."""
+MAX_NOISE = 10.0
+"""The largest ``obstacle_noise``: at ten times its bound an obstacle's input is noise alone,
+and more only drives the states towards overflow."""
 MAX_PACKING = 0.3
 """The largest share of the map the bodies' start discs (of diameter ``start_separation``)
 may cover: random sequential addition jams near 0.55 in the plane, and redraws grow long
@@ -275,7 +278,11 @@ def _value(setting: EnvSetting, key: str, text: str):
 
 
 def _format(value) -> str:
-    return f"{value:.12g}" if isinstance(value, float) else str(value)
+    """An option's value in a name: short, and parsed back to the same value."""
+    if not isinstance(value, float):
+        return str(value)
+    short = f"{value:.12g}"  # the names variants have always had, where it round-trips
+    return short if float(short) == value else repr(value)
 
 
 def _variant(name: str) -> EnvSetting:
@@ -309,10 +316,15 @@ def _variant(name: str) -> EnvSetting:
             raise ValueError(f"{name!r}: give density or map_size, not both")
         bodies = changes.get("num_obstacles", base.num_obstacles) + 1
         # bodies per area (per volume at a fixed height) scale as 1 / side^2
-        changes["map_size"] = base.map_size * math.sqrt(
-            bodies / (base.num_obstacles + 1) / ratio
-        )
+        changes["map_size"] = base.map_size * math.sqrt(bodies / (base.num_obstacles + 1) / ratio)
     kept = [k for k in _FIELDS if k in changes and changes[k] != getattr(base, k)]
+    obstacles = changes.get("num_obstacles", base.num_obstacles)
+    if "num_observed" in kept and changes["num_observed"] > max(obstacles, base.num_observed):
+        raise ValueError(
+            f"env option num_observed={changes['num_observed']} of {name!r} exceeds both its "
+            f"{obstacles} obstacles and {base_name}'s {base.num_observed} slots: the slots past "
+            "them would always be empty"
+        )
     words = [f"{k}={_format(changes[k])}" for k in kept if k != "map_size" or ratio is None]
     if ratio is not None and "map_size" in kept:
         words.append(f"density={_format(ratio)}")
@@ -326,10 +338,17 @@ def variant(base: str, **options) -> str:
     """The canonical name of a variant of setting ``base`` with ``options``.
 
     ``variant("racecar-8", num_obstacles=32, density=1)`` is
-    ``racecar-8:num_obstacles=32:density=1``.
+    ``racecar-8:num_obstacles=32:density=1``. ``base`` may be a variant itself, whose
+    options ``options`` then change: ``variant("racecar-8:behaviour=noisy",
+    behaviour="pursuit")`` is ``racecar-8:behaviour=pursuit``.
     """
-    words = [f"{k}={_format(v)}" for k, v in options.items()]
-    return get_setting(VARIANT.join([base, *words])).name
+    base_name, *words = base.split(VARIANT)
+    given = dict(word.partition("=")[::2] for word in words)
+    if "density" in options or "map_size" in options:  # one of the two sets the map's size
+        for key in ("density", "map_size"):
+            given.pop(key, None)
+    given |= {k: _format(v) for k, v in options.items()}
+    return get_setting(VARIANT.join([base_name, *(f"{k}={v}" for k, v in given.items())])).name
 
 
 def base_setting(name: str) -> str:
@@ -374,12 +393,48 @@ def _check_setting(setting: EnvSetting) -> None:
             raise ValueError(f"{where}: {name} must be a positive number, got {value!r}")
     if ROBOTS[setting.robot].dim == 3 and setting.map_height <= 0:
         raise ValueError(f"{where}: a 3-D robot needs a positive map_height")
+    if setting.obstacle_noise > MAX_NOISE:
+        raise ValueError(
+            f"{where}: obstacle_noise must be at most {MAX_NOISE:g} (times the input bound), "
+            f"got {setting.obstacle_noise!r}"
+        )
+    _check_reachable(setting)
     d, r = ROBOTS[setting.robot].dim, setting.start_separation / 2
+    if (problem := memory_problem(_start_bytes(d, 1, setting.num_obstacles))) is not None:
+        raise ValueError(f"{where}: one episode's start among its obstacles {problem}")
     ball = math.pi * r**2 if d == 2 else 4 / 3 * math.pi * r**3
     if (packing := density(setting) * ball) > MAX_PACKING:
         raise ValueError(
             f"{where}: the bodies' start discs would cover {packing:.0%} of the map, more "
             f"than {MAX_PACKING:.0%} (the starts could not be drawn); use a larger map"
+        )
+
+
+def _check_reachable(setting: EnvSetting) -> None:
+    """A ValueError for start conditions no draw can meet (:func:`sample_episodes`)."""
+    d = ROBOTS[setting.robot].dim
+    extent = [setting.map_size, setting.map_size, setting.map_height][:d]
+    # a goal is its start plus at most goal_offset per axis, inside the map
+    reach = math.hypot(*(min(setting.goal_offset, e) for e in extent))
+    where = f"env setting {setting.name!r}"
+    for name in ("min_agent_travel", "min_obstacle_travel"):
+        if (travel := getattr(setting, name)) > reach:
+            raise ValueError(
+                f"{where}: {name}={_format(travel)} can never be met: a goal is at most "
+                f"{reach:.3g} from its start (goal_offset={_format(setting.goal_offset)} per "
+                f"axis, in a map of {_format(setting.map_size)})"
+            )
+    floor = setting.min_agent_travel or math.hypot(*extent)
+    if setting.success_radius >= floor:
+        what = "min_agent_travel" if setting.min_agent_travel else "the map's diagonal"
+        raise ValueError(
+            f"{where}: success_radius={_format(setting.success_radius)} must be below {what} "
+            f"({floor:.3g}): else an episode may start at its goal"
+        )
+    if setting.clearance >= (diagonal := math.hypot(*extent)):
+        raise ValueError(
+            f"{where}: clearance={_format(setting.clearance)} can never be met: no two goals "
+            f"in the map are more than {diagonal:.3g} apart"
         )
 
 
@@ -480,6 +535,41 @@ def obstacle_distances(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
     return squared_distances(system, x).sqrt()
 
 
+MAX_REDRAWS = 1000
+"""Rounds of redraws of :func:`sample_episodes` before it gives up on a setting's start
+conditions; every built-in setting needs far fewer (docs/experiments.md)."""
+
+
+class SceneError(UsageError, ValueError):
+    """Episodes a setting cannot give: start conditions no redraw meets, or too many to draw.
+
+    Bad input, so a one-line error of every command.
+    """
+
+
+def _start_bytes(dim: int, episodes: int, obstacles: int) -> int:
+    """The bytes :func:`sample_episodes` needs: its pairwise gaps and their vectors, float32."""
+    return 4 * (dim + 2) * episodes * (obstacles + 1) ** 2
+
+
+def _cannot_draw(setting: EnvSetting, short, crowded, parked, episodes: int):
+    """The SceneError of start conditions that :data:`MAX_REDRAWS` rounds did not meet."""
+    bodies = {
+        "min_agent_travel": int(short[:, 0].sum()),
+        "min_obstacle_travel": int(short[:, 1:].sum()),
+        "start_separation": int(crowded.sum()),
+        "clearance": int(parked.sum()),
+    }
+    failing = sorted((n, name) for name, n in bodies.items() if n)[::-1]  # the worst first
+    words = [f"{name}={_format(getattr(setting, name))} ({n} bodies)" for n, name in failing]
+    raise SceneError(
+        f"env {setting.name!r}: after {MAX_REDRAWS} rounds of redraws {episodes} episodes' "
+        f"starts still fail {', '.join(words)}, with goal_offset="
+        f"{_format(setting.goal_offset)} in a map of {_format(setting.map_size)}: "
+        "relax them or enlarge the map"
+    )
+
+
 def sample_episodes(
     system: FullSystem, setting: EnvSetting, num: int, generator: torch.Generator
 ) -> torch.Tensor:
@@ -490,11 +580,18 @@ def sample_episodes(
     [-goal_offset, goal_offset] per axis, kept inside the map. The agent travels at least
     ``min_agent_travel`` and every obstacle at least ``min_obstacle_travel``; no obstacle
     goal lies within ``clearance`` of the agent's goal (an obstacle parked there would
-    make the task infeasible). Rejected bodies are redrawn until all are valid.
+    make the task infeasible). Rejected bodies are redrawn until all are valid, for at
+    most :data:`MAX_REDRAWS` rounds: conditions that cannot be met are a
+    :class:`SceneError` naming them.
     """
     robot, n_obs = system.robot, system.num_obstacles
     L = setting.map_size
     d = robot.dim
+    if (problem := memory_problem(_start_bytes(d, num, n_obs))) is not None:
+        raise SceneError(
+            f"env {setting.name!r}: drawing {num} episodes' starts among {n_obs} obstacles "
+            f"{problem}; draw fewer episodes at once, or use fewer obstacles"
+        )
     extent = torch.tensor([L, L, setting.map_height][:d])
 
     def uniform(*shape: int) -> torch.Tensor:
@@ -512,13 +609,16 @@ def sample_episodes(
     # episode-major order, are those of a check of every episode, so the draws (and the
     # episodes of a seed) do not depend on it.
     active, s, g = torch.arange(num), start, goal
-    while len(active):
+    for round_ in range(MAX_REDRAWS + 1):
         # a body too close to an earlier one is redrawn (random sequential addition)
         gap = (s[:, :, None] - s[:, None, :]).norm(dim=-1)
         gap = gap.masked_fill(earlier_or_self, math.inf)
-        bad = ((g - s).norm(dim=-1) < min_travel) | (gap.min(-1).values < setting.start_separation)
+        short = (g - s).norm(dim=-1) < min_travel
+        crowded = gap.min(-1).values < setting.start_separation
         # the agent's goal must stay free: no obstacle may park on it
-        bad[:, 1:] |= (g[:, 1:] - g[:, :1]).norm(dim=-1) < setting.clearance
+        parked = torch.zeros_like(short)
+        parked[:, 1:] = (g[:, 1:] - g[:, :1]).norm(dim=-1) < setting.clearance
+        bad = short | crowded | parked
         retry = bad.any(-1)
         valid = ~retry
         start[active[valid]], goal[active[valid]] = s[valid], g[valid]
@@ -526,6 +626,8 @@ def sample_episodes(
         k = int(bad.sum())
         if k == 0:
             break
+        if round_ == MAX_REDRAWS:
+            _cannot_draw(setting, short[retry], crowded[retry], parked[retry], len(active))
         s[bad] = uniform(k, d) * extent
         g[bad] = (s[bad] + (2 * uniform(k, d) - 1) * setting.goal_offset).clamp(
             torch.zeros(d), extent

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, fields
 
 import torch
 
@@ -28,6 +28,7 @@ from cbfirl.cli import (
     check_choice,
     config_from_args,
     guarded,
+    refuse_flags,
     seed_arg,
     writable_cache,
 )
@@ -86,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         defaults=DataConfig(env=ENV_NAMES[0]),
         prefix="data.",
         exclude=["env"],
-        title="--data.*: the demonstrations whose scenarios --protocol paper draws",
+        title="--data.*: the demonstrations whose scenarios --protocol paper draws; "
+        "--data.shield.* is also the shield of --policy expert",
     )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -95,11 +97,23 @@ def main(argv: list[str] | None = None) -> int:
     return guarded(lambda: _run(args))
 
 
+UNSOLVED_LIMIT = 0.01
+"""The share of filtered states left unsolved past which the results are the unfiltered
+policy's more than the filter's, and the command says so on its last line."""
+
+
 def _run(args) -> int:
     check_choice(args.env, ENV_NAMES, "env")
     check_policy(args.policy, args.env)
     if args.episodes < 1 or args.batch_size < 1 or args.threads < 1:
         raise UsageError("--episodes, --batch-size and --threads must be positive")
+    paper = args.protocol == "paper"
+    if not paper:  # the demonstrations are drawn only by the paper's protocol
+        data_only = [f"data.{f.name}" for f in fields(DataConfig) if f.name != "shield"]
+        refuse_flags(args, data_only, "is read only with --protocol paper")
+        if args.policy != "expert":
+            refuse_flags(args, ["data.shield."], "is the expert's: for --policy expert or "
+                         "--protocol paper")  # fmt: skip
     system = make_env(args.env).system
     config = filter_config_from_args(args, system, min(args.batch_size, args.episodes))
     barrier = None
@@ -109,23 +123,31 @@ def _run(args) -> int:
         barrier, _ = load_barrier(args.barrier, env=base_setting(args.env))
     elif args.barrier is not None:
         raise UsageError(f"--barrier needs --filter ({', '.join(FILTERS)})")
+    data = config_from_args(args, DataConfig, DataConfig(env=args.env), prefix="data.")
     torch.set_num_threads(args.threads)
-    paper = args.protocol == "paper"
-    make = policy_factory(args.policy, barrier=barrier, filter_config=config, stochastic=paper)
+    make = policy_factory(
+        args.policy, barrier=barrier, filter_config=config, stochastic=paper, shield=data.shield
+    )
     options = {"episodes": args.episodes, "seed": args.seed, "batch_size": args.batch_size}
     options["progress"] = not args.quiet
     if paper:
         writable_cache()
-        data = config_from_args(args, DataConfig, DataConfig(env=args.env), prefix="data.")
         scenarios = load_or_generate(data, progress=not args.quiet).scenarios
         m, outcomes = evaluate_scenarios(args.env, make, scenarios, **options)
     else:
         m, outcomes = evaluate_episodes(args.env, make, **options)
     paper_count = outcomes.paper_contacts.float().mean().item()
+    warning = None
+    if m.unsolved_fraction is not None and m.unsolved_fraction > UNSOLVED_LIMIT:
+        warning = (
+            f"the filter left {m.unsolved_fraction:.1%} of states unsolved (more than "
+            f"{UNSOLVED_LIMIT:.0%}): their inputs fell back to the policy's, so these are "
+            "largely the unfiltered policy's results"
+        )
     if args.json:
         out = {"env": args.env, "policy": args.policy, "filter": args.filter, **asdict(m)}
         out |= {"protocol": args.protocol, "paper_collisions_per_episode": paper_count}
-        print(json.dumps(out))
+        print(json.dumps(out | {"warning": warning} if warning else out))
     else:
         print(f"{args.env}  policy={args.policy}  episodes={m.episodes}  protocol={args.protocol}")
         print(f"  success rate           {m.success_rate:.3f}")
@@ -138,6 +160,8 @@ def _run(args) -> int:
             print(f"  filter: unsolved       {m.unsolved_fraction:.4f} of states")
             print(f"  filter: intervention   {m.mean_intervention:.4f} mean |u - u_ref|")
             print(f"  filter: time           {m.filter_us_per_step:.1f} us per state")
+    if warning is not None:  # after the metrics, JSON or not, so it is the last line
+        print(f"warning: {warning}", file=sys.stderr if args.json else sys.stdout)
     return 0
 
 

@@ -23,12 +23,18 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
 from cbfirl.config import require
 from cbfirl.envs import BatchedEnv, EnvSetting
-from cbfirl.obstacles import DEFAULT_ACCELERATION, ObstacleModel, ObstacleModelName
+from cbfirl.obstacles import (
+    ACCELERATION_FLAGS,
+    DEFAULT_ACCELERATION,
+    ObstacleModel,
+    ObstacleModelName,
+)
 from cbfirl.systems import FullSystem, make_system
 
 
@@ -53,10 +59,13 @@ class ShieldConfig:
     constant-velocity paths, of radius a_max t^2 / 2)."""
     obstacle_acceleration: float = DEFAULT_ACCELERATION
     """a_max of the ``bounded`` model, map units per s^2 (the agent's own input bound)."""
+    FLAG_NEEDS: ClassVar[dict] = ACCELERATION_FLAGS
+    """The flag of the bound is refused with a model that does not read it."""
 
     def __post_init__(self) -> None:
         require(self, positive=("horizon_s", "hold_s", "directions"), nonnegative=("margin",))
         require(self, fraction=("magnitudes",), nonnegative=("obstacle_acceleration",))
+        ObstacleModel(self.obstacle_model, self.obstacle_acceleration)  # checks both
 
 
 def candidate_inputs(u_max: torch.Tensor, config: ShieldConfig) -> torch.Tensor:

@@ -41,6 +41,31 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("CBFIRL_CACHE", ".cache/cbfirl"))
 
 
+CACHE_TAG = "CACHEDIR.TAG"
+"""The file at the root of every cache the toolkit writes (the Cache Directory Tagging
+convention, which backup tools skip): ``studies.cache prune`` removes nothing elsewhere."""
+CACHE_TAG_TEXT = (
+    "Signature: 8a477f597d28d172789f06886806bc55\n"
+    "# This file is a cache directory tag created by the cbfirl toolkit.\n"
+    "# For information about cache directory tags, see https://bford.info/cachedir/\n"
+)
+
+
+def mark_cache(root: Path) -> None:
+    """Write :data:`CACHE_TAG` at ``root`` (created if missing) unless it is there."""
+    tag = Path(root) / CACHE_TAG
+    if not tag.exists():
+        write_text_atomic(tag, CACHE_TAG_TEXT)
+
+
+def is_toolkit_cache(root: Path) -> bool:
+    """Whether ``root`` holds the :data:`CACHE_TAG` the toolkit writes there."""
+    try:
+        return (Path(root) / CACHE_TAG).read_text().startswith(CACHE_TAG_TEXT.splitlines()[0])
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
 def digest(content: bytes | object, length: int = 16) -> str:
     """Hex SHA-256 prefix of bytes, or of a JSON-able object written with sorted keys."""
     if not isinstance(content, bytes):

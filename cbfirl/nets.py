@@ -131,8 +131,14 @@ def load_weights(module: torch.nn.Module | torch.optim.Optimizer, state: dict, s
 
     A checkpoint records the layer sizes its weights were made with; when the two
     disagree (an edited or foreign file) torch raises mid-load, which we report as a bad
-    checkpoint, ``source`` naming it.
+    checkpoint, ``source`` naming it. A module's weights must also be finite: one NaN in
+    a barrier makes every filter condition NaN, and the filters would quietly pass the
+    reference through.
     """
+    if isinstance(module, torch.nn.Module):
+        for name, value in state.items():
+            if torch.is_tensor(value) and value.is_floating_point() and not value.isfinite().all():
+                raise CheckpointError(f"cannot load {source}: its weight {name} is not finite")
     try:
         module.load_state_dict(state)
     except (RuntimeError, ValueError, KeyError) as e:

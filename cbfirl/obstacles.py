@@ -36,6 +36,12 @@ OBSTACLE_MODELS: tuple[str, ...] = ("known", "constant-velocity", "bounded")
 DEFAULT_ACCELERATION = 2.0
 """a_max of the bounded model, map units per s^2: the input bound of the racecar, the
 unicycle and the drone (2), so that a bounded obstacle may do what the agent can."""
+ACCELERATION_FLAGS = {"obstacle_acceleration": ("obstacle_model", "bounded")}
+"""The ``FLAG_NEEDS`` of a config with both fields (:func:`cbfirl.cli.config_from_args`): a
+bound given with another model would be ignored, so it is refused."""
+MAX_ACCELERATION = 1e6
+"""The largest a_max: past it no scene is changed (an obstacle may cross any map in a step),
+while the robust rows a_max |dh/dv_o| and tubes a_max t^2 / 2 head for overflow."""
 
 
 @dataclass(frozen=True)
@@ -52,9 +58,11 @@ class ObstacleModel:
             raise ConfigError(
                 "obstacle_model", f"must be one of {', '.join(OBSTACLE_MODELS)}, got {self.kind!r}"
             )
-        if not self.acceleration >= 0 or self.acceleration == float("inf"):
+        if not 0 <= self.acceleration <= MAX_ACCELERATION:
             raise ConfigError(
-                "obstacle_acceleration", f"must be a non-negative number, got {self.acceleration!r}"
+                "obstacle_acceleration",
+                f"must be a non-negative number up to {MAX_ACCELERATION:g}, "
+                f"got {self.acceleration!r}",
             )
 
     @property

@@ -18,7 +18,7 @@ import torch
 from cbfirl.barrier import Barrier
 from cbfirl.checkpoints import load_policy
 from cbfirl.config import UsageError
-from cbfirl.envs import BatchedEnv, base_setting
+from cbfirl.envs import BatchedEnv, EnvSetting, base_setting, get_setting
 from cbfirl.expert import Expert, ShieldConfig
 from cbfirl.nets import GaussianPolicy
 from cbfirl.rollout import Policy
@@ -35,6 +35,11 @@ def observing(policy: GaussianPolicy, env: BatchedEnv, *, stochastic: bool = Fal
     Its mean action by default (our evaluation); ``stochastic``: sampled actions, as the
     paper's evaluation ran its policies (from torch's generator).
     """
+    if policy.normalizer.mean.numel() != env.obs_dim:
+        raise UsageError(
+            f"a policy of {policy.normalizer.mean.numel()} observation features cannot act on "
+            f"{env.setting.name}, whose observation has {env.obs_dim} (another num_observed)"
+        )
 
     @torch.no_grad()
     def act(x: torch.Tensor) -> torch.Tensor:
@@ -88,6 +93,21 @@ def check_policy(spec: str, env: str) -> None:
     _, policy_env = load_policy(Path(spec))
     if policy_env != base_setting(env):
         raise UsageError(f"policy {spec} was trained on {policy_env}, not {env}")
+    check_observed(get_setting(policy_env), get_setting(env), f"policy {spec}")
+
+
+def check_observed(trained: EnvSetting, scene: EnvSetting, what: str) -> None:
+    """A UsageError where a policy trained on ``trained`` cannot observe ``scene``.
+
+    Its input has ``num_observed`` slots; a scene of another K would hand it observations
+    of another size, while ``observed_limit`` shows it fewer obstacles in the same slots.
+    """
+    if scene.num_observed != trained.num_observed:
+        raise UsageError(
+            f"{what} observes num_observed={trained.num_observed} obstacles, as {trained.name} "
+            f"does; {scene.name} has {scene.num_observed}: keep num_observed="
+            f"{trained.num_observed} (observed_limit=N shows it only the nearest N)"
+        )
 
 
 def policy_factory(

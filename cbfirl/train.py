@@ -27,6 +27,7 @@ agent-steps and the whole run's wall and CPU seconds).
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -55,6 +56,7 @@ from cbfirl.cli import (
     given,
     guarded,
     progress_bar,
+    refuse_flags,
     seed_arg,
     writable_cache,
     writable_folder,
@@ -70,6 +72,20 @@ from solvers.qp_filter import FilterConfig, SafetyFilter
 METHODS = ("airl", "cbfirl", "qp-loop")
 STAGES = ("cbfirl", "qp-loop")
 """The methods that go on from an AIRL run, for the CBFIRL stage's iterations."""
+READS = {"airl": ("airl.",), "cbfirl": ("airl.", "cbfirl.", "barrier."),
+         "qp-loop": ("airl.", "cbfirl.", "barrier.", "filter.")}  # fmt: skip
+"""The config sections each method reads: a flag of any other is refused, not ignored."""
+DERIVATIVE_LOSS_FIELDS = (
+    "weight", "alpha", "unsafe_weight", "unsafe_margin", "loss", "lookahead", "gain",
+    "authors_unsafe_weight", "authors_unsafe_margin", "states", "replacement",
+)  # fmt: skip
+"""The fields of :class:`CBFIRLConfig` that set the derivative loss, which qp-loop has not."""
+AIRL_RUN_FIELDS = ("iterations", "bc_steps")
+"""AIRL's fields that only its own run reads: a stage given ``--airl`` takes them from it."""
+RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "eval.json")
+"""The files whose presence means a folder holds a training run."""
+RUN_PARTS = (*RUN_FILES, "clock.json", "barrier.pt", "airl")
+"""Everything a run writes in its folder, which ``--overwrite`` removes first."""
 TRAIN_SEED_OFFSET = 10_000
 """Training episodes are drawn from seed + this, so they never repeat evaluation seeds."""
 
@@ -232,8 +248,7 @@ def _start(t: _Training, progress: bool) -> int:
 def _resume(t: _Training, path: Path) -> int:
     """Restore a run from its checkpoint; returns the stage iteration it had reached."""
     run, ckpt = t.run, load_run(path)
-    if (ckpt["method"], ckpt["env"], ckpt["seed"]) != (run.method, run.env, run.seed):
-        raise UsageError(f"{path} belongs to another run; use another --out")
+    check_same_run(ckpt, run.record(), path)
     # the barrier is built before the random states are restored: its initialisation
     # draws from the torch generator, which must continue exactly where the run stopped
     if run.method in STAGES:
@@ -243,6 +258,42 @@ def _resume(t: _Training, path: Path) -> int:
     t.gen.set_state(ckpt["gen_state"])
     torch.set_rng_state(ckpt["torch_rng"])
     return ckpt["stage_iteration"]
+
+
+def check_same_run(ckpt: dict, record: dict, path: Path) -> None:
+    """A UsageError naming the first field where checkpoint ``ckpt`` is not ``record``'s run.
+
+    Resuming under another config would record the new one for the whole run while its
+    first iterations ran the old; a field the checkpoint lacks (a record written before
+    the field existed) is no difference, and neither is a section the method does not read
+    (an AIRL run serves every CBFIRL weight).
+    """
+    unread = {"airl", "cbfirl", "barrier", "filter"} - {
+        section.rstrip(".") for section in READS[record["method"]]
+    }
+    wanted = {key: value for key, value in record.items() if key not in unread}
+    saved = json.loads(json.dumps(ckpt.get("config", ckpt), default=str))
+    difference = first_difference(saved, json.loads(json.dumps(wanted, default=str)))
+    if difference is not None:
+        name, old, new = difference
+        raise UsageError(
+            f"{path} holds another run ({name} is {old!r} there, {new!r} here); "
+            "give the same settings, or another --out"
+        )
+
+
+def first_difference(saved: dict, wanted: dict, prefix: str = "") -> tuple | None:
+    """(dotted name, saved value, wanted value) of the first field of ``wanted`` that differs."""
+    for key, value in wanted.items():
+        if key not in saved:
+            continue
+        if isinstance(value, dict) and isinstance(saved[key], dict):
+            found = first_difference(saved[key], value, f"{prefix}{key}.")
+            if found is not None:
+                return found
+        elif saved[key] != value:
+            return f"{prefix}{key}", saved[key], value
+    return None
 
 
 def _airl_start(run: Run, progress: bool) -> dict:
@@ -256,6 +307,8 @@ def _airl_start(run: Run, progress: bool) -> dict:
     ckpt = load_run(airl_run)
     if ckpt["method"] != "airl" or ckpt["env"] != run.env:
         raise UsageError(f"{airl_run} is not an AIRL run on {run.env}")
+    if run.airl_run is None:  # one of this run's own: made with its settings
+        check_same_run(ckpt, replace(run, method="airl").record(), airl_run)
     return ckpt
 
 
@@ -390,6 +443,12 @@ def main(argv: list[str] | None = None) -> int:
         help="continue from OUT/checkpoint.pt instead of starting afresh",
     )
     parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start afresh in an OUT that holds a run, replacing it (without this or "
+        "--resume such an OUT is refused)",
+    )
+    parser.add_argument(
         "--airl",
         type=Path,
         default=None,
@@ -437,12 +496,27 @@ def stage_config(method: str) -> str:
     return "airl" if method == "airl" else "cbfirl"
 
 
+def _refuse_unread_flags(args) -> None:
+    """The flags of a method other than ``args.method``, refused in one line each."""
+    unread = [s for s in ("airl.", "cbfirl.", "barrier.", "filter.") if s not in READS[args.method]]
+    refuse_flags(args, unread, f"is not read by --method {args.method}")
+    if args.method == "qp-loop":
+        loss = [f"cbfirl.{name}" for name in DERIVATIVE_LOSS_FIELDS]
+        refuse_flags(args, loss, "sets the derivative loss, which --method qp-loop has not")
+    if args.method in STAGES and args.airl is not None:
+        own = [f"airl.{name}" for name in AIRL_RUN_FIELDS]
+        refuse_flags(args, own, "is the AIRL run's own; --airl gives a finished one")
+
+
 def _run(args) -> int:
     check_choice(args.method, METHODS, "method")
     check_choice(args.env, ENV_NAMES, "env")
     check_choice(args.profile, tuple(PROFILES), "profile")
     if args.threads < 1:
         raise UsageError(f"--threads must be positive, got {args.threads}")
+    if args.resume and args.overwrite:
+        raise UsageError("--resume and --overwrite contradict each other: give one")
+    _refuse_unread_flags(args)
     if args.airl is not None:
         if args.method not in STAGES:
             raise UsageError(f"--airl is for --method {' or '.join(STAGES)}")
@@ -450,6 +524,9 @@ def _run(args) -> int:
             load_run(args.airl)
         except CheckpointError as e:
             raise UsageError(f"--airl: {e}") from None
+        start = args.airl if args.airl.is_dir() else args.airl.parent
+        if start.resolve() == args.out.resolve():
+            raise UsageError(f"--out {args.out} is the AIRL run it starts from; give another --out")
     config = config_from_args(args, TrainProfile, PROFILES[args.profile])
     if args.steps is not None:
         config = with_steps(config, args.method, args.env, args.steps)
@@ -458,8 +535,20 @@ def _run(args) -> int:
                 f"--steps and --{stage_config(args.method)}.iterations both set the length; "
                 "give one"
             )
+    held = [name for name in RUN_FILES if (args.out / name).exists()]
+    if held and not (args.resume or args.overwrite):
+        raise UsageError(
+            f"--out {args.out} holds a run ({held[0]}); --resume continues it, --overwrite "
+            "replaces it, or give another --out"
+        )
     writable_folder(args.out, "--out")  # checked last, so that bad input writes nothing
     writable_cache()
+    if args.overwrite:  # nothing of the old run may mix with the new one's files
+        keep = args.airl.resolve() if args.airl is not None else None
+        for part in (args.out / name for name in RUN_PARTS):
+            if keep is not None and keep.is_relative_to(part.resolve()):
+                continue  # the AIRL run given by --airl, which the stage starts from
+            shutil.rmtree(part) if part.is_dir() else part.unlink(missing_ok=True)
     torch.set_num_threads(args.threads)
     run = Run(
         method=args.method,

@@ -45,7 +45,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import casadi as ca
 import numpy as np
@@ -53,10 +53,15 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.config import ConfigError, memory_problem, require
-from cbfirl.obstacles import DEFAULT_ACCELERATION, ObstacleModel, ObstacleModelName
+from cbfirl.obstacles import (
+    ACCELERATION_FLAGS,
+    DEFAULT_ACCELERATION,
+    ObstacleModel,
+    ObstacleModelName,
+)
 from cbfirl.systems import FullSystem, LinearFullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
-from solvers.qp_filter import filter_inputs
+from solvers.qp_filter import filter_inputs, filter_output
 from solvers.symbolic import pairs_gradient_function
 
 
@@ -121,6 +126,8 @@ class PredictiveConfig:
     constant-velocity paths, of the worst acceleration up to ``obstacle_acceleration``)."""
     obstacle_acceleration: float = DEFAULT_ACCELERATION
     """a_max of the ``bounded`` model, map units per s^2 (the agent's own input bound)."""
+    FLAG_NEEDS: ClassVar[dict] = ACCELERATION_FLAGS
+    """The flag of the bound is refused with a model that does not read it."""
 
     def __post_init__(self) -> None:
         require(
@@ -142,6 +149,7 @@ class PredictiveConfig:
                 "obstacle_acceleration",
             ),
         )
+        ObstacleModel(self.obstacle_model, self.obstacle_acceleration)  # checks both
         if self.obstacle_model == "bounded" and self.gradients == "casadi":
             raise ConfigError(
                 "gradients", "must be torch for the bounded obstacle model (its tube takes the"
@@ -679,6 +687,14 @@ class PredictiveFilter:
         times["rows"] = time.perf_counter() - start - times["linearise"] - times["solve"]
         return plan, {**times, "slack": slack, "found": found}
 
+    @staticmethod
+    def _empty_info() -> dict:
+        flags = {name: np.zeros(0, bool) for name in ("feasible", "solved", "refined")}
+        values = {name: np.zeros(0) for name in ("slack", "h", "intervention", "residual")}
+        zero = {"lie_s": 0.0, "solve_s": 0.0, "build_s": 0.0}
+        return {**flags, **values, **zero, "parts_s": dict.fromkeys(PARTS, 0.0),
+                "stages_s": dict.fromkeys(STAGES, 0.0)}  # fmt: skip
+
     def __call__(self, x, u_ref):
         """Filter inputs ``u_ref`` [B, nu] at full states ``x`` [B, nx]: the plans' first inputs.
 
@@ -690,8 +706,9 @@ class PredictiveFilter:
         gradient along the plans), ``solve_s`` (the QPs), ``build_s`` (the rest), and the
         same seconds split by :data:`PARTS` in ``parts_s`` and by :data:`STAGES` in ``stages_s``.
         """
-        as_torch = isinstance(u_ref, torch.Tensor)
         xs, us = filter_inputs(self.system, x, u_ref)
+        if len(xs) == 0:  # nothing to plan: the shapes a batch's answer has, as the QP filter
+            return filter_output(us, u_ref), self._empty_info()
         t0 = time.perf_counter()
         plans, stats = self.plan(xs, us)
         nu = self.system.nu
@@ -714,6 +731,4 @@ class PredictiveFilter:
         info["parts_s"], info["stages_s"] = parts, stages
         info["lie_s"], info["solve_s"] = parts["linearise"], parts["solve"]
         info["build_s"] = sum(parts.values()) - info["lie_s"] - info["solve_s"]
-        if not as_torch:
-            return u, info
-        return torch.as_tensor(u, dtype=u_ref.dtype), info
+        return filter_output(u, u_ref), info

@@ -24,7 +24,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import casadi as ca
 import numpy as np
@@ -32,7 +32,12 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.config import ConfigError, require
-from cbfirl.obstacles import DEFAULT_ACCELERATION, ObstacleModel, ObstacleModelName
+from cbfirl.obstacles import (
+    ACCELERATION_FLAGS,
+    DEFAULT_ACCELERATION,
+    ObstacleModel,
+    ObstacleModelName,
+)
 from cbfirl.systems import FullSystem
 from solvers.qp import BatchProblem, available_backends, make_backend
 from solvers.qp.goldfarb_idnani import active_set_solution, project, projection
@@ -75,10 +80,13 @@ class FilterConfig:
     or ``bounded`` (the worst acceleration up to ``obstacle_acceleration``)."""
     obstacle_acceleration: float = DEFAULT_ACCELERATION
     """a_max of the ``bounded`` model, map units per s^2 (the agent's own input bound)."""
+    FLAG_NEEDS: ClassVar[dict] = ACCELERATION_FLAGS
+    """The flag of the bound is refused with a model that does not read it."""
 
     def __post_init__(self) -> None:
         require(self, positive=("alpha", "slack_weight", "feasibility_tol", "qp_threads"))
         require(self, nonnegative=("obstacle_acceleration",))
+        ObstacleModel(self.obstacle_model, self.obstacle_acceleration)  # checks both
         if self.obstacle_model == "bounded" and self.lie_derivatives == "casadi":
             raise ConfigError(
                 "lie_derivatives", "must be torch for the bounded obstacle model (its worst case"
@@ -238,7 +246,6 @@ class SafetyFilter:
             (|u - u_ref|) and ``solved`` (backend success), and the batch's times in
             seconds ``lie_s``, ``build_s``, ``solve_s``.
         """
-        as_torch = isinstance(u_ref, torch.Tensor)
         xs, us = filter_inputs(self.system, x, u_ref)
         t0 = time.perf_counter()
         h, lfh, lgh = self.lie_derivatives(xs)
@@ -263,11 +270,7 @@ class SafetyFilter:
             "build_s": t2 - t1,
             "solve_s": time.perf_counter() - t2,
         }
-        if not as_torch:
-            return u, info
-        # a float input comes back in its precision, any other as torch's default float
-        dtype = u_ref.dtype if u_ref.is_floating_point() else torch.get_default_dtype()
-        return torch.as_tensor(u, dtype=dtype), info
+        return filter_output(u, u_ref), info
 
     def differentiable(self, x: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
         """The filtered input [B, nu] as a torch function of u_ref, x and the barrier.
@@ -316,6 +319,18 @@ def filter_inputs(system: FullSystem, x, u_ref) -> tuple[np.ndarray, np.ndarray]
     if us.shape != (xs.shape[0], system.nu):
         raise ValueError(f"u_ref must have shape ({xs.shape[0]}, {system.nu}), got {us.shape}")
     return xs, us
+
+
+def filter_output(u: np.ndarray, u_ref):
+    """A filter's inputs ``u`` in the type of ``u_ref``: torch in, torch out, never integer.
+
+    A float tensor comes back in its precision, any other tensor (an integer or bool
+    ``u_ref``) in torch's default float, since rounding a filtered input would undo it.
+    """
+    if not isinstance(u_ref, torch.Tensor):
+        return u
+    dtype = u_ref.dtype if u_ref.is_floating_point() else torch.get_default_dtype()
+    return torch.as_tensor(u, dtype=dtype)
 
 
 def _as_array(a, name: str) -> np.ndarray:

@@ -13,7 +13,9 @@ leaves the old entries unreached, and only unreached ones are pruned. Runs made 
 settings changed on a study's command line (``--filter.alpha 10``, ``--seeds 20``) are
 unreached too, so prune lists what it would remove unless told ``--delete``. Compiled functions are
 listed, never pruned (they are keyed by the barrier's weights and cost seconds to
-rebuild).
+rebuild). Prune removes only what the toolkit wrote: nothing from a folder without the
+``CACHEDIR.TAG`` every command writes at the cache's root, and no dataset without its seal
+or node folder without a ``node.json`` it can read.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from cbfirl.cli import Parser, guarded, writable_folder
 from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
-from cbfirl.io import default_cache_dir
+from cbfirl.io import CACHE_TAG, default_cache_dir, is_toolkit_cache
 from studies import ablation, fidelity, frontier, robustness
 from studies.command import choose
 from studies.runner import study_cache
@@ -77,13 +79,30 @@ def _size(path: Path) -> int:
     return path.stat().st_size if path.exists() else 0
 
 
-def _describe_node(folder: Path) -> str:
+def _node_record(folder: Path) -> dict | None:
+    """The ``node.json`` a study wrote in ``folder``, or None where there is none it wrote."""
     try:
         record = json.loads((folder / "node.json").read_text())
     except (OSError, ValueError):
-        return "no node.json: made by an older version, or never started"
+        return None
+    fields = ("kind", "env", "seed")
+    return record if isinstance(record, dict) and all(k in record for k in fields) else None
+
+
+def _describe_node(folder: Path, record: dict | None) -> str:
+    if record is None:
+        return "no node.json a study wrote: kept, as not surely the toolkit's"
     done = "finished" if (folder / "result.json").exists() else "unfinished"
     return f"{record['kind']} {record['env']} seed {record['seed']}, {done}"
+
+
+def check_cache_root(root: Path) -> None:
+    """A UsageError where ``root`` is not a folder; a missing one is an empty cache."""
+    if root.exists() and not root.is_dir():
+        raise UsageError(f"the cache folder ($CBFIRL_CACHE) {root} is a file, not a folder")
+    for part in (root / "data", root / "ablation", root / "casadi"):
+        if part.exists() and not part.is_dir():
+            raise UsageError(f"the cache's {part} is a file, not a folder: move it away")
 
 
 def entries(root: Path | None = None, profiles: tuple[str, ...] = PROFILE_NAMES) -> list[Entry]:
@@ -92,20 +111,26 @@ def entries(root: Path | None = None, profiles: tuple[str, ...] = PROFILE_NAMES)
     An entry is reached when a study on one of ``profiles`` uses it.
     """
     root = Path(root or default_cache_dir())
+    check_cache_root(root)
     reached = reached_paths(profiles)
+    ours = is_toolkit_cache(root)  # prune removes nothing from a folder it did not write
     found = []
     for data in sorted((root / "data").glob("*.pt")):
         extra = [
             p for p in (data.with_name(data.name + s) for s in (".sha256", ".lock")) if p.exists()
         ]
         hit = data.resolve() in reached
-        found.append(
-            Entry((data, *extra), "dataset", data.stem, sum(map(_size, (data, *extra))), hit, True)
-        )
+        sealed = data.with_name(data.name + ".sha256").is_file()  # what the toolkit writes
+        what = data.stem if sealed else f"{data.stem}, unsealed: kept, as not surely the toolkit's"
+        size = sum(map(_size, (data, *extra)))
+        found.append(Entry((data, *extra), "dataset", what, size, hit, ours and sealed))
     for folder in sorted((root / "ablation").glob("*/*")):
         if folder.is_dir():
             hit = folder.resolve() in reached
-            found.append(Entry((folder,), "run", _describe_node(folder), _size(folder), hit, True))
+            record = _node_record(folder)
+            what = _describe_node(folder, record)
+            prunable = ours and record is not None
+            found.append(Entry((folder,), "run", what, _size(folder), hit, prunable))
     for fn in sorted((root / "casadi").glob("*")):
         found.append(Entry((fn,), "compiled", fn.name, _size(fn), True, False))
     return found
@@ -154,9 +179,16 @@ def _run(args) -> int:
             f"{len(unreached)} unreached, {sum(e.bytes for e in unreached) / 1e6:.1f} MB"
         )
         return 0
+    root = default_cache_dir()
+    if not is_toolkit_cache(root) and any(not e.reached for e in found):
+        raise UsageError(
+            f"{root} has no {CACHE_TAG}, which the toolkit writes in every cache it uses: "
+            "it is not a cache of ours (an older one gets the tag from the next command run "
+            "on it), so prune removes nothing from it"
+        )
     gone = [e for e in found if e.prunable and not e.reached]
     if args.delete and gone:
-        writable_folder(default_cache_dir(), "the cache folder ($CBFIRL_CACHE)")
+        writable_folder(root, "the cache folder ($CBFIRL_CACHE)")
     for i, e in enumerate(gone):
         print(f"{'removing' if args.delete else 'would remove'} {e.paths[0]} ({e.description})")
         if args.delete:

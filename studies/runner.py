@@ -29,6 +29,7 @@ from cbfirl.io import (
     check_seal,
     default_cache_dir,
     locked,
+    mark_cache,
     notice,
     seal_problem,
     write_text_atomic,
@@ -61,6 +62,7 @@ def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
     load_plugins()
     folder = node.folder(cache)
     folder.mkdir(parents=True, exist_ok=True)
+    mark_cache(cache.parent)  # a worker's cache may be one no command of ours has tagged
     with locked(folder / ".lock"):
         if (result := load_result(node, cache, inputs)) is not None:
             return {**result, REUSED: True}  # another study finished it while we waited

@@ -448,6 +448,57 @@ def test_a_variant_is_named_canonically_and_a_bad_one_says_why():
         register_setting(dataclasses.replace(get_setting("racecar-8"), name="mine:8"))
 
 
+def test_variants_apart_past_twelve_digits_have_names_and_keys_apart():
+    near = get_setting("racecar-8:collision_radius=0.07000000000001")
+    assert near.name == "racecar-8:collision_radius=0.07000000000001"
+    assert get_setting(near.name) == near and env_key(near.name) != env_key("racecar-8")
+    assert variant("racecar-8", obstacle_noise=0.5) == "racecar-8:obstacle_noise=0.5"
+
+
+def test_a_variant_of_a_variant_changes_its_options():
+    assert (
+        variant("racecar-8:behaviour=noisy", behaviour="pursuit") == "racecar-8:behaviour=pursuit"
+    )
+    denser = variant("racecar-8:behaviour=pursuit", num_obstacles=32, density=1)
+    assert denser == "racecar-8:num_obstacles=32:behaviour=pursuit:density=1"
+    assert variant(denser, behaviour="lqr-to-goal") == "racecar-8:num_obstacles=32:density=1"
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("racecar-8:min_agent_travel=10", "min_agent_travel=10 can never be met"),
+        ("racecar-8:goal_offset=0", "min_agent_travel=0.5 can never be met"),
+        ("racecar-8:clearance=10", "clearance=10 can never be met"),
+        ("racecar-8:start_separation=0:map_size=0.1", "min_agent_travel=0.5 can never be met"),
+        ("racecar-8:min_obstacle_travel=5", "min_obstacle_travel=5 can never be met"),
+        ("racecar-8:num_obstacles=100000:density=1", "would need about 160 GB"),
+        ("racecar-8:obstacle_noise=1e30", "obstacle_noise must be at most 10"),
+        ("racecar-8:success_radius=1e30", "success_radius=1e+30 must be below min_agent_travel"),
+        ("racecar-8:num_observed=100000", "exceeds both its 8 obstacles and racecar-8's 12 slots"),
+    ],
+)  # fmt: skip
+def test_a_scene_whose_episodes_cannot_be_drawn_is_refused_by_its_name(name, message, monkeypatch):
+    from cbfirl import config  # a machine of 24.6 GB, so that the memory check is this one's
+
+    monkeypatch.setattr(
+        config.os, "sysconf", lambda key: 4096 if key == "SC_PAGE_SIZE" else 6_000_000
+    )
+    assert message in ENV_NAMES.problem(name)
+
+
+def test_start_conditions_no_redraw_meets_are_an_error_naming_them():
+    env = make_env("racecar-8:clearance=1.3")  # possible, too rare to draw
+    with pytest.raises(envs.SceneError, match=r"after 1000 rounds .* still fail clearance=1.3"):
+        sample_episodes(env.system, env.setting, 20, torch.Generator().manual_seed(0))
+
+
+def test_too_many_episodes_at_once_is_an_error_before_the_allocation():
+    env = make_env("racecar-8:num_obstacles=2000:density=1")
+    with pytest.raises(envs.SceneError, match="drawing 10000 episodes' starts among 2000"):
+        sample_episodes(env.system, env.setting, 10_000, torch.Generator().manual_seed(0))
+
+
 def test_the_evaluation_takes_a_variant_and_a_run_of_its_base(exit_code, capsys):
     from cbfirl import evaluate
 

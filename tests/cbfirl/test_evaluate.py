@@ -35,6 +35,18 @@ def test_cli_barrier_of_other_layer_sizes(tmp_path, barrier_path, capsys):
     assert "do not fit the layer sizes it records" in err and len(err.splitlines()) == 1
 
 
+@pytest.mark.parametrize("flt", ["qp", "predictive"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_cli_barrier_with_a_weight_that_is_not_finite(tmp_path, barrier_path, capsys, flt, value):
+    ckpt = torch.load(barrier_path, weights_only=True)
+    name = next(iter(ckpt["state_dict"]))
+    ckpt["state_dict"][name].view(-1)[0] = value  # the filter would pass u_ref through
+    torch.save(ckpt, tmp_path / "broken.pt")
+    assert main([*BASE, "--filter", flt, "--barrier", str(tmp_path / "broken.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"its weight {name} is not finite" in err and len(err.splitlines()) == 1
+
+
 def test_cli_paper_protocol(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
     args = [*BASE, "--episodes", "30", "--protocol", "paper", "--data.episodes", "5"]
@@ -73,8 +85,19 @@ def test_cli_paper_protocol(tmp_path, monkeypatch, capsys):
             "need about",
         ),
         (
-            [*BASE, "--filter", "predictive", "--predictive.max-constraints", "100000",
-             "--predictive.horizon", "400", "--batch-size", "100000", "--episodes", "500"],
+            [
+                *BASE,
+                "--filter",
+                "predictive",
+                "--predictive.max-constraints",
+                "100000",
+                "--predictive.horizon",
+                "400",
+                "--batch-size",
+                "100000",
+                "--episodes",
+                "500",
+            ],
             "GB of memory; this machine has",
         ),
         ([*BASE, "--filter", "predictive", "--predictive.horizon", "0"], "must be positive"),
@@ -123,3 +146,61 @@ def test_the_qp_filters_old_flags_still_work_with_a_notice(barrier_path, capsys)
     assert "notice: --no-compiled is now --no-filter.compiled" in err
     assert main([*QP, "--alpha", "-1"]) == 2
     assert "error: --filter.alpha must be positive" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([*QP, "--filter.obstacle-model", "bounded", "--filter.obstacle-acceleration", "1e308"],
+         "--filter.obstacle-acceleration must be a non-negative number up to 1e+06"),
+        ([*QP, "--filter.obstacle-acceleration", "3"],
+         "--filter.obstacle-acceleration is read only with --filter.obstacle-model bounded"),
+        ([*BASE, "--filter", "predictive", "--predictive.obstacle-acceleration", "3"],
+         "--predictive.obstacle-acceleration is read only with --predictive.obstacle-model"),
+        ([*BASE, "--data.episodes", "3"], "--data.episodes is read only with --protocol paper"),
+        ([*BASE, "--data.seed", "3"], "--data.seed is read only with --protocol paper"),
+        ([*BASE, "--data.shield.margin", "3"], "is the expert's: for --policy expert or"),
+        (["--env", "racecar-8", "--policy", "expert", "--data.shield.obstacle-acceleration", "3"],
+         "--data.shield.obstacle-acceleration is read only with --data.shield.obstacle-model"),
+    ],
+)  # fmt: skip
+def test_flags_that_would_be_ignored_are_refused(args, message, barrier_path, capsys, exit_code):
+    if "--filter" in args:
+        args = [*args, "--barrier", str(barrier_path)]
+    assert exit_code(main, [*args, "--episodes", "2", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_the_experts_shield_flags_reach_the_expert(capsys):
+    args = ["--env", "racecar-8", "--policy", "expert", "--episodes", "10", "--quiet", "--json"]
+    runs = []
+    for margin in ("0.5", "4.0"):
+        assert main([*args, "--data.shield.margin", margin]) == 0
+        runs.append(json.loads(capsys.readouterr().out))
+    assert runs[0] != runs[1]  # a wider margin keeps the expert further away: other episodes
+
+
+def test_a_filter_that_leaves_states_unsolved_says_so_last(barrier_path, capsys, monkeypatch):
+    import dataclasses
+
+    from cbfirl import evaluate as evaluate_cli
+
+    real = evaluate_cli.evaluate_episodes
+
+    def failing(*args, **kwargs):  # the filter's backend failing on half the states
+        m, outcomes = real(*args, **kwargs)
+        return dataclasses.replace(m, unsolved_fraction=0.5), outcomes
+
+    monkeypatch.setattr(evaluate_cli, "evaluate_episodes", failing)
+    args = [*QP, "--barrier", str(barrier_path), "--episodes", "2", "--quiet"]
+    assert main(args) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("warning: the filter left 50.0% of states unsolved")
+    assert main([*args, "--json"]) == 0
+    out, err = capsys.readouterr()
+    assert "unfiltered policy's results" in json.loads(out)["warning"]
+    assert err.strip().splitlines()[-1].startswith("warning: the filter left 50.0%")
+    monkeypatch.setattr(evaluate_cli, "evaluate_episodes", real)
+    assert main([*args, "--json"]) == 0
+    assert "warning" not in json.loads(capsys.readouterr().out)

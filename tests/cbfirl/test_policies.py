@@ -71,3 +71,22 @@ def test_a_stochastic_learned_policy_samples_its_actions():
     again = observing(policy, env, stochastic=True)(env.state)
     assert torch.equal(sampled, again) and not torch.allclose(sampled, mean)
     torch.testing.assert_close(mean, policy.act(env.observe(env.state)))
+
+
+def test_a_run_on_a_scene_of_other_num_observed_is_refused_before_work(tmp_path, capsys):
+    from cbfirl import evaluate, train
+
+    run = tmp_path / "run"
+    args = ["--method", "airl", "--env", "racecar-8", "--profile", "smoke", "--quiet"]
+    assert train.main([*args, "--airl.iterations", "1", "--out", str(run)]) == 0
+    capsys.readouterr()
+    for k in (4, 24):
+        scene = f"racecar-8:num_obstacles=32:num_observed={k}"
+        assert evaluate.main(["--env", scene, "--policy", str(run), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert f"observes num_observed=12 obstacles, as racecar-8 does; {scene} has {k}" in err
+        assert len(err.splitlines()) == 1
+        env = make_env(scene)
+        policy = GaussianPolicy(make_env("racecar-8").obs_dim, 2, u_max=env.system.u_max)
+        with pytest.raises(UsageError, match="cannot act on"):
+            observing(policy, env)  # the library's own check, for any caller

@@ -317,3 +317,88 @@ def test_bad_choices_of_the_authors_options(flag, value, message, tmp_path, caps
     assert exit_code(train.main, [*args, flag, value]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+SMOKE_AIRL = ["--method", "airl", *ARGS, "--profile", "smoke", "--airl.iterations", "1"]
+
+
+def test_a_finished_run_is_not_replaced_without_resume_or_overwrite(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert train.main([*SMOKE_AIRL, "--out", str(out), "--quiet", "--seed", "1"]) == 0
+    before = (out / "checkpoint.pt").read_bytes()
+    capsys.readouterr()
+    assert train.main([*SMOKE_AIRL, "--out", str(out), "--quiet", "--seed", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds a run (checkpoint.pt)" in err and len(err.splitlines()) == 1
+    assert (out / "checkpoint.pt").read_bytes() == before and load_run(out)["seed"] == 1
+    overwrite = [*SMOKE_AIRL, "--out", str(out), "--quiet", "--seed", "2", "--overwrite"]
+    assert train.main(overwrite) == 0
+    assert load_run(out)["seed"] == 2
+    assert train.main([*overwrite, "--resume"]) == 2
+    assert "contradict" in capsys.readouterr().err
+
+
+def test_a_stage_cannot_write_over_the_airl_run_it_starts_from(tmp_path, capsys):
+    airl_run = tmp_path / "airl"
+    assert train.main([*SMOKE_AIRL, "--out", str(airl_run), "--quiet"]) == 0
+    before = (airl_run / "checkpoint.pt").read_bytes()
+    capsys.readouterr()
+    for start in (airl_run, airl_run / "checkpoint.pt"):
+        args = ["--method", "cbfirl", *ARGS, "--profile", "smoke", "--airl", str(start)]
+        assert train.main([*args, "--out", str(airl_run), "--overwrite", "--quiet"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "is the AIRL run it starts from" in err and len(err.splitlines()) == 1
+    assert (airl_run / "checkpoint.pt").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("change", "named"),
+    [
+        (["--profile", "paper", "--airl.iterations", "1", "--airl.steps-per-iteration", "800"],
+         "profile"),
+        (["--profile", "smoke", "--airl.iterations", "1", "--airl.steps-per-iteration", "1600"],
+         "airl.steps_per_iteration"),
+    ],
+)  # fmt: skip
+def test_resume_refuses_a_run_of_other_settings(tmp_path, capsys, change, named):
+    out = tmp_path / "o"
+    assert train.main([*SMOKE_AIRL, "--out", str(out), "--quiet"]) == 0
+    before = (out / "checkpoint.pt").read_bytes(), (out / "metrics.jsonl").read_text()
+    capsys.readouterr()
+    args = ["--method", "airl", *ARGS, *change, "--out", str(out), "--quiet", "--resume"]
+    assert train.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"holds another run ({named} is" in err and len(err.splitlines()) == 1
+    assert ((out / "checkpoint.pt").read_bytes(), (out / "metrics.jsonl").read_text()) == before
+
+
+def test_resume_with_the_same_settings_goes_on(tmp_path):
+    out = tmp_path / "o"
+    assert train.main([*SMOKE_AIRL, "--out", str(out), "--quiet"]) == 0
+    assert train.main([*SMOKE_AIRL, "--out", str(out), "--quiet", "--resume"]) == 0
+    assert len(_rows(out)) == 1
+
+
+@pytest.mark.parametrize(
+    ("method", "flag", "value", "message"),
+    [
+        ("airl", "--filter.alpha", "2", "--filter.alpha is not read by --method airl"),
+        ("airl", "--cbfirl.weight", "3", "--cbfirl.weight is not read by --method airl"),
+        ("airl", "--barrier.steps", "3", "--barrier.steps is not read by --method airl"),
+        ("cbfirl", "--filter.alpha", "2", "--filter.alpha is not read by --method cbfirl"),
+        ("qp-loop", "--cbfirl.weight", "3", "--cbfirl.weight sets the derivative loss"),
+        ("cbfirl", "--airl.iterations", "3", "--airl.iterations is the AIRL run's own"),
+    ],
+)
+def test_flags_of_another_method_are_refused(tmp_path, capsys, method, flag, value, message):
+    airl_run = tmp_path / "airl"
+    if method != "airl":
+        assert train.main([*SMOKE_AIRL, "--out", str(airl_run), "--quiet"]) == 0
+        capsys.readouterr()
+    args = ["--method", method, *ARGS, "--profile", "smoke", "--out", str(tmp_path / "o")]
+    if method != "airl":
+        args += ["--airl", str(airl_run)]
+    assert train.main([*args, flag, value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()

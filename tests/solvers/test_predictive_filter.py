@@ -152,6 +152,21 @@ def test_a_safe_reference_passes_unchanged(scene):
     assert info["feasible"].all() and info["solved"].all()
 
 
+def test_an_empty_batch_and_integer_or_bool_inputs(scene):
+    env, barrier, x, u_ref = scene
+    flt = PredictiveFilter(env.system, barrier, PredictiveConfig())
+    u, info = flt(x[:0], u_ref[:0])
+    assert u.shape == (0, env.system.nu) and info["feasible"].shape == (0,)
+    for dtype in (torch.long, torch.bool):  # like the QP filter: never rounded to the type
+        ref = torch.ones(3, env.system.nu, dtype=dtype)
+        u, _ = flt(torch.from_numpy(x[:3]), ref)
+        assert u.dtype == torch.get_default_dtype()
+        flt.reset()
+        as_float, _ = flt(torch.from_numpy(x[:3]), ref.to(torch.get_default_dtype()))
+        torch.testing.assert_close(u, as_float)
+        flt.reset()
+
+
 def test_torch_and_casadi_linearise_the_barrier_alike(scene):
     env, barrier, x, u_ref = scene
     out = {}

@@ -3,6 +3,7 @@ import re
 
 import pytest
 
+from cbfirl.io import CACHE_TAG, mark_cache
 from studies import cache as cache_cli
 from studies.grid import build_grid
 from studies.profiles import PROFILES, StudyProfile
@@ -28,8 +29,10 @@ def test_prune_removes_only_what_no_current_config_reaches(study, capsys, monkey
     stale = root / "ablation" / "racecar-8" / "airl-qp-s1-0123456789"
     stale.mkdir()
     (stale / "result.json").write_text("{}")
+    (stale / "node.json").write_text(json.dumps({"kind": "airl", "env": "racecar-8", "seed": 1}))
     orphan = root / "data" / "racecar-8-00000000deadbeef.pt"
     orphan.write_bytes(b"x" * 1000)
+    (root / "data" / "racecar-8-00000000deadbeef.pt.sha256").write_text("0" * 64 + "\n")
     listed = {e.paths[0]: e for e in cache_cli.entries()}
     assert not listed[stale].reached and not listed[orphan].reached
     for n in nodes:
@@ -53,12 +56,18 @@ def test_prune_removes_only_what_no_current_config_reaches(study, capsys, monkey
     assert json.loads((nodes[-1].folder(study_cache()) / "node.json").read_text())["seed"] == 1
 
 
+def _fake_node(folder, kind="airl", env="racecar-8", seed=1):
+    """A node folder with its node.json, in a cache tagged as the toolkit's (no work done)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    mark_cache(folder.parent.parent.parent)
+    (folder / "node.json").write_text(json.dumps({"kind": kind, "env": env, "seed": seed}))
+    return folder
+
+
 def _fake_nodes(nodes, cache):
     """Each node's folder with a node.json, as a finished study leaves it (no work done)."""
     for n in nodes:
-        n.folder(cache).mkdir(parents=True, exist_ok=True)
-        record = {"kind": n.kind, "env": n.env, "seed": n.seed}
-        (n.folder(cache) / "node.json").write_text(json.dumps(record))
+        _fake_node(n.folder(cache), n.kind, n.env, n.seed)
 
 
 def test_prune_keeps_every_studys_nodes_on_every_profile(tmp_path, monkeypatch, capsys):
@@ -70,8 +79,7 @@ def test_prune_keeps_every_studys_nodes_on_every_profile(tmp_path, monkeypatch, 
     smoke += frontier.reachable("smoke")
     paper = fidelity.reachable("paper")
     _fake_nodes([*smoke, *paper], cache)
-    stale = cache / "racecar-8" / "stage-s1-0123456789"
-    stale.mkdir()
+    stale = _fake_node(cache / "racecar-8" / "stage-s1-0123456789")
     assert cache_cli.main(["prune", "--delete"]) == 0
     assert "1 entries, freed" in capsys.readouterr().out
     assert not stale.exists()
@@ -101,8 +109,7 @@ def test_bad_input_is_one_line_exit_2(args, message, tmp_path, monkeypatch, caps
 def test_prune_on_a_cache_it_cannot_write_is_one_line(tmp_path, monkeypatch, capsys):
     # root writes into read-only folders, so the refusal of a read-only filesystem is mocked
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
-    stale = study_cache() / "racecar-8" / "airl-s1-0123456789"
-    stale.mkdir(parents=True)
+    stale = _fake_node(study_cache() / "racecar-8" / "airl-s1-0123456789")
 
     def refuse(path, *args, **kwargs):
         raise PermissionError(13, "Permission denied", str(path))
@@ -115,6 +122,47 @@ def test_prune_on_a_cache_it_cannot_write_is_one_line(tmp_path, monkeypatch, cap
         "removed before it"
     )
     assert stale.exists()
+
+
+def test_prune_removes_nothing_from_a_folder_the_toolkit_did_not_write(
+    tmp_path, monkeypatch, capsys, exit_code
+):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    mine = tmp_path / "data" / "my_dataset.pt"
+    mine.parent.mkdir()
+    mine.write_bytes(b"my own data")
+    theirs = tmp_path / "ablation" / "results" / "run1"
+    theirs.mkdir(parents=True)
+    (theirs / "result.json").write_text("{}")
+    assert exit_code(cache_cli.main, ["prune", "--delete"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"has no {CACHE_TAG}" in err and len(err.splitlines()) == 1
+    assert mine.exists() and theirs.exists()
+    # tagged, it still keeps what it cannot read as its own: an unsealed file, a folder
+    # without a node.json, or one whose node.json lacks the fields a study writes
+    mark_cache(tmp_path)
+    odd = theirs.parent / "run2"
+    odd.mkdir()
+    (odd / "node.json").write_text(json.dumps({"kind": "airl"}))
+    assert cache_cli.main(["prune", "--delete"]) == 0
+    assert "0 entries, freed 0.0 MB" in capsys.readouterr().out
+    assert mine.exists() and theirs.exists() and odd.exists()
+    assert cache_cli.main(["list"]) == 0
+    listed = capsys.readouterr().out
+    assert "kept" in listed and "not surely the toolkit's" in listed
+
+
+@pytest.mark.parametrize("part", ["", "data", "ablation"])
+@pytest.mark.parametrize("action", ["list", "prune"])
+def test_a_cache_that_is_a_file_is_one_line(part, action, tmp_path, monkeypatch, capsys, exit_code):
+    root = tmp_path / "cache"
+    if part:
+        root.mkdir()
+    (root / part if part else root).write_text("not a folder")
+    monkeypatch.setenv("CBFIRL_CACHE", str(root))
+    assert exit_code(cache_cli.main, [action]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is a file, not a folder" in err and len(err.splitlines()) == 1
 
 
 @pytest.mark.slow
