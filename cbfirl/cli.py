@@ -78,6 +78,10 @@ def load_plugins(spec: str | None = None) -> list[str]:
             names.append(_import_plugin(item))
         except UsageError:
             raise
+        except SystemExit as e:  # a plugin may not end the command, with any status
+            raise UsageError(f"plugin {item}: called sys.exit({e.code!r}) while imported") from e
+        except KeyboardInterrupt as e:
+            raise UsageError(f"plugin {item}: interrupted while imported") from e
         except Exception as e:  # a plugin's own error, reported as the one line it is
             message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
             raise UsageError(f"plugin {item}: {message}") from e

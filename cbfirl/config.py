@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import numbers
 import os
 import types
 import typing
@@ -78,20 +79,37 @@ def choices_of(cls: type) -> dict[str, tuple]:
     return found
 
 
+@functools.cache
+def integer_fields(cls: type) -> frozenset[str]:
+    """The fields of the dataclass ``cls`` annotated ``int`` (or ``int | None``)."""
+    hints = typing.get_type_hints(cls)
+    return frozenset(f.name for f in dataclasses.fields(cls) if hints[f.name] in (int, int | None))
+
+
 def require(
     config: object,
     *,
     positive: Iterable[str] = (),
     nonnegative: Iterable[str] = (),
     fraction: Iterable[str] = (),
+    finite: Iterable[str] = (),
     seeds: Iterable[str] = (),
 ) -> None:
     """Raise :class:`ConfigError` unless the fields of ``config`` hold values they may.
 
     Every ``Literal`` field holds one of its values; of the named fields, a tuple field
-    must hold such values throughout, every number must be finite, and a seed is an
-    integer in [0, :data:`MAX_SEED`].
+    must hold such values throughout, every number must be finite, one annotated ``int``
+    an integer (2.5 would fail later, as an index), and a seed is an integer in
+    [0, :data:`MAX_SEED`].
     """
+    integers = integer_fields(type(config))
+    for name in (*positive, *nonnegative, *fraction, *finite):
+        value = getattr(config, name)
+        if name in integers and (
+            isinstance(value, bool) or not isinstance(value, numbers.Integral)
+        ):
+            if value is not None:
+                raise ConfigError(name, f"must be an integer, got {value!r}")
     for name, allowed in choices_of(type(config)).items():
         if (value := getattr(config, name)) not in allowed:
             names = ", ".join(str(a) for a in allowed if a is not None)
@@ -107,6 +125,7 @@ def require(
         (positive, lambda v: v > 0, "positive"),
         (nonnegative, lambda v: v >= 0, "non-negative"),
         (fraction, lambda v: 0 <= v <= 1, "in [0, 1]"),
+        (finite, lambda v: True, "a finite number"),
     )
     for names, ok, what in rules:
         for name in names:

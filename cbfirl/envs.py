@@ -45,6 +45,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import os
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -54,6 +55,7 @@ import gymnasium
 import numpy as np
 import torch
 
+from cbfirl.cli import PLUGINS_VARIABLE, load_plugins
 from cbfirl.config import UsageError, check_seed, memory_problem
 from cbfirl.io import digest
 from cbfirl.systems import BUILT_IN_ROBOTS, ROBOTS, FullSystem, make_system
@@ -254,8 +256,16 @@ def get_setting(name: str) -> EnvSetting:
     if name in SETTINGS:
         return SETTINGS[name]
     if not isinstance(name, str) or VARIANT not in name:
-        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}{_plugin_hint()}")
     return _variant(name)
+
+
+def _plugin_hint() -> str:
+    """Where an env of one's own comes from, for the message of an unknown one."""
+    loaded = os.environ.get(PLUGINS_VARIABLE, "").strip()
+    if not loaded:
+        return f" (an env of your own is registered by a plugin: ${PLUGINS_VARIABLE} is unset)"
+    return f" (with the plugins of ${PLUGINS_VARIABLE}={loaded})"
 
 
 VARIANT = ":"
@@ -293,7 +303,9 @@ def _variant(name: str) -> EnvSetting:
     """
     base_name, *options = name.split(VARIANT)
     if base_name not in SETTINGS:
-        raise ValueError(f"unknown env {base_name!r} in {name!r}; valid: {', '.join(ENV_NAMES)}")
+        raise ValueError(
+            f"unknown env {base_name!r} in {name!r}; valid: {', '.join(ENV_NAMES)}{_plugin_hint()}"
+        )
     base = SETTINGS[base_name]
     changes, ratio = {}, None
     for option in options:
@@ -806,10 +818,14 @@ class BatchedEnv:
         if self.t >= self.horizon:
             raise RuntimeError(f"episodes ended at the horizon ({self.horizon}); call reset()")
         u = self.check_action(action)
-        if self.motion is None:
-            self.state = self.system.step(self.state, u)
-        else:
-            self.state = self.motion.step(self.state, u)
+        step = self.system.step if self.motion is None else self.motion.step
+        state = step(self.state, u)
+        if not bool(torch.isfinite(state).all()):  # a robot's dynamics that blow up there
+            raise SceneError(
+                f"env {self.setting.name!r}: a step from finite states gave non-finite ones at "
+                f"t = {self.t}: robot {self.setting.robot!r}'s f or g is not finite there"
+            )
+        self.state = state
         self.t += 1
         sq_dist = squared_distances(self.system, self.state)
         contact = sq_dist < self.setting.collision_radius**2
@@ -868,8 +884,13 @@ class GymEnv(gymnasium.Env):
         return obs[0].numpy(), {}
 
     def step(self, action):
-        """Advance one step with a numpy action of shape (nu,)."""
-        act = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, -1)
+        """Advance one step with a numpy action of shape (nu,), real numbers."""
+        act = np.asarray(action)
+        if act.dtype.kind not in "iuf":  # a complex part or a string would be dropped or read
+            raise ValueError(f"action must be real numbers, got dtype {act.dtype}")
+        if act.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {act.shape}")
+        act = torch.as_tensor(act.astype(np.float32)).reshape(1, -1)
         obs, reward, terminated, truncated, info = self._env.step(act)
         info = {k: v[0].item() for k, v in info.items()}
         return obs[0].numpy(), float(reward[0]), bool(terminated[0]), bool(truncated[0]), info
@@ -900,8 +921,10 @@ class GymVectorEnv(gymnasium.vector.VectorEnv):
                 f"the vector env needs gymnasium >= 1.0 (its vector API); this is "
                 f"{gymnasium.__version__}: use GymEnv, or BatchedEnv itself"
             )
-        self.batched = make_env(name, num_envs=num_envs)
-        self.num_envs = num_envs
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.batched = make_env(name, num_envs=int(num_envs))
+        self.num_envs = int(num_envs)
         single = GymEnv.spaces(self.batched)
         self.single_observation_space, self.single_action_space = single
         self.observation_space = gymnasium.vector.utils.batch_space(single[0], num_envs)
@@ -924,6 +947,9 @@ class GymVectorEnv(gymnasium.vector.VectorEnv):
             obs = self.batched.reset(seed=self._next_seed())
             none = np.zeros(self.num_envs, dtype=bool)
             return obs.numpy(), np.zeros(self.num_envs, np.float32), none, none.copy(), {}
+        actions = np.asarray(actions)
+        if actions.dtype.kind not in "iuf":
+            raise ValueError(f"actions must be real numbers, got dtype {actions.dtype}")
         obs, reward, terminated, truncated, info = self.batched.step(torch.as_tensor(actions))
         self._ended = bool(truncated.all())
         info = {k: v.numpy() for k, v in info.items()}
@@ -934,3 +960,20 @@ GYM_ID: dict[str, str] = {}
 """The gymnasium id of each registered setting (:func:`gym_id`)."""
 for _setting in _SETTINGS:
     register_setting(_setting)
+
+
+def _load_plugins_for_gymnasium() -> None:
+    """Import ``$CBFIRL_PLUGINS`` with this module, so ``gymnasium.make`` finds their ids.
+
+    ``gymnasium.make("cbfirl.envs:cbfirl/Bicycle8-v0")`` imports this module and looks
+    the id up, with no other occasion to load a plugin. One that fails is left for the
+    commands to report in their one line (their parser imports the plugins again); for
+    gymnasium its ids stay unknown.
+    """
+    try:
+        load_plugins()
+    except UsageError:
+        pass
+
+
+_load_plugins_for_gymnasium()

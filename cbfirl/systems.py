@@ -26,6 +26,7 @@ equations as block matrices with faster products.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -60,6 +61,11 @@ def _casadi() -> Any:
     import casadi as ca  # on first use: importing the envs should not load CasADi
 
     return ca
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
 
 
 class _CasadiFunction:
@@ -239,6 +245,49 @@ class ControlAffineRobot:
         gain, _, _ = control.lqr(a, b, q, r)
         return np.asarray(gain)
 
+    def _checked_dynamics(self, s: torch.Tensor, where: str):
+        """f, g of states ``s`` as the filters call it (on tensors that require grad).
+
+        Any warning is an error: numpy called on a tensor fails there, and on a CasADi
+        value it warns; the first line of either is the ValueError's message.
+        """
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                f, g = self.dynamics_torch(s.clone().requires_grad_(True))
+        except Exception as err:  # noqa: BLE001 - any failure of user code is the message
+            raise ValueError(f"{where}: dynamics(s, ops) failed: {_first_line(err)}") from None
+        if f.shape != s.shape:
+            raise ValueError(f"{where}: f has {f.shape[-1]} components, the state has {self.n}")
+        if g.shape != (*s.shape, self.m):
+            raise ValueError(
+                f"{where}: g must be {self.n} rows of {self.m} inputs, got shape "
+                f"{tuple(g.shape[1:])}"
+            )
+        return f.detach(), g.detach()
+
+    def _check_symbolic(self, s: torch.Tensor, f: torch.Tensor, g: torch.Tensor, where: str):
+        """The CasADi form of the dynamics built, warning-free, and equal to the torch form."""
+        ca = _casadi()
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                sym = ca.SX.sym("s", self.n)
+                f_sym, g_sym = self.dynamics_casadi(sym)
+                fg = ca.Function("fg", [sym], [f_sym, g_sym]).map(len(s))
+                f_ca, g_ca = (np.asarray(v) for v in fg(s.numpy().T))
+        except Exception as err:  # noqa: BLE001 - any failure of user code is the message
+            raise ValueError(
+                f"{where}: dynamics(s, ops) failed on CasADi symbols: {_first_line(err)}"
+            ) from None
+        g_ca = g_ca.reshape(self.n, len(s), self.m).transpose(1, 0, 2)
+        for name, torch_form, casadi_form in (("f", f, f_ca.T), ("g", g, g_ca)):
+            if not np.allclose(torch_form.numpy(), casadi_form, rtol=1e-9, atol=1e-9):
+                raise ValueError(
+                    f"{where}: the torch and CasADi forms of {name} differ: a function called "
+                    "outside ops (math, numpy) gives one of them other values"
+                )
+
     # -- the two forms of the one definition --------------------------------------------
     def dynamics_torch(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """f [..., n] and g [..., n, m] of states s [..., n]."""
@@ -272,20 +321,17 @@ class ControlAffineRobot:
         if u_max.ndim != 1 or not (np.isfinite(u_max).all() and (u_max > 0).all()):
             raise ValueError(f"{where}: u_max must be a vector of positive numbers, got {u_max}")
         gen = torch.Generator().manual_seed(0)
-        s = torch.randn(16, self.n, generator=gen, dtype=torch.float64)
-        try:
-            f, g = self.dynamics_torch(s)
-        except Exception as err:  # noqa: BLE001 - any failure of user code is the message
-            raise ValueError(f"{where}: dynamics(s, ops) failed: {err}") from None
-        if f.shape != (16, self.n):
-            raise ValueError(f"{where}: f has {f.shape[-1]} components, the state has {self.n}")
-        if g.shape != (16, self.n, self.m):
-            raise ValueError(
-                f"{where}: g must be {self.n} rows of {self.m} inputs, got shape "
-                f"{tuple(g.shape[1:])}"
-            )
+        # states of every size a scene reaches (positions across a large map, fast bodies)
+        scales = torch.tensor([1.0, 10.0, 100.0], dtype=torch.float64).repeat_interleave(16)
+        s = torch.randn(len(scales), self.n, generator=gen, dtype=torch.float64) * scales[:, None]
+        f, g = self._checked_dynamics(s, where)
         if not (torch.isfinite(f).all() and torch.isfinite(g).all()):
-            raise ValueError(f"{where}: f or g is not finite at some random states")
+            bad = s[~(torch.isfinite(f).all(-1) & torch.isfinite(g).flatten(1).all(-1))]
+            first = bad[bad.abs().max(-1).values.argmin()].numpy()
+            raise ValueError(
+                f"{where}: f or g is not finite at some states, e.g. s = {first.round(3)}"
+            )
+        self._check_symbolic(s, f, g, where)
         read = self.readout(list(s.unbind(-1)), TORCH)
         if len(read) < 2 * self.dim:
             raise ValueError(f"{where}: the readout must hold position and velocity first")

@@ -148,6 +148,7 @@ class PredictiveConfig:
                 "warm_iterations",
                 "obstacle_acceleration",
             ),
+            finite=("detour_angle",),
         )
         ObstacleModel(self.obstacle_model, self.obstacle_acceleration)  # checks both
         if self.obstacle_model == "bounded" and self.gradients == "casadi":

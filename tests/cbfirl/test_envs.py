@@ -524,3 +524,36 @@ def test_an_observed_limit_fills_only_the_nearest_slots():
     assert (obs[:, cut:] == 0).all() and (every[:, cut:].reshape(5, 4, 5)[..., 4] == 1).any()
     with pytest.raises(ValueError, match="observed_limit must be a non-negative"):
         make_env("racecar-8:observed_limit=-1")
+
+
+def test_a_step_to_non_finite_states_is_an_error_and_leaves_the_state():
+    env = make_env("racecar-8")
+    env.reset(seed=0)
+    state = env.state.clone()
+    state[:, :4] = 3.3e38  # finite, and one Euler step past float32's largest
+    env.reset(state=state)
+    with pytest.raises(envs.SceneError, match="a step from finite states gave non-finite ones"):
+        env.step(torch.zeros(1, 2))
+    torch.testing.assert_close(env.state, state)
+
+
+@pytest.mark.parametrize(
+    ("action", "message"),
+    [
+        (np.zeros((2, 1)), r"shape \(2,\), got \(2, 1\)"),
+        (np.array([1 + 2j, 0]), "real numbers, got dtype complex128"),
+        (np.array(["a", "b"]), "real numbers, got dtype <U1"),
+    ],
+)
+def test_the_gymnasium_env_refuses_actions_it_would_misread(action, message):
+    env = gymnasium.make("cbfirl/Racecar8-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+    env.step(np.array([1, 0]))  # integers are real numbers
+
+
+@pytest.mark.parametrize("num_envs", [0, -1, 1.5, True])
+def test_the_vector_env_refuses_a_number_of_envs_that_is_not_one(num_envs):
+    with pytest.raises(ValueError, match="num_envs must be a positive integer"):
+        gymnasium.make_vec("cbfirl/Racecar8-v0", num_envs=num_envs)

@@ -68,7 +68,7 @@ def test_every_command_takes_the_plugins_setting():
     assert "collision rate" in out.stdout
 
 
-BAD_ROBOT = '''
+BAD_ROBOT = """
 from dataclasses import dataclass
 import numpy as np
 from cbfirl.systems import ControlAffineRobot, register_robot
@@ -82,7 +82,7 @@ class Bad(ControlAffineRobot):
 
 register_robot(Bad(name="bad", state_names=("a", "b", "c", "d"), dt=0.1,
                    u_max=np.ones(2), dim=2))
-'''
+"""
 
 
 def test_a_bad_robot_in_a_plugin_is_one_line_before_any_work(tmp_path):
@@ -108,3 +108,72 @@ def test_the_smoke_ablation_runs_on_the_plugins_robot(tmp_path):
     frame = pd.read_csv(tmp_path / "out" / "results" / "ablation.csv")
     assert set(frame["env"]) == {"dragcar-8"}
     assert {"airl", "cbfirl", "airl+qp", "airl+predictive"} <= set(frame["method"])
+
+
+NUMPY_BIKE = """
+from dataclasses import dataclass
+import numpy as np
+from cbfirl.systems import ControlAffineRobot, register_robot
+
+
+@dataclass(frozen=True, kw_only=True)
+class Bike(ControlAffineRobot):
+    def dynamics(self, s, ops):
+        px, py, th, v = s
+        f = [v * np.cos(th), v * np.sin(th), 0.0 * v, 0.0 * v]
+        return f, [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]
+
+
+register_robot(Bike(name="npbike", state_names=("px", "py", "th", "v"), dt=0.1,
+                    u_max=np.ones(2), dim=2))
+"""
+NAN_FAR = """
+from dataclasses import dataclass
+import numpy as np
+from cbfirl.systems import ControlAffineRobot, register_robot
+
+
+@dataclass(frozen=True, kw_only=True)
+class Far(ControlAffineRobot):
+    def dynamics(self, s, ops):
+        px, py, vx, vy = s
+        wall = ops.sqrt(25.0 - px * px)  # NaN past |px| = 5, which random states near 0 miss
+        return [vx, vy, 0.0 * wall, 0.0 * wall], [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]
+
+
+register_robot(Far(name="far", state_names=("px", "py", "vx", "vy"), dt=0.1,
+                   u_max=2 * np.ones(2), dim=2))
+"""
+
+
+@pytest.mark.parametrize(
+    ("source", "message"),
+    [
+        (NUMPY_BIKE, "robot 'npbike': dynamics(s, ops) failed: Can't call numpy() on Tensor"),
+        (NAN_FAR, "robot 'far': f or g is not finite at some states, e.g. s = ["),
+        ("import sys; sys.exit(0)", "called sys.exit(0) while imported"),
+        ("raise SystemExit(3)", "called sys.exit(3) while imported"),
+        ("raise KeyboardInterrupt", "interrupted while imported"),
+    ],
+)
+def test_a_plugins_mistake_or_exit_is_one_line_before_any_work(tmp_path, source, message):
+    bad = tmp_path / "mine.py"
+    bad.write_text(source)
+    out = _run("cbfirl.evaluate", "--env", "racecar-8", "--policy", "nominal", plugins=str(bad))
+    assert out.returncode == 2
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith(f"error: plugin {bad}: {message}")
+
+
+def test_gymnasium_makes_a_plugins_env_and_an_unknown_env_names_the_plugins(tmp_path):
+    code = "import gymnasium; e = gymnasium.make('cbfirl.envs:cbfirl/Dragcar8-v0'); "
+    code += "print(e.reset(seed=0)[0].shape)"
+    environ = {**os.environ, "CBFIRL_PLUGINS": str(PLUGIN)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=environ, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "(64,)"
+    unset = _run("cbfirl.evaluate", "--env", "dragcar-8", "--policy", "nominal", plugins="")
+    assert unset.returncode == 2
+    assert "registered by a plugin: $CBFIRL_PLUGINS is unset" in unset.stderr

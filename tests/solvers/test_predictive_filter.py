@@ -350,3 +350,17 @@ def test_the_bounded_plan_keeps_the_condition_on_the_tube(learned, nominal_scene
     assert kept.sum() >= 3
     # a plan that keeps the condition on the tube keeps it on the path at its centre
     assert (cv.residual(x, plans)[kept] <= config.feasibility_tol).all()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("max_constraints", 2.5, "must be an integer"),
+        ("horizon", True, "must be an integer"),
+        ("detour_angle", float("nan"), "must be a finite number"),
+        ("detour_angle", float("inf"), "must be a finite number"),
+    ],
+)
+def test_config_refuses_values_that_would_fail_at_call_time(field, value, message):
+    with pytest.raises(ConfigError, match=f"{field} {message}"):
+        PredictiveConfig(**{field: value})
