@@ -58,7 +58,7 @@ from cbfirl.cli import (
 )
 from cbfirl.config import ConfigError, UsageError, require
 from cbfirl.data import DataConfig, Dataset, contact_states, load_or_generate
-from cbfirl.envs import ENV_NAMES, SETTINGS, make_env
+from cbfirl.envs import ENV_NAMES, SETTINGS, get_setting, make_env
 from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
 from cbfirl.nets import load_weights
 from cbfirl.obstacles import KNOWN, ObstacleModel
@@ -714,6 +714,20 @@ def load_barrier(path: Path, *, env: str | None = None) -> tuple[Barrier, str]:
     barrier = barrier_from_record(system, ckpt, tuple(ckpt["hidden"]))
     load_weights(barrier, ckpt["state_dict"], f"barrier {path}")
     return barrier.eval(), ckpt["env"]
+
+
+def check_scene(trained: str, scene: str) -> None:
+    """A UsageError where a barrier trained on env ``trained`` does not describe ``scene``.
+
+    Its safe set is drawn about contacts at the collision radius it was trained with: on
+    a scene of another radius its zero level set lies where contacts are not.
+    """
+    radius, other = get_setting(trained).collision_radius, get_setting(scene).collision_radius
+    if other != radius:
+        raise UsageError(
+            f"the barrier was trained on {trained}, at collision radius {radius:g}; {scene} "
+            f"has {other:g}: train one on it (python -m cbfirl.barrier --env {scene})"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -295,6 +295,15 @@ def generate(config: DataConfig, *, progress: bool = False) -> Dataset:
 
     kw = {"approach_time": config.approach_time, "generator": gen}
     m = demo.metrics()
+    collided = int(demo.collided.sum()) + int(held.collided.sum())
+    if collided:  # the barrier takes every demonstrated state as safe
+        episodes = config.episodes + config.heldout_episodes
+        notice(
+            f"warning: on {config.env} the expert collided in {collided} of its {episodes} "
+            f"episodes (success {m.success_rate:.3f}): its demonstrations, which the barrier "
+            "takes as safe, are not; turn the shield's knobs (python -m cbfirl.data "
+            "--shield.margin wider, --shield.horizon-s longer, --shield.directions more)"
+        )
     return Dataset(
         obs=env.observe(states),
         actions=actions,
@@ -313,6 +322,7 @@ def generate(config: DataConfig, *, progress: bool = False) -> Dataset:
             "version": DATA_VERSION,
             "expert_success_rate": m.success_rate,
             "expert_collision_rate": m.collision_rate,
+            "expert_collided_episodes": collided,
             "torch": str(torch.__version__),
         },
     )

@@ -21,7 +21,7 @@ from dataclasses import asdict, fields
 
 import torch
 
-from cbfirl.barrier import load_barrier
+from cbfirl.barrier import check_scene, load_barrier
 from cbfirl.cli import (
     Parser,
     add_config_arguments,
@@ -120,7 +120,8 @@ def _run(args) -> int:
     if args.filter is not None:
         if args.barrier is None:
             raise UsageError(f"--filter {args.filter} needs --barrier PATH")
-        barrier, _ = load_barrier(args.barrier, env=base_setting(args.env))
+        barrier, trained = load_barrier(args.barrier, env=base_setting(args.env))
+        check_scene(trained, args.env)
     elif args.barrier is not None:
         raise UsageError(f"--barrier needs --filter ({', '.join(FILTERS)})")
     data = config_from_args(args, DataConfig, DataConfig(env=args.env), prefix="data.")

@@ -15,13 +15,17 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import glob
 import hashlib
 import importlib.metadata
 import json
 import os
 import platform
+import socket
 import sys
 import tempfile
+import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -92,7 +96,9 @@ def write_atomic(path: Path, write: Callable[[BinaryIO], object], *, seal: bool 
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    _remove_dead_temporaries(path)
+    prefix = f".{path.name}~{os.getpid()}@{socket.gethostname()}~"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=".tmp")
     try:
         # mkstemp makes the file 0600 whatever the umask: give it the mode open() would
         os.fchmod(fd, 0o666 & ~_umask())
@@ -107,6 +113,25 @@ def write_atomic(path: Path, write: Callable[[BinaryIO], object], *, seal: bool 
     if seal:
         # written after the file: a kill in between leaves it unsealed, which reads as corrupt
         write_text_atomic(seal_path(path), file_digest(path) + "\n")
+
+
+def _remove_dead_temporaries(path: Path) -> None:
+    """Remove the temporary files of ``path`` that killed processes of this host left.
+
+    Each is named ``.NAME~PID@HOST~*.tmp``: one of a process still running (another
+    writer of the same file) is left alone.
+    """
+    host = socket.gethostname()
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}~*.tmp"):
+        pid, _, rest = tmp.name[len(path.name) + 2 :].partition("@")
+        if not pid.isdigit() or not rest.startswith(f"{host}~"):
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
 
 
 def file_digest(path: Path) -> str:
@@ -163,6 +188,68 @@ def locked(path: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+OWNER_BEAT = 30.0
+"""Seconds between an owner file's heartbeats (:func:`owned`)."""
+OWNER_STALE = 300.0
+"""An owner file of another host untouched this long is its dead process's, and taken over."""
+
+
+@contextlib.contextmanager
+def owned(path: Path) -> Iterator[None]:
+    """Own ``path`` across machines for the ``with`` block: a file naming host and process.
+
+    :func:`locked` serialises the processes of one machine; on a cache shared by several
+    (dask workers over NFS) a process creates ``path`` exclusively, holding its host and
+    pid, and touches it every :data:`OWNER_BEAT` seconds while it works. Another waits
+    while the file is there, and takes it over only when its owner is surely gone: a dead
+    process on this host (it is taken inside :func:`locked` of the same folder, which a
+    live one of this host would hold), or, from another host, no heartbeat for
+    :data:`OWNER_STALE` seconds.
+    """
+    path = Path(path)
+    me = {"host": socket.gethostname(), "pid": os.getpid()}
+    while True:
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if _owner_gone(path, me["host"]):
+                path.unlink(missing_ok=True)
+            else:
+                time.sleep(1.0)
+            continue
+        with os.fdopen(fd, "w") as f:
+            json.dump(me, f)
+        break
+    done = threading.Event()
+
+    def beat() -> None:
+        while not done.wait(OWNER_BEAT):
+            with contextlib.suppress(OSError):
+                os.utime(path)
+
+    heart = threading.Thread(target=beat, daemon=True)
+    heart.start()
+    try:
+        yield
+    finally:
+        done.set()
+        heart.join()
+        path.unlink(missing_ok=True)
+
+
+def _owner_gone(path: Path, host: str) -> bool:
+    try:
+        owner, age = json.loads(path.read_text()), time.time() - path.stat().st_mtime
+    except FileNotFoundError:
+        return False  # released meanwhile: the next try creates it
+    except (OSError, ValueError):  # being written, or left half-written by a killed process
+        with contextlib.suppress(OSError):
+            return time.time() - path.stat().st_mtime > OWNER_STALE
+        return False
+    # this host's owner would hold the local lock we hold: it is a killed process's file
+    return owner.get("host") == host or age > OWNER_STALE
 
 
 def save_atomic(obj: object, path: Path, *, seal: bool = False) -> None:

@@ -29,12 +29,13 @@ from collections.abc import Sequence
 
 import torch
 
-from cbfirl.cli import Parser
-from cbfirl.envs import ENV_NAMES
+from cbfirl.cli import Parser, refuse_flags
+from cbfirl.envs import ENV_NAMES, PAPER_ENVS
+from solvers.filters import FILTERS
 from studies import figures, report
-from studies.command import add_run_arguments, choose, run_target
+from studies.command import add_run_arguments, choose, default_out, run_target
 from studies.grid import add_study_arguments, build_grid, study_from_args
-from studies.methods import METHODS, with_prerequisites
+from studies.methods import METHODS, FilteredMethod, with_prerequisites
 from studies.profiles import PROFILES
 from studies.runner import interruptible, run_study, study_cache
 
@@ -74,17 +75,38 @@ def main(argv: list[str] | None = None) -> int:
     return interruptible(lambda: _run(args))
 
 
+def _refuse_unread_filter_flags(args, methods: list[str]) -> None:
+    """A filter's flags (``--predictive.*``) when no method run here reads them: an error."""
+    readers: dict[str, list[str]] = {spec.slot: [] for spec in FILTERS.values()}
+    for name, method in METHODS.items():
+        if isinstance(method, FilteredMethod):
+            readers[FILTERS[method.filter].slot].append(name)
+    readers["filter"].append("qp-loop")  # trained with the QP filter in its loop
+    for slot, names in readers.items():
+        if not set(names) & set(methods):
+            refuse_flags(
+                args, [f"{slot}."], f"is read only by {', '.join(names)}, which --methods "
+                "does not run"
+            )  # fmt: skip
+
+
 def _run(args) -> int:
     profile, envs, seeds = study_from_args(args)
     methods = with_prerequisites(choose(args.methods, tuple(METHODS), "method"))
-    out, client = run_target(args, profile)
+    _refuse_unread_filter_flags(args, methods)
+    out, client = run_target(
+        args, profile, default=default_out("ablation", args.profile, profile, envs, PAPER_ENVS)
+    )
     # the figures evaluate networks here: with several threads float32 products vary in
     # their last bits from run to run, and the figures' bytes with them
     torch.set_num_threads(1)
     cache = study_cache()
     nodes = build_grid(profile, envs, methods, seeds)
     t0 = time.perf_counter()
-    results, ran = run_study(nodes, cache, jobs=args.jobs, client=client, progress=not args.quiet)
+    results, ran = run_study(
+        nodes, cache, jobs=args.jobs, client=client, progress=not args.quiet,
+        workers_wait=args.workers_wait,
+    )  # fmt: skip
     seconds = time.perf_counter() - t0
     report.write_outputs(
         out,

@@ -16,8 +16,10 @@ from pathlib import Path
 from cbfirl.cli import Parser, check_choice, writable_cache, writable_folder
 from cbfirl.config import MAX_SEED, UsageError
 from cbfirl.envs import ENV_NAMES
+from cbfirl.io import digest
+from studies.cluster import WORKERS_WAIT, connect
 from studies.profiles import MAX_SEEDS, ROOT, StudyProfile
-from studies.runner import connect, interruptible, run_study, study_cache
+from studies.runner import interruptible, run_study, study_cache
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -107,26 +109,57 @@ def add_run_arguments(parser: Parser, smoke_out: str) -> None:
     parser.add_argument(
         "--scheduler", default=None,
         help="address of a dask.distributed scheduler (e.g. tcp://host:8786) to run the nodes "
-        "on instead of local processes; workers need this package and a shared cache folder",
+        "on instead of local processes; workers need this package and a shared cache folder "
+        "(README, 'A dask cluster'), which are checked before any node is sent",
+    )  # fmt: skip
+    parser.add_argument(
+        "--workers-wait", type=float, default=WORKERS_WAIT, metavar="SECONDS",
+        help=f"with --scheduler: how long to wait for a first worker, and for one to come "
+        f"back when all are lost, before stopping with an error (default {WORKERS_WAIT:g})",
     )  # fmt: skip
     parser.add_argument(
         "--out", type=Path, default=None,
         help=f"folder for results/ and paper/ (default: the repository root for paper, "
-        f"{smoke_out} for smoke)",
+        f"{smoke_out} for smoke, on their envs; on other envs runs/STUDY-PROFILE-ENVS)",
     )  # fmt: skip
     parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
 
 
-def run_target(args, profile: StudyProfile) -> tuple[Path, object]:
+def default_out(study: str, profile_name: str, profile: StudyProfile, envs, default_envs) -> Path:
+    """Where a study writes without ``--out``: its profile's folder, named by its env set.
+
+    On the profile's own envs, the profile's folder (the repository root for ``paper``);
+    on others, ``runs/STUDY-PROFILE-ENVS`` (a digest of the envs where their names make
+    no short folder name), so that a run on one's own envs never overwrites the tables
+    of another.
+    """
+    if list(envs) == list(default_envs):
+        return ROOT / profile.out
+    names = "+".join(envs)
+    plain = len(names) <= 80 and all(c.isalnum() or c in "-+._" for c in names)
+    return (
+        ROOT
+        / "runs"
+        / f"{study}-{profile_name}-{names if plain else 'envs-' + digest(list(envs), 10)}"
+    )
+
+
+def run_target(args, profile: StudyProfile, *, default: Path | None = None) -> tuple[Path, object]:
     """The output folder and dask client (or None) of :func:`add_run_arguments`' flags.
 
     Checked before any work: ``--jobs``, the scheduler reached, the outputs and the cache
-    probed writable.
+    probed writable. ``default``: the folder without ``--out`` (:func:`default_out`).
     """
     if args.jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
-    out = args.out if args.out is not None else ROOT / profile.out
-    client = connect(args.scheduler) if args.scheduler else None  # before anything is written
+    if not args.workers_wait > 0 or args.workers_wait == float("inf"):
+        raise UsageError(f"--workers-wait must be a positive number, got {args.workers_wait}")
+    if args.scheduler is None and args.workers_wait != WORKERS_WAIT:
+        raise UsageError("--workers-wait is read only with --scheduler")
+    out = args.out if args.out is not None else default or ROOT / profile.out
+    client = None
+    if args.scheduler is not None:  # before anything is written; "" is refused there
+        client = connect(args.scheduler, wait=args.workers_wait, progress=not args.quiet)
     writable_folder(out, "--out")
     writable_cache()
     return out, client
@@ -164,11 +197,13 @@ def run_own_study(args, profiles, envs, build_nodes, desc: str) -> StudyRun:
     profile = profiles[args.profile]
     chosen = choose(args.envs, ENV_NAMES, "env") if args.envs else list(envs[args.profile])
     seeds = parse_seeds(args.seeds) if args.seeds else list(range(1, profile.seeds + 1))
-    out, client = run_target(args, profile)
+    default = default_out(desc, args.profile, profile, chosen, envs[args.profile])
+    out, client = run_target(args, profile, default=default)
     nodes, rows = build_nodes(profile, chosen, seeds)
     t0 = time.perf_counter()
     results, ran = run_study(
-        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet, desc=desc
-    )
+        nodes, study_cache(), jobs=args.jobs, client=client, progress=not args.quiet, desc=desc,
+        workers_wait=args.workers_wait,
+    )  # fmt: skip
     seconds = time.perf_counter() - t0
     return StudyRun(profile, chosen, seeds, out, nodes, rows, results, ran, seconds)

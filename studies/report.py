@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -34,7 +33,7 @@ from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
-from studies.profiles import ROOT
+from studies.runner import RECORDED_PACKAGES, git_state
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
@@ -290,20 +289,18 @@ def _plain(mean: float, std: float) -> str:
 
 
 def provenance(settings, profile: str, nodes, results, study_seconds: float, ran: int) -> dict:
-    """Git commit, package versions, config, machine and wall times of a study."""
+    """Git commit, package versions, config, machine and wall times of a study.
 
-    def git(*args: str) -> str:
-        try:
-            return subprocess.run(
-                ["git", *args], capture_output=True, text=True, check=True, cwd=ROOT
-            ).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            return "unknown"
-
+    ``workers``: what computed its nodes (each distinct host, commit and versions, from
+    the nodes' results), which on a dask cluster need not be this client's.
+    """
+    workers = {
+        json.dumps(results[n]["worker"], sort_keys=True) for n in nodes if "worker" in results[n]
+    }
     return {
-        "git_commit": git("rev-parse", "HEAD"),
-        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
-        "versions": versions("pandas", "qpsolvers", "osqp", "cvxpy"),
+        **git_state(),
+        "versions": versions(*RECORDED_PACKAGES),
+        "workers": [json.loads(w) for w in sorted(workers)],
         "profile": profile,
         "config": {
             "study": asdict(settings),

@@ -15,8 +15,11 @@ import concurrent.futures as cf
 import contextlib
 import json
 import multiprocessing
+import os
 import shutil
 import signal
+import socket
+import subprocess
 import sys
 import threading
 from collections.abc import Iterator
@@ -31,11 +34,19 @@ from cbfirl.io import (
     locked,
     mark_cache,
     notice,
+    owned,
     seal_problem,
+    versions,
     write_text_atomic,
 )
+from studies.cluster import WORKERS_WAIT, ClusterWatch, check_workers
 from studies.nodes import Node
+from studies.profiles import ROOT
 
+WATCH_SECONDS = 5.0
+"""How often a study waiting on its workers checks they are still there."""
+OWNER = "owner.json"
+"""The file of a node folder naming the host and process writing it (:func:`owned`)."""
 REUSED = "_reused"
 """Marks a result :func:`execute` found finished by another process (never written)."""
 
@@ -48,6 +59,43 @@ def study_cache() -> Path:
 def inputs_of(node: Node, results: dict[Node, dict]) -> dict[str, str]:
     """The content digests of the node's inputs, by kind, from its deps' results."""
     return {d.kind: results[d]["digest"] for d in node.deps}
+
+
+def git_state() -> dict:
+    """The commit of the code this process runs, and whether its tracked files differ."""
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", *args], capture_output=True, text=True, check=True, cwd=ROOT
+            ).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return "unknown"
+
+    return {
+        "git_commit": git("rev-parse", "HEAD"),
+        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+    }
+
+
+RECORDED_PACKAGES = ("pandas", "qpsolvers", "osqp", "cvxpy")
+"""The packages a study records the versions of, beside :data:`cbfirl.io.PACKAGES`."""
+
+
+def worker_record() -> dict:
+    """What computed a node: its host, the code's commit and the versions of its packages."""
+    return {"host": socket.gethostname(), **git_state(), "versions": versions(*RECORDED_PACKAGES)}
+
+
+def execute_shared(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
+    """:func:`execute` on a dask worker, in the client's cache (``cache`` is absolute).
+
+    The worker's own ``CBFIRL_CACHE`` may name another folder, or a relative one that its
+    working directory resolves elsewhere: the nodes' datasets go beside ``cache``, as on
+    the client.
+    """
+    os.environ["CBFIRL_CACHE"] = str(cache.parent)
+    return execute(node, cache, inputs)
 
 
 def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
@@ -63,8 +111,8 @@ def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
     folder = node.folder(cache)
     folder.mkdir(parents=True, exist_ok=True)
     mark_cache(cache.parent)  # a worker's cache may be one no command of ours has tagged
-    with locked(folder / ".lock"):
-        if (result := load_result(node, cache, inputs)) is not None:
+    with locked(folder / ".lock"), owned(folder / OWNER):
+        if (result := load_result(node, cache, inputs, quiet=True)) is not None:
             return {**result, REUSED: True}  # another study finished it while we waited
         _clear_unless_resumable(folder, inputs)
         write_text_atomic(folder / "inputs.json", json.dumps(inputs, indent=1) + "\n")
@@ -72,6 +120,7 @@ def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
         write_text_atomic(folder / "node.json", json.dumps(record, indent=1) + "\n")
         result = node.compute(cache)
         result["inputs"] = inputs
+        result["worker"] = worker_record()
         artefact = node.artefact(cache)
         result["digest"] = check_seal(artefact) if artefact is not None else None
         write_text_atomic(folder / "result.json", json.dumps(result, indent=1) + "\n")
@@ -80,23 +129,28 @@ def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
 
 def _clear_unless_resumable(folder: Path, inputs: dict[str, str]) -> None:
     """Empty ``folder`` unless it is an interrupted run on these inputs with sound files."""
-    files = [p for p in folder.iterdir() if p.name != ".lock"]
+    files = [p for p in folder.iterdir() if p.name not in (".lock", OWNER)]
     try:
         same_inputs = json.loads((folder / "inputs.json").read_text()) == inputs
     except (OSError, ValueError):
         same_inputs = False
     sound = all(seal_problem(p) is None for p in files if p.suffix == ".pt")
-    if files and not (same_inputs and sound and not (folder / "result.json").exists()):
-        notice(f"cache: {folder} was left by other inputs or holds a damaged file; redoing it")
+    finished = (folder / "result.json").exists()
+    if files and not (same_inputs and sound and not finished):
+        if not (finished and same_inputs):  # its damaged artefact: load_result said so
+            notice(f"cache: {folder} was left by other inputs or holds a damaged file; redoing it")
         for p in files:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
 
 
-def load_result(node: Node, cache: Path, inputs: dict[str, str] | None = None) -> dict | None:
+def load_result(
+    node: Node, cache: Path, inputs: dict[str, str] | None = None, *, quiet: bool = False
+) -> dict | None:
     """The node's cached result, or None when it has not finished or no longer holds.
 
     It holds while its artefact passes its seal with the digest the result recorded and,
-    with ``inputs`` given, while it was built on those inputs.
+    with ``inputs`` given, while it was built on those inputs. A damaged artefact is a
+    one-line notice unless ``quiet`` (the study has said it once already).
     """
     try:
         result = json.loads((node.folder(cache) / "result.json").read_text())
@@ -109,7 +163,7 @@ def load_result(node: Node, cache: Path, inputs: dict[str, str] | None = None) -
         try:
             sealed = check_seal(artefact)  # hashes the file once
         except CheckpointError as e:
-            if artefact.exists():
+            if artefact.exists() and not quiet:
                 notice(f"cache: {e}; {node.name} will be redone")
             return None
         if sealed != result.get("digest"):
@@ -124,12 +178,17 @@ def run_grid(
     *,
     progress: bool = True,
     desc: str = "ablation",
+    run=None,
+    watch=None,
 ) -> tuple[dict[Node, dict], list[Node]]:
     """Every node's result: cached ones read, the rest run as their deps finish.
 
     Returns the results and the nodes that ran now. With ``executor`` None the nodes
-    run one after the other in this process.
+    run one after the other in this process. ``run`` is what the executor calls on a
+    node (default :func:`execute`); ``watch(unfinished)``, called every few seconds
+    while the nodes run, may end the study (:class:`studies.cluster.ClusterWatch`).
     """
+    run = run or execute
     results: dict[Node, dict] = {}
     for n in nodes:  # deps come first, so each is checked against its inputs as they are
         if all(d in results for d in n.deps):
@@ -163,16 +222,32 @@ def run_grid(
                 if executor is None:
                     finished(n, execute(n, cache, inputs))
                 else:
-                    running[executor.submit(execute, n, cache, inputs)] = n
+                    running[executor.submit(run, n, cache, inputs)] = n
             if running:
-                done, _ = cf.wait(running, return_when=cf.FIRST_COMPLETED)
+                done, _ = cf.wait(running, timeout=WATCH_SECONDS, return_when=cf.FIRST_COMPLETED)
+                if not done and watch is not None:
+                    watch(len(todo) + len(running))
                 for f in done:
-                    finished(running.pop(f), f.result())
+                    node = running.pop(f)
+                    finished(node, _result(f, node))
     finally:
         for f in running:
             f.cancel()
         bar.close()
     return results, ran
+
+
+def _result(future: cf.Future, node: Node) -> dict:
+    """A node's result from its future; a node that killed its dask workers is one line."""
+    try:
+        return future.result()
+    except Exception as e:
+        if type(e).__name__ == "KilledWorker":  # distributed's, raised after its retries
+            raise UsageError(
+                f"the dask workers that ran {node.name} died each time ({e}); their own logs "
+                "say why"
+            ) from None
+        raise
 
 
 def run_study(
@@ -183,14 +258,23 @@ def run_study(
     client=None,
     progress: bool = True,
     desc: str = "ablation",
+    workers_wait: float = WORKERS_WAIT,
 ) -> tuple[dict[Node, dict], list[Node]]:
     """:func:`run_grid` on ``jobs`` local processes or a dask ``client``'s workers.
 
-    The workers are stopped however the study ends, and the client closed.
+    On a cluster the cache path is made absolute here and every worker is probed first
+    (:func:`studies.cluster.check_workers`); a cluster without workers for
+    ``workers_wait`` seconds ends the study. The workers are stopped however the study
+    ends (on a cluster its futures are cancelled), and the client closed.
     """
+    run, watch = execute, None
     try:
         if client is not None:
+            cache = Path(cache).resolve()
+            check_workers(client, cache)
             executor = client.get_executor(pure=False)
+            run = execute_shared
+            watch = ClusterWatch(client, client.scheduler.address, workers_wait)
         elif jobs > 1:
             context = multiprocessing.get_context("spawn")
             executor = cf.ProcessPoolExecutor(
@@ -199,7 +283,9 @@ def run_study(
         else:
             executor = None
         try:
-            results, ran = run_grid(nodes, cache, executor, progress=progress, desc=desc)
+            results, ran = run_grid(
+                nodes, cache, executor, progress=progress, desc=desc, run=run, watch=watch
+            )
         except BaseException:
             stop(executor, now=True)
             raise
@@ -222,18 +308,6 @@ def stop(executor: cf.Executor | None, *, now: bool = False) -> None:
                 manager.join(timeout=10)
     elif executor is not None:  # dask's executor: cancels what has not finished
         executor.shutdown(wait=False)
-
-
-def connect(address: str):
-    """A dask.distributed client on ``address``; UsageError when none answers."""
-    try:
-        from distributed import Client
-    except ImportError as e:  # pragma: no cover - distributed is a dependency
-        raise UsageError("--scheduler needs dask.distributed (pip install distributed)") from e
-    try:
-        return Client(address, timeout="5s")
-    except (OSError, TimeoutError, ValueError) as e:
-        raise UsageError(f"cannot reach dask scheduler {address!r}: {e}") from e
 
 
 def interruptible(body) -> int:

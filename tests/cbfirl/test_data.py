@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cbfirl import data, io
-from cbfirl.data import DataConfig, cache_path, load_or_generate
+from cbfirl.data import DataConfig, cache_path, generate, load_or_generate
 from cbfirl.envs import make_env, obstacle_distances
 
 SMALL = DataConfig(env="racecar-8", episodes=6, heldout_episodes=3, num_states=128, seed=3)
@@ -114,8 +114,12 @@ def test_key_depends_on_config():
         (["--episodes", "1000000000"], "GB of memory; this machine has"),
         (["--shield.horizon-s", "0"], "--shield.horizon-s must be positive"),
         (["--approach-time", "inf"], "invalid finite float value"),
+        (["--shield.obstacle-acceleration", "3"],
+         "--shield.obstacle-acceleration is read only with --shield.obstacle-model bounded"),
+        (["--envs", "racecar-8:clearance=10"], "clearance=10 can never be met"),
+        (["--envs", "racecar-8:min_agent_travel=10"], "min_agent_travel=10 can never be met"),
     ],
-)
+)  # fmt: skip
 def test_cli_bad_input_is_one_line_exit_2(args, message, tmp_path, capsys, exit_code):
     assert exit_code(data.main, [*args, "--cache-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
@@ -209,3 +213,19 @@ def test_cli_export_targets_checked_before_any_work(case, tmp_path, monkeypatch,
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())  # no work
+
+
+def test_an_expert_that_collides_in_its_demonstrations_is_a_loud_warning(capsys):
+    from cbfirl.expert import ShieldConfig
+
+    weak = ShieldConfig(margin=0.0, horizon_s=0.2)  # a shield that sees too little ahead
+    env = "racecar-8:behaviour=pursuit:pursuers=1"
+    data = generate(
+        DataConfig(env=env, episodes=20, heldout_episodes=5, num_states=64, shield=weak)
+    )
+    collided = data.metadata["expert_collided_episodes"]
+    err = capsys.readouterr().err
+    assert collided > 0 and f"the expert collided in {collided} of its 25 episodes" in err
+    assert "--shield.margin wider" in err
+    generate(DataConfig(env="racecar-8", episodes=10, heldout_episodes=5, num_states=64))
+    assert "collided" not in capsys.readouterr().err  # the built-in expert's are safe

@@ -204,3 +204,13 @@ def test_a_filter_that_leaves_states_unsolved_says_so_last(barrier_path, capsys,
     monkeypatch.setattr(evaluate_cli, "evaluate_episodes", real)
     assert main([*args, "--json"]) == 0
     assert "warning" not in json.loads(capsys.readouterr().out)
+
+
+def test_a_barrier_on_a_scene_of_another_collision_radius_is_refused(barrier_path, capsys):
+    scene = "racecar-8:collision_radius=0.2"
+    args = ["--env", scene, "--policy", "nominal", "--filter", "qp", "--barrier", str(barrier_path)]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"at collision radius 0.07; {scene} has 0.2" in err and len(err.splitlines()) == 1
+    args[1] = "racecar-8:behaviour=noisy"  # the radius its safe set is drawn about
+    assert main([*args, "--episodes", "2", "--quiet"]) == 0

@@ -127,3 +127,22 @@ def test_machine_names_the_cpu_and_torchs_kernels():
     if models:
         assert found["processor"] == models[0].split(":", 1)[1].strip()
     assert found["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+
+
+def test_a_killed_writers_temporary_file_is_removed_by_the_next_write(tmp_path):
+    import socket
+    import subprocess
+    import sys
+
+    target = tmp_path / "table.csv"
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    host = socket.gethostname()
+    left = tmp_path / f".table.csv~{dead.stdout.strip()}@{host}~abc.tmp"  # as a kill -9 leaves
+    live = tmp_path / f".table.csv~{os.getpid()}@{host}~def.tmp"  # a writer still at work
+    other = tmp_path / ".table.csv~1@another-host~ghi.tmp"  # whose liveness we cannot see
+    for f in (left, live, other):
+        f.write_bytes(b"")
+    io.write_text_atomic(target, "a,b\n")
+    assert target.read_text() == "a,b\n"
+    assert not left.exists() and live.exists() and other.exists()

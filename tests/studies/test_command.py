@@ -1,7 +1,7 @@
 import pytest
 
 from cbfirl.config import UsageError
-from cbfirl.envs import ENV_NAMES
+from cbfirl.envs import ENV_NAMES, PAPER_ENVS
 from studies.command import choose, parse_seeds
 
 
@@ -23,3 +23,22 @@ def test_envs_are_chosen_in_registry_order_and_variants_kept_after_them():
         choose("racecar-8:speed=3", ENV_NAMES, "env")
     with pytest.raises(UsageError, match="unknown method 'x'"):
         choose("x", ("airl", "cbfirl"), "method")
+
+
+def test_a_study_on_other_envs_writes_to_a_folder_of_its_own():
+    from studies.command import default_out
+    from studies.profiles import PROFILES, ROOT
+
+    smoke, paper = PROFILES["smoke"], PROFILES["paper"]
+    mine = ["racecar-8"]
+    assert default_out("ablation", "smoke", smoke, PAPER_ENVS, PAPER_ENVS) == ROOT / smoke.out
+    assert default_out("ablation", "paper", paper, PAPER_ENVS, PAPER_ENVS) == ROOT
+    assert default_out("ablation", "smoke", smoke, mine, PAPER_ENVS) == (
+        ROOT / "runs" / "ablation-smoke-racecar-8"
+    )
+    assert default_out("ablation", "paper", paper, mine, PAPER_ENVS) == (
+        ROOT / "runs" / "ablation-paper-racecar-8"
+    )  # the committed tables are the paper envs' only
+    variant = default_out("fidelity", "smoke", smoke, ["racecar-8:behaviour=noisy"], mine)
+    other = default_out("fidelity", "smoke", smoke, ["racecar-8:behaviour=pursuit"], mine)
+    assert variant.name.startswith("fidelity-smoke-envs-") and variant != other

@@ -120,3 +120,9 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     nothing_runs()
     assert robustness.main([*args, "--out", str(tmp_path / "b")]) == 0
     assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs)
+
+
+def test_a_variant_env_gets_the_scenes_of_its_own_variants():
+    scenes = robustness.scenes_of(robustness.PROFILES["smoke"], "racecar-8:behaviour=pursuit")
+    assert "racecar-8:behaviour=pursuit" in scenes  # its own scene, named once
+    assert len(scenes) == len(set(scenes)) and all(get_setting(s) for s in scenes)

@@ -62,7 +62,8 @@ def test_a_damaged_barrier_is_rebuilt_and_what_is_built_on_it_kept(tmp_path, mon
     capsys.readouterr()
     results, ran = run_grid(list(nodes.values()), study_cache(), None, progress=False)
     assert ran == [nodes["barrier"]]
-    assert "corrupted or truncated" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "corrupted or truncated" in err[0]  # said once, not per check
     # retraining is deterministic: the same bytes, so the filtered run built on them holds
     assert results[nodes["barrier"]]["digest"] == first[nodes["barrier"]]["digest"]
 
