@@ -549,7 +549,8 @@ def obstacle_distances(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
 
 MAX_REDRAWS = 1000
 """Rounds of redraws of :func:`sample_episodes` before it gives up on a setting's start
-conditions; every built-in setting needs far fewer (docs/experiments.md)."""
+conditions: 20,000 episodes of any built-in setting took at most an eighth of it
+(``docs/experiments.md``)."""
 
 
 class SceneError(UsageError, ValueError):

@@ -402,3 +402,11 @@ def test_flags_of_another_method_are_refused(tmp_path, capsys, method, flag, val
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_the_flags_qp_loop_refuses_are_fields_of_the_stages_config():
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(train.TrainProfile().cbfirl)}
+    assert set(train.DERIVATIVE_LOSS_FIELDS) <= names  # a misspelt one would refuse nothing
+    assert set(train.AIRL_RUN_FIELDS) <= {f.name for f in dataclasses.fields(train.AIRLConfig)}
