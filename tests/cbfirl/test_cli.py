@@ -164,3 +164,17 @@ def test_progress_is_whole_lines_in_a_log_and_silent_when_quiet(monkeypatch, cap
     for _ in cli.progress_bar(range(3), desc="barrier", enabled=False):
         pass
     assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("part", ["data", "ablation", "casadi"])
+def test_a_cache_folder_that_is_a_file_is_refused_before_work_and_the_root_tagged(
+    part, tmp_path, monkeypatch
+):
+    from cbfirl.io import is_toolkit_cache
+
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    (tmp_path / part).write_text("a file where the cache keeps a folder")
+    with pytest.raises(config.UsageError, match=f"the cache's {tmp_path / part} is a file"):
+        cli.writable_cache()
+    (tmp_path / part).unlink()
+    assert cli.writable_cache() == tmp_path and is_toolkit_cache(tmp_path)

@@ -159,3 +159,20 @@ def test_a_worker_killed_mid_run_loses_nothing_and_the_outputs_are_byte_identica
     meta = json.loads((tmp_path / "d" / "results" / "ablation.json").read_text())
     assert meta["workers"] and {"host", "git_commit", "versions"} <= set(meta["workers"][0])
     assert not list(cache.glob("ablation/*/*/owner.json"))  # every node released its folder
+
+
+@pytest.mark.slow
+def test_a_stopped_study_cancels_its_futures_on_the_cluster():
+    from studies.runner import stop
+
+    with _local_cluster(n_workers=1) as one, one.get_client() as client:
+        executor = client.get_executor(pure=False)
+        futures = [executor.submit(time.sleep, 60 + i) for i in range(3)]  # one runs, 2 wait
+        while not client.processing()[next(iter(client.scheduler_info()["workers"]))]:
+            time.sleep(0.1)
+        stop(executor, now=True)
+        deadline = time.monotonic() + 10
+        while client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks)):
+            assert time.monotonic() < deadline, "the cluster still holds the study's tasks"
+            time.sleep(0.2)
+        assert all(f.cancelled() for f in futures)
