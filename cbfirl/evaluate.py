@@ -36,7 +36,7 @@ from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, base_setting, make_env
 from cbfirl.policies import POLICIES, check_policy, policy_factory
-from cbfirl.rollout import BATCH_SIZE, evaluate_episodes, evaluate_scenarios
+from cbfirl.rollout import BATCH_SIZE, evaluate_episodes, evaluate_scenarios, unsolved_warning
 from solvers.filters import FILTERS, add_filter_arguments, filter_config_from_args
 
 
@@ -97,11 +97,6 @@ def main(argv: list[str] | None = None) -> int:
     return guarded(lambda: _run(args))
 
 
-UNSOLVED_LIMIT = 0.01
-"""The share of filtered states left unsolved past which the results are the unfiltered
-policy's more than the filter's, and the command says so on its last line."""
-
-
 def _run(args) -> int:
     check_choice(args.env, ENV_NAMES, "env")
     check_policy(args.policy, args.env)
@@ -138,17 +133,11 @@ def _run(args) -> int:
     else:
         m, outcomes = evaluate_episodes(args.env, make, **options)
     paper_count = outcomes.paper_contacts.float().mean().item()
-    warning = None
-    if m.unsolved_fraction is not None and m.unsolved_fraction > UNSOLVED_LIMIT:
-        warning = (
-            f"the filter left {m.unsolved_fraction:.1%} of states unsolved (more than "
-            f"{UNSOLVED_LIMIT:.0%}): their inputs fell back to the policy's, so these are "
-            "largely the unfiltered policy's results"
-        )
+    warning = unsolved_warning(m.unsolved_fraction, args.env)
     if args.json:
         out = {"env": args.env, "policy": args.policy, "filter": args.filter, **asdict(m)}
         out |= {"protocol": args.protocol, "paper_collisions_per_episode": paper_count}
-        print(json.dumps(out | {"warning": warning} if warning else out))
+        print(json.dumps(out | {"warning": warning.removeprefix("warning: ")} if warning else out))
     else:
         print(f"{args.env}  policy={args.policy}  episodes={m.episodes}  protocol={args.protocol}")
         print(f"  success rate           {m.success_rate:.3f}")
@@ -162,7 +151,7 @@ def _run(args) -> int:
             print(f"  filter: intervention   {m.mean_intervention:.4f} mean |u - u_ref|")
             print(f"  filter: time           {m.filter_us_per_step:.1f} us per state")
     if warning is not None:  # after the metrics, JSON or not, so it is the last line
-        print(f"warning: {warning}", file=sys.stderr if args.json else sys.stdout)
+        print(warning, file=sys.stderr if args.json else sys.stdout)
     return 0
 
 

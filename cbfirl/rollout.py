@@ -98,6 +98,22 @@ class Rollout:
         }
 
 
+UNSOLVED_LIMIT = 0.01
+"""The share of filtered states left unsolved past which a result is more the unfiltered
+policy's than the filter's (their inputs fell back to it), and the command says so."""
+
+
+def unsolved_warning(unsolved_fraction: float | None, where: str) -> str | None:
+    """The warning line of a result whose filter left too many states unsolved, or None."""
+    if unsolved_fraction is None or unsolved_fraction <= UNSOLVED_LIMIT:
+        return None
+    return (
+        f"warning: {where}: the filter left {unsolved_fraction:.1%} of states unsolved (more "
+        f"than {UNSOLVED_LIMIT:.0%}): their inputs fell back to the policy's, so these are "
+        "largely the unfiltered policy's results"
+    )
+
+
 def summarize(r: Rollout) -> Metrics:
     """The metrics of the module docstring from per-episode outcomes."""
     reached = r.steps_to_goal[r.success].float()

@@ -33,7 +33,13 @@ from cbfirl.cli import Parser, refuse_flags
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS
 from solvers.filters import FILTERS
 from studies import figures, report
-from studies.command import add_run_arguments, choose, default_out, run_target
+from studies.command import (
+    add_run_arguments,
+    choose,
+    default_out,
+    run_target,
+    unsolved_warnings,
+)
 from studies.grid import add_study_arguments, build_grid, study_from_args
 from studies.methods import METHODS, FilteredMethod, with_prerequisites
 from studies.profiles import PROFILES
@@ -127,6 +133,8 @@ def _run(args) -> int:
         f"{len(nodes)} runs ({len(ran)} run now, {len(nodes) - len(ran)} from the cache) in "
         f"{seconds:.0f} s -> {out / 'results'}, {out / 'paper'}"
     )
+    for warning in unsolved_warnings(nodes, results):  # the last lines, after the outputs
+        print(warning)
     return 0
 
 

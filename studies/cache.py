@@ -89,6 +89,15 @@ def _node_record(folder: Path) -> dict | None:
     return record if isinstance(record, dict) and all(k in record for k in fields) else None
 
 
+def _readable_seal(path: Path) -> bool:
+    """Whether ``path`` has the seal the toolkit writes beside it: a SHA-256 in hex."""
+    try:
+        text = path.with_name(path.name + ".sha256").read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return False
+    return len(text) == 64 and all(c in "0123456789abcdef" for c in text)
+
+
 def _describe_node(folder: Path, record: dict | None) -> str:
     if record is None:
         return "no node.json a study wrote: kept, as not surely the toolkit's"
@@ -120,7 +129,7 @@ def entries(root: Path | None = None, profiles: tuple[str, ...] = PROFILE_NAMES)
             p for p in (data.with_name(data.name + s) for s in (".sha256", ".lock")) if p.exists()
         ]
         hit = data.resolve() in reached
-        sealed = data.with_name(data.name + ".sha256").is_file()  # what the toolkit writes
+        sealed = _readable_seal(data)  # what the toolkit writes beside its datasets
         what = data.stem if sealed else f"{data.stem}, unsealed: kept, as not surely the toolkit's"
         size = sum(map(_size, (data, *extra)))
         found.append(Entry((data, *extra), "dataset", what, size, hit, ours and sealed))

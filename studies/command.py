@@ -17,6 +17,7 @@ from cbfirl.cli import Parser, check_choice, writable_cache, writable_folder
 from cbfirl.config import MAX_SEED, UsageError
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import digest
+from cbfirl.rollout import unsolved_warning
 from studies.cluster import WORKERS_WAIT, connect
 from studies.profiles import MAX_SEEDS, ROOT, StudyProfile
 from studies.runner import interruptible, run_study, study_cache
@@ -180,11 +181,21 @@ class StudyRun:
     seconds: float
 
     def summary(self) -> str:
-        """The command's last line: how many nodes, how many run now, where the outputs went."""
-        return (
+        """The command's last lines: how many nodes, how many run now, where the outputs went.
+
+        Then a warning for each filtered result its filter left largely unsolved.
+        """
+        line = (
             f"{len(self.nodes)} nodes ({len(self.ran)} run now) -> {self.out / 'results'}, "
             f"{self.out / 'paper'}"
         )
+        return "\n".join([line, *unsolved_warnings(self.nodes, self.results)])
+
+
+def unsolved_warnings(nodes, results: dict) -> list[str]:
+    """The warning of every node whose filter left too many states unsolved."""
+    found = (unsolved_warning(results[n].get("unsolved_fraction"), n.name) for n in nodes)
+    return [w for w in found if w is not None]
 
 
 def run_own_study(args, profiles, envs, build_nodes, desc: str) -> StudyRun:

@@ -196,11 +196,11 @@ def test_a_filter_that_leaves_states_unsolved_says_so_last(barrier_path, capsys,
     args = [*QP, "--barrier", str(barrier_path), "--episodes", "2", "--quiet"]
     assert main(args) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert last.startswith("warning: the filter left 50.0% of states unsolved")
+    assert last.startswith("warning: racecar-8: the filter left 50.0% of states unsolved")
     assert main([*args, "--json"]) == 0
     out, err = capsys.readouterr()
     assert "unfiltered policy's results" in json.loads(out)["warning"]
-    assert err.strip().splitlines()[-1].startswith("warning: the filter left 50.0%")
+    assert err.strip().splitlines()[-1].startswith("warning: racecar-8: the filter left 50.0%")
     monkeypatch.setattr(evaluate_cli, "evaluate_episodes", real)
     assert main([*args, "--json"]) == 0
     assert "warning" not in json.loads(capsys.readouterr().out)

@@ -42,3 +42,20 @@ def test_a_study_on_other_envs_writes_to_a_folder_of_its_own():
     variant = default_out("fidelity", "smoke", smoke, ["racecar-8:behaviour=noisy"], mine)
     other = default_out("fidelity", "smoke", smoke, ["racecar-8:behaviour=pursuit"], mine)
     assert variant.name.startswith("fidelity-smoke-envs-") and variant != other
+
+
+def test_a_study_says_last_which_filtered_results_are_largely_unsolved():
+    from collections import namedtuple
+
+    from studies.command import unsolved_warnings
+
+    node = namedtuple("node", "name")
+    nodes = [node(n) for n in ("airl-s1", "airl+qp-s1", "airl+qp-s2", "old")]
+    results = {
+        nodes[0]: {"unsolved_fraction": None},  # no filter
+        nodes[1]: {"unsolved_fraction": 0.005},  # within the limit
+        nodes[2]: {"unsolved_fraction": 0.4},
+        nodes[3]: {},  # a result cached before the field
+    }
+    (line,) = unsolved_warnings(nodes, results)
+    assert line.startswith("warning: airl+qp-s2: the filter left 40.0% of states unsolved")
