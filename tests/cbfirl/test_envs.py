@@ -526,6 +526,7 @@ def test_an_observed_limit_fills_only_the_nearest_slots():
         make_env("racecar-8:observed_limit=-1")
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # the point of it
 def test_a_step_to_non_finite_states_is_an_error_and_leaves_the_state():
     env = make_env("racecar-8")
     env.reset(seed=0)
