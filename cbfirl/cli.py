@@ -31,7 +31,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from cbfirl.config import ConfigError, UsageError, check_seed, literal_values
+from cbfirl.config import ConfigError, UsageError, check_seed, first_line, literal_values
 from cbfirl.io import CheckpointError, default_cache_dir, mark_cache
 
 
@@ -83,8 +83,7 @@ def load_plugins(spec: str | None = None) -> list[str]:
         except KeyboardInterrupt as e:
             raise UsageError(f"plugin {item}: interrupted while imported") from e
         except Exception as e:  # a plugin's own error, reported as the one line it is
-            message = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-            raise UsageError(f"plugin {item}: {message}") from e
+            raise UsageError(f"plugin {item}: {first_line(e)}") from e
     return names
 
 
@@ -313,7 +312,9 @@ def _parse_type(kind: object) -> Callable[[str], object]:
 
         def choice(text: str):
             if text not in named:
-                raise argparse.ArgumentTypeError(f"must be one of {', '.join(named)}, got {text!r}")
+                raise argparse.ArgumentTypeError(
+                    f"must be one of {', '.join(named)}, got {text!r}"
+                )
             return named[text]
 
         return choice

@@ -23,6 +23,15 @@ class UsageError(Exception):
     """Bad input: reported as one line on stderr with exit code 2, never a traceback."""
 
 
+def first_line(err: BaseException) -> str:
+    """The first line of an exception's message, or its type's name where it has none.
+
+    How a researcher's own code that fails is reported, in the one line of an error.
+    """
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
 class ConfigError(ValueError):
     """A config field with a value it cannot take."""
 
@@ -105,11 +114,9 @@ def require(
     integers = integer_fields(type(config))
     for name in (*positive, *nonnegative, *fraction, *finite):
         value = getattr(config, name)
-        if name in integers and (
-            isinstance(value, bool) or not isinstance(value, numbers.Integral)
-        ):
-            if value is not None:
-                raise ConfigError(name, f"must be an integer, got {value!r}")
+        whole = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        if name in integers and value is not None and not whole:
+            raise ConfigError(name, f"must be an integer, got {value!r}")
     for name, allowed in choices_of(type(config)).items():
         if (value := getattr(config, name)) not in allowed:
             names = ", ".join(str(a) for a in allowed if a is not None)

@@ -36,6 +36,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from cbfirl.config import first_line
+
 if TYPE_CHECKING:
     import casadi as ca
 
@@ -61,11 +63,6 @@ def _casadi() -> Any:
     import casadi as ca  # on first use: importing the envs should not load CasADi
 
     return ca
-
-
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return text.splitlines()[0] if text else type(err).__name__
 
 
 class _CasadiFunction:
@@ -256,7 +253,7 @@ class ControlAffineRobot:
                 warnings.simplefilter("error")
                 f, g = self.dynamics_torch(s.clone().requires_grad_(True))
         except Exception as err:  # noqa: BLE001 - any failure of user code is the message
-            raise ValueError(f"{where}: dynamics(s, ops) failed: {_first_line(err)}") from None
+            raise ValueError(f"{where}: dynamics(s, ops) failed: {first_line(err)}") from None
         if f.shape != s.shape:
             raise ValueError(f"{where}: f has {f.shape[-1]} components, the state has {self.n}")
         if g.shape != (*s.shape, self.m):
@@ -278,7 +275,7 @@ class ControlAffineRobot:
                 f_ca, g_ca = (np.asarray(v) for v in fg(s.numpy().T))
         except Exception as err:  # noqa: BLE001 - any failure of user code is the message
             raise ValueError(
-                f"{where}: dynamics(s, ops) failed on CasADi symbols: {_first_line(err)}"
+                f"{where}: dynamics(s, ops) failed on CasADi symbols: {first_line(err)}"
             ) from None
         g_ca = g_ca.reshape(self.n, len(s), self.m).transpose(1, 0, 2)
         for name, torch_form, casadi_form in (("f", f, f_ca.T), ("g", g, g_ca)):
