@@ -212,11 +212,21 @@ def writable_cache() -> Path:
     (:func:`cbfirl.io.mark_cache`), the tag prune requires before it removes anything.
     """
     root = writable_folder(default_cache_dir(), "the cache folder ($CBFIRL_CACHE)")
+    check_cache_folders(root)
+    mark_cache(root)
+    return root
+
+
+def check_cache_folders(root: Path) -> None:
+    """A UsageError where the cache folder ``root`` or one of its folders is a file.
+
+    A missing one is an empty cache.
+    """
+    if root.exists() and not root.is_dir():
+        raise UsageError(f"the cache folder ($CBFIRL_CACHE) {root} is a file, not a folder")
     for part in (root / name for name in CACHE_PARTS):
         if part.exists() and not part.is_dir():
             raise UsageError(f"the cache's {part} is a file, not a folder: move it away")
-    mark_cache(root)
-    return root
 
 
 def writable_folder(path: Path, what: str) -> Path:

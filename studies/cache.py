@@ -26,7 +26,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from cbfirl.cli import Parser, guarded, writable_folder
+from cbfirl.cli import Parser, check_cache_folders, guarded, writable_folder
 from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
@@ -105,22 +105,13 @@ def _describe_node(folder: Path, record: dict | None) -> str:
     return f"{record['kind']} {record['env']} seed {record['seed']}, {done}"
 
 
-def check_cache_root(root: Path) -> None:
-    """A UsageError where ``root`` is not a folder; a missing one is an empty cache."""
-    if root.exists() and not root.is_dir():
-        raise UsageError(f"the cache folder ($CBFIRL_CACHE) {root} is a file, not a folder")
-    for part in (root / "data", root / "ablation", root / "casadi"):
-        if part.exists() and not part.is_dir():
-            raise UsageError(f"the cache's {part} is a file, not a folder: move it away")
-
-
 def entries(root: Path | None = None, profiles: tuple[str, ...] = PROFILE_NAMES) -> list[Entry]:
     """Every entry of the cache at ``root`` (default: the cache folder), sorted by path.
 
     An entry is reached when a study on one of ``profiles`` uses it.
     """
     root = Path(root or default_cache_dir())
-    check_cache_root(root)
+    check_cache_folders(root)
     reached = reached_paths(profiles)
     ours = is_toolkit_cache(root)  # prune removes nothing from a folder it did not write
     found = []

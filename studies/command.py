@@ -138,11 +138,8 @@ def default_out(study: str, profile_name: str, profile: StudyProfile, envs, defa
         return ROOT / profile.out
     names = "+".join(envs)
     plain = len(names) <= 80 and all(c.isalnum() or c in "-+._" for c in names)
-    return (
-        ROOT
-        / "runs"
-        / f"{study}-{profile_name}-{names if plain else 'envs-' + digest(list(envs), 10)}"
-    )
+    tag = names if plain else f"envs-{digest(list(envs), 10)}"
+    return ROOT / "runs" / f"{study}-{profile_name}-{tag}"
 
 
 def run_target(args, profile: StudyProfile, *, default: Path | None = None) -> tuple[Path, object]:
