@@ -25,7 +25,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from cbfirl.barrier import Barrier
-from cbfirl.cli import add_config_arguments, config_from_args, given
+from cbfirl.cli import add_config_arguments, config_from_args, refuse_flags
 from cbfirl.config import UsageError
 from cbfirl.systems import FullSystem
 from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
@@ -117,10 +117,8 @@ def filter_config_from_args(args, system: FullSystem, batch: int):
     itself against the env (``check_for``) is checked for ``batch`` states at once.
     """
     for other in FILTERS.values():
-        set_here = [f.name for f in fields(other.config) if given(args, f"{other.slot}.{f.name}")]
-        if other.name != args.filter and set_here:
-            flag = f"--{other.slot}.{set_here[0].replace('_', '-')}"
-            raise UsageError(f"{flag} needs --filter {other.name}")
+        if other.name != args.filter:
+            refuse_flags(args, [f"{other.slot}."], f"needs --filter {other.name}")
     spec = filter_named(args.filter or "qp")
     config = config_from_args(args, spec.config, spec.config(), prefix=f"{spec.slot}.")
     if hasattr(config, "check_for"):

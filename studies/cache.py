@@ -30,7 +30,7 @@ from cbfirl.cli import Parser, check_cache_folders, guarded, writable_folder
 from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
-from cbfirl.io import CACHE_TAG, default_cache_dir, is_toolkit_cache
+from cbfirl.io import CACHE_TAG, default_cache_dir, is_toolkit_cache, seal_path
 from studies import ablation, fidelity, frontier, robustness
 from studies.command import choose
 from studies.runner import study_cache
@@ -92,7 +92,7 @@ def _node_record(folder: Path) -> dict | None:
 def _readable_seal(path: Path) -> bool:
     """Whether ``path`` has the seal the toolkit writes beside it: a SHA-256 in hex."""
     try:
-        text = path.with_name(path.name + ".sha256").read_text().strip()
+        text = seal_path(path).read_text().strip()
     except (OSError, UnicodeDecodeError):
         return False
     return len(text) == 64 and all(c in "0123456789abcdef" for c in text)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import functools
 import json
 import multiprocessing
 import os
@@ -82,6 +83,7 @@ RECORDED_PACKAGES = ("pandas", "qpsolvers", "osqp", "cvxpy")
 """The packages a study records the versions of, beside :data:`cbfirl.io.PACKAGES`."""
 
 
+@functools.cache  # once per process: its code and packages do not change under it
 def worker_record() -> dict:
     """What computed a node: its host, the code's commit and the versions of its packages."""
     return {"host": socket.gethostname(), **git_state(), "versions": versions(*RECORDED_PACKAGES)}
@@ -120,7 +122,7 @@ def execute(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
         write_text_atomic(folder / "node.json", json.dumps(record, indent=1) + "\n")
         result = node.compute(cache)
         result["inputs"] = inputs
-        result["worker"] = worker_record()
+        result["worker"] = dict(worker_record())
         artefact = node.artefact(cache)
         result["digest"] = check_seal(artefact) if artefact is not None else None
         write_text_atomic(folder / "result.json", json.dumps(result, indent=1) + "\n")
