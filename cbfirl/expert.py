@@ -64,7 +64,7 @@ class ShieldConfig:
 
     def __post_init__(self) -> None:
         require(self, positive=("horizon_s", "hold_s", "directions"), nonnegative=("margin",))
-        require(self, fraction=("magnitudes",), nonnegative=("obstacle_acceleration",))
+        require(self, fraction=("magnitudes",))
         ObstacleModel(self.obstacle_model, self.obstacle_acceleration)  # checks both
 
 

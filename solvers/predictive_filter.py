@@ -146,7 +146,6 @@ class PredictiveConfig:
                 "feasibility_tol",
                 "detour_radii",
                 "warm_iterations",
-                "obstacle_acceleration",
             ),
             finite=("detour_angle",),
         )

@@ -85,7 +85,6 @@ class FilterConfig:
 
     def __post_init__(self) -> None:
         require(self, positive=("alpha", "slack_weight", "feasibility_tol", "qp_threads"))
-        require(self, nonnegative=("obstacle_acceleration",))
         ObstacleModel(self.obstacle_model, self.obstacle_acceleration)  # checks both
         if self.obstacle_model == "bounded" and self.lie_derivatives == "casadi":
             raise ConfigError(
