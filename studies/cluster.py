@@ -20,13 +20,17 @@ absolute ``CBFIRL_CACHE`` on every machine::
 from __future__ import annotations
 
 import asyncio
+import functools
 import secrets
+import socket
+import subprocess
 import time
 from pathlib import Path
 
 from cbfirl.cli import progress_bar
 from cbfirl.config import UsageError
-from cbfirl.io import write_text_atomic
+from cbfirl.io import versions, write_text_atomic
+from studies.profiles import ROOT
 
 CONNECT_SECONDS = 5.0
 """How long the scheduler's address has to answer its identity."""
@@ -42,7 +46,7 @@ def probe(token, text):
 
     where = {"host": socket.gethostname(), "pid": os.getpid(), "cwd": os.getcwd()}
     try:
-        from studies.runner import worker_record
+        from studies.cluster import worker_record
     except BaseException as e:  # noqa: BLE001 - what the worker says is the message
         return {**where, "error": f"cannot import the toolkit ({type(e).__name__}: {e})"}
     try:
@@ -62,6 +66,33 @@ def probe(token, text):
         return {**where, "error": f"cannot write the cache folder {folder} ({e.strerror})"}
     return {**where, **worker_record(), "error": None}
 '''
+
+
+def git_state() -> dict:
+    """The commit of the code this process runs, and whether its tracked files differ."""
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", *args], capture_output=True, text=True, check=True, cwd=ROOT
+            ).stdout.strip()
+        except (OSError, subprocess.CalledProcessError):
+            return "unknown"
+
+    return {
+        "git_commit": git("rev-parse", "HEAD"),
+        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+    }
+
+
+RECORDED_PACKAGES = ("pandas", "qpsolvers", "osqp", "cvxpy")
+"""The packages a study records the versions of, beside :data:`cbfirl.io.PACKAGES`."""
+
+
+@functools.cache  # once per process: its code and packages do not change under it
+def worker_record() -> dict:
+    """What computed a node: its host, the code's commit and the versions of its packages."""
+    return {"host": socket.gethostname(), **git_state(), "versions": versions(*RECORDED_PACKAGES)}
 
 
 def _probe_function():

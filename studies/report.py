@@ -31,9 +31,9 @@ from cbfirl.io import machine, versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
+from studies.cluster import RECORDED_PACKAGES, git_state
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
-from studies.runner import RECORDED_PACKAGES, git_state
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""

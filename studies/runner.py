@@ -13,14 +13,11 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
-import functools
 import json
 import multiprocessing
 import os
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import threading
 from collections.abc import Iterator
@@ -37,12 +34,10 @@ from cbfirl.io import (
     notice,
     owned,
     seal_problem,
-    versions,
     write_text_atomic,
 )
-from studies.cluster import WORKERS_WAIT, ClusterWatch, check_workers
+from studies.cluster import WORKERS_WAIT, ClusterWatch, check_workers, worker_record
 from studies.nodes import Node
-from studies.profiles import ROOT
 
 WATCH_SECONDS = 5.0
 """How often a study waiting on its workers checks they are still there."""
@@ -60,33 +55,6 @@ def study_cache() -> Path:
 def inputs_of(node: Node, results: dict[Node, dict]) -> dict[str, str]:
     """The content digests of the node's inputs, by kind, from its deps' results."""
     return {d.kind: results[d]["digest"] for d in node.deps}
-
-
-def git_state() -> dict:
-    """The commit of the code this process runs, and whether its tracked files differ."""
-
-    def git(*args: str) -> str:
-        try:
-            return subprocess.run(
-                ["git", *args], capture_output=True, text=True, check=True, cwd=ROOT
-            ).stdout.strip()
-        except (OSError, subprocess.CalledProcessError):
-            return "unknown"
-
-    return {
-        "git_commit": git("rev-parse", "HEAD"),
-        "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
-    }
-
-
-RECORDED_PACKAGES = ("pandas", "qpsolvers", "osqp", "cvxpy")
-"""The packages a study records the versions of, beside :data:`cbfirl.io.PACKAGES`."""
-
-
-@functools.cache  # once per process: its code and packages do not change under it
-def worker_record() -> dict:
-    """What computed a node: its host, the code's commit and the versions of its packages."""
-    return {"host": socket.gethostname(), **git_state(), "versions": versions(*RECORDED_PACKAGES)}
 
 
 def execute_shared(node: Node, cache: Path, inputs: dict[str, str]) -> dict:
