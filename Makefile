@@ -11,7 +11,7 @@ REF_STAMP := $(REF)/.installed
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	$(BIN)/python -m pip install -q --disable-pip-version-check -c constraints.txt -e '.[dev,qp]'
 	touch $(STAMP)
 
 # The ablation study on its default (paper) profile; finished runs are cached.

@@ -25,11 +25,11 @@ from typing import Literal
 import torch
 from torch import nn
 
-from cbfirl.config import require
 from cbfirl.data import Dataset
 from cbfirl.envs import BatchedEnv, sample_episodes
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 from cbfirl.trpo import TRPOConfig, trpo_step
+from solvers.config import require
 
 Generator = Literal["ppo", "trpo"]
 """The policy updates of AIRL and of the CBFIRL stage."""

@@ -56,13 +56,13 @@ from cbfirl.cli import (
     writable_cache,
     writable_folder,
 )
-from cbfirl.config import ConfigError, UsageError, require
 from cbfirl.data import DataConfig, Dataset, contact_states, load_or_generate
 from cbfirl.envs import ENV_NAMES, SETTINGS, get_setting, make_env
 from cbfirl.io import CheckpointError, load_checkpoint, save_checkpoint
 from cbfirl.nets import load_weights
-from cbfirl.obstacles import KNOWN, ObstacleModel
 from cbfirl.systems import FullSystem
+from solvers.config import ConfigError, UsageError, require
+from solvers.obstacles import KNOWN, ObstacleModel
 
 
 def settings_radius(system: FullSystem) -> float:
@@ -161,7 +161,7 @@ class PairBarrier(nn.Module):
             L_g h_k = dh_k/dz_a . g_a(z_a)
 
         with the agent's drift and input matrix and the obstacle's drift f_o of the
-        obstacle model ``obstacles`` (:mod:`cbfirl.obstacles`; by default the known one, an
+        obstacle model ``obstacles`` (:mod:`solvers.obstacles`; by default the known one, an
         obstacle tracking its goal). The last term, the worst acceleration's, is there for
         the bounded model alone. h_k depends on its own pair alone, so one backward pass of
         sum h_k gives every pair's gradient. ``create_graph`` keeps them differentiable (in
@@ -193,7 +193,7 @@ class PairBarrier(nn.Module):
         """dh_k/dp_o and dh_k/dv_o [P, dim] of pairs: in the obstacle's position and velocity.
 
         The rest of what the barrier sees of the obstacle is held. What the bounded obstacle
-        model's worst case needs (:mod:`cbfirl.obstacles`). Here through the robot's
+        model's worst case needs (:mod:`solvers.obstacles`). Here through the robot's
         ``with_velocity`` (for a robot whose readout is its state, the state's velocity
         slice); a barrier on readouts gives them directly. ``create_graph`` keeps them
         differentiable, as :meth:`pair_lie_derivatives` does.

@@ -46,9 +46,9 @@ from cbfirl.airl import (
     Scenarios,
 )
 from cbfirl.barrier import Barrier
-from cbfirl.config import ConfigError, require
 from cbfirl.envs import BatchedEnv
 from cbfirl.nets import GaussianPolicy
+from solvers.config import ConfigError, require
 
 AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
 """The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form

@@ -4,7 +4,7 @@ Every config of the toolkit is a frozen dataclass whose fields carry a docstring
 command line adds them with :func:`add_config_arguments` (one flag per field, the
 docstring as its help, nested configs under a dotted prefix: ``--airl.bc-coef``) and
 builds the config with :func:`config_from_args`, so a new field needs no CLI code. A
-config checks its own values in ``__post_init__`` with :func:`cbfirl.config.require`, and
+config checks its own values in ``__post_init__`` with :func:`solvers.config.require`, and
 a ``Literal`` field's flag takes its values alone; a bad value, a
 bad flag or a bad file is reported as one line ``error: ...`` with exit status 2, never
 a traceback.
@@ -31,8 +31,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from cbfirl.config import ConfigError, UsageError, check_seed, first_line, literal_values
 from cbfirl.io import CheckpointError, default_cache_dir, mark_cache
+from solvers.config import ConfigError, UsageError, check_seed, first_line, literal_values
 
 
 class Parser(argparse.ArgumentParser):

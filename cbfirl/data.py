@@ -46,7 +46,6 @@ from cbfirl.cli import (
     writable_cache,
     writable_folder,
 )
-from cbfirl.config import ConfigError, UsageError, memory_problem, require
 from cbfirl.envs import (
     ENV_NAMES,
     GYM_ID,
@@ -69,8 +68,9 @@ from cbfirl.io import (
     seal_problem,
     write_atomic,
 )
-from cbfirl.obstacles import ORACLE_FIELDS
 from cbfirl.rollout import rollout
+from solvers.config import ConfigError, UsageError, memory_problem, require
+from solvers.obstacles import ORACLE_FIELDS
 
 DATA_VERSION = 1
 """Bumped whenever generation changes, so that stale caches are never reused."""
@@ -115,7 +115,7 @@ class DataConfig:
         """Hash of the config and :data:`DATA_VERSION` (a plugin's env by its definition).
 
         The shield's fields added after datasets were cached count only away from the
-        value those datasets were made with (:data:`cbfirl.obstacles.ORACLE_FIELDS`), so
+        value those datasets were made with (:data:`solvers.obstacles.ORACLE_FIELDS`), so
         they keep their keys.
         """
         shield = {

@@ -56,9 +56,9 @@ import numpy as np
 import torch
 
 from cbfirl.cli import PLUGINS_VARIABLE, load_plugins
-from cbfirl.config import UsageError, check_seed, memory_problem
 from cbfirl.io import digest
 from cbfirl.systems import BUILT_IN_ROBOTS, ROBOTS, FullSystem, make_system
+from solvers.config import UsageError, check_seed, memory_problem
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import sys
 from dataclasses import asdict, fields
+from pathlib import Path
 
 import torch
 
@@ -32,12 +33,13 @@ from cbfirl.cli import (
     seed_arg,
     writable_cache,
 )
-from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, base_setting, make_env
 from cbfirl.policies import POLICIES, check_policy, policy_factory
 from cbfirl.rollout import BATCH_SIZE, evaluate_episodes, evaluate_scenarios, unsolved_warning
-from solvers.filters import FILTERS, add_filter_arguments, filter_config_from_args
+from solvers.config import UsageError
+from solvers.filters import FILTERS, filter_named
+from solvers.qp_filter import FilterConfig
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         default=BATCH_SIZE,
         help=f"episodes simulated at once (default {BATCH_SIZE})",
     )
-    add_filter_arguments(parser)
+    _add_filter_arguments(parser)
     parser.add_argument(
         "--protocol",
         choices=["ours", "paper"],
@@ -110,7 +112,7 @@ def _run(args) -> int:
             refuse_flags(args, ["data.shield."], "is the expert's: for --policy expert or "
                          "--protocol paper")  # fmt: skip
     system = make_env(args.env).system
-    config = filter_config_from_args(args, system, min(args.batch_size, args.episodes))
+    config = _filter_config(args, system, min(args.batch_size, args.episodes))
     barrier = None
     if args.filter is not None:
         if args.barrier is None:
@@ -153,6 +155,50 @@ def _run(args) -> int:
     if warning is not None:  # after the metrics, JSON or not, so it is the last line
         print(warning, file=sys.stderr if args.json else sys.stdout)
     return 0
+
+
+def _add_filter_arguments(parser: Parser) -> None:
+    """``--filter NAME``, ``--barrier PATH`` and every registered filter's ``--SLOT.FIELD``.
+
+    The QP filter's fields also take their old unprefixed flags (``--alpha``), for one
+    release, with a notice.
+    """
+    parser.add_argument(
+        "--filter",
+        choices=list(FILTERS),
+        default=None,
+        help="wrap the policy in a safety filter on --barrier: qp (the CBF-QP), predictive "
+        "(the predictive safety filter, N steps ahead), or another of solvers.filters",
+    )
+    parser.add_argument(
+        "--barrier",
+        type=Path,
+        default=None,
+        help="barrier checkpoint for --filter (python -m cbfirl.barrier)",
+    )
+    old = {f"filter.{f.name}": "--" + f.name.replace("_", "-") for f in fields(FilterConfig)}
+    for spec in FILTERS.values():
+        add_config_arguments(
+            parser, spec.config, prefix=f"{spec.slot}.",
+            deprecated=old if spec.config is FilterConfig else None,
+            title=f"--{spec.slot}.*: the {spec.name} filter (with --filter {spec.name})",
+        )  # fmt: skip
+
+
+def _filter_config(args, system, batch: int):
+    """The config of ``--filter`` (default: the QP filter's) from :func:`_add_filter_arguments`.
+
+    A flag of a filter not chosen is a UsageError, not ignored; a config that can check
+    itself against the env (``check_for``) is checked for ``batch`` states at once.
+    """
+    for other in FILTERS.values():
+        if other.name != args.filter:
+            refuse_flags(args, [f"{other.slot}."], f"needs --filter {other.name}")
+    spec = filter_named(args.filter or "qp")
+    config = config_from_args(args, spec.config, spec.config(), prefix=f"{spec.slot}.")
+    if hasattr(config, "check_for"):
+        config.check_for(system, batch, prefix=f"{spec.slot}.")
+    return config
 
 
 if __name__ == "__main__":

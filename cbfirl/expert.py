@@ -1,7 +1,7 @@
 """The safe expert: the nominal LQR controller behind a model-based shooting shield.
 
 At every step the shield predicts the obstacles over a horizon of H steps, by default
-with their known drift (the other obstacle models are those of :mod:`cbfirl.obstacles`),
+with their known drift (the other obstacle models are those of :mod:`solvers.obstacles`),
 and scores C candidate manoeuvres of the agent, each "hold the input u_c for the first
 ``hold`` steps, then follow the nominal LQR": a candidate is safe when its
 predicted distance to every obstacle stays above ``collision_radius + margin``. The
@@ -27,15 +27,15 @@ from typing import ClassVar
 
 import torch
 
-from cbfirl.config import require
 from cbfirl.envs import BatchedEnv, EnvSetting
-from cbfirl.obstacles import (
+from cbfirl.systems import FullSystem, make_system
+from solvers.config import require
+from solvers.obstacles import (
     ACCELERATION_FLAGS,
     DEFAULT_ACCELERATION,
     ObstacleModel,
     ObstacleModelName,
 )
-from cbfirl.systems import FullSystem, make_system
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class ShieldConfig:
     magnitudes: tuple[float, ...] = (0.5, 1.0)
     """Candidate input magnitudes as fractions of the input bound."""
     obstacle_model: ObstacleModelName = "known"
-    """How the shield predicts the obstacles (:mod:`cbfirl.obstacles`): ``known`` (their
+    """How the shield predicts the obstacles (:mod:`solvers.obstacles`): ``known`` (their
     drift to their goals, the oracle the demonstrations were made with),
     ``constant-velocity``, or ``bounded`` (a clearance kept from a tube about the
     constant-velocity paths, of radius a_max t^2 / 2)."""

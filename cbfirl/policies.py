@@ -17,11 +17,12 @@ import torch
 
 from cbfirl.barrier import Barrier
 from cbfirl.checkpoints import load_policy
-from cbfirl.config import UsageError
 from cbfirl.envs import BatchedEnv, EnvSetting, base_setting, get_setting
 from cbfirl.expert import Expert, ShieldConfig
+from cbfirl.io import default_cache_dir
 from cbfirl.nets import GaussianPolicy
 from cbfirl.rollout import Policy
+from solvers.config import UsageError
 from solvers.filters import make_filter
 from solvers.qp_filter import FilterConfig
 
@@ -139,6 +140,9 @@ def policy_factory(
         if barrier is None:
             return policy
         # the barrier of the run's setting, on the scene's obstacles (a variant may have more)
-        return FilteredPolicy(policy, make_filter(env.system, barrier.on(env.system), config))
+        return FilteredPolicy(
+            policy,
+            make_filter(env.system, barrier.on(env.system), config, cache_dir=default_cache_dir()),
+        )
 
     return make

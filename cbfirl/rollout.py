@@ -31,8 +31,8 @@ import numpy as np
 import torch
 
 from cbfirl.cli import progress_bar
-from cbfirl.config import UsageError, memory_problem
 from cbfirl.envs import BatchedEnv, EnvSetting, make_env, sample_episodes
+from solvers.config import UsageError, memory_problem
 
 BATCH_SIZE = 500
 """Episodes simulated at once by default: a few MB of state on every env, and most of the

@@ -36,7 +36,7 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from cbfirl.config import first_line
+from solvers.config import first_line
 
 if TYPE_CHECKING:
     import casadi as ca

@@ -61,12 +61,12 @@ from cbfirl.cli import (
     writable_cache,
     writable_folder,
 )
-from cbfirl.config import UsageError, require
 from cbfirl.data import DataConfig, Dataset, load_or_generate
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
-from cbfirl.io import CheckpointError, write_text_atomic
+from cbfirl.io import CheckpointError, default_cache_dir, write_text_atomic
 from cbfirl.policies import observing
 from cbfirl.rollout import evaluate_episodes
+from solvers.config import UsageError, require
 from solvers.qp_filter import FilterConfig, SafetyFilter
 
 METHODS = ("airl", "cbfirl", "qp-loop")
@@ -327,7 +327,11 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     if run.method == "cbfirl":
         term = regularizer(t.barrier, t.env, t.agent.policy, run.config.cbfirl)
     if run.method == "qp-loop":
-        loop = _LoopFilter(SafetyFilter.from_config(t.env.system, t.barrier, run.config.filter))
+        loop = _LoopFilter(
+            SafetyFilter.from_config(
+                t.env.system, t.barrier, run.config.filter, cache_dir=default_cache_dir()
+            )
+        )
     t0 = time.perf_counter()
     bar = progress_bar(
         total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", enabled=progress,

@@ -29,7 +29,7 @@ import torch
 from torch import nn
 from torch.distributions import Normal, kl_divergence
 
-from cbfirl.config import require
+from solvers.config import require
 
 
 @dataclass(frozen=True)

@@ -5,31 +5,65 @@
     >>> flt = make_filter(env.system, barrier, SlowConfig())
     >>> u, info = flt(x, u_ref)
 
-A filter type is built by ``from_config(system, barrier, config)`` and called as the QP
-filter is, ``u, info = flt(x, u_ref)``: x [B, nx] and u_ref [B, nu] in (torch or NumPy),
-u [B, nu] out in the same kind, and in ``info`` per state ``feasible``, ``solved`` (bool)
-and ``slack``, ``intervention`` (|u - u_ref|), and the batch's seconds ``lie_s``,
-``build_s``, ``solve_s`` (:class:`cbfirl.policies.FilteredPolicy` sums them). A config
-may check itself against the env before any work, ``check_for(system, batch, prefix=)``
-(a :class:`cbfirl.cli.ConfigError`), as the predictive filter's does.
+A filter type meets :class:`Filter`: built by ``from_config(system, barrier, config, *,
+cache_dir)``, and called as ``u, info = flt(x, u_ref)`` with x [B, nx] and u_ref [B, nu]
+(torch or NumPy), u [B, nu] out in the same kind and ``info`` a :class:`FilterInfo`. A
+config may check itself against the env before any work, ``check_for(system, batch,
+prefix=)`` (a :class:`solvers.config.ConfigError`), as the predictive filter's does.
 
-Every command that takes a filter finds it here: ``cbfirl.evaluate --filter NAME``, the
-policies behind a filter, and the studies' filtered methods. Its config's fields are the
+Every command that takes a filter finds it here (``--filter NAME`` of the evaluation, the
+policies behind a filter, the studies' filtered methods). Its config's fields are the
 flags ``--SLOT.FIELD``; the slot is the name, but for the QP filter's, ``filter``
 (``--filter.alpha``, the flags and study fields it has always had).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Protocol, TypedDict
 
-from cbfirl.barrier import Barrier
-from cbfirl.cli import add_config_arguments, config_from_args, refuse_flags
-from cbfirl.config import UsageError
-from cbfirl.systems import FullSystem
+import numpy as np
+
+from solvers.config import UsageError
 from solvers.predictive_filter import PredictiveConfig, PredictiveFilter
+from solvers.protocols import PairBarrier, PairSystem
 from solvers.qp_filter import FilterConfig, SafetyFilter
+
+
+class FilterInfo(TypedDict, total=False):
+    """What a filter reports of a batch of B states: arrays [B], then the batch's seconds."""
+
+    feasible: np.ndarray
+    """bool: the input meets every condition within the filter's tolerance."""
+    solved: np.ndarray
+    """bool: the solver returned an input (else the bounded u_ref was taken)."""
+    slack: np.ndarray
+    """How far the input falls short of the conditions (0 where feasible)."""
+    intervention: np.ndarray
+    """|u - u_ref|."""
+    h: np.ndarray
+    """The barrier's value now."""
+    lie_s: float
+    """Seconds evaluating the barrier and its derivatives."""
+    build_s: float
+    """Seconds building the problems."""
+    solve_s: float
+    """Seconds solving them (the policies sum the three). A filter may add entries of its
+    own (the predictive filter's ``parts_s``)."""
+
+
+class Filter(Protocol):
+    """A safety filter: the input nearest u_ref that its conditions on the barrier admit."""
+
+    @classmethod
+    def from_config(
+        cls, system: PairSystem, barrier: PairBarrier, config: Any, *, cache_dir: Path | None
+    ) -> Filter:
+        """The filter of ``config``; ``cache_dir`` is where it may keep what it compiles."""
+
+    def __call__(self, x: Any, u_ref: Any) -> tuple[Any, FilterInfo]:
+        """The filtered inputs [B, nu] of states x [B, nx] and references u_ref [B, nu]."""
 
 
 @dataclass(frozen=True)
@@ -40,8 +74,8 @@ class FilterSpec:
     """What commands call it (``--filter NAME``)."""
     config: type
     """Its config: a frozen dataclass whose fields are its settings."""
-    filter: type
-    """Its filter: ``from_config(system, barrier, config)`` builds one."""
+    filter: type[Filter]
+    """Its filter: ``from_config(system, barrier, config, cache_dir=...)`` builds one."""
     slot: str
     """The prefix of its config's flags (``--SLOT.FIELD``) and its key in a node's config."""
 
@@ -77,53 +111,11 @@ def filter_of(config: object) -> FilterSpec:
     raise TypeError(f"no filter is registered for a {type(config).__name__}")
 
 
-def make_filter(system: FullSystem, barrier: Barrier, config: object):
+def make_filter(
+    system: PairSystem, barrier: PairBarrier, config: object, *, cache_dir: Path | None = None
+) -> Filter:
     """The filter of ``config`` (its registered type) on ``barrier`` for ``system``."""
-    return filter_of(config).filter.from_config(system, barrier, config)
-
-
-def add_filter_arguments(parser) -> None:
-    """``--filter NAME``, ``--barrier PATH`` and every registered filter's ``--SLOT.FIELD``.
-
-    The QP filter's fields also take their old unprefixed flags (``--alpha``), for one
-    release, with a notice.
-    """
-    parser.add_argument(
-        "--filter",
-        choices=list(FILTERS),
-        default=None,
-        help="wrap the policy in a safety filter on --barrier: qp (the CBF-QP), predictive "
-        "(the predictive safety filter, N steps ahead), or another of solvers.filters",
-    )
-    parser.add_argument(
-        "--barrier",
-        type=Path,
-        default=None,
-        help="barrier checkpoint for --filter (python -m cbfirl.barrier)",
-    )
-    old = {f"filter.{f.name}": "--" + f.name.replace("_", "-") for f in fields(FilterConfig)}
-    for spec in FILTERS.values():
-        add_config_arguments(
-            parser, spec.config, prefix=f"{spec.slot}.",
-            deprecated=old if spec.config is FilterConfig else None,
-            title=f"--{spec.slot}.*: the {spec.name} filter (with --filter {spec.name})",
-        )  # fmt: skip
-
-
-def filter_config_from_args(args, system: FullSystem, batch: int):
-    """The config of ``--filter`` (default: the QP filter's) from :func:`add_filter_arguments`.
-
-    A flag of a filter not chosen is a UsageError, not ignored; a config that can check
-    itself against the env (``check_for``) is checked for ``batch`` states at once.
-    """
-    for other in FILTERS.values():
-        if other.name != args.filter:
-            refuse_flags(args, [f"{other.slot}."], f"needs --filter {other.name}")
-    spec = filter_named(args.filter or "qp")
-    config = config_from_args(args, spec.config, spec.config(), prefix=f"{spec.slot}.")
-    if hasattr(config, "check_for"):
-        config.check_for(system, batch, prefix=f"{spec.slot}.")
-    return config
+    return filter_of(config).filter.from_config(system, barrier, config, cache_dir=cache_dir)
 
 
 register_filter("qp", FilterConfig, SafetyFilter, slot="filter")

@@ -3,8 +3,8 @@ r"""A predictive safety filter on the learned barrier (after Wabersich and Zeili
 The CBF-QP of :mod:`solvers.qp_filter` looks one step ahead, and where the policy pushes
 the agent into an obstacle it cancels the push: the agent comes to rest before it, a
 deadlock. This filter plans N steps ahead instead. Every obstacle's path is predicted
-by the obstacle model of ``obstacle_model`` (:mod:`cbfirl.obstacles`: by default the
-known drift of :mod:`cbfirl.systems`, its tracking of its own goal), and where the
+by the obstacle model of ``obstacle_model`` (:mod:`solvers.obstacles`: by default the
+known drift of the full system, its tracking of its own goal), and where the
 robot is linear the agent's predicted body is affine in the planned inputs,
 
     z_k = Phi_k z_0 + Gamma_k U,    U = (u_0, ..., u_{N-1});
@@ -45,22 +45,22 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import ClassVar, Literal
 
 import casadi as ca
 import numpy as np
 import torch
 
-from cbfirl.barrier import Barrier
-from cbfirl.config import ConfigError, memory_problem, require
-from cbfirl.obstacles import (
+from solvers.config import ConfigError, memory_problem, require
+from solvers.obstacles import (
     ACCELERATION_FLAGS,
     DEFAULT_ACCELERATION,
     ObstacleModel,
     ObstacleModelName,
 )
-from cbfirl.systems import FullSystem, LinearFullSystem
-from solvers.qp import BatchProblem, available_backends, make_backend
+from solvers.protocols import LinearPairSystem, PairBarrier, PairSystem
+from solvers.qp import BatchProblem, check_backend, make_backend
 from solvers.qp_filter import filter_inputs, filter_output
 from solvers.symbolic import pairs_gradient_function
 
@@ -120,7 +120,7 @@ class PredictiveConfig:
     faster: CasADi's virtual machine took 80% of a step) or ``casadi`` (the barrier
     embedded in CasADi, :func:`solvers.symbolic.pairs_gradient_function`)."""
     obstacle_model: ObstacleModelName = "known"
-    """What the plans assume of the obstacles' paths (:mod:`cbfirl.obstacles`): ``known``
+    """What the plans assume of the obstacles' paths (:mod:`solvers.obstacles`): ``known``
     (their drift to their goals, the oracle every result before it used),
     ``constant-velocity``, or ``bounded`` (the condition kept on a tube about the
     constant-velocity paths, of the worst acceleration up to ``obstacle_acceleration``)."""
@@ -155,13 +155,10 @@ class PredictiveConfig:
                 "gradients", "must be torch for the bounded obstacle model (its tube takes the"
                 " barrier's gradient in the obstacle's position and velocity)"
             )  # fmt: skip
-        if self.qp_backend not in available_backends():
-            raise ConfigError(
-                "qp_backend",
-                f"{self.qp_backend!r} unknown; installed: {', '.join(available_backends())}",
-            )
+        if (problem := check_backend(self.qp_backend)) is not None:
+            raise ConfigError("qp_backend", problem)
 
-    def check_gain(self, system: FullSystem, *, prefix: str = "") -> None:
+    def check_gain(self, system: PairSystem, *, prefix: str = "") -> None:
         """Raise a :class:`ConfigError` unless alpha dt <= 1 on ``system``.
 
         Past it the condition asks h_{k+1} >= a negative multiple of h_k.
@@ -171,7 +168,7 @@ class PredictiveConfig:
                 f"{prefix}alpha", f"must be at most 1 / dt = {1 / system.dt:g}, got {self.alpha:g}"
             )
 
-    def check_for(self, system: FullSystem, batch: int, *, prefix: str = "") -> None:
+    def check_for(self, system: PairSystem, batch: int, *, prefix: str = "") -> None:
         """Raise a :class:`ConfigError` where this config cannot filter ``batch`` states.
 
         The error's field is named with ``prefix`` (a command's flag prefix). The gain
@@ -216,11 +213,10 @@ are refined in one pass, and small enough that a chunk's barrier pairs stay in c
 class PredictiveFilter:
     """The predictive safety filter of ``config`` on ``barrier`` for the full system ``system``.
 
-    Called as the QP filter is, ``u, info = flt(x, u_ref)``, so that
-    :class:`cbfirl.policies.FilteredPolicy` runs either.
+    Called as the QP filter is, ``u, info = flt(x, u_ref)`` (:mod:`solvers.filters`).
     """
 
-    def __init__(self, system: FullSystem, barrier: Barrier, config: PredictiveConfig) -> None:
+    def __init__(self, system: PairSystem, barrier: PairBarrier, config: PredictiveConfig) -> None:
         config.check_gain(system)
         self.system, self.barrier, self.config = system, barrier, config
         n, nu = config.horizon, system.nu
@@ -231,7 +227,7 @@ class PredictiveFilter:
         self._tube = self.obstacles.tube(system.dt * np.arange(n + 1))
         # a linear robot's path is affine in the plan with constant coefficients, built
         # once here; any other robot's is linearised along each plan (_nonlinear_path)
-        self.linear = isinstance(system, LinearFullSystem)
+        self.linear = isinstance(system, LinearPairSystem)
         self._weights = np.r_[np.ones(nu), np.full((n - 1) * nu, config.later_weight)]
         self._u_max = np.tile(system.robot.u_max, n)
         self._P = np.diag(np.r_[np.ones(n * nu), 2.0])
@@ -286,8 +282,15 @@ class PredictiveFilter:
         return inv_lt, np.concatenate([box, np.zeros((*box.shape[:-1], 1))], axis=-1)
 
     @classmethod
-    def from_config(cls, system: FullSystem, barrier: Barrier, config: PredictiveConfig):
-        """The filter of ``config`` (as :meth:`SafetyFilter.from_config`)."""
+    def from_config(
+        cls,
+        system: PairSystem,
+        barrier: PairBarrier,
+        config: PredictiveConfig,
+        *,
+        cache_dir: Path | None = None,
+    ) -> PredictiveFilter:
+        """The filter of ``config`` (:class:`solvers.filters.Filter`; it compiles nothing)."""
         return cls(system, barrier, config)
 
     def paths(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -315,7 +318,7 @@ class PredictiveFilter:
 
     # ---- a nonlinear robot: its path and Gamma along a plan (torch, double precision) ---
     def _agent_step(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The agent body's Euler step z + dt (f(z) + g(z) u), as in ``FullSystem.step``."""
+        """The agent body's Euler step z + dt (f(z) + g(z) u), as the full system steps it."""
         return z + self.system.dt * self.system.agent_rate(z, u)
 
     def _step_jacobian(self, z: torch.Tensor, u: torch.Tensor) -> np.ndarray:

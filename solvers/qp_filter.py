@@ -6,7 +6,7 @@ For each state, with the exact Lie derivatives of :mod:`solvers.symbolic`,
     subject to  L_f h_k(x) + L_g h_k(x) u + alpha h_k(x) >= -delta   (obstacles in range)
                 u_min <= u <= u_max,   delta >= 0.
 
-L_f h is of the obstacle model of ``obstacle_model`` (:mod:`cbfirl.obstacles`): the
+L_f h is of the obstacle model of ``obstacle_model`` (:mod:`solvers.obstacles`): the
 obstacles' known drift by default, or only what a sensor gives, their positions and
 velocities now (``constant-velocity``), with the robust term -a_max |dh/dv_o| of the worst
 acceleration (``bounded``).
@@ -24,22 +24,22 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import ClassVar, Literal
 
 import casadi as ca
 import numpy as np
 import torch
 
-from cbfirl.barrier import Barrier
-from cbfirl.config import ConfigError, require
-from cbfirl.obstacles import (
+from solvers.config import ConfigError, require
+from solvers.obstacles import (
     ACCELERATION_FLAGS,
     DEFAULT_ACCELERATION,
     ObstacleModel,
     ObstacleModelName,
 )
-from cbfirl.systems import FullSystem
-from solvers.qp import BatchProblem, available_backends, make_backend
+from solvers.protocols import PairBarrier, PairSystem
+from solvers.qp import BatchProblem, check_backend, make_backend
 from solvers.qp.goldfarb_idnani import active_set_solution, project, projection
 from solvers.symbolic import compile_function, pairs_lie_function
 
@@ -75,7 +75,7 @@ class FilterConfig:
     """Compile CasADi's Lie derivatives to C; off, as it is no faster than CasADi's
     virtual machine on these products (BENCHMARKS.md)."""
     obstacle_model: ObstacleModelName = "known"
-    """What L_f h assumes of the obstacles (:mod:`cbfirl.obstacles`): ``known`` (their
+    """What L_f h assumes of the obstacles (:mod:`solvers.obstacles`): ``known`` (their
     drift to their goals, the oracle every result before it used), ``constant-velocity``
     or ``bounded`` (the worst acceleration up to ``obstacle_acceleration``)."""
     obstacle_acceleration: float = DEFAULT_ACCELERATION
@@ -93,11 +93,8 @@ class FilterConfig:
             )  # fmt: skip
         if self.max_constraints is not None:
             require(self, positive=("max_constraints",))
-        if self.qp_backend not in available_backends():
-            raise ConfigError(
-                "qp_backend",
-                f"{self.qp_backend!r} unknown; installed: {', '.join(available_backends())}",
-            )
+        if (problem := check_backend(self.qp_backend)) is not None:
+            raise ConfigError("qp_backend", problem)
 
 
 class SafetyFilter:
@@ -113,6 +110,8 @@ class SafetyFilter:
     compiled, obstacle_model, obstacle_acceleration
         As the fields of :class:`FilterConfig` (``backend`` is its ``qp_backend``),
         whose defaults they take.
+    cache_dir
+        Where ``compiled`` functions are kept (:func:`solvers.symbolic.compile_function`).
 
     The filter uses the barrier's weights as they are when it is built (torch Lie
     derivatives) or first filters a batch of a size (CasADi); :meth:`differentiable`
@@ -121,8 +120,8 @@ class SafetyFilter:
 
     def __init__(
         self,
-        system: FullSystem,
-        barrier: Barrier,
+        system: PairSystem,
+        barrier: PairBarrier,
         *,
         alpha: float = FilterConfig.alpha,
         backend: str = FilterConfig.qp_backend,
@@ -134,6 +133,7 @@ class SafetyFilter:
         compiled: bool = FilterConfig.compiled,
         obstacle_model: str = FilterConfig.obstacle_model,
         obstacle_acceleration: float = FilterConfig.obstacle_acceleration,
+        cache_dir: Path | None = None,
     ) -> None:
         # checks every value (a ConfigError is a ValueError)
         self.config = FilterConfig(
@@ -149,7 +149,7 @@ class SafetyFilter:
             obstacle_acceleration=obstacle_acceleration,
         )
         self.obstacles = ObstacleModel(obstacle_model, obstacle_acceleration)
-        self.system, self.barrier = system, barrier
+        self.system, self.barrier, self.cache_dir = system, barrier, cache_dir
         # the Lie derivatives see the weights as they are now, in double precision (as the
         # CasADi embedding does); a copy, so that no parameter is created anew
         self._barrier64 = copy.deepcopy(barrier).double().eval()
@@ -170,11 +170,18 @@ class SafetyFilter:
         self._ub = np.r_[system.robot.u_max, np.inf]
 
     @classmethod
-    def from_config(cls, system: FullSystem, barrier: Barrier, config: FilterConfig):
-        """The filter of ``config``."""
+    def from_config(
+        cls,
+        system: PairSystem,
+        barrier: PairBarrier,
+        config: FilterConfig,
+        *,
+        cache_dir: Path | None = None,
+    ) -> SafetyFilter:
+        """The filter of ``config`` (:class:`solvers.filters.Filter`)."""
         options = asdict(config)
         options["backend"] = options.pop("qp_backend")
-        return cls(system, barrier, **options)
+        return cls(system, barrier, **options, cache_dir=cache_dir)
 
     def nearest(self, x: np.ndarray) -> np.ndarray:
         """Indices [B, M] of each state's M nearest obstacles (all, in order, when M = N)."""
@@ -208,7 +215,9 @@ class SafetyFilter:
         if pairs not in self._lie_functions:
             # one function over all pairs of the batch: each layer is one matrix product
             fn = pairs_lie_function(self.system, self.barrier, pairs, obstacles=self.obstacles)
-            self._lie_functions[pairs] = compile_function(fn) if self.config.compiled else fn
+            self._lie_functions[pairs] = (
+                compile_function(fn, self.cache_dir) if self.config.compiled else fn
+            )
         h, lfh, lgh = self._lie_functions[pairs](za.reshape(-1, nb).T, zo.reshape(-1, nb).T)
         h = np.asarray(h).reshape(b, m)
         lfh = np.asarray(lfh).reshape(b, m)
@@ -276,7 +285,7 @@ class SafetyFilter:
 
         The QP is solved without gradients by the vectorised dual active-set method, whose
         active rows N fix the solution locally; it is then recomputed from torch Lie
-        derivatives (:meth:`cbfirl.barrier.Barrier.pair_lie_derivatives`) as
+        derivatives (:meth:`solvers.protocols.PairBarrier.pair_lie_derivatives`) as
 
             y = y0 - N' (N N')^-1 (N y0 - b_N),    y = sqrt(2) [u, sqrt(rho) delta],
 
@@ -310,7 +319,7 @@ class SafetyFilter:
         return (y / scale)[:, : system.nu]
 
 
-def filter_inputs(system: FullSystem, x, u_ref) -> tuple[np.ndarray, np.ndarray]:
+def filter_inputs(system: PairSystem, x, u_ref) -> tuple[np.ndarray, np.ndarray]:
     """A filter's states [B, nx] and reference inputs [B, nu] as float64 arrays, checked."""
     xs, us = _as_array(x, "x"), _as_array(u_ref, "u_ref")
     if xs.ndim != 2 or xs.shape[1] != system.nx:

@@ -1,9 +1,9 @@
 """CasADi models of the full systems and exact Lie derivatives of a learned barrier.
 
 The drift and input matrix come from the robot's one definition, as the torch form does
-(:meth:`cbfirl.systems.FullSystem.f_casadi`). A trained :class:`cbfirl.barrier.Barrier`
-is embedded from its torch weights (any other barrier gives its own CasADi form,
-:meth:`cbfirl.barrier.PairBarrier.pairs_casadi`), and CasADi's algorithmic
+(:meth:`solvers.protocols.PairSystem.f_casadi`). The barrier gives its CasADi form
+(:meth:`solvers.protocols.PairBarrier.pairs_casadi`; a learned network embeds its torch
+weights as they are), and CasADi's algorithmic
 differentiation gives, for every obstacle k,
 
     L_f h_k(x) = dh_k/dx . f(x),        L_g h_k(x) = dh_k/dx . g(x),
@@ -19,6 +19,8 @@ products (BENCHMARKS.md).
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import shutil
 import subprocess
@@ -28,17 +30,15 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from cbfirl.barrier import PairBarrier
-from cbfirl.io import default_cache_dir, digest
-from cbfirl.obstacles import KNOWN, ObstacleModel
-from cbfirl.systems import FullSystem
+from solvers.obstacles import KNOWN, ObstacleModel
+from solvers.protocols import PairBarrier, PairSystem
 
 
 def barrier_expression(barrier: PairBarrier, z_agent, z_obstacle):
     """h of agent-obstacle pairs as a CasADi expression (the barrier's own CasADi form).
 
     ``z_agent`` and ``z_obstacle`` are [nb, M] (one pair per column); the result is
-    [1, M]. A learned :class:`cbfirl.barrier.Barrier` embeds its weights as they are.
+    [1, M]. A learned network embeds its weights as they are.
     """
     if not barrier.has_casadi_form:
         raise TypeError(
@@ -49,14 +49,14 @@ def barrier_expression(barrier: PairBarrier, z_agent, z_obstacle):
 
 
 def pairs_lie_function(
-    system: FullSystem, barrier: PairBarrier, pairs: int, *, obstacles: ObstacleModel = KNOWN
+    system: PairSystem, barrier: PairBarrier, pairs: int, *, obstacles: ObstacleModel = KNOWN
 ) -> ca.Function:
     """(Z_agent, Z_obstacle) [nb, M] -> (h, L_f h [1, M], L_g h [nu, M]) for M pairs.
 
     h_k depends on column k alone, so one reverse sweep of sum_k h_k yields every
     pair's gradient (column k of each result is dh_k / dz). L_f h is of the obstacle
     model ``obstacles``, the known or the constant-velocity one (the bounded model's worst
-    case is torch's, :meth:`cbfirl.barrier.PairBarrier.pair_lie_derivatives`).
+    case is torch's, :meth:`solvers.protocols.PairBarrier.pair_lie_derivatives`).
     """
     if obstacles.robust:
         raise ValueError("the bounded obstacle model's Lie derivatives are torch's")
@@ -83,7 +83,7 @@ def pairs_gradient_function(barrier: PairBarrier, body_dim: int, pairs: int) -> 
     return ca.Function("barrier_pairs_gradient", [za, zo], [h, ca.gradient(ca.sum2(h), za)])
 
 
-def _mapped(system: FullSystem, barrier: PairBarrier) -> ca.Function:
+def _mapped(system: PairSystem, barrier: PairBarrier) -> ca.Function:
     nb, n_obs = system.body_dim, system.num_obstacles
     x = ca.MX.sym("x", system.nx)
     pairs = pairs_lie_function(system, barrier, n_obs)
@@ -91,7 +91,7 @@ def _mapped(system: FullSystem, barrier: PairBarrier) -> ca.Function:
     return ca.Function("barrier_lie", [x], [h.T, lfh.T, lgh.T], ["x"], ["h", "Lfh", "Lgh"])
 
 
-def _full(system: FullSystem, barrier: PairBarrier) -> ca.Function:
+def _full(system: PairSystem, barrier: PairBarrier) -> ca.Function:
     nb = system.body_dim
     x = ca.MX.sym("x", system.nx)
     h = ca.vertcat(
@@ -115,16 +115,26 @@ def compiler_available() -> bool:
     return shutil.which(os.environ.get("CC", "cc")) is not None
 
 
+@functools.cache
+def _process_folder() -> Path:
+    """A temporary folder for the libraries of a process that was given no cache."""
+    return Path(tempfile.mkdtemp(prefix="solvers-casadi-"))
+
+
 def compile_function(fn: ca.Function, cache_dir: Path | None = None) -> ca.Function:
-    """Generate C for ``fn``, compile it with -O3 and load it (cached by source hash)."""
-    cache = (cache_dir or default_cache_dir()) / "casadi"
+    """Generate C for ``fn``, compile it with -O3 and load it.
+
+    The library is kept in ``cache_dir / "casadi"`` under the hash of its source, so that
+    another process finds it (None: a temporary folder of this process alone).
+    """
+    cache = (cache_dir or _process_folder()) / "casadi"
     cache.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / f"{fn.name()}.c"
         gen = ca.CodeGenerator(src.name, {"with_header": False})
         gen.add(fn)
         gen.generate(f"{tmp}/")
-        lib = cache / f"{fn.name()}-{digest(src.read_bytes())}.so"
+        lib = cache / f"{fn.name()}-{hashlib.sha256(src.read_bytes()).hexdigest()[:16]}.so"
         if not lib.exists():
             part = lib.with_suffix(f".{os.getpid()}.tmp")
             cc = os.environ.get("CC", "cc")
@@ -138,11 +148,12 @@ def compile_function(fn: ca.Function, cache_dir: Path | None = None) -> ca.Funct
 
 
 def lie_derivatives(
-    system: FullSystem,
+    system: PairSystem,
     barrier: PairBarrier,
     *,
     method: str = "mapped",
     compiled: bool = False,
+    cache_dir: Path | None = None,
 ) -> ca.Function:
     """Exact Lie derivatives of the barrier: x [nx] -> (h [N], L_f h [N], L_g h [N, nu]).
 
@@ -156,13 +167,16 @@ def lie_derivatives(
         ``"mapped"`` (one agent-obstacle function mapped over obstacles) or ``"full"``
         (the Jacobian of all of h in the full state; the reference).
     compiled
-        Generate and compile C code; default: when a C compiler is available.
+        Generate and compile C code (:func:`compile_function`; off: CasADi's virtual
+        machine, as fast on these dense products).
+    cache_dir
+        Where the compiled library is kept (:func:`compile_function`).
     """
     builders = {"mapped": _mapped, "full": _full}
     if method not in builders:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(builders)}")
     fn = builders[method](system, barrier)
-    return compile_function(fn) if compiled else fn
+    return compile_function(fn, cache_dir) if compiled else fn
 
 
 def evaluate_batch(fn: ca.Function, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -27,10 +27,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cbfirl.cli import Parser, check_cache_folders, guarded, writable_folder
-from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import CACHE_TAG, default_cache_dir, is_toolkit_cache, seal_path
+from solvers.config import UsageError
 from studies import ablation, fidelity, frontier, robustness
 from studies.command import choose
 from studies.runner import study_cache

@@ -28,8 +28,8 @@ import time
 from pathlib import Path
 
 from cbfirl.cli import progress_bar
-from cbfirl.config import UsageError
 from cbfirl.io import versions, write_text_atomic
+from solvers.config import UsageError
 from studies.profiles import ROOT
 
 CONNECT_SECONDS = 5.0

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cbfirl.cli import Parser, check_choice, writable_cache, writable_folder
-from cbfirl.config import MAX_SEED, UsageError
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import digest
 from cbfirl.rollout import unsolved_warning
+from solvers.config import MAX_SEED, UsageError
 from studies.cluster import WORKERS_WAIT, connect
 from studies.profiles import MAX_SEEDS, ROOT, StudyProfile
 from studies.runner import interruptible, run_study, study_cache

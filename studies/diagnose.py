@@ -35,10 +35,10 @@ import torch
 
 from cbfirl.barrier import load_barrier
 from cbfirl.cli import Parser, guarded, progress_bar
-from cbfirl.config import UsageError
 from cbfirl.envs import make_env, squared_distances
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import initial_states, rollout
+from solvers.config import UsageError
 from studies.command import choose
 from studies.grid import add_study_arguments, build_grid, study_from_args
 from studies.methods import METHODS, filtered_methods

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from cbfirl.cli import Parser, guarded
-from cbfirl.config import UsageError
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS, BatchedEnv, GymVectorEnv, make_env, sample_episodes
+from solvers.config import UsageError
 
 
 def torch_steps_per_second(env: BatchedEnv, steps: int) -> float:

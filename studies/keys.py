@@ -17,7 +17,7 @@ import dataclasses
 from cbfirl.airl import AIRLConfig
 from cbfirl.barrier import BarrierConfig
 from cbfirl.cbf_loss import CBFIRLConfig
-from cbfirl.obstacles import ORACLE_FIELDS
+from solvers.obstacles import ORACLE_FIELDS
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 

@@ -51,11 +51,11 @@ from cbfirl.cli import (
     writable_cache,
     writable_folder,
 )
-from cbfirl.config import ConfigError, UsageError
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS, make_env
 from cbfirl.io import write_text_atomic
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import check_episodes, initial_states
+from solvers.config import ConfigError, UsageError
 from solvers.filters import make_filter
 from solvers.predictive_filter import PARTS, PredictiveFilter
 from studies.command import choose

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cbfirl.config import ConfigError, require
 from cbfirl.train import PROFILES as TRAIN_PROFILES
+from solvers.config import ConfigError, require
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 

@@ -40,13 +40,13 @@ from cbfirl.cli import (
     writable_cache,
     writable_folder,
 )
-from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
-from cbfirl.io import write_text_atomic
+from cbfirl.io import default_cache_dir, write_text_atomic
 from cbfirl.policies import check_policy, policy_factory
 from cbfirl.rollout import check_episodes, initial_states, rollout
-from solvers.qp import BATCH_BACKENDS, available_backends
+from solvers.config import UsageError
+from solvers.qp import available_backends, batch_backends
 from solvers.qp_filter import FilterConfig, SafetyFilter
 from solvers.symbolic import (
     compiler_available,
@@ -62,7 +62,7 @@ REFERENCE = "cvxpy"
 def configurations(backends: list[str]) -> dict[str, tuple[str, str]]:
     """Name -> (backend, Lie derivatives) for the backends to time."""
     out = {b: (b, "casadi") for b in backends}
-    out |= {f"{b} + torch": (b, "torch") for b in backends if b in BATCH_BACKENDS}
+    out |= {f"{b} + torch": (b, "torch") for b in backends if b in batch_backends()}
     return out
 
 
@@ -125,7 +125,9 @@ def lie_variants(system, barrier, states: np.ndarray, max_constraints: int) -> l
     for compiled in (False, True) if compiler_available() else (False,):
         tag = "C" if compiled else "VM"
         for method in ("mapped", "full"):
-            fn = lie_derivatives(system, barrier, method=method, compiled=compiled)
+            fn = lie_derivatives(
+                system, barrier, method=method, compiled=compiled, cache_dir=default_cache_dir()
+            )
             forms[f"{method} per state ({tag}), all {system.num_obstacles}"] = lambda x, fn=fn: (
                 evaluate_batch(fn, x)
             )
@@ -135,6 +137,7 @@ def lie_variants(system, barrier, states: np.ndarray, max_constraints: int) -> l
             max_constraints=max_constraints,
             lie_derivatives="casadi",
             compiled=compiled,
+            cache_dir=default_cache_dir(),
         )
         forms[f"filter, batched ({tag}), nearest {flt.m}"] = flt.lie_derivatives
     flt = SafetyFilter(system, barrier, max_constraints=max_constraints)

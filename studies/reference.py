@@ -30,13 +30,13 @@ import numpy as np
 import torch
 
 from cbfirl.cli import Parser, check_choice, guarded, writable_folder
-from cbfirl.config import UsageError
 from cbfirl.data import DataConfig, load_or_generate, to_trajectories
 from cbfirl.envs import GymEnv, make_env
 from cbfirl.io import write_text_atomic
 from cbfirl.rollout import evaluate_episodes
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train, with_steps
+from solvers.config import UsageError
 
 ROOT = Path(__file__).resolve().parents[1]
 INSTALL = "make reference (builds .venv-reference with imitation 1.0.1 and SB3 2.2.1)"

@@ -3,7 +3,7 @@ r"""Safety without the oracle: obstacles whose intent is unknown, and scenes den
 Every safety mechanism of Table 1 knows where the obstacles are going: each tracks its
 goal, the goal is in the state, and the QP filter's L_f h, the predictive filter's plans
 and the expert's shield use that drift. Here each is told only what a sensor gives, the
-obstacles' positions and velocities (:mod:`cbfirl.obstacles`)::
+obstacles' positions and velocities (:mod:`solvers.obstacles`)::
 
     known              the obstacles' drift to their goals (the oracle; Table 1's)
     constant-velocity  each keeps the velocity it has now
@@ -46,8 +46,8 @@ import pandas as pd  # noqa: E402
 from cbfirl.envs import BEHAVIOURS, PAPER_ENVS, density, get_setting, variant  # noqa: E402
 from cbfirl.expert import ShieldConfig  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
-from cbfirl.obstacles import DEFAULT_ACCELERATION, OBSTACLE_MODELS  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
+from solvers.obstacles import DEFAULT_ACCELERATION, OBSTACLE_MODELS  # noqa: E402
 from studies.command import every_node, own_study_main, run_own_study  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS  # noqa: E402

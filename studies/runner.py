@@ -24,7 +24,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from cbfirl.cli import guarded, load_plugins, progress_bar
-from cbfirl.config import UsageError
 from cbfirl.io import (
     CheckpointError,
     check_seal,
@@ -36,6 +35,7 @@ from cbfirl.io import (
     seal_problem,
     write_text_atomic,
 )
+from solvers.config import UsageError
 from studies.cluster import WORKERS_WAIT, ClusterWatch, check_workers, worker_record
 from studies.nodes import Node
 

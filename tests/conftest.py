@@ -96,8 +96,8 @@ class SlowFilter:
         self.barrier, self.config = barrier, config
 
     @classmethod
-    def from_config(cls, system, barrier, config: SlowConfig):
-        return cls(barrier, config)
+    def from_config(cls, system, barrier, config: SlowConfig, *, cache_dir=None):
+        return cls(barrier, config)  # it compiles nothing, so keeps nothing in cache_dir
 
     def __call__(self, x, u_ref):
         t0 = time.perf_counter()

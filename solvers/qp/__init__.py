@@ -1,46 +1,50 @@
-"""Small dense QPs and swappable solver backends, one module per backend.
+"""Small dense QPs and swappable solver backends, one module per backend, imported lazily.
 
-Every backend solves the same problem, qpsolvers' :class:`qpsolvers.Problem`
+Every backend solves the same problem (:mod:`solvers.qp.problem`)
 
     minimise 1/2 x' P x + q' x   subject to   G x <= h,   lb <= x <= ub
 
-(``ub`` may hold ``inf``) and returns a :class:`qpsolvers.Solution` (primal ``x``,
-inequality duals ``z``, ``found``); ``solve_batch`` solves a :class:`BatchProblem` of
-such problems. Backends are named ``"osqp"`` (one persistent problem, updated in place
-and warm-started), ``"cvxpy"`` (a parametrised reference), ``"qpsolvers:<name>"`` for
-any solver that qpsolvers finds installed, and two that take the whole batch at once:
-``"goldfarb-idnani"`` (an exact dual active-set method vectorised in NumPy),
-``"proxqp-batch"`` (proxsuite's ``BatchQP`` with ``solve_in_parallel``) and ``"daqp"``
-(DAQP's C solver called once per problem, without qpsolvers' conversions).
+(``ub`` may hold ``inf``), one at a time (``solve``) or a :class:`BatchProblem` at once
+(``solve_batch``), and is built as ``Backend(num_vars=, num_constraints=, threads=)``.
+Backends are registered by name with the module that holds them, which is imported only
+when one is built, so that asking for one solver imports no other solver's package:
+
+    ``goldfarb-idnani``  an exact dual active-set method vectorised in NumPy (no package)
+    ``daqp``             DAQP's C solver called once per problem
+    ``osqp``             one persistent OSQP problem, updated in place and warm-started
+    ``cvxpy``            a parametrised reference (Clarabel)
+    ``proxqp-batch``     proxsuite's ``BatchQP`` with ``solve_in_parallel``
+    ``qpsolvers:NAME``   any solver qpsolvers finds installed
+
+A researcher adds one with :func:`register_backend`.
 """
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+from dataclasses import dataclass
 from typing import Protocol
 
-import qpsolvers
-from qpsolvers import Problem, Solution
-
-from solvers.qp.batch import BatchProblem, BatchSolution
-from solvers.qp.cvxpy_backend import CvxpyBackend
-from solvers.qp.daqp_backend import DaqpBackend
-from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend
-from solvers.qp.osqp_backend import OSQPBackend
-from solvers.qp.proxqp_batch_backend import ProxQPBatchBackend
-from solvers.qp.qpsolvers_backend import QpsolversBackend
+from solvers.qp.problem import BatchProblem, BatchSolution, Problem, Solution
 
 __all__ = [
+    "BACKENDS",
     "Backend",
+    "BackendSpec",
     "BatchProblem",
     "BatchSolution",
     "Problem",
     "Solution",
     "available_backends",
+    "batch_backends",
+    "check_backend",
     "make_backend",
+    "register_backend",
 ]
 
-BATCH_BACKENDS = (GoldfarbIdnaniBackend.name, ProxQPBatchBackend.name, DaqpBackend.name)
-"""The backends that solve a whole batch in one call."""
+QPSOLVERS = "qpsolvers:"
+"""The prefix of the backends that go through qpsolvers, ``qpsolvers:<solver>``."""
 
 
 class Backend(Protocol):
@@ -57,14 +61,75 @@ class Backend(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class BackendSpec:
+    """A registered backend: where its class is, and what it needs installed."""
+
+    name: str
+    """What configs call it (``qp_backend``)."""
+    target: str
+    """``module:Class``, imported when the backend is first built."""
+    packages: tuple[str, ...] = ()
+    """The import names of the packages it needs (checked without importing them)."""
+    batch: bool = False
+    """Whether it takes a whole batch in one call."""
+
+    @property
+    def installed(self) -> bool:
+        """Whether every package it needs is installed here."""
+        return all(importlib.util.find_spec(p) is not None for p in self.packages)
+
+    def load(self) -> type:
+        """The backend's class (its module imported now)."""
+        module, cls = self.target.split(":")
+        return getattr(importlib.import_module(module), cls)
+
+
+BACKENDS: dict[str, BackendSpec] = {}
+"""Every registered backend, by name (``qpsolvers:NAME`` are found, not registered)."""
+
+
+def register_backend(
+    name: str, target: str, *, packages: tuple[str, ...] = (), batch: bool = False
+) -> BackendSpec:
+    """Register the backend class at ``target`` (``module:Class``) under ``name``."""
+    if name.startswith(QPSOLVERS):
+        raise ValueError(f"{QPSOLVERS}... names are qpsolvers' own solvers")
+    BACKENDS[name] = BackendSpec(name, target, packages, batch)
+    return BACKENDS[name]
+
+
 def installed_qpsolvers() -> list[str]:
-    """qpsolvers' solvers that are installed here."""
-    return sorted(qpsolvers.available_solvers)
+    """qpsolvers' solvers that are installed here (imports qpsolvers and every solver)."""
+    if importlib.util.find_spec("qpsolvers") is None:
+        return []
+    return sorted(importlib.import_module("qpsolvers").available_solvers)
 
 
 def available_backends() -> list[str]:
     """Every backend name :func:`make_backend` accepts on this machine."""
-    return ["osqp", "cvxpy", *BATCH_BACKENDS] + [f"qpsolvers:{s}" for s in installed_qpsolvers()]
+    own = [spec.name for spec in BACKENDS.values() if spec.installed]
+    return own + [f"{QPSOLVERS}{s}" for s in installed_qpsolvers()]
+
+
+def batch_backends() -> tuple[str, ...]:
+    """The registered backends that solve a whole batch in one call."""
+    return tuple(spec.name for spec in BACKENDS.values() if spec.batch)
+
+
+def check_backend(name: str) -> str | None:
+    """Why ``name`` cannot be built here, or None; imports no solver but qpsolvers' own."""
+    if name in BACKENDS:
+        spec = BACKENDS[name]
+        if spec.installed:
+            return None
+        missing = [p for p in spec.packages if importlib.util.find_spec(p) is None]
+        return f"{name!r} needs {', '.join(missing)}, not installed here (pip install 'cbfirl[qp]')"
+    if name.startswith(QPSOLVERS) and name.removeprefix(QPSOLVERS) in installed_qpsolvers():
+        return None
+    if name.startswith(QPSOLVERS) and importlib.util.find_spec("qpsolvers") is None:
+        return f"{name!r} needs qpsolvers, not installed here (pip install 'cbfirl[qp]')"
+    return f"{name!r} unknown; installed: {', '.join(available_backends())}"
 
 
 def make_backend(name: str, *, num_vars: int, num_constraints: int, threads: int = 1) -> Backend:
@@ -72,18 +137,18 @@ def make_backend(name: str, *, num_vars: int, num_constraints: int, threads: int
 
     ``threads``: the OpenMP threads of ``proxqp-batch`` (the others run on one).
     """
-    if name == "osqp":
-        return OSQPBackend(num_vars=num_vars, num_constraints=num_constraints)
-    if name == "cvxpy":
-        return CvxpyBackend(num_vars=num_vars, num_constraints=num_constraints)
-    if name == ProxQPBatchBackend.name:
-        return ProxQPBatchBackend(
-            num_vars=num_vars, num_constraints=num_constraints, threads=threads
-        )
-    if name == GoldfarbIdnaniBackend.name:
-        return GoldfarbIdnaniBackend(num_vars=num_vars, num_constraints=num_constraints)
-    if name == DaqpBackend.name:
-        return DaqpBackend(num_vars=num_vars, num_constraints=num_constraints)
-    if name.startswith("qpsolvers:") and name.split(":", 1)[1] in installed_qpsolvers():
-        return QpsolversBackend(solver=name.split(":", 1)[1])
-    raise ValueError(f"unknown QP backend {name!r}; installed: {', '.join(available_backends())}")
+    if (problem := check_backend(name)) is not None:
+        raise ValueError(f"QP backend {problem}")
+    sizes = {"num_vars": num_vars, "num_constraints": num_constraints, "threads": threads}
+    if name.startswith(QPSOLVERS):
+        cls = BackendSpec(name, "solvers.qp.qpsolvers_backend:QpsolversBackend").load()
+        return cls(solver=name.removeprefix(QPSOLVERS), **sizes)
+    return BACKENDS[name].load()(**sizes)
+
+
+register_backend("goldfarb-idnani", "solvers.qp.goldfarb_idnani:GoldfarbIdnaniBackend", batch=True)
+register_backend("daqp", "solvers.qp.daqp_backend:DaqpBackend", packages=("daqp",), batch=True)
+register_backend("osqp", "solvers.qp.osqp_backend:OSQPBackend", packages=("osqp",))
+register_backend("cvxpy", "solvers.qp.cvxpy_backend:CvxpyBackend", packages=("cvxpy", "clarabel"))
+register_backend("proxqp-batch", "solvers.qp.proxqp_batch_backend:ProxQPBatchBackend",
+                 packages=("proxsuite",), batch=True)  # fmt: skip

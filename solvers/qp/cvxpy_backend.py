@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import cvxpy as cp
 import numpy as np
-from qpsolvers import Problem, Solution
 
-from solvers.qp.batch import PerProblem
+from solvers.qp.problem import PerProblem, Problem, Solution
 
 
 class CvxpyBackend(PerProblem):
@@ -14,7 +13,7 @@ class CvxpyBackend(PerProblem):
 
     name = "cvxpy"
 
-    def __init__(self, *, num_vars: int, num_constraints: int) -> None:
+    def __init__(self, *, num_vars: int, num_constraints: int, threads: int = 1) -> None:
         self.x = cp.Variable(num_vars)
         self.p_diag = cp.Parameter(num_vars, nonneg=True)
         self.q = cp.Parameter(num_vars)
@@ -38,6 +37,4 @@ class CvxpyBackend(PerProblem):
         self.problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
         found = self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE)
         x = self.x.value if found else np.zeros(problem.q.shape)
-        return Solution(
-            problem=problem, found=found, x=np.asarray(x), z=self.constraints[0].dual_value
-        )
+        return Solution(x=np.asarray(x), found=found, z=self.constraints[0].dual_value)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import daqp
 import numpy as np
 
-from solvers.qp.batch import BatchProblem, BatchSolution, WholeBatch
+from solvers.qp.problem import BatchProblem, BatchSolution, WholeBatch
 
 _INFINITY = 1e30
 """DAQP's stand-in for an infinite bound."""
@@ -21,8 +21,8 @@ class DaqpBackend(WholeBatch):
 
     Parameters
     ----------
-    num_vars, num_constraints
-        Sizes of the problems (the common backend signature; DAQP needs neither).
+    num_vars, num_constraints, threads
+        The common backend signature (DAQP needs none of them: one problem at a time).
     primal_tol
         The largest violation of a row DAQP accepts. 1e-9 rather than its 1e-6, so that
         its solutions agree with the exact dual active-set method's to about 1e-8 (at 1e-6
@@ -31,7 +31,10 @@ class DaqpBackend(WholeBatch):
 
     name = "daqp"
 
-    def __init__(self, *, num_vars: int = 0, num_constraints: int = 0, primal_tol: float = 1e-9):
+    def __init__(
+        self, *, num_vars: int = 0, num_constraints: int = 0, threads: int = 1,
+        primal_tol: float = 1e-9,
+    ) -> None:  # fmt: skip
         self.primal_tol = primal_tol
         self.reported_s = 0.0
         """DAQP's own solve seconds over every problem solved so far, as it reports them

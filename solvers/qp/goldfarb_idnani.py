@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from solvers.qp.batch import BatchProblem, BatchSolution, WholeBatch
+from solvers.qp.problem import BatchProblem, BatchSolution, WholeBatch
 
 
 class GoldfarbIdnaniBackend(WholeBatch):
@@ -33,15 +33,17 @@ class GoldfarbIdnaniBackend(WholeBatch):
 
     Parameters
     ----------
-    num_vars, num_constraints
-        Sizes of the problems (the common backend signature; the method needs neither).
+    num_vars, num_constraints, threads
+        The common backend signature (the method needs none of them).
     tol
         A row counts as violated above this distance (rows have unit norm).
     """
 
     name = "goldfarb-idnani"
 
-    def __init__(self, *, num_vars: int = 0, num_constraints: int = 0, tol: float = 1e-12):
+    def __init__(
+        self, *, num_vars: int = 0, num_constraints: int = 0, threads: int = 1, tol: float = 1e-12
+    ) -> None:
         self.tol = tol
 
     def solve_batch(self, batch: BatchProblem) -> BatchSolution:

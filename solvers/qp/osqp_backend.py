@@ -7,9 +7,8 @@ import contextlib
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from qpsolvers import Problem, Solution
 
-from solvers.qp.batch import PerProblem
+from solvers.qp.problem import PerProblem, Problem, Solution
 
 
 class _Sink:
@@ -36,7 +35,7 @@ class OSQPBackend(PerProblem):
 
     name = "osqp"
 
-    def __init__(self, *, num_vars: int, num_constraints: int) -> None:
+    def __init__(self, *, num_vars: int, num_constraints: int, threads: int = 1) -> None:
         self.n, self.m = num_vars, num_constraints
         a = sp.vstack([sp.csc_matrix(np.ones((self.m, self.n))), sp.eye(self.n)]).tocsc()
         # CSC values column by column: G[:, j] then the identity's 1; the 1s never change
@@ -93,6 +92,4 @@ class OSQPBackend(PerProblem):
                 self._solver.update_settings(max_iter=4000)
         found = res.info.status_val in (1, 2)  # solved, solved inaccurate
         self._warm[key] = (res.x, res.y)
-        return Solution(
-            problem=problem, found=found, x=np.asarray(res.x), z=np.asarray(res.y)[: self.m]
-        )
+        return Solution(x=np.asarray(res.x), found=found, z=np.asarray(res.y)[: self.m])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from proxsuite import proxqp
 
-from solvers.qp.batch import BatchProblem, BatchSolution, WholeBatch
+from solvers.qp.problem import BatchProblem, BatchSolution, WholeBatch
 
 _INFINITY = 1e20
 """ProxQP's stand-in for an infinite bound."""

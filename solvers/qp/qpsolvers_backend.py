@@ -5,9 +5,8 @@ from __future__ import annotations
 import numpy as np
 import qpsolvers
 import scipy.sparse as sp
-from qpsolvers import Problem, Solution
 
-from solvers.qp.batch import PerProblem
+from solvers.qp.problem import PerProblem, Problem, Solution
 
 # Tight tolerances for the iterative solvers, so that every backend returns the same u.
 _OPTIONS = {
@@ -33,7 +32,9 @@ _RETRY = {
 class QpsolversBackend(PerProblem):
     """Solves each QP with ``qpsolvers.solve_problem`` and the chosen solver."""
 
-    def __init__(self, *, solver: str) -> None:
+    def __init__(
+        self, *, solver: str, num_vars: int = 0, num_constraints: int = 0, threads: int = 1
+    ) -> None:
         self.solver = solver
         self.name = f"qpsolvers:{solver}"
         self.options = _OPTIONS.get(solver, {})
@@ -55,4 +56,4 @@ class QpsolversBackend(PerProblem):
                 qp, solver=self.solver, **{**self.options, **_RETRY[self.solver]}
             )
         x = sol.x if sol.x is not None else np.zeros(problem.q.shape)
-        return Solution(problem=problem, found=bool(sol.found), x=np.asarray(x), z=sol.z)
+        return Solution(x=np.asarray(x), found=bool(sol.found), z=sol.z)

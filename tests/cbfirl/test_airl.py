@@ -5,10 +5,10 @@ import torch
 from torch import nn
 
 from cbfirl import airl
-from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
+from solvers.config import ConfigError
 
 
 def test_gae_by_hand():

@@ -16,9 +16,9 @@ from cbfirl.barrier import (
     save_barrier,
     train_barrier,
 )
-from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, contact_states, load_or_generate
 from cbfirl.envs import BUILT_IN, make_env, obstacle_distances
+from solvers.config import ConfigError
 
 
 @pytest.mark.parametrize("name", BUILT_IN)

@@ -4,7 +4,8 @@ from typing import Literal
 
 import pytest
 
-from cbfirl import cli, config
+from cbfirl import cli
+from solvers import config
 
 
 @dataclass(frozen=True)
@@ -101,12 +102,6 @@ def test_a_bad_command_line_is_one_line_and_exit_2(argv, capsys):
     assert err.startswith("error: ") and len(err.splitlines()) == 1
 
 
-def test_require_rejects_nan_and_infinity():
-    for bad in (float("nan"), float("inf")):
-        with pytest.raises(config.ConfigError):
-            Inner(rate=bad)
-
-
 def test_guarded_turns_usage_errors_into_exit_2(capsys):
     def body():
         raise config.UsageError("no good")
@@ -128,11 +123,6 @@ def test_seed_arguments_take_32_bit_seeds():
     for bad in ("-1", str(2**32), str(2**70)):
         with pytest.raises(ValueError):
             cli.seed_arg(bad)
-
-
-def test_memory_problem_names_what_it_needs():
-    assert config.memory_problem(1e6) is None
-    assert "GB of memory; this machine has" in config.memory_problem(1e15)
 
 
 def test_writable_folder_is_probed_before_work(tmp_path):

@@ -479,7 +479,7 @@ def test_a_variant_of_a_variant_changes_its_options():
     ],
 )  # fmt: skip
 def test_a_scene_whose_episodes_cannot_be_drawn_is_refused_by_its_name(name, message, monkeypatch):
-    from cbfirl import config  # a machine of 24.6 GB, so that the memory check is this one's
+    from solvers import config  # a machine of 24.6 GB, so that the memory check is this one's
 
     monkeypatch.setattr(
         config.os, "sysconf", lambda key: 4096 if key == "SC_PAGE_SIZE" else 6_000_000

@@ -69,7 +69,7 @@ def test_cli_paper_protocol(tmp_path, monkeypatch, capsys):
         ([*BASE, "--episodes", "many"], "invalid int value"),
         ([*BASE, "--filter.alpha", "nan"], "invalid finite float value"),
         ([*QP, "--filter.alpha", "-1"], "--filter.alpha must be positive"),
-        ([*QP, "--filter.qp-backend", "gurobi"], "installed: osqp, cvxpy"),
+        ([*QP, "--filter.qp-backend", "gurobi"], "installed: goldfarb-idnani, daqp, osqp, cvxpy"),
         ([*QP, "--filter.max-constraints", "0"], "--filter.max-constraints must be positive"),
         ([*BASE, "--filter.alpha", "2"], "--filter.alpha needs --filter qp"),
         ([*QP, "--predictive.horizon", "2"], "--predictive.horizon needs --filter predictive"),

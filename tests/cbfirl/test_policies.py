@@ -2,12 +2,12 @@ import pytest
 import torch
 
 from cbfirl.barrier import Barrier
-from cbfirl.config import UsageError
 from cbfirl.envs import make_env
 from cbfirl.expert import Expert
 from cbfirl.nets import GaussianPolicy
 from cbfirl.policies import FilteredPolicy, check_policy, observing, policy_factory
 from cbfirl.rollout import evaluate
+from solvers.config import UsageError
 from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend
 from solvers.qp_filter import FilterConfig
 

@@ -26,7 +26,7 @@ def test_agrees_with_exact_active_set_solvers(n, tight):
             ub = np.where(np.isfinite(batch.ub), batch.ub, 1e20)
             qp = batch.problem(i)
             ref = qpsolvers.solve_problem(
-                Problem(qp.P, qp.q, qp.G, qp.h, lb=qp.lb, ub=ub), solver=solver
+                qpsolvers.Problem(qp.P, qp.q, qp.G, qp.h, lb=qp.lb, ub=ub), solver=solver
             )
             np.testing.assert_allclose(sol.x[i], ref.x, atol=1e-7, err_msg=f"{solver} {i}")
 

@@ -3,12 +3,12 @@ import pytest
 import torch
 
 from cbfirl.barrier import Barrier, BarrierConfig, barrier_of_env
-from cbfirl.config import ConfigError
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.policies import FilteredPolicy
 from cbfirl.rollout import rollout
 from solvers import predictive_filter
+from solvers.config import ConfigError
 from solvers.predictive_filter import PARTS, STAGES, PredictiveConfig, PredictiveFilter
 from solvers.qp_filter import SafetyFilter
 

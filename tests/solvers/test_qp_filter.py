@@ -102,7 +102,7 @@ def test_torch_in_torch_out(scene):
 
 def test_bad_input(scene):
     env, barrier, x, u_ref = scene
-    with pytest.raises(ValueError, match="installed: osqp, cvxpy"):
+    with pytest.raises(ValueError, match="installed: goldfarb-idnani, daqp, osqp, cvxpy"):
         SafetyFilter(env.system, barrier, backend="gurobi")
     flt = SafetyFilter(env.system, barrier, compiled=False)
     with pytest.raises(ValueError, match="x must have shape"):

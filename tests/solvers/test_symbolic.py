@@ -63,16 +63,20 @@ def test_lie_derivatives_match_central_differences(name):
 
 
 @pytest.mark.skipif(not compiler_available(), reason="no C compiler")
-def test_compiled_equals_interpreted(tmp_path, monkeypatch):
-    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+def test_compiled_equals_interpreted(tmp_path):
     torch.manual_seed(3)
     env, x = _states("racecar-8", b=4)
     barrier = Barrier(env.system).double()
     a = evaluate_batch(lie_derivatives(env.system, barrier, compiled=False), x.numpy())
-    b = evaluate_batch(lie_derivatives(env.system, barrier, compiled=True), x.numpy())
-    for u, v in zip(a, b, strict=True):
+    fn = lie_derivatives(env.system, barrier, compiled=True, cache_dir=tmp_path)
+    for u, v in zip(a, evaluate_batch(fn, x.numpy()), strict=True):
         np.testing.assert_allclose(u, v, rtol=1e-12, atol=1e-12)
-    assert list((tmp_path / "casadi").glob("*.so"))
+    (library,) = (tmp_path / "casadi").glob("*.so")  # kept in the cache it was given
+    again = lie_derivatives(env.system, barrier, compiled=True, cache_dir=tmp_path)
+    np.testing.assert_allclose(evaluate_batch(again, x.numpy())[0], a[0], rtol=1e-12)
+    assert list((tmp_path / "casadi").glob("*.so")) == [library]  # found, not compiled anew
+    elsewhere = lie_derivatives(env.system, barrier, compiled=True)  # no cache: a temporary one
+    np.testing.assert_allclose(evaluate_batch(elsewhere, x.numpy())[0], a[0], rtol=1e-12)
 
 
 def test_unknown_method():

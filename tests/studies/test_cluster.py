@@ -14,7 +14,7 @@ import time
 import pytest
 
 from cbfirl import io
-from cbfirl.config import UsageError
+from solvers.config import UsageError
 from studies import ablation, cluster
 
 ARGS = ["--profile", "smoke", "--envs", "racecar-8", "--no-figures", "--quiet"]

@@ -1,7 +1,7 @@
 import pytest
 
-from cbfirl.config import UsageError
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS
+from solvers.config import UsageError
 from studies.command import choose, parse_seeds
 
 

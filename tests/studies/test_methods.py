@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from cbfirl.config import UsageError
+from solvers.config import UsageError
 from studies import ablation, frontier, grid, methods, nodes, profiles
 from studies.methods import FilteredMethod, TrainedMethod, register_method
 from studies.runner import study_cache

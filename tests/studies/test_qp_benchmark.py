@@ -56,7 +56,7 @@ def test_small_run_writes_csv_and_table(barrier_path, tmp_path, capsys):
 @pytest.mark.parametrize(
     "extra,message",
     [
-        (["--backends", "gurobi"], "installed: osqp"),
+        (["--backends", "gurobi"], "installed: goldfarb-idnani, daqp, osqp"),
         (["--env", "boat"], "valid: racecar-8"),
         (["--episodes", "0"], "--episodes and --steps must be positive"),
         (["--max-constraints", "x"], "invalid positive integer value"),

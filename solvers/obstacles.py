@@ -1,6 +1,6 @@
 r"""What a safety mechanism assumes of the obstacles' motion: the obstacle models.
 
-Each obstacle of an environment tracks its own goal (:mod:`cbfirl.systems`), and the
+Each obstacle of an environment tracks its own goal (:mod:`solvers.protocols`), and the
 goal is in the full state, so a mechanism that reads the state knows every obstacle's
 future: the ``known`` model, an oracle. A robot in the world sees only where the bodies
 around it are and how fast they move. The other two models use nothing else::
@@ -26,8 +26,8 @@ from typing import Literal
 
 import torch
 
-from cbfirl.config import ConfigError
-from cbfirl.systems import FullSystem
+from solvers.config import ConfigError
+from solvers.protocols import PairSystem
 
 ObstacleModelName = Literal["known", "constant-velocity", "bounded"]
 """The obstacle models' names (the module docstring)."""
@@ -37,7 +37,7 @@ DEFAULT_ACCELERATION = 2.0
 """a_max of the bounded model, map units per s^2: the input bound of the racecar, the
 unicycle and the drone (2), so that a bounded obstacle may do what the agent can."""
 ACCELERATION_FLAGS = {"obstacle_acceleration": ("obstacle_model", "bounded")}
-"""The ``FLAG_NEEDS`` of a config with both fields (:func:`cbfirl.cli.config_from_args`): a
+"""The ``FLAG_NEEDS`` of a config with both fields (read by the command lines): a
 bound given with another model would be ignored, so it is refused."""
 MAX_ACCELERATION = 1e6
 """The largest a_max: past it no scene is changed (an obstacle may cross any map in a step),
@@ -75,7 +75,7 @@ class ObstacleModel:
         """Whether a mechanism must hold its condition for the worst acceleration."""
         return self.kind == "bounded" and self.acceleration > 0
 
-    def drift(self, system: FullSystem, z: torch.Tensor) -> torch.Tensor:
+    def drift(self, system: PairSystem, z: torch.Tensor) -> torch.Tensor:
         """The rate [..., body_dim] an obstacle body z [..., body_dim] is assumed to move at.
 
         Under ``constant-velocity`` and ``bounded``: its position moves at its velocity
@@ -88,7 +88,7 @@ class ObstacleModel:
         rate[..., robot.pos] = system.body_readout(z)[..., robot.vel]
         return rate
 
-    def drift_casadi(self, system: FullSystem, z):
+    def drift_casadi(self, system: PairSystem, z):
         """The symbolic twin of :meth:`drift`: bodies Z [body_dim, M] -> rates [body_dim, M]."""
         if self.kind == "known":
             return system.obstacle_drift_casadi(z)
@@ -99,7 +99,7 @@ class ObstacleModel:
         rest = ca.DM.zeros(system.body_dim - robot.dim, z.shape[1])
         return ca.vertcat(velocity, rest)
 
-    def paths(self, system: FullSystem, z: torch.Tensor, steps: int) -> torch.Tensor:
+    def paths(self, system: PairSystem, z: torch.Tensor, steps: int) -> torch.Tensor:
         """Obstacle bodies z [..., body_dim] over ``steps`` Euler steps: [steps + 1, ...]."""
         out = [z]
         with torch.no_grad():

@@ -1,9 +1,9 @@
 import pytest
 import torch
 
-from cbfirl.config import ConfigError
 from cbfirl.envs import make_env
-from cbfirl.obstacles import KNOWN, OBSTACLE_MODELS, ObstacleModel
+from solvers.config import ConfigError
+from solvers.obstacles import KNOWN, OBSTACLE_MODELS, ObstacleModel
 
 
 def _bodies(name, seed=0):

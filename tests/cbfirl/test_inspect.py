@@ -3,10 +3,10 @@ import json
 import pytest
 import torch
 
+from cbfirl import inspect as inspect_cli
 from cbfirl.barrier import Barrier, load_barrier, satisfaction, save_barrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
-from solvers import inspect as inspect_cli
 
 SMALL = DataConfig(env="racecar-8", episodes=8, heldout_episodes=4, num_states=128)
 

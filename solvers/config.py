@@ -3,7 +3,7 @@
 Configs are frozen dataclasses that check their values in ``__post_init__`` with
 :func:`require`; a field whose values are named ones is annotated ``Literal[...]`` (or
 ``Literal[...] | None``), and :func:`require` checks it against them, so the annotation is
-the one place its choices are listed (:mod:`cbfirl.cli` offers them as the flag's values).
+the one place its choices are listed (the command lines offer them as the flags' values).
 The algorithms import this module, not the command line's.
 """
 

@@ -1,10 +1,13 @@
-"""Batches of QPs of one shape, the form in which the safety filter hands them to a backend.
+"""The QP every backend solves, one at a time or as a batch of one shape, and its solution.
 
-A backend solves a :class:`BatchProblem` with ``solve_batch`` and one problem with
-``solve``. Those that solve one QP at a time get ``solve_batch`` from :class:`PerProblem`,
-which solves the problems in order (each index is its own warm-start sequence, an
-episode of the filter); those that take the whole batch get ``solve`` from
-:class:`WholeBatch`, as a batch of one.
+    minimise 1/2 x' P x + q' x   subject to   G x <= h,   lb <= x <= ub
+
+(``ub`` may hold ``inf``), the form of qpsolvers' ``Problem``, written here so that no
+solver package is imported before a backend of it is asked for. A backend solves a
+:class:`BatchProblem` with ``solve_batch`` and one :class:`Problem` with ``solve``. Those
+that solve one QP at a time get ``solve_batch`` from :class:`PerProblem`, which solves the
+problems in order (each index is its own warm-start sequence, an episode of the filter);
+those that take the whole batch get ``solve`` from :class:`WholeBatch`, as a batch of one.
 """
 
 from __future__ import annotations
@@ -12,7 +15,33 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from qpsolvers import Problem, Solution
+
+
+@dataclass
+class Problem:
+    """One dense QP: minimise 1/2 x' P x + q' x  s.t.  G x <= h,  lb <= x <= ub."""
+
+    P: np.ndarray
+    """[n, n], symmetric positive definite."""
+    q: np.ndarray
+    """[n]."""
+    G: np.ndarray
+    """[m, n]."""
+    h: np.ndarray
+    """[m]."""
+    lb: np.ndarray
+    """[n]."""
+    ub: np.ndarray
+    """[n]; may hold ``inf``."""
+
+
+@dataclass
+class Solution:
+    """A QP's primal solution ``x``, whether it was ``found``, and the duals ``z`` of G x <= h."""
+
+    x: np.ndarray
+    found: bool
+    z: np.ndarray | None = None
 
 
 @dataclass
@@ -40,7 +69,7 @@ class BatchProblem:
                    lb=problem.lb, ub=problem.ub)  # fmt: skip
 
     def problem(self, i: int) -> Problem:
-        """Problem ``i`` on its own, as qpsolvers states it."""
+        """Problem ``i`` on its own."""
         return Problem(P=self.P, q=self.q[i], G=self.G[i], h=self.h[i], lb=self.lb, ub=self.ub)
 
 
@@ -77,4 +106,4 @@ class WholeBatch:
     def solve(self, problem: Problem, key: int = 0) -> Solution:
         """Solve one problem, as a batch of one (``key``: no warm start to keep)."""
         sol = self.solve_batch(BatchProblem.of(problem))
-        return Solution(problem=problem, found=bool(sol.found[0]), x=sol.x[0])
+        return Solution(x=sol.x[0], found=bool(sol.found[0]))

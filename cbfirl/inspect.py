@@ -1,0 +1,241 @@
+"""Inspect the CBF conditions of a learned barrier symbolically and numerically.
+
+    python -m cbfirl.inspect --env racecar-8 [--barrier PATH] [--policy nominal] [--json]
+    python -m cbfirl.inspect --env racecar-8 --barrier PATH --check   # exit 1 on a violation
+
+Prints the robot's f(x) and g(x) as CasADi expressions, the state components that
+L_f h and L_g h depend on, and the conditions
+
+    R1   h(x) >= 0                                  on the demonstrations S_s
+    R2'  h(x) < 0                                   on the dangerous set S_pd
+    R3   (h(T(x, pi(x))) - h(x)) / dt + alpha h(x) >= 0   where h(x) >= 0 (the paper)
+
+with their satisfaction rates and worst cases on the held-out sets and on rollouts of
+the policy. It then searches for counterexamples to the continuous-time condition
+(:mod:`solvers.inspect`): one agent-obstacle pair with h >= 0 where no admissible input
+satisfies it, and prints the worst pair found and its margin.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
+from cbfirl.cli import (
+    Parser,
+    add_deprecated_flag,
+    check_choice,
+    finite_float,
+    guarded,
+    progress_bar,
+    seed_arg,
+    writable_cache,
+)
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.policies import check_policy, policy_factory
+from cbfirl.rollout import check_episodes, initial_states, rollout
+from solvers.config import UsageError
+from solvers.inspect import (
+    admissible_margin,
+    dependencies,
+    dynamics_text,
+    search_counterexamples,
+    search_starts,
+)
+from solvers.qp_filter import FilterConfig
+from solvers.symbolic import evaluate_batch, lie_derivatives
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    parser = Parser(
+        prog="python -m cbfirl.inspect",
+        description="Print the symbolic dynamics and CBF conditions of a barrier, check "
+        "R1, R2' and R3 on data and rollouts, and search for counterexamples to R3.",
+    )
+    parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
+    parser.add_argument(
+        "--barrier",
+        type=Path,
+        default=None,
+        help="barrier checkpoint (default: train one on the cached data)",
+    )
+    parser.add_argument(
+        "--policy",
+        default="nominal",
+        help="policy whose rollouts are checked for R3: nominal (default), expert, or a "
+        "training checkpoint (PATH)",
+    )
+    alpha = {"dest": "alpha", "type": finite_float, "default": FilterConfig.alpha}
+    parser.add_argument(
+        "--filter.alpha",
+        help="class-K gain of alpha(h) = alpha h in 1/s (default: the QP filter's, "
+        f"{FilterConfig.alpha}; the QP filter's flag)",
+        **alpha,
+    )
+    add_deprecated_flag(parser, "--alpha", "--filter.alpha", **alpha)
+    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
+    parser.add_argument("--episodes", type=int, default=50, help="rollout episodes (default 50)")
+    parser.add_argument(
+        "--starts",
+        type=int,
+        default=24,
+        help="ipopt starts of the counterexample search (default 24)",
+    )
+    parser.add_argument("--seed", type=seed_arg, default=0, help="seed of rollouts and starts")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 1, naming each, where a condition is violated (R1 or R2' on a held-out "
+        "state, R3 on a rollout state, or a counterexample to R3 found): for CI",
+    )
+    args = parser.parse_args(argv)
+    return guarded(lambda: _run(args))
+
+
+def _run(args) -> int:
+    check_choice(args.env, ENV_NAMES, "env")
+    check_policy(args.policy, args.env)
+    if args.episodes < 1 or args.starts < 1 or args.seed < 0:
+        raise UsageError("--episodes and --starts must be positive, --seed non-negative")
+    if args.alpha <= 0:
+        raise UsageError(f"--filter.alpha must be positive, got {args.alpha}")
+    check_episodes(args.env, args.episodes, steps=make_env(args.env).horizon)
+    writable_cache()
+    torch.set_num_threads(1)
+    data = load_or_generate(DataConfig(env=args.env))
+    if args.barrier is None:
+        barrier = barrier_of_env(args.env, data)
+    else:
+        barrier, _ = load_barrier(args.barrier, env=args.env)
+    report = inspect_barrier(args, data, barrier.double())
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print_report(report, args)
+    if args.check and (failed := violations(report)):
+        for line in failed:
+            print(f"violated: {line}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def violations(report: dict) -> list[str]:
+    """Each condition the report finds violated, in a line: what ``--check`` fails on."""
+    ho, ro = report["heldout"], report["rollouts"]
+    cs = report["counterexample_search"]
+    failed = []
+    if ho["r1_safe"] < 1:
+        failed.append(f"R1 on {1 - ho['r1_safe']:.4%} of held-out safe states")
+    if ho["r2_dangerous"] < 1:
+        failed.append(f"R2' on {1 - ho['r2_dangerous']:.4%} of held-out dangerous states")
+    if ro["states_with_h_nonneg"] and ro["r3_rate"] < 1:
+        failed.append(f"R3 on {1 - ro['r3_rate']:.4%} of rollout states with h >= 0")
+    if cs.get("found"):
+        failed.append(f"R3: a counterexample, margin {cs['worst_margin']:.4f}")
+    return failed
+
+
+def rollout_r3(
+    env_name: str, barrier: Barrier, policy: str, episodes: int, alpha: float, seed: int
+) -> dict:
+    """The paper's discrete R3 on rollouts: rate over states with h >= 0 and the worst."""
+    env = make_env(env_name, num_envs=episodes)
+    x0 = initial_states(env_name, episodes, seed)
+    r = rollout(env, policy_factory(policy)(env), x0, record=True)
+    with torch.no_grad():
+        h = barrier.h(r.states.reshape(-1, env.system.nx)).reshape(r.states.shape[:2])
+    margin = (h[1:] - h[:-1]) / env.system.dt + alpha * h[:-1]
+    inside = h[:-1] >= 0
+    m = margin[inside]
+    return {
+        "states_with_h_nonneg": int(inside.sum()),
+        "r3_rate": float((m >= 0).float().mean()) if m.numel() else float("nan"),
+        "r3_worst": float(m.min()) if m.numel() else float("nan"),
+        "collisions_per_episode": float(r.contacts.float().mean()),
+    }
+
+
+def inspect_barrier(args, data, barrier: Barrier) -> dict:
+    """The report: dynamics, dependencies, conditions, their rates, the worst pair found."""
+    system = make_env(args.env).system
+    report: dict = {"env": args.env, "alpha": args.alpha, "dynamics": dynamics_text(system)}
+    report["depends_on"] = dependencies(system, barrier)
+    report["conditions"] = {
+        "R1": "h(x) >= 0 for x in S_s (demonstration states)",
+        "R2'": "h(x) < 0 for x in S_pd (potentially dangerous states)",
+        "R3": f"(h(T(x, pi(x))) - h(x)) / {system.dt} + {args.alpha} h(x) >= 0 where h(x) >= 0",
+        "R3 (continuous, QP)": f"L_f h_k(x) + L_g h_k(x) u + {args.alpha} h_k(x) >= 0",
+    }
+    safe, danger = data.safe_heldout.double(), data.dangerous_heldout.double()
+    with torch.no_grad():
+        report["heldout"] = {
+            **satisfaction(barrier, safe, danger),
+            "worst_safe_h": float(barrier.h(safe).min()),
+            "worst_dangerous_h": float(barrier.h(danger).max()),
+        }
+    # the best admissible margin on the held-out safe states, per nearest obstacle
+    h, lfh, lgh = evaluate_batch(lie_derivatives(system, barrier), safe.numpy())
+    m = admissible_margin(h, lfh, lgh, system.robot.u_max, args.alpha)
+    m_near = m[np.arange(len(m)), h.argmin(1)]
+    report["heldout"]["r3_admissible_rate"] = float((m_near >= 0).mean())
+    report["rollouts"] = rollout_r3(
+        args.env, barrier, args.policy, args.episodes, args.alpha, args.seed
+    )
+    starts, box = search_starts(system, barrier, torch.cat([safe, danger]), args.starts, args.seed)
+
+    def bar(starts):
+        return progress_bar(
+            starts, desc="counterexample search", enabled=not args.quiet, leave=False
+        )
+
+    report["counterexample_search"] = search_counterexamples(
+        system, barrier, starts, box, args.alpha, progress=bar
+    )
+    return report
+
+
+def print_report(report: dict, args) -> None:
+    """The report as text."""
+    env = make_env(args.env)
+    print(f"== {args.env}: robot {env.system.robot.name}, dt = {env.system.dt}")
+    d = report["dynamics"]
+    print(f"agent    f(x) = {d['agent_f']}\n         g(x) = {d['agent_g']}")
+    print(f"obstacle f(x) = {d['obstacle_f']}   (its nominal controller towards its goal)")
+    print(f"L_f h_k depends on: {', '.join(report['depends_on']['Lfh'])}")
+    print(f"L_g h_k depends on: {', '.join(report['depends_on']['Lgh'])}")
+    for k, v in report["conditions"].items():
+        print(f"{k:20s} {v}")
+    ho = report["heldout"]
+    print(
+        f"held out: R1 {ho['r1_safe']:.4f} (worst h {ho['worst_safe_h']:.4f}), "
+        f"R2' {ho['r2_dangerous']:.4f} (worst h {ho['worst_dangerous_h']:.4f}), "
+        f"admissible R3 on safe states {ho['r3_admissible_rate']:.4f}"
+    )
+    ro = report["rollouts"]
+    print(
+        f"{args.policy} rollouts ({args.episodes} episodes): R3 {ro['r3_rate']:.4f} of "
+        f"{ro['states_with_h_nonneg']} states with h >= 0, worst margin {ro['r3_worst']:.4f}"
+    )
+    cs = report["counterexample_search"]
+    if cs.get("worst_margin") is None:
+        print(f"counterexample search ({cs['starts']} starts): no start converged with h >= 0")
+        return
+    verdict = "COUNTEREXAMPLE to R3" if cs["found"] else "no counterexample"
+    print(
+        f"counterexample search ({cs['starts']} starts): {verdict}; worst margin "
+        f"{cs['worst_margin']:.4f} at h = {cs['worst_h']:.4f}"
+    )
+    print(f"  agent    {np.round(cs['worst_pair']['agent'], 4).tolist()}")
+    print(f"  obstacle {np.round(cs['worst_pair']['obstacle'], 4).tolist()}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
