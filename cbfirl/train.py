@@ -67,7 +67,8 @@ from cbfirl.io import CheckpointError, default_cache_dir, write_text_atomic
 from cbfirl.policies import observing
 from cbfirl.rollout import evaluate_episodes
 from solvers.config import UsageError, require
-from solvers.qp_filter import FilterConfig, SafetyFilter
+from solvers.filters import Filter, make_filter
+from solvers.qp_filter import FilterConfig
 
 METHODS = ("airl", "cbfirl", "qp-loop")
 STAGES = ("cbfirl", "qp-loop")
@@ -328,9 +329,7 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
         term = regularizer(t.barrier, t.env, t.agent.policy, run.config.cbfirl)
     if run.method == "qp-loop":
         loop = _LoopFilter(
-            SafetyFilter.from_config(
-                t.env.system, t.barrier, run.config.filter, cache_dir=default_cache_dir()
-            )
+            make_filter(t.env.system, t.barrier, run.config.filter, cache_dir=default_cache_dir())
         )
     t0 = time.perf_counter()
     bar = progress_bar(
@@ -399,7 +398,7 @@ def _evaluate(t: _Training, seconds: float) -> dict:
 class _LoopFilter:
     """The filter between a ``qp-loop`` run's policy and its env: (x, a) -> u."""
 
-    def __init__(self, safety_filter: SafetyFilter) -> None:
+    def __init__(self, safety_filter: Filter) -> None:
         self.filter, self.interventions = safety_filter, []
 
     def __call__(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
