@@ -7,6 +7,7 @@ import torch
 from cbfirl import airl, cli, train
 from cbfirl.checkpoints import load_policy, load_run
 from cbfirl.envs import make_env
+from solvers.qp_filter import SafetyFilter
 
 
 @pytest.fixture(autouse=True)
@@ -46,14 +47,14 @@ def test_a_qp_loop_run_trains_behind_the_filter(tmp_path, monkeypatch):
     airl_run = tmp_path / "airl"
     train.train(smoke("airl", 1, airl_run))
     calls = []
-    original = train.SafetyFilter.__call__
+    original = SafetyFilter.__call__
 
     def spy(self, x, u_ref):
         u, info = original(self, x, u_ref)
         calls.append(float(info["intervention"].mean()))
         return u, info
 
-    monkeypatch.setattr(train.SafetyFilter, "__call__", spy)
+    monkeypatch.setattr(SafetyFilter, "__call__", spy)  # the registry builds the QP filter
     config = replace(train.PROFILES["smoke"], filter=replace(train.FilterConfig(), alpha=2.0))
     run = replace(smoke("qp-loop", 1, tmp_path / "loop", airl_run=airl_run), config=config)
     train.train(run)
