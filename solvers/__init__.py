@@ -1,0 +1,38 @@
+"""The optimisation layer: safety filters on a pair barrier, their QPs, exact Lie derivatives.
+
+It reads a robot, its full system and a barrier through :mod:`solvers.protocols` and
+imports nothing of cbfirl or studies. The names below are its public API, each imported
+from its module when first asked for (so that ``import solvers.config`` stays light)::
+
+    from solvers import SafetyFilter, FilterConfig, make_filter, lie_derivatives
+"""
+
+import importlib
+
+_PUBLIC = {
+    "ConfigError": "solvers.config", "UsageError": "solvers.config", "require": "solvers.config",
+    "Robot": "solvers.protocols", "PairSystem": "solvers.protocols",
+    "LinearPairSystem": "solvers.protocols", "PairBarrier": "solvers.protocols",
+    "ObstacleModel": "solvers.obstacles", "OBSTACLE_MODELS": "solvers.obstacles",
+    "lie_derivatives": "solvers.symbolic", "evaluate_batch": "solvers.symbolic",
+    "Problem": "solvers.qp", "Solution": "solvers.qp", "make_backend": "solvers.qp",
+    "register_backend": "solvers.qp", "available_backends": "solvers.qp",
+    "SafetyFilter": "solvers.qp_filter", "FilterConfig": "solvers.qp_filter",
+    "PredictiveFilter": "solvers.predictive_filter",
+    "PredictiveConfig": "solvers.predictive_filter",
+    "Filter": "solvers.filters", "FilterInfo": "solvers.filters", "FILTERS": "solvers.filters",
+    "register_filter": "solvers.filters", "make_filter": "solvers.filters",
+    "dynamics_text": "solvers.inspect", "dependencies": "solvers.inspect",
+    "search_counterexamples": "solvers.inspect",
+}  # fmt: skip
+__all__ = sorted(_PUBLIC)
+
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        return getattr(importlib.import_module(_PUBLIC[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return [*globals(), *__all__]
