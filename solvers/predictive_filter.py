@@ -2,16 +2,12 @@ r"""A predictive safety filter on the learned barrier (after Wabersich and Zeili
 
 The CBF-QP of :mod:`solvers.qp_filter` looks one step ahead, and where the policy pushes
 the agent into an obstacle it cancels the push: the agent comes to rest before it, a
-deadlock. This filter plans N steps ahead instead. Every obstacle's path is predicted
-by the obstacle model of ``obstacle_model`` (:mod:`solvers.obstacles`: by default the
-known drift of the full system, its tracking of its own goal), and where the
-robot is linear the agent's predicted body is affine in the planned inputs,
-
-    z_k = Phi_k z_0 + Gamma_k U,    U = (u_0, ..., u_{N-1});
-
-a nonlinear robot's is so to first order about the current plan (Gamma_k = dz_k/dU
-there, chained through the Euler step's Jacobians), relinearised at every SQP iteration.
-Where u_ref held over the horizon keeps the discrete-time CBF condition along its own
+deadlock. This filter plans N steps ahead instead, on the predictions of
+:mod:`solvers.prediction`: every obstacle's path by the obstacle model of
+``obstacle_model`` (by default the known drift, its tracking of its own goal), the agent's
+body affine in the planned inputs U = (u_0, ..., u_{N-1}), z_k = Phi_k z_0 + Gamma_k U
+(to first order about the plan for a nonlinear robot, relinearised at every SQP
+iteration). Where u_ref held over the horizon keeps the discrete-time CBF condition along its own
 path, u_ref passes unchanged. Elsewhere the filter solves
 
     minimise    |u_0 - u_ref|^2 + beta sum_{k >= 1} |u_k - u_ref|^2
@@ -42,15 +38,12 @@ forgets the last plans (a filter is built per batch of episodes).
 
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Literal
 
-import casadi as ca
 import numpy as np
-import torch
 
 from solvers.config import ConfigError, memory_problem, require
 from solvers.obstacles import (
@@ -59,10 +52,11 @@ from solvers.obstacles import (
     ObstacleModel,
     ObstacleModelName,
 )
-from solvers.protocols import LinearPairSystem, PairBarrier, PairSystem
-from solvers.qp import BatchProblem, check_backend, make_backend
+from solvers.prediction import Prediction
+from solvers.predictive_sqp import PlanSQP
+from solvers.protocols import PairBarrier, PairSystem
+from solvers.qp import check_backend
 from solvers.qp_filter import filter_inputs, filter_output
-from solvers.symbolic import pairs_gradient_function
 
 
 @dataclass(frozen=True)
@@ -219,186 +213,28 @@ class PredictiveFilter:
     def __init__(self, system: PairSystem, barrier: PairBarrier, config: PredictiveConfig) -> None:
         config.check_gain(system)
         self.system, self.barrier, self.config = system, barrier, config
-        n, nu = config.horizon, system.nu
+        n = config.horizon
         self.m = min(config.max_constraints, system.num_obstacles)
-        self.decay = 1.0 - config.alpha * system.dt
         self.obstacles = ObstacleModel(config.obstacle_model, config.obstacle_acceleration)
-        # the tube's radii at steps 0..N of the plan (zero but for the bounded model)
-        self._tube = self.obstacles.tube(system.dt * np.arange(n + 1))
-        # a linear robot's path is affine in the plan with constant coefficients, built
-        # once here; any other robot's is linearised along each plan (_nonlinear_path)
-        self.linear = isinstance(system, LinearPairSystem)
-        self._weights = np.r_[np.ones(nu), np.full((n - 1) * nu, config.later_weight)]
-        self._u_max = np.tile(system.robot.u_max, n)
-        self._P = np.diag(np.r_[np.ones(n * nu), 2.0])
-        self._lb = np.r_[np.full(n * nu, -np.inf), 0.0]
-        self._ub = np.full(n * nu + 1, np.inf)
-        self._slack_scale = 1.0 / np.sqrt(config.slack_weight)
-        self.backend = make_backend(
-            config.qp_backend, num_vars=n * nu + 1, num_constraints=n * self.m + 2 * n * nu
-        )
-        self._gradients: dict[int, ca.Function] = {}
-        self._last = None, None  # the last call's plans and residuals, for the warm start
-        # the weights as they are now, in double precision (as the CasADi embedding)
-        self._barrier64 = copy.deepcopy(barrier).double().eval()
-        if self.linear:
-            self._linear_model()
-
-    def _linear_model(self) -> None:
-        """Phi, Gamma and the cost's factor of a linear robot (module docstring)."""
-        system, config = self.system, self.config
-        n, nu, nb = config.horizon, system.nu, system.body_dim
-        # agent: z_{k+1} = A z_k + B u_k (the Euler step of systems.step); obstacles: Ao
-        a = self._agent_a = np.eye(nb) + system.dt * system.F_agent
-        b = self._agent_b = system.dt * system.G_agent
-        self._obstacle_step = np.eye(nb) + system.dt * system.F_obstacle
-        powers = [np.linalg.matrix_power(a, k) for k in range(n + 1)]
-        self._phi = np.stack(powers)  # [N + 1, nb, nb]
-        self._gamma = np.zeros((n + 1, nb, n * nu))  # dz_k / dU
-        for k in range(1, n + 1):
-            for j in range(k):
-                self._gamma[k, :, j * nu : (j + 1) * nu] = powers[k - 1 - j] @ b
-        # the cost in U: sum_k w_k |u_k - u_ref|^2 + lambda |p_N - p_goal|^2, with
-        # p_N = E (Phi_N z_0 + Gamma_N U), is 1/2 U' H U + q' U with a state-free H = L L';
-        # in v = L' U it is 1/2 |v|^2 + (L^-1 q)' v, the unit Hessian the dual method takes
-        self._goal_rows = self._gamma[n][list(range(nb))[system.robot.pos]]  # E Gamma_N
-        self._inv_lt, self._box = self._factor(self._goal_rows)
-        self._gamma_v = self._gamma[1:] @ self._inv_lt  # dz_k / dv, k >= 1
-
-    def _factor(self, goal_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """L^-T of the cost's Hessian and the input bounds' rows in v, from E Gamma_N.
-
-        ``goal_rows`` [..., dim, N nu] (one per state for a nonlinear robot): the Hessian
-        2 (W + lambda (E Gamma_N)' E Gamma_N) = L L'. The bounds' rows are U = L^-T v
-        within u_max; the slack y = sqrt(rho) delta keeps its own bound.
-        """
-        weights = np.diag(np.maximum(self._weights, 1e-4))
-        gram = np.swapaxes(goal_rows, -1, -2) @ goal_rows
-        inv_lt = np.swapaxes(
-            np.linalg.inv(np.linalg.cholesky(2.0 * (weights + self.config.goal_weight * gram))),
-            -1, -2,
+        self.prediction = Prediction(
+            system, barrier, horizon=n, max_obstacles=self.m, obstacles=self.obstacles,
+            gradients=config.gradients,
         )  # fmt: skip
-        box = np.concatenate([inv_lt, -inv_lt], axis=-2)
-        return inv_lt, np.concatenate([box, np.zeros((*box.shape[:-1], 1))], axis=-1)
+        self.sqp = PlanSQP(system, self.prediction, config, max_obstacles=self.m)
+        self._last = None, None  # the last call's plans and residuals, for the warm start
+
+    @property
+    def linear(self) -> bool:
+        """Whether the robot is linear: its prediction's constant Phi and Gamma."""
+        return self.prediction.linear
 
     @classmethod
     def from_config(
-        cls,
-        system: PairSystem,
-        barrier: PairBarrier,
-        config: PredictiveConfig,
-        *,
+        cls, system: PairSystem, barrier: PairBarrier, config: PredictiveConfig, *,
         cache_dir: Path | None = None,
-    ) -> PredictiveFilter:
+    ) -> PredictiveFilter:  # fmt: skip
         """The filter of ``config`` (:class:`solvers.filters.Filter`; it compiles nothing)."""
         return cls(system, barrier, config)
-
-    def paths(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The agent's body now [B, nb] and the M nearest obstacles' paths [B, N + 1, M, nb]."""
-        system, b = self.system, x.shape[0]
-        z = x.reshape(b, system.num_bodies, system.body_dim)
-        pos = system.robot.pos
-        d2 = ((z[:, 1:, pos] - z[:, :1, pos]) ** 2).sum(-1)
-        near = np.argsort(d2, axis=1, kind="stable")[:, : self.m]
-        obstacles = np.take_along_axis(z[:, 1:], near[..., None], 1)  # [B, M, nb]
-        if not self.linear or not self.obstacles.uses_goal:  # the model's drift, stepped
-            start = torch.from_numpy(np.ascontiguousarray(obstacles))
-            path = self.obstacles.paths(system, start, self.config.horizon)
-            return z[:, 0], path.movedim(0, 1).numpy()
-        path = [obstacles]
-        for _ in range(self.config.horizon):
-            path.append(path[-1] @ self._obstacle_step.T)
-        return z[:, 0], np.stack(path, axis=1)
-
-    def agent_path(self, z0: np.ndarray, plan: np.ndarray) -> np.ndarray:
-        """The agent's predicted bodies [B, N + 1, nb] under inputs ``plan`` [B, N * nu]."""
-        if not self.linear:
-            return self._nonlinear_path(z0, plan, jacobian=False)[0]
-        return np.einsum("kij,bj->bki", self._phi, z0) + np.einsum("kiu,bu->bki", self._gamma, plan)
-
-    # ---- a nonlinear robot: its path and Gamma along a plan (torch, double precision) ---
-    def _agent_step(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The agent body's Euler step z + dt (f(z) + g(z) u), as the full system steps it."""
-        return z + self.system.dt * self.system.agent_rate(z, u)
-
-    def _step_jacobian(self, z: torch.Tensor, u: torch.Tensor) -> np.ndarray:
-        """dz_{k+1} / dz_k [B, nb, nb] of the agent's step at bodies z [B, nb], inputs u.
-
-        One backward pass: the batch copied once per output, each copy's output summed.
-        """
-        nb = z.shape[-1]
-        with torch.enable_grad():
-            zr = z.detach().expand(nb, *z.shape).clone().requires_grad_(True)
-            out = self._agent_step(zr, u.expand(nb, *u.shape))
-            rows = torch.autograd.grad(torch.diagonal(out, dim1=0, dim2=2).sum(), zr)[0]
-        return rows.transpose(0, 1).numpy()
-
-    def _nonlinear_path(self, z0: np.ndarray, plan: np.ndarray, *, jacobian: bool):
-        """The agent's bodies [B, N + 1, nb] under ``plan`` [B, N nu], and Gamma.
-
-        Gamma [B, N + 1, nb, N nu] = dz_k / dU along the path (None without
-        ``jacobian``), chained as Gamma_{k+1} = A_k Gamma_k + [0 .. dt g(z_k) .. 0].
-        """
-        n, nu, dt = self.config.horizon, self.system.nu, self.system.dt
-        b, nb = z0.shape
-        z = torch.from_numpy(np.ascontiguousarray(z0))
-        u = torch.from_numpy(np.ascontiguousarray(plan)).reshape(b, n, nu)
-        path, gamma = [z], np.zeros((b, n + 1, nb, n * nu)) if jacobian else None
-        with torch.no_grad():
-            for k in range(n):
-                if jacobian:
-                    gamma[:, k + 1] = self._step_jacobian(z, u[:, k]) @ gamma[:, k]
-                    gamma[:, k + 1, :, k * nu : (k + 1) * nu] = dt * self.system.agent_input(z)
-                z = self._agent_step(z, u[:, k])
-                path.append(z)
-        return torch.stack(path, dim=1).numpy(), gamma
-
-    def _towards(self, z: np.ndarray, waypoint: np.ndarray) -> np.ndarray:
-        """The robot's nominal input [B, nu] at bodies z towards ``waypoint`` [B, dim]."""
-        robot = self.system.robot
-        if self.linear:
-            u = -(z[:, : robot.n] - waypoint @ robot.P.T) @ robot.K.T
-        else:
-            s, w = torch.from_numpy(z[:, : robot.n]), torch.from_numpy(waypoint)
-            u = robot.controller_torch(s, w).numpy()
-        return np.clip(u, -robot.u_max, robot.u_max)
-
-    def barrier_along(
-        self, agent: np.ndarray, obstacles: np.ndarray, *, gradient: bool = True, first: int = 0
-    ):
-        """h [B, K, M] along the paths and dh/dz_agent [B, K, M, nb], at steps first.. of the plan.
-
-        The gradient is None without ``gradient``: the checks of a plan need h alone.
-        Under the bounded obstacle model h is its worst case on the tube of radii r_k, w_k
-        about each obstacle's path, to first order in them,
-
-            h_k - r_k |dh/dp_o| - w_k |dh/dv_o|,
-
-        and the gradient is h's own (the SQP linearises the margin as a constant; the
-        acceptance of a plan checks the worst case itself).
-        """
-        b, k1, m, nb = obstacles.shape
-        za = np.broadcast_to(agent[:, :, None], obstacles.shape).reshape(-1, nb)
-        zo = obstacles.reshape(-1, nb)
-        if self.config.gradients == "torch":
-            z = torch.tensor(za, requires_grad=gradient)
-            with torch.set_grad_enabled(gradient):
-                h = self._barrier64.pairs(z, torch.from_numpy(zo))
-            grad = torch.autograd.grad(h.sum(), z)[0].numpy() if gradient else None
-            h = h.detach().numpy()
-        else:
-            pairs = za.shape[0]
-            if pairs not in self._gradients:
-                self._gradients[pairs] = pairs_gradient_function(self.barrier, nb, pairs)
-            h, grad = self._gradients[pairs](za.T, zo.T)
-            h, grad = np.asarray(h), (np.asarray(grad).T if gradient else None)
-        h = h.reshape(b, k1, m)
-        if self.obstacles.robust:
-            dp, dv = self._barrier64.obstacle_gradients(torch.from_numpy(za), torch.from_numpy(zo))
-            r, w = (radius[first : first + k1, None] for radius in self._tube)
-            h = h - r * dp.norm(dim=-1).numpy().reshape(b, k1, m)
-            h = h - w * dv.norm(dim=-1).numpy().reshape(b, k1, m)
-        return h, None if grad is None else grad.reshape(b, k1, m, nb)
 
     def residual(self, x: np.ndarray, plan: np.ndarray, *, paths=None) -> np.ndarray:
         """The worst violation [B] of the (nonlinear) condition along a plan [B, N * nu].
@@ -406,9 +242,10 @@ class PredictiveFilter:
         max over k, j of (1 - alpha dt) h_j(z_k) - h_j(z_{k+1}), clipped at 0. ``paths``:
         :meth:`paths` of ``x``, where the caller has them.
         """
-        z0, obstacles = self.paths(x) if paths is None else paths
-        h, _ = self.barrier_along(self.agent_path(z0, plan), obstacles, gradient=False)
-        violation = self.decay * h[:, :-1] - h[:, 1:]
+        pred = self.prediction
+        z0, obstacles = pred.paths(x) if paths is None else paths
+        h, _ = pred.barrier_along(pred.agent_path(z0, plan), obstacles, gradient=False)
+        violation = self.sqp.decay * h[:, :-1] - h[:, 1:]
         return np.maximum(violation.reshape(len(x), -1).max(axis=1), 0.0)
 
     def reset(self) -> None:
@@ -432,7 +269,7 @@ class PredictiveFilter:
         policy drives into; from a stop, in the stop's.
         """
         n, robot = self.config.horizon, self.system.robot
-        held = np.clip(np.tile(u_ref, n), -self._u_max, self._u_max)
+        held = np.clip(np.tile(u_ref, n), -self.sqp.u_max, self.sqp.u_max)
         starts = [held]
         if warm is not None:
             starts.append(self.shifted(warm))
@@ -452,28 +289,11 @@ class PredictiveFilter:
         for w in waypoints:
             z, plan = z0.copy(), []
             for _ in range(n):
-                u = self._towards(z, w)
+                u = self.prediction.towards(z, w)
                 plan.append(u)
-                z = self._step(z, u)
+                z = self.prediction.step(z, u)
             starts.append(np.concatenate(plan, axis=1))
         return np.stack(starts)
-
-    def _step(self, z: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The agent's bodies [B, nb] one Euler step on under inputs u [B, nu]."""
-        if not self.linear:
-            with torch.no_grad():
-                return self._agent_step(torch.from_numpy(z), torch.from_numpy(u)).numpy()
-        return z @ self._agent_a.T + u @ self._agent_b.T
-
-    def cost(self, z0: np.ndarray, u_ref: np.ndarray, plan: np.ndarray) -> np.ndarray:
-        """The objective [B] of plans [B, N * nu], slack aside (module docstring)."""
-        n, pos = self.config.horizon, self.system.robot.pos
-        reference = np.tile(u_ref, n)
-        final = self.agent_path(z0, plan)[:, -1, pos]
-        goal = z0[:, self.system.robot.n :]
-        return (self._weights * (plan - reference) ** 2).sum(1) + self.config.goal_weight * (
-            (final - goal) ** 2
-        ).sum(1)
 
     def plan(self, x: np.ndarray, u_ref: np.ndarray) -> tuple[np.ndarray, dict]:
         """The plans [B, N * nu] and what the SQP found (module docstring).
@@ -490,8 +310,8 @@ class PredictiveFilter:
         """
         b, n = x.shape[0], self.config.horizon
         t0 = time.perf_counter()
-        held = np.clip(np.tile(u_ref, n), -self._u_max, self._u_max)
-        bodies = self.paths(x)  # once per call: every start of a state shares its paths
+        held = np.clip(np.tile(u_ref, n), -self.sqp.u_max, self.sqp.u_max)
+        bodies = self.prediction.paths(x)  # once per call: every start of a state shares its paths
         residual = self.residual(x, held, paths=bodies)
         plan = held.copy()
         stats = {"slack": np.zeros(b), "found": np.ones(b, bool), "residual": residual,
@@ -530,7 +350,7 @@ class PredictiveFilter:
         refs = np.tile(u_ref[act], (c, 1))
         tiled = np.tile(bodies[0][act], (c, 1)), np.tile(bodies[1][act], (c, 1, 1, 1))
         times["starts"] += time.perf_counter() - t0
-        plans, sqp = self._sqp(tiled, refs, starts.reshape(c * len(act), -1), iterations)
+        plans, sqp = self.sqp.solve(tiled, refs, starts.reshape(c * len(act), -1), iterations)
         for part in ("linearise", "rows", "solve"):
             times[part] += sqp[part]
         return plans, sqp, tiled, refs
@@ -552,7 +372,7 @@ class PredictiveFilter:
         t0 = time.perf_counter()
         res = self.residual(x[act], plans, paths=tiled)
         pos, goal = self.system.robot.pos, tiled[0][:, self.system.robot.n :]
-        final = self.agent_path(tiled[0], plans)[:, -1, pos]
+        final = self.prediction.agent_path(tiled[0], plans)[:, -1, pos]
         nearer = np.linalg.norm(final - goal, axis=1) < np.linalg.norm(
             tiled[0][:, pos] - goal, axis=1
         )
@@ -579,7 +399,7 @@ class PredictiveFilter:
         t1 = time.perf_counter()
         c, a = len(starts), np.arange(len(act))
         res = self.residual(np.tile(x[act], (c, 1)), plans, paths=tiled).reshape(c, -1)
-        best = self._best(res, self.cost(tiled[0], refs, plans).reshape(c, -1))
+        best = self._best(res, self.sqp.cost(tiled[0], refs, plans).reshape(c, -1))
         pick = best * len(act) + a
         plan[act], res = plans[pick], res[best, a]
         stats["slack"][act], stats["found"][act] = sqp["slack"][pick], sqp["found"][pick]
@@ -606,89 +426,6 @@ class PredictiveFilter:
         """
         ok = residual <= self.config.feasibility_tol
         return np.where(ok.any(0), np.where(ok, cost, np.inf).argmin(0), residual.argmin(0))
-
-    def _sqp(
-        self, paths, u_ref: np.ndarray, plan: np.ndarray, iterations: int
-    ) -> tuple[np.ndarray, dict]:
-        """``iterations`` SQP iterations from plans [B, N * nu]: plans and slack.
-
-        ``paths``: the states' :meth:`paths`, the agent's body and the obstacles' paths.
-        Each iteration linearises h_k(U) ~ h_k + g_k Gamma_k (U - plan) at steps k >= 1
-        (z_0 is fixed: Gamma_0 = 0, and h_0 does not move with the plan). A nonlinear
-        robot's path is linearised along the plan too, z_k(U) ~ z_k + Gamma_k (U - plan),
-        and so is its goal term, each iteration: Gamma, L and the bounds' rows per state.
-        """
-        start = time.perf_counter()
-        n, nu, m = self.config.horizon, self.system.nu, self.m
-        z0, obstacles = paths
-        b = z0.shape[0]
-        reference = np.tile(u_ref, n)
-        pos = self.system.robot.pos
-        goal = z0[:, self.system.robot.n :]  # each body carries its goal position
-        q = np.zeros((b, n * nu + 1))
-        # coeff U + delta + const >= 0, as G y <= h with y = [v, sqrt(rho) delta]: the
-        # slack's column is the same at every iteration, and so, for a linear robot, are
-        # the bounds' rows and q
-        rows, bounds = n * m, 2 * n * nu
-        G = np.zeros((b, rows + bounds, n * nu + 1))
-        if self.linear:
-            drift = np.einsum("ij,bj->bi", self._phi[n], z0)[:, pos]  # p_N under U = 0
-            q_u = -2.0 * (self._weights * reference + self.config.goal_weight
-                          * (goal - drift) @ self._goal_rows)  # fmt: skip
-            q[:, :-1] = q_u @ self._inv_lt
-            G[:, rows:] = self._box
-        G[:, :rows, -1] = -self._slack_scale
-        h_rows = np.empty((b, rows + bounds))
-        h_rows[:, rows:] = np.r_[self._u_max, self._u_max]
-        problem = BatchProblem(P=self._P, q=q, G=G, h=h_rows, lb=self._lb, ub=self._ub)
-        h0, _ = self.barrier_along(z0[:, None], obstacles[:, :1], gradient=False)
-        found = np.ones(b, dtype=bool)
-        times = {"linearise": 0.0, "solve": 0.0}
-        slack = np.zeros(b)
-        for _ in range(iterations):
-            t0 = time.perf_counter()
-            if self.linear:
-                moved = np.einsum("kiu,bu->bki", self._gamma[1:], plan)  # Gamma_k U, k >= 1
-                agent = np.einsum("kij,bj->bki", self._phi[1:], z0) + moved
-            else:
-                path, gamma = self._nonlinear_path(z0, plan, jacobian=True)
-                agent, moved = path[:, 1:], np.einsum("bkiu,bu->bki", gamma[:, 1:], plan)
-                goal_rows = gamma[:, n][:, list(range(z0.shape[1]))[pos]]  # E Gamma_N
-                inv_lt, G[:, rows:] = self._factor(goal_rows)
-                drift = path[:, n, pos] - np.einsum("bdu,bu->bd", goal_rows, plan)
-                q_u = -2.0 * (self._weights * reference + self.config.goal_weight
-                              * np.einsum("bd,bdu->bu", goal - drift, goal_rows))  # fmt: skip
-                q[:, :-1] = np.einsum("bu,buv->bv", q_u, inv_lt)
-            h, grad = self.barrier_along(agent, obstacles[:, 1:], first=1)  # [B, N, M (, nb)]
-            times["linearise"] += time.perf_counter() - t0
-            # in v: the rows g_k Gamma_k L^-T, and h_k - g_k Gamma_k plan at the plan
-            if self.linear:
-                g_v = np.matmul(grad.transpose(1, 0, 2, 3).reshape(n, b * m, -1), self._gamma_v)
-                g_v = g_v.reshape(n, b, m, -1).transpose(1, 0, 2, 3)  # [B, N, M, N nu]
-            else:
-                g_v = np.einsum("bkmi,bkiv->bkmv", grad, gamma[:, 1:] @ inv_lt[:, None])
-            level = h - np.einsum("bkmi,bki->bkm", grad, moved)
-            coeff = g_v.copy()
-            coeff[:, 1:] -= self.decay * g_v[:, :-1]
-            const = level.copy()
-            const[:, 0] -= self.decay * h0[:, 0]
-            const[:, 1:] -= self.decay * level[:, :-1]
-            G[:, :rows, :-1] = -coeff.reshape(b, rows, -1)
-            h_rows[:, :rows] = const.reshape(b, rows)
-            t1 = time.perf_counter()
-            sol = self.backend.solve_batch(problem)
-            times["solve"] += time.perf_counter() - t1
-            found &= sol.found
-            solved = (
-                sol.x[:, :-1] @ self._inv_lt.T
-                if self.linear
-                else np.einsum("buv,bv->bu", inv_lt, sol.x[:, :-1])
-            )
-            plan = np.where(sol.found[:, None], solved, plan)
-            slack = np.where(sol.found, sol.x[:, -1] * self._slack_scale, slack)
-        plan = np.clip(plan, -self._u_max, self._u_max)
-        times["rows"] = time.perf_counter() - start - times["linearise"] - times["solve"]
-        return plan, {**times, "slack": slack, "found": found}
 
     @staticmethod
     def _empty_info() -> dict:
@@ -717,7 +454,7 @@ class PredictiveFilter:
         nu = self.system.nu
         u = plans[:, :nu]
         z0, obstacles = stats["paths"]
-        h_now, _ = self.barrier_along(z0[:, None], obstacles[:, :1], gradient=False)
+        h_now, _ = self.prediction.barrier_along(z0[:, None], obstacles[:, :1], gradient=False)
         info = {
             "feasible": stats["residual"] <= self.config.feasibility_tol,
             "slack": stats["slack"],

@@ -110,7 +110,7 @@ def time_filters(
         refined += int(info["refined"].sum())
         states += len(x)
         env.step(env.check_action(u))
-    daqp_s = getattr(predictive.backend, "reported_s", math.nan)
+    daqp_s = getattr(predictive.sqp.backend, "reported_s", math.nan)
     return {**seconds, "parts": parts, "refined": refined, "states": states, **counts,
             "daqp_s": daqp_s}  # fmt: skip
 
@@ -118,11 +118,12 @@ def time_filters(
 def counted_work(predictive: PredictiveFilter) -> dict[str, int]:
     """Counters of the barrier's pairs and the QPs in ``predictive``'s calls from now on.
 
-    Wraps this filter's ``barrier_along`` and its backend's ``solve_batch``: pairs with
+    Wraps this filter's prediction's ``barrier_along`` and its QPs' ``solve_batch``: pairs with
     the gradient (the SQP's linearisations), pairs of the value alone (the checks), QPs.
     """
     counts = {"gradient_pairs": 0, "value_pairs": 0, "qps": 0}
-    along, solve = predictive.barrier_along, predictive.backend.solve_batch
+    prediction, backend = predictive.prediction, predictive.sqp.backend
+    along, solve = prediction.barrier_along, backend.solve_batch
 
     def barrier_along(agent, obstacles, *, gradient=True, first=0):
         counts["gradient_pairs" if gradient else "value_pairs"] += math.prod(obstacles.shape[:3])
@@ -132,7 +133,7 @@ def counted_work(predictive: PredictiveFilter) -> dict[str, int]:
         counts["qps"] += len(problem)
         return solve(problem)
 
-    predictive.barrier_along, predictive.backend.solve_batch = barrier_along, solve_batch
+    prediction.barrier_along, backend.solve_batch = barrier_along, solve_batch
     return counts
 
 

@@ -23,8 +23,8 @@ def test_the_predicted_paths_are_the_envs(scene):
     env, barrier, x, _ = scene
     flt = PredictiveFilter(env.system, barrier, PredictiveConfig(horizon=6))
     plan = np.random.default_rng(0).uniform(-2, 2, size=(len(x), 6 * env.system.nu))
-    z0, obstacles = flt.paths(x)
-    agent = flt.agent_path(z0, plan)
+    z0, obstacles = flt.prediction.paths(x)
+    agent = flt.prediction.agent_path(z0, plan)
     state = torch.tensor(x)
     for k in range(6):
         state = env.system.step(state, torch.tensor(plan[:, 2 * k : 2 * k + 2]))
@@ -113,9 +113,9 @@ def test_the_warm_start_settles_a_state_once_it_keeps_the_condition_and_makes_wa
     # plan it continues) and ends nearer the goal
     bound = np.maximum(first["residual"], flt.config.feasibility_tol)
     assert (second["residual"][warm] <= bound[warm]).all()
-    z0, _ = flt.paths(x)
+    z0, _ = flt.prediction.paths(x)
     goal, pos = z0[:, env.system.robot.n :], env.system.robot.pos
-    final = flt.agent_path(z0, plans)[:, -1, pos]
+    final = flt.prediction.agent_path(z0, plans)[:, -1, pos]
     nearer = np.linalg.norm(final - goal, axis=1) < np.linalg.norm(z0[:, pos] - goal, axis=1)
     assert nearer[warm].all()
     # without it (the default), every refined state goes through the multi-start
@@ -172,8 +172,9 @@ def test_torch_and_casadi_linearise_the_barrier_alike(scene):
     out = {}
     for way in ("torch", "casadi"):
         flt = PredictiveFilter(env.system, barrier, PredictiveConfig(gradients=way))
-        z0, obstacles = flt.paths(x)
-        out[way] = flt.barrier_along(flt.agent_path(z0, np.tile(u_ref, 10)), obstacles)
+        z0, obstacles = flt.prediction.paths(x)
+        pred = flt.prediction
+        out[way] = pred.barrier_along(pred.agent_path(z0, np.tile(u_ref, 10)), obstacles)
     for a, b in zip(out["torch"], out["casadi"], strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
 
@@ -254,7 +255,7 @@ def test_the_linearised_path_equals_the_linear_one_where_the_robot_is_linear(sce
     env, barrier, x, u_ref = scene
     linear = PredictiveFilter(env.system, barrier, PredictiveConfig())
     generic = PredictiveFilter(env.system, barrier, PredictiveConfig())
-    generic.linear = False  # the nonlinear robots' path: rollouts and Jacobians along plans
+    generic.prediction.linear = False  # the nonlinear robots' path: rollouts, Jacobians
     u_linear, info_linear = linear(x, u_ref)
     u_generic, info_generic = generic(x, u_ref)
     np.testing.assert_allclose(u_generic, u_linear, atol=1e-9)
@@ -271,8 +272,8 @@ def test_a_nonlinear_robots_predicted_paths_are_the_envs_and_gamma_its_derivativ
     assert not flt.linear
     rng = np.random.default_rng(0)
     plan = rng.uniform(-1, 1, size=(len(x), n * system.nu)) * np.tile(system.robot.u_max, n)
-    z0, obstacles = flt.paths(x)
-    agent, gamma = flt._nonlinear_path(z0, plan, jacobian=True)
+    z0, obstacles = flt.prediction.paths(x)
+    agent, gamma = flt.prediction.nonlinear_path(z0, plan, jacobian=True)
     state = torch.tensor(x)
     for k in range(n):
         state = system.step(state, torch.tensor(plan[:, k * system.nu : (k + 1) * system.nu]))
@@ -282,7 +283,8 @@ def test_a_nonlinear_robots_predicted_paths_are_the_envs_and_gamma_its_derivativ
             for j in range(flt.m):
                 assert np.isclose(bodies[b, 1:], obstacles[b, k + 1, j]).all(axis=1).any()
     d, eps = rng.normal(size=plan.shape), 1e-6
-    central = (flt.agent_path(z0, plan + eps * d) - flt.agent_path(z0, plan - eps * d)) / (2 * eps)
+    path = flt.prediction.agent_path
+    central = (path(z0, plan + eps * d) - path(z0, plan - eps * d)) / (2 * eps)
     np.testing.assert_allclose(np.einsum("bkiu,bu->bki", gamma, d), central, atol=1e-7)
 
 
@@ -298,7 +300,7 @@ def test_the_plan_keeps_the_condition_along_a_nonlinear_robots_path(
     assert (np.abs(plans) <= np.tile(env.system.robot.u_max, 10) + 1e-9).all()
     np.testing.assert_allclose(flt.residual(x, plans), stats["residual"], atol=1e-12)
     refined = stats["start"] >= 0
-    held = flt.residual(x, np.clip(np.tile(u_ref, 10), -flt._u_max, flt._u_max))
+    held = flt.residual(x, np.clip(np.tile(u_ref, 10), -flt.sqp.u_max, flt.sqp.u_max))
     # where u_ref held breaks the condition, the SQP's plan breaks it less
     assert refined.any()
     assert (stats["residual"][refined] <= held[refined] + 1e-9).all()
@@ -337,12 +339,12 @@ def test_the_bounded_plan_keeps_the_condition_on_the_tube(learned, nominal_scene
     config = PredictiveConfig(obstacle_model="bounded", obstacle_acceleration=0.25)
     flt = PredictiveFilter(env.system, barrier, config)
     plans, stats = flt.plan(x, u_ref)
-    z0, obstacles = flt.paths(x)
-    agent = flt.agent_path(z0, plans)
+    z0, obstacles = flt.prediction.paths(x)
+    agent = flt.prediction.agent_path(z0, plans)
     # the worst case on the tube lowers h below its value on the constant-velocity path
-    worst, _ = flt.barrier_along(agent, obstacles, gradient=False)
+    worst, _ = flt.prediction.barrier_along(agent, obstacles, gradient=False)
     cv = PredictiveFilter(env.system, barrier, PredictiveConfig(obstacle_model="constant-velocity"))
-    centre, _ = cv.barrier_along(agent, obstacles, gradient=False)
+    centre, _ = cv.prediction.barrier_along(agent, obstacles, gradient=False)
     np.testing.assert_array_equal(worst[:, 0], centre[:, 0])  # no tube at the start
     assert (worst[:, 1:] < centre[:, 1:]).all()
     np.testing.assert_allclose(flt.residual(x, plans), stats["residual"], atol=1e-12)
