@@ -6,7 +6,6 @@ from cbfirl.barrier import (
     Barrier,
     BarrierConfig,
     PositionBarrier,
-    _cycled_draws,
     authors_barrier_loss,
     barrier_loss,
     barrier_of_env,
@@ -16,6 +15,7 @@ from cbfirl.barrier import (
     save_barrier,
     train_barrier,
 )
+from cbfirl.barrier.training import _cycled_draws
 from cbfirl.data import DataConfig, contact_states, load_or_generate
 from cbfirl.envs import BUILT_IN, make_env, obstacle_distances
 from solvers.config import ConfigError

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from cbfirl import data, io
-from cbfirl.data import DataConfig, cache_path, generate, load_or_generate
+from cbfirl.data import DataConfig, cache_path, exports, generate, load_or_generate, sets
 from cbfirl.envs import make_env, obstacle_distances
 
 SMALL = DataConfig(env="racecar-8", episodes=6, heldout_episodes=3, num_states=128, seed=3)
@@ -74,7 +74,7 @@ def test_cache_hit_does_not_regenerate(dataset, tmp_path, monkeypatch):
     def boom(config):
         raise AssertionError("regenerated despite the cache")
 
-    monkeypatch.setattr(data, "generate", boom)
+    monkeypatch.setattr(sets, "generate", boom)  # what load_or_generate calls
     again = load_or_generate(SMALL, tmp_path)
     torch.testing.assert_close(again.dangerous, first.dangerous)
     torch.testing.assert_close(first.obs, dataset.obs)  # same config, same data
@@ -179,7 +179,7 @@ def test_demonstrations_round_trip_through_minari(dataset, tmp_path):
     for k in mine:  # the same transitions and full states, bit for bit
         np.testing.assert_array_equal(back[k], mine[k])
         assert back[k].dtype == mine[k].dtype, k
-    with data._minari_root(tmp_path):
+    with exports._minari_root(tmp_path):
         import minari
 
         env = minari.load_dataset("cbfirl/racecar-8/expert-v0").recover_environment()

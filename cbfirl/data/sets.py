@@ -19,37 +19,18 @@ Everything is cached under ``cache_dir / "data" / f"{env}-{key}.pt"`` with a key
 from the config, and written atomically (:mod:`cbfirl.io`), so an interrupted generation
 never leaves a file that looks complete.
 
-    python -m cbfirl.data --envs racecar-8 --episodes 200
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
-import os
-import sys
-import time
-import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import gymnasium
 import numpy as np
 import torch
 
-from cbfirl.cli import (
-    Parser,
-    add_config_arguments,
-    check_choice,
-    config_from_args,
-    guarded,
-    writable_cache,
-    writable_folder,
-)
 from cbfirl.envs import (
     ENV_NAMES,
-    GYM_ID,
-    PAPER_ENVS,
     BatchedEnv,
     env_key,
     get_setting,
@@ -66,10 +47,9 @@ from cbfirl.io import (
     notice,
     save_atomic,
     seal_problem,
-    write_atomic,
 )
 from cbfirl.rollout import rollout
-from solvers.config import ConfigError, UsageError, memory_problem, require
+from solvers.config import ConfigError, memory_problem, require
 from solvers.obstacles import ORACLE_FIELDS
 
 DATA_VERSION = 1
@@ -357,270 +337,3 @@ def load_or_generate(
     return data
 
 
-def export_npz(data: Dataset, path: Path) -> None:
-    """Write the demonstrations of ``data`` episode by episode to a NumPy ``.npz`` file.
-
-    The arrays of :meth:`Dataset.episodes`, and ``config`` (the DataConfig, as JSON).
-    """
-    arrays = data.episodes()
-    config = np.array(json.dumps(data.metadata["config"], sort_keys=True))
-    write_atomic(Path(path), lambda f: np.savez_compressed(f, config=config, **arrays))
-
-
-def load_npz(path: Path) -> dict[str, np.ndarray]:
-    """The arrays of :func:`export_npz` (``config`` as the JSON string)."""
-    with np.load(path) as f:
-        return {k: f[k] for k in f.files}
-
-
-EXPORTS = ("npz", "minari")
-"""The formats of ``--export``."""
-
-
-def minari_id(env: str) -> str:
-    """The Minari dataset id of an env's expert demonstrations."""
-    return f"cbfirl/{env}/expert-v0"
-
-
-def export_minari(data: Dataset, *, root: Path | None = None):
-    """Write the demonstrations of ``data`` as a Minari dataset, one episode each.
-
-    The dataset is :func:`minari_id` of the env, under ``root`` (default: Minari's own
-    store, ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``), replacing an earlier
-    export; its env spec is the gymnasium id of :mod:`cbfirl.envs`, so that
-    ``recover_environment()`` makes the env. Each episode holds the arrays of
-    :meth:`Dataset.episodes`, zero rewards (demonstrations have none) and the full
-    states as ``infos["state"]``; the DataConfig is in the description.
-    Returns the :class:`minari.MinariDataset`.
-    """
-    minari = _minari()
-    from minari.data_collector import EpisodeBuffer
-
-    config = data.metadata["config"]
-    dataset_id = minari_id(config["env"])
-    arrays = data.episodes()
-    buffers = [
-        EpisodeBuffer(
-            id=i,
-            observations=arrays["observations"][i],
-            actions=arrays["actions"][i],
-            rewards=np.zeros(arrays["actions"].shape[1]),
-            terminations=arrays["terminations"][i],
-            truncations=arrays["truncations"][i],
-            infos={"state": arrays["states"][i]},
-        )
-        for i in range(arrays["actions"].shape[0])
-    ]
-    with _minari_root(root):
-        if dataset_id in minari.list_local_datasets():
-            minari.delete_dataset(dataset_id)
-        spec = gymnasium.spec(GYM_ID[config["env"]])
-        try:
-            # Minari asks for an author, an e-mail and a permalink; the DataConfig says more
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message=".* is set to None")
-                return minari.create_dataset_from_buffers(
-                    dataset_id,
-                    buffers,
-                    env=spec,
-                    eval_env=spec,
-                    algorithm_name="expert (LQR nominal + model-based safety shield)",
-                    description="CBFIRL expert demonstrations; DataConfig "
-                    + json.dumps(config, sort_keys=True),
-                )
-        except BaseException:  # no half-written dataset
-            if dataset_id in minari.list_local_datasets():
-                minari.delete_dataset(dataset_id)
-            raise
-
-
-def minari_root(root: Path | None = None) -> Path:
-    """Where Minari keeps datasets (Minari's own rule).
-
-    ``root``, else ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``.
-    """
-    if root is not None:
-        return Path(root)
-    if (path := os.environ.get("MINARI_DATASETS_PATH")) is not None:
-        return Path(path)
-    return Path.home() / ".minari" / "datasets"
-
-
-def check_export_targets(export: str, folder: Path | None, envs: list[str]) -> None:
-    """A UsageError, before any work, where ``export`` cannot write an env's export.
-
-    npz writes ``folder/ENV.npz``; minari the dataset folder of :func:`minari_id` under
-    :func:`minari_root` of ``folder``.
-    """
-    if export == "npz":
-        writable_folder(folder, "--export-dir")
-        for env in envs:
-            if (folder / f"{env}.npz").is_dir():
-                raise UsageError(f"--export-dir: {folder / f'{env}.npz'} is a folder, not a file")
-        return
-    root = writable_folder(minari_root(folder), "the Minari datasets folder")
-    for env in envs:
-        parts = Path(minari_id(env)).parts
-        for depth in range(1, len(parts) + 1):
-            path = root.joinpath(*parts[:depth])
-            if path.exists() and not path.is_dir():
-                raise UsageError(
-                    f"the Minari dataset {minari_id(env)} goes in {root / minari_id(env)}, "
-                    f"but {path} is a file"
-                )
-
-
-def load_minari(env: str, *, root: Path | None = None) -> dict[str, np.ndarray]:
-    """The arrays of :meth:`Dataset.episodes` from the Minari export of ``env``."""
-    minari = _minari()
-    with _minari_root(root):
-        dataset = minari.load_dataset(minari_id(env))
-        episodes = list(dataset.iterate_episodes())
-    return {
-        "observations": np.stack([e.observations for e in episodes]),
-        "states": np.stack([e.infos["state"] for e in episodes]),
-        "actions": np.stack([e.actions for e in episodes]),
-        "terminations": np.stack([e.terminations for e in episodes]),
-        "truncations": np.stack([e.truncations for e in episodes]),
-    }
-
-
-def _minari():
-    try:
-        import minari
-    except ImportError:
-        raise UsageError(
-            "exporting to Minari needs the minari extra: pip install -e '.[minari]'"
-        ) from None
-    return minari
-
-
-@contextlib.contextmanager
-def _minari_root(root: Path | None):
-    """``$MINARI_DATASETS_PATH`` set to ``root`` for the block (Minari reads it per call)."""
-    if root is None:
-        yield
-        return
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(Path(root).resolve())
-    try:
-        yield
-    finally:
-        if old is None:
-            del os.environ["MINARI_DATASETS_PATH"]
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
-
-
-def to_trajectories(data: Dataset) -> list:
-    """The demonstrations as imitation's ``TrajectoryWithRew`` objects, one per episode.
-
-    Observations with the final one, actions, zero rewards, ``terminal=False`` (every
-    episode is truncated at the horizon) and each step's full state in ``infos``. Needs
-    imitation (``make reference`` installs it beside the toolkit).
-    """
-    try:
-        from imitation.data.types import TrajectoryWithRew
-    except ImportError:
-        raise UsageError(
-            "imitation is not installed here; `make reference` builds .venv-reference with it"
-        ) from None
-    arrays = data.episodes()
-    return [
-        TrajectoryWithRew(
-            obs=arrays["observations"][i],
-            acts=arrays["actions"][i],
-            infos=np.array([{"state": x} for x in arrays["states"][i, :-1]]),
-            terminal=False,
-            rews=np.zeros(arrays["actions"].shape[1], dtype=np.float32),
-        )
-        for i in range(arrays["actions"].shape[0])
-    ]
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point: generate (or find cached) datasets and report them."""
-    parser = Parser(
-        prog="python -m cbfirl.data",
-        description="Generate the expert demonstrations and the safe and potentially "
-        "dangerous state sets of each env, or report them from the cache.",
-    )
-    parser.add_argument(
-        "--envs",
-        nargs="+",
-        default=list(PAPER_ENVS),
-        metavar="ENV",
-        help=f"environments among {', '.join(ENV_NAMES)} (default: the paper's)",
-    )
-    parser.add_argument(
-        "--cache-dir",
-        type=Path,
-        default=None,
-        help="cache folder (default $CBFIRL_CACHE or .cache/cbfirl)",
-    )
-    parser.add_argument(
-        "--export",
-        choices=EXPORTS,
-        default=None,
-        help="also write each env's demonstrations episode by episode (observations and "
-        "full states with the final ones, actions, terminations, truncations, the config): "
-        "npz, a NumPy file EXPORT_DIR/ENV.npz; minari, the Minari dataset "
-        "cbfirl/ENV/expert-v0 (full states in infos['state']; needs the minari extra)",
-    )
-    parser.add_argument(
-        "--export-dir",
-        type=Path,
-        default=None,
-        metavar="DIR",
-        help="where --export writes: npz, DIR (default exports/); minari, the root of the "
-        "Minari datasets (default $MINARI_DATASETS_PATH or ~/.minari/datasets)",
-    )
-    add_config_arguments(parser, DataConfig, defaults=DataConfig(env=ENV_NAMES[0]), exclude=["env"])
-    parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")
-    args = parser.parse_args(argv)
-    return guarded(lambda: _run(args))
-
-
-def _run(args) -> int:
-    configs = [
-        config_from_args(args, DataConfig, DataConfig(env=check_choice(env, ENV_NAMES, "env")))
-        for env in args.envs
-    ]
-    if args.cache_dir is None:
-        writable_cache()
-    else:
-        writable_folder(args.cache_dir, "--cache-dir")
-    if args.export_dir is not None and args.export is None:
-        raise UsageError("--export-dir names where --export writes: give --export npz or minari")
-    if args.export == "minari":
-        _minari()  # before any work: a missing extra is one line
-    folder = args.export_dir
-    if args.export == "npz" and folder is None:
-        folder = Path("exports")
-    if args.export is not None:
-        check_export_targets(args.export, folder, [config.env for config in configs])
-    torch.set_num_threads(1)
-    for config in configs:
-        path = cache_path(config, args.cache_dir)
-        cached = path.exists()
-        t0 = time.perf_counter()
-        data = load_or_generate(config, args.cache_dir, progress=not args.quiet)
-        meta = data.metadata
-        print(
-            f"{config.env}: {data.actions.shape[0]} transitions, "
-            f"{'read from the cache' if cached else 'generated'} in "
-            f"{time.perf_counter() - t0:.1f} s "
-            f"(expert success {meta['expert_success_rate']:.3f}, "
-            f"collisions {meta['expert_collision_rate']:.3f}) -> {path}"
-        )
-        if args.export == "npz":
-            export_npz(data, folder / f"{config.env}.npz")
-            print(f"{config.env}: exported -> {folder / f'{config.env}.npz'}")
-        elif args.export == "minari":
-            dataset = export_minari(data, root=folder)
-            print(f"{config.env}: exported -> Minari dataset {dataset.spec.dataset_id}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
