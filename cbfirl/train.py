@@ -313,14 +313,9 @@ def _airl_start(run: Run, progress: bool) -> dict:
     return ckpt
 
 
-def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
-    """The stage's iterations from ``start``: metrics rows, checkpoints; returns seconds."""
+def _stage(t: _Training) -> tuple[AIRLConfig, object, _LoopFilter | None]:
+    """What the method adds to AIRL's iteration: its config, loss term and loop filter."""
     run = t.run
-    metrics = run.out / "metrics.jsonl"
-    # keep only the rows the checkpoint covers, so a resumed run repeats none
-    rows = metrics.read_text().splitlines() if metrics.exists() else []
-    metrics.write_text("".join(r + "\n" for r in rows[:start]))
-    total = getattr(run.config, stage_config(run.method)).iterations
     term, config, loop = None, run.config.airl, None
     if run.method in STAGES:
         config = run.config.cbfirl.stage_airl(config)  # the stage's generator and cloning
@@ -331,6 +326,18 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
         loop = _LoopFilter(
             make_filter(t.env.system, t.barrier, run.config.filter, cache_dir=default_cache_dir())
         )
+    return config, term, loop
+
+
+def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
+    """The stage's iterations from ``start``: metrics rows, checkpoints; returns seconds."""
+    run = t.run
+    metrics = run.out / "metrics.jsonl"
+    # keep only the rows the checkpoint covers, so a resumed run repeats none
+    rows = metrics.read_text().splitlines() if metrics.exists() else []
+    metrics.write_text("".join(r + "\n" for r in rows[:start]))
+    total = getattr(run.config, stage_config(run.method)).iterations
+    config, term, loop = _stage(t)
     t0 = time.perf_counter()
     bar = progress_bar(
         total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", enabled=progress,

@@ -141,6 +141,16 @@ def load_result(
     return result
 
 
+def _cached_results(nodes: list[Node], cache: Path) -> dict[Node, dict]:
+    """The results of the nodes found done in ``cache``, each against its inputs as they are."""
+    results: dict[Node, dict] = {}
+    for n in nodes:  # deps come first, so each is checked against its inputs as they are
+        if all(d in results for d in n.deps):
+            if (r := load_result(n, cache, inputs_of(n, results))) is not None:
+                results[n] = r
+    return results
+
+
 def run_grid(
     nodes: list[Node],
     cache: Path,
@@ -159,11 +169,7 @@ def run_grid(
     while the nodes run, may end the study (:class:`studies.cluster.ClusterWatch`).
     """
     run = run or execute
-    results: dict[Node, dict] = {}
-    for n in nodes:  # deps come first, so each is checked against its inputs as they are
-        if all(d in results for d in n.deps):
-            if (r := load_result(n, cache, inputs_of(n, results))) is not None:
-                results[n] = r
+    results = _cached_results(nodes, cache)
     todo = [n for n in nodes if n not in results]
     ran: list[Node] = []
     bar = progress_bar(

@@ -96,6 +96,23 @@ def _cannot_draw(setting: EnvSetting, short, crowded, parked, episodes: int):
     )
 
 
+def _goals(start: torch.Tensor, u: torch.Tensor, offset: float, extent: torch.Tensor):
+    """Goals: the starts plus offsets (2 u - 1) offset per axis, u uniform, kept in the map."""
+    return (start + (2 * u - 1) * offset).clamp(torch.zeros(len(extent)), extent)
+
+
+def _failing(s, g, setting: EnvSetting, min_travel, earlier_or_self):
+    """Which bodies of starts s, goals g [B, N + 1, d] fail each condition: three [B, N + 1]."""
+    # a body too close to an earlier one is redrawn (random sequential addition)
+    gap = (s[:, :, None] - s[:, None, :]).norm(dim=-1).masked_fill(earlier_or_self, math.inf)
+    short = (g - s).norm(dim=-1) < min_travel
+    crowded = gap.min(-1).values < setting.start_separation
+    # the agent's goal must stay free: no obstacle may park on it
+    parked = torch.zeros_like(short)
+    parked[:, 1:] = (g[:, 1:] - g[:, :1]).norm(dim=-1) < setting.clearance
+    return short, crowded, parked
+
+
 def sample_episodes(
     system: FullSystem, setting: EnvSetting, num: int, generator: torch.Generator
 ) -> torch.Tensor:
@@ -124,9 +141,7 @@ def sample_episodes(
         return torch.rand(*shape, generator=generator)
 
     start = uniform(num, n_obs + 1, d) * extent
-    goal = (start + (2 * uniform(num, n_obs + 1, d) - 1) * setting.goal_offset).clamp(
-        torch.zeros(d), extent
-    )
+    goal = _goals(start, uniform(num, n_obs + 1, d), setting.goal_offset, extent)
     min_travel = torch.full((n_obs + 1,), setting.min_obstacle_travel)
     min_travel[0] = setting.min_agent_travel
     earlier_or_self = torch.ones(n_obs + 1, n_obs + 1, dtype=torch.bool).triu()
@@ -136,14 +151,7 @@ def sample_episodes(
     # episodes of a seed) do not depend on it.
     active, s, g = torch.arange(num), start, goal
     for round_ in range(MAX_REDRAWS + 1):
-        # a body too close to an earlier one is redrawn (random sequential addition)
-        gap = (s[:, :, None] - s[:, None, :]).norm(dim=-1)
-        gap = gap.masked_fill(earlier_or_self, math.inf)
-        short = (g - s).norm(dim=-1) < min_travel
-        crowded = gap.min(-1).values < setting.start_separation
-        # the agent's goal must stay free: no obstacle may park on it
-        parked = torch.zeros_like(short)
-        parked[:, 1:] = (g[:, 1:] - g[:, :1]).norm(dim=-1) < setting.clearance
+        short, crowded, parked = _failing(s, g, setting, min_travel, earlier_or_self)
         bad = short | crowded | parked
         retry = bad.any(-1)
         valid = ~retry
@@ -155,9 +163,7 @@ def sample_episodes(
         if round_ == MAX_REDRAWS:
             _cannot_draw(setting, short[retry], crowded[retry], parked[retry], len(active))
         s[bad] = uniform(k, d) * extent
-        g[bad] = (s[bad] + (2 * uniform(k, d) - 1) * setting.goal_offset).clamp(
-            torch.zeros(d), extent
-        )
+        g[bad] = _goals(s[bad], uniform(k, d), setting.goal_offset, extent)
 
     body = torch.zeros(num, system.num_bodies, system.body_dim)
     body[..., robot.pos] = start

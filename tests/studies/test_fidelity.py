@@ -5,8 +5,8 @@ import pandas as pd
 import pytest
 
 from cbfirl.train import PROFILES as TRAIN_PROFILES
-from studies import fidelity
-from studies.fidelity import CELLS, FACTORS
+from studies import fidelity, fidelity_design, fidelity_report
+from studies.fidelity_design import CELLS, FACTORS
 from studies.grid import build_grid
 from studies.methods import METHODS
 from studies.profiles import PROFILES
@@ -43,16 +43,16 @@ def _fraction_rows():
         # the authors' loss halves collisions against the control; nothing else matters
         for role, collisions in (("cbfirl", 1.0 if not cell[0] else 0.5), ("control", 1.0)):
             rows.append(
-                {"env": "e", "cell": fidelity.cell_name(cell), "role": role, "seed": seed,
+                {"env": "e", "cell": fidelity_design.cell_name(cell), "role": role, "seed": seed,
                  "protocol": "ours", "eval_seed": 0, "success_rate": 1.0,
                  "collisions_per_episode": collisions, "paper_collisions_per_episode": 0.0,
-                 **dict(zip(FACTORS, cell, strict=True)), **dict.fromkeys(fidelity.EXTRA, 0)}
+                 **dict(zip(FACTORS, cell, strict=True)), **dict.fromkeys(fidelity_design.EXTRA, 0)}
             )  # fmt: skip
         rows.append(
             {"env": "e", "cell": "airl", "role": "airl", "seed": seed, "protocol": "ours",
              "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": 2.0,
              "paper_collisions_per_episode": 0.0,
-             **dict.fromkeys((*FACTORS, *fidelity.EXTRA), -1)}
+             **dict.fromkeys((*FACTORS, *fidelity_design.EXTRA), -1)}
         )  # fmt: skip
     return pd.DataFrame(rows)
 
@@ -62,7 +62,7 @@ def test_main_effects_are_the_difference_of_the_levels_means():
     assert eff.loc["main effect of loss", "vs_control"] == pytest.approx(-0.5)
     for f in ("generator", "cloning", "barrier"):
         assert eff.loc[f"main effect of {f}", "vs_control"] == pytest.approx(0.0)
-    cell = fidelity.cell_name((1, 0, 0, 1))
+    cell = fidelity_design.cell_name((1, 0, 0, 1))
     assert eff.loc[cell, "vs_airl"] == pytest.approx(-0.75)
     assert np.isfinite(eff.loc["main effect of loss", "lo"])
 
@@ -91,8 +91,8 @@ def test_the_drone_runs_its_cells_and_the_paper_design_one_checkpoint():
     cells = {
         e: {cell for env, cell, role, *_ in rows if env == e and role == "cbfirl"} for e in envs
     }
-    assert cells["drone-32"] == set(fidelity.DRONE_CELLS)
-    assert cells["racecar-8"] == set(CELLS) | set(fidelity.POOLED)
+    assert cells["drone-32"] == set(fidelity_design.DRONE_CELLS)
+    assert cells["racecar-8"] == set(CELLS) | set(fidelity_design.POOLED)
     assert cells["racecar-16"] == set(CELLS)
     tuned = {env for env, _, role, *_ in rows if role == "finetune"}
     assert tuned == {"racecar-8"}
@@ -104,7 +104,7 @@ def test_the_drone_runs_its_cells_and_the_paper_design_one_checkpoint():
               if env == "racecar-8" and role == "cbfirl"}  # fmt: skip
     # seed 1's fine-tune is its paired run; the others are new runs of the same stage
     for t in tunes:
-        cell = next(c for c in fidelity.FINE_TUNED if paired[(c, 1)].config == t.config)
+        cell = next(c for c in fidelity_design.FINE_TUNED if paired[(c, 1)].config == t.config)
         assert (t == paired[(cell, t.seed)]) == (t.seed == 1)
 
 
@@ -112,7 +112,7 @@ def _design_rows(airl, tunes, paired):
     rows = [{"env": "e", "cell": "airl", "role": "airl", "seed": s, "protocol": "ours",
              "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": c,
              "paper_collisions_per_episode": c} for s, c in enumerate(airl, 1)]  # fmt: skip
-    name = fidelity.cell_name(fidelity.THEIRS_POOLED)
+    name = fidelity_design.cell_name(fidelity_report.THEIRS_POOLED)
     for role, values in (("finetune", tunes), ("cbfirl", paired)):
         rows += [{**rows[0], "cell": name, "role": role, "seed": s, "collisions_per_episode": c,
                   "paper_collisions_per_episode": c} for s, c in enumerate(values, 1)]  # fmt: skip
@@ -132,7 +132,7 @@ def test_the_paper_design_splits_into_the_checkpoints_luck_and_the_fine_tuning()
 
 
 def _cell_effect(row, vs_control, success, control_success, airl_success=0.95):
-    return {"env": "racecar-8", "protocol": "ours", "eval_seed": fidelity.VALIDATION,
+    return {"env": "racecar-8", "protocol": "ours", "eval_seed": fidelity_design.VALIDATION,
             "row": row, "vs_control": vs_control, "success_rate": success,
             "control_success": control_success, "airl_success": airl_success}  # fmt: skip
 
@@ -153,30 +153,30 @@ def test_the_decision_takes_the_best_cell_that_cuts_15_percent_and_keeps_success
 
 def test_a_pooled_cell_and_its_control_train_on_the_demonstrations_scenarios():
     base = fidelity.TRAIN_PROFILES["paper"].cbfirl
-    assert fidelity.cell_stage(base, (1, 1, 1, 1, 1)).scenarios == "demonstrations"
-    assert fidelity.cell_stage(base, (1, 1, 1, 1)).scenarios is None  # AIRL's: fresh
-    assert fidelity.control_of((1, 1, 1, 1, 1)) == (0, 1, 1, 0, 1)
-    assert fidelity.control_of((1, 0, 1, 0)) == (0, 0, 1, 0)
-    assert fidelity.cell_name((0, 0, 0, 0, 1)).endswith("scenarios=demonstrations")
-    assert fidelity.cell_name((0, 0, 0, 0)) == fidelity.cell_name((0, 0, 0, 0, 0))
+    assert fidelity_design.cell_stage(base, (1, 1, 1, 1, 1)).scenarios == "demonstrations"
+    assert fidelity_design.cell_stage(base, (1, 1, 1, 1)).scenarios is None  # AIRL's: fresh
+    assert fidelity_design.control_of((1, 1, 1, 1, 1)) == (0, 1, 1, 0, 1)
+    assert fidelity_design.control_of((1, 0, 1, 0)) == (0, 0, 1, 0)
+    assert fidelity_design.cell_name((0, 0, 0, 0, 1)).endswith("scenarios=demonstrations")
+    assert fidelity_design.cell_name((0, 0, 0, 0)) == fidelity_design.cell_name((0, 0, 0, 0, 0))
 
 
 def test_the_fidelity_tables_compile_with_pdflatex(pdflatex):
     df = _fraction_rows()
     df = pd.concat([df, df.assign(protocol="paper")], ignore_index=True)
     eff = fidelity.effects(df, resamples=100)
-    pdflatex(t=fidelity.latex(eff, fidelity.paper_design(df, 100)))
+    pdflatex(t=fidelity_report.latex(eff, fidelity.paper_design(df, 100)))
 
 
 def test_the_authors_drone_cells_at_both_radii_and_look_aheads_share_one_control():
     nodes, rows = fidelity.build_nodes(fidelity.PROFILES["paper"], ["drone-32"], [1])
     runs = {(cell, role): ev.deps[0] for _, cell, role, *_, ev in rows if cell}
-    theirs = [c for c in fidelity.DRONE_CELLS if c[3]]
+    theirs = [c for c in fidelity_design.DRONE_CELLS if c[3]]
     barriers = {c: runs[c, "cbfirl"].deps[1] for c in theirs}
     radius = {c: barriers[c].config["barrier"].get("observation_radius", 1.0) for c in theirs}
     assert radius[(1, 1, 1, 1)] == pytest.approx(0.6 / 0.07)  # scaled to the drone
-    assert radius[fidelity.THEIRS_CARS_RADIUS] == radius[fidelity.THEIRS_BOTH] == 1.0
-    assert barriers[(1, 1, 1, 1)] == barriers[fidelity.THEIRS_THREE_STEPS]
+    assert radius[fidelity_report.THEIRS_CARS_RADIUS] == radius[fidelity_report.THEIRS_BOTH] == 1.0
+    assert barriers[(1, 1, 1, 1)] == barriers[fidelity_report.THEIRS_THREE_STEPS]
     for c in theirs:
         config = barriers[c].config["barrier"]
         assert config["loss"] == "authors" and config["top_k"] == 12
@@ -186,18 +186,19 @@ def test_the_authors_drone_cells_at_both_radii_and_look_aheads_share_one_control
     assert len({runs[c, "control"].key for c in theirs}) == 1  # w = 0: neither acts
     for role in ("cbfirl", "control"):  # their generator in the cell and in its control
         stage = runs[(1, 1, 1, 1), role].config["cbfirl"]
-        assert {k: stage[k] for k in fidelity.AUTHORS_GENERATOR} == fidelity.AUTHORS_GENERATOR
+        theirs = fidelity_design.AUTHORS_GENERATOR
+        assert {k: stage[k] for k in theirs} == theirs
     assert runs[(1, 1, 1, 1), "cbfirl"].config["cbfirl"]["replacement"] is True
     assert "replacement" not in runs[(0, 0, 0, 0), "cbfirl"].config["cbfirl"]
-    names = {fidelity.cell_name(c) for c in fidelity.DRONE_CELLS}
-    assert fidelity.cell_name(fidelity.THEIRS_BOTH) == (
+    names = {fidelity_design.cell_name(c) for c in fidelity_design.DRONE_CELLS}
+    assert fidelity_design.cell_name(fidelity_report.THEIRS_BOTH) == (
         "loss=authors generator=trpo cloning=none barrier=authors r_obs=1.0 lookahead=3"
     )
-    assert len(names) == len(fidelity.DRONE_CELLS)
+    assert len(names) == len(fidelity_design.DRONE_CELLS)
 
 
 def test_the_report_lists_every_setting_the_authors_cell_changes():
-    rows = fidelity.deviations(TRAIN_PROFILES["paper"], ["racecar-8", "drone-32"])
+    rows = fidelity_report.deviations(TRAIN_PROFILES["paper"], ["racecar-8", "drone-32"])
     table = {k: (a, b) for k, a, b in rows}
     for key, theirs in [
         ("training.entropy_coef", "0.01"), ("training.advantages", "per-step"),

@@ -1,0 +1,292 @@
+"""The fidelity study's tables: its Markdown, its LaTeX, the estimates they quote."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, fields
+
+import numpy as np
+import pandas as pd
+
+from studies.fidelity_design import (
+    DRONE_CELLS,
+    PAPER,
+    PROTOCOLS,
+    REPORTED,
+    VALIDATION,
+    authors_barrier,
+    authors_radius,
+    cell_name,
+    cell_stage,
+)
+from studies.nodes import (
+    BarrierSpec,
+)
+
+
+def _ci(lo: float, hi: float) -> str:
+    return "" if np.isnan(lo) else f" [{lo:+.1%}, {hi:+.1%}]"
+
+
+OURS, THEIRS, THEIRS_POOLED = (0, 0, 0, 0), (1, 1, 1, 1), (1, 1, 1, 1, 1)
+THEIRS_CARS_RADIUS, THEIRS_THREE_STEPS, THEIRS_BOTH = DRONE_CELLS[2:]
+ESTIMATES = (
+    ("ours (paired) vs AIRL", "cell", OURS, "vs_airl"),
+    ("ours vs its w=0 control", "cell", OURS, "vs_control"),
+    ("the authors' cell (paired) vs AIRL", "cell", THEIRS, "vs_airl"),
+    ("the authors' cell vs its w=0 control", "cell", THEIRS, "vs_control"),
+    ("the authors' cell trained on the demonstrations' scenarios vs AIRL", "cell",
+     THEIRS_POOLED, "vs_airl"),
+    ("the same vs its w=0 control (trained on them too)", "cell", THEIRS_POOLED, "vs_control"),
+    ("the authors' cell at R_obs = 1.0 (the cars') vs AIRL", "cell", THEIRS_CARS_RADIUS,
+     "vs_airl"),
+    ("the same vs its w=0 control", "cell", THEIRS_CARS_RADIUS, "vs_control"),
+    ("the authors' cell with a three-step look-ahead vs AIRL", "cell", THEIRS_THREE_STEPS,
+     "vs_airl"),
+    ("the same vs its w=0 control", "cell", THEIRS_THREE_STEPS, "vs_control"),
+    ("the authors' cell at R_obs = 1.0 with three steps vs AIRL", "cell", THEIRS_BOTH,
+     "vs_airl"),
+    ("the same vs its w=0 control", "cell", THEIRS_BOTH, "vs_control"),
+    ("paper's design: that cell, fine-tunes of AIRL seed 1 vs AIRL", "design", THEIRS_POOLED,
+     "design_vs_airl"),
+    ("paper's design: ours, fine-tunes of AIRL seed 1 vs AIRL", "design", OURS,
+     "design_vs_airl"),
+    ("of which the checkpoint's luck (AIRL seed 1 vs AIRL)", "design", OURS, "checkpoint_luck"),
+    ("the authors' cell, one fine-tune per checkpoint vs AIRL: range", "design", THEIRS,
+     "one_per_checkpoint"),
+    ("the same trained on the demonstrations' scenarios: range", "design", THEIRS_POOLED,
+     "one_per_checkpoint"),
+)  # fmt: skip
+"""The estimates of the paper's reduction: label, table, decisive cell, column."""
+BOUNDS = {"vs_airl": ("airl_lo", "airl_hi"), "vs_control": ("lo", "hi"),
+          "design_vs_airl": ("lo", "hi")}  # fmt: skip
+"""The 95% interval of each estimate that has one."""
+
+
+def estimate(table: pd.DataFrame, env: str, protocol: str, row: str, what: str):
+    """One estimate on the reported episodes as text, and its interval (or None)."""
+    r = table[(table.env == env) & (table.protocol == protocol) & (table.eval_seed == REPORTED)]
+    r = r[r.row == row]
+    if what == "one_per_checkpoint":
+        if not len(r):
+            return "", None
+        lo, hi = r.iloc[0].one_per_checkpoint_lo, r.iloc[0].one_per_checkpoint_hi
+        return f"{lo:+.1%} to {hi:+.1%}", None
+    if not len(r) or np.isnan(r.iloc[0][what]):
+        return "", None
+    r = r.iloc[0]
+    if what not in BOUNDS:
+        return f"{r[what]:+.1%}", None
+    lo, hi = (r[b] for b in BOUNDS[what])
+    return f"{r[what]:+.1%}{_ci(lo, hi)}", (lo, hi)
+
+
+def reductions(eff: pd.DataFrame, design: pd.DataFrame) -> list[str]:
+    """Markdown: each env's estimates of the paper's reduction, reported seed, both protocols.
+
+    An estimate reaches the paper's figure when its 95% interval holds it or lies below it.
+    """
+    lines = ["## The paper's reductions", ""]
+    lines += [
+        "Each estimate of the paper's reduction of collisions per episode (its Table 1) on the",
+        "reported episodes. *reaches* marks an estimate whose 95% interval holds the paper's",
+        "figure or lies below it.",
+        "",
+    ]
+    tables = {"cell": eff, "design": design}
+    for env in sorted(set(eff.env)):
+        paper = PAPER.get(env, np.nan)
+        lines += [f"### {env}: the paper reports {paper:+.1%}", ""]
+        lines += ["| estimate | our protocol | paper's protocol |", "| --- | --- | --- |"]
+        reached = []
+        for label, table, cell, what in ESTIMATES:
+            texts = []
+            for protocol in PROTOCOLS:
+                text, ci = estimate(tables[table], env, protocol, cell_name(cell), what)
+                if ci is not None and not np.isnan(ci[0]) and ci[0] <= paper:
+                    text += " *reaches*"
+                    reached.append(f"{label} ({protocol} protocol)")
+                texts.append(text)
+            if any(texts):
+                lines.append(f"| {label} | {texts[0]} | {texts[1]} |")
+        lines += ["", f"Reached by: {'; '.join(reached)}." if reached else "Reached by none.", ""]
+    return lines
+
+
+def deviations(train, envs: list[str]) -> list[tuple[str, str, str]]:
+    """Every setting in which the authors' cell differs from ours: (setting, ours, theirs).
+
+    Read off the two cells' configs: the generator as the stage runs it (AIRL's config
+    with the stage's overrides), the stage's own fields and the barrier's (R_obs per env).
+    """
+    ours, theirs = (cell_stage(train.cbfirl, c, train.airl.minibatch) for c in (OURS, THEIRS))
+    generators = (asdict(c.stage_airl(train.airl)) for c in (ours, theirs))
+    overridden = {f.name for f in fields(train.airl)}
+    stages = ({k: v for k, v in asdict(c).items() if k not in overridden} for c in (ours, theirs))
+    radii = {env: authors_radius(env, 0) for env in envs}
+    barriers = (asdict(train.barrier), asdict(authors_barrier(train.barrier, envs[0], 0)))
+    rows = []
+    for prefix, (a, b) in (("training", generators), ("stage", stages), ("barrier", barriers)):
+        rows += [(f"{prefix}.{k}", _setting(a[k]), _setting(b[k])) for k in a if a[k] != b[k]]
+    radius = ", ".join(f"{r:.3g} ({env})" for env, r in radii.items())
+    rows = [r for r in rows if r[0] != "barrier.observation_radius"]  # per env, below
+    rows.append(("barrier.observation_radius", _setting(train.barrier.observation_radius), radius))
+    return rows
+
+
+def _setting(value) -> str:
+    return " ".join(map(str, value)) if isinstance(value, tuple | list) else str(value)
+
+
+def barrier_table(nodes, results) -> list[str]:
+    """Markdown: each barrier's R1 and R2' on the held-out states (its barrier node's)."""
+    lines = ["## The barriers on held-out states", ""]
+    lines += [
+        "R1: safe states with h >= 0; R2': dangerous states with h < 0, on our set (contacts",
+        "and approaches) and on the authors' (contacts, each labelled with its obstacle).",
+        "",
+        "| env | barrier | R1 | R2' ours | R2' theirs |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for node in nodes:
+        if not isinstance(node.spec, BarrierSpec):
+            continue
+        config, result = node.spec.barrier, results[node]
+        name = "ours"
+        if config.loss == "authors":
+            name = f"the authors' at R_obs {config.observation_radius:.3g}"
+        theirs = result.get("heldout_contact", {}).get("r2_dangerous")
+        lines.append(
+            f"| {node.env} | {name} | {result['heldout']['r1_safe']:.3f} | "
+            f"{result['heldout']['r2_dangerous']:.3f} | "
+            f"{'' if theirs is None else f'{theirs:.3f}'} |"
+        )
+    return [*lines, ""]
+
+
+def markdown(
+    eff: pd.DataFrame,
+    design: pd.DataFrame,
+    chosen: dict,
+    settings: tuple | list = (),
+    barriers: tuple | list = (),
+) -> str:
+    """The study's report in markdown.
+
+    The reductions, the decision, what the authors' cell sets (``settings``, from
+    :func:`deviations`), the barriers' held-out rates (``barriers``) and every cell's
+    effects (reported seed, both protocols).
+    """
+    lines = ["# CBFIRL as its authors ran it: the factors", ""]
+    lines += [
+        "Collisions per episode of each cell against its w = 0 control and against AIRL",
+        f"(evaluation seed {REPORTED}; settings are chosen on seed {VALIDATION}); main effects",
+        "are the change against the control at the authors' level minus at ours, with 95%",
+        "bootstrap intervals over seeds.",
+        "",
+    ]
+    lines += reductions(eff, design)
+    lines += _decision_lines(chosen)
+    if settings:
+        lines += ["## What the authors' cell sets, against ours", ""]
+        lines += ["| setting | ours | the authors' |", "| --- | --- | --- |"]
+        lines += [f"| {k} | {a} | {b} |" for k, a, b in settings]
+        lines += [
+            "",
+            "Each factor's level sets its own of these (``loss``: the stage's loss fields;",
+            "``generator``: TRPO and its training settings; ``cloning``: bc_coef; ``barrier``: the",
+            "barrier's). On the drone the authors' cell also runs at R_obs 1.0 and with",
+            "lookahead 3. Inputs outside the box: our env clips them (the squashed policy",
+            "never makes one, the unbounded Gaussian does); the authors' car env applies them",
+            "as they are (it has no input bounds).",
+            "",
+        ]
+    lines += list(barriers)
+    for (env, protocol), g in eff[eff.eval_seed == REPORTED].groupby(["env", "protocol"]):
+        lines += [f"## {env}, {protocol} protocol", ""]
+        lines += ["| cell | success (control) | collisions | vs control [95%] | vs AIRL [95%] |"]
+        lines += ["| --- | --- | --- | --- | --- |"]
+        for r in g.itertuples():
+            success = "" if np.isnan(r.success_rate) else (
+                f"{r.success_rate:.3f} ({r.control_success:.3f})"
+            )  # fmt: skip
+            lines.append(
+                f"| {r.row} | {success} | {_num(r.collisions)} | "
+                f"{r.vs_control:+.1%}{_ci(r.lo, r.hi)} | {_pct(r.vs_airl)}"
+                f"{_ci(r.airl_lo, r.airl_hi) if not np.isnan(r.vs_airl) else ''} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _decision_lines(chosen: dict) -> list[str]:
+    """The report's decision section: the rule, and what passed it (:func:`decision`)."""
+    rule = (
+        f"A cell that cuts collisions per episode by at least {chosen['reduction']:.0%} against "
+        f"its w=0 control on {chosen['env']} with success within {chosen['success']} of the "
+        "control's and of AIRL's replaces our CBFIRL."
+    )
+    if not chosen["evaluated"]:
+        verdict = f"{chosen['env']} was not in this run: no decision."
+    elif chosen["replaces_our_cbfirl"]:
+        verdict = f"Passing: {', '.join(chosen['passing'])}; best: {chosen['replaces_our_cbfirl']}."
+    else:
+        verdict = "No cell passes: our CBFIRL stays the study's."
+    return ["## The decision (validation episodes, our protocol)", "", rule, verdict, ""]
+
+
+def latex(eff: pd.DataFrame, design: pd.DataFrame) -> str:
+    """Two booktabs tables: the estimates of the paper's reductions, and every cell's effects.
+
+    Reported episodes; the cells' under both protocols.
+    """
+    tables = {"cell": eff, "design": design}
+    reductions = []
+    for env in sorted(set(eff.env)):
+        reductions.append(
+            f"\\midrule\n\\multicolumn{{3}}{{l}}{{{env}: the paper reports "
+            f"{PAPER.get(env, np.nan):+.1%}}} \\\\"
+        )
+        for label, table, cell, what in ESTIMATES:
+            texts = [estimate(tables[table], env, p, cell_name(cell), what)[0] for p in PROTOCOLS]
+            if any(texts):
+                reductions.append(f"{label} & {texts[0]} & {texts[1]} \\\\")
+    cells = []
+    ours, paper = (eff[(eff.eval_seed == REPORTED) & (eff.protocol == p)] for p in PROTOCOLS)
+    for r in ours.itertuples():
+        other = paper[(paper.env == r.env) & (paper.row == r.row)].iloc[0]
+        success = "" if np.isnan(r.success_rate) else f"{r.success_rate:.2f}"
+        cells.append(
+            f"{r.env} & {r.row} & {success} & {r.vs_control:+.1%}{_ci(r.lo, r.hi)} & "
+            f"{_pct(r.vs_airl)} & {other.vs_control:+.1%}{_ci(other.lo, other.hi)} \\\\"
+        )
+
+    def escape(rows: list[str]) -> str:
+        return "\n".join(rows).replace("%", "\\%").replace("_", "\\_").replace("=", "$=$")
+
+    return (
+        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
+        "\\begin{tabular}{lll}\n\\toprule\n"
+        "estimate of the reduction & our protocol & paper's protocol \\\\\n"
+        f"{escape(reductions)}\n\\bottomrule\n\\end{{tabular}}}}\n"
+        "\\caption{The paper's reductions of collisions per episode, CBFIRL against AIRL, "
+        "estimated on our runs (reported episodes, 95\\% bootstrap intervals over seeds).}\n"
+        "\\label{tab:fidelity-reductions}\n\\end{table}\n\n"
+        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
+        "\\begin{tabular}{llllll}\n\\toprule\n"
+        "env & cell & success & vs control & vs AIRL & vs control, paper's protocol \\\\\n"
+        f"\\midrule\n{escape(cells)}\n\\bottomrule\n\\end{{tabular}}}}\n"
+        "\\caption{Relative change of collisions per episode of each CBFIRL cell against its "
+        "$w=0$ control and against AIRL, and the main effects of the authors' choices "
+        "(reported episodes, our protocol unless named; 95\\% bootstrap intervals).}\n"
+        "\\label{tab:fidelity}\n\\end{table}\n"
+    )
+
+
+def _num(x: float) -> str:
+    return "" if np.isnan(x) else f"{x:.3f}"
+
+
+def _pct(x: float) -> str:
+    return "" if np.isnan(x) else f"{x:+.1%}"
+
+
