@@ -37,6 +37,7 @@ from studies.command import (
     add_run_arguments,
     choose,
     default_out,
+    register_study,
     run_target,
     unsolved_warnings,
 )
@@ -137,6 +138,8 @@ def _run(args) -> int:
         print(warning)
     return 0
 
+
+register_study("ablation", PROFILES, reachable)
 
 if __name__ == "__main__":
     sys.exit(main())

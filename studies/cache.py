@@ -20,6 +20,7 @@ or node folder without a ``node.json`` it can read.
 
 from __future__ import annotations
 
+import importlib
 import json
 import shutil
 import sys
@@ -31,15 +32,23 @@ from cbfirl.data import DataConfig, cache_path
 from cbfirl.envs import ENV_NAMES
 from cbfirl.io import CACHE_TAG, default_cache_dir, is_toolkit_cache, seal_path
 from solvers.config import UsageError
-from studies import ablation, fidelity, frontier, robustness
-from studies.command import choose
+from studies.command import STUDIES as REGISTERED
+from studies.command import Study, choose
 from studies.runner import study_cache
 
-STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier,
-           "robustness": robustness}  # fmt: skip
-"""The studies whose nodes prune keeps: each module has ``PROFILES`` (by name) and
-``reachable(profile)``, its nodes on that profile. A new study adds itself here."""
-PROFILE_NAMES = tuple(dict.fromkeys(name for m in STUDIES.values() for name in m.PROFILES))
+
+def every_study() -> dict[str, Study]:
+    """Every study: each module of the ``studies`` package imported, so that it registers."""
+    for module in sorted(Path(__file__).parent.glob("*.py")):
+        if not module.stem.startswith("_") and module.stem != "cache":
+            importlib.import_module(f"studies.{module.stem}")
+    return REGISTERED
+
+
+STUDIES = every_study()
+"""The studies whose nodes prune keeps: every registered one (:func:`register_study`
+of :mod:`studies.command`, which a study calls once in its module)."""
+PROFILE_NAMES = tuple(dict.fromkeys(name for s in STUDIES.values() for name in s.profiles))
 """Every study profile's name."""
 
 
@@ -64,7 +73,7 @@ def reached_paths(profiles: tuple[str, ...] = PROFILE_NAMES) -> set[Path]:
     reached = {cache_path(DataConfig(env=env)) for env in ENV_NAMES}
     for study in STUDIES.values():
         for profile in profiles:
-            if profile not in study.PROFILES:
+            if profile not in study.profiles:
                 continue
             for node in study.reachable(profile):
                 reached.add(node.folder(cache))

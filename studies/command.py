@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,6 +79,29 @@ def add_own_profile_arguments(
         "--seeds", default=None, help="N for seeds 1..N, or a list (default: the profile's)"
     )
     add_run_arguments(parser, profiles["smoke"].out)
+
+
+@dataclass(frozen=True)
+class Study:
+    """A registered study: its profiles and the nodes it reaches on each."""
+
+    name: str
+    """Its module's name (``python -m studies.NAME``)."""
+    profiles: dict[str, StudyProfile]
+    """Its profiles, by name."""
+    reachable: Callable[[str], list]
+    """``reachable(profile)``: its nodes on that profile (what ``studies.cache prune`` keeps)."""
+
+
+STUDIES: dict[str, Study] = {}
+"""Every registered study, by name: each study module registers itself when imported
+(:func:`register_study`); ``studies.cache``, above them all, imports every module."""
+
+
+def register_study(name: str, profiles: dict[str, StudyProfile], reachable) -> Study:
+    """Register a study whose nodes the cache keeps; returns its :class:`Study`."""
+    STUDIES[name] = Study(name, profiles, reachable)
+    return STUDIES[name]
 
 
 def own_study_main(argv, *, prog: str, description: str, profiles, envs, run) -> int:

@@ -59,7 +59,7 @@ import pandas as pd
 
 from cbfirl.io import write_text_atomic
 from cbfirl.train import PROFILES as TRAIN_PROFILES
-from studies.command import every_node, own_study_main, run_own_study
+from studies.command import every_node, own_study_main, register_study, run_own_study
 from studies.fidelity_design import (
     CELLS,
     DECISION,
@@ -347,6 +347,8 @@ def _run(args) -> int:
     print(study.summary())
     return 0
 
+
+register_study("fidelity", PROFILES, reachable)
 
 if __name__ == "__main__":
     sys.exit(main())

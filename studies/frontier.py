@@ -51,7 +51,7 @@ from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
-from studies.command import every_node, own_study_main, run_own_study  # noqa: E402
+from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS, FilteredMethod  # noqa: E402
 from studies.nodes import (  # noqa: E402
@@ -500,6 +500,8 @@ def _run(args) -> int:
     print(study.summary())
     return 0
 
+
+register_study("frontier", PROFILES, reachable)
 
 if __name__ == "__main__":
     sys.exit(main())

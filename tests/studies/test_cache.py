@@ -5,6 +5,7 @@ import pytest
 
 from cbfirl.io import CACHE_TAG, mark_cache
 from studies import cache as cache_cli
+from studies.command import register_study
 from studies.grid import build_grid
 from studies.profiles import PROFILES, StudyProfile
 from studies.runner import run_grid, study_cache
@@ -190,3 +191,18 @@ def test_every_smoke_study_then_prune_then_again_runs_nothing(tmp_path, monkeypa
     assert cache_cli.main(["prune", "--delete"]) == 0
     assert capsys.readouterr().out.strip().endswith("0 entries, freed 0.0 MB")
     assert run_all("again") == [0, 0, 0]  # the prune took nothing any of them uses
+
+
+def test_a_study_registered_in_one_call_has_its_nodes_kept(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    grid = build_grid(TINY, ["racecar-16"], ["airl"], [7])
+    nodes = [n for n in grid if n.spec.kind == "airl"]  # of no registered study
+    assert len(nodes) == 1
+    assert not {n.folder(study_cache()).resolve() for n in nodes} & cache_cli.reached_paths()
+    register_study("toy", {"toy": TINY}, lambda profile: nodes)
+    try:
+        assert "toy" in cache_cli.STUDIES
+        reached = cache_cli.reached_paths(("toy",))
+        assert {n.folder(study_cache()).resolve() for n in nodes} <= reached
+    finally:
+        del cache_cli.STUDIES["toy"]
