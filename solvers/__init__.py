@@ -18,6 +18,7 @@ _PUBLIC = {
     "Problem": "solvers.qp", "Solution": "solvers.qp", "make_backend": "solvers.qp",
     "register_backend": "solvers.qp", "available_backends": "solvers.qp",
     "SafetyFilter": "solvers.qp_filter", "FilterConfig": "solvers.qp_filter",
+    "CBFQP": "solvers.cbf_qp",
     "PredictiveFilter": "solvers.predictive_filter",
     "PredictiveConfig": "solvers.predictive_filter",
     "Filter": "solvers.filters", "FilterInfo": "solvers.filters", "FILTERS": "solvers.filters",

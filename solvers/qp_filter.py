@@ -1,6 +1,7 @@
 """The QP safety filter on a learned barrier (AIRL + QP filter, and any other policy).
 
-For each state, with the exact Lie derivatives of :mod:`solvers.symbolic`,
+The rows of the CBF-QP (:mod:`solvers.cbf_qp`) are a pair barrier's, one per obstacle in
+range, with the exact Lie derivatives of :mod:`solvers.symbolic` (or torch autograd):
 
     minimise    |u - u_ref|^2 + rho delta^2
     subject to  L_f h_k(x) + L_g h_k(x) u + alpha h_k(x) >= -delta   (obstacles in range)
@@ -31,6 +32,7 @@ import casadi as ca
 import numpy as np
 import torch
 
+from solvers.cbf_qp import CBFQP
 from solvers.config import ConfigError, require
 from solvers.obstacles import (
     ACCELERATION_FLAGS,
@@ -39,8 +41,7 @@ from solvers.obstacles import (
     ObstacleModelName,
 )
 from solvers.protocols import PairBarrier, PairSystem
-from solvers.qp import BatchProblem, check_backend, make_backend
-from solvers.qp.goldfarb_idnani import active_set_solution, project, projection
+from solvers.qp import check_backend
 from solvers.symbolic import compile_function, pairs_lie_function
 
 
@@ -153,21 +154,14 @@ class SafetyFilter:
         # the Lie derivatives see the weights as they are now, in double precision (as the
         # CasADi embedding does); a copy, so that no parameter is created anew
         self._barrier64 = copy.deepcopy(barrier).double().eval()
-        self.alpha, self.slack_weight = float(alpha), float(slack_weight)
-        self.feasibility_tol = feasibility_tol
         self.m = min(max_constraints or system.num_obstacles, system.num_obstacles)
+        self.qp = CBFQP(
+            u_max=system.robot.u_max, num_rows=self.m, alpha=alpha, slack_weight=slack_weight,
+            feasibility_tol=feasibility_tol, backend=backend, threads=qp_threads,
+        )  # fmt: skip
+        self.alpha, self.slack_weight = self.qp.alpha, self.qp.slack_weight
         self.backend_name = backend
-        self.backend = make_backend(
-            backend, num_vars=system.nu + 1, num_constraints=self.m, threads=qp_threads
-        )
         self._lie_functions: dict[int, ca.Function] = {}
-        nu = system.nu
-        # the slack enters scaled, s = sqrt(rho) delta, so that P = 2 I: the same QP, far
-        # better conditioned for first-order solvers such as OSQP
-        self._P = 2.0 * np.eye(nu + 1)
-        self._slack_scale = 1.0 / np.sqrt(self.slack_weight)
-        self._lb = np.r_[system.robot.u_max * -1.0, 0.0]
-        self._ub = np.r_[system.robot.u_max, np.inf]
 
     @classmethod
     def from_config(
@@ -224,25 +218,6 @@ class SafetyFilter:
         lgh = np.asarray(lgh).T.reshape(b, m, self.system.nu)
         return h, lfh, lgh
 
-    def qp_data(self, u_ref, h, lfh, lgh):
-        """q [B, n], G [B, M, n] and h [B, M] of the batch's QPs (torch, differentiable).
-
-        The variables are [u, sqrt(rho) delta] and the CBF rows
-        -L_g h_k u - delta <= L_f h_k + alpha h_k.
-        """
-        b, m = h.shape
-        slack = torch.full((b, m, 1), -self._slack_scale, dtype=h.dtype)
-        q = torch.cat([-2.0 * u_ref, torch.zeros(b, 1, dtype=h.dtype)], dim=1)
-        return q, torch.cat([-lgh, slack], dim=2), lfh + self.alpha * h
-
-    def problems(
-        self, u_ref: np.ndarray, h: np.ndarray, lfh: np.ndarray, lgh: np.ndarray
-    ) -> BatchProblem:
-        """The batch's QPs in the backends' form (:meth:`qp_data`)."""
-        data = self.qp_data(*(torch.from_numpy(v) for v in (u_ref, h, lfh, lgh)))
-        q, g, rhs = (v.numpy() for v in data)
-        return BatchProblem(P=self._P, q=q, G=g, h=rhs, lb=self._lb, ub=self._ub)
-
     def __call__(self, x, u_ref):
         """Filter inputs ``u_ref`` [B, nu] at full states ``x`` [B, nx].
 
@@ -258,40 +233,17 @@ class SafetyFilter:
         t0 = time.perf_counter()
         h, lfh, lgh = self.lie_derivatives(xs)
         t_lie = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        batch = self.problems(us, h, lfh, lgh)
-        t2 = time.perf_counter()
-        sol = self.backend.solve_batch(batch)
-        solved = sol.found
-        # should the solver fail despite the slack, fall back to the bounded reference
-        u = np.clip(np.where(solved[:, None], sol.x[:, :-1], us), self._lb[:-1], self._ub[:-1])
-        # the slack each input needs, whatever the backend's own tolerance on it
-        margin = lfh + np.einsum("bmu,bu->bm", lgh, u) + self.alpha * h
-        slack = np.maximum(-margin.min(axis=1), 0.0)
-        info = {
-            "feasible": slack <= self.feasibility_tol,
-            "slack": slack,
-            "h": h.min(axis=1),
-            "intervention": np.linalg.norm(u - us, axis=1),
-            "solved": solved,
-            "lie_s": t_lie,
-            "build_s": t2 - t1,
-            "solve_s": time.perf_counter() - t2,
-        }
-        return filter_output(u, u_ref), info
+        u, info = self.qp.solve(us, h, lfh, lgh)
+        return filter_output(u, u_ref), {**info, "lie_s": t_lie}
 
     def differentiable(self, x: torch.Tensor, u_ref: torch.Tensor) -> torch.Tensor:
         """The filtered input [B, nu] as a torch function of u_ref, x and the barrier.
 
-        The QP is solved without gradients by the vectorised dual active-set method, whose
-        active rows N fix the solution locally; it is then recomputed from torch Lie
-        derivatives (:meth:`solvers.protocols.PairBarrier.pair_lie_derivatives`) as
-
-            y = y0 - N' (N N')^-1 (N y0 - b_N),    y = sqrt(2) [u, sqrt(rho) delta],
-
-        (:func:`solvers.qp.goldfarb_idnani.active_set_solution`), so that autograd gives
-        the exact derivative wherever the active set is locally constant. This is what
-        lets a policy be trained with the filter in the loop.
+        The rows are the torch Lie derivatives of the live barrier
+        (:meth:`solvers.protocols.PairBarrier.pair_lie_derivatives`, with their graph),
+        and the QP's solution is a torch function of them and u_ref
+        (:meth:`solvers.cbf_qp.CBFQP.differentiable`), exact wherever the active set is
+        locally constant. This is what lets a policy be trained with the filter in the loop.
         """
         system, nb = self.system, self.system.body_dim
         dtype = next(self.barrier.parameters()).dtype
@@ -307,17 +259,7 @@ class SafetyFilter:
             obstacles=self.obstacles,
         )  # fmt: skip
         h, lfh, lgh = h.reshape(b, m), lfh.reshape(b, m), lgh.reshape(b, m, -1)
-        y0, rows, rhs, scale = projection(
-            self._P, self._lb, self._ub, *self.qp_data(u_ref, h, lfh, lgh)
-        )
-        _, active, found = project(
-            y0.detach().numpy(), rows.detach().numpy(), rhs.detach().numpy(), 1e-12
-        )
-        if not found.all():
-            raise RuntimeError("the dual active-set method failed on a filter QP")
-        y = active_set_solution(y0, rows, rhs, active)
-        return (y / scale)[:, : system.nu]
-
+        return self.qp.differentiable(u_ref, h, lfh, lgh)
 
 def filter_inputs(system: PairSystem, x, u_ref) -> tuple[np.ndarray, np.ndarray]:
     """A filter's states [B, nx] and reference inputs [B, nu] as float64 arrays, checked."""
