@@ -6,7 +6,7 @@ The names below are its public API, each imported from its module when first ask
     from cbfirl import make_env, Barrier, load_barrier, policy_factory, evaluate_episodes
 """
 
-import importlib
+from solvers import lazy_exports
 
 _PUBLIC = {
     "ControlAffineRobot": "cbfirl.systems", "LinearRobot": "cbfirl.systems",
@@ -25,13 +25,4 @@ _PUBLIC = {
 }  # fmt: skip
 # not here: cbfirl.train.train and cbfirl.rollout.rollout, which share their module's name
 __all__ = sorted(_PUBLIC)
-
-
-def __getattr__(name: str):
-    if name in _PUBLIC:
-        return getattr(importlib.import_module(_PUBLIC[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return [*globals(), *__all__]
+__getattr__, __dir__ = lazy_exports(__name__, _PUBLIC)

@@ -8,6 +8,7 @@ from its module when first asked for (so that ``import solvers.config`` stays li
 """
 
 import importlib
+import sys
 
 _PUBLIC = {
     "ConfigError": "solvers.config", "UsageError": "solvers.config", "require": "solvers.config",
@@ -26,14 +27,25 @@ _PUBLIC = {
     "dynamics_text": "solvers.inspect", "dependencies": "solvers.inspect",
     "search_counterexamples": "solvers.inspect",
 }  # fmt: skip
+
+
+def lazy_exports(package: str, public: dict[str, str]):
+    """``__getattr__`` and ``__dir__`` of a package whose names are imported on first use.
+
+    ``public`` maps each name to its module (PEP 562): each of the toolkit's packages
+    names its API with them.
+    """
+
+    def __getattr__(name: str):
+        if name in public:
+            return getattr(importlib.import_module(public[name]), name)
+        raise AttributeError(f"module {package!r} has no attribute {name!r}")
+
+    def __dir__() -> list[str]:
+        return sorted({*vars(sys.modules[package]), *public})
+
+    return __getattr__, __dir__
+
+
 __all__ = sorted(_PUBLIC)
-
-
-def __getattr__(name: str):
-    if name in _PUBLIC:
-        return getattr(importlib.import_module(_PUBLIC[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return [*globals(), *__all__]
+__getattr__, __dir__ = lazy_exports(__name__, _PUBLIC)

@@ -6,7 +6,7 @@ API for extending them, each imported from its module when first asked for::
     from studies import FilteredMethod, register_method, run_own_study
 """
 
-import importlib
+from solvers import lazy_exports
 
 _PUBLIC = {
     "StudyProfile": "studies.profiles", "Node": "studies.nodes",
@@ -17,13 +17,4 @@ _PUBLIC = {
     "Curve": "studies.frontier", "register_curve": "studies.frontier",
 }  # fmt: skip
 __all__ = sorted(_PUBLIC)
-
-
-def __getattr__(name: str):
-    if name in _PUBLIC:
-        return getattr(importlib.import_module(_PUBLIC[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return [*globals(), *__all__]
+__getattr__, __dir__ = lazy_exports(__name__, _PUBLIC)
