@@ -75,9 +75,9 @@ class BackendSpec:
     """Whether it takes a whole batch in one call."""
 
     @property
-    def installed(self) -> bool:
-        """Whether every package it needs is installed here."""
-        return all(importlib.util.find_spec(p) is not None for p in self.packages)
+    def missing(self) -> list[str]:
+        """The packages it needs that are not installed here (found without importing them)."""
+        return [p for p in self.packages if importlib.util.find_spec(p) is None]
 
     def load(self) -> type:
         """The backend's class (its module imported now)."""
@@ -87,6 +87,10 @@ class BackendSpec:
 
 BACKENDS: dict[str, BackendSpec] = {}
 """Every registered backend, by name (``qpsolvers:NAME`` are found, not registered)."""
+QPSOLVERS_FAMILY = BackendSpec(
+    f"{QPSOLVERS}NAME", "solvers.qp.qpsolvers_backend:QpsolversBackend", ("qpsolvers",)
+)
+"""The backends ``qpsolvers:NAME``: one class for every solver qpsolvers finds."""
 
 
 def register_backend(
@@ -101,14 +105,14 @@ def register_backend(
 
 def installed_qpsolvers() -> list[str]:
     """qpsolvers' solvers that are installed here (imports qpsolvers and every solver)."""
-    if importlib.util.find_spec("qpsolvers") is None:
+    if QPSOLVERS_FAMILY.missing:
         return []
     return sorted(importlib.import_module("qpsolvers").available_solvers)
 
 
 def available_backends() -> list[str]:
     """Every backend name :func:`make_backend` accepts on this machine."""
-    own = [spec.name for spec in BACKENDS.values() if spec.installed]
+    own = [spec.name for spec in BACKENDS.values() if not spec.missing]
     return own + [f"{QPSOLVERS}{s}" for s in installed_qpsolvers()]
 
 
@@ -119,16 +123,12 @@ def batch_backends() -> tuple[str, ...]:
 
 def check_backend(name: str) -> str | None:
     """Why ``name`` cannot be built here, or None; imports no solver but qpsolvers' own."""
-    if name in BACKENDS:
-        spec = BACKENDS[name]
-        if spec.installed:
-            return None
-        missing = [p for p in spec.packages if importlib.util.find_spec(p) is None]
+    own = name in BACKENDS
+    known = own or name.startswith(QPSOLVERS)
+    if known and (missing := (BACKENDS[name] if own else QPSOLVERS_FAMILY).missing):
         return f"{name!r} needs {', '.join(missing)}, not installed here (pip install 'cbfirl[qp]')"
-    if name.startswith(QPSOLVERS) and name.removeprefix(QPSOLVERS) in installed_qpsolvers():
+    if own or (known and name.removeprefix(QPSOLVERS) in installed_qpsolvers()):
         return None
-    if name.startswith(QPSOLVERS) and importlib.util.find_spec("qpsolvers") is None:
-        return f"{name!r} needs qpsolvers, not installed here (pip install 'cbfirl[qp]')"
     return f"{name!r} unknown; installed: {', '.join(available_backends())}"
 
 
@@ -140,10 +140,9 @@ def make_backend(name: str, *, num_vars: int, num_constraints: int, threads: int
     if (problem := check_backend(name)) is not None:
         raise ValueError(f"QP backend {problem}")
     sizes = {"num_vars": num_vars, "num_constraints": num_constraints, "threads": threads}
-    if name.startswith(QPSOLVERS):
-        cls = BackendSpec(name, "solvers.qp.qpsolvers_backend:QpsolversBackend").load()
-        return cls(solver=name.removeprefix(QPSOLVERS), **sizes)
-    return BACKENDS[name].load()(**sizes)
+    if name in BACKENDS:
+        return BACKENDS[name].load()(**sizes)
+    return QPSOLVERS_FAMILY.load()(solver=name.removeprefix(QPSOLVERS), **sizes)
 
 
 register_backend("goldfarb-idnani", "solvers.qp.goldfarb_idnani:GoldfarbIdnaniBackend", batch=True)
