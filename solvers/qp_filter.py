@@ -159,9 +159,18 @@ class SafetyFilter:
             u_max=system.robot.u_max, num_rows=self.m, alpha=alpha, slack_weight=slack_weight,
             feasibility_tol=feasibility_tol, backend=backend, threads=qp_threads,
         )  # fmt: skip
-        self.alpha, self.slack_weight = self.qp.alpha, self.qp.slack_weight
         self.backend_name = backend
         self._lie_functions: dict[int, ca.Function] = {}
+
+    @property
+    def alpha(self) -> float:
+        """The class-K gain of the CBF rows (its CBF-QP's)."""
+        return self.qp.alpha
+
+    @property
+    def slack_weight(self) -> float:
+        """rho, the slack's weight (its CBF-QP's)."""
+        return self.qp.slack_weight
 
     @classmethod
     def from_config(
