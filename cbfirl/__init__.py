@@ -21,7 +21,8 @@ _PUBLIC = {
     "save_barrier": "cbfirl.barrier",
     "AIRLConfig": "cbfirl.airl", "CBFIRLConfig": "cbfirl.cbf_loss",
     "load_policy": "cbfirl.checkpoints", "policy_factory": "cbfirl.policies",
-    "Run": "cbfirl.train",
+    "Run": "cbfirl.train", "TrainingStage": "cbfirl.stages", "StageHooks": "cbfirl.stages",
+    "register_stage": "cbfirl.stages",
 }  # fmt: skip
 # not here: cbfirl.train.train and cbfirl.rollout.rollout, which share their module's name
 __all__ = sorted(_PUBLIC)

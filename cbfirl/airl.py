@@ -254,7 +254,7 @@ def collect(
     success = torch.zeros(env.num_envs, dtype=torch.bool)
     collided = torch.zeros(env.num_envs, dtype=torch.bool)
     for _ in range(env.horizon):
-        action, log_pi = policy.sample(obs)
+        action, log_pi = policy.sample(obs, states=env.state)
         out["states"].append(env.state)
         u = action if executed is None else executed(env.state, action)
         next_obs, _, _, _, info = env.step(u)
@@ -273,15 +273,17 @@ def update_discriminator(
     agent: Agent, data: Dataset, config: AIRLConfig, gen: torch.Generator, steps: int
 ):
     """``steps`` BCE updates on expert against replayed policy transitions."""
-    pol = {k: torch.cat([b[k] for b in agent.replay]) for k in ("obs", "actions", "next_obs")}
+    # the states only where a layer on the mean action needs them (iterate keeps them)
+    pol = {k: torch.cat([b[k] for b in agent.replay]) for k in agent.replay[-1]}
     bce = nn.functional.binary_cross_entropy_with_logits
     accuracy = 0.0
     for _ in range(steps):
         i = torch.randint(data.obs.shape[0], (config.disc_batch,), generator=gen)
         j = torch.randint(pol["obs"].shape[0], (config.disc_batch,), generator=gen)
+        states = pol["states"][j] if "states" in pol else None
         with torch.no_grad():
-            lp_e = agent.policy.log_prob(data.obs[i], data.actions[i])
-            lp_p = agent.policy.log_prob(pol["obs"][j], pol["actions"][j])
+            lp_e = agent.policy.log_prob(data.obs[i], data.actions[i], data.states[i])
+            lp_p = agent.policy.log_prob(pol["obs"][j], pol["actions"][j], states)
         expert = agent.disc.logit(data.obs[i], data.next_obs[i], lp_e, config.disc_noise)
         fake = agent.disc.logit(pol["obs"][j], pol["next_obs"][j], lp_p, config.disc_noise)
         loss = bce(expert, torch.ones_like(expert)) + bce(fake, torch.zeros_like(fake))
@@ -331,13 +333,14 @@ def ppo_update(
     diagnostics: dict[str, list[float]] = {}
     for _ in range(config.ppo_epochs):
         with torch.no_grad():
-            log_ratio = agent.policy.log_prob(flat["obs"], flat["actions"]) - flat["log_pi"]
+            log_pi = agent.policy.log_prob(flat["obs"], flat["actions"], flat.get("states"))
+            log_ratio = log_pi - flat["log_pi"]
             stats["kl"] = ((log_ratio.exp() - 1) - log_ratio).mean().item()
         if stats["kl"] > config.target_kl:
             break
         for idx in torch.randperm(n, generator=gen).split(config.minibatch):
             mb = {k: v[idx] for k, v in flat.items()}
-            log_pi = agent.policy.log_prob(mb["obs"], mb["actions"])
+            log_pi = agent.policy.log_prob(mb["obs"], mb["actions"], mb.get("states"))
             ratio = (log_pi - mb["log_pi"]).exp()
             adv = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
             surrogate = torch.min(ratio * adv, ratio.clamp(1 - config.clip, 1 + config.clip) * adv)
@@ -348,7 +351,8 @@ def ppo_update(
                 e = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
                 loss = (
                     loss
-                    - config.bc_coef * agent.policy.log_prob(data.obs[e], data.actions[e]).mean()
+                    - config.bc_coef
+                    * agent.policy.log_prob(data.obs[e], data.actions[e], data.states[e]).mean()
                 )
             reg = policy_regularizer(mb) if policy_regularizer is not None else None
             if reg is not None:
@@ -405,7 +409,7 @@ def trpo_update(
         if config.bc_coef > 0 and data is not None:
             expert = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
         terms = _trpo_terms(agent.policy, flat, adv, config, data, expert, policy_regularizer)
-        start = agent.policy.distribution(flat["obs"])
+        start = agent.policy.distribution(flat["obs"], flat.get("states"))
         loss_before = None
         if policy_regularizer is not None:
             policy_loss, reg = terms(start)
@@ -418,7 +422,7 @@ def trpo_update(
         step = trpo_step(
             agent.policy,
             lambda dist, terms=terms: sum(terms(dist)),
-            lambda: agent.policy.distribution(flat["obs"]),
+            lambda: agent.policy.distribution(flat["obs"], flat.get("states")),
             config.trpo,
             start=start,
             loss_before=loss_before,
@@ -459,7 +463,10 @@ def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
         if expert is not None:
             loss = (
                 loss
-                - config.bc_coef * policy.log_prob(data.obs[expert], data.actions[expert]).mean()
+                - config.bc_coef
+                * policy.log_prob(
+                    data.obs[expert], data.actions[expert], data.states[expert]
+                ).mean()
             )
         reg = policy_regularizer(flat) if policy_regularizer is not None else loss.new_zeros(())
         return loss, reg
@@ -508,9 +515,11 @@ def iterate(
     """
     pool = data.scenarios if config.scenarios == "demonstrations" else None
     batch = collect(env, agent.policy, gen, pool, executed)
+    # the states only where the policy's likelihood reads them (kept in checkpoints)
+    replayed = ("obs", "actions", "next_obs", *(("states",) if agent.policy.mean_layer else ()))
     agent.replay = [
         *agent.replay,
-        {k: batch[k].flatten(0, 1) for k in ("obs", "actions", "next_obs")},
+        {k: batch[k].flatten(0, 1) for k in replayed},
     ]
     agent.replay = agent.replay[-config.replay_iterations :]
     steps = config.disc_steps + (config.disc_warmup if agent.iteration == 0 else 0)

@@ -15,6 +15,7 @@ same behaviour.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -68,6 +69,14 @@ class GaussianPolicy(nn.Module):
         Hidden layer widths.
     squashed
         Actions u_max tanh(z) (True) or the unbounded Gaussian of the module docstring.
+
+    Attributes
+    ----------
+    mean_layer
+        None, or (mean, x) -> mean: a layer on the unsquashed policy's mean action at the
+        full states x, which the policy is then N(mean_layer(u_max tanh(mu(s)), x), sigma)
+        wherever its methods are given the states (a training stage's, not saved with
+        the weights; :class:`cbfirl.stages.StageHooks`).
     """
 
     def __init__(
@@ -85,18 +94,31 @@ class GaussianPolicy(nn.Module):
         self.mean_net = mlp([obs_dim, *hidden, act_dim])
         self.log_std = nn.Parameter(torch.full((act_dim,), -2.0))
         self.register_buffer("u_max", u_max.clone().float())
+        self.mean_layer: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None
 
-    def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        """The pre-squash Gaussian N(mu(s), sigma), or unsquashed the policy itself."""
+    def distribution(
+        self, obs: torch.Tensor, states: torch.Tensor | None = None
+    ) -> torch.distributions.Normal:
+        """The pre-squash Gaussian N(mu(s), sigma), or unsquashed the policy itself.
+
+        ``states``: the full states of the observations, for the :attr:`mean_layer`.
+        """
         mu = self.mean_net(self.normalizer(obs))
         std = self.log_std.exp().expand_as(mu)
         if not self.squashed:
-            return torch.distributions.Normal(self.u_max * torch.tanh(mu), self.u_max * std)
+            mean = self.u_max * torch.tanh(mu)
+            if self.mean_layer is not None and states is not None:
+                mean = self.mean_layer(mean, states)
+            return torch.distributions.Normal(mean, self.u_max * std)
+        if self.mean_layer is not None:
+            raise ValueError("a layer on the mean action needs the unsquashed policy")
         return torch.distributions.Normal(mu, std)
 
-    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    def log_prob(
+        self, obs: torch.Tensor, action: torch.Tensor, states: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """log pi(a | s) [B] of actions a (squashed: inside the input box)."""
-        return self.log_prob_under(self.distribution(obs), action)
+        return self.log_prob_under(self.distribution(obs, states), action)
 
     def log_prob_under(
         self, dist: torch.distributions.Normal, action: torch.Tensor
@@ -113,9 +135,11 @@ class GaussianPolicy(nn.Module):
         log_det = 2 * (math.log(2) - z - nn.functional.softplus(-2 * z))
         return (dist.log_prob(z) - log_det - torch.log(self.u_max)).sum(-1)
 
-    def sample(self, obs: torch.Tensor, *, deterministic: bool = False):
+    def sample(
+        self, obs: torch.Tensor, *, deterministic: bool = False, states: torch.Tensor | None = None
+    ):
         """A reparameterised action [B, act_dim] and its log-probability [B]."""
-        dist = self.distribution(obs)
+        dist = self.distribution(obs, states)
         z = dist.mean if deterministic else dist.rsample()
         if not self.squashed:
             return z, dist.log_prob(z).sum(-1)

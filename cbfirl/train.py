@@ -1,4 +1,4 @@
-r"""Train AIRL, CBFIRL or qp-loop on one env and seed, with checkpoints, metrics, resumption.
+r"""Train AIRL, or a stage after it (CBFIRL, qp-loop, ...), on one env and seed, resumably.
 
     python -m cbfirl.train --method airl --env racecar-8 --seed 1 --out runs/airl-r8-s1
     python -m cbfirl.train --method cbfirl --env racecar-8 --seed 1 --out runs/cbfirl-r8-s1 \\
@@ -6,12 +6,11 @@ r"""Train AIRL, CBFIRL or qp-loop on one env and seed, with checkpoints, metrics
     python -m cbfirl.train --method qp-loop --env racecar-8 --seed 1 --out runs/loop-r8-s1 \\
         --airl runs/airl-r8-s1 --filter.alpha 5
 
-CBFIRL starts from an AIRL checkpoint (``--airl``; without it, AIRL is trained first into
-``OUT/airl``) and trains the barrier on the env's cached state sets. ``qp-loop`` is the
-same stage without the derivative loss and with the QP safety filter in the loop: every
-training rollout's inputs pass through the filter on the barrier (``--filter.*``), part
-of the environment the policy learns in, so that it may learn to plan around what the
-filter blocks; its metrics rows add the filter's mean intervention |u - a|. Every field
+A stage (:mod:`cbfirl.stages`: ``cbfirl``, ``qp-loop`` with the QP filter in its rollouts,
+the others registered there, or a researcher's own) starts
+from an AIRL checkpoint (``--airl``; without it, AIRL is trained first into ``OUT/airl``)
+and trains the barrier on the env's cached state sets, or loads a given one; it changes
+AIRL's iterations only through the hooks it registers. Every field
 of the training configs is a flag (``--airl.bc-coef``, ``--cbfirl.alpha``, ``--barrier.steps``,
 ...; ``--help`` lists them), over the values of ``--profile``. Every iteration appends a
 row to ``OUT/metrics.jsonl`` (and to TensorBoard event files in OUT when tensorboard is
@@ -45,7 +44,7 @@ from cbfirl.barrier import (
     satisfaction,
     save_barrier,
 )
-from cbfirl.cbf_loss import CBFIRLConfig, regularizer
+from cbfirl.cbf_loss import CBFIRLConfig
 from cbfirl.checkpoints import load_run, restore_agent, run_barrier, save_run
 from cbfirl.cli import (
     Parser,
@@ -63,24 +62,21 @@ from cbfirl.cli import (
 )
 from cbfirl.data import DataConfig, Dataset, load_or_generate
 from cbfirl.envs import ENV_NAMES, BatchedEnv, make_env
-from cbfirl.io import CheckpointError, default_cache_dir, write_text_atomic
+from cbfirl.io import CheckpointError, write_text_atomic
 from cbfirl.policies import observing
 from cbfirl.rollout import evaluate_episodes
+from cbfirl.stages import StageContext, StageHooks, stage_named, stages
 from solvers.config import UsageError, require
-from solvers.filters import Filter, make_filter
 from solvers.qp_filter import FilterConfig
 
-METHODS = ("airl", "cbfirl", "qp-loop")
-STAGES = ("cbfirl", "qp-loop")
-"""The methods that go on from an AIRL run, for the CBFIRL stage's iterations."""
-READS = {"airl": ("airl.",), "cbfirl": ("airl.", "cbfirl.", "barrier."),
-         "qp-loop": ("airl.", "cbfirl.", "barrier.", "filter.")}  # fmt: skip
-"""The config sections each method reads: a flag of any other is refused, not ignored."""
+SECTIONS = ("airl", "cbfirl", "barrier", "filter")
+"""The config sections of a training profile."""
 DERIVATIVE_LOSS_FIELDS = (
     "weight", "alpha", "unsafe_weight", "unsafe_margin", "loss", "lookahead", "gain",
     "authors_unsafe_weight", "authors_unsafe_margin", "states", "replacement",
 )  # fmt: skip
-"""The fields of :class:`CBFIRLConfig` that set the derivative loss, which qp-loop has not."""
+"""The fields of :class:`CBFIRLConfig` that set the derivative loss, which only a stage with
+the loss reads (:attr:`cbfirl.stages.TrainingStage.loss`)."""
 AIRL_RUN_FIELDS = ("iterations", "bc_steps")
 """AIRL's fields that only its own run reads: a stage given ``--airl`` takes them from it."""
 RUN_FILES = ("checkpoint.pt", "metrics.jsonl", "eval.json")
@@ -102,7 +98,7 @@ class TrainProfile:
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
     """The barrier a CBFIRL run trains when it is given none."""
     filter: FilterConfig = field(default_factory=FilterConfig)
-    """The QP filter in the loop of a ``qp-loop`` run (Table 1's filter)."""
+    """The QP filter of a stage that trains with one (``qp-loop``; Table 1's filter)."""
     data_episodes: int = DataConfig.episodes
     """Expert demonstration episodes (the demonstrations and the barrier's state sets)."""
 
@@ -128,7 +124,7 @@ class Run:
     """One training run: what it trains, where, and how it is evaluated."""
 
     method: str
-    """``airl`` or ``cbfirl``."""
+    """``airl`` or a stage's name (:func:`methods`)."""
     env: str
     """Environment name."""
     seed: int
@@ -140,9 +136,9 @@ class Run:
     config: TrainProfile = field(default_factory=TrainProfile)
     """Budgets and hyper-parameters."""
     airl_run: Path | None = None
-    """CBFIRL: the AIRL run to start from (None: train one in OUT/airl)."""
+    """A stage: the AIRL run to start from (None: train one in OUT/airl)."""
     barrier_path: Path | None = None
-    """CBFIRL: a trained barrier checkpoint (None: train one on the env's data, kept in
+    """A stage: a trained barrier checkpoint (None: train one on the env's data, kept in
     OUT/barrier.pt)."""
     eval_episodes: int = 100
     """Episodes of the final evaluation."""
@@ -160,9 +156,19 @@ class Run:
             "cbfirl": asdict(self.config.cbfirl),
             "barrier": asdict(self.config.barrier),
         }
-        if self.method == "qp-loop":  # the other methods' records, and bytes, unchanged
+        if "filter" in sections(self.method):  # the others' records, and bytes, without it
             record["filter"] = asdict(self.config.filter)
         return record
+
+
+def methods() -> tuple[str, ...]:
+    """``airl`` and every registered stage's name: the values of ``--method``."""
+    return ("airl", *stages())
+
+
+def sections(method: str) -> tuple[str, ...]:
+    """The config sections ``method`` reads: a flag of any other is refused, not ignored."""
+    return ("airl",) if method == "airl" else stage_named(method).sections
 
 
 @dataclass
@@ -252,7 +258,7 @@ def _resume(t: _Training, path: Path) -> int:
     check_same_run(ckpt, run.record(), path)
     # the barrier is built before the random states are restored: its initialisation
     # draws from the torch generator, which must continue exactly where the run stopped
-    if run.method in STAGES:
+    if run.method != "airl":  # a stage, with its barrier
         t.barrier = run_barrier(ckpt, run.config.barrier.hidden)
     restore_agent(t.agent, ckpt)
     t.clock.resume(run.out / "clock.json")
@@ -269,9 +275,7 @@ def check_same_run(ckpt: dict, record: dict, path: Path) -> None:
     the field existed) is no difference, and neither is a section the method does not read
     (an AIRL run serves every CBFIRL weight).
     """
-    unread = {"airl", "cbfirl", "barrier", "filter"} - {
-        section.rstrip(".") for section in READS[record["method"]]
-    }
+    unread = set(SECTIONS) - set(sections(record["method"]))
     wanted = {key: value for key, value in record.items() if key not in unread}
     saved = json.loads(json.dumps(ckpt.get("config", ckpt), default=str))
     difference = first_difference(saved, json.loads(json.dumps(wanted, default=str)))
@@ -313,20 +317,18 @@ def _airl_start(run: Run, progress: bool) -> dict:
     return ckpt
 
 
-def _stage(t: _Training) -> tuple[AIRLConfig, object, _LoopFilter | None]:
-    """What the method adds to AIRL's iteration: its config, loss term and loop filter."""
+def _hooks(t: _Training) -> StageHooks:
+    """How the method changes AIRL's iterations: none for AIRL, its stage's hooks else."""
     run = t.run
-    term, config, loop = None, run.config.airl, None
-    if run.method in STAGES:
-        config = run.config.cbfirl.stage_airl(config)  # the stage's generator and cloning
-    t.agent.policy.squashed = config.policy == "squashed"  # the stage may unsquash it
-    if run.method == "cbfirl":
-        term = regularizer(t.barrier, t.env, t.agent.policy, run.config.cbfirl)
-    if run.method == "qp-loop":
-        loop = _LoopFilter(
-            make_filter(t.env.system, t.barrier, run.config.filter, cache_dir=default_cache_dir())
-        )
-    return config, term, loop
+    if run.method == "airl":
+        hooks = StageHooks(run.config.airl)
+    else:
+        config = run.config.cbfirl.stage_airl(run.config.airl)  # its generator, cloning, ...
+        context = StageContext(run.config, config, t.agent, t.env, t.barrier)
+        hooks = stage_named(run.method).hooks(context)
+    t.agent.policy.squashed = hooks.airl.policy == "squashed"  # a stage may unsquash it
+    t.agent.policy.mean_layer = hooks.mean_layer
+    return hooks
 
 
 def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
@@ -337,7 +339,7 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     rows = metrics.read_text().splitlines() if metrics.exists() else []
     metrics.write_text("".join(r + "\n" for r in rows[:start]))
     total = getattr(run.config, stage_config(run.method)).iterations
-    config, term, loop = _stage(t)
+    hooks = _hooks(t)
     t0 = time.perf_counter()
     bar = progress_bar(
         total=total, initial=start, desc=f"{run.method} {run.env} s{run.seed}", enabled=progress,
@@ -345,9 +347,9 @@ def _iterate(t: _Training, start: int, progress: bool, every: int) -> float:
     )  # fmt: skip
     board = _tensorboard(run.out)
     for i in range(start + 1, total + 1):
-        m = airl.iterate(t.agent, t.env, t.data, config, t.gen, term, loop)
-        if loop is not None:
-            m["loop_intervention"] = loop.mean_intervention()
+        m = airl.iterate(t.agent, t.env, t.data, hooks.airl, t.gen, hooks.term, hooks.executed)
+        if hooks.metrics is not None:
+            m |= hooks.metrics()
         m["stage_iteration"] = i
         m["agent_steps"] = i * t.env.num_envs * t.env.horizon
         m |= t.clock.elapsed()
@@ -402,24 +404,6 @@ def _evaluate(t: _Training, seconds: float) -> dict:
     return result
 
 
-class _LoopFilter:
-    """The filter between a ``qp-loop`` run's policy and its env: (x, a) -> u."""
-
-    def __init__(self, safety_filter: Filter) -> None:
-        self.filter, self.interventions = safety_filter, []
-
-    def __call__(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        u, info = self.filter(x, action)
-        self.interventions.append(float(info["intervention"].mean()))
-        return u
-
-    def mean_intervention(self) -> float:
-        """Mean |u - a| over the steps since the last call."""
-        mean = sum(self.interventions) / max(len(self.interventions), 1)
-        self.interventions = []
-        return mean
-
-
 def _tensorboard(out: Path):
     """A TensorBoard writer on ``out``, or None when tensorboard is not installed."""
     try:
@@ -433,11 +417,13 @@ def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     parser = Parser(
         prog="python -m cbfirl.train",
-        description="Train AIRL, or from an AIRL run CBFIRL or qp-loop (AIRL trained on "
-        "with the QP filter in the loop), on one env and seed. Every "
-        "field of the training configs is a flag; each overrides the value of --profile.",
+        description="Train AIRL, or from an AIRL run one of its stages, on one env and seed. "
+        "Every field of the training configs is a flag; each overrides the value of --profile.",
     )
-    parser.add_argument("--method", required=True, help=f"one of {', '.join(METHODS)}")
+    summaries = "; ".join(f"{s.name}: {s.summary}" for s in stages().values())
+    parser.add_argument(
+        "--method", required=True, help=f"airl, or a stage from an AIRL run ({summaries})"
+    )
     parser.add_argument("--env", required=True, help=f"environment: {', '.join(ENV_NAMES)}")
     parser.add_argument("--seed", type=seed_arg, default=1, help="training seed (default 1)")
     parser.add_argument("--out", required=True, type=Path, help="run folder to write")
@@ -462,7 +448,8 @@ def main(argv: list[str] | None = None) -> int:
         "--airl",
         type=Path,
         default=None,
-        help="cbfirl and qp-loop: the AIRL run (folder or checkpoint) to start from",
+        help="a stage: the AIRL run (folder or checkpoint) to start from (without it, AIRL "
+        "is trained first into OUT/airl)",
     )
     parser.add_argument(
         "--steps",
@@ -508,18 +495,18 @@ def stage_config(method: str) -> str:
 
 def _refuse_unread_flags(args) -> None:
     """The flags of a method other than ``args.method``, refused in one line each."""
-    unread = [s for s in ("airl.", "cbfirl.", "barrier.", "filter.") if s not in READS[args.method]]
+    unread = [f"{s}." for s in SECTIONS if s not in sections(args.method)]
     refuse_flags(args, unread, f"is not read by --method {args.method}")
-    if args.method == "qp-loop":
+    if args.method != "airl" and not stage_named(args.method).loss:
         loss = [f"cbfirl.{name}" for name in DERIVATIVE_LOSS_FIELDS]
-        refuse_flags(args, loss, "sets the derivative loss, which --method qp-loop has not")
-    if args.method in STAGES and args.airl is not None:
+        refuse_flags(args, loss, f"sets the derivative loss, which --method {args.method} has not")
+    if args.method != "airl" and args.airl is not None:
         own = [f"airl.{name}" for name in AIRL_RUN_FIELDS]
         refuse_flags(args, own, "is the AIRL run's own; --airl gives a finished one")
 
 
 def _run(args) -> int:
-    check_choice(args.method, METHODS, "method")
+    check_choice(args.method, methods(), "method")
     check_choice(args.env, ENV_NAMES, "env")
     check_choice(args.profile, tuple(PROFILES), "profile")
     if args.threads < 1:
@@ -528,8 +515,8 @@ def _run(args) -> int:
         raise UsageError("--resume and --overwrite contradict each other: give one")
     _refuse_unread_flags(args)
     if args.airl is not None:
-        if args.method not in STAGES:
-            raise UsageError(f"--airl is for --method {' or '.join(STAGES)}")
+        if args.method == "airl":
+            raise UsageError(f"--airl is for a stage: --method {' or '.join(stages())}")
         try:
             load_run(args.airl)
         except CheckpointError as e:

@@ -258,7 +258,7 @@ class SafetyFilter:
         dtype = next(self.barrier.parameters()).dtype
         x, u_ref = x.to(dtype), u_ref.to(dtype)
         # the pairs of the nearest obstacles, gathered from x so that the gradient reaches it
-        near = np.ascontiguousarray(self.nearest(x.detach().numpy()))
+        near = np.array(self.nearest(x.detach().numpy()))  # writable: as_tensor warns on a view
         bodies = system.bodies(x)
         zo_t = torch.gather(bodies[:, 1:], 1, torch.as_tensor(near)[..., None].expand(-1, -1, nb))
         za_t = bodies[:, :1].expand_as(zo_t)

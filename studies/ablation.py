@@ -31,6 +31,7 @@ import torch
 
 from cbfirl.cli import Parser, refuse_flags
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS
+from cbfirl.stages import stages
 from solvers.filters import FILTERS
 from studies import figures, report
 from studies.command import (
@@ -88,7 +89,8 @@ def _refuse_unread_filter_flags(args, methods: list[str]) -> None:
     for name, method in METHODS.items():
         if isinstance(method, FilteredMethod):
             readers[FILTERS[method.filter].slot].append(name)
-    readers["filter"].append("qp-loop")  # trained with the QP filter in its loop
+    # and the stages trained with the QP filter (in their loop, as their policy's layer)
+    readers["filter"] += [name for name, stage in stages().items() if stage.filter]
     for slot, names in readers.items():
         if not set(names) & set(methods):
             refuse_flags(

@@ -32,10 +32,11 @@ from cbfirl.envs import make_env, squared_distances  # noqa: E402
 from cbfirl.io import write_atomic  # noqa: E402
 from cbfirl.policies import policy_factory  # noqa: E402
 from cbfirl.rollout import initial_states, rollout  # noqa: E402
-from studies.methods import METHODS  # noqa: E402
+from studies.methods import METHODS, FilteredMethod  # noqa: E402
 from studies.nodes import BarrierSpec, FilteredSpec  # noqa: E402
 
-COLOURS = {"airl": "tab:red", "cbfirl": "tab:blue", "airl+qp": "tab:green"}
+SHOWN = ("airl", "cbfirl", "airl+qp")
+"""The methods of the environments figure: Table 1's, in its order, each in its colour."""
 HEATMAP_STEP = 20
 """Step of the evaluation episode at which the obstacles are frozen (they are moving)."""
 
@@ -100,8 +101,11 @@ def barrier_heatmap(ax, env_name: str, barrier, state: torch.Tensor, resolution:
 
 
 def pick_episode(contacts: dict[str, list[int]]) -> int:
-    """The first episode in which AIRL collides and AIRL + QP does not (else 0)."""
-    airl, filtered = contacts.get("airl"), contacts.get("airl+qp")
+    """The first episode in which the first method shown collides and the last does not.
+
+    (AIRL and AIRL + QP; else 0.)
+    """
+    airl, filtered = contacts.get(SHOWN[0]), contacts.get(SHOWN[-1])
     if airl is None or filtered is None:
         return 0
     return next((i for i, (a, f) in enumerate(zip(airl, filtered, strict=True)) if a and not f), 0)
@@ -117,10 +121,12 @@ def environment_panel(
     system, setting = env.system, env.setting
     paths = {}
     for method, run in runs.items():
+        shown = METHODS[method]
+        filtered = isinstance(shown, FilteredMethod)
         make = policy_factory(
             str(run),
-            barrier=barrier if method == "airl+qp" else None,
-            filter_config=settings.filter,
+            barrier=barrier if filtered else None,
+            filter_config=shown.config(settings) if filtered else None,
         )
         paths[method] = rollout(env, make(env), x0, record=True)
     first = next(iter(paths.values()))
@@ -131,7 +137,7 @@ def environment_panel(
         ax.add_patch(plt.Circle(all_pos[0, k, :2], radius, color="0.6", alpha=0.5, zorder=1))
         ax.plot(*all_pos[-1, k, :2], ".", color="0.45", ms=3, zorder=1)
     for method, r in paths.items():
-        colour = COLOURS[method]
+        colour = METHODS[method].colour
         pos = system.positions(r.states[:, 0]).numpy()
         ax.plot(pos[:, 0, 0], pos[:, 0, 1], color=colour, lw=1.5, zorder=3,
                 label=_outcome(METHODS[method].label, r))  # fmt: skip
@@ -186,7 +192,7 @@ def write_figures(folder: Path, *, nodes, results, cache: Path, settings) -> Non
     envs = list(dict.fromkeys(n.env for n in nodes))
     barriers = {n.env: n.artefact(cache) for n in nodes if isinstance(n.spec, BarrierSpec)}
     first_seed = min(n.seed for n in nodes if n.seed)
-    shown = [n for n in nodes if n.seed == first_seed and n.kind in COLOURS]
+    shown = [n for n in nodes if n.seed == first_seed and n.kind in SHOWN]
     # a filtered method runs no policy of its own: it filters the run it depends on
     runs = {
         env: {

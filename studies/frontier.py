@@ -2,7 +2,7 @@ r"""The safety-success frontier: each method's success against its collisions as
 
 Table 1 compares one operating point per method (CBFIRL at w = 1, the filter at
 alpha = 5), but a method with a safety knob buys safety with success. Each curve here is
-one method with its knob swept (:data:`CURVES`):
+one method with its knob swept (:func:`curves`):
 
 - CBFIRL (equation 4) over w in {0, 0.3, 1, 3, 10, 30}: w = 0 is the ablation's control,
   w = 1 its CBFIRL;
@@ -11,8 +11,10 @@ one method with its knob swept (:data:`CURVES`):
 - AIRL + QP over alpha in {1, 2, 5, 10, 20}, and over the slack weight rho in
   {10, 100, 1e3, 1e4} at alpha = 5 (Table 1's point: alpha = 5, rho = 1e3);
 - CBFIRL + QP, CBFIRL's policy (w = 1) behind the filter, over alpha;
-- AIRL + QP-loop, AIRL trained on with the filter in its rollouts and evaluated behind it
-  (:mod:`cbfirl.train`, ``qp-loop``), over the alpha of both;
+- each training stage deployed behind a filter (:mod:`cbfirl.stages`: AIRL + QP-loop, AIRL
+  trained on with the filter in its rollouts; AIRL through QP, with the filter as its
+  policy's last layer), its policy trained with and evaluated behind the filter, over the
+  stage's ``sweep`` of the filter's alpha;
 - AIRL + predictive, AIRL behind the predictive safety filter
   (:mod:`solvers.predictive_filter`), over its alpha in {1, 2, 5, 10} (at most 1 / dt).
 
@@ -50,18 +52,17 @@ import pandas as pd  # noqa: E402
 from cbfirl.cbf_loss import AUTHORS_LOSS  # noqa: E402
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
+from cbfirl.stages import stages  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
-from studies.methods import METHODS, FilteredMethod  # noqa: E402
+from studies.methods import METHODS, FilteredMethod, Scope, TrainedMethod  # noqa: E402
 from studies.nodes import (  # noqa: E402
     airl_node,
     barrier_node,
     data_node,
     evaluation_node,
-    loop_node,
     run_evaluation,
-    stage_node,
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
 from studies.report import ENV_LABELS, outcome_intervals, provenance  # noqa: E402
@@ -76,16 +77,16 @@ class Curve:
     label: str
     """How tables and the figure name it."""
     method: str
-    """The ablation's method: ``cbfirl`` or a filtered one (``airl+qp``, ...)."""
+    """The ablation's method: a trained one (``cbfirl``) or a filtered one (``airl+qp``, ...)."""
     knob: str
-    """The swept field: of ``CBFIRLConfig`` (CBFIRL) or ``FilterConfig`` (the filters)."""
+    """The swept field: of ``CBFIRLConfig`` (a trained method) or of the filter's config."""
     values: tuple[float, ...]
     """The knob's values, in the order the curve joins them."""
     stage: dict = field(default_factory=dict)
     """Changes of the CBFIRL stage beyond the knob (the authors' loss)."""
 
 
-CURVES = [
+_FIRST = [
     Curve("cbfirl", "CBFIRL", "cbfirl", "weight", (0.0, 0.3, 1.0, 3.0, 10.0, 30.0)),
     Curve("cbfirl-authors", "CBFIRL, authors' loss", "cbfirl", "weight", (10.0, 100.0, 1000.0),
           stage={k: v for k, v in AUTHORS_LOSS.items() if k != "weight"}),
@@ -93,10 +94,21 @@ CURVES = [
     Curve("airl+qp-slack", "AIRL+QP, slack weight", "airl+qp", "slack_weight",
           (10.0, 100.0, 1e3, 1e4)),
     Curve("cbfirl+qp", "CBFIRL+QP", "cbfirl+qp", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
-    Curve("airl+qp-loop", "AIRL+QP-loop", "airl+qp-loop", "alpha", (1.0, 2.0, 5.0, 10.0, 20.0)),
+]  # fmt: skip
+_LAST = [
     Curve("airl+predictive", "AIRL+predictive", "airl+predictive", "alpha", (1.0, 2.0, 5.0, 10.0)),
 ]  # fmt: skip
-"""The frontier's curves; a method's own is added with :func:`register_curve`."""
+_REGISTERED: list[Curve] = []
+
+
+def curves() -> list[Curve]:
+    """The frontier's curves: ours, each deployed stage's ``sweep``, then registered ones."""
+    deployed = [
+        Curve(f"airl+{s.name}", s.deployed_label, f"airl+{s.name}", *s.sweep)
+        for s in stages().values()
+        if s.sweep is not None
+    ]
+    return [*_FIRST, *deployed, *_LAST, *_REGISTERED]
 
 
 def register_curve(curve: Curve) -> None:
@@ -105,9 +117,9 @@ def register_curve(curve: Curve) -> None:
     The method is one of the ablation's, or one registered with
     :func:`studies.methods.register_method`.
     """
-    if curve.name in {c.name for c in CURVES}:
+    if curve.name in {c.name for c in curves()}:
         raise ValueError(f"the frontier already has a curve {curve.name!r}")
-    CURVES.append(curve)
+    _REGISTERED.append(curve)
 
 
 SYMBOLS = {"weight": "w", "alpha": "alpha", "slack_weight": "rho"}
@@ -123,8 +135,12 @@ VALIDATION, REPORTED = 1, 0
 PROFILES = {
     "paper": StudyProfile(seeds=5, out="."),
     "smoke": StudyProfile(
-        train_profile="smoke", seeds=1, episodes=20, predictive=SMOKE_PREDICTIVE,
-        bootstrap=200, out="runs/frontier-smoke",
+        train_profile="smoke",
+        seeds=1,
+        episodes=20,
+        predictive=SMOKE_PREDICTIVE,
+        bootstrap=200,
+        out="runs/frontier-smoke",
     ),  # fmt: skip
 }
 ENVS = {"paper": PAPER_ENVS, "smoke": ("racecar-8",)}
@@ -148,22 +164,19 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
         for seed in seeds:
             airl = airl_node(evaluation, train.airl, data, seed)
             runs = [(AIRL, math.nan, airl)]  # (curve, value, training run)
-            for curve in CURVES:
+            scope = Scope(profile, train, evaluation, data, barrier, seed)
+            for curve in curves():
+                method = METHODS[curve.method]
                 for value in curve.values:
-                    if curve.method == "cbfirl":
+                    if isinstance(method, TrainedMethod):  # the knob is of its stage
                         stage = replace(train.cbfirl, **curve.stage, **{curve.knob: value})
-                        runs.append(
-                            (curve.name, value, stage_node(evaluation, stage, airl, barrier))
-                        )
+                        at = replace(scope, train=replace(train, cbfirl=stage))
+                        runs.append((curve.name, value, method.build(at, {"airl": airl})))
                         continue
-                    method = METHODS[curve.method]
                     flt = replace(method.config(profile), **{curve.knob: value})
-                    policy = {
-                        "airl": airl,
-                        "cbfirl": stage_node(evaluation, train.cbfirl, airl, barrier),
-                        # trained with the filter it is evaluated behind
-                        "qp-loop": loop_node(train, evaluation, flt, airl, barrier),
-                    }[method.policy]
+                    # a stage with a filter is trained with the one it is evaluated behind
+                    needed = METHODS[method.policy]
+                    policy = needed.build(replace(scope, filter=flt), {"airl": airl})
                     nodes.append(policy)
                     for eval_seed in (VALIDATION, REPORTED):
                         on = replace(evaluation, eval_seed=eval_seed)
@@ -200,8 +213,8 @@ def points(rows, results, resamples: int) -> pd.DataFrame:
          **outcome_intervals(episodes, resamples)}
         for (env, curve, value, eval_seed), episodes in groups.items()
     ]  # fmt: skip
-    # envs as ENV_NAMES, curves as CURVES, knob values in their curve's order
-    order = {name: i for i, name in enumerate([*ENV_NAMES, AIRL, *(c.name for c in CURVES)])}
+    # envs as ENV_NAMES, curves as curves(), knob values in their curve's order
+    order = {name: i for i, name in enumerate([*ENV_NAMES, AIRL, *(c.name for c in curves())])}
     pts = pd.DataFrame(out).sort_values(["env", "curve"], key=lambda c: c.map(order), kind="stable")
     return pts.reset_index(drop=True)
 
@@ -223,7 +236,7 @@ def operating_points(pts: pd.DataFrame) -> pd.DataFrame:
             p[p.eval_seed == s].set_index(["curve", "value"]) for s in (VALIDATION, REPORTED)
         )
         table_1 = rep.loc[TABLE_1] if TABLE_1 in rep.index else None
-        for curve in CURVES:
+        for curve in curves():
             if curve.name not in val.index.get_level_values(0):
                 continue
             v = val.loc[curve.name]
@@ -259,12 +272,12 @@ OPERATING_COLUMNS = (
 
 
 def _knob(curve: str, value: float) -> str:
-    spec = next(c for c in CURVES if c.name == curve)
+    spec = next(c for c in curves() if c.name == curve)
     return f"{SYMBOLS.get(spec.knob, spec.knob)} = {value:g}"
 
 
 def _label(curve: str) -> str:
-    return "AIRL" if curve == AIRL else next(c.label for c in CURVES if c.name == curve)
+    return "AIRL" if curve == AIRL else next(c.label for c in curves() if c.name == curve)
 
 
 def _axes(r) -> tuple[str, str]:
@@ -362,17 +375,18 @@ def figure(pts: pd.DataFrame, folder: Path) -> None:
     rep = pts[pts.eval_seed == REPORTED]
     envs = list(dict.fromkeys(rep.env))
     fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 7.0), squeeze=False)
-    colours = dict(zip([c.name for c in CURVES], plt.get_cmap("tab10").colors, strict=False))
-    filtered = [c for c in CURVES if isinstance(METHODS[c.method], FilteredMethod)]
+    every = curves()
+    colours = dict(zip([c.name for c in every], plt.get_cmap("tab10").colors, strict=False))
+    filtered = [c for c in every if isinstance(METHODS[c.method], FilteredMethod)]
     knob_labels = {}  # per axes, placed once the layout is final
     for column, env in enumerate(envs):
         p = rep[rep.env == env]
         airl = p[p.curve == AIRL].iloc[0]
-        for ax, curves in ((axes[0][column], CURVES), (axes[1][column], filtered)):
+        for ax, shown in ((axes[0][column], every), (axes[1][column], filtered)):
             bar = f"AIRL's success - {TOLERANCE:g} (the least an operating point keeps)"
             ax.axvline(airl.success_rate - TOLERANCE, color="0.6", ls="--", lw=0.8, label=bar)
             knob_labels[ax] = []
-            for curve in curves:
+            for curve in shown:
                 c = p[p.curve == curve.name]
                 if len(c):
                     points = c.set_index("value").loc[list(curve.values)].reset_index()
@@ -477,18 +491,20 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     study = run_own_study(args, PROFILES, ENVS, build_nodes, "frontier")
     profile, rows, results, out, seeds = (
-        study.profile, study.rows, study.results, study.out, study.seeds
+        study.profile,
+        study.rows,
+        study.results,
+        study.out,
+        study.seeds,
     )
     df = frame(rows, results)
     pts = points(rows, results, profile.bootstrap)
     ops = operating_points(pts)
-    meta = provenance(
-        profile, args.profile, study.nodes, results, study.seconds, len(study.ran)
-    )
+    meta = provenance(profile, args.profile, study.nodes, results, study.seconds, len(study.ran))
     meta["envs"], meta["seeds"] = study.envs, seeds
     meta["curves"] = [
         {"name": c.name, "method": c.method, "knob": c.knob, "values": c.values, "stage": c.stage}
-        for c in CURVES
+        for c in curves()
     ]
     meta["operating_points"] = json.loads(ops.to_json(orient="records"))
     write_text_atomic(out / "results/frontier.csv", df.to_csv(index=False, float_format="%.6g"))

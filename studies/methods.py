@@ -1,11 +1,13 @@
 """The methods of the studies, each one registered definition: its label, its node, its cost.
 
 A method is either trained (:class:`TrainedMethod`: AIRL, the CBFIRL stage, its w = 0
-control, AIRL trained on with the QP filter in the loop) or a trained method's policy
-behind a safety filter (:class:`FilteredMethod`). The ablation's grid builds, for each env
-and seed, the node of every method it runs after the nodes of the methods it needs; the
-tables label it and the progress weighs it. A researcher's own method is one
-:func:`register_method` call::
+control, and every other stage of :mod:`cbfirl.stages`, registered here from its own
+definition) or a trained method's policy behind a safety filter (:class:`FilteredMethod`;
+a stage ``deployed`` behind a filter gives ``airl+NAME``). The ablation's grid builds, for
+each env and seed, the node of every method it runs after the nodes of the methods it
+needs; the tables label it, the captions describe it and the progress weighs it. A
+researcher's own method is one :func:`register_method` call, or one
+:func:`cbfirl.stages.register_stage` call for a stage of training::
 
     >>> from studies.methods import FilteredMethod, register_method
     >>> register_method(FilteredMethod("airl+slow", "AIRL+slow", "airl", "slow"))  # doctest: +SKIP
@@ -16,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
+from cbfirl.stages import TrainingStage, stages, subscribe
 from cbfirl.train import TrainProfile
 from solvers.filters import FILTERS, filter_named
 from studies.nodes import (
@@ -24,8 +27,8 @@ from studies.nodes import (
     Node,
     airl_node,
     filtered_node,
-    loop_node,
     stage_node,
+    stage_run_node,
 )
 from studies.profiles import StudyProfile
 
@@ -45,6 +48,8 @@ class Scope:
     """The env's barrier node."""
     seed: int
     """The training seed."""
+    filter: object = None
+    """The QP filter a stage trains with, where not the profile's (the frontier's sweep)."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +67,10 @@ class TrainedMethod:
     cost: dict[str, float] = field(default_factory=lambda: {"paper": 85.0, "smoke": 1.0})
     """Its run's seconds on one core, by training profile (progress and ETAs; default: the
     CBFIRL stage's)."""
+    description: str = ""
+    """A sentence for the captions of the tables that show it."""
+    colour: str | None = None
+    """Its colour in figures (None: matplotlib's cycle)."""
 
     def node(self, scope: Scope, runs: dict[str, Node]) -> Node:
         """Its node on one env and seed, a run of its own kind: the method's name."""
@@ -86,6 +95,10 @@ class FilteredMethod:
     cost: dict[str, float] = field(default_factory=lambda: {"paper": 20.0, "smoke": 7.0})
     """Its evaluation's seconds on one core, by training profile (progress and ETAs;
     default: the predictive filter's)."""
+    description: str = ""
+    """A sentence for the captions of the tables that show it."""
+    colour: str | None = None
+    """Its colour in figures (None: matplotlib's cycle)."""
 
     @property
     def needs(self) -> tuple[str, ...]:
@@ -166,26 +179,82 @@ def _stage(weight_zero: bool) -> Callable[[Scope, dict[str, Node]], Node]:
     return build
 
 
-def _loop(scope: Scope, runs: dict[str, Node]) -> Node:
-    loop = scope.profile.filter
-    return loop_node(scope.train, scope.evaluation, loop, runs["airl"], scope.barrier)
+def _stage_run(stage: TrainingStage) -> Callable[[Scope, dict[str, Node]], Node]:
+    def build(scope: Scope, runs: dict[str, Node]) -> Node:
+        loop = scope.profile.filter if scope.filter is None else scope.filter
+        return stage_run_node(stage, scope.train, scope.evaluation, loop, runs["airl"],
+                              scope.barrier)  # fmt: skip
+
+    return build
 
 
+def stage_methods(stage: TrainingStage) -> tuple[TrainedMethod, FilteredMethod | None]:
+    """The methods of a stage: its run, and ``airl+NAME``.
+
+    The second, where the stage is ``deployed`` behind a filter: its policy behind that
+    filter (the filter's config the one it trained with), else None.
+    """
+    trained = TrainedMethod(stage.name, stage.label, build=_stage_run(stage), cost=stage.cost,
+                            description=stage.description, colour=stage.colour)  # fmt: skip
+    if stage.deployed is None:
+        return trained, None
+    filtered = FilteredMethod(f"airl+{stage.name}", stage.deployed_label, stage.name,
+                              stage.deployed, cost={"paper": 2, "smoke": 0.7})  # fmt: skip
+    return trained, filtered
+
+
+_RUNS = [stage_methods(s) for s in stages().values() if s.name != "cbfirl"]
 for _method in (
-    TrainedMethod("airl", "AIRL", build=_airl, needs=(), cost={"paper": 110, "smoke": 1.8}),
-    TrainedMethod("cbfirl-w0", "CBFIRL w=0", build=_stage(weight_zero=True),
-                  cost={"paper": 45, "smoke": 1.0}),  # fmt: skip
-    TrainedMethod("cbfirl", "CBFIRL", build=_stage(weight_zero=False),
-                  cost={"paper": 85, "smoke": 1.0}),  # fmt: skip
-    # AIRL trained on with the filter in the loop (cbfirl.train), evaluated alone
-    TrainedMethod("qp-loop", "QP-loop policy", build=_loop, cost={"paper": 60, "smoke": 1.6}),
-    FilteredMethod("airl+qp", "AIRL+QP", "airl", "qp", cost={"paper": 2, "smoke": 0.6}),
-    FilteredMethod("cbfirl+qp", "CBFIRL+QP", "cbfirl", "qp", cost={"paper": 2, "smoke": 0.6}),
-    # the QP-loop policy behind the filter it learned with
-    FilteredMethod("airl+qp-loop", "AIRL+QP-loop", "qp-loop", "qp",
-                   cost={"paper": 2, "smoke": 0.7}),  # fmt: skip
+    TrainedMethod(
+        "airl", "AIRL", build=_airl, needs=(), cost={"paper": 110, "smoke": 1.8}, colour="tab:red"
+    ),  # fmt: skip
+    TrainedMethod(
+        "cbfirl-w0",
+        "CBFIRL w=0",
+        build=_stage(weight_zero=True),
+        cost={"paper": 45, "smoke": 1.0},
+        description="CBFIRL w=0: the control that trains AIRL on for CBFIRL's "
+        "iterations without the derivative loss.",
+    ),  # fmt: skip
+    TrainedMethod(
+        "cbfirl",
+        "CBFIRL",
+        build=_stage(weight_zero=False),
+        cost={"paper": 85, "smoke": 1.0},
+        colour="tab:blue",
+    ),  # fmt: skip
+    *(trained for trained, _ in _RUNS),
+    FilteredMethod(
+        "airl+qp", "AIRL+QP", "airl", "qp", cost={"paper": 2, "smoke": 0.6}, colour="tab:green"
+    ),  # fmt: skip
+    FilteredMethod(
+        "cbfirl+qp",
+        "CBFIRL+QP",
+        "cbfirl",
+        "qp",
+        cost={"paper": 2, "smoke": 0.6},
+        description="CBFIRL+QP: the CBFIRL policy behind the same QP filter.",
+    ),
+    # each stage's policy behind the filter it learned with
+    *(filtered for _, filtered in _RUNS if filtered is not None),
     # AIRL behind the predictive safety filter (solvers.predictive_filter)
-    FilteredMethod("airl+predictive", "AIRL+predictive", "airl", "predictive",
-                   cost={"paper": 20, "smoke": 7}),  # fmt: skip
+    FilteredMethod(
+        "airl+predictive",
+        "AIRL+predictive",
+        "airl",
+        "predictive",
+        cost={"paper": 20, "smoke": 7},
+        description="AIRL+predictive: the AIRL policy behind the predictive safety "
+        "filter (the CBF condition along a planned path).",
+    ),  # fmt: skip
 ):
     register_method(_method)
+
+
+def _register_stage_methods(stage: TrainingStage) -> None:
+    for method in stage_methods(stage):
+        if method is not None:
+            register_method(method)
+
+
+subscribe(_register_stage_methods)  # a stage registered from now on: its methods too

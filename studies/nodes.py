@@ -39,6 +39,7 @@ from cbfirl.envs import env_key
 from cbfirl.io import digest
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import Metrics, evaluate_episodes, evaluate_scenarios
+from cbfirl.stages import TrainingStage
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.filters import FILTERS
@@ -131,12 +132,12 @@ class BarrierSpec:
 class TrainingSpec:
     """A training run of :mod:`cbfirl.train`, evaluated at its end.
 
-    ``airl`` from the data node; ``cbfirl`` (the stage, named ``cbfirl-w0`` at w = 0) and
-    ``qp-loop`` (the stage at w = 0 with ``filter`` in the loop) from an AIRL node and a
-    barrier node.
+    ``airl`` from the data node; a stage of :mod:`cbfirl.stages` (``cbfirl``, ``qp-loop``,
+    ...) from an AIRL node and a barrier node.
     """
 
-    method: Literal["airl", "cbfirl", "qp-loop"]
+    method: str
+    """``airl`` or the stage's name (``cbfirl.train --method``)."""
     evaluation: Evaluation
     airl: AIRLConfig | None = None
     """AIRL's config (``airl`` runs)."""
@@ -145,19 +146,15 @@ class TrainingSpec:
     barrier: BarrierConfig | None = None
     """The barrier node's config where it is not the profile's (its key names it)."""
     filter: object = None
-    """The QP filter in the loop (``qp-loop`` runs)."""
+    """The QP filter of a stage that trains with one (``qp-loop`` runs)."""
     name: str | None = None
-    """The name of the method of the studies it is a run of, where that is not its kind
-    (a researcher's own method)."""
+    """The name of the method of the studies it is a run of, where that is not the stage's
+    (``cbfirl-w0``, a researcher's own method)."""
 
     @property
     def kind(self) -> str:
-        """``airl``, ``cbfirl``, ``cbfirl-w0`` (the stage at w = 0), ``qp-loop``, or its name."""
-        if self.name is not None:
-            return self.name
-        if self.method == "cbfirl" and self.cbfirl.weight == 0:
-            return "cbfirl-w0"
-        return self.method
+        """The method of the studies it is a run of: its name, else ``method``."""
+        return self.method if self.name is None else self.name
 
     @property
     def train_profile(self) -> str:
@@ -496,18 +493,23 @@ def stage_node(
     AIRL run's; the paper's design fine-tunes one AIRL run on several seeds);
     ``barrier_config``: the config of ``barrier`` where it is not the profile's.
     """
-    spec = TrainingSpec("cbfirl", evaluation, cbfirl=stage, barrier=barrier_config)
+    name = "cbfirl-w0" if stage.weight == 0 else None  # the control, a method of its own
+    spec = TrainingSpec("cbfirl", evaluation, cbfirl=stage, barrier=barrier_config, name=name)
     seed = airl.seed if seed is None else seed
     return Node(spec, airl.env, seed, deps=(airl, barrier))
 
 
-def loop_node(train, evaluation: Evaluation, loop, airl: Node, barrier: Node) -> Node:
-    """The ``qp-loop`` run on ``airl``: the CBFIRL stage at w = 0, the filter ``loop`` in the loop.
+def stage_run_node(
+    stage: TrainingStage, train, evaluation: Evaluation, filter, airl: Node, barrier: Node
+) -> Node:
+    """The run of ``stage`` on ``airl``, with ``filter`` where the stage reads one.
 
-    Its stage config is the CBFIRL control's, so the two differ by the filter alone.
+    A stage without the derivative loss runs at w = 0, the CBFIRL control's config, so
+    that the two differ by the stage's hooks alone.
     """
-    stage = replace(train.cbfirl, weight=0.0)
-    spec = TrainingSpec("qp-loop", evaluation, cbfirl=stage, filter=loop)
+    config = train.cbfirl if stage.loss else replace(train.cbfirl, weight=0.0)
+    spec = TrainingSpec(stage.name, evaluation, cbfirl=config,
+                        filter=filter if stage.filter else None)  # fmt: skip
     return Node(spec, airl.env, airl.seed, deps=(airl, barrier))
 
 

@@ -395,23 +395,7 @@ def write_outputs(
         f"Means with 95\\% bootstrap intervals ({settings.bootstrap} resamples of seeds, "
         f"then of episodes within each seed; {profile} profile)."
     )
-    if "cbfirl-w0" in methods:
-        ci_caption += (
-            " CBFIRL w=0: the control that trains AIRL on for CBFIRL's iterations without "
-            "the derivative loss."
-        )
-    if "cbfirl+qp" in methods:
-        ci_caption += " CBFIRL+QP: the CBFIRL policy behind the same QP filter."
-    if "airl+predictive" in methods:
-        ci_caption += (
-            " AIRL+predictive: the AIRL policy behind the predictive safety filter (the CBF "
-            "condition along a planned path)."
-        )
-    if "qp-loop" in methods:
-        ci_caption += (
-            " QP-loop policy: AIRL trained on for CBFIRL's iterations with the filter in its "
-            "rollouts, evaluated alone; AIRL+QP-loop: that policy behind the filter."
-        )
+    ci_caption += "".join(f" {METHODS[m].description}" for m in methods if METHODS[m].description)
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )

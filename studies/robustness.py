@@ -68,13 +68,16 @@ TRAINING = "lqr-to-goal"
 """The behaviour the runs were trained on."""
 INTENT = "goal-switching"
 """The behaviour whose obstacles' intent no model can know: the headline question's."""
-LABELS = {"airl": "AIRL", "cbfirl": "CBFIRL", "airl+qp": "AIRL+QP",
-          "airl+predictive": "AIRL+predictive", "expert": "expert"}  # fmt: skip
-"""How tables and the figure name the methods."""
 MODEL_LABELS = {"known": "known", "constant-velocity": "const. velocity",
                 "bounded": f"bounded, a_max = {DEFAULT_ACCELERATION:g}", ALONE: ""}  # fmt: skip
 BOUNDED = "bounded-"
 """The model name of the bounded QP filter at another a_max: ``bounded-0.5``."""
+
+
+def labels() -> dict[str, str]:
+    """How tables and the figure name the methods: the runs alone, the shielded, the expert."""
+    shielded = [name for name, _ in Scenes().models if name in METHODS]
+    return {**{m: METHODS[m].label for m in ("airl", "cbfirl", *shielded)}, "expert": "expert"}
 
 
 def _model_label(model: str) -> str:
@@ -161,7 +164,7 @@ def build_nodes(profile: RobustnessProfile, envs: list[str], seeds: list[int]):
     train = TRAIN_PROFILES[profile.train_profile]
     evaluation = run_evaluation(profile)
     models = dict(profile.scenes.models)
-    configs = {"airl+qp": profile.filter, "airl+predictive": profile.predictive}
+    configs = {name: METHODS[name].config(profile) for name in models if name in METHODS}
     nodes, rows = [], []
     for env in envs:
         data = data_node(profile, env)
@@ -260,12 +263,12 @@ def _cell(r) -> str:
 
 
 def _name(method: str, model: str) -> str:
-    return LABELS[method] + (f" ({_model_label(model)})" if model != ALONE else "")
+    return labels()[method] + (f" ({_model_label(model)})" if model != ALONE else "")
 
 
 def _lines(c: pd.DataFrame) -> list[tuple[str, str]]:
     """The (method, model) pairs of the cells, in the order of the tables."""
-    order = {m: i for i, m in enumerate(LABELS)}
+    order = {m: i for i, m in enumerate(labels())}
     models = {m: i for i, m in enumerate([ALONE, *OBSTACLE_MODELS])}
 
     def rank(model: str) -> tuple:  # the other bounds after the default, largest first
@@ -333,7 +336,7 @@ def markdown(c: pd.DataFrame, ans: pd.DataFrame, episodes: int, seeds: int) -> s
     for r in ans.itertuples():
         ratio = "" if math.isnan(r.ratio_to_known) else f"{r.ratio_to_known:.2f}"
         lines.append(
-            f"| {r.env} | {LABELS[r.method]} | {_model_label(r.model)} | "
+            f"| {r.env} | {labels()[r.method]} | {_model_label(r.model)} | "
             f"{r.collisions_per_episode:.2f} [{r.collisions_lo:.2f}, {r.collisions_hi:.2f}] | "
             f"{r.success_rate:.2f} | {ratio} |"
         )
@@ -429,7 +432,7 @@ def figure(c: pd.DataFrame, folder: Path) -> None:
     if not panels:
         return
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.8), squeeze=False)
-    colours = dict(zip(LABELS, plt.get_cmap("tab10").colors, strict=False))
+    colours = dict(zip(labels(), plt.get_cmap("tab10").colors, strict=False))
     for ax, (env, d, p) in zip(axes[0], panels, strict=True):
         for method, model in _lines(p):
             line = p[(p.method == method) & (p.model == model)].sort_values("obstacles")

@@ -171,7 +171,7 @@ ARGS = ["--env", "racecar-8"]
         (["--method", "airl", *ARGS, "--seed", str(2**70)], "invalid seed"),
         (["--method", "airl", *ARGS, "--threads", "0"], "--threads must be positive"),
         (["--method", "airl", *ARGS, "--profile", "huge"], "valid: paper, smoke"),
-        (["--method", "airl", *ARGS, "--airl", "x"], "--airl is for --method cbfirl"),
+        (["--method", "airl", *ARGS, "--airl", "x"], "--airl is for a stage: --method"),
         (["--method", "cbfirl", *ARGS, "--airl", "/nonexistent"], "no such file"),
         (["--method", "airl", *ARGS, "--airl.iterations", "0"], "--airl.iterations must be"),
         (["--method", "airl", *ARGS, "--airl.gamma", "1.5"], "--airl.gamma must be in [0, 1]"),

@@ -83,7 +83,7 @@ def test_same_seeds_give_identical_outputs_serial_parallel_and_dask(tiny):
         (["--methods", "airl,cbfirl", "--predictive.horizon", "3"],
          "--predictive.horizon is read only by airl+predictive, which --methods does not run"),
         (["--methods", "airl+predictive", "--filter.alpha", "3"],
-         "--filter.alpha is read only by airl+qp, cbfirl+qp, airl+qp-loop, qp-loop, which"),
+         "--filter.alpha is read only by airl+qp, cbfirl+qp, airl+qp-loop"),
         (["--seeds", "1000000000"], "--seeds takes at most 10000 seeds"),
         (["--seeds", f"1,{2**70}"], "each at most 2^32 - 1"),
         (["--episodes", "1000000000"], "GB of memory; this machine has"),

@@ -1,6 +1,7 @@
 import dataclasses
 
 from cbfirl.cli import Parser
+from cbfirl.stages import stages
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
 from studies.grid import add_study_arguments, build_grid, study_from_args
@@ -30,7 +31,8 @@ def test_filter_settings_change_only_the_filtered_runs_keys():
     # the runs behind the QP filter, and the run that trains with it in its loop
     filtered = {m: METHODS[m].filter for m in filtered_methods()}
     predictive = {m for m, name in filtered.items() if name == "predictive"}
-    reached = {*filtered, "qp-loop"} - predictive
+    trained_with_it = {name for name, stage in stages().items() if stage.filter}
+    reached = ({*filtered} | trained_with_it) - predictive
     for x, y in zip(a, b, strict=True):
         assert (x.key == y.key) == (x.kind not in reached), x.kind
     # the predictive filter's settings reach its runs alone

@@ -1,4 +1,5 @@
-"""A method and a filter of a researcher's own, added from here, run through the studies."""
+"""A method, a training stage and a filter of a researcher's own, added from here, run
+through the studies."""
 
 import copy
 import csv
@@ -6,10 +7,27 @@ import dataclasses
 
 import pytest
 
+from cbfirl.io import default_cache_dir
+from cbfirl.stages import StageHooks, TrainingStage, register_stage, stages
 from solvers.config import UsageError
+from solvers.filters import FILTERS, make_filter
 from studies import ablation, frontier, grid, methods, nodes, profiles
 from studies.methods import FilteredMethod, TrainedMethod, register_method
 from studies.runner import study_cache
+
+
+def _slowed_hooks(context):
+    """AIRL's iterations with the ``slow`` filter (its defaults) between policy and env."""
+    config = dataclasses.replace(context.airl, bc_coef=0.0)  # a change of its own, as well
+    slow = make_filter(context.env.system, context.barrier, FILTERS["slow"].config(),
+                       cache_dir=default_cache_dir())  # fmt: skip
+    return StageHooks(config, executed=lambda x, a: slow(x, a)[0])
+
+
+SLOWED = TrainingStage("slowed", "AIRL trained on with the slow filter in its rollouts",
+                       _slowed_hooks, label="slowed policy", deployed="slow",
+                       deployed_label="AIRL+slowed", sweep=("scale", (0.25, 1.0)))  # fmt: skip
+"""A training stage of one's own: registered with one call, run by every study."""
 
 
 @pytest.fixture
@@ -17,7 +35,7 @@ def registered(slow_filter):
     """``airl+slow`` (AIRL behind the ``slow`` filter) in the studies, and its frontier
     curve; everything put back after the test."""
     kept = dict(methods.METHODS), copy.deepcopy(nodes.COST)
-    curves = list(frontier.CURVES)
+    curves = list(frontier._REGISTERED)
     register_method(FilteredMethod("airl+slow", "AIRL+slow", "airl", "slow", {"smoke": 0.3}))
     frontier.register_curve(frontier.Curve("airl+slow", "AIRL+slow", "airl+slow", "scale",
                                            (0.25, 1.0)))  # fmt: skip
@@ -25,7 +43,8 @@ def registered(slow_filter):
     for registry, value in zip((methods.METHODS, nodes.COST), kept, strict=True):
         registry.clear()
         registry.update(value)
-    frontier.CURVES[:] = curves
+    frontier._REGISTERED[:] = curves
+    stages().pop(SLOWED.name, None)
 
 
 def test_registering_rejects_what_the_studies_cannot_run(slow_filter):
@@ -36,7 +55,7 @@ def test_registering_rejects_what_the_studies_cannot_run(slow_filter):
     with pytest.raises(ValueError, match="'airl\\+qp' is not a trained method"):
         register_method(FilteredMethod("airl+qp+slow", "x", "airl+qp", "slow"))
     with pytest.raises(ValueError, match="already has a curve 'airl\\+qp'"):
-        frontier.register_curve(frontier.CURVES[2])
+        frontier.register_curve(frontier.curves()[2])
 
 
 def test_the_grid_has_a_registered_method_and_its_filter(registered):
@@ -67,20 +86,38 @@ def test_a_trained_method_of_ones_own_builds_on_the_methods_it_needs(registered)
     assert ablation_run.kind == "cbfirl" and ablation_run.key != trained.key
 
 
+def test_a_stage_registered_in_one_call_is_a_method_and_its_filtered_one(registered):
+    register_stage(SLOWED)
+    assert [methods.METHODS[m].needs for m in ("slowed", "airl+slowed")] == [("airl",), ("slowed",)]
+    built = grid.build_grid(profiles.PROFILES["smoke"], ["racecar-8"], ["airl+slowed"], [1])
+    assert [n.kind for n in built] == ["data", "barrier", "airl", "slowed", "airl+slowed"]
+    run, filtered = built[-2:]
+    # at w = 0 (it has no derivative loss) and without the QP filter's config, which it
+    # does not read: it differs from the w = 0 control by its name and hooks alone
+    assert run.spec.method == "slowed" and run.spec.cbfirl.weight == 0 and run.spec.filter is None
+    assert filtered.spec.filter == "slow" and filtered.deps[0] is run
+    assert "airl+slowed" in {c.name for c in frontier.curves()}
+    with pytest.raises(ValueError, match="exists already"):
+        register_stage(SLOWED)
+
+
 @pytest.mark.slow
 def test_smoke_ablation_and_frontier_run_a_registered_method(registered, tmp_path, monkeypatch):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    register_stage(SLOWED)
     args = ["--profile", "smoke", "--jobs", "1", "--quiet"]
     out = tmp_path / "ablation"
-    assert ablation.main([*args, "--envs", "racecar-8", "--methods", "airl+qp,airl+slow",
-                          "--no-figures", "--out", str(out)]) == 0  # fmt: skip
+    assert ablation.main([*args, "--envs", "racecar-8", "--methods", "airl+qp,airl+slow,"
+                          "airl+slowed", "--no-figures", "--out", str(out)]) == 0  # fmt: skip
     rows = list(csv.DictReader((out / "results/ablation.csv").open()))
     slow = [r for r in rows if r["method"] == "airl+slow"]
     assert len(slow) == 1 and float(slow[0]["mean_intervention"]) >= 0
-    assert "AIRL+slow" in (out / "results/ablation.md").read_text()
+    assert {"slowed", "airl+slowed"} <= {r["method"] for r in rows}
+    table = (out / "results/ablation.md").read_text()
+    assert "AIRL+slow" in table and "slowed policy" in table and "AIRL+slowed" in table
     out = tmp_path / "frontier"
     assert frontier.main([*args, "--out", str(out)]) == 0
-    points = [r for r in csv.DictReader((out / "results/frontier.csv").open())
-              if r["curve"] == "airl+slow"]  # fmt: skip
-    assert {float(r["value"]) for r in points} == {0.25, 1.0}
-    assert "AIRL+slow" in (out / "results/frontier.md").read_text()
+    points = list(csv.DictReader((out / "results/frontier.csv").open()))
+    for curve in ("airl+slow", "airl+slowed"):
+        assert {float(r["value"]) for r in points if r["curve"] == curve} == {0.25, 1.0}
+    assert "AIRL+slowed" in (out / "results/frontier.md").read_text()

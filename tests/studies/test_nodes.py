@@ -37,12 +37,18 @@ fidelity study's since its TRPO runs carry the generator's revision mark; the ab
 and the frontier's since the predictive filter's config gained ``qp_backend``,
 ``start_iterations`` and ``warm_iterations`` and its default alpha became 2, so that
 its runs get new keys)."""
+MEASURED_KINDS = {
+    "data", "barrier", "evaluation", "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp",
+    "cbfirl+qp", "airl+qp-loop", "airl+predictive",
+}  # fmt: skip
+"""The kinds of node the studies had when the digests were measured: a method added since
+adds nodes of its own kind, and moves none of these."""
 STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
 
 
 @pytest.mark.parametrize("study, profile", list(COMMITTED_KEYS))
 def test_every_node_keeps_the_key_its_cached_result_has(study, profile):
-    nodes = STUDIES[study].reachable(profile, PAPER_ENVS)
+    nodes = [n for n in STUDIES[study].reachable(profile, PAPER_ENVS) if n.kind in MEASURED_KINDS]
     count, expected = COMMITTED_KEYS[study, profile]
     keys = "\n".join(sorted(n.key for n in nodes))
     assert (len(nodes), hashlib.sha256(keys.encode()).hexdigest()[:16]) == (count, expected)
@@ -121,4 +127,5 @@ def test_the_robots_committed_results_keep_their_keys(study):
         assert (meta["envs"], meta["seeds"]) == (ROBOT_ENVS, ROBOT_SEEDS)
         nodes = frontier.build_nodes(frontier.PROFILES["paper"], ROBOT_ENVS, ROBOT_SEEDS)[0]
     committed = sorted((r["kind"], r["env"], r["seed"], r["key"]) for r in meta["runs"])
-    assert sorted((n.kind, n.env, n.seed, n.key) for n in nodes) == committed
+    kinds = {r["kind"] for r in meta["runs"]}  # a method added since has nodes of its own
+    assert sorted((n.kind, n.env, n.seed, n.key) for n in nodes if n.kind in kinds) == committed
