@@ -32,6 +32,7 @@ from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
 from studies.cluster import RECORDED_PACKAGES, git_state
+from studies.episodes import episode_frame, write_episodes
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
 
@@ -85,6 +86,17 @@ def runs_frame(nodes, results) -> pd.DataFrame:
     return frame.sort_values(
         ["env", "method", "seed"], key=lambda c: c.map(order | envs) if c.name != "seed" else c
     ).reset_index(drop=True)
+
+
+def episodes(frame: pd.DataFrame, nodes, results, eval_seed: int) -> pd.DataFrame:
+    """Every episode of the methods' runs, in the order of ``frame`` (:func:`runs_frame`)."""
+    order = {(r.env, r.method, r.seed): i for i, r in enumerate(frame.itertuples())}
+    shown = sorted(
+        (n for n in nodes if n.kind in METHODS), key=lambda n: order[n.env, n.kind, n.seed]
+    )
+    labels = [{"env": n.env, "method": n.kind, "seed": n.seed, "eval_seed": eval_seed}
+              for n in shown]  # fmt: skip
+    return episode_frame(zip(labels, (results[n]["per_episode"] for n in shown), strict=True))
 
 
 def summary(frame: pd.DataFrame) -> pd.DataFrame:
@@ -398,6 +410,10 @@ def write_outputs(
     ci_caption += "".join(f" {METHODS[m].description}" for m in methods if METHODS[m].description)
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
+    )
+    write_episodes(
+        out / "results" / "ablation.episodes.csv.gz",
+        episodes(frame, nodes, results, settings.eval_seed),
     )
     meta = provenance(settings, profile, nodes, results, study_seconds, ran)
     write_text_atomic(out / "results" / "ablation.json", json.dumps(meta, indent=1) + "\n")

@@ -1,13 +1,17 @@
 import json
 
+import numpy as np
+import pandas as pd
 import pytest
 
 from studies import ablation
+from studies.episodes import read_episodes
 from studies.methods import METHODS
 from studies.profiles import PROFILES, StudyProfile
 
 TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
-OUTPUTS = ("results/ablation.csv", "paper/tables/ablation.tex", "paper/tables/ablation_ci.tex")
+OUTPUTS = ("results/ablation.csv", "results/ablation.episodes.csv.gz", "paper/tables/ablation.tex",
+           "paper/tables/ablation_ci.tex")  # fmt: skip
 
 
 @pytest.fixture()
@@ -44,6 +48,13 @@ def test_study_writes_every_output_and_reruns_from_cache(tiny, capsys, nothing_r
     assert {"torch", "casadi", "qpsolvers"} <= set(meta["versions"])
     assert meta["runs_executed_now"] == 2 + len(METHODS)  # data, barrier, the methods
     assert "AIRL+QP" in capsys.readouterr().out  # the terminal table
+    # every run's rates are its episodes' means, from the committed per-episode table
+    episodes = read_episodes(out / "results/ablation.episodes.csv.gz")
+    runs = pd.read_csv(out / "results/ablation.csv")
+    means = episodes.groupby(["env", "method", "seed"], sort=False)[["success", "contacts"]].mean()
+    assert list(means.index) == list(zip(runs.env, runs.method, runs.seed, strict=True))
+    assert np.allclose(means.success, runs.success_rate, atol=1e-6)
+    assert np.allclose(means.contacts, runs.collisions_per_episode, atol=1e-6)
 
     nothing_runs()  # a finished study only re-renders
     again = tiny("a", "--jobs", "1", "--no-figures")

@@ -1,0 +1,30 @@
+"""The per-episode table: one row per episode, byte-reproducible, a crossed table per cell."""
+
+import numpy as np
+import pytest
+
+from studies.episodes import crossed, episode_frame, read_episodes, write_episodes
+
+
+def _cells():
+    for seed in (1, 2):
+        outcomes = {"success": [1, 0, 1], "collided": [0, 1, 0], "contacts": [0, seed, 0]}
+        yield {"env": "racecar-8", "method": "airl", "seed": seed, "eval_seed": 0}, outcomes
+
+
+def test_a_written_table_reads_back_and_rewrites_the_same_bytes(tmp_path):
+    frame = episode_frame(_cells())
+    assert list(frame.columns) == ["env", "method", "seed", "eval_seed", "scenario", "success",
+                                   "collided", "contacts"]  # fmt: skip
+    assert len(frame) == 6 and list(frame.scenario) == [0, 1, 2, 0, 1, 2]
+    write_episodes(tmp_path / "a.csv.gz", frame)
+    write_episodes(tmp_path / "b.csv.gz", read_episodes(tmp_path / "a.csv.gz"))
+    assert (tmp_path / "a.csv.gz").read_bytes() == (tmp_path / "b.csv.gz").read_bytes()
+
+
+def test_a_cell_is_a_seeds_by_scenarios_table():
+    table = crossed(episode_frame(_cells()), "contacts")
+    assert np.array_equal(table, [[0, 1, 0], [0, 2, 0]])
+    ragged = episode_frame(_cells()).iloc[:-1]  # seed 2 lacks scenario 2
+    with pytest.raises(ValueError, match="share the same scenarios"):
+        crossed(ragged, "contacts")
