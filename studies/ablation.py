@@ -5,7 +5,9 @@ and the AIRL policy is wrapped in the QP safety filter on the same learned barri
 barrier per env, the one CBFIRL's derivative loss uses); so is the CBFIRL policy
 (``cbfirl+qp``: does a policy trained on the barrier need the filter less?), and so is
 ``qp-loop``, AIRL trained on with the filter in its rollouts (``airl+qp-loop``: does a
-policy that learned behind the filter plan around what it blocks?). A control,
+policy that learned behind the filter plan around what it blocks?), and every other stage
+deployed behind a filter (:mod:`cbfirl.stages`: AIRL through QP, the filter as the
+policy's last layer, its gradient through the QP). A control,
 ``cbfirl-w0``, trains the same AIRL run on for CBFIRL's iterations with w = 0, so that
 the effect of the derivative loss is told apart from that of the extra training. Every
 method is evaluated on the same episodes (evaluation seed 0). The grid and its cache are those of
@@ -17,7 +19,9 @@ only re-renders.
     python -m studies.ablation --envs racecar-8 --seeds 3 --jobs 2 --filter.alpha 10
 
 Outputs (under ``--out``): ``results/ablation.csv``, ``.json`` and ``.md`` (beside the
-paper's Table 1, with the command that reproduces each method's run),
+paper's Table 1, with the command that reproduces each method's run), every episode's
+outcome (``results/ablation.episodes.csv.gz``), the claims of :data:`CLAIMS`
+(``results/ablation.claims.csv``, :mod:`studies.claims`),
 ``paper/tables/ablation.tex`` and ``ablation_ci.tex``, ``paper/figures/*.{pdf,png}``.
 """
 
@@ -34,6 +38,7 @@ from cbfirl.envs import ENV_NAMES, PAPER_ENVS
 from cbfirl.stages import stages
 from solvers.filters import FILTERS
 from studies import figures, report
+from studies.claims import Claim
 from studies.command import (
     add_run_arguments,
     choose,
@@ -47,6 +52,37 @@ from studies.methods import METHODS, FilteredMethod, with_prerequisites
 from studies.profiles import PROFILES
 from studies.runner import interruptible, run_study, study_cache
 
+
+def _claims() -> list[Claim]:
+    paper = report.PAPER_TABLE_1
+    claims = []
+    for env in PAPER_ENVS:
+        claims += [
+            Claim(f"ablation.qp-fewer-collisions.{env}", "the QP filter cuts AIRL's collisions",
+                  env, "airl+qp", "airl", "contacts", "less"),
+            Claim(f"ablation.qp-costs-success.{env}", "the QP filter costs AIRL success",
+                  env, "airl+qp", "airl", "success", "less"),
+            Claim(f"ablation.cbfirl-not-the-papers.{env}",
+                  "CBFIRL's change of AIRL's collisions is not the paper's reduction",
+                  env, "cbfirl", "airl", "contacts", "excludes",
+                  paper[env]["cbfirl"][2] / paper[env]["airl"][2] - 1),
+            Claim(f"ablation.cbfirl-fewer-collisions.{env}", "CBFIRL cuts AIRL's collisions",
+                  env, "cbfirl", "airl", "contacts", "less"),
+            Claim(f"ablation.predictive-fewer-than-qp.{env}",
+                  "the predictive filter collides less than the QP filter", env,
+                  "airl+predictive", "airl+qp", "contacts", "less"),
+        ]  # fmt: skip
+        for name, stage in stages().items():  # each stage deployed behind the QP filter
+            if stage.deployed == "qp":
+                claims.append(Claim(
+                    f"ablation.{name}-fewer-than-qp.{env}",
+                    f"{stage.deployed_label} collides less than AIRL+QP", env, f"airl+{name}",
+                    "airl+qp", "contacts", "less"))  # fmt: skip
+    return claims
+
+
+CLAIMS = _claims()
+"""The ablation's claims (:mod:`studies.claims`): its table of comparisons, Holm over all."""
 
 def reachable(profile: str, envs: Sequence[str] | None = None) -> list:
     """Every node of the study on profile ``profile`` on ``envs`` (default: every setting).
@@ -127,6 +163,7 @@ def _run(args) -> int:
         study_seconds=seconds,
         ran=len(ran),
         methods=methods,
+        claims=tuple(CLAIMS),
     )
     if not args.no_figures:
         figures.write_figures(

@@ -31,10 +31,12 @@ from cbfirl.io import machine, versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
+from studies.claims import Claim, evaluate, write_claims
 from studies.cluster import RECORDED_PACKAGES, git_state
-from studies.episodes import episode_frame, write_episodes
+from studies.episodes import crossed, episode_frame, write_episodes
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
+from studies.stats import interval
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
@@ -203,10 +205,12 @@ def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: st
     return "\n".join(lines) + "\n"
 
 
-def ci_table(
-    nodes, results, envs: list[str], methods: list[str], resamples: int, caption: str
-) -> str:
-    """Mean and 95% two-level bootstrap interval of each metric, per env and method."""
+def ci_table(episodes: pd.DataFrame, envs: list[str], methods: list[str], caption: str) -> str:
+    """Mean and 95% interval (:func:`studies.stats.interval`) of each metric, per env and method.
+
+    ``episodes``: the study's per-episode table (:func:`episodes`); a cell of one seed has
+    no interval (``--``).
+    """
     fields = {
         "success": "Success rate",
         "collided": "Collision rate",
@@ -224,12 +228,15 @@ def ci_table(
     ]
     for i, env in enumerate(envs):
         for j, m in enumerate(methods):
-            runs = [results[n]["per_episode"] for n in nodes if n.env == env and n.kind == m]
+            cell = episodes[(episodes.env == env) & (episodes.method == m)]
             cells = [ENV_LABELS.get(env, env) if j == 0 else "", METHODS[m].label]
             for f in fields:
-                values = np.array([r[f] for r in runs], dtype=float)
-                lo, hi = bootstrap_interval(values, resamples)
-                cells.append(f"{values.mean():.2f} [{lo:.2f}, {hi:.2f}]")
+                values = crossed(cell, f)
+                if values.shape[0] < 2:
+                    cells.append(f"{values.mean():.2f} [--]")
+                    continue
+                c = interval(values)
+                cells.append(f"{c.estimate:.2f} [{c.low:.2f}, {c.high:.2f}]")
             lines.append(" & ".join(cells) + r" \\")
         if i + 1 < len(envs):
             lines.append(r"\midrule")
@@ -391,8 +398,13 @@ def write_outputs(
     study_seconds: float,
     ran: int,
     methods: list[str],
+    claims: tuple[Claim, ...] = (),
 ) -> None:
-    """Write the study's CSV, JSON, tables and Markdown under ``out``; print its table."""
+    """Write the study's CSV, JSON, tables and Markdown under ``out``; print its table.
+
+    With them the per-episode table and ``claims``, those whose methods ran (on 2 seeds
+    or more), computed.
+    """
     envs = list(dict.fromkeys(n.env for n in nodes))
     frame = runs_frame(nodes, results)
     stats = summary(frame)
@@ -404,17 +416,20 @@ def write_outputs(
         f"reduction of collisions per episode against AIRL."
     )
     ci_caption = (
-        f"Means with 95\\% bootstrap intervals ({settings.bootstrap} resamples of seeds, "
-        f"then of episodes within each seed; {profile} profile)."
+        f"Means with 95\\% intervals of what a new training run gives on new scenarios: "
+        f"{len(seeds)} seeds crossed with the same {settings.episodes} evaluation scenarios, "
+        f"their variance components and Student-t degrees of freedom by Satterthwaite "
+        f"({profile} profile)."
     )
     ci_caption += "".join(f" {METHODS[m].description}" for m in methods if METHODS[m].description)
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )
-    write_episodes(
-        out / "results" / "ablation.episodes.csv.gz",
-        episodes(frame, nodes, results, settings.eval_seed),
-    )
+    table = episodes(frame, nodes, results, settings.eval_seed)
+    write_episodes(out / "results" / "ablation.episodes.csv.gz", table)
+    runs = set(methods)
+    shown = [c for c in claims if {c.a, c.b} <= runs and c.env in envs] if len(seeds) > 1 else []
+    write_claims(out / "results" / "ablation.claims.csv", evaluate(shown, table))
     meta = provenance(settings, profile, nodes, results, study_seconds, ran)
     write_text_atomic(out / "results" / "ablation.json", json.dumps(meta, indent=1) + "\n")
     tables = out / "paper" / "tables"
@@ -422,7 +437,7 @@ def write_outputs(
     write_text_atomic(tables / "ablation.tex", table1(stats, envs, main, caption))
     write_text_atomic(
         tables / "ablation_ci.tex",
-        ci_table(nodes, results, envs, methods, settings.bootstrap, ci_caption),
+        ci_table(table, envs, methods, ci_caption),
     )
     markdown = markdown_table(stats, envs, methods) + "\n" + reproduce(nodes, cache, settings)
     write_text_atomic(out / "results" / "ablation.md", markdown)

@@ -1,16 +1,8 @@
-from dataclasses import dataclass
-
 import numpy as np
 import pandas as pd
 
 from studies import report
-
-
-@dataclass(frozen=True)
-class _Node:
-    kind: str
-    seed: int
-    env: str = "racecar-8"
+from studies.episodes import episode_frame
 
 
 def frame():
@@ -58,12 +50,10 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
 def test_generated_tables_compile_with_pdflatex(pdflatex):
     stats = report.summary(frame())
     t1 = report.table1(stats, ["racecar-8"], list(report.TABLE_1), "c")
-    nodes = [_Node(m, s) for m in report.METHODS for s in (1, 2)]
-    results = {
-        n: {"per_episode": {k: [1, 0, 1] for k in ("success", "collided", "contacts")}}
-        for n in nodes
-    }
-    t2 = report.ci_table(nodes, results, ["racecar-8"], list(report.METHODS), 50, "c")
+    outcomes = {k: [1, 0, 1] for k in ("success", "collided", "contacts")}
+    cells = [({"env": "racecar-8", "method": m, "seed": s, "eval_seed": 0}, outcomes)
+             for m in report.METHODS for s in (1, 2)]  # fmt: skip
+    t2 = report.ci_table(episode_frame(cells), ["racecar-8"], list(report.METHODS), "c")
     assert "Overfull" not in pdflatex(t1=t1, t2=t2)
 
 

@@ -1,0 +1,110 @@
+"""The claims our docs make, each a computed comparison with its interval and verdict.
+
+A sentence in the README, ``docs/results.md`` or the paper that states a difference cites
+a claim id, ``[claim: ID]``; the study that has the numbers computes every claim of its
+own from its per-episode table (:mod:`studies.episodes`) as a paired comparison on the
+same seeds and scenarios (:func:`studies.stats.compare`), adjusts the p-values of its
+claims together (Holm), and writes ``results/<study>.claims.csv``: the id, the comparison,
+the estimate with its interval, the relative change with its interval, the adjusted
+p-value, the verdict, and, where it is not established, the seeds that would establish an
+effect of the size seen at 80% power. ``tests/test_claims.py`` fails when a cited claim
+is missing or not established, so that a rerun that overturns a finding breaks the build
+rather than the paper.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pandas as pd
+
+from cbfirl.io import write_text_atomic
+from studies import stats
+from studies.episodes import crossed
+
+ESTABLISHED, NOT_ESTABLISHED = "established", "not established"
+KINDS = ("less", "greater", "excludes")
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One comparison a sentence of our docs rests on: A against B in one env."""
+
+    id: str
+    """How the docs cite it: ``[claim: ID]``."""
+    statement: str
+    """What it says, in a line."""
+    env: str
+    a: str
+    """The method (or cell) claimed about."""
+    b: str
+    """The one it is compared with, on the same seeds and scenarios."""
+    outcome: str
+    """The per-episode outcome compared: ``contacts`` (collisions per episode) or
+    ``success``."""
+    kind: str
+    """``less``: A's mean below B's; ``greater``: above; ``excludes``: the relative change
+    A / B - 1 is not ``value`` (its interval excludes it)."""
+    value: float = math.nan
+    """For ``excludes``: the relative change the interval must exclude (e.g. the paper's)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"claim {self.id}: kind must be one of {', '.join(KINDS)}")
+        if self.kind == "excludes" and math.isnan(self.value):
+            raise ValueError(f"claim {self.id}: an 'excludes' claim needs its value")
+
+
+COLUMNS = (
+    "id", "statement", "env", "a", "b", "outcome", "kind", "seeds", "scenarios", "mean_a",
+    "mean_b", "difference", "difference_low", "difference_high", "change", "change_low",
+    "change_high", "p", "p_holm", "verdict", "seeds_needed",
+)  # fmt: skip
+
+
+def evaluate(claims: list[Claim], episodes: pd.DataFrame, column: str = "method") -> pd.DataFrame:
+    """Every claim on ``episodes`` (its cells named in ``column``), Holm over all of them."""
+    rows = []
+    for claim in claims:
+        cell = episodes[episodes.env == claim.env]
+        a = crossed(cell[cell[column] == claim.a], claim.outcome)
+        b = crossed(cell[cell[column] == claim.b], claim.outcome)
+        cmp = stats.compare(a, b)
+        d = cmp.difference
+        rows.append({
+            "id": claim.id, "statement": claim.statement, "env": claim.env, "a": claim.a,
+            "b": claim.b, "outcome": claim.outcome, "kind": claim.kind, "seeds": a.shape[0],
+            "scenarios": a.shape[1], "mean_a": a.mean(), "mean_b": b.mean(),
+            "difference": d.estimate, "difference_low": d.low, "difference_high": d.high,
+            "change": cmp.ratio, "change_low": cmp.ratio_low, "change_high": cmp.ratio_high,
+            "p": cmp.p, "components": d.components,
+        })  # fmt: skip
+    adjusted = stats.holm([r["p"] for r in rows])
+    for claim, row, p in zip(claims, rows, adjusted, strict=True):
+        row["p_holm"] = p
+        row["verdict"] = _verdict(claim, row)
+        comp = row.pop("components")
+        needed = None
+        if row["verdict"] != ESTABLISHED and claim.kind != "excludes":
+            needed = stats.seeds_needed(comp, row["difference"])
+        row["seeds_needed"] = needed
+    return pd.DataFrame(rows, columns=list(COLUMNS))
+
+
+def _verdict(claim: Claim, row: dict) -> str:
+    """Established: the interval on the claimed side and the adjusted p below 1 - level."""
+    significant = row["p_holm"] < 1 - stats.LEVEL
+    if claim.kind == "less":
+        holds = significant and row["difference_high"] < 0
+    elif claim.kind == "greater":
+        holds = significant and row["difference_low"] > 0
+    else:
+        low, high = row["change_low"], row["change_high"]
+        holds = not math.isnan(low) and not low <= claim.value <= high
+    return ESTABLISHED if holds else NOT_ESTABLISHED
+
+
+def write_claims(path, frame: pd.DataFrame) -> None:
+    """The claims' table as CSV (atomically)."""
+    write_text_atomic(path, frame.to_csv(index=False, float_format="%.6g"))

@@ -1,0 +1,34 @@
+"""A claim's verdict: its interval on the claimed side, after Holm over its table."""
+
+import numpy as np
+import pandas as pd
+
+from studies import claims
+
+
+def test_a_claim_is_read_with_its_interval_side_and_the_holm_correction():
+    rng = np.random.default_rng(0)
+    base = rng.normal(1.0, 0.3, (5, 100))
+    noise = rng.normal(0, 0.3, (5, 100))  # centred on every seed and scenario: a mean of 0
+    noise = noise - noise.mean(1, keepdims=True) - noise.mean(0, keepdims=True) + noise.mean()
+    tables = {"a": base - 0.5, "b": base, "c": base - 0.01 + noise}
+    episodes = pd.concat([
+        pd.DataFrame({"env": "e", "method": m, "seed": s, "scenario": range(100),
+                      "contacts": table[s]})
+        for m, table in tables.items() for s in range(5)
+    ])  # fmt: skip
+    found = claims.evaluate([
+        claims.Claim("less", "a below b", "e", "a", "b", "contacts", "less"),
+        claims.Claim("greater", "a above b", "e", "a", "b", "contacts", "greater"),
+        claims.Claim("tiny", "c below b", "e", "c", "b", "contacts", "less"),
+        claims.Claim("not-half", "a is not b less half", "e", "a", "b", "contacts", "excludes",
+                     -0.5),
+        claims.Claim("not-zero", "a is not b", "e", "a", "b", "contacts", "excludes", 0.0),
+    ], episodes).set_index("id")  # fmt: skip
+    assert found.loc["less", "verdict"] == claims.ESTABLISHED
+    assert found.loc["greater", "verdict"] == claims.NOT_ESTABLISHED  # the other side
+    assert found.loc["tiny", "verdict"] == claims.NOT_ESTABLISHED
+    assert found.loc["tiny", "seeds_needed"] > 5  # more seeds would tell
+    assert found.loc["not-half", "verdict"] == claims.NOT_ESTABLISHED  # -0.5 is inside
+    assert found.loc["not-zero", "verdict"] == claims.ESTABLISHED
+    assert (found.p_holm >= found.p).all()
