@@ -2,6 +2,7 @@
 
     python -m cbfirl.inspect --env racecar-8 [--barrier PATH] [--policy nominal] [--json]
     python -m cbfirl.inspect --env racecar-8 --barrier PATH --check   # exit 1 on a violation
+    python -m cbfirl.inspect --env racecar-8 --barrier PATH --certify # a sound certificate
 
 Prints the robot's f(x) and g(x) as CasADi expressions, the state components that
 L_f h and L_g h depend on, and the conditions
@@ -13,7 +14,12 @@ L_f h and L_g h depend on, and the conditions
 with their satisfaction rates and worst cases on the held-out sets and on rollouts of
 the policy. It then searches for counterexamples to the continuous-time condition
 (:mod:`solvers.inspect`): one agent-obstacle pair with h >= 0 where no admissible input
-satisfies it, and prints the worst pair found and its margin.
+satisfies it, and prints the worst pair found and its margin. With ``--certify`` it proves
+or refutes R1 (h < 0 on the collision set) and the continuous R3 for one agent-obstacle
+pair over the box of relative states the demonstrations span, widened by
+``--certify-margin`` (:mod:`solvers.certify`: branch and bound with interval bounds of h and
+of its gradient), prints each condition's verdict, certified share and time, and writes
+the certificate with every box to ``--certify-out``.
 """
 
 from __future__ import annotations
@@ -38,8 +44,20 @@ from cbfirl.cli import (
 )
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.io import write_atomic, write_text_atomic
 from cbfirl.policies import check_policy, policy_factory
 from cbfirl.rollout import check_episodes, initial_states, rollout
+from solvers.certify import (
+    CONDITIONS,
+    MEANINGS,
+    PairDynamics,
+    Search,
+    certify,
+    network_barrier,
+    save_boxes,
+    share_text,
+    summary,
+)
 from solvers.config import UsageError
 from solvers.inspect import (
     admissible_margin,
@@ -96,8 +114,45 @@ def main(argv: list[str] | None = None) -> int:
         help="exit 1, naming each, where a condition is violated (R1 or R2' on a held-out "
         "state, R3 on a rollout state, or a counterexample to R3 found): for CI",
     )
+    _add_certify_arguments(parser)
     args = parser.parse_args(argv)
     return guarded(lambda: _run(args))
+
+
+def _add_certify_arguments(parser) -> None:
+    parser.add_argument(
+        "--certify",
+        action="store_true",
+        help="prove or refute R1 and the continuous R3 for one agent-obstacle pair over the "
+        "box of relative states of the demonstrations (solvers.certify), and write the "
+        "certificate with its boxes to --certify-out; with --check, a condition not "
+        "certified fails",
+    )
+    parser.add_argument(
+        "--certify-model",
+        choices=("constant-velocity", "bounded"),
+        default="constant-velocity",
+        help="the obstacle model the certificate assumes: constant-velocity (default) or "
+        "bounded (any acceleration up to the QP filter's a_max)",
+    )
+    parser.add_argument("--certify-depth", type=int, default=40,
+                        help="splits of a box at most (default 40)")  # fmt: skip
+    parser.add_argument("--certify-boxes", type=int, default=1_000_000,
+                        help="boxes explored per condition at most (default 1e6)")  # fmt: skip
+    parser.add_argument(
+        "--certify-margin",
+        type=finite_float,
+        default=0.1,
+        help="the domain: the demonstrations' relative states' box, widened on each side by "
+        "this share of its width (default 0.1)",
+    )
+    parser.add_argument(
+        "--certify-out",
+        type=Path,
+        default=None,
+        help="where the certificate goes (default: BARRIER.certificate.json beside --barrier, "
+        "else certificate-ENV.json)",
+    )
 
 
 def _run(args) -> int:
@@ -107,6 +162,9 @@ def _run(args) -> int:
         raise UsageError("--episodes and --starts must be positive, --seed non-negative")
     if args.alpha <= 0:
         raise UsageError(f"--filter.alpha must be positive, got {args.alpha}")
+    if args.certify_depth < 1 or args.certify_boxes < 1 or args.certify_margin < 0:
+        raise UsageError("--certify-depth and --certify-boxes must be positive, "
+                         "--certify-margin non-negative")  # fmt: skip
     check_episodes(args.env, args.episodes, steps=make_env(args.env).horizon)
     writable_cache()
     torch.set_num_threads(1)
@@ -116,6 +174,8 @@ def _run(args) -> int:
     else:
         barrier, _ = load_barrier(args.barrier, env=args.env)
     report = inspect_barrier(args, data, barrier.double())
+    if args.certify:
+        report["certificate"] = certificate(args, data, barrier.double())
     if args.json:
         print(json.dumps(report, indent=1))
     else:
@@ -140,6 +200,9 @@ def violations(report: dict) -> list[str]:
         failed.append(f"R3 on {1 - ro['r3_rate']:.4%} of rollout states with h >= 0")
     if cs.get("found"):
         failed.append(f"R3: a counterexample, margin {cs['worst_margin']:.4f}")
+    for name, c in report.get("certificate", {}).get("conditions", {}).items():
+        if c["verdict"] != "certified":
+            failed.append(f"certificate: {name} ({MEANINGS[name]}) {c['verdict']}")
     return failed
 
 
@@ -202,6 +265,107 @@ def inspect_barrier(args, data, barrier: Barrier) -> dict:
     return report
 
 
+def pair_dynamics(system, barrier: Barrier) -> PairDynamics:
+    """The pair's q' = A q - B u, q = z_o - z_a: a UsageError where it does not hold.
+
+    It holds for a linear robot whose readout is its state and whose constant-velocity
+    obstacle drifts as A z_o (the racecar), and a barrier of the network of
+    :class:`cbfirl.barrier.Barrier` on the relative readout.
+    """
+    robot = system.robot
+    n = robot.n
+    if not hasattr(robot, "A") or not robot.readout_is_state:
+        raise UsageError(f"--certify: robot {robot.name} is not linear with its state as readout")
+    drift = np.zeros((n, n))
+    drift[robot.pos, robot.vel] = np.eye(robot.dim)
+    if not np.allclose(drift, robot.A):
+        raise UsageError(
+            f"--certify: a constant-velocity obstacle of robot {robot.name} does not move as "
+            "its own dynamics without input, so the pair has no relative form; supported: "
+            "robots with s' = [v, u] (the racecar)"
+        )
+    layers = [m for m in barrier.net if not isinstance(m, torch.nn.Tanh)]
+    if type(barrier).pairs is not Barrier.pairs or not all(
+        isinstance(m, torch.nn.Linear) for m in layers
+    ):
+        raise UsageError("--certify: the barrier must be cbfirl.barrier.Barrier's tanh network")
+    return PairDynamics(robot.A, robot.B, robot.u_max, robot.pos, robot.vel,
+                        barrier.collision_radius)  # fmt: skip
+
+
+def pair_domain(system, data, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the demonstrations' relative states q = z_o - z_a, widened by ``margin``."""
+    n = system.robot.n
+    z = system.bodies(data.states.double())
+    q = (z[:, 1:, :n] - z[:, :1, :n]).reshape(-1, n).numpy()
+    lo, hi = q.min(0), q.max(0)
+    return lo - margin * (hi - lo), hi + margin * (hi - lo)
+
+
+def pair_functions(system, barrier: Barrier):
+    """h's bounds over boxes of q (:func:`solvers.certify.network_barrier`) and h at points q.
+
+    The second is the barrier itself, on the pair whose relative state is q (the agent at
+    the origin, at rest, both goals at the origin: h reads only the relative readout).
+    """
+    linear = [m for m in barrier.net if isinstance(m, torch.nn.Linear)]
+    layers = [(m.weight.detach().double(), m.bias.detach().double()) for m in linear]
+    bounds = network_barrier(layers, barrier.scale.double(), barrier.collision_radius,
+                             system.robot.pos)  # fmt: skip
+    nb, n = system.body_dim, system.robot.n
+
+    def h(q: torch.Tensor) -> torch.Tensor:
+        zo = torch.cat([q, q.new_zeros(len(q), nb - n)], 1)
+        return barrier.pairs(torch.zeros_like(zo), zo)
+
+    return bounds, h
+
+
+def certificate(args, data, barrier: Barrier) -> dict:
+    """The certificate of R1 and R3 (:func:`solvers.certify.certify`), and where it went."""
+    system = make_env(args.env).system
+    dyn = pair_dynamics(system, barrier)
+    domain = pair_domain(system, data, args.certify_margin)
+    bounds, h = pair_functions(system, barrier)
+    a_max = FilterConfig.obstacle_acceleration if args.certify_model == "bounded" else 0.0
+    search = Search(depth=args.certify_depth, max_boxes=args.certify_boxes)
+    conditions = {}
+    for condition in CONDITIONS:
+        bar = progress_bar(total=search.max_boxes, desc=f"certify {condition}", unit="box",
+                           enabled=not args.quiet, leave=False)  # fmt: skip
+        conditions[condition] = certify(
+            condition, bounds, h, dyn, domain, alpha=args.alpha, a_max=a_max, search=search,
+            progress=lambda explored, _open, bar=bar: bar.update(explored - bar.n),
+        )  # fmt: skip
+        bar.close()
+    with torch.no_grad():
+        safe = float((barrier.h(data.safe_heldout.double()) >= 0).float().mean())
+    full = {
+        "env": args.env, "alpha": args.alpha, "obstacle_model": args.certify_model,
+        "obstacle_acceleration": a_max,
+        "coordinates": "q = z_obstacle[:n] - z_agent[:n], the relative robot state "
+        f"({', '.join(system.robot.state_names)}); h(q) = the barrier's pair function",
+        "safe_set_share": safe, "conditions": {c: summary(r) for c, r in conditions.items()},
+    }  # fmt: skip
+    out = args.certify_out or (
+        args.barrier.with_suffix(".certificate.json") if args.barrier is not None
+        else Path(f"certificate-{args.env}.json")
+    )  # fmt: skip
+    boxes = out.with_suffix(".boxes.npz")
+    full["boxes_file"] = boxes.name
+    full["boxes_layout"] = "CONDITION.KIND.lo / .hi: float64 [K, n] in q (KIND: certified, "
+    full["boxes_layout"] += "refuted, undecided)"
+    write_atomic(boxes, lambda f: save_boxes(f, conditions))
+    write_text_atomic(out, json.dumps(full, indent=1) + "\n")
+    keys = ("verdict", "certified_share", "refuted_share", "undecided_share",
+            "boxes_explored", "seconds")  # fmt: skip
+    report = {k: v for k, v in full.items() if k != "conditions"}
+    report["conditions"] = {c: {k: r[k] for k in keys} for c, r in conditions.items()}
+    report["file"] = str(out)
+    report["text"] = [share_text(r) for r in conditions.values()]
+    return report
+
+
 def print_report(report: dict, args) -> None:
     """The report as text."""
     env = make_env(args.env)
@@ -227,14 +391,20 @@ def print_report(report: dict, args) -> None:
     cs = report["counterexample_search"]
     if cs.get("worst_margin") is None:
         print(f"counterexample search ({cs['starts']} starts): no start converged with h >= 0")
-        return
-    verdict = "COUNTEREXAMPLE to R3" if cs["found"] else "no counterexample"
-    print(
-        f"counterexample search ({cs['starts']} starts): {verdict}; worst margin "
-        f"{cs['worst_margin']:.4f} at h = {cs['worst_h']:.4f}"
-    )
-    print(f"  agent    {np.round(cs['worst_pair']['agent'], 4).tolist()}")
-    print(f"  obstacle {np.round(cs['worst_pair']['obstacle'], 4).tolist()}")
+    else:
+        verdict = "COUNTEREXAMPLE to R3" if cs["found"] else "no counterexample"
+        print(
+            f"counterexample search ({cs['starts']} starts): {verdict}; worst margin "
+            f"{cs['worst_margin']:.4f} at h = {cs['worst_h']:.4f}"
+        )
+        print(f"  agent    {np.round(cs['worst_pair']['agent'], 4).tolist()}")
+        print(f"  obstacle {np.round(cs['worst_pair']['obstacle'], 4).tolist()}")
+    if "certificate" in report:
+        c = report["certificate"]
+        print(f"certificate ({c['obstacle_model']} obstacles, alpha {c['alpha']}; safe set: "
+              f"{c['safe_set_share']:.2%} of held-out safe states) -> {c['file']}")  # fmt: skip
+        for line in c["text"]:
+            print(f"  {line}")
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -7,6 +8,8 @@ from cbfirl import inspect as inspect_cli
 from cbfirl.barrier import Barrier, load_barrier, satisfaction, save_barrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
+from solvers.certify import Search, certify
+from solvers.inspect import search_counterexamples, search_starts
 
 SMALL = DataConfig(env="racecar-8", episodes=8, heldout_episodes=4, num_states=128)
 
@@ -149,3 +152,63 @@ def test_report_on_the_unicycle_shows_its_nonlinear_model(tmp_path, monkeypatch,
     assert "obstacle.goal_x" in report["depends_on"]["Lfh"]
     for key in ("r1_safe", "r2_dangerous", "r3_admissible_rate"):
         assert 0.0 <= report["heldout"][key] <= 1.0
+
+
+def test_certify_writes_a_certificate_and_check_fails_where_it_is_not_one(
+    small_data, tmp_path, capsys
+):
+    out = tmp_path / "cert.json"
+    args = ["--env", "racecar-8", "--barrier", str(small_data), "--episodes", "2", "--starts",
+            "2", "--quiet", "--certify", "--certify-boxes", "20000",
+            "--certify-out", str(out)]  # fmt: skip
+    assert inspect_cli.main(args) == 0
+    text = capsys.readouterr().out
+    assert "R1 (unsafe excluded" in text and "R3 (forward invariance" in text
+    cert = json.loads(out.read_text())
+    boxes = np.load(out.with_suffix(".boxes.npz"))
+    for name, c in cert["conditions"].items():
+        shares = c["certified_share"] + c["refuted_share"] + c["undecided_share"]
+        assert shares == pytest.approx(1.0)
+        assert len(boxes[f"{name}.certified.lo"]) == len(boxes[f"{name}.certified.hi"])
+        assert c["verdict"] in ("certified", "refuted", "undecided")
+    # an untrained barrier is no certificate: --check names the conditions
+    assert inspect_cli.main([*args, "--check"]) == 1
+    err = capsys.readouterr().err
+    assert "violated: certificate: R3 (forward invariance" in err
+
+
+def test_the_ipopt_counterexamples_lie_where_the_verifier_has_no_certificate(small_data):
+    data = load_or_generate(SMALL)
+    barrier = load_barrier(small_data)[0].double()
+    system = make_env("racecar-8").system
+    starts, box = search_starts(system, barrier, data.safe_heldout.double(), 12, 0)
+    found = search_counterexamples(system, barrier, starts, box, 5.0)
+    assert found["found"]  # an untrained barrier has them
+    n = system.robot.n
+    pair = found["worst_pair"]
+    q = np.asarray(pair["obstacle"])[:n] - np.asarray(pair["agent"])[:n]
+    lo, hi = inspect_cli.pair_domain(system, data, 0.1)
+    domain = (np.minimum(lo, q - 0.01), np.maximum(hi, q + 0.01))  # the point in the domain
+    bounds, h = inspect_cli.pair_functions(system, barrier)
+    dyn = inspect_cli.pair_dynamics(system, barrier)
+    result = certify("R3", bounds, h, dyn, domain, alpha=5.0, search=Search(depth=24,
+                     max_boxes=50_000))  # fmt: skip
+
+    def holding(kind):
+        b_lo, b_hi = result["boxes"][kind]
+        return ((b_lo <= q) & (q <= b_hi)).all(1).any()
+
+    assert not holding("certified") and (holding("refuted") or holding("undecided"))
+
+
+def test_certify_refuses_a_robot_without_a_relative_form(tmp_path, monkeypatch, capsys, exit_code):
+    small = DataConfig(env="unicycle-8", episodes=8, heldout_episodes=4, num_states=128)
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(inspect_cli, "DataConfig", lambda env: small)
+    path = tmp_path / "b.pt"
+    save_barrier(Barrier(make_env("unicycle-8").system), path, env="unicycle-8")
+    args = ["--env", "unicycle-8", "--barrier", str(path), "--episodes", "2", "--starts", "2",
+            "--quiet", "--certify"]  # fmt: skip
+    assert exit_code(inspect_cli.main, args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --certify: robot unicycle is not linear with its state as readout"]

@@ -1,0 +1,459 @@
+r"""A sound verifier of a pair barrier's CBF conditions, by branch and bound over boxes.
+
+For one agent-obstacle pair of a linear robot in relative coordinates q = z_o - z_a (the
+obstacle's state minus the agent's; its goal plays no part), under an obstacle model that
+moves the obstacle as the robot's own drift does with no input (``constant-velocity`` and
+``bounded`` on the racecar: dp' = dv, dv' = -u), the pair's dynamics are q' = A q - B u,
+and over a box D of relative states the verifier proves or refutes
+
+- **R1** (unsafe excluded): h(q) < 0 wherever |q_pos| <= r, the collision radius;
+- **R3** (forward invariance), wherever h(q) >= 0:
+
+      m(q) = L_f h + max_{|u_j| <= u_max_j} L_g h u + alpha h - a_max |dh/dv_o|_1
+           = grad h . A q + sum_j u_max_j |(B' grad h)_j| + alpha h - a_max |grad_v h|_1 >= 0,
+
+  the last term for the ``bounded`` model only (the obstacle's acceleration up to a_max
+  per axis; dh/dv_o = dh/ddv).
+
+Bounds of h and of its gradient over a box come from interval arithmetic in forward mode
+(:class:`Bounds`: each quantity's interval and its gradient's, through linear layers in
+centre-radius form, tanh, products, squares, square roots and reciprocals), in float64
+with every result widened outward by :data:`ROUNDING` times its magnitude, so that
+rounding cannot make a false certificate. A box is *certified* when the bounds prove the
+condition on all of it (or that it holds vacuously: no collision state for R1, h < 0
+throughout for R3), *refuted* when a point of it, evaluated with the barrier itself,
+violates the condition (a counterexample), and split in two along its widest side
+(relative to D) otherwise, until :attr:`Search.depth`; what is left is *undecided*. The
+result lists every box, so that a certificate can be checked by sampling inside it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import BinaryIO
+
+import numpy as np
+import torch
+
+ROUNDING = 1e-12
+"""The relative outward widening of every bound: far above float64's unit roundoff
+(1.1e-16) times the operations of a layer, far below any margin a certificate rests on."""
+CONDITIONS = ("R1", "R3")
+MEANINGS = {"R1": "unsafe excluded, h < 0 where |q_pos| <= r",
+            "R3": "forward invariance, m >= 0 where h >= 0"}  # fmt: skip
+"""What each condition asks, in a line."""
+
+
+def _widen(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return lo - ROUNDING * (lo.abs() + 1), hi + ROUNDING * (hi.abs() + 1)
+
+
+def _product(alo, ahi, blo, bhi):
+    """The interval of a * b for a in [alo, ahi], b in [blo, bhi] (elementwise)."""
+    p = torch.stack([alo * blo, alo * bhi, ahi * blo, ahi * bhi])
+    return p.amin(0), p.amax(0)
+
+
+@dataclass
+class Bounds:
+    """Intervals of k quantities over B boxes and of their gradients in the n coordinates.
+
+    ``lo``, ``hi`` [B, k]; ``glo``, ``ghi`` [B, k, n].
+    """
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    glo: torch.Tensor
+    ghi: torch.Tensor
+
+    @classmethod
+    def of_box(cls, lo: torch.Tensor, hi: torch.Tensor) -> Bounds:
+        """The coordinates themselves over boxes [B, n]: their gradient is the identity."""
+        eye = torch.eye(lo.shape[1], dtype=lo.dtype).expand(lo.shape[0], -1, -1)
+        return cls(lo, hi, eye, eye)
+
+    def _make(self, lo, hi, glo, ghi) -> Bounds:
+        lo, hi = _widen(lo, hi)
+        glo, ghi = _widen(glo, ghi)
+        return Bounds(lo, hi, glo, ghi)
+
+    def __getitem__(self, index) -> Bounds:
+        return Bounds(self.lo[:, index], self.hi[:, index], self.glo[:, index], self.ghi[:, index])
+
+    def linear(self, weight: torch.Tensor, bias: torch.Tensor | None = None) -> Bounds:
+        """W x + b in centre-radius form: W c +- |W| r, for the values and the gradients."""
+        c, r = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
+        gc, gr = (self.glo + self.ghi) / 2, (self.ghi - self.glo) / 2
+        value, width = c @ weight.T, r @ weight.abs().T
+        if bias is not None:
+            value = value + bias
+        grad = torch.einsum("ok,bkn->bon", weight, gc)
+        gwidth = torch.einsum("ok,bkn->bon", weight.abs(), gr)
+        return self._make(value - width, value + width, grad - gwidth, grad + gwidth)
+
+    def scale(self, factor: torch.Tensor) -> Bounds:
+        """Each quantity times a constant (a diagonal linear map)."""
+        return self.linear(torch.diag(factor))
+
+    def _chain(self, lo, hi, dlo, dhi) -> Bounds:
+        """f(x) with f(x) in [lo, hi] and f'(x) in [dlo, dhi]: gradient f'(x) grad x."""
+        glo, ghi = _product(dlo[..., None], dhi[..., None], self.glo, self.ghi)
+        return self._make(lo, hi, glo, ghi)
+
+    def tanh(self) -> Bounds:
+        """tanh, monotone; its derivative 1 - tanh^2 is largest nearest 0."""
+        straddles = (self.lo <= 0) & (self.hi >= 0)
+        near = torch.where(straddles, 0.0, torch.minimum(self.lo.abs(), self.hi.abs()))
+        far = torch.maximum(self.lo.abs(), self.hi.abs())
+        return self._chain(self.lo.tanh(), self.hi.tanh(), 1 - far.tanh() ** 2,
+                           1 - near.tanh() ** 2)  # fmt: skip
+
+    def square(self) -> Bounds:
+        """x^2; derivative 2x."""
+        straddles = (self.lo <= 0) & (self.hi >= 0)
+        small = torch.where(straddles, 0.0, torch.minimum(self.lo**2, self.hi**2))
+        big = torch.maximum(self.lo**2, self.hi**2)
+        return self._chain(small, big, 2 * self.lo, 2 * self.hi)
+
+    def at_least(self, floor: float) -> Bounds:
+        """The same quantities known to be at least ``floor`` (their lower bounds raised)."""
+        return Bounds(torch.clamp(self.lo, min=floor), self.hi, self.glo, self.ghi)
+
+    def within(self, low: float, high: float) -> Bounds:
+        """The same quantities known to lie in [low, high] (e.g. a unit vector's components)."""
+        return Bounds(torch.clamp(self.lo, min=low), torch.clamp(self.hi, max=high), self.glo,
+                      self.ghi)  # fmt: skip
+
+    def sqrt(self) -> Bounds:
+        """sqrt of a positive quantity; derivative 1 / (2 sqrt x), largest at the low end."""
+        if (self.lo <= 0).any():
+            raise ValueError("sqrt of an interval that reaches 0 has no bounded derivative")
+        root_lo, root_hi = self.lo.sqrt(), self.hi.sqrt()
+        return self._chain(root_lo, root_hi, 0.5 / root_hi, 0.5 / root_lo)
+
+    def reciprocal(self) -> Bounds:
+        """1 / x of a positive quantity; derivative -1 / x^2."""
+        if (self.lo <= 0).any():
+            raise ValueError("the reciprocal of an interval that reaches 0 is unbounded")
+        return self._chain(1 / self.hi, 1 / self.lo, -1 / self.lo**2, -1 / self.hi**2)
+
+    def __add__(self, other: Bounds | float) -> Bounds:
+        if not isinstance(other, Bounds):
+            return self._make(self.lo + other, self.hi + other, self.glo, self.ghi)
+        return self._make(self.lo + other.lo, self.hi + other.hi, self.glo + other.glo,
+                          self.ghi + other.ghi)  # fmt: skip
+
+    def __neg__(self) -> Bounds:
+        return Bounds(-self.hi, -self.lo, -self.ghi, -self.glo)
+
+    def __sub__(self, other: Bounds | float) -> Bounds:
+        return self + (-other)
+
+    def __mul__(self, other: Bounds) -> Bounds:
+        """x y; gradient x grad y + y grad x."""
+        lo, hi = _product(self.lo, self.hi, other.lo, other.hi)
+        a = _product(self.lo[..., None], self.hi[..., None], other.glo, other.ghi)
+        b = _product(other.lo[..., None], other.hi[..., None], self.glo, self.ghi)
+        return self._make(lo, hi, a[0] + b[0], a[1] + b[1])
+
+    def sum(self) -> Bounds:
+        """The sum of the k quantities (one quantity)."""
+        return self._make(self.lo.sum(1, keepdim=True), self.hi.sum(1, keepdim=True),
+                          self.glo.sum(1, keepdim=True), self.ghi.sum(1, keepdim=True))  # fmt: skip
+
+
+def cat(parts: list[Bounds]) -> Bounds:
+    """The quantities of ``parts`` side by side."""
+    fields = ("lo", "hi", "glo", "ghi")
+    return Bounds(*(torch.cat([getattr(p, k) for p in parts], 1) for k in fields))
+
+
+def network_barrier(layers, scale, radius: float, pos: slice, epsilon: float = 1e-12):
+    """The bounds of a tanh network on phi(q) = [q * scale, (|q_pos| - r) / r].
+
+    ``layers``: [(W, b)] of its linear layers, tanh between them (float64 tensors); the
+    features are those of :class:`cbfirl.barrier.Barrier` (|q_pos| as sqrt(|q_pos|^2 + eps)).
+    """
+
+    def bounds(q: Bounds) -> Bounds:
+        # a sum of squares is >= 0 exactly, so that the argument is >= epsilon
+        dist = (q[pos].square().sum() + epsilon).at_least(epsilon).sqrt()
+        a = cat([q.scale(scale), (dist - radius).scale(torch.tensor([1 / radius]).double())])
+        for i, (w, b) in enumerate(layers):
+            a = a.linear(w, b)
+            if i + 1 < len(layers):
+                a = a.tanh()
+        return a
+
+    return bounds
+
+
+@dataclass(frozen=True)
+class PairDynamics:
+    """q' = A q - B u with |u_j| <= u_max_j: a linear robot's pair, in relative coordinates."""
+
+    A: np.ndarray
+    B: np.ndarray
+    u_max: np.ndarray
+    pos: slice
+    """The position's components of q."""
+    vel: slice
+    """The velocity's components of q (the obstacle's, for the ``bounded`` model's term)."""
+    radius: float
+    """The collision radius r."""
+
+
+@dataclass(frozen=True)
+class Search:
+    """The branch and bound's budget."""
+
+    depth: int = 30
+    """Splits of a box at most (each halves its widest side): the finest box is D / 2^(d/n)."""
+    max_boxes: int = 400_000
+    """Boxes explored at most, per condition."""
+    batch: int = 8192
+    """Boxes bounded at once."""
+    samples: int = 4
+    """Random points of each box evaluated exactly, beside its centre, for a counterexample."""
+    seed: int = 0
+    """The random points' seed."""
+
+
+def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: float):
+    """A lower bound of m over each box, and bounds of h: (m_lo [B], h_lo [B], h_hi [B])."""
+    A, B = (torch.as_tensor(m, dtype=torch.float64) for m in (dyn.A, dyn.B))
+    u_max = torch.as_tensor(dyn.u_max, dtype=torch.float64)
+    glo, ghi = h.glo[:, 0], h.ghi[:, 0]  # [B, n]
+    drift = q.linear(A)  # A q over the box
+    lf_lo = _product(glo, ghi, drift.lo, drift.hi)[0].sum(1)
+    gc, gr = (glo + ghi) / 2, (ghi - glo) / 2  # L_g h = -B' grad h, centre-radius
+    lg_c, lg_r = -(gc @ B), gr @ B.abs()
+    lg_abs_lo = torch.clamp((lg_c.abs() - lg_r), min=0)
+    vel_abs_hi = torch.maximum(glo[:, dyn.vel].abs(), ghi[:, dyn.vel].abs()).sum(1)
+    m_lo = lf_lo + (u_max * lg_abs_lo).sum(1) + alpha * h.lo[:, 0] - a_max * vel_abs_hi
+    m_lo = m_lo - ROUNDING * (m_lo.abs() + 1)
+    return m_lo, h.lo[:, 0], h.hi[:, 0]
+
+
+def exact_margin(h_fn: Callable, q: torch.Tensor, dyn: PairDynamics, alpha: float, a_max: float):
+    """h and m at points q [P, n], from the barrier itself (autograd in float64)."""
+    q = q.detach().double().requires_grad_(True)
+    h = h_fn(q)
+    (grad,) = torch.autograd.grad(h.sum(), q)
+    A, B = (torch.as_tensor(m, dtype=torch.float64) for m in (dyn.A, dyn.B))
+    u_max = torch.as_tensor(dyn.u_max, dtype=torch.float64)
+    m = (grad * (q @ A.T)).sum(1) + ((grad @ B).abs() * u_max).sum(1) + alpha * h
+    m = m - a_max * grad[:, dyn.vel].abs().sum(1)
+    return h.detach(), m.detach()
+
+
+def _points(lo, hi, samples: int, gen: torch.Generator, pos: slice) -> torch.Tensor:
+    """Each box's centre, its point nearest the collision (|q_pos| least) and random ones."""
+    near = (lo + hi) / 2
+    near[:, pos] = torch.clamp(torch.zeros_like(lo[:, pos]), lo[:, pos], hi[:, pos])
+    rand = lo[None] + (hi - lo)[None] * torch.rand((samples, *lo.shape), generator=gen,
+                                                   dtype=lo.dtype)  # fmt: skip
+    return torch.cat([((lo + hi) / 2)[None], near[None], rand])  # [S + 2, B, n]
+
+
+def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen):
+    """Per box: 1 certified, -1 refuted (with its counterexample), 0 split; points [B, n]."""
+    q = Bounds.of_box(lo, hi)
+    h = bounds_fn(q)
+    m_lo, h_lo, h_hi = margin_bounds(h, q, dyn, alpha, a_max)
+    pts = _points(lo, hi, search.samples, gen, dyn.pos)
+    s, b, n = pts.shape
+    h_pt, m_pt = exact_margin(h_fn, pts.reshape(-1, n), dyn, alpha, a_max)
+    h_pt, m_pt = h_pt.reshape(s, b), m_pt.reshape(s, b)
+    if condition == "R1":
+        nearest = torch.clamp(torch.zeros_like(lo[:, dyn.pos]), lo[:, dyn.pos], hi[:, dyn.pos])
+        dist_lo = nearest.square().sum(1).sqrt() * (1 - ROUNDING)
+        proven = (dist_lo > dyn.radius) | (h_hi < 0)
+        in_set = pts[..., dyn.pos].square().sum(-1).sqrt() <= dyn.radius
+        bad = in_set & (h_pt >= 0)
+    else:
+        proven = (h_hi < 0) | (m_lo >= 0)
+        bad = (h_pt >= 0) & (m_pt < 0)
+    found = bad.any(0)
+    first = bad.float().argmax(0)
+    point = pts[first, torch.arange(b)]
+    status = torch.where(proven, 1, torch.where(found, -1, 0))
+    return status, point
+
+
+def certify(
+    condition: str,
+    bounds_fn: Callable[[Bounds], Bounds],
+    h_fn: Callable[[torch.Tensor], torch.Tensor],
+    dyn: PairDynamics,
+    domain: tuple[np.ndarray, np.ndarray],
+    *,
+    alpha: float,
+    a_max: float = 0.0,
+    search: Search = Search(),
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Branch and bound of ``condition`` (R1 or R3) over ``domain`` (lo, hi [n]).
+
+    ``bounds_fn``: h's :class:`Bounds` over boxes; ``h_fn``: h at points [P, n] (torch,
+    float64), the barrier itself, which every counterexample is evaluated with.
+    ``progress(explored, open)`` is called after each batch. Returns the verdict
+    (``certified``, ``refuted`` or ``undecided``), the shares of D's volume, the boxes
+    explored, the seconds, the counterexamples (one per refuted box) and the boxes
+    themselves, ``boxes[kind] = (lo, hi)`` as float64 arrays [K, n].
+    """
+    if condition not in CONDITIONS:
+        raise ValueError(f"condition must be one of {', '.join(CONDITIONS)}")
+    t0 = time.perf_counter()
+    d_lo, d_hi = (torch.as_tensor(np.asarray(v), dtype=torch.float64) for v in domain)
+    width = d_hi - d_lo
+    gen = torch.Generator().manual_seed(search.seed)
+    queue = [(d_lo[None], d_hi[None], torch.zeros(1, dtype=torch.long))]
+    certified, refuted, undecided = [], [], []
+    explored = 0
+    while queue and explored < search.max_boxes:
+        lo, hi, depth = (torch.cat(p) for p in zip(*queue, strict=True))
+        queue = []
+        for start in range(0, len(lo), search.batch):
+            if explored >= search.max_boxes:
+                undecided += [(lo[start:], hi[start:])]
+                break
+            part = slice(start, start + search.batch)
+            b_lo, b_hi, d = lo[part], hi[part], depth[part]
+            explored += len(b_lo)
+            status, point = _classify(condition, bounds_fn, h_fn, b_lo, b_hi, dyn, alpha, a_max,
+                                      search, gen)  # fmt: skip
+            certified.append((b_lo[status == 1], b_hi[status == 1]))
+            refuted.append((b_lo[status == -1], b_hi[status == -1], point[status == -1]))
+            split = status == 0
+            deep = split & (d >= search.depth)
+            undecided.append((b_lo[deep], b_hi[deep]))
+            go = split & ~deep
+            if go.any():
+                queue.append(_split(b_lo[go], b_hi[go], d[go], width))
+            if progress is not None:
+                progress(explored, sum(len(q[0]) for q in queue))
+    for lo, hi, _ in queue:  # the budget ran out with these open
+        undecided.append((lo, hi))
+    return _result(condition, certified, refuted, undecided, d_lo, d_hi, explored, t0)
+
+
+def _split(lo, hi, depth, width):
+    """Each box halved along its widest side relative to the domain's."""
+    axis = ((hi - lo) / width).argmax(1)
+    rows = torch.arange(len(lo))
+    mid = (lo[rows, axis] + hi[rows, axis]) / 2
+    left_hi, right_lo = hi.clone(), lo.clone()
+    left_hi[rows, axis], right_lo[rows, axis] = mid, mid
+    return torch.cat([lo, right_lo]), torch.cat([left_hi, hi]), torch.cat([depth, depth]) + 1
+
+
+def _volume(lo, hi, d_lo, d_hi) -> float:
+    return float(((hi - lo) / (d_hi - d_lo)).prod(1).sum()) if len(lo) else 0.0
+
+
+def _result(condition, certified, refuted, undecided, d_lo, d_hi, explored, t0) -> dict:
+    c_lo, c_hi = (torch.cat([p[i] for p in certified]) for i in (0, 1))
+    r_lo, r_hi, r_pt = (torch.cat([p[i] for p in refuted]) for i in (0, 1, 2))
+    u_lo, u_hi = (torch.cat([p[i] for p in undecided]) for i in (0, 1)) if undecided else (
+        c_lo[:0], c_hi[:0])  # fmt: skip
+    verdict = "refuted" if len(r_lo) else "undecided" if len(u_lo) else "certified"
+    return {
+        "condition": condition,
+        "verdict": verdict,
+        "certified_share": _volume(c_lo, c_hi, d_lo, d_hi),
+        "refuted_share": _volume(r_lo, r_hi, d_lo, d_hi),
+        "undecided_share": _volume(u_lo, u_hi, d_lo, d_hi),
+        "boxes_explored": explored,
+        "seconds": time.perf_counter() - t0,
+        "domain": [d_lo.tolist(), d_hi.tolist()],
+        "counterexamples": r_pt.tolist(),
+        "boxes": {
+            "certified": (c_lo.numpy(), c_hi.numpy()),
+            "refuted": (r_lo.numpy(), r_hi.numpy()),
+            "undecided": (u_lo.numpy(), u_hi.numpy()),
+        },
+    }
+
+
+def violations(
+    result: dict, h_fn, dyn: PairDynamics, *, alpha: float, a_max: float = 0.0,
+    points: int = 1_000_000, descent_steps: int = 50, seed: int = 0,
+) -> int:  # fmt: skip
+    """Points inside the certified boxes that violate the condition: random, then descended.
+
+    ``points`` uniform samples over the certified boxes (by volume), then gradient descent
+    on m (R3) or ascent on h over the collision set (R1) from the worst of them, kept in
+    their boxes. A sound certificate has none.
+    """
+    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in result["boxes"]["certified"])
+    if not len(lo):
+        return 0
+    gen = torch.Generator().manual_seed(seed)
+    vol = (hi - lo).prod(1)
+    which = torch.multinomial(vol / vol.sum(), points, replacement=True, generator=gen)
+    q = lo[which] + (hi - lo)[which] * torch.rand((points, lo.shape[1]), generator=gen,
+                                                  dtype=torch.float64)  # fmt: skip
+    count = 0
+    for chunk in q.split(200_000):
+        count += int(_violated(result["condition"], h_fn, chunk, dyn, alpha, a_max).sum())
+    start = q[:20_000]
+    box_lo, box_hi = lo[which[:20_000]], hi[which[:20_000]]
+    step = 0.05 * (box_hi - box_lo)
+    for _ in range(descent_steps):  # signed steps towards a violation, projected
+        x = start.clone().requires_grad_(True)
+        if result["condition"] == "R3":
+            _, m = _margin_graph(h_fn, x, dyn, alpha, a_max)
+            objective = m - 10 * torch.clamp(h_fn(x), max=0)
+        else:
+            objective = -h_fn(x) + 10 * x[:, dyn.pos].norm(dim=1)
+        (grad,) = torch.autograd.grad(objective.sum(), x)
+        start = torch.clamp(start - step * grad.sign(), box_lo, box_hi).detach()
+    count += int(_violated(result["condition"], h_fn, start, dyn, alpha, a_max).sum())
+    return count
+
+
+def _margin_graph(h_fn, q, dyn, alpha, a_max):
+    """h and m at q with their graph to q (for the descent)."""
+    h = h_fn(q)
+    (grad,) = torch.autograd.grad(h.sum(), q, create_graph=True)
+    A, B = (torch.as_tensor(m, dtype=torch.float64) for m in (dyn.A, dyn.B))
+    u_max = torch.as_tensor(dyn.u_max, dtype=torch.float64)
+    m = (grad * (q @ A.T)).sum(1) + ((grad @ B).abs() * u_max).sum(1) + alpha * h
+    return h, m - a_max * grad[:, dyn.vel].abs().sum(1)
+
+
+def _violated(condition, h_fn, q, dyn, alpha, a_max) -> torch.Tensor:
+    h, m = exact_margin(h_fn, q, dyn, alpha, a_max)
+    if condition == "R3":
+        return (h >= 0) & (m < 0)
+    return (q[:, dyn.pos].norm(dim=1) <= dyn.radius) & (h >= 0)
+
+
+def share_text(result: dict) -> str:
+    """One line: the verdict, the certified share, the boxes and the time."""
+    return (
+        f"{result['condition']} ({MEANINGS[result['condition']]}): {result['verdict']}, "
+        f"{result['certified_share']:.2%} of the "
+        f"domain certified ({result['refuted_share']:.2%} refuted, "
+        f"{result['undecided_share']:.2%} undecided), {result['boxes_explored']:,} boxes in "
+        f"{result['seconds']:.1f} s"
+    )
+
+
+def save_boxes(file: BinaryIO, results: dict[str, dict]) -> None:
+    """Every condition's boxes into one compressed NumPy file: ``R3.certified.lo``, ..."""
+    arrays = {
+        f"{condition}.{kind}.{end}": value
+        for condition, result in results.items()
+        for kind, bounds in result["boxes"].items()
+        for end, value in zip(("lo", "hi"), bounds, strict=True)
+    }
+    np.savez_compressed(file, **arrays)
+
+
+def summary(result: dict) -> dict:
+    """A result without its boxes (JSON-ready)."""
+    return {k: v for k, v in result.items() if k != "boxes"}

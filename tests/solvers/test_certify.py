@@ -1,0 +1,160 @@
+"""The verifier certifies a valid barrier, refutes an invalid one, and is sound."""
+
+import numpy as np
+import pytest
+import torch
+
+from solvers import certify
+from solvers.certify import Bounds, PairDynamics, Search, cat
+
+A = np.zeros((4, 4))
+A[0, 2] = A[1, 3] = 1.0
+B = np.zeros((4, 2))
+B[2, 0] = B[3, 1] = 1.0
+RACECAR = PairDynamics(A, B, np.full(2, 2.0), slice(0, 2), slice(2, 4), radius=0.07)
+"""The racecar's pair under a constant-velocity obstacle: dp' = dv, dv' = -u, |u_i| <= 2."""
+ALPHA = 5.0
+DOMAIN = (np.array([-1.5, -1.5, -0.5, -0.5]), np.array([1.5, 1.5, 0.5, 0.5]))
+EPS = 1e-12
+BRAKE, C = 2.0, 2.0
+FLOOR = 0.25
+DELTA = (C * C - FLOOR) / (2 * BRAKE) - RACECAR.radius
+
+
+def braking_torch(q):
+    s = (q[:, :2].square().sum(1) + EPS).sqrt()
+    phi = (2 * BRAKE * (s - RACECAR.radius - DELTA) + C * C).sqrt() - C
+    return phi + (q[:, :2] * q[:, 2:]).sum(1) / s
+
+
+def braking_bounds(q: Bounds) -> Bounds:
+    s = (q[0:2].square().sum() + EPS).at_least(EPS).sqrt()
+    shifted = (s - (RACECAR.radius + DELTA)).scale(torch.tensor([2 * BRAKE], dtype=torch.float64))
+    phi = (shifted + C * C).at_least(FLOOR).sqrt() - C
+    n = (q[0:2] * cat([s.reciprocal(), s.reciprocal()])).within(-1.0, 1.0)
+    return phi + (n * q[2:4]).sum()
+
+
+def distance_torch(q):
+    return (q[:, :2].square().sum(1) + EPS).sqrt() - RACECAR.radius
+
+
+def distance_bounds(q: Bounds) -> Bounds:
+    return (q[0:2].square().sum() + EPS).at_least(EPS).sqrt() - RACECAR.radius
+
+
+def test_a_braking_distance_barrier_is_certified():
+    r"""h = sqrt(2 a (s - r - delta) + c^2) - c + n . dv, s = |dp|, n = dp / s, is a valid CBF.
+
+    After Wang, Ames and Egerstedt (2017), smoothed so that it is defined for every s >= 0
+    (the root's argument is at least 0.25 there). R1: for s <= r, phi <= sqrt(c^2 - 2 a
+    delta) - c = -1.27 and n . dv <= |dv| <= 0.71, so h < 0. R3: grad_dv h = n, so the best
+    input adds u_max |n|_1 >= u_max |n|_2 = u_max (to within eps / s^2); L_f h = phi'(x)
+    n . dv + (|dv|^2 - (n . dv)^2) / s >= phi' n . dv. Where h >= 0, n . dv >= -phi; if
+    n . dv >= 0 then m >= u_max + alpha h > 0; else phi > 0 and L_f h >= -phi' phi =
+    -a (1 - c / sqrt(2 a x + c^2)) > -a, so m > u_max - a + alpha h >= 0 with a = u_max
+    and any alpha >= 0.
+    """
+    for condition in ("R1", "R3"):
+        result = certify.certify(condition, braking_bounds, braking_torch, RACECAR, DOMAIN,
+                                 alpha=ALPHA, search=Search(depth=40))  # fmt: skip
+        assert result["verdict"] == "certified", certify.share_text(result)
+        assert result["certified_share"] == pytest.approx(1.0)
+
+
+def test_the_distance_barrier_is_refuted_with_a_counterexample():
+    """h = |dp| - r has L_g h = 0: approaching fast, no input keeps it from falling."""
+    result = certify.certify("R3", distance_bounds, distance_torch, RACECAR, DOMAIN,
+                             alpha=ALPHA, search=Search(depth=16))  # fmt: skip
+    assert result["verdict"] == "refuted" and result["refuted_share"] > 0
+    q = torch.tensor(result["counterexamples"], dtype=torch.float64)
+    h, m = certify.exact_margin(distance_torch, q, RACECAR, ALPHA, 0.0)
+    assert ((h >= 0) & (m < 0)).all()  # each one re-evaluated: a violation
+    assert certify.violations(result, distance_torch, RACECAR, alpha=ALPHA, points=200_000) == 0
+
+
+def test_the_bounded_model_costs_the_certificate_its_robust_term():
+    """At a_max = 2 the braking barrier (built for u_max alone) no longer holds: a_max |n|_1."""
+    result = certify.certify("R3", braking_bounds, braking_torch, RACECAR, DOMAIN, alpha=ALPHA,
+                             a_max=2.0, search=Search(depth=20))  # fmt: skip
+    assert result["verdict"] == "refuted"
+
+
+def _fitted_network():
+    """A tanh network of the learned barrier's form fitted to the braking barrier."""
+    torch.manual_seed(0)
+    scale = torch.tensor([1 / 0.07, 1 / 0.07, 1 / 0.53, 1 / 0.53], dtype=torch.float64)
+    net = torch.nn.Sequential(torch.nn.Linear(5, 32), torch.nn.Tanh(), torch.nn.Linear(32, 32),
+                              torch.nn.Tanh(), torch.nn.Linear(32, 1)).double()  # fmt: skip
+    lo, hi = (torch.tensor(v) for v in DOMAIN)
+
+    def features(q):
+        s = (q[:, :2].square().sum(1, keepdim=True) + EPS).sqrt()
+        return torch.cat([q * scale, (s - 0.07) / 0.07], 1)
+
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(1500):
+        q = lo + (hi - lo) * torch.rand(4096, 4, dtype=torch.float64)
+        loss = (net(features(q)).squeeze(1) - braking_torch(q)).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    layers = [(m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, torch.nn.Linear)]
+    bounds = certify.network_barrier(layers, scale, 0.07, slice(0, 2))
+    return bounds, lambda q: net(features(q)).squeeze(1)
+
+
+@pytest.fixture(scope="module")
+def network():
+    return _fitted_network()
+
+
+def test_a_network_fitted_to_the_valid_barrier_is_certified_or_refuted_consistently(network):
+    bounds, h = network
+    for condition in ("R1", "R3"):
+        result = certify.certify(condition, bounds, h, RACECAR, DOMAIN, alpha=ALPHA,
+                                 search=Search(depth=28, max_boxes=300_000))  # fmt: skip
+        q = torch.tensor(result["counterexamples"], dtype=torch.float64).reshape(-1, 4)
+        if len(q):  # a refutation is of the network itself, never of the bounds
+            assert certify._violated(condition, h, q, RACECAR, ALPHA, 0.0).all()
+        assert certify.violations(result, h, RACECAR, alpha=ALPHA, points=200_000) == 0
+        shares = ("certified_share", "refuted_share", "undecided_share")
+        assert sum(result[k] for k in shares) == pytest.approx(1.0)
+        if condition == "R1":  # its values' bounds are tight; R3's gradients' are not
+            assert result["certified_share"] > 0.9, certify.share_text(result)
+
+
+@pytest.mark.slow
+def test_millions_of_samples_find_no_violation_in_a_certified_box(network):
+    bounds, h = network
+    result = certify.certify("R3", bounds, h, RACECAR, DOMAIN, alpha=ALPHA,
+                             search=Search(depth=28, max_boxes=300_000))  # fmt: skip
+    assert certify.violations(result, h, RACECAR, alpha=ALPHA, points=3_000_000) == 0
+
+
+def test_a_bound_loosened_the_wrong_way_is_caught(monkeypatch):
+    """The soundness check can fail: with m's lower bound's sign flipped it finds violations."""
+    honest = certify.margin_bounds
+
+    def flipped(*args):
+        m_lo, h_lo, h_hi = honest(*args)
+        return -m_lo, h_lo, h_hi
+
+    monkeypatch.setattr(certify, "margin_bounds", flipped)
+    result = certify.certify("R3", distance_bounds, distance_torch, RACECAR, DOMAIN, alpha=ALPHA,
+                             search=Search(depth=12))  # fmt: skip
+    assert certify.violations(result, distance_torch, RACECAR, alpha=ALPHA, points=200_000) > 0
+
+
+def test_interval_bounds_contain_every_value_and_gradient():
+    rng = torch.Generator().manual_seed(1)
+    lo = torch.rand(256, 4, generator=rng, dtype=torch.float64) * 2 - 1
+    hi = lo + torch.rand(256, 4, generator=rng, dtype=torch.float64) * 0.3
+    b = braking_bounds(Bounds.of_box(lo, hi))
+    for _ in range(20):
+        q = (lo + (hi - lo) * torch.rand(256, 4, generator=rng, dtype=torch.float64))
+        q.requires_grad_(True)
+        h = braking_torch(q)
+        (g,) = torch.autograd.grad(h.sum(), q)
+        assert ((b.lo[:, 0] <= h) & (h <= b.hi[:, 0])).all()
+        assert ((b.glo[:, 0] <= g) & (g <= b.ghi[:, 0])).all()
