@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
+from cbfirl.barrier.certified import pair_domain, pair_dynamics, pair_functions
 from cbfirl.cli import (
     Parser,
     add_deprecated_flag,
@@ -50,10 +51,8 @@ from cbfirl.rollout import check_episodes, initial_states, rollout
 from solvers.certify import (
     CONDITIONS,
     MEANINGS,
-    PairDynamics,
     Search,
     certify,
-    network_barrier,
     save_boxes,
     share_text,
     summary,
@@ -263,62 +262,6 @@ def inspect_barrier(args, data, barrier: Barrier) -> dict:
         system, barrier, starts, box, args.alpha, progress=bar
     )
     return report
-
-
-def pair_dynamics(system, barrier: Barrier) -> PairDynamics:
-    """The pair's q' = A q - B u, q = z_o - z_a: a UsageError where it does not hold.
-
-    It holds for a linear robot whose readout is its state and whose constant-velocity
-    obstacle drifts as A z_o (the racecar), and a barrier of the network of
-    :class:`cbfirl.barrier.Barrier` on the relative readout.
-    """
-    robot = system.robot
-    n = robot.n
-    if not hasattr(robot, "A") or not robot.readout_is_state:
-        raise UsageError(f"--certify: robot {robot.name} is not linear with its state as readout")
-    drift = np.zeros((n, n))
-    drift[robot.pos, robot.vel] = np.eye(robot.dim)
-    if not np.allclose(drift, robot.A):
-        raise UsageError(
-            f"--certify: a constant-velocity obstacle of robot {robot.name} does not move as "
-            "its own dynamics without input, so the pair has no relative form; supported: "
-            "robots with s' = [v, u] (the racecar)"
-        )
-    layers = [m for m in barrier.net if not isinstance(m, torch.nn.Tanh)]
-    if type(barrier).pairs is not Barrier.pairs or not all(
-        isinstance(m, torch.nn.Linear) for m in layers
-    ):
-        raise UsageError("--certify: the barrier must be cbfirl.barrier.Barrier's tanh network")
-    return PairDynamics(robot.A, robot.B, robot.u_max, robot.pos, robot.vel,
-                        barrier.collision_radius)  # fmt: skip
-
-
-def pair_domain(system, data, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """The box of the demonstrations' relative states q = z_o - z_a, widened by ``margin``."""
-    n = system.robot.n
-    z = system.bodies(data.states.double())
-    q = (z[:, 1:, :n] - z[:, :1, :n]).reshape(-1, n).numpy()
-    lo, hi = q.min(0), q.max(0)
-    return lo - margin * (hi - lo), hi + margin * (hi - lo)
-
-
-def pair_functions(system, barrier: Barrier):
-    """h's bounds over boxes of q (:func:`solvers.certify.network_barrier`) and h at points q.
-
-    The second is the barrier itself, on the pair whose relative state is q (the agent at
-    the origin, at rest, both goals at the origin: h reads only the relative readout).
-    """
-    linear = [m for m in barrier.net if isinstance(m, torch.nn.Linear)]
-    layers = [(m.weight.detach().double(), m.bias.detach().double()) for m in linear]
-    bounds = network_barrier(layers, barrier.scale.double(), barrier.collision_radius,
-                             system.robot.pos)  # fmt: skip
-    nb, n = system.body_dim, system.robot.n
-
-    def h(q: torch.Tensor) -> torch.Tensor:
-        zo = torch.cat([q, q.new_zeros(len(q), nb - n)], 1)
-        return barrier.pairs(torch.zeros_like(zo), zo)
-
-    return bounds, h
 
 
 def certificate(args, data, barrier: Barrier) -> dict:

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from cbfirl import inspect as inspect_cli
-from cbfirl.barrier import Barrier, load_barrier, satisfaction, save_barrier
+from cbfirl.barrier import Barrier, certified, load_barrier, satisfaction, save_barrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from solvers.certify import Search, certify
@@ -187,10 +187,10 @@ def test_the_ipopt_counterexamples_lie_where_the_verifier_has_no_certificate(sma
     n = system.robot.n
     pair = found["worst_pair"]
     q = np.asarray(pair["obstacle"])[:n] - np.asarray(pair["agent"])[:n]
-    lo, hi = inspect_cli.pair_domain(system, data, 0.1)
+    lo, hi = certified.pair_domain(system, data, 0.1)
     domain = (np.minimum(lo, q - 0.01), np.maximum(hi, q + 0.01))  # the point in the domain
-    bounds, h = inspect_cli.pair_functions(system, barrier)
-    dyn = inspect_cli.pair_dynamics(system, barrier)
+    bounds, h = certified.pair_functions(system, barrier)
+    dyn = certified.pair_dynamics(system, barrier)
     result = certify("R3", bounds, h, dyn, domain, alpha=5.0, search=Search(depth=24,
                      max_boxes=50_000))  # fmt: skip
 

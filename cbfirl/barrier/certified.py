@@ -1,0 +1,210 @@
+r"""A barrier's pair in relative coordinates, its certificate, and counterexample-guided training.
+
+The learned barrier h_w reads one agent-obstacle pair through its relative readout; for a
+linear robot whose readout is its state and whose constant-velocity obstacle moves as its
+own dynamics without input (the racecar), the pair is q = z_o - z_a with q' = A q - B u,
+and :mod:`solvers.certify` proves or refutes R1 (h < 0 on the collision set) and R3 (the
+best admissible margin m >= 0 where h >= 0) over a box of q (:func:`certificate`).
+
+:func:`certified_training` is counterexample-guided retraining (CEGIS): train the barrier
+as :func:`cbfirl.barrier.training.train_barrier` does, verify it, add every counterexample
+and the centres of the boxes left undecided to two sets of relative states, and train on
+with L_barrier plus
+
+    w [ mean_{Q1} max(h(q) + gamma, 0) + mean_{Q3} max(gamma - m(q), 0) 1{h(q) >= -gamma} ],
+
+R1's hinge on the collision states found and R3's on the margin where h is not clearly
+negative; verify again, until both conditions are certified or the rounds run out. Each
+round's certificate, held-out rates, safe-set size (the share of held-out safe states with
+h >= 0: a barrier negative everywhere is trivially valid) and time is one row.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cbfirl.barrier.models import Barrier
+from cbfirl.barrier.training import barrier_loss, satisfaction
+from cbfirl.data import Dataset
+from solvers.certify import CONDITIONS, PairDynamics, Search, certify, network_barrier
+from solvers.config import UsageError, require
+from solvers.qp_filter import FilterConfig
+
+
+def pair_dynamics(system, barrier: Barrier) -> PairDynamics:
+    """The pair's q' = A q - B u, q = z_o - z_a: a UsageError where it does not hold."""
+    robot = system.robot
+    n = robot.n
+    if not hasattr(robot, "A") or not robot.readout_is_state:
+        raise UsageError(f"--certify: robot {robot.name} is not linear with its state as readout")
+    drift = np.zeros((n, n))
+    drift[robot.pos, robot.vel] = np.eye(robot.dim)
+    if not np.allclose(drift, robot.A):
+        raise UsageError(
+            f"--certify: a constant-velocity obstacle of robot {robot.name} does not move as "
+            "its own dynamics without input, so the pair has no relative form; supported: "
+            "robots with s' = [v, u] (the racecar)"
+        )
+    layers = [m for m in barrier.net if not isinstance(m, torch.nn.Tanh)]
+    if type(barrier).pairs is not Barrier.pairs or not all(
+        isinstance(m, torch.nn.Linear) for m in layers
+    ):
+        raise UsageError("--certify: the barrier must be cbfirl.barrier.Barrier's tanh network")
+    return PairDynamics(robot.A, robot.B, robot.u_max, robot.pos, robot.vel,
+                        barrier.collision_radius)  # fmt: skip
+
+
+def pair_domain(system, data: Dataset, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the demonstrations' relative states q = z_o - z_a, widened by ``margin``."""
+    n = system.robot.n
+    z = system.bodies(data.states.double())
+    q = (z[:, 1:, :n] - z[:, :1, :n]).reshape(-1, n).numpy()
+    lo, hi = q.min(0), q.max(0)
+    return lo - margin * (hi - lo), hi + margin * (hi - lo)
+
+
+def pair_value(system, barrier: Barrier):
+    """h at relative states q [P, n]: the barrier itself on the pair whose difference is q.
+
+    (The agent at the origin and at rest, both goals at the origin: h reads only the
+    relative readout.)
+    """
+    nb, n = system.body_dim, system.robot.n
+
+    def h(q: torch.Tensor) -> torch.Tensor:
+        zo = torch.cat([q, q.new_zeros(len(q), nb - n)], 1)
+        return barrier.pairs(torch.zeros_like(zo), zo)
+
+    return h
+
+
+def pair_functions(system, barrier: Barrier):
+    """h's bounds over boxes of q (:func:`solvers.certify.network_barrier`) and h at points."""
+    linear = [m for m in barrier.net if isinstance(m, torch.nn.Linear)]
+    layers = [(m.weight.detach().double(), m.bias.detach().double()) for m in linear]
+    bounds = network_barrier(layers, barrier.scale.double(), barrier.collision_radius,
+                             system.robot.pos)  # fmt: skip
+    return bounds, pair_value(system, barrier)
+
+
+@dataclass(frozen=True)
+class CertifyConfig:
+    """The certificate's domain and search, and the retraining's rounds."""
+
+    alpha: float = FilterConfig.alpha
+    """The class-K gain of R3 (the QP filter's)."""
+    obstacle_acceleration: float = 0.0
+    """a_max of the bounded obstacle model (0: constant velocity)."""
+    margin: float = 0.1
+    """The domain: the demonstrations' relative-state box widened by this share per side."""
+    depth: int = 40
+    """Splits of a box at most."""
+    boxes: int = 200_000
+    """Boxes explored per condition at most."""
+    rounds: int = 5
+    """Rounds of verification and retraining at most."""
+    steps: int = 1000
+    """Training steps of each round."""
+    weight: float = 1.0
+    """w, the weight of the counterexamples' losses."""
+    points: int = 4096
+    """Relative states added per condition and round at most (counterexamples first)."""
+
+    def __post_init__(self) -> None:
+        require(self, positive=("alpha", "depth", "boxes", "rounds", "steps", "points"),
+                nonnegative=("obstacle_acceleration", "margin", "weight"))  # fmt: skip
+
+
+def certificate(system, data: Dataset, barrier: Barrier, config: CertifyConfig, progress=None):
+    """R1's and R3's results (:func:`solvers.certify.certify`) on the data's domain."""
+    barrier = copy.deepcopy(barrier).double().eval()  # float64, the training copy untouched
+    dyn = pair_dynamics(system, barrier)
+    domain = pair_domain(system, data, config.margin)
+    bounds, h = pair_functions(system, barrier)
+    search = Search(depth=config.depth, max_boxes=config.boxes)
+    return {
+        c: certify(c, bounds, h, dyn, domain, alpha=config.alpha,
+                   a_max=config.obstacle_acceleration, search=search,
+                   progress=None if progress is None else progress(c))  # fmt: skip
+        for c in CONDITIONS
+    }
+
+
+def _new_points(result: dict, limit: int, gen: torch.Generator) -> torch.Tensor:
+    """A round's relative states: its counterexamples, then undecided boxes' centres."""
+    found = torch.tensor(result["counterexamples"], dtype=torch.float64)
+    lo, hi = (torch.as_tensor(v) for v in result["boxes"]["undecided"])
+    centres = (lo + hi) / 2
+    if len(centres) > limit:
+        centres = centres[torch.randperm(len(centres), generator=gen)[:limit]]
+    return torch.cat([found.reshape(-1, lo.shape[1]), centres])[:limit]
+
+
+def margin_at(system, barrier: Barrier, q: torch.Tensor, dyn: PairDynamics, config):
+    """h and m at q with their graph to the barrier's weights (for the R3 loss)."""
+    q = q.to(next(barrier.parameters()).dtype).requires_grad_(True)
+    h = pair_value(system, barrier)(q)
+    (grad,) = torch.autograd.grad(h.sum(), q, create_graph=True)
+    A, B = (torch.as_tensor(m, dtype=q.dtype) for m in (dyn.A, dyn.B))
+    u_max = torch.as_tensor(dyn.u_max, dtype=q.dtype)
+    m = (grad * (q @ A.T)).sum(1) + ((grad @ B).abs() * u_max).sum(1) + config.alpha * h
+    return h, m - config.obstacle_acceleration * grad[:, dyn.vel].abs().sum(1)
+
+
+def certified_training(
+    system, data: Dataset, barrier: Barrier, config: CertifyConfig, *, margin: float,
+    batch_size: int, seed: int = 0, progress=None,
+) -> tuple[Barrier, list[dict]]:  # fmt: skip
+    """Rounds of verification and retraining on the counterexamples; the barrier and rows.
+
+    ``barrier``: trained as usual (its safe and dangerous sets are the data's); ``margin``
+    and ``batch_size``: its :class:`cbfirl.barrier.BarrierConfig`'s.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    dyn = pair_dynamics(system, barrier)
+    collision, invariance = (torch.zeros(0, system.robot.n) for _ in range(2))
+    rows: list[dict] = []
+    opt = torch.optim.Adam(barrier.parameters(), lr=1e-3)
+    for k in range(config.rounds + 1):
+        t0 = time.perf_counter()
+        results = certificate(system, data, barrier, config, progress)
+        rows.append(_row(k, barrier, data, results, time.perf_counter() - t0))
+        if all(r["verdict"] == "certified" for r in results.values()) or k == config.rounds:
+            break
+        collision = torch.cat([collision, _new_points(results["R1"], config.points, gen).float()])
+        invariance = torch.cat([invariance, _new_points(results["R3"], config.points, gen).float()])
+        t0 = time.perf_counter()
+        for _ in range(config.steps):
+            i = torch.randint(len(data.safe), (batch_size,), generator=gen)
+            j = torch.randint(len(data.dangerous), (batch_size,), generator=gen)
+            loss = barrier_loss(barrier, data.safe[i], data.dangerous[j], margin)
+            if len(collision):  # R1's hinge on the collision states found
+                q1 = collision[torch.randint(len(collision), (batch_size,), generator=gen)]
+                h1 = pair_value(system, barrier)(q1)
+                loss = loss + config.weight * torch.relu(h1 + margin).mean()
+            if len(invariance):  # R3's on the margin, where h is not clearly negative
+                q3 = invariance[torch.randint(len(invariance), (batch_size,), generator=gen)]
+                h3, m3 = margin_at(system, barrier, q3, dyn, config)
+                loss = loss + config.weight * (torch.relu(margin - m3) * (h3 >= -margin)).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        rows[-1]["train_seconds"] = time.perf_counter() - t0
+    return barrier.eval(), rows
+
+
+def _row(k: int, barrier: Barrier, data: Dataset, results: dict, seconds: float) -> dict:
+    with torch.no_grad():
+        rates = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
+        safe_set = float((barrier.h(data.safe_heldout) >= 0).float().mean())
+    row = {"round": k, **rates, "safe_set_share": safe_set, "verify_seconds": seconds}
+    for c, r in results.items():
+        row |= {f"{c}_verdict": r["verdict"], f"{c}_certified_share": r["certified_share"],
+                f"{c}_refuted_share": r["refuted_share"],
+                f"{c}_counterexamples": len(r["counterexamples"])}  # fmt: skip
+    return row

@@ -1,0 +1,59 @@
+"""Counterexample-guided retraining: the counterexamples found are trained away, round by round."""
+
+import copy
+import json
+
+import torch
+
+from cbfirl import barrier as barrier_cli
+from cbfirl.barrier import BarrierConfig, certified, train_barrier
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import get_setting, make_env
+
+SMALL = DataConfig(env="racecar-8", episodes=8, heldout_episodes=4, num_states=128)
+QUICK = certified.CertifyConfig(boxes=20_000, depth=24, rounds=1, steps=300)
+
+
+def _shortfall(system, barrier, condition, q):
+    """How far the points miss their condition: h + gamma on R1's, gamma - m on R3's."""
+    barrier = copy.deepcopy(barrier).double()
+    h, m = certified.margin_at(system, barrier, q, certified.pair_dynamics(system, barrier), QUICK)
+    miss = h + 0.05 if condition == "R1" else 0.05 - m
+    return torch.relu(miss).mean().item()
+
+
+def test_a_round_of_retraining_shrinks_the_counterexamples_shortfall(tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    data = load_or_generate(SMALL)
+    system = make_env("racecar-8").system
+    radius = get_setting("racecar-8").collision_radius
+    torch.manual_seed(0)
+    barrier = train_barrier(system, radius, data.safe, data.dangerous,
+                            config=BarrierConfig(steps=200))  # fmt: skip
+    before = certified.certificate(system, data, barrier, QUICK)
+    found = {c: torch.tensor(r["counterexamples"], dtype=torch.float64)
+             for c, r in before.items() if r["counterexamples"]}  # fmt: skip
+    assert found  # a barrier trained this little has counterexamples
+    missed = {c: _shortfall(system, barrier, c, q) for c, q in found.items()}
+    barrier, rows = certified.certified_training(system, data, barrier, QUICK, margin=0.05,
+                                                 batch_size=256)  # fmt: skip
+    assert [r["round"] for r in rows] == [0, 1]
+    for c, q in found.items():  # trained on them: they miss their condition by less
+        assert _shortfall(system, barrier, c, q) < missed[c], c
+    for key in ("R1_certified_share", "R3_certified_share", "safe_set_share", "r1_safe",
+                "r2_dangerous"):  # fmt: skip
+        assert 0 <= rows[-1][key] <= 1
+
+
+def test_the_command_writes_its_rounds(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(barrier_cli, "DataConfig", lambda env: SMALL)
+    out = tmp_path / "b.pt"
+    args = ["--env", "racecar-8", "--out", str(out), "--steps", "100", "--quiet", "--certify",
+            "--certify.boxes", "5000", "--certify.depth", "16", "--certify.rounds", "1",
+            "--certify.steps", "50"]  # fmt: skip
+    assert barrier_cli.main(args) == 0
+    text = capsys.readouterr().out
+    assert "round 0: R1" in text and "round 1: R1" in text
+    rows = [json.loads(r) for r in out.with_suffix(".certify.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1] and out.exists()
