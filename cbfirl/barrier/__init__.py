@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from cbfirl.barrier.certified import CertifyConfig, certified_training
+from cbfirl.barrier.certified import CertifyConfig, certified_training, pair_dynamics
 from cbfirl.barrier.models import BARRIERS, Barrier, PairBarrier, PositionBarrier, settings_radius
 from cbfirl.barrier.training import (
     AUTHORS_DANGER_MARGIN,
@@ -51,7 +51,7 @@ from cbfirl.cli import (
     writable_folder,
 )
 from cbfirl.data import DataConfig, Dataset, load_or_generate
-from cbfirl.envs import ENV_NAMES, make_env
+from cbfirl.envs import ENV_NAMES, get_setting, make_env
 from cbfirl.io import write_text_atomic
 from solvers.config import UsageError
 
@@ -100,6 +100,9 @@ def _run(args) -> int:
     certify = config_from_args(args, CertifyConfig, CertifyConfig(), prefix="certify.")
     if not args.certify:
         refuse_flags(args, ["certify."], "is read only with --certify")
+    else:  # a robot or barrier the verifier cannot take is refused before any training
+        system = make_env(args.env).system
+        pair_dynamics(system, make_barrier(system, get_setting(args.env).collision_radius, config))
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; give the checkpoint's file name")
     writable_folder(args.out.parent, "--out's folder")

@@ -57,3 +57,15 @@ def test_the_command_writes_its_rounds(tmp_path, monkeypatch, capsys):
     assert "round 0: R1" in text and "round 1: R1" in text
     rows = [json.loads(r) for r in out.with_suffix(".certify.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1] and out.exists()
+
+
+def test_a_robot_without_a_relative_form_is_refused_before_training(tmp_path, capsys, exit_code):
+    out = tmp_path / "b.pt"
+    args = ["--env", "unicycle-8", "--out", str(out), "--certify"]
+    assert exit_code(barrier_cli.main, args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --certify: robot unicycle is not linear with its state as readout"]
+    assert not out.exists()
+    assert exit_code(barrier_cli.main, ["--env", "racecar-8", "--out", str(out),
+                                        "--certify.rounds", "2"]) == 2  # fmt: skip
+    assert "is read only with --certify" in capsys.readouterr().err
