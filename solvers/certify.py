@@ -237,15 +237,24 @@ def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: 
     return m_lo, h.lo[:, 0], h.hi[:, 0]
 
 
-def exact_margin(h_fn: Callable, q: torch.Tensor, dyn: PairDynamics, alpha: float, a_max: float):
-    """h and m at points q [P, n], from the barrier itself (autograd in float64)."""
-    q = q.detach().double().requires_grad_(True)
+def margin(h_fn: Callable, q: torch.Tensor, dyn: PairDynamics, alpha: float, a_max: float, *,
+           create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """h and m at points q [P, n] (autograd): the one formula of m that every check uses.
+
+    ``q`` must ask for its gradient; with ``create_graph`` both stay differentiable (in q
+    and in the barrier's weights: the retraining's R3 loss, the descent's objective).
+    """
     h = h_fn(q)
-    (grad,) = torch.autograd.grad(h.sum(), q)
-    A, B = (torch.as_tensor(m, dtype=torch.float64) for m in (dyn.A, dyn.B))
-    u_max = torch.as_tensor(dyn.u_max, dtype=torch.float64)
+    (grad,) = torch.autograd.grad(h.sum(), q, create_graph=create_graph)
+    A, B = (torch.as_tensor(m, dtype=q.dtype) for m in (dyn.A, dyn.B))
+    u_max = torch.as_tensor(dyn.u_max, dtype=q.dtype)
     m = (grad * (q @ A.T)).sum(1) + ((grad @ B).abs() * u_max).sum(1) + alpha * h
-    m = m - a_max * grad[:, dyn.vel].abs().sum(1)
+    return h, m - a_max * grad[:, dyn.vel].abs().sum(1)
+
+
+def exact_margin(h_fn: Callable, q: torch.Tensor, dyn: PairDynamics, alpha: float, a_max: float):
+    """h and m at points q [P, n], from the barrier itself in float64, without their graph."""
+    h, m = margin(h_fn, q.detach().double().requires_grad_(True), dyn, alpha, a_max)
     return h.detach(), m.detach()
 
 
@@ -405,7 +414,7 @@ def violations(
     for _ in range(descent_steps):  # signed steps towards a violation, projected
         x = start.clone().requires_grad_(True)
         if result["condition"] == "R3":
-            _, m = _margin_graph(h_fn, x, dyn, alpha, a_max)
+            _, m = margin(h_fn, x, dyn, alpha, a_max, create_graph=True)
             objective = m - 10 * torch.clamp(h_fn(x), max=0)
         else:
             objective = -h_fn(x) + 10 * x[:, dyn.pos].norm(dim=1)
@@ -413,16 +422,6 @@ def violations(
         start = torch.clamp(start - step * grad.sign(), box_lo, box_hi).detach()
     count += int(_violated(result["condition"], h_fn, start, dyn, alpha, a_max).sum())
     return count
-
-
-def _margin_graph(h_fn, q, dyn, alpha, a_max):
-    """h and m at q with their graph to q (for the descent)."""
-    h = h_fn(q)
-    (grad,) = torch.autograd.grad(h.sum(), q, create_graph=True)
-    A, B = (torch.as_tensor(m, dtype=torch.float64) for m in (dyn.A, dyn.B))
-    u_max = torch.as_tensor(dyn.u_max, dtype=torch.float64)
-    m = (grad * (q @ A.T)).sum(1) + ((grad @ B).abs() * u_max).sum(1) + alpha * h
-    return h, m - a_max * grad[:, dyn.vel].abs().sum(1)
 
 
 def _violated(condition, h_fn, q, dyn, alpha, a_max) -> torch.Tensor:

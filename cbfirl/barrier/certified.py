@@ -31,7 +31,7 @@ import torch
 from cbfirl.barrier.models import Barrier
 from cbfirl.barrier.training import barrier_loss, satisfaction
 from cbfirl.data import Dataset
-from solvers.certify import CONDITIONS, PairDynamics, Search, certify, network_barrier
+from solvers.certify import CONDITIONS, PairDynamics, Search, certify, margin, network_barrier
 from solvers.config import UsageError, require
 from solvers.qp_filter import FilterConfig
 
@@ -148,12 +148,8 @@ def _new_points(result: dict, limit: int, gen: torch.Generator) -> torch.Tensor:
 def margin_at(system, barrier: Barrier, q: torch.Tensor, dyn: PairDynamics, config):
     """h and m at q with their graph to the barrier's weights (for the R3 loss)."""
     q = q.to(next(barrier.parameters()).dtype).requires_grad_(True)
-    h = pair_value(system, barrier)(q)
-    (grad,) = torch.autograd.grad(h.sum(), q, create_graph=True)
-    A, B = (torch.as_tensor(m, dtype=q.dtype) for m in (dyn.A, dyn.B))
-    u_max = torch.as_tensor(dyn.u_max, dtype=q.dtype)
-    m = (grad * (q @ A.T)).sum(1) + ((grad @ B).abs() * u_max).sum(1) + config.alpha * h
-    return h, m - config.obstacle_acceleration * grad[:, dyn.vel].abs().sum(1)
+    return margin(pair_value(system, barrier), q, dyn, config.alpha,
+                  config.obstacle_acceleration, create_graph=True)  # fmt: skip
 
 
 def certified_training(

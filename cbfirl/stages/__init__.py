@@ -102,6 +102,23 @@ class TrainingStage:
         return ("airl", "cbfirl", "barrier", *(("filter",) if self.filter else ()))
 
 
+class Interventions:
+    """A stage's filter's interventions |u - a|, averaged per iteration for its metrics row."""
+
+    def __init__(self, name: str) -> None:
+        self.name, self.values = name, []
+
+    def add(self, value: float) -> None:
+        """One step's mean intervention."""
+        self.values.append(value)
+
+    def metrics(self) -> dict[str, float]:
+        """``{name: mean}`` over the steps since the last call (0 with none)."""
+        mean = sum(self.values) / max(len(self.values), 1)
+        self.values = []
+        return {self.name: mean}
+
+
 _STAGES: dict[str, TrainingStage] = {}
 _SUBSCRIBERS: list[Callable[[TrainingStage], None]] = []
 _loaded = False
@@ -143,6 +160,6 @@ def stage_named(name: str) -> TrainingStage:
 
 
 __all__ = [
-    "StageContext", "StageHooks", "TrainingStage", "register_stage", "stage_named", "stages",
-    "subscribe",
+    "Interventions", "StageContext", "StageHooks", "TrainingStage", "register_stage",
+    "stage_named", "stages", "subscribe",
 ]  # fmt: skip

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from cbfirl.io import default_cache_dir
-from cbfirl.stages import StageContext, StageHooks, TrainingStage, register_stage
+from cbfirl.stages import Interventions, StageContext, StageHooks, TrainingStage, register_stage
 from solvers.filters import Filter, make_filter
 
 
@@ -19,26 +19,20 @@ class LoopFilter:
     """The filter between a run's policy and its env: (x, a) -> u, with its interventions."""
 
     def __init__(self, safety_filter: Filter) -> None:
-        self.filter, self.interventions = safety_filter, []
+        self.filter, self.interventions = safety_filter, Interventions("loop_intervention")
 
     def __call__(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The filtered input u [B, nu] for the policy's actions at full states x."""
         u, info = self.filter(x, action)
-        self.interventions.append(float(info["intervention"].mean()))
+        self.interventions.add(float(info["intervention"].mean()))
         return u
-
-    def metrics(self) -> dict[str, float]:
-        """``loop_intervention``: the mean |u - a| over the steps since the last call."""
-        mean = sum(self.interventions) / max(len(self.interventions), 1)
-        self.interventions = []
-        return {"loop_intervention": mean}
 
 
 def hooks(context: StageContext) -> StageHooks:
     """The run's filter (``--filter.*``) between the policy and the env."""
     system, config = context.env.system, context.config.filter
     loop = LoopFilter(make_filter(system, context.barrier, config, cache_dir=default_cache_dir()))
-    return StageHooks(context.airl, executed=loop, metrics=loop.metrics)
+    return StageHooks(context.airl, executed=loop, metrics=loop.interventions.metrics)
 
 
 register_stage(

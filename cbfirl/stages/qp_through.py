@@ -27,7 +27,7 @@ from dataclasses import replace
 import torch
 
 from cbfirl.io import default_cache_dir
-from cbfirl.stages import StageContext, StageHooks, TrainingStage, register_stage
+from cbfirl.stages import Interventions, StageContext, StageHooks, TrainingStage, register_stage
 from solvers.filters import make_filter
 
 
@@ -37,20 +37,14 @@ class FilterLayer:
     def __init__(self, safety_filter) -> None:
         if not hasattr(safety_filter, "differentiable"):
             raise ValueError("the filter of a layer must have a differentiable form")
-        self.filter, self.interventions = safety_filter, []
+        self.filter, self.interventions = safety_filter, Interventions("layer_intervention")
 
     def __call__(self, mean: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """F(mean, x) [B, nu], with its graph to ``mean`` where gradients are on."""
         u = self.filter.differentiable(x, mean).to(mean.dtype)
         if not torch.is_grad_enabled():  # the rollouts' steps, not the updates' repeats
-            self.interventions.append(float((u - mean).norm(dim=-1).mean()))
+            self.interventions.add(float((u - mean).norm(dim=-1).mean()))
         return u
-
-    def metrics(self) -> dict[str, float]:
-        """``layer_intervention``: mean |F(mean) - mean| over the rollouts since the last call."""
-        mean = sum(self.interventions) / max(len(self.interventions), 1)
-        self.interventions = []
-        return {"layer_intervention": mean}
 
 
 def hooks(context: StageContext) -> StageHooks:
@@ -62,7 +56,7 @@ def hooks(context: StageContext) -> StageHooks:
     # AIRL's replay holds no states, which the filtered likelihood reads: its own replay only
     context.agent.replay = [b for b in context.agent.replay if "states" in b]
     return StageHooks(replace(context.airl, policy="gaussian"), mean_layer=layer,
-                      metrics=layer.metrics)  # fmt: skip
+                      metrics=layer.interventions.metrics)  # fmt: skip
 
 
 register_stage(
