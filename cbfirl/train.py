@@ -6,11 +6,11 @@ r"""Train AIRL, or a stage after it (CBFIRL, qp-loop, ...), on one env and seed,
     python -m cbfirl.train --method qp-loop --env racecar-8 --seed 1 --out runs/loop-r8-s1 \\
         --airl runs/airl-r8-s1 --filter.alpha 5
 
-A stage (:mod:`cbfirl.stages`: ``cbfirl``, ``qp-loop`` with the QP filter in its rollouts,
-the others registered there, or a researcher's own) starts
-from an AIRL checkpoint (``--airl``; without it, AIRL is trained first into ``OUT/airl``)
-and trains the barrier on the env's cached state sets, or loads a given one; it changes
-AIRL's iterations only through the hooks it registers. Every field
+A stage (:mod:`cbfirl.stages`: ``cbfirl``, ``qp-loop`` with the QP filter in its
+rollouts, the others registered there, or a researcher's own) starts from an AIRL
+checkpoint (``--airl``; without it, AIRL is trained first into ``OUT/airl``), trains the
+barrier on the env's cached state sets or loads a given one, and changes AIRL's
+iterations only through the hooks it registers. Every field
 of the training configs is a flag (``--airl.bc-coef``, ``--cbfirl.alpha``, ``--barrier.steps``,
 ...; ``--help`` lists them), over the values of ``--profile``. Every iteration appends a
 row to ``OUT/metrics.jsonl`` (and to TensorBoard event files in OUT when tensorboard is

@@ -87,10 +87,14 @@ class Bounds:
         c, r = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
         gc, gr = (self.glo + self.ghi) / 2, (self.ghi - self.glo) / 2
         value, width = c @ weight.T, r @ weight.abs().T
+        # the products' rounding is relative to the sum of their magnitudes, not to the
+        # (possibly cancelled) result: widen by that
+        width = width + ROUNDING * (c.abs() @ weight.abs().T + width)
         if bias is not None:
             value = value + bias
         grad = torch.einsum("ok,bkn->bon", weight, gc)
         gwidth = torch.einsum("ok,bkn->bon", weight.abs(), gr)
+        gwidth = gwidth + ROUNDING * (torch.einsum("ok,bkn->bon", weight.abs(), gc.abs()) + gwidth)
         return self._make(value - width, value + width, grad - gwidth, grad + gwidth)
 
     def scale(self, factor: torch.Tensor) -> Bounds:
@@ -232,8 +236,11 @@ def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: 
     lg_c, lg_r = -(gc @ B), gr @ B.abs()
     lg_abs_lo = torch.clamp((lg_c.abs() - lg_r), min=0)
     vel_abs_hi = torch.maximum(glo[:, dyn.vel].abs(), ghi[:, dyn.vel].abs()).sum(1)
-    m_lo = lf_lo + (u_max * lg_abs_lo).sum(1) + alpha * h.lo[:, 0] - a_max * vel_abs_hi
-    m_lo = m_lo - ROUNDING * (m_lo.abs() + 1)
+    terms = [lf_lo, (u_max * lg_abs_lo).sum(1), alpha * h.lo[:, 0], -a_max * vel_abs_hi]
+    m_lo = sum(terms)
+    # rounding relative to the terms' magnitudes (they may cancel), as in the layers
+    scale = _product(glo, ghi, drift.lo, drift.hi)[0].abs().sum(1) + sum(t.abs() for t in terms)
+    m_lo = m_lo - ROUNDING * (scale + 1)
     return m_lo, h.lo[:, 0], h.hi[:, 0]
 
 
@@ -315,6 +322,8 @@ def certify(
     """
     if condition not in CONDITIONS:
         raise ValueError(f"condition must be one of {', '.join(CONDITIONS)}")
+    if alpha < 0 or a_max < 0:
+        raise ValueError("alpha and a_max must be non-negative (the bound uses h's lower end)")
     t0 = time.perf_counter()
     d_lo, d_hi = (torch.as_tensor(np.asarray(v), dtype=torch.float64) for v in domain)
     width = d_hi - d_lo
