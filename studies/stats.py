@@ -100,13 +100,25 @@ def components(y: np.ndarray) -> tuple[Components, float]:
     return Components(seed, scenario, ms_e, s, e), df
 
 
-def interval(y: np.ndarray, level: float = LEVEL) -> Interval:
+def interval(y: np.ndarray, level: float = LEVEL, *, scenarios: str = "new") -> Interval:
     """The mean of ``y`` [S seeds, E scenarios] and its Satterthwaite-t interval.
 
-    A constant table (every outcome the same) has a zero-width interval.
+    ``scenarios``: ``new``, what a new training run gives on new scenarios (the default,
+    the question of our tables); ``same``, on these very scenarios, whose mean mu + b. is
+    then the target: Var = s_a^2 / S + s_e^2 / (S E) = E[MS_A] / (S E), the t interval of
+    the seeds' means on S - 1 degrees of freedom (a rerun of the study on its own
+    evaluation seed). A constant table (every outcome the same) has a zero-width interval.
     """
+    if scenarios not in ("new", "same"):
+        raise ValueError(f"scenarios must be 'new' or 'same', got {scenarios!r}")
     comp, df = components(y)
-    se = math.sqrt(comp.variance())
+    if scenarios == "same":
+        seed_means = np.asarray(y, dtype=float).mean(axis=1)
+        var, df = seed_means.var(ddof=1) / len(seed_means), float(len(seed_means) - 1)
+        comp = Components(comp.seed, 0.0, comp.interaction, comp.seeds, comp.scenarios)
+    else:
+        var = comp.variance()
+    se = math.sqrt(var)
     mean = float(np.mean(y))
     half = float(scipy_stats.t.ppf(0.5 + level / 2, df)) * se if se > 0 else 0.0
     return Interval(mean, mean - half, mean + half, se, df, comp)

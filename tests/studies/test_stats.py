@@ -42,6 +42,19 @@ def test_the_cell_and_the_paired_difference_cover_at_their_level(seeds, scenario
     assert MC_BAND[0] <= diff / DRAWS <= MC_BAND[1]
 
 
+@pytest.mark.parametrize("seeds, scenarios", [(5, 100), (10, 500)])
+def test_the_interval_on_the_same_scenarios_covers_their_own_mean(seeds, scenarios):
+    """A rerun on the same evaluation seed: the target is mu + mean(b_j) of these scenarios."""
+    rng = np.random.default_rng(11)
+    b = rng.normal(0, SCENARIO, (1, scenarios))  # one scenario set, every draw
+    covered = 0
+    for _ in range(DRAWS):
+        a, _ = _table(rng, seeds, scenarios, shared=b)
+        c = stats.interval(a, scenarios="same")
+        covered += c.low <= 1.0 + b.mean() <= c.high
+    assert MC_BAND[0] <= covered / DRAWS <= MC_BAND[1]
+
+
 @pytest.mark.parametrize("seeds, scenarios", DESIGNS)
 def test_the_nested_bootstrap_fails_the_same_test(seeds, scenarios):
     """Seeds, then episodes within each seed: as if each seed had scenarios of its own."""
