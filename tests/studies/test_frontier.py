@@ -99,7 +99,7 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     )  # fmt: skip
     first = {f: (tmp_path / "a" / f).read_bytes() for f in outputs}
     csv = pd.read_csv(tmp_path / "a/results/frontier.csv")
-    assert set(csv.curve) == {AIRL, *(c.name for c in frontier.CURVES)}
+    assert set(csv.curve) == {AIRL, *(c.name for c in frontier.curves())}
     assert set(csv.eval_seed) == {VALIDATION, REPORTED}
 
     nothing_runs()
