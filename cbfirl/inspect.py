@@ -32,7 +32,8 @@ import numpy as np
 import torch
 
 from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
-from cbfirl.barrier.certified import pair_domain, pair_dynamics, pair_functions
+from cbfirl.barrier.certified import CertifyConfig
+from cbfirl.barrier.certified import certificate as barrier_certificate
 from cbfirl.cli import (
     Parser,
     add_deprecated_flag,
@@ -49,10 +50,7 @@ from cbfirl.io import write_atomic, write_text_atomic
 from cbfirl.policies import check_policy, policy_factory
 from cbfirl.rollout import check_episodes, initial_states, rollout
 from solvers.certify import (
-    CONDITIONS,
     MEANINGS,
-    Search,
-    certify,
     save_boxes,
     share_text,
     summary,
@@ -267,19 +265,21 @@ def inspect_barrier(args, data, barrier: Barrier) -> dict:
 def certificate(args, data, barrier: Barrier) -> dict:
     """The certificate of R1 and R3 (:func:`solvers.certify.certify`), and where it went."""
     system = make_env(args.env).system
-    dyn = pair_dynamics(system, barrier)
-    domain = pair_domain(system, data, args.certify_margin)
-    bounds, h = pair_functions(system, barrier)
     a_max = FilterConfig.obstacle_acceleration if args.certify_model == "bounded" else 0.0
-    search = Search(depth=args.certify_depth, max_boxes=args.certify_boxes)
-    conditions = {}
-    for condition in CONDITIONS:
-        bar = progress_bar(total=search.max_boxes, desc=f"certify {condition}", unit="box",
-                           enabled=not args.quiet, leave=False)  # fmt: skip
-        conditions[condition] = certify(
-            condition, bounds, h, dyn, domain, alpha=args.alpha, a_max=a_max, search=search,
-            progress=lambda explored, _open, bar=bar: bar.update(explored - bar.n),
-        )  # fmt: skip
+    config = CertifyConfig(alpha=args.alpha, obstacle_acceleration=a_max,
+                           margin=args.certify_margin, depth=args.certify_depth,
+                           boxes=args.certify_boxes)  # fmt: skip
+    bars = {}
+
+    def progress(condition):  # one bar per condition, the previous one closed
+        for bar in bars.values():
+            bar.close()
+        bars[condition] = progress_bar(total=config.boxes, desc=f"certify {condition}",
+                                       unit="box", enabled=not args.quiet, leave=False)  # fmt: skip
+        return lambda explored, _open, bar=bars[condition]: bar.update(explored - bar.n)
+
+    conditions = barrier_certificate(system, data, barrier, config, progress=progress)
+    for bar in bars.values():
         bar.close()
     with torch.no_grad():
         safe = float((barrier.h(data.safe_heldout.double()) >= 0).float().mean())

@@ -226,12 +226,16 @@ class Search:
 
 
 def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: float):
-    """A lower bound of m over each box, and bounds of h: (m_lo [B], h_lo [B], h_hi [B])."""
+    """A lower bound of m over each box, and bounds of h: (m_lo [B], h_lo [B], h_hi [B]).
+
+    m is :func:`margin`'s; each of its terms is bounded from the boxes of q and of grad h.
+    """
     A, B = (torch.as_tensor(m, dtype=torch.float64) for m in (dyn.A, dyn.B))
     u_max = torch.as_tensor(dyn.u_max, dtype=torch.float64)
     glo, ghi = h.glo[:, 0], h.ghi[:, 0]  # [B, n]
     drift = q.linear(A)  # A q over the box
-    lf_lo = _product(glo, ghi, drift.lo, drift.hi)[0].sum(1)
+    lf_terms = _product(glo, ghi, drift.lo, drift.hi)[0]  # [B, n]
+    lf_lo = lf_terms.sum(1)
     gc, gr = (glo + ghi) / 2, (ghi - glo) / 2  # L_g h = -B' grad h, centre-radius
     lg_c, lg_r = -(gc @ B), gr @ B.abs()
     lg_abs_lo = torch.clamp((lg_c.abs() - lg_r), min=0)
@@ -239,7 +243,7 @@ def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: 
     terms = [lf_lo, (u_max * lg_abs_lo).sum(1), alpha * h.lo[:, 0], -a_max * vel_abs_hi]
     m_lo = sum(terms)
     # rounding relative to the terms' magnitudes (they may cancel), as in the layers
-    scale = _product(glo, ghi, drift.lo, drift.hi)[0].abs().sum(1) + sum(t.abs() for t in terms)
+    scale = lf_terms.abs().sum(1) + sum(t.abs() for t in terms)
     m_lo = m_lo - ROUNDING * (scale + 1)
     return m_lo, h.lo[:, 0], h.hi[:, 0]
 
