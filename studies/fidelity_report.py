@@ -21,6 +21,7 @@ from studies.fidelity_design import (
 from studies.nodes import (
     BarrierSpec,
 )
+from studies.tables import Section, latex_table
 
 
 def _ci(lo: float, hi: float) -> str:
@@ -242,44 +243,42 @@ def latex(eff: pd.DataFrame, design: pd.DataFrame) -> str:
     tables = {"cell": eff, "design": design}
     reductions = []
     for env in sorted(set(eff.env)):
-        reductions.append(
-            f"\\midrule\n\\multicolumn{{3}}{{l}}{{{env}: the paper reports "
-            f"{PAPER.get(env, np.nan):+.1%}}} \\\\"
-        )
+        rows = []
         for label, table, cell, what in ESTIMATES:
             texts = [estimate(tables[table], env, p, cell_name(cell), what)[0] for p in PROTOCOLS]
             if any(texts):
-                reductions.append(f"{label} & {texts[0]} & {texts[1]} \\\\")
+                rows.append(_escape([label, *texts]))
+        reductions.append(Section(rows, f"{env}: the paper reports {PAPER.get(env, np.nan):+.1%}"
+                                  .replace("%", "\\%")))  # fmt: skip
     cells = []
     ours, paper = (eff[(eff.eval_seed == REPORTED) & (eff.protocol == p)] for p in PROTOCOLS)
     for r in ours.itertuples():
         other = paper[(paper.env == r.env) & (paper.row == r.row)].iloc[0]
         success = "" if np.isnan(r.success_rate) else f"{r.success_rate:.2f}"
-        cells.append(
-            f"{r.env} & {r.row} & {success} & {r.vs_control:+.1%}{_ci(r.lo, r.hi)} & "
-            f"{_pct(r.vs_airl)} & {other.vs_control:+.1%}{_ci(other.lo, other.hi)} \\\\"
-        )
-
-    def escape(rows: list[str]) -> str:
-        return "\n".join(rows).replace("%", "\\%").replace("_", "\\_").replace("=", "$=$")
-
-    return (
-        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
-        "\\begin{tabular}{lll}\n\\toprule\n"
-        "estimate of the reduction & our protocol & paper's protocol \\\\\n"
-        f"{escape(reductions)}\n\\bottomrule\n\\end{{tabular}}}}\n"
-        "\\caption{The paper's reductions of collisions per episode, CBFIRL against AIRL, "
-        "estimated on our runs (reported episodes, 95\\% bootstrap intervals over seeds).}\n"
-        "\\label{tab:fidelity-reductions}\n\\end{table}\n\n"
-        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
-        "\\begin{tabular}{llllll}\n\\toprule\n"
-        "env & cell & success & vs control & vs AIRL & vs control, paper's protocol \\\\\n"
-        f"\\midrule\n{escape(cells)}\n\\bottomrule\n\\end{{tabular}}}}\n"
-        "\\caption{Relative change of collisions per episode of each CBFIRL cell against its "
+        cells.append(_escape([
+            r.env, r.row, success, f"{r.vs_control:+.1%}{_ci(r.lo, r.hi)}", _pct(r.vs_airl),
+            f"{other.vs_control:+.1%}{_ci(other.lo, other.hi)}",
+        ]))  # fmt: skip
+    first = latex_table(
+        "lll", [["estimate of the reduction", "our protocol", "paper's protocol"]], reductions,
+        caption="The paper's reductions of collisions per episode, CBFIRL against AIRL, "
+        "estimated on our runs (reported episodes, 95\\% bootstrap intervals over seeds).",
+        label="tab:fidelity-reductions",
+    )  # fmt: skip
+    head = ["env", "cell", "success", "vs control", "vs AIRL", "vs control, paper's protocol"]
+    second = latex_table(
+        "llllll", [head], [Section(cells)],
+        caption="Relative change of collisions per episode of each CBFIRL cell against its "
         "$w=0$ control and against AIRL, and the main effects of the authors' choices "
-        "(reported episodes, our protocol unless named; 95\\% bootstrap intervals).}\n"
-        "\\label{tab:fidelity}\n\\end{table}\n"
-    )
+        "(reported episodes, our protocol unless named; 95\\% bootstrap intervals).",
+        label="tab:fidelity",
+    )  # fmt: skip
+    return first + "\n" + second
+
+
+def _escape(cells: list[str]) -> list[str]:
+    """Cells of names and percentages as LaTeX."""
+    return [c.replace("%", "\\%").replace("_", "\\_").replace("=", "$=$") for c in cells]
 
 
 def _num(x: float) -> str:

@@ -66,6 +66,7 @@ from studies.nodes import (  # noqa: E402
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
 from studies.report import ENV_LABELS, outcome_intervals, provenance  # noqa: E402
+from studies.tables import Section, latex_table  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -333,37 +334,31 @@ def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
 
 def latex(ops: pd.DataFrame, episodes: int, seeds: int) -> str:
     """A booktabs table of every method's operating point per env."""
-    rows = []
+    sections = []
     for env in dict.fromkeys(ops.env):
         first = ops[ops.env == env].iloc[0]
-        rows.append(
-            f"\\midrule\n\\multicolumn{{5}}{{l}}{{{ENV_LABELS.get(env, env)}: AIRL "
-            f"{first.airl_success:.2f} success, {first.airl_collisions:.2f} collisions; "
-            f"AIRL+QP at $\\alpha = 5$: {first.table_1_success:.2f}, "
-            f"{first.table_1_collisions:.2f}}} \\\\"
+        title = (
+            f"{ENV_LABELS.get(env, env)}: AIRL {first.airl_success:.2f} success, "
+            f"{first.airl_collisions:.2f} collisions; AIRL+QP at $\\alpha = 5$: "
+            f"{first.table_1_success:.2f}, {first.table_1_collisions:.2f}"
         )
+        rows = []
         for r in ops[ops.env == env].itertuples():
             if math.isnan(r.value):
-                rows.append(f"{_label(r.curve)} & none & & & \\\\")
+                rows.append([_label(r.curve), "none", "", "", ""])
                 continue
             knob = _knob(r.curve, r.value).replace("alpha", "\\alpha").replace("rho", "\\rho")
-            rows.append(
-                f"{_label(r.curve)} & ${knob}$ & "
-                f"{' & '.join(_axes(r))} & "
-                f"{'yes' if r.as_safe_as_table_1 else 'no'} \\\\"
-            )
-    body = "\n".join(rows)
-    return (
-        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
-        "\\begin{tabular}{lllll}\n\\toprule\n"
-        "method & chosen & success & collisions / episode & as safe as AIRL+QP \\\\\n"
-        f"{body}\n\\bottomrule\n\\end{{tabular}}}}\n"
-        f"\\caption{{Each method's operating point: the knob value with the fewest collisions "
-        f"per episode at success at least AIRL's $-\\,{TOLERANCE}$, chosen on validation "
-        f"episodes and reported on {episodes} others per seed ({seeds} seeds; 95\\% bootstrap "
-        "intervals). Last column: collisions at most those of AIRL+QP at Table~1's point, "
-        "at that success.}\n\\label{tab:frontier}\n\\end{table}\n"
+            safe = "yes" if r.as_safe_as_table_1 else "no"
+            rows.append([_label(r.curve), f"${knob}$", *_axes(r), safe])
+        sections.append(Section(rows, title))
+    head = [["method", "chosen", "success", "collisions / episode", "as safe as AIRL+QP"]]
+    caption = (
+        "Each method's operating point: the knob value with the fewest collisions per episode "
+        f"at success at least AIRL's $-\\,{TOLERANCE}$, chosen on validation episodes and "
+        f"reported on {episodes} others per seed ({seeds} seeds; 95\\% bootstrap intervals). "
+        "Last column: collisions at most those of AIRL+QP at Table~1's point, at that success."
     )
+    return latex_table("lllll", head, sections, caption=caption, label="tab:frontier")
 
 
 def figure(pts: pd.DataFrame, folder: Path) -> None:

@@ -37,6 +37,7 @@ from studies.episodes import crossed, episode_frame, write_episodes
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
 from studies.stats import interval
+from studies.tables import Section, latex_table
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
 """The methods of Table 1 (the paper's two and the filter); the others are controls."""
@@ -55,8 +56,6 @@ COLUMNS = (
     *(f.name for f in fields(Metrics) if f.name not in ("episodes", "filter_us_per_step")),
 )
 """The CSV's columns: every metric but timings (in the JSON), so reruns are byte-identical."""
-FIT = r"\resizebox{\ifdim\width>\linewidth\linewidth\else\width\fi}{!}{%"
-"""Shrinks a table to the line width only when it is wider (needs graphicx)."""
 PAPER_TABLE_1 = {
     # The paper's Table 1: success rate and collisions per episode, mean (std) over seeds.
     "racecar-8": {"airl": (0.97, 0.02, 0.58, 0.07), "cbfirl": (0.95, 0.03, 0.49, 0.09)},
@@ -160,19 +159,7 @@ def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: st
         first = 2 * k + 4
         rules += rf" \cmidrule(lr){{{first}-{first + len(others) - 1}}}"
         sub += " & & " + " & ".join(METHODS[m].label for m in others)
-    lines = [
-        r"\begin{table}[t]",
-        r"\centering",
-        r"\scriptsize",
-        r"\setlength{\tabcolsep}{3pt}",
-        FIT,
-        rf"\begin{{tabular}}{{{spec}}}",
-        r"\toprule",
-        head + r" \\",
-        rules,
-        sub + r" \\",
-        r"\midrule",
-    ]
+    rows = []
     for env in envs:
         row = stats.loc[env]
         succ = {m: (row.loc[m, "success_rate"], row.loc[m, "success_rate_std"]) for m in methods}
@@ -194,15 +181,10 @@ def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: st
             for m in others:
                 text = rf"{gains[m]:.2f}\%".replace("-", "$-$")
                 cells.append(rf"\textbf{{{text}}}" if round(gains[m], 2) == top else text)
-        lines.append(" & ".join(cells) + r" \\")
-    lines += [
-        r"\bottomrule",
-        r"\end{tabular}}",
-        rf"\caption{{{caption}}}",
-        r"\label{tb:result}",
-        r"\end{table}",
-    ]
-    return "\n".join(lines) + "\n"
+        rows.append(cells)
+    return latex_table(spec, [head + r" \\", rules, sub + r" \\"], [Section(rows)],
+                       caption=caption, label="tb:result", size="scriptsize",
+                       column_separation="3pt")  # fmt: skip
 
 
 def ci_table(episodes: pd.DataFrame, envs: list[str], methods: list[str], caption: str) -> str:
@@ -216,17 +198,9 @@ def ci_table(episodes: pd.DataFrame, envs: list[str], methods: list[str], captio
         "collided": "Collision rate",
         "contacts": "Collisions per episode",
     }
-    lines = [
-        r"\begin{table}[t]",
-        r"\centering",
-        r"\scriptsize",
-        FIT,
-        r"\begin{tabular}{llccc}",
-        r"\toprule",
-        "Environment & Method & " + " & ".join(fields.values()) + r" \\",
-        r"\midrule",
-    ]
-    for i, env in enumerate(envs):
+    sections = []
+    for env in envs:
+        rows = []
         for j, m in enumerate(methods):
             cell = episodes[(episodes.env == env) & (episodes.method == m)]
             cells = [ENV_LABELS.get(env, env) if j == 0 else "", METHODS[m].label]
@@ -237,17 +211,10 @@ def ci_table(episodes: pd.DataFrame, envs: list[str], methods: list[str], captio
                     continue
                 c = interval(values)
                 cells.append(f"{c.estimate:.2f} [{c.low:.2f}, {c.high:.2f}]")
-            lines.append(" & ".join(cells) + r" \\")
-        if i + 1 < len(envs):
-            lines.append(r"\midrule")
-    lines += [
-        r"\bottomrule",
-        r"\end{tabular}}",
-        rf"\caption{{{caption}}}",
-        r"\label{tb:ci}",
-        r"\end{table}",
-    ]
-    return "\n".join(lines) + "\n"
+            rows.append(cells)
+        sections.append(Section(rows))
+    head = [["Environment", "Method", *fields.values()]]
+    return latex_table("llccc", head, sections, caption=caption, label="tb:ci", size="scriptsize")
 
 
 def terminal_table(stats: pd.DataFrame, envs: list[str], methods: list[str]) -> str:

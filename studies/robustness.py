@@ -61,6 +61,7 @@ from studies.nodes import (  # noqa: E402
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
 from studies.report import ENV_LABELS, outcome_intervals, provenance  # noqa: E402
+from studies.tables import Section, latex_table  # noqa: E402
 
 ALONE = "-"
 """The model column of a method with no safety mechanism of its own (AIRL, CBFIRL)."""
@@ -383,31 +384,27 @@ def latex(c: pd.DataFrame, episodes: int, seeds: int) -> str:
     """A booktabs table: collisions per episode (success) per method and model, by behaviour."""
     at_n = c[_at_training(c)]
     behaviours = list(dict.fromkeys(at_n.behaviour))
-    rows = []
+    sections = []
     for env in dict.fromkeys(at_n.env):
         e = at_n[at_n.env == env]
-        rows.append(f"\\midrule\n\\multicolumn{{{len(behaviours) + 1}}}{{l}}"
-                    f"{{{ENV_LABELS.get(env, env)}}} \\\\")  # fmt: skip
+        rows = []
         for method, model in _lines(e):
             row = e[(e.method == method) & (e.model == model)].set_index("behaviour")
             values = [
                 f"{row.loc[b].collisions_per_episode:.2f} ({row.loc[b].success_rate:.2f})"
                 if b in row.index else "" for b in behaviours
             ]  # fmt: skip
-            name = _name(method, model).replace("a_max", "$a_{\\max}$")
-            rows.append(f"{name} & " + " & ".join(values) + " \\\\")
-    body = "\n".join(rows)
-    head = " & ".join(b.replace("-", "\\mbox{-}") for b in behaviours)
-    return (
-        "\\begin{table}[t]\\centering\\small\n\\resizebox{\\linewidth}{!}{%\n"
-        f"\\begin{{tabular}}{{l{'c' * len(behaviours)}}}\n\\toprule\n"
-        f"method (obstacle model) & {head} \\\\\n{body}\n\\bottomrule\n\\end{{tabular}}}}\n"
-        "\\caption{Collisions per episode (success rate) with the obstacles' behaviour "
-        "changed from training's (lqr-to-goal) and each safety mechanism's obstacle model: "
-        "the known drift to their goals (the oracle), constant velocity, or bounded "
-        f"acceleration (robust). {episodes} episodes per seed, {seeds} seeds; intervals in "
-        "results/robustness.md.}\n\\label{tab:robustness}\n\\end{table}\n"
+            rows.append([_name(method, model).replace("a_max", "$a_{\\max}$"), *values])
+        sections.append(Section(rows, ENV_LABELS.get(env, env)))
+    head = [["method (obstacle model)", *(b.replace("-", "\\mbox{-}") for b in behaviours)]]
+    caption = (
+        "Collisions per episode (success rate) with the obstacles' behaviour changed from "
+        "training's (lqr-to-goal) and each safety mechanism's obstacle model: the known drift "
+        "to their goals (the oracle), constant velocity, or bounded acceleration (robust). "
+        f"{episodes} episodes per seed, {seeds} seeds; intervals in results/robustness.md."
     )
+    return latex_table("l" + "c" * len(behaviours), head, sections, caption=caption,
+                       label="tab:robustness")  # fmt: skip
 
 
 STYLES = {"known": "-", "constant-velocity": "--", "bounded": ":", ALONE: "-"}
