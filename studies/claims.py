@@ -105,6 +105,24 @@ def _verdict(claim: Claim, row: dict) -> str:
     return ESTABLISHED if holds else NOT_ESTABLISHED
 
 
+def markdown(frame: pd.DataFrame) -> str:
+    """The claims' table as Markdown: each claim, its difference with its interval, verdict."""
+    lines = ["| claim | env | A - B [95% interval] | change | Holm p | verdict |",
+             "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for r in frame.itertuples():
+        change = "" if math.isnan(r.change) else f"{r.change:+.0%}"
+        verdict = r.verdict
+        if verdict != ESTABLISHED and isinstance(r.seeds_needed, int | float) \
+                and not math.isnan(r.seeds_needed):  # fmt: skip
+            verdict += f" ({int(r.seeds_needed)} seeds would detect it)"
+        lines.append(
+            f"| `{r.id}`: {r.statement} | {r.env} | {r.difference:+.3f} "
+            f"[{r.difference_low:+.3f}, {r.difference_high:+.3f}] | {change} | {r.p_holm:.2g} "
+            f"| {verdict} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def write_claims(path, frame: pd.DataFrame) -> None:
     """The claims' table as CSV (atomically)."""
     write_text_atomic(path, frame.to_csv(index=False, float_format="%.6g"))

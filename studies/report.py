@@ -354,6 +354,34 @@ def reproduce(nodes, cache: Path, settings) -> str:
     return "\n".join(lines) + "\n"
 
 
+def latex_tables(frame: pd.DataFrame, table: pd.DataFrame, *, profile: str, episodes: int,
+                 methods: list[str]) -> dict[str, str]:  # fmt: skip
+    """The ablation's LaTeX tables by path under the output folder.
+
+    Table 1 from ``frame`` (:func:`runs_frame`), the intervals from ``table``, its episodes.
+    """
+    envs = list(dict.fromkeys(frame.env))
+    seeds = frame.seed.nunique()
+    caption = (
+        f"AIRL, CBFIRL and AIRL with the QP safety filter on the same learned barrier: "
+        f"mean (std) over {seeds} training seed{'s' * (seeds > 1)}, "
+        f"{episodes} evaluation episodes each ({profile} profile). Improvement: "
+        f"reduction of collisions per episode against AIRL."
+    )
+    ci_caption = (
+        f"Means with 95\\% intervals of what a new training run gives on new scenarios: "
+        f"{seeds} seeds crossed with the same {episodes} evaluation scenarios, "
+        f"their variance components and Student-t degrees of freedom by Satterthwaite "
+        f"({profile} profile)."
+    )
+    ci_caption += "".join(f" {METHODS[m].description}" for m in methods if METHODS[m].description)
+    main = [m for m in methods if m in TABLE_1]
+    return {
+        "paper/tables/ablation.tex": table1(summary(frame), envs, main, caption),
+        "paper/tables/ablation_ci.tex": ci_table(table, envs, methods, ci_caption),
+    }
+
+
 def write_outputs(
     out: Path,
     *,
@@ -376,19 +404,6 @@ def write_outputs(
     frame = runs_frame(nodes, results)
     stats = summary(frame)
     seeds = sorted({n.seed for n in nodes if n.seed})
-    caption = (
-        f"AIRL, CBFIRL and AIRL with the QP safety filter on the same learned barrier: "
-        f"mean (std) over {len(seeds)} training seed{'s' * (len(seeds) > 1)}, "
-        f"{settings.episodes} evaluation episodes each ({profile} profile). Improvement: "
-        f"reduction of collisions per episode against AIRL."
-    )
-    ci_caption = (
-        f"Means with 95\\% intervals of what a new training run gives on new scenarios: "
-        f"{len(seeds)} seeds crossed with the same {settings.episodes} evaluation scenarios, "
-        f"their variance components and Student-t degrees of freedom by Satterthwaite "
-        f"({profile} profile)."
-    )
-    ci_caption += "".join(f" {METHODS[m].description}" for m in methods if METHODS[m].description)
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )
@@ -399,13 +414,9 @@ def write_outputs(
     write_claims(out / "results" / "ablation.claims.csv", evaluate(shown, table))
     meta = provenance(settings, profile, nodes, results, study_seconds, ran)
     write_text_atomic(out / "results" / "ablation.json", json.dumps(meta, indent=1) + "\n")
-    tables = out / "paper" / "tables"
-    main = [m for m in methods if m in TABLE_1]
-    write_text_atomic(tables / "ablation.tex", table1(stats, envs, main, caption))
-    write_text_atomic(
-        tables / "ablation_ci.tex",
-        ci_table(table, envs, methods, ci_caption),
-    )
+    for path, text in latex_tables(frame, table, profile=profile, episodes=settings.episodes,
+                                   methods=methods).items():  # fmt: skip
+        write_text_atomic(out / path, text)
     markdown = markdown_table(stats, envs, methods) + "\n" + reproduce(nodes, cache, settings)
     write_text_atomic(out / "results" / "ablation.md", markdown)
     print(terminal_table(stats, envs, methods))

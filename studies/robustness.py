@@ -18,13 +18,17 @@ each model of its shield. No run is trained anew: the training runs are the abla
 nodes (the same keys), and so are the evaluations of the known model on the training
 scene, so a finished ablation is reused.
 
-Every cell gets 95% two-level bootstrap intervals (seeds, then episodes) on success and
-on collisions per episode, on the ablation's reported episodes (evaluation seed 0).
+Every cell gets 95% intervals on success and on collisions per episode, of a new training
+run on new scenarios (:mod:`studies.stats`: the seeds crossed with the scenarios every run
+shares), on the ablation's reported episodes (evaluation seed 0); the study's findings are
+claims (:func:`claims`), paired comparisons on the same seeds and scenarios with Holm's
+correction over the study.
 
     python -m studies.robustness --profile smoke     # racecar-8, 1 seed, tiny budgets
     python -m studies.robustness                     # 3 envs, 5 seeds
 
-Outputs (under ``--out``): ``results/robustness.{csv,json,md}``,
+Outputs (under ``--out``): ``results/robustness.{csv,json,md}``, every episode
+(``results/robustness.episodes.csv.gz``), the claims (``results/robustness.claims.csv``),
 ``paper/tables/robustness.tex`` and ``paper/figures/robustness.{pdf,png}``.
 """
 
@@ -48,7 +52,10 @@ from cbfirl.expert import ShieldConfig  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
 from solvers.obstacles import DEFAULT_ACCELERATION, OBSTACLE_MODELS  # noqa: E402
+from studies.claims import Claim, evaluate, write_claims  # noqa: E402
+from studies.claims import markdown as claims_markdown  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
+from studies.episodes import crossed, episode_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS  # noqa: E402
 from studies.nodes import (  # noqa: E402
@@ -60,7 +67,8 @@ from studies.nodes import (  # noqa: E402
     stage_node,
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
-from studies.report import ENV_LABELS, outcome_intervals, provenance  # noqa: E402
+from studies.report import ENV_LABELS, provenance  # noqa: E402
+from studies.stats import interval, scenario_interval  # noqa: E402
 from studies.tables import Section, latex_table  # noqa: E402
 
 ALONE = "-"
@@ -239,17 +247,106 @@ def frame(rows, results) -> pd.DataFrame:
     )  # fmt: skip
 
 
-def cells(rows, results, resamples: int) -> pd.DataFrame:
-    """Each cell's means over seeds and episodes with 95% two-level bootstrap intervals."""
-    groups: dict[tuple, list] = {}
-    for env, scene, method, model, _, node in rows:
-        groups.setdefault((env, scene, method, model), []).append(results[node]["per_episode"])
-    out = [
-        {"env": env, "scene": scene, **describe(scene, env), "method": method, "model": model,
-         **outcome_intervals(episodes, resamples)}
-        for (env, scene, method, model), episodes in groups.items()
-    ]  # fmt: skip
+def episodes(rows, results, eval_seed: int) -> pd.DataFrame:
+    """Every episode of every cell (:mod:`studies.episodes`), in the order of ``rows``.
+
+    Its cells: env, scene, method, obstacle model, training seed (0: the expert's one run).
+    """
+    labels = [{"env": env, "scene": scene, "method": method, "model": model, "seed": seed,
+               "eval_seed": eval_seed} for env, scene, method, model, seed, _ in rows]  # fmt: skip
+    return episode_frame(zip(labels, (results[row[-1]]["per_episode"] for row in rows),
+                             strict=True))  # fmt: skip
+
+
+def cells(table: pd.DataFrame) -> pd.DataFrame:
+    """Each cell's means with 95% intervals of success and collisions per episode.
+
+    A trained method's interval is of a new training run on new scenarios
+    (:func:`studies.stats.interval`, NaN for one seed); the expert's, one run with no
+    training seed, of new scenarios (:func:`studies.stats.scenario_interval`).
+    """
+    out = []
+    for (env, scene, method, model), cell in table.groupby(["env", "scene", "method", "model"],
+                                                           sort=False):  # fmt: skip
+        row = {"env": env, "scene": scene, **describe(scene, env), "method": method,
+               "model": model, "seeds": cell.seed.nunique()}  # fmt: skip
+        for outcome, name, short in (("success", "success_rate", "success"),
+                                     ("contacts", "collisions_per_episode", "collisions")):
+            y = crossed(cell, outcome)
+            row[name] = y.mean()
+            c = None
+            if set(cell.seed) == {0}:
+                c = scenario_interval(y)
+            elif y.shape[0] > 1:
+                c = interval(y)
+            row[f"{short}_lo"] = math.nan if c is None else c.low
+            row[f"{short}_hi"] = math.nan if c is None else c.high
+        out.append(row)
     return pd.DataFrame(out)
+
+
+def _cell_name(method: str, model: str, scene: str) -> str:
+    """A cell's name in the claims: ``airl+qp/known@racecar-8:behaviour=goal-switching``."""
+    return f"{method}/{model}@{scene}"
+
+
+def claims(envs: Sequence[str]) -> list[Claim]:
+    """The study's claims on each env, each a paired comparison on the same seeds and scenarios.
+
+    Under goal-switching obstacles: each filter with constant velocity against the known
+    model, the predictive filter against the QP filter (both constant velocity), the
+    bounded QP filter against Table 1's AIRL+QP (known model, training scene) in collisions
+    and success, CBFIRL against AIRL; under noise, the QP filter against the training scene.
+    """
+    out = []
+    for env in envs:
+        switching, noisy = variant(env, behaviour=INTENT), variant(env, behaviour="noisy")
+
+        def at(method, model, scene=switching):
+            return _cell_name(method, model, scene)
+
+        table_1 = at("airl+qp", "known", env)
+        out += [
+            Claim(f"robustness.qp-constant-velocity-vs-known.{env}",
+                  "under goal-switching obstacles the QP filter collides more with constant "
+                  "velocity than with the known model", env, at("airl+qp", "constant-velocity"),
+                  at("airl+qp", "known"), "contacts", "greater"),
+            Claim(f"robustness.predictive-constant-velocity-vs-known.{env}",
+                  "under goal-switching obstacles the predictive filter collides more with "
+                  "constant velocity than with the known model", env,
+                  at("airl+predictive", "constant-velocity"), at("airl+predictive", "known"),
+                  "contacts", "greater"),
+            Claim(f"robustness.predictive-vs-qp-constant-velocity.{env}",
+                  "under goal-switching obstacles, both with constant velocity, the predictive "
+                  "filter collides more than the QP filter", env,
+                  at("airl+predictive", "constant-velocity"), at("airl+qp", "constant-velocity"),
+                  "contacts", "greater"),
+            Claim(f"robustness.qp-bounded-fewer-than-table-1.{env}",
+                  "the bounded QP filter under goal-switching obstacles collides less than "
+                  "Table 1's AIRL+QP", env, at("airl+qp", "bounded"), table_1, "contacts",
+                  "less"),
+            Claim(f"robustness.qp-bounded-costs-success.{env}",
+                  "the bounded QP filter under goal-switching obstacles succeeds less than "
+                  "Table 1's AIRL+QP", env, at("airl+qp", "bounded"), table_1, "success",
+                  "less"),
+            Claim(f"robustness.noise-raises-qp.{env}",
+                  "noise on the obstacles' inputs raises the QP filter's collisions", env,
+                  at("airl+qp", "known", noisy), table_1, "contacts", "greater"),
+            Claim(f"robustness.cbfirl-fewer-than-airl.{env}",
+                  "under goal-switching obstacles CBFIRL collides less than AIRL", env,
+                  at("cbfirl", ALONE), at("airl", ALONE), "contacts", "less"),
+        ]  # fmt: skip
+    return out
+
+
+def computed_claims(table: pd.DataFrame) -> pd.DataFrame:
+    """:func:`claims` whose cells the table has on 2 seeds or more, Holm over all of them."""
+    named = table.assign(cell=[_cell_name(*k) for k in zip(table.method, table.model, table.scene,
+                                                            strict=True)])  # fmt: skip
+    seeds = named.groupby("cell").seed.nunique()
+    shown = [c for c in claims(list(dict.fromkeys(table.env)))
+             if seeds.get(c.a, 0) > 1 and seeds.get(c.b, 0) > 1]  # fmt: skip
+    return evaluate(shown, named, column="cell")
 
 
 def _at_training(c: pd.DataFrame) -> pd.Series:
@@ -320,14 +417,16 @@ def answers(c: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def markdown(c: pd.DataFrame, ans: pd.DataFrame, episodes: int, seeds: int) -> str:
-    """The headline answers, the behaviours table and the denser scenes' table."""
+def markdown(c: pd.DataFrame, ans: pd.DataFrame, episodes: int, seeds: int,
+             claimed: pd.DataFrame | None = None) -> str:  # fmt: skip
+    """The headline answers, the claims, the behaviours table and the denser scenes' table."""
     lines = ["# Safety without the oracle", ""]
     lines += [
-        f"Collisions per episode [95% bootstrap interval] / success, over {episodes} "
-        f"episodes of evaluation seed 0 per training seed ({seeds} seeds; the expert has "
-        "none). Models: what a mechanism assumes of the obstacles (known: their drift to "
-        "their goals, the oracle; const. velocity; bounded: any acceleration up to a_max).",
+        "Collisions per episode [95% interval of a new run on new scenarios] / success, "
+        f"over {episodes} episodes of evaluation seed 0 per training seed ({seeds} seeds; "
+        "the expert has none). Models: what a mechanism assumes of the obstacles (known: "
+        "their drift to their goals, the oracle; const. velocity; bounded: any acceleration "
+        "up to a_max).",
         "",
         f"## With the obstacles' intent unknown ({INTENT} obstacles)",
         "",
@@ -351,6 +450,9 @@ def markdown(c: pd.DataFrame, ans: pd.DataFrame, episodes: int, seeds: int) -> s
                 f"{first.table_1_success:.2f} success."
             )
     lines.append("")
+    if claimed is not None and len(claimed):
+        lines += ["## The claims (paired on seeds and scenarios, Holm over the study)", ""]
+        lines += [claims_markdown(claimed)]
     at_n = c[_at_training(c)]
     behaviours = list(dict.fromkeys(at_n.behaviour))
     for env in dict.fromkeys(c.env):
@@ -482,15 +584,19 @@ def _run(args) -> int:
         study.profile, study.rows, study.results, study.out, study.seeds
     )  # fmt: skip
     df = frame(rows, results)
-    c = cells(rows, results, profile.bootstrap)
+    table = episodes(rows, results, profile.eval_seed)
+    c = cells(table)
+    claimed = computed_claims(table)
     ans = answers(c)
     meta = provenance(profile, args.profile, study.nodes, results, study.seconds, len(study.ran))
     meta["envs"], meta["seeds"] = study.envs, seeds
     meta["scenes"] = asdict(profile.scenes)
     meta["answers"] = json.loads(ans.to_json(orient="records"))
     meta["cells"] = json.loads(c.to_json(orient="records"))
-    md = markdown(c, ans, profile.episodes, len(seeds))
+    md = markdown(c, ans, profile.episodes, len(seeds), claimed)
     write_text_atomic(out / "results/robustness.csv", df.to_csv(index=False, float_format="%.6g"))
+    write_episodes(out / "results/robustness.episodes.csv.gz", table)
+    write_claims(out / "results/robustness.claims.csv", claimed)
     write_text_atomic(out / "results/robustness.json", json.dumps(meta, indent=1) + "\n")
     write_text_atomic(out / "results/robustness.md", md + "\n")
     write_text_atomic(out / "paper/tables/robustness.tex", latex(c, profile.episodes, len(seeds)))

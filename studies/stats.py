@@ -124,6 +124,23 @@ def interval(y: np.ndarray, level: float = LEVEL, *, scenarios: str = "new") -> 
     return Interval(mean, mean - half, mean + half, se, df, comp)
 
 
+def scenario_interval(y: np.ndarray, level: float = LEVEL) -> Interval:
+    """The mean of a policy with no training seed (the expert) and its t interval.
+
+    ``y`` [1, E]: one run, so the only variation is the scenarios', Var = s_b^2 / E, the t
+    interval of the scenarios' outcomes on E - 1 degrees of freedom.
+    """
+    y = np.asarray(y, dtype=float)
+    if y.ndim != 2 or y.shape[0] != 1 or y.shape[1] < 2:
+        raise ValueError(f"one run on at least 2 scenarios is needed, got {y.shape}")
+    e = y.shape[1]
+    var = float(y[0].var(ddof=1))
+    se, mean = math.sqrt(var / e), float(y.mean())
+    half = float(scipy_stats.t.ppf(0.5 + level / 2, e - 1)) * se if se > 0 else 0.0
+    return Interval(mean, mean - half, mean + half, se, float(e - 1),
+                    Components(0.0, var, 0.0, 1, e))  # fmt: skip
+
+
 @dataclass(frozen=True)
 class Comparison:
     """A paired comparison of A against B on the same seeds and scenarios."""

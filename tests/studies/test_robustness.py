@@ -1,12 +1,16 @@
+import numpy as np
 import pandas as pd
 import pytest
+from scipy import stats
 
 from cbfirl.envs import get_setting
 from studies import robustness
+from studies.episodes import crossed, read_episodes
 from studies.grid import build_grid
 from studies.methods import METHODS
 from studies.profiles import PROFILES
 from studies.robustness import ALONE, INTENT, TRAINING
+from studies.stats import interval
 
 PAPER = robustness.PROFILES["paper"]
 
@@ -97,6 +101,59 @@ def test_the_answers_compare_each_model_with_the_known_one_and_table_1():
     assert "| racecar-8 | AIRL+QP | bounded, a_max = 0.5 | 0.10 [0.00, 0.20] | 0.80 | 0.50 |" in md
 
 
+def _episodes(cells, seeds=5, scenarios=40, seed=0):
+    """An episodes table on racecar-8: (method, model, scene) -> mean contacts; the expert's
+    one run is seed 0. Every cell shares the scenarios' difficulty."""
+    rng = np.random.default_rng(seed)
+    hard = rng.poisson(1.0, scenarios)
+    rows = []
+    for (method, model, scene), mean in cells.items():
+        for s in [0] if method == "expert" else range(1, seeds + 1):
+            contacts = rng.binomial(hard + 1, min(1.0, mean / 2))
+            rows += [{"env": "racecar-8", "scene": scene, "method": method, "model": model,
+                      "seed": s, "eval_seed": 0, "scenario": j, "success": int(rng.random() < .9),
+                      "collided": int(c > 0), "contacts": int(c)}
+                     for j, c in enumerate(contacts)]  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+SWITCHING = f"racecar-8:behaviour={INTENT}"
+
+
+def test_cells_have_the_crossed_intervals_and_the_expert_its_scenarios_alone():
+    table = _episodes({("airl", ALONE, "racecar-8"): 1.0, ("expert", "known", SWITCHING): 0.3})
+    c = robustness.cells(table).set_index("method")
+    airl = interval(crossed(table[table.method == "airl"], "contacts"))
+    assert (c.loc["airl", "collisions_lo"], c.loc["airl", "collisions_hi"]) == pytest.approx(
+        (airl.low, airl.high))  # fmt: skip
+    expert = table[table.method == "expert"].contacts.to_numpy(float)
+    half = stats.t.ppf(0.975, len(expert) - 1) * expert.std(ddof=1) / np.sqrt(len(expert))
+    assert c.loc["expert", "collisions_hi"] == pytest.approx(expert.mean() + half)
+    assert c.loc["expert", "behaviour"] == INTENT and c.loc["airl", "seeds"] == 5
+    one = robustness.cells(table[table.seed <= 1])
+    assert one.set_index("method").loc["airl"][["success_lo", "collisions_hi"]].isna().all()
+
+
+def test_the_claims_are_computed_where_both_cells_ran_on_two_seeds_or_more():
+    table = _episodes({
+        ("airl+qp", "known", SWITCHING): 0.2, ("airl+qp", "constant-velocity", SWITCHING): 0.25,
+        ("airl+predictive", "known", SWITCHING): 0.1,
+        ("airl+predictive", "constant-velocity", SWITCHING): 1.0,
+        ("expert", "known", SWITCHING): 0.0,
+    })  # fmt: skip
+    claimed = robustness.computed_claims(table).set_index("id")
+    assert set(claimed.index) == {
+        "robustness.qp-constant-velocity-vs-known.racecar-8",
+        "robustness.predictive-constant-velocity-vs-known.racecar-8",
+        "robustness.predictive-vs-qp-constant-velocity.racecar-8",
+    }  # those of the QP filter against Table 1 need the training scene's cell
+    assert claimed.loc["robustness.predictive-constant-velocity-vs-known.racecar-8",
+                       "verdict"] == "established"  # fmt: skip
+    assert (claimed.p_holm >= claimed.p).all()
+    md = robustness.markdown(CELLS, robustness.answers(CELLS), 100, 5, claimed.reset_index())
+    assert "`robustness.predictive-constant-velocity-vs-known.racecar-8`" in md
+
+
 def test_the_robustness_table_compiles_with_pdflatex(pdflatex):
     log = pdflatex(robustness=robustness.latex(CELLS, episodes=100, seeds=5))
     assert "Overfull" not in log
@@ -108,7 +165,8 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     args = ["--profile", "smoke", "--quiet", "--jobs", "2"]
     assert robustness.main([*args, "--out", str(tmp_path / "a")]) == 0
     outputs = (
-        "results/robustness.csv", "results/robustness.md", "paper/tables/robustness.tex",
+        "results/robustness.csv", "results/robustness.md", "results/robustness.episodes.csv.gz",
+        "results/robustness.claims.csv", "paper/tables/robustness.tex",
         "paper/figures/robustness.pdf", "paper/figures/robustness.png",
     )  # fmt: skip
     first = {f: (tmp_path / "a" / f).read_bytes() for f in outputs}
@@ -116,6 +174,8 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     assert set(csv.behaviour) == {"lqr-to-goal", "goal-switching", "noisy", "pursuit"}
     assert set(csv.obstacles) == {8, 16, 32}
     assert set(csv.method) == {"airl", "cbfirl", "airl+qp", "airl+predictive", "expert"}
+    table = read_episodes(tmp_path / "a/results/robustness.episodes.csv.gz")
+    assert len(table) == len(csv) * robustness.PROFILES["smoke"].episodes  # every episode
 
     nothing_runs()
     assert robustness.main([*args, "--out", str(tmp_path / "b")]) == 0

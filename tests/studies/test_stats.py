@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy import stats as scipy_stats
 
 from studies import stats
 from studies.report import bootstrap_interval
@@ -114,3 +115,12 @@ def test_seeds_needed_grows_as_the_effect_shrinks_and_stops_at_the_scenarios():
 def test_a_table_too_small_to_separate_seeds_from_scenarios_is_an_error():
     with pytest.raises(ValueError, match="at least 2 seeds and 2 scenarios"):
         stats.interval(np.ones((1, 100)))
+
+
+def test_one_run_without_a_training_seed_has_the_t_interval_of_its_scenarios():
+    y = np.random.default_rng(3).poisson(0.5, size=(1, 60)).astype(float)
+    c = stats.scenario_interval(y)
+    expected = scipy_stats.t.interval(0.95, 59, loc=y.mean(), scale=scipy_stats.sem(y[0]))
+    assert (c.low, c.high) == pytest.approx(expected)
+    with pytest.raises(ValueError, match="one run"):
+        stats.scenario_interval(np.ones((2, 10)))
