@@ -68,16 +68,23 @@ def _claims() -> list[Claim]:
                   paper[env]["cbfirl"][2] / paper[env]["airl"][2] - 1),
             Claim(f"ablation.cbfirl-fewer-collisions.{env}", "CBFIRL cuts AIRL's collisions",
                   env, "cbfirl", "airl", "contacts", "less"),
+            Claim(f"ablation.cbfirl-fewer-than-control.{env}",
+                  "the derivative loss cuts collisions against its w=0 control", env, "cbfirl",
+                  "cbfirl-w0", "contacts", "less"),
             Claim(f"ablation.predictive-fewer-than-qp.{env}",
                   "the predictive filter collides less than the QP filter", env,
                   "airl+predictive", "airl+qp", "contacts", "less"),
         ]  # fmt: skip
         for name, stage in stages().items():  # each stage deployed behind the QP filter
             if stage.deployed == "qp":
-                claims.append(Claim(
-                    f"ablation.{name}-fewer-than-qp.{env}",
-                    f"{stage.deployed_label} collides less than AIRL+QP", env, f"airl+{name}",
-                    "airl+qp", "contacts", "less"))  # fmt: skip
+                claims += [
+                    Claim(f"ablation.{name}-fewer-than-qp.{env}",
+                          f"{stage.deployed_label} collides less than AIRL+QP", env,
+                          f"airl+{name}", "airl+qp", "contacts", "less"),
+                    Claim(f"ablation.{name}-more-success-than-qp.{env}",
+                          f"{stage.deployed_label} succeeds more than AIRL+QP", env,
+                          f"airl+{name}", "airl+qp", "success", "greater"),
+                ]  # fmt: skip
     return claims
 
 

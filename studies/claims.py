@@ -7,7 +7,7 @@ same seeds and scenarios (:func:`studies.stats.compare`), adjusts the p-values o
 claims together (Holm), and writes ``results/<study>.claims.csv``: the id, the comparison,
 the estimate with its interval, the relative change with its interval, the adjusted
 p-value, the verdict, and, where it is not established, the seeds that would establish an
-effect of the size seen at 80% power. ``tests/test_claims.py`` fails when a cited claim
+effect of the size seen at 80% power. ``tests/test_cited_claims.py`` fails when a cited claim
 is missing or not established, so that a rerun that overturns a finding breaks the build
 rather than the paper.
 """
@@ -92,6 +92,19 @@ def evaluate(claims: list[Claim], episodes: pd.DataFrame, column: str = "method"
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 
+def evaluate_available(claims: list[Claim], episodes: pd.DataFrame,
+                       column: str = "method") -> pd.DataFrame:  # fmt: skip
+    """:func:`evaluate` on the claims whose two cells ``episodes`` has on 2 seeds or more.
+
+    A study run on fewer envs, methods or seeds than its claims name computes the others'
+    another time: they are left out, not failed.
+    """
+    seeds = episodes.groupby(["env", column]).seed.nunique() if len(episodes) else pd.Series()
+    shown = [c for c in claims
+             if seeds.get((c.env, c.a), 0) > 1 and seeds.get((c.env, c.b), 0) > 1]  # fmt: skip
+    return evaluate(shown, episodes, column)
+
+
 def _verdict(claim: Claim, row: dict) -> str:
     """Established: the interval on the claimed side and the adjusted p below 1 - level."""
     significant = row["p_holm"] < 1 - stats.LEVEL
@@ -112,9 +125,14 @@ def markdown(frame: pd.DataFrame) -> str:
     for r in frame.itertuples():
         change = "" if math.isnan(r.change) else f"{r.change:+.0%}"
         verdict = r.verdict
-        if verdict != ESTABLISHED and isinstance(r.seeds_needed, int | float) \
-                and not math.isnan(r.seeds_needed):  # fmt: skip
-            verdict += f" ({int(r.seeds_needed)} seeds would detect it)"
+        if verdict != ESTABLISHED and r.kind != "excludes":
+            needed = r.seeds_needed
+            if r.difference == 0:
+                verdict += " (no difference seen)"
+            elif pd.isna(needed):  # the scenarios' term alone is wider than the effect
+                verdict += " (more scenarios, not seeds, would detect it)"
+            else:
+                verdict += f" ({int(needed)} seeds would detect it)"
         lines.append(
             f"| `{r.id}`: {r.statement} | {r.env} | {r.difference:+.3f} "
             f"[{r.difference_low:+.3f}, {r.difference_high:+.3f}] | {change} | {r.p_holm:.2g} "

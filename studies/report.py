@@ -31,12 +31,13 @@ from cbfirl.io import machine, versions, write_text_atomic
 from cbfirl.rollout import Metrics
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
-from studies.claims import Claim, evaluate, write_claims
+from studies.claims import Claim, evaluate_available, write_claims
+from studies.claims import markdown as claims_markdown
 from studies.cluster import RECORDED_PACKAGES, git_state
 from studies.episodes import crossed, episode_frame, write_episodes
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
-from studies.stats import interval
+from studies.stats import compare, interval
 from studies.tables import Section, latex_table
 
 TABLE_1 = ("airl", "cbfirl", "airl+qp")
@@ -142,45 +143,65 @@ def _fmt(mean: float, std: float, bold: bool = False) -> str:
     return rf"\textbf{{{text}}}" if bold else text
 
 
-def table1(stats: pd.DataFrame, envs: list[str], methods: list[str], caption: str) -> str:
-    """The paper's Table 1 with an AIRL+QP column, in booktabs."""
+def _estimate(values: np.ndarray, scale: float = 1.0, digits: int = 2) -> tuple[float, str]:
+    """A cell's mean and its text with the 95% interval (:func:`studies.stats.interval`)."""
+    mean = float(values.mean()) * scale
+    if values.shape[0] < 2:
+        return mean, f"{mean:.{digits}f} [--]"
+    c = interval(values)
+    return mean, f"{mean:.{digits}f} [{c.low * scale:.{digits}f}, {c.high * scale:.{digits}f}]"
+
+
+def table1(episodes: pd.DataFrame, envs: list[str], methods: list[str], caption: str) -> str:
+    """The paper's Table 1 with an AIRL+QP column, in booktabs, with 95% intervals.
+
+    ``episodes``: the study's per-episode table. Success and collisions per episode: the
+    mean and interval of a new run on new scenarios; the reduction of collisions against
+    AIRL: the paired comparison on the same seeds and scenarios (:func:`studies.stats.compare`),
+    its relative change's interval. The best of each row in bold (two decimals).
+    """
     others = [m for m in methods if m != "airl"]
     k = len(methods)
     spec = "l" + "c" * k + "c" + "c" * k + ("c" + "c" * len(others) if others else "")
     head = (
-        rf" & \multicolumn{{{k}}}{{c}}{{Success rate (std)}} &"
-        rf" & \multicolumn{{{k}}}{{c}}{{Collisions per episode (std)}}"
+        rf" & \multicolumn{{{k}}}{{c}}{{Success rate [95\% interval]}} &"
+        rf" & \multicolumn{{{k}}}{{c}}{{Collisions per episode [95\% interval]}}"
     )
     rules = rf"\cmidrule(lr){{2-{k + 1}}} \cmidrule(lr){{{k + 3}-{2 * k + 2}}}"
     names = " & ".join(METHODS[m].label for m in methods)
     sub = f"Environment & {names} & & {names}"
     if others:
-        head += rf" & & \multicolumn{{{len(others)}}}{{c}}{{Improvement}}"
+        head += rf" & & \multicolumn{{{len(others)}}}{{c}}{{Reduction of collisions vs AIRL}}"
         first = 2 * k + 4
         rules += rf" \cmidrule(lr){{{first}-{first + len(others) - 1}}}"
         sub += " & & " + " & ".join(METHODS[m].label for m in others)
+
+    def bold(texts: dict[str, tuple[float, str]], best) -> list[str]:
+        top = best(round(v, 2) for v, _ in texts.values())
+        return [rf"\textbf{{{t}}}" if round(v, 2) == top else t for v, t in texts.values()]
+
     rows = []
     for env in envs:
-        row = stats.loc[env]
-        succ = {m: (row.loc[m, "success_rate"], row.loc[m, "success_rate_std"]) for m in methods}
-        coll = {
-            m: (row.loc[m, "collisions_per_episode"], row.loc[m, "collisions_per_episode_std"])
-            for m in methods
-        }
-        best_s = max(round(v[0], 2) for v in succ.values())
-        best_c = min(round(v[0], 2) for v in coll.values())
+        cell = episodes[episodes.env == env]
+        tables = {m: {o: crossed(cell[cell.method == m], o) for o in ("success", "contacts")}
+                  for m in methods}  # fmt: skip
         cells = [ENV_LABELS.get(env, env)]
-        cells += [_fmt(*succ[m], bold=round(succ[m][0], 2) == best_s) for m in methods]
+        cells += bold({m: _estimate(tables[m]["success"]) for m in methods}, max)
         cells.append("")
-        cells += [_fmt(*coll[m], bold=round(coll[m][0], 2) == best_c) for m in methods]
+        cells += bold({m: _estimate(tables[m]["contacts"]) for m in methods}, min)
         if others:
-            base = coll["airl"][0]
-            gains = {m: -change(base, coll[m][0]) for m in others}
-            top = max(round(g, 2) for g in gains.values())
-            cells.append("")
+            gains = {}
             for m in others:
-                text = rf"{gains[m]:.2f}\%".replace("-", "$-$")
-                cells.append(rf"\textbf{{{text}}}" if round(gains[m], 2) == top else text)
+                a, b = tables[m]["contacts"], tables["airl"]["contacts"]
+                if a.shape[0] < 2:
+                    gain = -change(b.mean(), a.mean())
+                    gains[m] = (gain, f"{gain:.1f}\\%")
+                    continue
+                c = compare(a, b)
+                gains[m] = (-100 * c.ratio, f"{-100 * c.ratio:.1f}\\% [{-100 * c.ratio_high:.1f}, "
+                            f"{-100 * c.ratio_low:.1f}]")  # fmt: skip
+            cells.append("")
+            cells += [t.replace("-", "$-$") for t in bold(gains, max)]
         rows.append(cells)
     return latex_table(spec, [head + r" \\", rules, sub + r" \\"], [Section(rows)],
                        caption=caption, label="tb:result", size="scriptsize",
@@ -364,9 +385,10 @@ def latex_tables(frame: pd.DataFrame, table: pd.DataFrame, *, profile: str, epis
     seeds = frame.seed.nunique()
     caption = (
         f"AIRL, CBFIRL and AIRL with the QP safety filter on the same learned barrier: "
-        f"mean (std) over {seeds} training seed{'s' * (seeds > 1)}, "
-        f"{episodes} evaluation episodes each ({profile} profile). Improvement: "
-        f"reduction of collisions per episode against AIRL."
+        f"means over {seeds} training seed{'s' * (seeds > 1)} crossed with the same "
+        f"{episodes} evaluation scenarios ({profile} profile), with 95\\% intervals of what a "
+        f"new training run gives on new scenarios. Reduction: of collisions per episode "
+        f"against AIRL, paired on the same seeds and scenarios, in percent."
     )
     ci_caption = (
         f"Means with 95\\% intervals of what a new training run gives on new scenarios: "
@@ -377,7 +399,7 @@ def latex_tables(frame: pd.DataFrame, table: pd.DataFrame, *, profile: str, epis
     ci_caption += "".join(f" {METHODS[m].description}" for m in methods if METHODS[m].description)
     main = [m for m in methods if m in TABLE_1]
     return {
-        "paper/tables/ablation.tex": table1(summary(frame), envs, main, caption),
+        "paper/tables/ablation.tex": table1(table, envs, main, caption),
         "paper/tables/ablation_ci.tex": ci_table(table, envs, methods, ci_caption),
     }
 
@@ -403,20 +425,20 @@ def write_outputs(
     envs = list(dict.fromkeys(n.env for n in nodes))
     frame = runs_frame(nodes, results)
     stats = summary(frame)
-    seeds = sorted({n.seed for n in nodes if n.seed})
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )
     table = episodes(frame, nodes, results, settings.eval_seed)
     write_episodes(out / "results" / "ablation.episodes.csv.gz", table)
-    runs = set(methods)
-    shown = [c for c in claims if {c.a, c.b} <= runs and c.env in envs] if len(seeds) > 1 else []
-    write_claims(out / "results" / "ablation.claims.csv", evaluate(shown, table))
+    claimed = evaluate_available(claims, table)
+    write_claims(out / "results" / "ablation.claims.csv", claimed)
     meta = provenance(settings, profile, nodes, results, study_seconds, ran)
     write_text_atomic(out / "results" / "ablation.json", json.dumps(meta, indent=1) + "\n")
     for path, text in latex_tables(frame, table, profile=profile, episodes=settings.episodes,
                                    methods=methods).items():  # fmt: skip
         write_text_atomic(out / path, text)
     markdown = markdown_table(stats, envs, methods) + "\n" + reproduce(nodes, cache, settings)
+    markdown += "\n## The claims (paired on seeds and scenarios, Holm over the study)\n\n"
+    markdown += claims_markdown(claimed)
     write_text_atomic(out / "results" / "ablation.md", markdown)
     print(terminal_table(stats, envs, methods))

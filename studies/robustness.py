@@ -52,7 +52,7 @@ from cbfirl.expert import ShieldConfig  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
 from solvers.obstacles import DEFAULT_ACCELERATION, OBSTACLE_MODELS  # noqa: E402
-from studies.claims import Claim, evaluate, write_claims  # noqa: E402
+from studies.claims import Claim, evaluate_available, write_claims  # noqa: E402
 from studies.claims import markdown as claims_markdown  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
 from studies.episodes import crossed, episode_frame, write_episodes  # noqa: E402
@@ -343,10 +343,7 @@ def computed_claims(table: pd.DataFrame) -> pd.DataFrame:
     """:func:`claims` whose cells the table has on 2 seeds or more, Holm over all of them."""
     named = table.assign(cell=[_cell_name(*k) for k in zip(table.method, table.model, table.scene,
                                                             strict=True)])  # fmt: skip
-    seeds = named.groupby("cell").seed.nunique()
-    shown = [c for c in claims(list(dict.fromkeys(table.env)))
-             if seeds.get(c.a, 0) > 1 and seeds.get(c.b, 0) > 1]  # fmt: skip
-    return evaluate(shown, named, column="cell")
+    return evaluate_available(claims(list(dict.fromkeys(table.env))), named, column="cell")
 
 
 def _at_training(c: pd.DataFrame) -> pd.Series:

@@ -4,6 +4,8 @@ import numpy as np
 import pandas as pd
 
 from studies import claims
+from studies.claims import Claim
+from studies.episodes import episode_frame
 
 
 def test_a_claim_is_read_with_its_interval_side_and_the_holm_correction():
@@ -32,3 +34,18 @@ def test_a_claim_is_read_with_its_interval_side_and_the_holm_correction():
     assert found.loc["not-half", "verdict"] == claims.NOT_ESTABLISHED  # -0.5 is inside
     assert found.loc["not-zero", "verdict"] == claims.ESTABLISHED
     assert (found.p_holm >= found.p).all()
+
+
+def test_the_markdown_gives_each_claims_interval_verdict_and_what_would_detect_it():
+    rng = np.random.default_rng(0)
+    b = rng.poisson(1.0, size=(5, 200)).astype(float)
+    cells = [({"env": "e", "method": m, "seed": s + 1, "eval_seed": 0},
+              {"success": [1] * 200, "collided": [0] * 200, "contacts": list(y[s])})
+             for m, y in (("a", np.maximum(b - 1, 0)), ("b", b), ("same", b)) for s in range(5)]
+    table = episode_frame(cells)
+    found = claims.evaluate([Claim("x.fewer", "a collides less", "e", "a", "b", "contacts", "less"),
+                             Claim("x.same", "same collides less", "e", "same", "b", "contacts",
+                                   "less")], table)  # fmt: skip
+    text = claims.markdown(found)
+    assert "| `x.fewer`: a collides less | e | " in text and "| established |" in text
+    assert "not established (no difference seen)" in text

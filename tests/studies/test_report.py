@@ -1,8 +1,9 @@
 import numpy as np
 import pandas as pd
 
-from studies import report
-from studies.episodes import episode_frame
+from studies import report, stats
+from studies.episodes import crossed, episode_frame
+from studies.stats import interval
 
 
 def frame():
@@ -24,17 +25,33 @@ def frame():
     return pd.DataFrame(rows)
 
 
-def test_table1_shows_mean_std_bold_best_and_improvement():
-    stats = report.summary(frame())
-    tex = report.table1(stats, ["racecar-8"], list(report.TABLE_1), "cap")
+def _episodes():
+    """Two seeds x 4 scenarios of AIRL, CBFIRL and AIRL+QP on racecar-8."""
+    outcomes = {  # method: (success, contacts) per seed, per scenario
+        "airl": ([[1, 1, 0, 1], [1, 0, 1, 1]], [[1, 0, 2, 1], [0, 1, 1, 2]]),
+        "cbfirl": ([[1, 1, 1, 1], [1, 1, 0, 1]], [[1, 0, 1, 1], [0, 1, 1, 1]]),
+        "airl+qp": ([[1, 0, 0, 1], [1, 0, 1, 0]], [[0, 0, 1, 0], [0, 0, 0, 0]]),
+    }
+    cells = [({"env": "racecar-8", "method": m, "seed": s + 1, "eval_seed": 0},
+              {"success": succ[s], "collided": [min(c, 1) for c in cont[s]], "contacts": cont[s]})
+             for m, (succ, cont) in outcomes.items() for s in range(2)]  # fmt: skip
+    return episode_frame(cells)
+
+
+def test_table1_shows_means_with_intervals_the_best_bold_and_the_paired_reduction():
+    table = _episodes()
+    tex = report.table1(table, ["racecar-8"], list(report.TABLE_1), "cap")
     row = next(line for line in tex.splitlines() if line.startswith("2D racecar"))
     cells = [c.strip() for c in row.removesuffix(r"\\").split("&")]
-    assert cells[1] == "0.85 (0.07)"  # AIRL success mean (std over seeds)
-    assert cells[2] == r"\textbf{0.90 (0.00)}"  # best success is bold
-    assert cells[7] == r"\textbf{0.20 (0.14)}"  # fewest collisions per episode is bold
-    assert (
-        cells[9] == r"16.67\%" and cells[10] == r"\textbf{66.67\%}"
-    )  # (0.6-0.5)/0.6, (0.6-0.2)/0.6
+    airl = interval(crossed(table[table.method == "airl"], "success"))
+    assert cells[1] == f"0.75 [{airl.low:.2f}, {airl.high:.2f}]"  # AIRL success, its interval
+    assert cells[2].startswith(r"\textbf{0.88 [")  # the best success is bold
+    assert cells[7].startswith(r"\textbf{0.12 [")  # the fewest collisions per episode is bold
+    qp = stats.compare(crossed(table[table.method == "airl+qp"], "contacts"),
+                       crossed(table[table.method == "airl"], "contacts"))  # fmt: skip
+    assert cells[10] == (rf"\textbf{{{-100 * qp.ratio:.1f}\% [{-100 * qp.ratio_high:.1f}, "
+                         rf"{-100 * qp.ratio_low:.1f}]}}").replace("-", "$-$")  # (1 - 1/8) -> 87.5%
+    assert cells[9].startswith(r"25.0\%")  # CBFIRL: 6 contacts against AIRL's 8
     assert r"\toprule" in tex and r"\bottomrule" in tex
 
 
@@ -48,8 +65,7 @@ def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
 
 
 def test_generated_tables_compile_with_pdflatex(pdflatex):
-    stats = report.summary(frame())
-    t1 = report.table1(stats, ["racecar-8"], list(report.TABLE_1), "c")
+    t1 = report.table1(_episodes(), ["racecar-8"], list(report.TABLE_1), "c")
     outcomes = {k: [1, 0, 1] for k in ("success", "collided", "contacts")}
     cells = [({"env": "racecar-8", "method": m, "seed": s, "eval_seed": 0}, outcomes)
              for m in report.METHODS for s in (1, 2)]  # fmt: skip

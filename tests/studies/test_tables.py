@@ -8,7 +8,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from studies import fidelity, frontier, qp_benchmark, robustness, tables
+from studies import fidelity, frontier, qp_benchmark, report, robustness, tables
+from studies.episodes import read_episodes
+from studies.profiles import PROFILES
 from studies.tables import Section, latex_table, tabular
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -67,7 +69,23 @@ def _qp_benchmark_table(results: Path, tmp: Path) -> str:
     return out.read_text()
 
 
+def _ablation_tables(results: Path, _tmp: Path) -> dict[str, str]:
+    frame = pd.read_csv(results)
+    table = read_episodes(results.with_name("ablation.episodes.csv.gz"))
+    profile = json.loads(results.with_suffix(".json").read_text())["profile"]
+    return report.latex_tables(frame, table, profile=profile, episodes=PROFILES[profile].episodes,
+                               methods=list(dict.fromkeys(frame.method)))  # fmt: skip
+
+
+def _ablation_table(path: str):
+    return lambda results, tmp: _ablation_tables(results, tmp)[path]
+
+
 COMMITTED = {
+    "paper/tables/ablation.tex": (_ablation_table("paper/tables/ablation.tex"),
+                                  "results/ablation.csv"),
+    "paper/tables/ablation_ci.tex": (_ablation_table("paper/tables/ablation_ci.tex"),
+                                     "results/ablation.csv"),
     "paper/tables/frontier.tex": (_frontier_table, "results/frontier.json"),
     "paper/tables/robots/frontier.tex": (_frontier_table, "results/robots/frontier.json"),
     "paper/tables/robustness.tex": (_robustness_table, "results/robustness.json"),
