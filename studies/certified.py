@@ -1,0 +1,295 @@
+r"""The filters on a barrier retrained on the verifier's counterexamples, beside today's.
+
+Every filter of Table 1 collides on a barrier no one has shown valid: the verifier
+(:mod:`solvers.certify`) refutes R1 (h < 0 on the collision set) and R3 (an admissible
+input wherever h >= 0) of the ablation's barriers. This study retrains each racecar's
+barrier on the verifier's counterexamples and undecided boxes, round after round, until
+both conditions are certified on the demonstrations' domain or the rounds run out
+(:func:`cbfirl.barrier.certified.certified_training`, a node of its own:
+:class:`CertifiedBarrierSpec`), and puts the ablation's AIRL runs behind the QP filter and
+the predictive filter on it. The learned barrier's cells are the ablation's own nodes (the
+same keys); the retrained barrier's run on the same seeds and the same scenarios, so that
+each comparison is paired (:mod:`studies.stats`), and the study's claims, that the
+retrained barrier's filter collides less and that it costs success, are tested with Holm's
+correction over the study (:mod:`studies.claims`).
+
+    python -m studies.certified --profile smoke     # racecar-8, 2 seeds, tiny budgets
+    python -m studies.certified                     # racecar-8 and racecar-16, 10 seeds
+
+Only robots whose pair the verifier takes (linear, the racecars') have a certified
+barrier: another env is refused before any work. Outputs (under ``--out``):
+``results/certified.{csv,json,md}``, every episode (``results/certified.episodes.csv.gz``)
+and the claims (``results/certified.claims.csv``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import ClassVar
+
+import pandas as pd
+
+from cbfirl.barrier import BarrierConfig, load_barrier, make_barrier, satisfaction, save_barrier
+from cbfirl.barrier.certified import CertifyConfig, certified_training, pair_dynamics
+from cbfirl.data import DataConfig, load_or_generate
+from cbfirl.envs import get_setting, make_env
+from cbfirl.io import write_text_atomic
+from cbfirl.train import PROFILES as TRAIN_PROFILES
+from solvers.config import UsageError
+from studies.claims import Claim, evaluate_available, write_claims
+from studies.claims import markdown as claims_markdown
+from studies.command import every_node, own_study_main, register_study, run_own_study
+from studies.episodes import crossed, episode_frame, write_episodes
+from studies.keys import key_content
+from studies.methods import METHODS
+from studies.nodes import Node, airl_node, barrier_node, data_node, run_evaluation
+from studies.profiles import SMOKE_PREDICTIVE, StudyProfile
+from studies.report import provenance
+from studies.stats import interval
+
+FILTERED = ("airl+qp", "airl+predictive")
+"""The filtered methods put on both barriers."""
+BARRIERS = ("learned", "certified")
+"""The barrier column: the ablation's, and the one retrained on the counterexamples."""
+
+
+@dataclass(frozen=True)
+class CertifiedBarrierSpec:
+    """A barrier node retrained on the verifier's counterexamples from a barrier node.
+
+    Its kind is a barrier's, so that every node that reads a barrier (a filtered method's)
+    takes it as it takes the ablation's.
+    """
+
+    kind: ClassVar[str] = "barrier"
+    train_profile: str
+    """The :mod:`cbfirl.train` profile of its data node."""
+    barrier: BarrierConfig
+    """The config the barrier it starts from was trained with (its margin and batch)."""
+    certify: CertifyConfig
+    """The certificate's domain and search, and the rounds of retraining."""
+
+    def content(self) -> dict:
+        """The key content: the training profile, the barrier's config, the rounds'."""
+        return {"train_profile": self.train_profile, "barrier": key_content(self.barrier),
+                "certify": key_content(self.certify)}  # fmt: skip
+
+    def artefact(self, node: Node, folder: Path) -> Path:
+        """The sealed retrained barrier."""
+        return folder / "barrier.pt"
+
+    def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
+        """Verify and retrain round after round; the rounds and the held-out R1 and R2'."""
+        episodes = TRAIN_PROFILES[self.train_profile].data_episodes
+        data = load_or_generate(DataConfig(env=node.env, episodes=episodes))
+        start, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+        barrier, rounds = certified_training(
+            make_env(node.env).system, data, start, self.certify, margin=self.barrier.margin,
+            batch_size=self.barrier.batch_size, seed=self.barrier.seed,
+        )  # fmt: skip
+        heldout = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
+        save_barrier(barrier, folder / "barrier.pt", env=node.env,
+                     extra={"heldout": heldout, "rounds": rounds})  # fmt: skip
+        return {"heldout": heldout, "rounds": rounds}
+
+
+@dataclass(frozen=True)
+class CertifiedProfile(StudyProfile):
+    """A study profile (:class:`studies.profiles.StudyProfile`) with its rounds of retraining."""
+
+    certify: CertifyConfig = field(default_factory=lambda: CertifyConfig(rounds=10))
+    """The verifier and the retraining: 10 rounds, the measured runs' (docs/experiments.md)."""
+
+
+PROFILES = {
+    "paper": CertifiedProfile(out="."),
+    "smoke": CertifiedProfile(
+        train_profile="smoke", seeds=2, episodes=20, predictive=SMOKE_PREDICTIVE,
+        out="runs/certified-smoke",
+        certify=CertifyConfig(rounds=1, boxes=5_000, steps=50, points=512),
+    ),  # fmt: skip
+}
+ENVS = {"paper": ("racecar-8", "racecar-16"), "smoke": ("racecar-8",)}
+"""The envs of each profile: the robots the verifier takes (the racecars')."""
+
+
+def check_envs(envs: Sequence[str]) -> None:
+    """Refuse, before any work, an env whose pair the verifier does not take."""
+    for env in envs:
+        system = make_env(env).system
+        try:
+            pair_dynamics(system, make_barrier(system, get_setting(env).collision_radius,
+                                               BarrierConfig()))  # fmt: skip
+        except UsageError as e:
+            why = str(e).removeprefix("--certify: ")
+            raise UsageError(f"--envs: {env} has no certified barrier: {why}") from e
+
+
+def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
+    """The study's nodes, and its cells as rows (env, barrier, method, seed, node).
+
+    The learned barrier's rows are the ablation's own nodes.
+    """
+    train = TRAIN_PROFILES[profile.train_profile]
+    evaluation = run_evaluation(profile)
+    nodes, rows = [], []
+    for env in envs:
+        data = data_node(profile, env)
+        learned = barrier_node(data, train.barrier)
+        spec = CertifiedBarrierSpec(profile.train_profile, train.barrier, profile.certify)
+        certified = Node(spec, env, deps=(data, learned))
+        nodes += [data, learned, certified]
+        for seed in seeds:
+            airl = airl_node(evaluation, train.airl, data, seed)
+            nodes.append(airl)
+            for name in FILTERED:
+                method = METHODS[name]
+                for kind, barrier in (("learned", learned), ("certified", certified)):
+                    node = method.node_for(method.config(profile), evaluation, airl, barrier)
+                    nodes.append(node)
+                    rows.append((env, kind, name, seed, node))
+    return list(dict.fromkeys(nodes)), rows
+
+
+def episodes(rows, results, eval_seed: int) -> pd.DataFrame:
+    """Every episode of every cell (:mod:`studies.episodes`), in the order of ``rows``."""
+    labels = [{"env": env, "barrier": kind, "method": method, "seed": seed,
+               "eval_seed": eval_seed} for env, kind, method, seed, _ in rows]  # fmt: skip
+    return episode_frame(zip(labels, (results[row[-1]]["per_episode"] for row in rows),
+                             strict=True))  # fmt: skip
+
+
+def cells(table: pd.DataFrame) -> pd.DataFrame:
+    """Each cell's means with 95% intervals of a new run on new scenarios (NaN: one seed)."""
+    out = []
+    for (env, kind, method), cell in table.groupby(["env", "barrier", "method"], sort=False):
+        row = {"env": env, "barrier": kind, "method": method, "seeds": cell.seed.nunique()}
+        for outcome in ("success", "contacts"):
+            y = crossed(cell, outcome)
+            c = interval(y) if y.shape[0] > 1 else None
+            row[outcome] = y.mean()
+            row[f"{outcome}_lo"] = float("nan") if c is None else c.low
+            row[f"{outcome}_hi"] = float("nan") if c is None else c.high
+        out.append(row)
+    return pd.DataFrame(out)
+
+
+def claims(envs: Sequence[str]) -> list[Claim]:
+    """Per env and filter: the retrained barrier's filter collides less, and succeeds less."""
+    out = []
+    for env in envs:
+        for method in FILTERED:
+            label = METHODS[method].label
+            a, b = f"{method}@certified", f"{method}@learned"
+            out += [
+                Claim(f"certified.{method}-fewer-collisions.{env}",
+                      f"{label} on the retrained barrier collides less than on the learned one",
+                      env, a, b, "contacts", "less"),
+                Claim(f"certified.{method}-costs-success.{env}",
+                      f"{label} on the retrained barrier succeeds less than on the learned one",
+                      env, a, b, "success", "less"),
+            ]  # fmt: skip
+    return out
+
+
+def computed_claims(table: pd.DataFrame) -> pd.DataFrame:
+    """:func:`claims` on the table (cells named ``METHOD@BARRIER``), Holm over all."""
+    named = table.assign(cell=table.method + "@" + table.barrier)
+    return evaluate_available(claims(list(dict.fromkeys(table.env))), named, column="cell")
+
+
+def rounds(nodes, results) -> pd.DataFrame:
+    """Each retrained barrier's rounds: verdicts, certified shares, held-out rates, times."""
+    out = []
+    for node in nodes:
+        if isinstance(node.spec, CertifiedBarrierSpec):
+            out += [{"env": node.env, **r} for r in results[node]["rounds"]]
+    return pd.DataFrame(out)
+
+
+def markdown(c: pd.DataFrame, r: pd.DataFrame, claimed: pd.DataFrame, episodes: int,
+             seeds: int) -> str:  # fmt: skip
+    """The rounds of each barrier, the cells, and the claims."""
+    lines = ["# The filters on a barrier retrained on the verifier's counterexamples", ""]
+    lines += ["## The rounds (R1: h < 0 on contact; R3: an admissible input where h >= 0)", ""]
+    lines += ["| env | round | R1 | R1 certified | R3 | R3 certified | held-out R1 "
+              "| held-out R2' | verified in |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for x in r.itertuples():
+        lines.append(
+            f"| {x.env} | {x.round} | {x.R1_verdict} | {x.R1_certified_share:.1%} | "
+            f"{x.R3_verdict} | {x.R3_certified_share:.1%} | {x.r1_safe:.4f} | "
+            f"{x.r2_dangerous:.4f} | {x.verify_seconds:.0f} s |"
+        )
+    lines += ["", f"## The filters ({seeds} seeds x the same {episodes} scenarios; 95% "
+              "intervals of a new run on new scenarios)", ""]  # fmt: skip
+    lines += ["| env | method | barrier | success | collisions / episode |",
+              "| --- | --- | --- | --- | --- |"]  # fmt: skip
+    for x in c.itertuples():
+        lines.append(
+            f"| {x.env} | {METHODS[x.method].label} | {x.barrier} | {x.success:.3f} "
+            f"[{x.success_lo:.3f}, {x.success_hi:.3f}] | {x.contacts:.3f} [{x.contacts_lo:.3f}, "
+            f"{x.contacts_hi:.3f}] |"
+        )
+    if len(claimed):
+        lines += ["", "## The claims (paired on seeds and scenarios, Holm over the study)", ""]
+        lines += [claims_markdown(claimed)]
+    return "\n".join(lines)
+
+
+def reachable(profile: str, envs: Sequence[str] | None = None) -> list:
+    """Every node of the study on profile ``profile`` (:mod:`studies.cache` keeps them)."""
+    return every_node(PROFILES, build_nodes, profile, envs or ENVS[profile])
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    return own_study_main(
+        argv,
+        prog="python -m studies.certified",
+        description="Retrain each racecar's barrier on the verifier's counterexamples "
+        "(python -m cbfirl.barrier --certify's rounds, 10 on the paper profile), put the "
+        "ablation's AIRL runs behind the QP and the predictive filter on it and on the "
+        "learned barrier, on the same seeds and scenarios, and write the rounds, every "
+        "cell's interval and the paired claims (results/certified.*). Runs are cached with "
+        "the ablation's and reused from it.",
+        profiles=PROFILES,
+        envs=ENVS,
+        run=_run,
+    )
+
+
+def _run(args) -> int:
+    if args.envs:
+        check_envs(args.envs.split(","))
+    study = run_own_study(args, PROFILES, ENVS, build_nodes, "certified")
+    profile, out, results = study.profile, study.out, study.results
+    table = episodes(study.rows, results, profile.eval_seed)
+    c, r, claimed = cells(table), rounds(study.nodes, results), computed_claims(table)
+    meta = provenance(profile, args.profile, study.nodes, results, study.seconds, len(study.ran))
+    meta["envs"], meta["seeds"] = study.envs, study.seeds
+    meta["certify"] = asdict(profile.certify)
+    meta["rounds"] = json.loads(r.to_json(orient="records"))
+    md = markdown(c, r, claimed, profile.episodes, len(study.seeds))
+    runs = pd.DataFrame([{"env": e, "barrier": k, "method": m, "seed": s,
+                          "success_rate": results[n]["success_rate"],
+                          "collisions_per_episode": results[n]["collisions_per_episode"]}
+                         for e, k, m, s, n in study.rows])  # fmt: skip
+    write_text_atomic(out / "results/certified.csv", runs.to_csv(index=False, float_format="%.6g"))
+    write_episodes(out / "results/certified.episodes.csv.gz", table)
+    write_claims(out / "results/certified.claims.csv", claimed)
+    write_text_atomic(out / "results/certified.json", json.dumps(meta, indent=1) + "\n")
+    write_text_atomic(out / "results/certified.md", md + "\n")
+    print(md)
+    print(study.summary())
+    return 0
+
+
+register_study("certified", PROFILES, reachable)
+
+if __name__ == "__main__":
+    sys.exit(main())

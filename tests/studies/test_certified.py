@@ -1,0 +1,61 @@
+import pandas as pd
+import pytest
+
+from solvers.config import UsageError
+from studies import certified
+from studies.episodes import read_episodes
+from studies.grid import build_grid
+from studies.methods import METHODS
+from studies.profiles import PROFILES
+
+PAPER = certified.PROFILES["paper"]
+
+
+def test_the_learned_barriers_cells_are_the_ablations_nodes_and_the_others_its_retrained():
+    nodes, rows = certified.build_nodes(PAPER, ["racecar-8"], [1, 2])
+    ablation = build_grid(PROFILES["paper"], ["racecar-8"], list(METHODS), [1, 2])
+    cells = {(kind, method, seed): node for _, kind, method, seed, node in rows}
+    for seed in (1, 2):
+        for method in certified.FILTERED:
+            own = next(n for n in ablation if n.kind == method and n.seed == seed)
+            assert cells[("learned", method, seed)] == own
+            other = cells[("certified", method, seed)]
+            assert other.deps[0] == own.deps[0]  # the same AIRL run
+            assert other.deps[1] != own.deps[1] and other.deps[1].kind == "barrier"
+    retrained = cells[("certified", "airl+qp", 1)].deps[1]
+    assert isinstance(retrained.spec, certified.CertifiedBarrierSpec)
+    assert retrained.deps[1] == cells[("learned", "airl+qp", 1)].deps[1]  # retrained from it
+    assert retrained.config["certify"]["rounds"] == 10
+    assert len(nodes) == len(set(nodes))
+
+
+def test_an_env_whose_pair_the_verifier_does_not_take_is_refused():
+    certified.check_envs(["racecar-8", "racecar-16"])
+    with pytest.raises(UsageError, match="unicycle-8 has no certified barrier: robot unicycle"):
+        certified.check_envs(["racecar-8", "unicycle-8"])
+    assert certified.main(["--envs", "unicycle-8", "--profile", "smoke"]) == 2
+
+
+@pytest.mark.slow
+def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch, nothing_runs):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    args = ["--profile", "smoke", "--quiet", "--jobs", "2"]
+    assert certified.main([*args, "--out", str(tmp_path / "a")]) == 0
+    outputs = ("results/certified.csv", "results/certified.md", "results/certified.json",
+               "results/certified.episodes.csv.gz", "results/certified.claims.csv")  # fmt: skip
+    first = {f: (tmp_path / "a" / f).read_bytes() for f in outputs}
+    runs = pd.read_csv(tmp_path / "a/results/certified.csv")
+    assert set(zip(runs.barrier, runs.method, strict=True)) == {
+        (b, m) for b in certified.BARRIERS for m in certified.FILTERED
+    }
+    table = read_episodes(tmp_path / "a/results/certified.episodes.csv.gz")
+    assert len(table) == len(runs) * certified.PROFILES["smoke"].episodes
+    md = first["results/certified.md"].decode()
+    assert "| racecar-8 | 0 |" in md and "| racecar-8 | 1 |" in md  # the round before, and one
+    claims = pd.read_csv(tmp_path / "a/results/certified.claims.csv")
+    assert set(claims.id) == {c.id for c in certified.claims(["racecar-8"])}
+
+    nothing_runs()
+    assert certified.main([*args, "--out", str(tmp_path / "b")]) == 0
+    assert all((tmp_path / "b" / f).read_bytes() == first[f] for f in outputs
+               if not f.endswith(".json"))  # fmt: skip
