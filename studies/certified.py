@@ -43,13 +43,12 @@ from solvers.config import UsageError
 from studies.claims import Claim, evaluate_available, write_claims
 from studies.claims import markdown as claims_markdown
 from studies.command import every_node, own_study_main, register_study, run_own_study
-from studies.episodes import crossed, episode_frame, write_episodes
+from studies.episodes import cell_interval, episode_frame, write_episodes
 from studies.keys import key_content
 from studies.methods import METHODS
 from studies.nodes import Node, airl_node, barrier_node, data_node, run_evaluation
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile
 from studies.report import provenance
-from studies.stats import interval
 
 FILTERED = ("airl+qp", "airl+predictive")
 """The filtered methods put on both barriers."""
@@ -169,9 +168,7 @@ def cells(table: pd.DataFrame) -> pd.DataFrame:
     for (env, kind, method), cell in table.groupby(["env", "barrier", "method"], sort=False):
         row = {"env": env, "barrier": kind, "method": method, "seeds": cell.seed.nunique()}
         for outcome in ("success", "contacts"):
-            y = crossed(cell, outcome)
-            c = interval(y) if y.shape[0] > 1 else None
-            row[outcome] = y.mean()
+            row[outcome], c = cell_interval(cell, outcome)
             row[f"{outcome}_lo"] = float("nan") if c is None else c.low
             row[f"{outcome}_hi"] = float("nan") if c is None else c.high
         out.append(row)

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from cbfirl.io import write_atomic
+from studies.stats import Interval, interval, scenario_interval
 
 OUTCOMES = ("success", "collided", "contacts")
 """The per-episode outcomes of an evaluation (:meth:`cbfirl.rollout.Rollout.per_episode`)."""
@@ -62,3 +63,18 @@ def crossed(frame: pd.DataFrame, outcome: str) -> np.ndarray:
     if table.isna().any().any():
         raise ValueError("a cell's seeds must share the same scenarios")
     return table.sort_index().to_numpy(dtype=float)
+
+
+def cell_interval(frame: pd.DataFrame, outcome: str) -> tuple[float, Interval | None]:
+    """One cell's mean of ``outcome`` and its 95% interval of a new run on new scenarios.
+
+    Several training seeds: :func:`studies.stats.interval`; one run with no training seed
+    (seed 0, the expert's): :func:`studies.stats.scenario_interval`; one training seed:
+    none (None), since nothing then measures the spread between runs.
+    """
+    y = crossed(frame, outcome)
+    if y.shape[0] > 1:
+        return float(y.mean()), interval(y)
+    if set(frame.seed) == {0}:
+        return float(y.mean()), scenario_interval(y)
+    return float(y.mean()), None

@@ -34,7 +34,7 @@ from solvers.filters import FILTERS
 from studies.claims import Claim, evaluate_available, write_claims
 from studies.claims import markdown as claims_markdown
 from studies.cluster import RECORDED_PACKAGES, git_state
-from studies.episodes import crossed, episode_frame, write_episodes
+from studies.episodes import cell_interval, crossed, episode_frame, write_episodes
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
 from studies.stats import compare, interval
@@ -226,12 +226,9 @@ def ci_table(episodes: pd.DataFrame, envs: list[str], methods: list[str], captio
             cell = episodes[(episodes.env == env) & (episodes.method == m)]
             cells = [ENV_LABELS.get(env, env) if j == 0 else "", METHODS[m].label]
             for f in fields:
-                values = crossed(cell, f)
-                if values.shape[0] < 2:
-                    cells.append(f"{values.mean():.2f} [--]")
-                    continue
-                c = interval(values)
-                cells.append(f"{c.estimate:.2f} [{c.low:.2f}, {c.high:.2f}]")
+                mean, c = cell_interval(cell, f)
+                cells.append(f"{mean:.2f} [--]" if c is None
+                             else f"{mean:.2f} [{c.low:.2f}, {c.high:.2f}]")  # fmt: skip
             rows.append(cells)
         sections.append(Section(rows))
     head = [["Environment", "Method", *fields.values()]]

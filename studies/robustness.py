@@ -55,7 +55,7 @@ from solvers.obstacles import DEFAULT_ACCELERATION, OBSTACLE_MODELS  # noqa: E40
 from studies.claims import Claim, evaluate_available, write_claims  # noqa: E402
 from studies.claims import markdown as claims_markdown  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
-from studies.episodes import crossed, episode_frame, write_episodes  # noqa: E402
+from studies.episodes import cell_interval, episode_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS  # noqa: E402
 from studies.nodes import (  # noqa: E402
@@ -68,7 +68,6 @@ from studies.nodes import (  # noqa: E402
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
 from studies.report import ENV_LABELS, provenance  # noqa: E402
-from studies.stats import interval, scenario_interval  # noqa: E402
 from studies.tables import Section, latex_table  # noqa: E402
 
 ALONE = "-"
@@ -272,13 +271,7 @@ def cells(table: pd.DataFrame) -> pd.DataFrame:
                "model": model, "seeds": cell.seed.nunique()}  # fmt: skip
         for outcome, name, short in (("success", "success_rate", "success"),
                                      ("contacts", "collisions_per_episode", "collisions")):
-            y = crossed(cell, outcome)
-            row[name] = y.mean()
-            c = None
-            if set(cell.seed) == {0}:
-                c = scenario_interval(y)
-            elif y.shape[0] > 1:
-                c = interval(y)
+            row[name], c = cell_interval(cell, outcome)
             row[f"{short}_lo"] = math.nan if c is None else c.low
             row[f"{short}_hi"] = math.nan if c is None else c.high
         out.append(row)

@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from studies.episodes import crossed, episode_frame, read_episodes, write_episodes
+from studies.episodes import (
+    OUTCOMES,
+    cell_interval,
+    crossed,
+    episode_frame,
+    read_episodes,
+    write_episodes,
+)
+from studies.stats import interval
 
 
 def _cells():
@@ -28,3 +36,17 @@ def test_a_cell_is_a_seeds_by_scenarios_table():
     ragged = episode_frame(_cells()).iloc[:-1]  # seed 2 lacks scenario 2
     with pytest.raises(ValueError, match="share the same scenarios"):
         crossed(ragged, "contacts")
+
+
+def test_a_cells_interval_is_the_crossed_designs_the_scenarios_alone_or_none():
+    rng = np.random.default_rng(2)
+    frame = episode_frame([({"env": "e", "method": "m", "seed": s, "eval_seed": 0},
+                            {k: list(rng.integers(0, 3, 30)) for k in OUTCOMES})
+                           for s in (1, 2, 3)])  # fmt: skip
+    mean, c = cell_interval(frame, "contacts")
+    assert mean == pytest.approx(frame.contacts.mean())
+    expected = interval(crossed(frame, "contacts"))
+    assert (c.low, c.high) == pytest.approx((expected.low, expected.high))
+    expert = frame[frame.seed == 1].assign(seed=0)  # one run without a training seed
+    assert cell_interval(expert, "contacts")[1].df == 29  # the scenarios' t interval
+    assert cell_interval(frame[frame.seed == 2], "contacts")[1] is None  # one training seed
