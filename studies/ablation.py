@@ -30,6 +30,7 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 
 import torch
 
@@ -47,9 +48,9 @@ from studies.command import (
     run_target,
     unsolved_warnings,
 )
-from studies.grid import add_study_arguments, build_grid, study_from_args
+from studies.grid import add_study_arguments, build_grid, reported_results, study_from_args
 from studies.methods import METHODS, FilteredMethod, with_prerequisites
-from studies.profiles import PROFILES
+from studies.profiles import PROFILES, reported_episodes
 from studies.runner import interruptible, run_study, study_cache
 
 
@@ -173,9 +174,9 @@ def _run(args) -> int:
         claims=tuple(CLAIMS),
     )
     if not args.no_figures:
-        figures.write_figures(
-            out / "paper" / "figures", nodes=nodes, results=results, cache=cache, settings=profile
-        )
+        shown = replace(profile, episodes=reported_episodes(profile))  # the reported episodes'
+        figures.write_figures(out / "paper" / "figures", nodes=nodes, cache=cache, settings=shown,
+                              results=reported_results(nodes, results, profile))  # fmt: skip
     print(
         f"{len(nodes)} runs ({len(ran)} run now, {len(nodes) - len(ran)} from the cache) in "
         f"{seconds:.0f} s -> {out / 'results'}, {out / 'paper'}"

@@ -42,7 +42,7 @@ from solvers.config import UsageError
 from studies.command import choose
 from studies.grid import add_study_arguments, build_grid, study_from_args
 from studies.methods import METHODS, filtered_methods
-from studies.nodes import BarrierSpec
+from studies.nodes import BarrierSpec, report_node
 from studies.runner import load_result, study_cache
 
 AT_REST = 0.02
@@ -66,14 +66,17 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
     CBFIRL's for CBFIRL + QP).
     """
     run = next(d for d in node.deps if d.kind == node.spec.policy)
-    reached = torch.tensor(load_result(run, cache)["per_episode"]["success"], dtype=bool)
+    # the run's own numbers on the filtered method's episodes (the study's reported ones)
+    reached = load_result(report_node(run, settings), cache)["per_episode"]["success"]
+    reached = torch.tensor(reached, dtype=bool)
     missed = ~torch.tensor(load_result(node, cache)["per_episode"]["success"], dtype=bool)
     episodes = (reached & missed).nonzero().flatten()
     counts = dict.fromkeys(KINDS, 0)
     if not len(episodes):
         return counts
     make = policy_factory(str(run.folder(cache)), barrier=barrier, filter_config=node.spec.config)
-    x0 = initial_states(node.env, settings.episodes, settings.eval_seed)[episodes]
+    evaluation = node.spec.evaluation
+    x0 = initial_states(node.env, evaluation.episodes, evaluation.eval_seed)[episodes]
     env = make_env(node.env, num_envs=len(episodes))
     policy = make(env)
     r = rollout(env, policy, x0, record=True)

@@ -15,7 +15,14 @@ from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.filters import FILTERS
 from studies.command import choose, parse_seeds
 from studies.methods import METHODS, Scope, with_prerequisites
-from studies.nodes import Node, barrier_node, data_node, run_evaluation
+from studies.nodes import (
+    Node,
+    barrier_node,
+    data_node,
+    report_node,
+    reported_evaluation,
+    run_evaluation,
+)
 from studies.profiles import PROFILES, StudyProfile
 
 
@@ -29,19 +36,32 @@ def build_grid(
     methods = with_prerequisites(methods)
     train = TRAIN_PROFILES[profile.train_profile]
     evaluation = run_evaluation(profile)
-    roots, airls, after = [], [], []
+    reported = None if profile.report_episodes is None else reported_evaluation(profile)
+    roots, airls, after, reports = [], [], [], []
     for env in envs:
         data = data_node(profile, env)
         barrier = barrier_node(data, train.barrier)
         roots += [data, barrier]
         for seed in seeds:
-            scope = Scope(profile, train, evaluation, data, barrier, seed)
+            scope = Scope(profile, train, evaluation, data, barrier, seed, reported=reported)
             runs: dict[str, Node] = {}
             for name in methods:
                 runs[name] = METHODS[name].node(scope, runs)
             airls.append(runs["airl"])
             after += [runs[name] for name in methods if name != "airl"]
-    return roots + airls + after
+            reports += [r for name in methods if (r := report_node(runs[name], profile))
+                        is not runs[name]]  # fmt: skip
+    return roots + airls + after + reports
+
+
+def reported_results(nodes: list[Node], results: dict, profile: StudyProfile) -> dict:
+    """``results`` with each method's node mapped to its reported numbers' result.
+
+    A training run's are its evaluation on the profile's reported episodes where it has
+    one (:func:`studies.nodes.report_node`); the tables read every method's from here.
+    """
+    return {n: results[report_node(n, profile)] if n.kind in METHODS else results[n]
+            for n in nodes}  # fmt: skip
 
 
 def add_study_arguments(parser: Parser) -> None:

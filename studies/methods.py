@@ -50,6 +50,9 @@ class Scope:
     """The training seed."""
     filter: object = None
     """The QP filter a stage trains with, where not the profile's (the frontier's sweep)."""
+    reported: Evaluation | None = None
+    """How its filtered methods are evaluated where not as its training runs are (the
+    profile's ``report_episodes``: :func:`studies.nodes.reported_evaluation`)."""
 
 
 @dataclass(frozen=True)
@@ -121,7 +124,8 @@ class FilteredMethod:
     def node(self, scope: Scope, runs: dict[str, Node]) -> Node:
         """Its node on one env and seed, on the profile's filter config."""
         config = self.config(scope.profile)
-        return self.node_for(config, scope.evaluation, runs[self.policy], scope.barrier)
+        evaluation = scope.evaluation if scope.reported is None else scope.reported
+        return self.node_for(config, evaluation, runs[self.policy], scope.barrier)
 
 
 Method = TrainedMethod | FilteredMethod

@@ -44,7 +44,7 @@ from cbfirl.train import PROFILES as TRAIN_PROFILES
 from cbfirl.train import Run, train
 from solvers.filters import FILTERS
 from studies.keys import GENERATOR_REVISIONS, key_content
-from studies.profiles import StudyProfile
+from studies.profiles import StudyProfile, reported_episodes
 
 METRICS = tuple(f.name for f in fields(Metrics) if f.name != "episodes")
 """The metrics a run's ``result.json`` holds."""
@@ -458,6 +458,30 @@ def run_evaluation(profile: StudyProfile, eval_seed: int | None = None) -> Evalu
     """
     seed = profile.eval_seed if eval_seed is None else eval_seed
     return Evaluation(profile.train_profile, profile.episodes, seed)
+
+
+def reported_evaluation(profile: StudyProfile, eval_seed: int | None = None) -> Evaluation:
+    """How a study's reported numbers are evaluated: on its reported episodes.
+
+    :func:`run_evaluation` with :func:`studies.profiles.reported_episodes`.
+    """
+    return replace(run_evaluation(profile, eval_seed), episodes=reported_episodes(profile))
+
+
+def report_node(run: Node, profile: StudyProfile) -> Node:
+    """The node whose result is ``run``'s reported numbers on ``profile``.
+
+    ``run`` itself where its own evaluation is on the reported episodes (a filtered
+    method's is, a training run's is unless the profile sets ``report_episodes``); else
+    its evaluation by our protocol on the reported episodes of its own evaluation seed.
+    """
+    if not isinstance(run.spec, TrainingSpec):
+        return run
+    own = run.spec.evaluation
+    if own.episodes == reported_episodes(profile):
+        return run
+    spec = EvaluationSpec("ours", replace(own, episodes=reported_episodes(profile)))
+    return Node(spec, run.env, run.seed, deps=(run,))
 
 
 def data_node(profile: StudyProfile, env: str) -> Node:

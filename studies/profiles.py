@@ -34,6 +34,11 @@ class StudyProfile:
     """Evaluation episodes per run, shared by every method."""
     eval_seed: int = 0
     """Seed of the evaluation episodes (training episodes never use it)."""
+    report_episodes: int | None = None
+    """Episodes of the reported numbers where not ``episodes``: each training run evaluated
+    again on them (an evaluation node: its training and key unchanged) and each filtered
+    method on them; None: the runs' own. The scenarios' share of an interval falls as one
+    over their number (``studies.stats``)."""
     filter: FilterConfig = field(default_factory=FilterConfig)
     """The QP filter of AIRL + QP (and of CBFIRL + QP, and in AIRL + QP-loop's loop)."""
     predictive: PredictiveConfig = field(default_factory=PredictiveConfig)
@@ -50,6 +55,8 @@ class StudyProfile:
                 f"must be one of {', '.join(TRAIN_PROFILES)}, got {self.train_profile!r}",
             )
         require(self, positive=("seeds", "episodes", "bootstrap"), seeds=("eval_seed",))
+        if self.report_episodes is not None and self.report_episodes < 1:
+            raise ConfigError("report_episodes", f"must be positive, got {self.report_episodes}")
         if self.seeds > MAX_SEEDS:
             raise ConfigError("seeds", f"must be at most {MAX_SEEDS}, got {self.seeds}")
 
@@ -70,3 +77,8 @@ PROFILES = {
     ),  # fmt: skip
 }
 """The ablation's profiles (``studies.fidelity`` and ``studies.frontier`` have their own)."""
+
+
+def reported_episodes(profile: StudyProfile) -> int:
+    """The episodes a study reports on: ``report_episodes`` where set, else the runs' own."""
+    return profile.episodes if profile.report_episodes is None else profile.report_episodes

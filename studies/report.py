@@ -35,8 +35,10 @@ from studies.claims import Claim, evaluate_available, write_claims
 from studies.claims import markdown as claims_markdown
 from studies.cluster import RECORDED_PACKAGES, git_state
 from studies.episodes import cell_interval, crossed, episode_frame, write_episodes
+from studies.grid import reported_results
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec
+from studies.profiles import reported_episodes
 from studies.stats import compare, interval
 from studies.tables import Section, latex_table
 
@@ -357,7 +359,8 @@ def reproduce(nodes, cache: Path, settings) -> str:
     envs = list(dict.fromkeys(n.env for n in nodes))
     shown = [n for n in nodes if n.seed == first and n.kind in METHODS]
     for n in sorted(shown, key=lambda n: (envs.index(n.env), order[n.kind])):
-        common = f"--env {n.env} --episodes {settings.episodes} --seed {settings.eval_seed}"
+        common = (f"--env {n.env} --episodes {reported_episodes(settings)} "
+                  f"--seed {settings.eval_seed}")  # fmt: skip
         if isinstance(n.spec, FilteredSpec):
             deps = n.dep_folders(cache)
             policy = (
@@ -420,18 +423,20 @@ def write_outputs(
     or more), computed.
     """
     envs = list(dict.fromkeys(n.env for n in nodes))
-    frame = runs_frame(nodes, results)
+    shown = reported_results(nodes, results, settings)  # each method's reported numbers
+    frame = runs_frame(nodes, shown)
     stats = summary(frame)
     write_text_atomic(
         out / "results" / "ablation.csv", frame.to_csv(index=False, float_format="%.6f")
     )
-    table = episodes(frame, nodes, results, settings.eval_seed)
+    table = episodes(frame, nodes, shown, settings.eval_seed)
     write_episodes(out / "results" / "ablation.episodes.csv.gz", table)
     claimed = evaluate_available(claims, table)
     write_claims(out / "results" / "ablation.claims.csv", claimed)
     meta = provenance(settings, profile, nodes, results, study_seconds, ran)
     write_text_atomic(out / "results" / "ablation.json", json.dumps(meta, indent=1) + "\n")
-    for path, text in latex_tables(frame, table, profile=profile, episodes=settings.episodes,
+    for path, text in latex_tables(frame, table, profile=profile,
+                                   episodes=reported_episodes(settings),
                                    methods=methods).items():  # fmt: skip
         write_text_atomic(out / path, text)
     markdown = markdown_table(stats, envs, methods) + "\n" + reproduce(nodes, cache, settings)

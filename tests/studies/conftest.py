@@ -10,8 +10,13 @@ def nothing_runs(monkeypatch):
     For the rerun of a finished study, which must only re-render from the cache.
     """
 
-    def forbid() -> None:
+    def forbid(allow: tuple[str, ...] = ()) -> None:
+        """``allow``: the kinds of node that may still run (evaluations, say)."""
+        execute = runner.execute
+
         def must_not_run(node, cache, inputs):
+            if node.kind in allow:
+                return execute(node, cache, inputs)
             raise AssertionError(f"{node.name} ran again")
 
         monkeypatch.setattr(runner, "execute", must_not_run)

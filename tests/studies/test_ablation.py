@@ -6,7 +6,7 @@ import pytest
 
 from studies import ablation
 from studies.episodes import read_episodes
-from studies.methods import METHODS
+from studies.methods import METHODS, FilteredMethod
 from studies.profiles import PROFILES, StudyProfile
 
 TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
@@ -74,6 +74,18 @@ def test_same_seeds_give_identical_outputs_serial_parallel_and_dask(tiny):
         reference = (serial / name).read_bytes()
         assert (parallel / name).read_bytes() == reference, name
         assert (dask / name).read_bytes() == reference, name
+
+
+@pytest.mark.slow
+def test_reported_episodes_evaluate_every_run_again_without_training_it_again(tiny, nothing_runs):
+    tiny("plain", "--jobs", "1", "--no-figures")
+    filtered = [m for m in METHODS if isinstance(METHODS[m], FilteredMethod)]
+    nothing_runs(allow=("evaluation", *filtered))  # evaluations only: no training again
+    out = tiny("plain", "--jobs", "1", "--no-figures", "--report-episodes", "16")
+    episodes = read_episodes(out / "results/ablation.episodes.csv.gz")
+    assert set(episodes.groupby(["method", "seed"]).scenario.nunique()) == {16}
+    assert "16 evaluation scenarios" in (out / "paper/tables/ablation_ci.tex").read_text()
+    assert "--episodes 16" in (out / "results/ablation.md").read_text()
 
 
 @pytest.mark.parametrize(

@@ -4,8 +4,9 @@ from cbfirl.cli import Parser
 from cbfirl.stages import stages
 from solvers.predictive_filter import PredictiveConfig
 from solvers.qp_filter import FilterConfig
-from studies.grid import add_study_arguments, build_grid, study_from_args
+from studies.grid import add_study_arguments, build_grid, reported_results, study_from_args
 from studies.methods import METHODS, filtered_methods, with_prerequisites
+from studies.nodes import EvaluationSpec, FilteredSpec, TrainingSpec, report_node
 from studies.profiles import StudyProfile
 
 TINY = StudyProfile(train_profile="smoke", seeds=1, episodes=10, bootstrap=200)
@@ -62,3 +63,23 @@ def test_a_filtered_method_brings_the_run_it_filters():
     assert {d.kind for d in kinds["cbfirl+qp"].deps} == {"cbfirl", "barrier"}
     assert kinds["cbfirl"] in kinds["cbfirl+qp"].deps
 
+
+
+def test_reported_episodes_add_an_evaluation_of_each_run_and_evaluate_the_filters_on_them():
+    plain = build_grid(TINY, ["racecar-8"], list(METHODS), [1])
+    more = build_grid(dataclasses.replace(TINY, report_episodes=30), ["racecar-8"],
+                      list(METHODS), [1])  # fmt: skip
+    trained = [n for n in plain if isinstance(n.spec, TrainingSpec)]
+    reports = [n for n in more if isinstance(n.spec, EvaluationSpec)]
+    assert not any(isinstance(n.spec, EvaluationSpec) for n in plain)
+    assert [r.deps for r in reports] == [(n,) for n in trained]  # each run, its key unchanged
+    assert {r.spec.evaluation.episodes for r in reports} == {30}
+    filtered = [n for n in more if isinstance(n.spec, FilteredSpec)]
+    assert filtered and {n.spec.evaluation.episodes for n in filtered} == {30}
+    assert {n.spec.evaluation.episodes for n in plain if isinstance(n.spec, FilteredSpec)} == {10}
+    results = {n: {"of": n.key} for n in more}
+    shown = reported_results(more, results, dataclasses.replace(TINY, report_episodes=30))
+    for run, report in zip(trained, reports, strict=True):
+        assert shown[run] == {"of": report.key}  # the tables read the run's report
+    assert all(shown[n] == results[n] for n in filtered)
+    assert report_node(trained[0], TINY) is trained[0]  # none asked: the run's own
