@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from studies import claims
+from studies import certified, claims
 from studies.ablation import CLAIMS
 from studies.episodes import read_episodes
 
@@ -49,3 +49,9 @@ def test_the_committed_claims_are_the_codes_evaluation_of_the_committed_episodes
     table = read_episodes(ROOT / "results/ablation.episodes.csv.gz")
     expected = claims.evaluate_available(CLAIMS, table).to_csv(index=False, float_format="%.6g")
     assert (ROOT / "results/ablation.claims.csv").read_text() == expected
+
+
+def test_the_certified_studys_claims_are_the_codes_evaluation_of_its_committed_episodes():
+    table = read_episodes(ROOT / "results/certified.episodes.csv.gz")
+    expected = certified.computed_claims(table).to_csv(index=False, float_format="%.6g")
+    assert (ROOT / "results/certified.claims.csv").read_text() == expected
