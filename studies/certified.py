@@ -32,12 +32,15 @@ from pathlib import Path
 from typing import ClassVar
 
 import pandas as pd
+import torch
 
 from cbfirl.barrier import BarrierConfig, load_barrier, make_barrier, satisfaction, save_barrier
 from cbfirl.barrier.certified import CertifyConfig, certified_training, pair_dynamics
 from cbfirl.data import DataConfig, load_or_generate
-from cbfirl.envs import get_setting, make_env
+from cbfirl.envs import get_setting, make_env, squared_distances
 from cbfirl.io import write_text_atomic
+from cbfirl.policies import policy_factory
+from cbfirl.rollout import initial_states, rollout
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.config import UsageError
 from studies.claims import Claim, evaluate_available, write_claims
@@ -46,7 +49,7 @@ from studies.command import every_node, own_study_main, register_study, run_own_
 from studies.episodes import cell_interval, episode_frame, write_episodes
 from studies.keys import key_content
 from studies.methods import METHODS
-from studies.nodes import Node, airl_node, barrier_node, data_node, run_evaluation
+from studies.nodes import Evaluation, Node, airl_node, barrier_node, data_node, run_evaluation
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile
 from studies.report import provenance
 
@@ -96,6 +99,76 @@ class CertifiedBarrierSpec:
         return {"heldout": heldout, "rounds": rounds}
 
 
+CAUSES = ("outside", "infeasible", "feasible")
+"""What precedes a contact, at the state before it, for the pair that comes into contact:
+``outside``, the pair's h < 0 already (the agent had left the safe set); ``infeasible``,
+h >= 0 but the filter found no input that keeps its conditions (it took the slack: several
+obstacles at once, or the input bounds); ``feasible``, h >= 0 and an input keeping every
+condition, which the step still took into contact (the discrete step against the
+continuous condition, or a barrier that is not valid there)."""
+
+
+@dataclass(frozen=True)
+class ContactSpec:
+    """What precedes each contact of a filtered method's evaluation episodes (:data:`CAUSES`).
+
+    The episodes of its filtered node replayed with the filter's report kept at every step;
+    per contact (an obstacle coming into contact) the pair's h before it and at it.
+    """
+
+    kind: ClassVar[str] = "contacts"
+    method: str
+    """The filtered method whose episodes it replays."""
+    policy: str
+    """The kind of the run it filters."""
+    filter: str
+    """The filter's name."""
+    config: object
+    """The filter's config."""
+    evaluation: Evaluation
+    """The filtered method's episodes."""
+
+    @property
+    def train_profile(self) -> str:
+        """The training profile of the run it filters."""
+        return self.evaluation.train_profile
+
+    def content(self) -> dict:
+        """The key content: the method, its filter's config and its episodes."""
+        return {"method": self.method, "filter": self.filter, "config": key_content(self.config),
+                **asdict(self.evaluation)}  # fmt: skip
+
+    def artefact(self, node: Node, folder: Path) -> None:
+        """None: it leaves only its counts."""
+        return None
+
+    def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
+        """Replay the episodes; count each contact by its cause."""
+        barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+        make = policy_factory(str(deps[self.policy]), barrier=barrier, filter_config=self.config)
+        e = self.evaluation
+        env = make_env(node.env, num_envs=e.episodes)
+        filtered, feasible = make(env), []
+
+        def policy(x: torch.Tensor) -> torch.Tensor:
+            u, info = filtered.filter(x, filtered.policy(x))
+            feasible.append(torch.as_tensor(info["feasible"]))
+            return u
+
+        states = rollout(env, policy, initial_states(node.env, e.episodes, e.eval_seed),
+                         record=True).states  # fmt: skip
+        z = env.system.bodies(states)  # [T + 1, B, 1 + N, body]
+        with torch.no_grad():
+            h = barrier.pairs(z[..., :1, :].expand_as(z[..., 1:, :]), z[..., 1:, :])
+        contact = squared_distances(env.system, states) < env.setting.collision_radius**2
+        counts = dict.fromkeys(CAUSES, 0) | {"safe_in_contact": 0}
+        for t, b, k in (contact[1:] & ~contact[:-1]).nonzero().tolist():  # contact at t + 1
+            cause = "outside" if h[t, b, k] < 0 else "feasible" if feasible[t][b] else "infeasible"
+            counts[cause] += 1
+            counts["safe_in_contact"] += int(h[t + 1, b, k] >= 0)  # R1 broken there
+        return counts | {"contacts": sum(counts[c] for c in CAUSES)}
+
+
 @dataclass(frozen=True)
 class CertifiedProfile(StudyProfile):
     """A study profile (:class:`studies.profiles.StudyProfile`) with its rounds of retraining."""
@@ -131,7 +204,8 @@ def check_envs(envs: Sequence[str]) -> None:
 def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
     """The study's nodes, and its cells as rows (env, barrier, method, seed, node).
 
-    The learned barrier's rows are the ablation's own nodes.
+    The learned barrier's rows are the ablation's own nodes; each cell's contacts are
+    attributed by a node of its own (:class:`ContactSpec`, :func:`causes`).
     """
     train = TRAIN_PROFILES[profile.train_profile]
     evaluation = run_evaluation(profile)
@@ -149,7 +223,10 @@ def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
                 method = METHODS[name]
                 for kind, barrier in (("learned", learned), ("certified", certified)):
                     node = method.node_for(method.config(profile), evaluation, airl, barrier)
-                    nodes.append(node)
+                    why = Node(ContactSpec(name, method.policy, method.filter,
+                                           method.config(profile), evaluation),
+                               env, seed, deps=(airl, barrier))  # fmt: skip
+                    nodes += [node, why]
                     rows.append((env, kind, name, seed, node))
     return list(dict.fromkeys(nodes)), rows
 
@@ -199,6 +276,20 @@ def computed_claims(table: pd.DataFrame) -> pd.DataFrame:
     return evaluate_available(claims(list(dict.fromkeys(table.env))), named, column="cell")
 
 
+def causes(nodes, results) -> pd.DataFrame:
+    """Each cell's contacts by cause (:data:`CAUSES`), summed over its seeds, with shares."""
+    out = []
+    for n in nodes:
+        if isinstance(n.spec, ContactSpec):
+            kind = "certified" if isinstance(n.deps[1].spec, CertifiedBarrierSpec) else "learned"
+            out.append({"env": n.env, "barrier": kind, "method": n.spec.method, **results[n]})
+    columns = ["contacts", *CAUSES, "safe_in_contact"]
+    if not out:
+        return pd.DataFrame(columns=["env", "barrier", "method", *columns])
+    return pd.DataFrame(out).groupby(["env", "barrier", "method"], sort=False)[columns].sum() \
+        .reset_index()  # fmt: skip
+
+
 def rounds(nodes, results) -> pd.DataFrame:
     """Each retrained barrier's rounds: verdicts, certified shares, held-out rates, times."""
     out = []
@@ -208,9 +299,9 @@ def rounds(nodes, results) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
-def markdown(c: pd.DataFrame, r: pd.DataFrame, claimed: pd.DataFrame, episodes: int,
-             seeds: int) -> str:  # fmt: skip
-    """The rounds of each barrier, the cells, and the claims."""
+def markdown(c: pd.DataFrame, r: pd.DataFrame, why: pd.DataFrame, claimed: pd.DataFrame,
+             episodes: int, seeds: int) -> str:  # fmt: skip
+    """The rounds of each barrier, the cells, what precedes their contacts, the claims."""
     lines = ["# The filters on a barrier retrained on the verifier's counterexamples", ""]
     lines += ["## The rounds (R1: h < 0 on contact; R3: an admissible input where h >= 0)", ""]
     lines += ["| env | round | R1 | R1 certified | R3 | R3 certified | held-out R1 "
@@ -232,6 +323,16 @@ def markdown(c: pd.DataFrame, r: pd.DataFrame, claimed: pd.DataFrame, episodes: 
             f"[{x.success_lo:.3f}, {x.success_hi:.3f}] | {x.contacts:.3f} [{x.contacts_lo:.3f}, "
             f"{x.contacts_hi:.3f}] |"
         )
+    lines += ["", "## What precedes each contact (the pair that comes into contact, the state "
+              "before it; every seed)", ""]  # fmt: skip
+    lines += ["| env | method | barrier | contacts | h < 0 already | no admissible input "
+              "| an admissible input | h >= 0 in contact |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for x in why.itertuples():
+        shares = [f"{n} ({n / x.contacts:.0%})" if x.contacts else "0"
+                  for n in (x.outside, x.infeasible, x.feasible, x.safe_in_contact)]  # fmt: skip
+        lines.append(f"| {x.env} | {METHODS[x.method].label} | {x.barrier} | {x.contacts} | "
+                     + " | ".join(shares) + " |")  # fmt: skip
     if len(claimed):
         lines += ["", "## The claims (paired on seeds and scenarios, Holm over the study)", ""]
         lines += [claims_markdown(claimed)]
@@ -271,7 +372,9 @@ def _run(args) -> int:
     meta["envs"], meta["seeds"] = study.envs, study.seeds
     meta["certify"] = asdict(profile.certify)
     meta["rounds"] = json.loads(r.to_json(orient="records"))
-    md = markdown(c, r, claimed, profile.episodes, len(study.seeds))
+    why = causes(study.nodes, results)
+    meta["causes"] = json.loads(why.to_json(orient="records"))
+    md = markdown(c, r, why, claimed, profile.episodes, len(study.seeds))
     runs = pd.DataFrame([{"env": e, "barrier": k, "method": m, "seed": s,
                           "success_rate": results[n]["success_rate"],
                           "collisions_per_episode": results[n]["collisions_per_episode"]}

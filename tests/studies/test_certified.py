@@ -1,3 +1,5 @@
+import json
+
 import pandas as pd
 import pytest
 
@@ -52,6 +54,12 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     assert len(table) == len(runs) * certified.PROFILES["smoke"].episodes
     md = first["results/certified.md"].decode()
     assert "| racecar-8 | 0 |" in md and "| racecar-8 | 1 |" in md  # the round before, and one
+    meta = json.loads(first["results/certified.json"])
+    why = pd.DataFrame(meta["causes"]).set_index(["barrier", "method"])
+    counted = table.groupby(["barrier", "method"]).contacts.sum()
+    assert (why.contacts == counted.reindex(why.index)).all()  # the replay is the evaluation
+    assert (why[list(certified.CAUSES)].sum(axis=1) == why.contacts).all()
+    assert "## What precedes each contact" in md
     claims = pd.read_csv(tmp_path / "a/results/certified.claims.csv")
     assert set(claims.id) == {c.id for c in certified.claims(["racecar-8"])}
 
