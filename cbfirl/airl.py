@@ -37,8 +37,14 @@ Scenarios = Literal["fresh", "demonstrations"]
 """Where training episodes may start (``AIRLConfig.scenarios``)."""
 Advantages = Literal["global", "per-step"]
 """How TRPO normalises its advantages: over the whole batch, or per time step (garage's)."""
-LineSearch = Literal["fixed", "redrawn"]
-"""The random draws of TRPO's line search: fixed for the step, or drawn anew (garage's)."""
+LineSearch = Literal["fixed", "redrawn", "states"]
+"""The random draws of TRPO's line search: fixed for the step, drawn anew (garage's
+objective), or the states fixed and the action noise drawn anew (the authors' CBF term)."""
+TRPORatio = Literal["sampling", "previous-step"]
+"""What TRPO's surrogate ratio is taken against: the sampling policy, or the policy the
+step starts from (the authors' stage: their old policy reset after every step)."""
+GeneratorReward = Literal["f", "g"]
+"""The generator's reward: AIRL's shaped f(s, s'), or the state reward g(s) alone."""
 PolicyDistribution = Literal["squashed", "gaussian"]
 """The policy's distribution (:class:`cbfirl.nets.GaussianPolicy`): tanh-squashed into
 the input box, or an unbounded Gaussian (garage's)."""
@@ -122,8 +128,20 @@ class AIRLConfig:
     paper's code). Global: one scale for the whole batch, as PPO's minibatches have."""
     line_search: LineSearch = "fixed"
     """TRPO's line search: ``fixed`` (the objective's random draws, such as the derivative
-    loss's sampled actions, the same at every trial step) or ``redrawn`` (new ones at each
-    evaluation, the paper's code). Fixed: the search then compares like with like."""
+    loss's sampled actions, the same at every trial step), ``redrawn`` (new ones at each
+    evaluation) or ``states`` (the derivative loss's states drawn once for the step, before,
+    for the gradient and at every backtrack, its action noise anew: the authors' code,
+    irl_npo_comb.py:317-323, 629-631; conjugate_gradient_optimizer.py:488-519). Fixed: the
+    search then compares like with like."""
+    trpo_ratio: TRPORatio = "sampling"
+    """TRPO's surrogate ratio pi / pi_old against ``sampling`` (the policy that sampled the
+    batch, for every step) or ``previous-step`` (the policy each step starts from: the
+    authors' stage resets its old policy after each of its 10 steps, irl_npo_comb.py:356,
+    486). Sampling: every step then weighs the batch's advantages as sampled."""
+    generator_reward: GeneratorReward = "f"
+    """The generator's reward: ``f`` (f(s, s') = g(s) + gamma V(s') - V(s)) or ``g`` (the
+    state reward g(s) alone, the authors' airl_state.py:28, 238-243). f: AIRL's shaped
+    reward, whose potential term is the one that recovers the expert's reward."""
     policy: PolicyDistribution = "squashed"
     """The policy's distribution: ``squashed`` (u_max tanh(z), inside the input box) or
     ``gaussian`` (unbounded, around the same mean action, the paper's code; the env clips
@@ -171,6 +189,10 @@ class Discriminator(nn.Module):
         if noise > 0:
             s, s2 = s + noise * torch.randn_like(s), s2 + noise * torch.randn_like(s2)
         return (self.g(s) + self.gamma * self.v(s2) - self.v(s)).squeeze(-1)
+
+    def g_reward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The state reward g(s) [B] alone (``AIRLConfig.generator_reward = "g"``)."""
+        return self.g(self.normalizer(obs)).squeeze(-1)
 
     def logit(self, obs, next_obs, log_pi, noise: float = 0.0) -> torch.Tensor:
         """Discriminator logit f(s, s') - log pi(a | s)."""
@@ -408,8 +430,12 @@ def trpo_update(
         expert = None
         if config.bc_coef > 0 and data is not None:
             expert = torch.randint(data.obs.shape[0], (config.minibatch,), generator=gen)
-        terms = _trpo_terms(agent.policy, flat, adv, config, data, expert, policy_regularizer)
         start = agent.policy.distribution(flat["obs"], flat.get("states"))
+        old = flat["log_pi"]  # the sampling policy's; or the step's start's (the authors')
+        if config.trpo_ratio == "previous-step":
+            old = agent.policy.log_prob_under(start, flat["actions"]).detach()
+        terms = _trpo_terms(agent.policy, {**flat, "log_pi": old}, adv, config, data, expert,
+                            policy_regularizer)  # fmt: skip
         loss_before = None
         if policy_regularizer is not None:
             policy_loss, reg = terms(start)
@@ -451,9 +477,14 @@ def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
 
     It returns (policy loss, regulariser or 0). With a ``fixed`` line search it draws the
     same random numbers at every call (torch's generator set back to its state when the
-    function was made); ``redrawn``, new ones each time.
+    function was made); ``redrawn``, new ones each time; ``states``, the regulariser's
+    states once (its ``draw``) and its other draws anew. ``flat["log_pi"]``: the
+    log-probabilities the surrogate ratio is taken against.
     """
     draws = torch.get_rng_state()
+    drawn = None  # ``states``: the regulariser's states, drawn once for the step
+    if config.line_search == "states" and hasattr(policy_regularizer, "draw"):
+        drawn = {**flat, "states": policy_regularizer.draw(flat["states"])}
 
     def terms(dist: torch.distributions.Normal) -> tuple[torch.Tensor, torch.Tensor]:
         if config.line_search == "fixed":
@@ -468,7 +499,10 @@ def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
                     data.obs[expert], data.actions[expert], data.states[expert]
                 ).mean()
             )
-        reg = policy_regularizer(flat) if policy_regularizer is not None else loss.new_zeros(())
+        if policy_regularizer is None:
+            reg = loss.new_zeros(())
+        else:
+            reg = policy_regularizer(flat) if drawn is None else policy_regularizer(drawn, True)
         return loss, reg
 
     return terms
@@ -525,7 +559,10 @@ def iterate(
     steps = config.disc_steps + (config.disc_warmup if agent.iteration == 0 else 0)
     disc_accuracy = update_discriminator(agent, data, config, gen, steps)
     with torch.no_grad():
-        rewards = agent.disc.f(batch["obs"], batch["next_obs"])
+        if config.generator_reward == "g":
+            rewards = agent.disc.g_reward(batch["obs"])
+        else:
+            rewards = agent.disc.f(batch["obs"], batch["next_obs"])
         if config.entropy_reward:
             rewards = rewards - batch["log_pi"]
         values = agent.value(batch["obs"]).squeeze(-1)

@@ -41,15 +41,26 @@ from cbfirl.airl import (
     Advantages,
     AIRLConfig,
     Generator,
+    GeneratorReward,
     LineSearch,
     PolicyDistribution,
     Scenarios,
+    TRPORatio,
 )
 from cbfirl.barrier import Barrier
 from cbfirl.envs import BatchedEnv
 from cbfirl.nets import GaussianPolicy
 from solvers.config import ConfigError, require
 
+AUTHORS_TRPO = {
+    "trpo_ratio": "previous-step", "line_search": "states", "gae_lambda": 0.98,
+    "generator_reward": "g",
+}  # fmt: skip
+"""The authors' TRPO stage beyond the generator the fidelity study already varies
+(``CBFIRLConfig`` fields, YY-GX/CBFIRL at 16e85a1): the surrogate ratio against each step's
+own start (irl_npo_comb.py:356, 486), one draw of the loss's states per step with its action
+noise redrawn (irl_npo_comb.py:317-323), GAE lambda 0.98 (irl_trpo_comb.py:68) and the
+state reward g(s) (airl_state.py:238-243)."""
 AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
 """The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form
 at w = 1000, over 32 random states of each update."""
@@ -114,6 +125,15 @@ class CBFIRLConfig:
     policy: PolicyDistribution | None = None
     """The stage's policy distribution (None: AIRL's, ``AIRLConfig.policy``; the authors:
     ``gaussian``, unbounded)."""
+    trpo_ratio: TRPORatio | None = None
+    """What the stage's TRPO surrogate ratio is against (None: AIRL's,
+    ``AIRLConfig.trpo_ratio``; the authors: ``previous-step``)."""
+    generator_reward: GeneratorReward | None = None
+    """The stage's generator reward (None: AIRL's, ``AIRLConfig.generator_reward``; the
+    authors: ``g``)."""
+    gae_lambda: float | None = None
+    """The stage's GAE lambda (None: AIRL's, ``AIRLConfig.gae_lambda``; the authors: 0.98,
+    irl_trpo_comb.py:68)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("iterations", "lookahead"))
@@ -132,6 +152,8 @@ class CBFIRLConfig:
             raise ConfigError("trpo_steps", f"must be positive, got {self.trpo_steps}")
         if self.bc_coef is not None and not (math.isfinite(self.bc_coef) and self.bc_coef >= 0):
             raise ConfigError("bc_coef", f"must be non-negative, got {self.bc_coef}")
+        if self.gae_lambda is not None and not 0 <= self.gae_lambda <= 1:
+            raise ConfigError("gae_lambda", f"must be in [0, 1], got {self.gae_lambda}")
 
     def stage_airl(self, airl: AIRLConfig) -> AIRLConfig:
         """AIRL's config as the stage runs it: with the stage's generator, cloning and so on."""
@@ -139,7 +161,7 @@ class CBFIRLConfig:
             name: getattr(self, name)
             for name in (
                 "generator", "trpo_steps", "bc_coef", "scenarios", "entropy_coef", "advantages",
-                "line_search", "policy",
+                "line_search", "policy", "trpo_ratio", "generator_reward", "gae_lambda",
             )
         }  # fmt: skip
         changes = {k: v for k, v in changes.items() if v is not None}
@@ -238,12 +260,17 @@ def regularizer(
     for p in barrier.parameters():
         p.requires_grad_(False)  # the barrier is frozen
 
-    def term(minibatch: dict) -> torch.Tensor:
-        states = minibatch["states"]
+    def draw(states: torch.Tensor) -> torch.Tensor:
+        """The states the loss averages over: all, or ``config.states`` of them at random."""
         if config.states and config.replacement:  # drawn from torch's generator
-            states = states[torch.randint(states.shape[0], (config.states,))]
-        elif 0 < config.states < states.shape[0]:
-            states = states[torch.randperm(states.shape[0])[: config.states]]
+            return states[torch.randint(states.shape[0], (config.states,))]
+        if 0 < config.states < states.shape[0]:
+            return states[torch.randperm(states.shape[0])[: config.states]]
+        return states
+
+    def term(minibatch: dict, drawn: bool = False) -> torch.Tensor:
+        """``drawn``: the minibatch's states are the ones to average over (:func:`draw`'s)."""
+        states = minibatch["states"] if drawn else draw(minibatch["states"])
         if config.loss == "authors":
             penalty = authors_penalties(
                 barrier,
@@ -273,4 +300,5 @@ def regularizer(
         }
         return config.weight * loss
 
+    term.draw = draw  # TRPO's ``states`` line search draws them once per step
     return term

@@ -191,3 +191,98 @@ def test_the_stage_overrides_airls_generator_settings():
         CBFIRLConfig(policy="beta")
     with pytest.raises(ConfigError, match="advantages"):
         airl.AIRLConfig(advantages="local")
+
+
+def test_the_states_line_search_keeps_the_losss_states_and_redraws_its_noise():
+    policy = GaussianPolicy(3, 2, u_max=torch.ones(2), hidden=(4,))
+    flat = {"obs": torch.randn(8, 3), "actions": torch.rand(8, 2) - 0.5,
+            "states": torch.randn(8, 5)}
+    with torch.no_grad():
+        flat["log_pi"] = policy.log_prob(flat["obs"], flat["actions"])
+    seen = []
+
+    def regularizer(batch, drawn=False):  # the derivative loss's interface (cbf_loss)
+        states = batch["states"] if drawn else regularizer.draw(batch["states"])
+        seen.append(states)
+        return states.sum() + policy.sample(batch["obs"])[0].sum()  # states and noise
+
+    regularizer.draw = lambda states: states[torch.randint(len(states), (3,))]
+    config = airl.AIRLConfig(generator="trpo", line_search="states")
+    terms = airl._trpo_terms(policy, flat, torch.ones(8), config, None, None, regularizer)
+    dist = policy.distribution(flat["obs"])
+    first, second = terms(dist)[1].item(), terms(dist)[1].item()
+    assert torch.equal(seen[0], seen[1]) and len(seen[0]) == 3  # one draw of 3 states
+    assert first != second  # the action noise drawn anew at each evaluation
+    redrawn = airl._trpo_terms(policy, flat, torch.ones(8),
+                               airl.AIRLConfig(generator="trpo", line_search="redrawn"), None,
+                               None, regularizer)  # fmt: skip
+    redrawn(dist), redrawn(dist)
+    assert not torch.equal(seen[2], seen[3])  # redrawn: new states at every evaluation
+
+
+@pytest.mark.parametrize("ratio", ["sampling", "previous-step"])
+def test_trpos_ratio_is_against_the_sampling_policy_or_each_steps_start(ratio, monkeypatch):
+    agent = _agent()
+    batch = _batch(agent, 0.0)
+    seen, terms = [], airl._trpo_terms
+
+    def spy(policy, flat, *rest):
+        seen.append((flat["log_pi"].clone(), [p.detach().clone() for p in policy.parameters()]))
+        return terms(policy, flat, *rest)
+
+    monkeypatch.setattr(airl, "_trpo_terms", spy)
+    config = airl.AIRLConfig(generator="trpo", trpo_steps=2, ppo_epochs=1, minibatch=32,
+                             bc_coef=0.0, trpo_ratio=ratio)  # fmt: skip
+    airl.trpo_update(agent, batch, config, torch.Generator().manual_seed(0))
+    (first, _), (second, params) = seen
+    flat_log_pi = batch["log_pi"].flatten(0, 1)
+    torch.testing.assert_close(first, flat_log_pi)  # step 1 starts at the sampling policy
+    if ratio == "sampling":
+        assert torch.equal(second, flat_log_pi)
+    else:  # step 2's: the log-probabilities under the policy that step 1 left
+        with torch.no_grad():
+            for p, q in zip(agent.policy.parameters(), params, strict=True):
+                p.copy_(q)
+            expected = agent.policy.log_prob(batch["obs"].flatten(0, 1), batch["actions"]
+                                             .flatten(0, 1))  # fmt: skip
+        torch.testing.assert_close(second, expected)
+        assert not torch.allclose(second, flat_log_pi)
+
+
+def test_the_state_reward_g_is_fs_state_term_alone():
+    disc = airl.Discriminator(2, gamma=0.9, hidden=(4,))
+    disc.g, disc.v = _Linear([1.0, 1.0]), _Linear([2.0, 0.0])  # g = s0 + s1, V = 2 s0
+    s = torch.tensor([[1.0, 2.0]])
+    assert disc.g_reward(s).item() == pytest.approx(3.0)  # f would add 0.9 V(s') - V(s)
+
+
+@pytest.mark.parametrize("reward", ["f", "g"])
+def test_the_generator_is_rewarded_by_g_or_f_as_configured(reward, tmp_path, monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))
+    config = airl.AIRLConfig(steps_per_iteration=400, ppo_epochs=1, minibatch=200, disc_steps=1,
+                             disc_warmup=0, generator_reward=reward)  # fmt: skip
+    env = make_env("racecar-8", num_envs=4)
+    agent = airl.make_agent(env, data, config)
+    seen, collect, advantages = {}, airl.collect, airl.advantages
+    monkeypatch.setattr(airl, "collect", lambda *a: seen.setdefault("batch", collect(*a)))
+    monkeypatch.setattr(airl, "advantages",
+                        lambda r, *a: advantages(seen.setdefault("rewards", r), *a))  # fmt: skip
+    airl.iterate(agent, env, data, config, torch.Generator().manual_seed(1))
+    batch = seen["batch"]
+    with torch.no_grad():  # the discriminator the rewards came from (updated before them)
+        g, f = agent.disc.g_reward(batch["obs"]), agent.disc.f(batch["obs"], batch["next_obs"])
+    torch.testing.assert_close(seen["rewards"], g if reward == "g" else f)
+    assert not torch.allclose(g, f)
+
+
+def test_the_stage_overrides_the_authors_trpo_settings():
+    from cbfirl.cbf_loss import AUTHORS_TRPO, CBFIRLConfig
+
+    config = CBFIRLConfig(**AUTHORS_TRPO).stage_airl(airl.AIRLConfig())
+    assert (config.trpo_ratio, config.line_search) == ("previous-step", "states")
+    assert (config.gae_lambda, config.generator_reward) == (0.98, "g")
+    with pytest.raises(ConfigError, match="gae_lambda"):
+        CBFIRLConfig(gae_lambda=1.5)
+    with pytest.raises(ConfigError, match="trpo_ratio"):
+        airl.AIRLConfig(trpo_ratio="old")
