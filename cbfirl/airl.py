@@ -413,16 +413,7 @@ def trpo_update(
     like: torch's generator is set back to the step's state before every evaluation.
     """
     flat = {k: v.flatten(0, 1) for k, v in batch.items() if isinstance(v, torch.Tensor)}
-    n = flat["obs"].shape[0]
-    value_loss = torch.zeros(())
-    for _ in range(config.ppo_epochs):
-        for idx in torch.randperm(n, generator=gen).split(config.minibatch):
-            value_loss = (agent.value(flat["obs"][idx]).squeeze(-1) - flat["returns"][idx]).square()
-            value_loss = value_loss.mean()
-            agent.value_opt.zero_grad()
-            value_loss.backward()
-            nn.utils.clip_grad_norm_(agent.value.parameters(), config.max_grad_norm)
-            agent.value_opt.step()
+    value_loss = _fit_value(agent, flat, config, gen)
     adv = normalised_advantages(batch["adv"], config.advantages)
     stats: dict = {"regularizer": 0.0}
     diagnostics: dict[str, list[float]] = {}
@@ -457,6 +448,20 @@ def trpo_update(
         stats["trpo_step_fraction"] = step["step_fraction"]
     stats["value_loss"] = value_loss.item()
     return stats | {k: sum(v) / len(v) for k, v in diagnostics.items()}
+
+
+def _fit_value(agent: Agent, flat: dict, config: AIRLConfig, gen: torch.Generator):
+    """The value net's minibatch epochs on the returns (TRPO's); the last loss."""
+    value_loss = torch.zeros(())
+    for _ in range(config.ppo_epochs):
+        for idx in torch.randperm(flat["obs"].shape[0], generator=gen).split(config.minibatch):
+            value_loss = (agent.value(flat["obs"][idx]).squeeze(-1) - flat["returns"][idx]).square()
+            value_loss = value_loss.mean()
+            agent.value_opt.zero_grad()
+            value_loss.backward()
+            nn.utils.clip_grad_norm_(agent.value.parameters(), config.max_grad_norm)
+            agent.value_opt.step()
+    return value_loss
 
 
 def normalised_advantages(adv: torch.Tensor, how: str) -> torch.Tensor:

@@ -294,41 +294,34 @@ def claims(envs: Sequence[str]) -> list[Claim]:
     out = []
     for env in envs:
         switching, noisy = variant(env, behaviour=INTENT), variant(env, behaviour="noisy")
-
-        def at(method, model, scene=switching):
-            return _cell_name(method, model, scene)
-
-        table_1 = at("airl+qp", "known", env)
-        out += [
-            Claim(f"robustness.qp-constant-velocity-vs-known.{env}",
-                  "under goal-switching obstacles the QP filter collides more with constant "
-                  "velocity than with the known model", env, at("airl+qp", "constant-velocity"),
-                  at("airl+qp", "known"), "contacts", "greater"),
-            Claim(f"robustness.predictive-constant-velocity-vs-known.{env}",
-                  "under goal-switching obstacles the predictive filter collides more with "
-                  "constant velocity than with the known model", env,
-                  at("airl+predictive", "constant-velocity"), at("airl+predictive", "known"),
-                  "contacts", "greater"),
-            Claim(f"robustness.predictive-vs-qp-constant-velocity.{env}",
-                  "under goal-switching obstacles, both with constant velocity, the predictive "
-                  "filter collides more than the QP filter", env,
-                  at("airl+predictive", "constant-velocity"), at("airl+qp", "constant-velocity"),
-                  "contacts", "greater"),
-            Claim(f"robustness.qp-bounded-fewer-than-table-1.{env}",
-                  "the bounded QP filter under goal-switching obstacles collides less than "
-                  "Table 1's AIRL+QP", env, at("airl+qp", "bounded"), table_1, "contacts",
-                  "less"),
-            Claim(f"robustness.qp-bounded-costs-success.{env}",
-                  "the bounded QP filter under goal-switching obstacles succeeds less than "
-                  "Table 1's AIRL+QP", env, at("airl+qp", "bounded"), table_1, "success",
-                  "less"),
-            Claim(f"robustness.noise-raises-qp.{env}",
-                  "noise on the obstacles' inputs raises the QP filter's collisions", env,
-                  at("airl+qp", "known", noisy), table_1, "contacts", "greater"),
-            Claim(f"robustness.cbfirl-fewer-than-airl.{env}",
-                  "under goal-switching obstacles CBFIRL collides less than AIRL", env,
-                  at("cbfirl", ALONE), at("airl", ALONE), "contacts", "less"),
-        ]  # fmt: skip
+        qp, qp_cv = _cell_name("airl+qp", "known", switching), _cell_name(
+            "airl+qp", "constant-velocity", switching)  # fmt: skip
+        pred, pred_cv = (_cell_name("airl+predictive", m, switching)
+                         for m in ("known", "constant-velocity"))  # fmt: skip
+        bounded, table_1 = _cell_name("airl+qp", "bounded", switching), _cell_name(
+            "airl+qp", "known", env)  # fmt: skip
+        intent = "under goal-switching obstacles"
+        out += [Claim(f"robustness.{name}.{env}", text, env, a, b, outcome, kind) for
+                name, text, a, b, outcome, kind in (
+            ("qp-constant-velocity-vs-known", f"{intent} the QP filter collides more with "
+             "constant velocity than with the known model", qp_cv, qp, "contacts", "greater"),
+            ("predictive-constant-velocity-vs-known", f"{intent} the predictive filter "
+             "collides more with constant velocity than with the known model", pred_cv, pred,
+             "contacts", "greater"),
+            ("predictive-vs-qp-constant-velocity", f"{intent}, both with constant velocity, "
+             "the predictive filter collides more than the QP filter", pred_cv, qp_cv,
+             "contacts", "greater"),
+            ("qp-bounded-fewer-than-table-1", f"the bounded QP filter {intent} collides less "
+             "than Table 1's AIRL+QP", bounded, table_1, "contacts", "less"),
+            ("qp-bounded-costs-success", f"the bounded QP filter {intent} succeeds less than "
+             "Table 1's AIRL+QP", bounded, table_1, "success", "less"),
+            ("noise-raises-qp", "noise on the obstacles' inputs raises the QP filter's "
+             "collisions", _cell_name("airl+qp", "known", noisy), table_1, "contacts",
+             "greater"),
+            ("cbfirl-fewer-than-airl", f"{intent} CBFIRL collides less than AIRL",
+             _cell_name("cbfirl", ALONE, switching), _cell_name("airl", ALONE, switching),
+             "contacts", "less"),
+        )]  # fmt: skip
     return out
 
 
@@ -455,21 +448,25 @@ def markdown(c: pd.DataFrame, ans: pd.DataFrame, episodes: int, seeds: int,
             cells_ = [_cell(row.loc[b]) if b in row.index else "" for b in behaviours]
             lines.append(f"| {_name(method, model)} | " + " | ".join(cells_) + " |")
         lines.append("")
-        dense = c[(c.env == env) & (c.behaviour == TRAINING) & ~c.model.str.startswith(BOUNDED)]
-        if dense.obstacles.nunique() > 1:
-            order = sorted(dict.fromkeys(zip(dense.density, dense.obstacles, strict=True)))
-            lines += [f"## {env}: denser scenes ({TRAINING} obstacles)", ""]
-            lines += [
-                "| method | " + " | ".join(f"N = {n}, density x{d:g}" for d, n in order) + " |"
-            ]
-            lines += ["| --- |" + " --- |" * len(order)]
-            for method, model in _lines(dense):
-                row = dense[(dense.method == method) & (dense.model == model)]
-                row = row.set_index(["density", "obstacles"])
-                cells_ = [_cell(row.loc[k]) if k in row.index else "" for k in order]
-                lines.append(f"| {_name(method, model)} | " + " | ".join(cells_) + " |")
-            lines.append("")
+        lines += _denser(c, env)
     return "\n".join(lines)
+
+
+def _denser(c: pd.DataFrame, env: str) -> list[str]:
+    """The denser scenes' table of ``env`` in Markdown lines (none with one map)."""
+    dense = c[(c.env == env) & (c.behaviour == TRAINING) & ~c.model.str.startswith(BOUNDED)]
+    if dense.obstacles.nunique() < 2:
+        return []
+    order = sorted(dict.fromkeys(zip(dense.density, dense.obstacles, strict=True)))
+    lines = [f"## {env}: denser scenes ({TRAINING} obstacles)", ""]
+    lines += ["| method | " + " | ".join(f"N = {n}, density x{d:g}" for d, n in order) + " |"]
+    lines += ["| --- |" + " --- |" * len(order)]
+    for method, model in _lines(dense):
+        row = dense[(dense.method == method) & (dense.model == model)]
+        row = row.set_index(["density", "obstacles"])
+        cells_ = [_cell(row.loc[k]) if k in row.index else "" for k in order]
+        lines.append(f"| {_name(method, model)} | " + " | ".join(cells_) + " |")
+    return [*lines, ""]
 
 
 def latex(c: pd.DataFrame, episodes: int, seeds: int) -> str:
