@@ -49,7 +49,7 @@ from studies.command import every_node, own_study_main, register_study, run_own_
 from studies.episodes import cell_interval, episode_frame, write_episodes
 from studies.keys import key_content
 from studies.methods import METHODS
-from studies.nodes import Evaluation, Node, airl_node, barrier_node, data_node, run_evaluation
+from studies.nodes import FilteredSpec, Node, airl_node, barrier_node, data_node, run_evaluation
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile
 from studies.report import provenance
 
@@ -117,26 +117,19 @@ class ContactSpec:
     """
 
     kind: ClassVar[str] = "contacts"
-    method: str
-    """The filtered method whose episodes it replays."""
-    policy: str
-    """The kind of the run it filters."""
-    filter: str
-    """The filter's name."""
-    config: object
-    """The filter's config."""
-    evaluation: Evaluation
-    """The filtered method's episodes."""
+    of: FilteredSpec
+    """The filtered method whose episodes it replays (its node's spec)."""
 
     @property
     def train_profile(self) -> str:
         """The training profile of the run it filters."""
-        return self.evaluation.train_profile
+        return self.of.evaluation.train_profile
 
     def content(self) -> dict:
         """The key content: the method, its filter's config and its episodes."""
-        return {"method": self.method, "filter": self.filter, "config": key_content(self.config),
-                **asdict(self.evaluation)}  # fmt: skip
+        of = self.of
+        return {"method": of.method, "filter": of.filter, "config": key_content(of.config),
+                **asdict(of.evaluation)}  # fmt: skip
 
     def artefact(self, node: Node, folder: Path) -> None:
         """None: it leaves only its counts."""
@@ -145,8 +138,9 @@ class ContactSpec:
     def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
         """Replay the episodes; count each contact by its cause."""
         barrier, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
-        make = policy_factory(str(deps[self.policy]), barrier=barrier, filter_config=self.config)
-        e = self.evaluation
+        make = policy_factory(str(deps[self.of.policy]), barrier=barrier,
+                              filter_config=self.of.config)  # fmt: skip
+        e = self.of.evaluation
         env = make_env(node.env, num_envs=e.episodes)
         filtered, feasible = make(env), []
 
@@ -223,9 +217,7 @@ def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
                 method = METHODS[name]
                 for kind, barrier in (("learned", learned), ("certified", certified)):
                     node = method.node_for(method.config(profile), evaluation, airl, barrier)
-                    why = Node(ContactSpec(name, method.policy, method.filter,
-                                           method.config(profile), evaluation),
-                               env, seed, deps=(airl, barrier))  # fmt: skip
+                    why = Node(ContactSpec(node.spec), env, seed, deps=(airl, barrier))
                     nodes += [node, why]
                     rows.append((env, kind, name, seed, node))
     return list(dict.fromkeys(nodes)), rows
@@ -282,7 +274,7 @@ def causes(nodes, results) -> pd.DataFrame:
     for n in nodes:
         if isinstance(n.spec, ContactSpec):
             kind = "certified" if isinstance(n.deps[1].spec, CertifiedBarrierSpec) else "learned"
-            out.append({"env": n.env, "barrier": kind, "method": n.spec.method, **results[n]})
+            out.append({"env": n.env, "barrier": kind, "method": n.spec.of.method, **results[n]})
     columns = ["contacts", *CAUSES, "safe_in_contact"]
     if not out:
         return pd.DataFrame(columns=["env", "barrier", "method", *columns])
