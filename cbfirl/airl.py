@@ -29,7 +29,7 @@ from cbfirl.data import Dataset
 from cbfirl.envs import BatchedEnv, sample_episodes
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 from cbfirl.trpo import TRPOConfig, trpo_step
-from solvers.config import require
+from solvers.config import ConfigError, require
 
 Generator = Literal["ppo", "trpo"]
 """The policy updates of AIRL and of the CBFIRL stage."""
@@ -93,6 +93,9 @@ class AIRLConfig:
     """Expert and policy transitions per discriminator update."""
     replay_iterations: int = 5
     """Policy samples of this many past iterations feed the discriminator."""
+    replay_paths: int | None = None
+    """The discriminator's replay as the last N sampled paths instead (the authors' stage:
+    2 000, train_trpo_cbf.py:166-170); None: ``replay_iterations``' iterations."""
     policy_hidden: tuple[int, ...] = (64, 64)
     """Policy and value net hidden widths."""
     reward_hidden: tuple[int, ...] = (32, 32)
@@ -171,6 +174,8 @@ class AIRLConfig:
             fraction=("gamma", "gae_lambda"),
         )
         require(self, nonnegative=("bc_steps",), positive=("trpo_steps",))
+        if self.replay_paths is not None and self.replay_paths < 1:
+            raise ConfigError("replay_paths", f"must be positive, got {self.replay_paths}")
 
 
 class Discriminator(nn.Module):
@@ -289,6 +294,32 @@ def collect(
     batch["success_rate"] = success.float().mean().item()
     batch["collision_rate"] = collided.float().mean().item()
     return batch
+
+
+def _replayed(replay: list[dict], config: AIRLConfig, paths: int) -> list[dict]:
+    """The replay kept: the last ``replay_iterations`` iterations, or ``replay_paths`` paths.
+
+    ``paths``: the episodes of each iteration's batch, whose transitions lie time-major
+    (index t * paths + episode), so the oldest iteration kept keeps its last episodes.
+    """
+    if config.replay_paths is None:
+        return replay[-config.replay_iterations :]
+    kept, left = [], config.replay_paths
+    for item in reversed(replay):
+        if left <= 0:
+            break
+        if left < paths:  # part of the oldest iteration kept: its last ``left`` episodes
+            episode = torch.arange(len(item["obs"])) % paths
+            item = {k: v[episode >= paths - left] for k, v in item.items()}
+        kept.append(item)
+        left -= paths
+    return kept[::-1]
+
+
+def use_rates(agent: Agent, config: AIRLConfig) -> None:
+    """Set the discriminator's step size to ``config``'s (a stage's may differ from AIRL's)."""
+    for group in agent.disc_opt.param_groups:
+        group["lr"] = config.disc_lr
 
 
 def update_discriminator(
@@ -560,7 +591,7 @@ def iterate(
         *agent.replay,
         {k: batch[k].flatten(0, 1) for k in replayed},
     ]
-    agent.replay = agent.replay[-config.replay_iterations :]
+    agent.replay = _replayed(agent.replay, config, batch["obs"].shape[1])
     steps = config.disc_steps + (config.disc_warmup if agent.iteration == 0 else 0)
     disc_accuracy = update_discriminator(agent, data, config, gen, steps)
     with torch.no_grad():

@@ -61,6 +61,11 @@ AUTHORS_TRPO = {
 own start (irl_npo_comb.py:356, 486), one draw of the loss's states per step with its action
 noise redrawn (irl_npo_comb.py:317-323), GAE lambda 0.98 (irl_trpo_comb.py:68) and the
 state reward g(s) (airl_state.py:238-243)."""
+AUTHORS_DISCRIMINATOR = {"disc_lr": 1e-2, "disc_batch": 32, "disc_noise": 0.0,
+                         "replay_paths": 2000}  # fmt: skip
+"""The discriminator during the authors' stage (``CBFIRLConfig`` fields): Adam 1e-2
+(irl_npo_comb.py:242), batch 32 (airl_state.py:99), a replay of 2 000 paths
+(train_trpo_cbf.py:166-170), no instance noise."""
 AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
 """The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form
 at w = 1000, over 32 random states of each update."""
@@ -134,6 +139,15 @@ class CBFIRLConfig:
     gae_lambda: float | None = None
     """The stage's GAE lambda (None: AIRL's, ``AIRLConfig.gae_lambda``; the authors: 0.98,
     irl_trpo_comb.py:68)."""
+    disc_lr: float | None = None
+    """The stage's discriminator step size (None: AIRL's; the authors: Adam 1e-2,
+    irl_npo_comb.py:242)."""
+    disc_batch: int | None = None
+    """The stage's discriminator batch (None: AIRL's; the authors: 32, airl_state.py:99)."""
+    disc_noise: float | None = None
+    """The stage's instance noise (None: AIRL's; the authors: none, 0)."""
+    replay_paths: int | None = None
+    """The stage's replay in paths (None: AIRL's; the authors: 2 000)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("iterations", "lookahead"))
@@ -154,6 +168,11 @@ class CBFIRLConfig:
             raise ConfigError("bc_coef", f"must be non-negative, got {self.bc_coef}")
         if self.gae_lambda is not None and not 0 <= self.gae_lambda <= 1:
             raise ConfigError("gae_lambda", f"must be in [0, 1], got {self.gae_lambda}")
+        for name in ("disc_lr", "disc_batch", "replay_paths"):
+            if (value := getattr(self, name)) is not None and not value > 0:
+                raise ConfigError(name, f"must be positive, got {value}")
+        if self.disc_noise is not None and not self.disc_noise >= 0:
+            raise ConfigError("disc_noise", f"must be non-negative, got {self.disc_noise}")
 
     def stage_airl(self, airl: AIRLConfig) -> AIRLConfig:
         """AIRL's config as the stage runs it: with the stage's generator, cloning and so on."""
@@ -162,6 +181,7 @@ class CBFIRLConfig:
             for name in (
                 "generator", "trpo_steps", "bc_coef", "scenarios", "entropy_coef", "advantages",
                 "line_search", "policy", "trpo_ratio", "generator_reward", "gae_lambda",
+                "disc_lr", "disc_batch", "disc_noise", "replay_paths",
             )
         }  # fmt: skip
         changes = {k: v for k, v in changes.items() if v is not None}

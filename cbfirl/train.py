@@ -328,6 +328,7 @@ def _hooks(t: _Training) -> StageHooks:
         hooks = stage_named(run.method).hooks(context)
     t.agent.policy.squashed = hooks.airl.policy == "squashed"  # a stage may unsquash it
     t.agent.policy.mean_layer = hooks.mean_layer
+    airl.use_rates(t.agent, hooks.airl)  # and set its discriminator's own step size
     return hooks
 
 

@@ -30,7 +30,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
     AIRLConfig: {
         "generator": "ppo", "trpo": TRPO_BEFORE, "trpo_steps": 1, "scenarios": "fresh",
         "advantages": "global", "line_search": "fixed", "policy": "squashed",
-        "trpo_ratio": "sampling", "generator_reward": "f",
+        "trpo_ratio": "sampling", "generator_reward": "f", "replay_paths": None,
     },
     BarrierConfig: {
         "variant": "relative", "dangerous_set": "ours", "observation_radius": 1.0,
@@ -41,7 +41,8 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "authors_unsafe_margin": 1e-3, "states": 0, "replacement": False, "generator": None,
         "trpo_steps": None, "bc_coef": None, "scenarios": None, "entropy_coef": None,
         "advantages": None, "line_search": None, "policy": None, "trpo_ratio": None,
-        "generator_reward": None, "gae_lambda": None,
+        "generator_reward": None, "gae_lambda": None, "disc_lr": None, "disc_batch": None,
+        "disc_noise": None, "replay_paths": None,
     },
     FilterConfig: ORACLE_FIELDS,
     PredictiveConfig: ORACLE_FIELDS,

@@ -286,3 +286,33 @@ def test_the_stage_overrides_the_authors_trpo_settings():
         CBFIRLConfig(gae_lambda=1.5)
     with pytest.raises(ConfigError, match="trpo_ratio"):
         airl.AIRLConfig(trpo_ratio="old")
+
+
+def test_the_replay_keeps_the_last_n_paths_whole_iterations_then_the_oldests_last_episodes():
+    paths, steps = 4, 3  # each iteration: 4 episodes of 3 steps, time-major (t * 4 + episode)
+
+    def iteration(i):
+        episode = torch.arange(steps * paths) % paths
+        return {"obs": (i * 10 + episode).float()[:, None]}  # obs tells iteration and episode
+
+    replay = [iteration(i) for i in range(5)]
+    kept = airl._replayed(replay, airl.AIRLConfig(replay_paths=10), paths)
+    seen = sorted({int(v) for item in kept for v in item["obs"][:, 0]})
+    # 10 paths: iterations 4 and 3 whole (8), and episodes 2 and 3 of iteration 2
+    assert seen == [22, 23, 30, 31, 32, 33, 40, 41, 42, 43]
+    assert all(len(item["obs"]) % steps == 0 for item in kept)  # whole paths
+    assert airl._replayed(replay, airl.AIRLConfig(), paths) == replay  # 5 iterations: all
+    assert len(airl._replayed(replay, airl.AIRLConfig(replay_iterations=2), paths)) == 2
+
+
+def test_the_stage_sets_the_discriminators_step_size_and_the_authors_level():
+    from cbfirl.cbf_loss import AUTHORS_DISCRIMINATOR, CBFIRLConfig
+
+    agent = _agent()
+    config = CBFIRLConfig(**AUTHORS_DISCRIMINATOR).stage_airl(airl.AIRLConfig())
+    assert (config.disc_lr, config.disc_batch, config.disc_noise) == (1e-2, 32, 0.0)
+    assert config.replay_paths == 2000
+    airl.use_rates(agent, airl.AIRLConfig(disc_lr=5e-3))
+    assert [g["lr"] for g in agent.disc_opt.param_groups] == [5e-3]
+    with pytest.raises(ConfigError, match="replay_paths"):
+        CBFIRLConfig(replay_paths=0)
