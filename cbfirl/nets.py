@@ -171,3 +171,25 @@ def load_weights(module: torch.nn.Module | torch.optim.Optimizer, state: dict, s
         raise CheckpointError(
             f"cannot load {source}: its weights do not fit the layer sizes it records ({detail})"
         ) from None
+
+
+def gradient_comparison(policy: nn.Module, reg: torch.Tensor, loss: torch.Tensor) -> dict:
+    """|grad reg| / |grad loss| and the cosine of the two gradients on ``policy``'s parameters.
+
+    Read off the graph before the update's own backward pass, which it leaves as it is.
+    """
+    params = [p for p in policy.parameters() if p.requires_grad]
+
+    def flat(x: torch.Tensor) -> torch.Tensor:
+        grads = torch.autograd.grad(x, params, retain_graph=True, allow_unused=True)
+        return torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
+                          for g, p in zip(grads, params, strict=True)])  # fmt: skip
+
+    if not reg.requires_grad:  # no state counted: the term is a constant
+        return {"regularizer_grad_ratio": 0.0, "regularizer_grad_cosine": 0.0}
+    g_reg, g_loss = flat(reg), flat(loss)
+    norms = g_reg.norm() * g_loss.norm()
+    return {
+        "regularizer_grad_ratio": (g_reg.norm() / g_loss.norm().clamp_min(1e-30)).item(),
+        "regularizer_grad_cosine": (g_reg @ g_loss / norms).item() if norms > 0 else 0.0,
+    }

@@ -5,6 +5,7 @@ from cbfirl import airl, cbf_loss
 from cbfirl.barrier import Barrier, PositionBarrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
+from cbfirl.nets import gradient_comparison
 
 
 @pytest.fixture
@@ -102,7 +103,7 @@ def test_gradient_comparison_is_the_ratio_and_cosine_of_the_two_gradients():
     net = torch.nn.Linear(3, 1)
     x = torch.randn(16, 3)
     loss, reg = net(x).square().mean(), 3.0 * net(x).mean()
-    out = airl.gradient_comparison(net, reg, loss)
+    out = gradient_comparison(net, reg, loss)
     g = [
         torch.cat([t.reshape(-1) for t in torch.autograd.grad(y, list(net.parameters()))])
         for y in (net(x).square().mean(), 3.0 * net(x).mean())
