@@ -23,7 +23,7 @@ from studies.nodes import (
     reported_evaluation,
     run_evaluation,
 )
-from studies.profiles import PROFILES, StudyProfile
+from studies.profiles import PROFILES, StudyProfile, reported_episodes
 
 
 def build_grid(
@@ -94,6 +94,7 @@ def study_from_args(args) -> tuple[StudyProfile, list[str], list[int]]:
     seeds = parse_seeds(args.seeds) if args.seeds is not None else list(range(1, profile.seeds + 1))
     for env in envs:
         check_episodes(env, profile.episodes)
+        check_episodes(env, reported_episodes(profile))
         batch, system = min(profile.episodes, BATCH_SIZE), make_env(env).system
         for spec in FILTERS.values():  # the profile's filters that can check themselves
             config = getattr(profile, spec.slot, None)

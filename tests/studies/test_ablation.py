@@ -110,6 +110,8 @@ def test_reported_episodes_evaluate_every_run_again_without_training_it_again(ti
         (["--seeds", "1000000000"], "--seeds takes at most 10000 seeds"),
         (["--seeds", f"1,{2**70}"], "each at most 2^32 - 1"),
         (["--episodes", "1000000000"], "GB of memory; this machine has"),
+        (["--report-episodes", "1000000000"], "GB of memory; this machine has"),
+        (["--report-episodes", "0"], "--report-episodes must be positive"),
         (["--eval-seed", str(2**70)], "--eval-seed must be an integer in [0, 2^32 - 1]"),
         (["--predictive.alpha", "20"], "--predictive.alpha must be at most 1 / dt = 10, got 20"),
         (["--predictive.horizon", "2000"], "GB of memory; this machine has"),
