@@ -46,7 +46,7 @@ from solvers.config import UsageError
 from studies.claims import Claim, evaluate_available, write_claims
 from studies.claims import markdown as claims_markdown
 from studies.command import every_node, own_study_main, register_study, run_own_study
-from studies.episodes import cell_interval, episode_frame, write_episodes
+from studies.episodes import interval_columns, rows_frame, write_episodes
 from studies.keys import key_content
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec, Node, airl_node, barrier_node, data_node, run_evaluation
@@ -225,10 +225,7 @@ def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
 
 def episodes(rows, results, eval_seed: int) -> pd.DataFrame:
     """Every episode of every cell (:mod:`studies.episodes`), in the order of ``rows``."""
-    labels = [{"env": env, "barrier": kind, "method": method, "seed": seed,
-               "eval_seed": eval_seed} for env, kind, method, seed, _ in rows]  # fmt: skip
-    return episode_frame(zip(labels, (results[row[-1]]["per_episode"] for row in rows),
-                             strict=True))  # fmt: skip
+    return rows_frame(("env", "barrier", "method", "seed"), rows, results, eval_seed=eval_seed)
 
 
 def cells(table: pd.DataFrame) -> pd.DataFrame:
@@ -237,9 +234,7 @@ def cells(table: pd.DataFrame) -> pd.DataFrame:
     for (env, kind, method), cell in table.groupby(["env", "barrier", "method"], sort=False):
         row = {"env": env, "barrier": kind, "method": method, "seeds": cell.seed.nunique()}
         for outcome in ("success", "contacts"):
-            row[outcome], c = cell_interval(cell, outcome)
-            row[f"{outcome}_lo"] = float("nan") if c is None else c.low
-            row[f"{outcome}_hi"] = float("nan") if c is None else c.high
+            row |= interval_columns(cell, outcome, outcome, outcome)
         out.append(row)
     return pd.DataFrame(out)
 

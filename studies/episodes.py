@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import gzip
 import io
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +44,17 @@ def episode_frame(cells: Iterable[tuple[dict, dict]]) -> pd.DataFrame:
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
 
+def rows_frame(columns: Sequence[str], rows, results: dict, **fixed) -> pd.DataFrame:
+    """:func:`episode_frame` of a study's rows: tuples of the cell's labels, then its node.
+
+    ``columns`` names the labels of each row; ``fixed``, labels every row shares (the
+    evaluation seed, say); each row's episodes are its node's ``per_episode`` result.
+    """
+    labels = [dict(zip(columns, row[:-1], strict=True)) | fixed for row in rows]
+    return episode_frame(zip(labels, (results[row[-1]]["per_episode"] for row in rows),
+                             strict=True))  # fmt: skip
+
+
 def write_episodes(path: Path, frame: pd.DataFrame) -> None:
     """``frame`` as gzip-compressed CSV at ``path``, atomically and byte-reproducibly."""
     text = frame.to_csv(index=False, float_format="%.6g").encode()
@@ -63,6 +75,16 @@ def crossed(frame: pd.DataFrame, outcome: str) -> np.ndarray:
     if table.isna().any().any():
         raise ValueError("a cell's seeds must share the same scenarios")
     return table.sort_index().to_numpy(dtype=float)
+
+
+def interval_columns(frame: pd.DataFrame, outcome: str, mean: str, prefix: str) -> dict:
+    """A cell's mean of ``outcome`` and its interval as table columns.
+
+    ``mean``, ``PREFIX_lo`` and ``PREFIX_hi`` (NaN where it has none: :func:`cell_interval`).
+    """
+    value, c = cell_interval(frame, outcome)
+    lo, hi = (math.nan, math.nan) if c is None else (c.low, c.high)
+    return {mean: value, f"{prefix}_lo": lo, f"{prefix}_hi": hi}
 
 
 def cell_interval(frame: pd.DataFrame, outcome: str) -> tuple[float, Interval | None]:

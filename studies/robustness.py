@@ -55,7 +55,7 @@ from solvers.obstacles import DEFAULT_ACCELERATION, OBSTACLE_MODELS  # noqa: E40
 from studies.claims import Claim, evaluate_available, write_claims  # noqa: E402
 from studies.claims import markdown as claims_markdown  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
-from studies.episodes import cell_interval, episode_frame, write_episodes  # noqa: E402
+from studies.episodes import interval_columns, rows_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS  # noqa: E402
 from studies.nodes import (  # noqa: E402
@@ -251,10 +251,8 @@ def episodes(rows, results, eval_seed: int) -> pd.DataFrame:
 
     Its cells: env, scene, method, obstacle model, training seed (0: the expert's one run).
     """
-    labels = [{"env": env, "scene": scene, "method": method, "model": model, "seed": seed,
-               "eval_seed": eval_seed} for env, scene, method, model, seed, _ in rows]  # fmt: skip
-    return episode_frame(zip(labels, (results[row[-1]]["per_episode"] for row in rows),
-                             strict=True))  # fmt: skip
+    columns = ("env", "scene", "method", "model", "seed")
+    return rows_frame(columns, rows, results, eval_seed=eval_seed)
 
 
 def cells(table: pd.DataFrame) -> pd.DataFrame:
@@ -269,11 +267,8 @@ def cells(table: pd.DataFrame) -> pd.DataFrame:
                                                            sort=False):  # fmt: skip
         row = {"env": env, "scene": scene, **describe(scene, env), "method": method,
                "model": model, "seeds": cell.seed.nunique()}  # fmt: skip
-        for outcome, name, short in (("success", "success_rate", "success"),
-                                     ("contacts", "collisions_per_episode", "collisions")):
-            row[name], c = cell_interval(cell, outcome)
-            row[f"{short}_lo"] = math.nan if c is None else c.low
-            row[f"{short}_hi"] = math.nan if c is None else c.high
+        row |= interval_columns(cell, "success", "success_rate", "success")
+        row |= interval_columns(cell, "contacts", "collisions_per_episode", "collisions")
         out.append(row)
     return pd.DataFrame(out)
 

@@ -8,7 +8,9 @@ from studies.episodes import (
     cell_interval,
     crossed,
     episode_frame,
+    interval_columns,
     read_episodes,
+    rows_frame,
     write_episodes,
 )
 from studies.stats import interval
@@ -50,3 +52,18 @@ def test_a_cells_interval_is_the_crossed_designs_the_scenarios_alone_or_none():
     expert = frame[frame.seed == 1].assign(seed=0)  # one run without a training seed
     assert cell_interval(expert, "contacts")[1].df == 29  # the scenarios' t interval
     assert cell_interval(frame[frame.seed == 2], "contacts")[1] is None  # one training seed
+
+
+def test_a_studys_rows_become_its_episodes_and_a_cell_its_interval_columns():
+    results = {"n1": {"per_episode": {k: [1, 0] for k in OUTCOMES}},
+               "n2": {"per_episode": {k: [0, 0] for k in OUTCOMES}}}  # fmt: skip
+    frame = rows_frame(("env", "method", "seed"), [("e", "m", 1, "n1"), ("e", "m", 2, "n2")],
+                       results, eval_seed=0)  # fmt: skip
+    assert list(frame.columns) == ["env", "method", "seed", "eval_seed", "scenario", *OUTCOMES]
+    assert frame.contacts.tolist() == [1, 0, 0, 0] and set(frame.eval_seed) == {0}
+    columns = interval_columns(frame, "contacts", "collisions_per_episode", "collisions")
+    _, c = cell_interval(frame, "contacts")
+    assert columns == {"collisions_per_episode": 0.25, "collisions_lo": c.low,
+                       "collisions_hi": c.high}  # fmt: skip
+    one = interval_columns(frame[frame.seed == 1], "contacts", "m", "p")
+    assert one["m"] == 0.5 and np.isnan(one["p_lo"]) and np.isnan(one["p_hi"])
