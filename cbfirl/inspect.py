@@ -34,6 +34,8 @@ import torch
 from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
 from cbfirl.barrier.certified import CertifyConfig
 from cbfirl.barrier.certified import certificate as barrier_certificate
+from cbfirl.barrier.pair import coordinates as pair_coordinates
+from cbfirl.barrier.pair import pair_dynamics
 from cbfirl.cli import (
     Parser,
     add_deprecated_flag,
@@ -170,6 +172,11 @@ def _run(args) -> int:
         barrier = barrier_of_env(args.env, data)
     else:
         barrier, _ = load_barrier(args.barrier, env=args.env)
+    if not barrier.has_casadi_form:
+        raise UsageError(f"--barrier: a {type(barrier).__name__} has no CasADi form, which the "
+                         "inspection's symbolic Lie derivatives need")  # fmt: skip
+    if args.certify:  # refused before any work
+        pair_dynamics(make_env(args.env).system, barrier, data, args.certify_margin)
     report = inspect_barrier(args, data, barrier.double())
     if args.certify:
         report["certificate"] = certificate(args, data, barrier.double())
@@ -286,8 +293,8 @@ def certificate(args, data, barrier: Barrier) -> dict:
     full = {
         "env": args.env, "alpha": args.alpha, "obstacle_model": args.certify_model,
         "obstacle_acceleration": a_max,
-        "coordinates": "q = z_obstacle[:n] - z_agent[:n], the relative robot state "
-        f"({', '.join(system.robot.state_names)}); h(q) = the barrier's pair function",
+        "coordinates": pair_coordinates(system, pair_dynamics(system, barrier, data,
+                                                              config.margin)),
         "safe_set_share": safe, "conditions": {c: summary(r) for c, r in conditions.items()},
     }  # fmt: skip
     out = args.certify_out or (
@@ -296,8 +303,8 @@ def certificate(args, data, barrier: Barrier) -> dict:
     )  # fmt: skip
     boxes = out.with_suffix(".boxes.npz")
     full["boxes_file"] = boxes.name
-    full["boxes_layout"] = "CONDITION.KIND.lo / .hi: float64 [K, n] in q (KIND: certified, "
-    full["boxes_layout"] += "refuted, undecided)"
+    full["boxes_layout"] = "CONDITION.KIND.lo / .hi: float64 [K, len(q) + len(r)] in w = (q, r) "
+    full["boxes_layout"] += "(KIND: certified, refuted, undecided)"
     write_atomic(boxes, lambda f: save_boxes(f, conditions))
     write_text_atomic(out, json.dumps(full, indent=1) + "\n")
     keys = ("verdict", "certified_share", "refuted_share", "undecided_share",

@@ -1,24 +1,30 @@
 r"""A sound verifier of a pair barrier's CBF conditions, by branch and bound over boxes.
 
-For one agent-obstacle pair of a linear robot in relative coordinates q = z_o - z_a (the
-obstacle's state minus the agent's; its goal plays no part), under an obstacle model that
-moves the obstacle as the robot's own drift does with no input (``constant-velocity`` and
-``bounded`` on the racecar: dp' = dv, dv' = -u), the pair's dynamics are q' = A q - B u,
-and over a box D of relative states the verifier proves or refutes
+For one agent-obstacle pair in relative readout coordinates q = rho_o - rho_a (the
+obstacle's readout minus the agent's: position, velocity, then what else the barrier
+reads), under an obstacle model that moves the obstacle's position at its velocity and
+holds the rest (``constant-velocity``, and ``bounded`` with its robust term), the pair's
+dynamics are
 
-- **R1** (unsafe excluded): h(q) < 0 wherever |q_pos| <= r, the collision radius;
+    q' = A q + d(r) + G(r) u,
+
+A moving q's position at q's velocity, and d, G the negated rates of the agent's readout
+(beyond its position, whose rate is its velocity), functions of some of the agent's state
+components r (:class:`AgentRates`; none for the racecar, whose pair is q' = A q - B u).
+Over a box D of w = (q, r) the verifier proves or refutes
+
+- **R1** (unsafe excluded): h(q) < 0 wherever |q_pos| <= r_c, the collision radius;
 - **R3** (forward invariance), wherever h(q) >= 0:
 
-      m(q) = L_f h + max_{|u_j| <= u_max_j} L_g h u + alpha h - a_max |dh/dv_o|_1
-           = grad h . A q + sum_j u_max_j |(B' grad h)_j| + alpha h - a_max |grad_v h|_1 >= 0,
+      m(w) = L_f h + max_{|u_j| <= u_max_j} L_g h u + alpha h - a_max |dh/dv_o|_1
+           = grad h . (A q + d(r)) + sum_j u_max_j |(G(r)' grad h)_j| + alpha h
+             - a_max |grad_v h|_1 >= 0,
 
   the last term for the ``bounded`` model only (the obstacle's acceleration up to a_max
-  per axis; dh/dv_o = dh/ddv).
+  per axis; dh/dv_o = dh/dq_v).
 
 Bounds of h and of its gradient over a box come from interval arithmetic in forward mode
-(:class:`Bounds`: each quantity's interval and its gradient's, through linear layers in
-centre-radius form, tanh, products, squares, square roots and reciprocals), in float64
-with every result widened outward by :data:`ROUNDING` times its magnitude, so that
+(:mod:`solvers.intervals`), in float64 with every result widened outward, so that
 rounding cannot make a false certificate. A box is *certified* when the bounds prove the
 condition on all of it (or that it holds vacuously: no collision state for R1, h < 0
 throughout for R3), *refuted* when a point of it, evaluated with the barrier itself,
@@ -32,146 +38,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import BinaryIO
+from typing import BinaryIO, Protocol
 
 import numpy as np
 import torch
 
-ROUNDING = 1e-12
-"""The relative outward widening of every bound: far above float64's unit roundoff
-(1.1e-16) times the operations of a layer, far below any margin a certificate rests on."""
+from solvers.intervals import ROUNDING, Bounds, cat, product, widen
+
 CONDITIONS = ("R1", "R3")
 MEANINGS = {"R1": "unsafe excluded, h < 0 where |q_pos| <= r",
             "R3": "forward invariance, m >= 0 where h >= 0"}  # fmt: skip
 """What each condition asks, in a line."""
-
-
-def _widen(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    return lo - ROUNDING * (lo.abs() + 1), hi + ROUNDING * (hi.abs() + 1)
-
-
-def _product(alo, ahi, blo, bhi):
-    """The interval of a * b for a in [alo, ahi], b in [blo, bhi] (elementwise)."""
-    p = torch.stack([alo * blo, alo * bhi, ahi * blo, ahi * bhi])
-    return p.amin(0), p.amax(0)
-
-
-@dataclass
-class Bounds:
-    """Intervals of k quantities over B boxes and of their gradients in the n coordinates.
-
-    ``lo``, ``hi`` [B, k]; ``glo``, ``ghi`` [B, k, n].
-    """
-
-    lo: torch.Tensor
-    hi: torch.Tensor
-    glo: torch.Tensor
-    ghi: torch.Tensor
-
-    @classmethod
-    def of_box(cls, lo: torch.Tensor, hi: torch.Tensor) -> Bounds:
-        """The coordinates themselves over boxes [B, n]: their gradient is the identity."""
-        eye = torch.eye(lo.shape[1], dtype=lo.dtype).expand(lo.shape[0], -1, -1)
-        return cls(lo, hi, eye, eye)
-
-    def _make(self, lo, hi, glo, ghi) -> Bounds:
-        lo, hi = _widen(lo, hi)
-        glo, ghi = _widen(glo, ghi)
-        return Bounds(lo, hi, glo, ghi)
-
-    def __getitem__(self, index) -> Bounds:
-        return Bounds(self.lo[:, index], self.hi[:, index], self.glo[:, index], self.ghi[:, index])
-
-    def linear(self, weight: torch.Tensor, bias: torch.Tensor | None = None) -> Bounds:
-        """W x + b in centre-radius form: W c +- |W| r, for the values and the gradients."""
-        c, r = (self.lo + self.hi) / 2, (self.hi - self.lo) / 2
-        gc, gr = (self.glo + self.ghi) / 2, (self.ghi - self.glo) / 2
-        value, width = c @ weight.T, r @ weight.abs().T
-        # the products' rounding is relative to the sum of their magnitudes, not to the
-        # (possibly cancelled) result: widen by that
-        width = width + ROUNDING * (c.abs() @ weight.abs().T + width)
-        if bias is not None:
-            value = value + bias
-        grad = torch.einsum("ok,bkn->bon", weight, gc)
-        gwidth = torch.einsum("ok,bkn->bon", weight.abs(), gr)
-        gwidth = gwidth + ROUNDING * (torch.einsum("ok,bkn->bon", weight.abs(), gc.abs()) + gwidth)
-        return self._make(value - width, value + width, grad - gwidth, grad + gwidth)
-
-    def scale(self, factor: torch.Tensor) -> Bounds:
-        """Each quantity times a constant (a diagonal linear map)."""
-        return self.linear(torch.diag(factor))
-
-    def _chain(self, lo, hi, dlo, dhi) -> Bounds:
-        """f(x) with f(x) in [lo, hi] and f'(x) in [dlo, dhi]: gradient f'(x) grad x."""
-        glo, ghi = _product(dlo[..., None], dhi[..., None], self.glo, self.ghi)
-        return self._make(lo, hi, glo, ghi)
-
-    def tanh(self) -> Bounds:
-        """tanh, monotone; its derivative 1 - tanh^2 is largest nearest 0."""
-        straddles = (self.lo <= 0) & (self.hi >= 0)
-        near = torch.where(straddles, 0.0, torch.minimum(self.lo.abs(), self.hi.abs()))
-        far = torch.maximum(self.lo.abs(), self.hi.abs())
-        return self._chain(self.lo.tanh(), self.hi.tanh(), 1 - far.tanh() ** 2,
-                           1 - near.tanh() ** 2)  # fmt: skip
-
-    def square(self) -> Bounds:
-        """x^2; derivative 2x."""
-        straddles = (self.lo <= 0) & (self.hi >= 0)
-        small = torch.where(straddles, 0.0, torch.minimum(self.lo**2, self.hi**2))
-        big = torch.maximum(self.lo**2, self.hi**2)
-        return self._chain(small, big, 2 * self.lo, 2 * self.hi)
-
-    def at_least(self, floor: float) -> Bounds:
-        """The same quantities known to be at least ``floor`` (their lower bounds raised)."""
-        return Bounds(torch.clamp(self.lo, min=floor), self.hi, self.glo, self.ghi)
-
-    def within(self, low: float, high: float) -> Bounds:
-        """The same quantities known to lie in [low, high] (e.g. a unit vector's components)."""
-        return Bounds(torch.clamp(self.lo, min=low), torch.clamp(self.hi, max=high), self.glo,
-                      self.ghi)  # fmt: skip
-
-    def sqrt(self) -> Bounds:
-        """sqrt of a positive quantity; derivative 1 / (2 sqrt x), largest at the low end."""
-        if (self.lo <= 0).any():
-            raise ValueError("sqrt of an interval that reaches 0 has no bounded derivative")
-        root_lo, root_hi = self.lo.sqrt(), self.hi.sqrt()
-        return self._chain(root_lo, root_hi, 0.5 / root_hi, 0.5 / root_lo)
-
-    def reciprocal(self) -> Bounds:
-        """1 / x of a positive quantity; derivative -1 / x^2."""
-        if (self.lo <= 0).any():
-            raise ValueError("the reciprocal of an interval that reaches 0 is unbounded")
-        return self._chain(1 / self.hi, 1 / self.lo, -1 / self.lo**2, -1 / self.hi**2)
-
-    def __add__(self, other: Bounds | float) -> Bounds:
-        if not isinstance(other, Bounds):
-            return self._make(self.lo + other, self.hi + other, self.glo, self.ghi)
-        return self._make(self.lo + other.lo, self.hi + other.hi, self.glo + other.glo,
-                          self.ghi + other.ghi)  # fmt: skip
-
-    def __neg__(self) -> Bounds:
-        return Bounds(-self.hi, -self.lo, -self.ghi, -self.glo)
-
-    def __sub__(self, other: Bounds | float) -> Bounds:
-        return self + (-other)
-
-    def __mul__(self, other: Bounds) -> Bounds:
-        """x y; gradient x grad y + y grad x."""
-        lo, hi = _product(self.lo, self.hi, other.lo, other.hi)
-        a = _product(self.lo[..., None], self.hi[..., None], other.glo, other.ghi)
-        b = _product(other.lo[..., None], other.hi[..., None], self.glo, self.ghi)
-        return self._make(lo, hi, a[0] + b[0], a[1] + b[1])
-
-    def sum(self) -> Bounds:
-        """The sum of the k quantities (one quantity)."""
-        return self._make(self.lo.sum(1, keepdim=True), self.hi.sum(1, keepdim=True),
-                          self.glo.sum(1, keepdim=True), self.ghi.sum(1, keepdim=True))  # fmt: skip
-
-
-def cat(parts: list[Bounds]) -> Bounds:
-    """The quantities of ``parts`` side by side."""
-    fields = ("lo", "hi", "glo", "ghi")
-    return Bounds(*(torch.cat([getattr(p, k) for p in parts], 1) for k in fields))
 
 
 def network_barrier(layers, scale, radius: float, pos: slice, epsilon: float = 1e-12):
@@ -179,9 +56,11 @@ def network_barrier(layers, scale, radius: float, pos: slice, epsilon: float = 1
 
     ``layers``: [(W, b)] of its linear layers, tanh between them (float64 tensors); the
     features are those of :class:`cbfirl.barrier.Barrier` (|q_pos| as sqrt(|q_pos|^2 + eps)).
+    q is the first ``len(scale)`` coordinates of a box (the rest are the agent's, r).
     """
 
-    def bounds(q: Bounds) -> Bounds:
+    def bounds(w: Bounds) -> Bounds:
+        q = w[0 : len(scale)]
         # a sum of squares is >= 0 exactly, so that the argument is >= epsilon
         dist = (q[pos].square().sum() + epsilon).at_least(epsilon).sqrt()
         a = cat([q.scale(scale), (dist - radius).scale(torch.tensor([1 / radius]).double())])
@@ -194,12 +73,53 @@ def network_barrier(layers, scale, radius: float, pos: slice, epsilon: float = 1
     return bounds
 
 
+class AgentRates(Protocol):
+    """d(r) and G(r) of a pair's q' = A q + d(r) + G(r) u: bounds over boxes, values at points.
+
+    G is [nq, m] where it is constant, else [B, nq, m]; d is None where it is 0.
+    """
+
+    dims: int
+    """The agent's components r in a box of w = (q, r), after q's."""
+
+    def bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple:
+        """(d_lo, d_hi, G_lo, G_hi) over boxes of r [B, dims] (G_lo is G_hi where exact)."""
+        ...
+
+    def at(self, r: torch.Tensor) -> tuple:
+        """(d, G) at points r [P, dims]."""
+        ...
+
+
+@dataclass(frozen=True)
+class ConstantRates:
+    """d = 0 and G = -B, in q alone.
+
+    The pair of a linear robot whose obstacle moves as the robot's own drift does without
+    input (the racecar: dp' = dv, dv' = -u).
+    """
+
+    B: np.ndarray
+    dims: int = 0
+
+    def bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple:
+        """No d, and G exact."""
+        g = -torch.as_tensor(self.B, dtype=torch.float64)
+        return None, None, g, g
+
+    def at(self, r: torch.Tensor) -> tuple:
+        """No d, and G."""
+        return None, -torch.as_tensor(self.B, dtype=r.dtype)
+
+
 @dataclass(frozen=True)
 class PairDynamics:
-    """q' = A q - B u with |u_j| <= u_max_j: a linear robot's pair, in relative coordinates."""
+    """q' = A q + d(r) + G(r) u with |u_j| <= u_max_j: a robot's pair in relative coordinates."""
 
     A: np.ndarray
-    B: np.ndarray
+    """The relative readout's own rate [nq, nq]: its position moves at its velocity."""
+    rates: AgentRates
+    """d and G: the agent's readout rates beyond its position, negated."""
     u_max: np.ndarray
     pos: slice
     """The position's components of q."""
@@ -207,6 +127,18 @@ class PairDynamics:
     """The velocity's components of q (the obstacle's, for the ``bounded`` model's term)."""
     radius: float
     """The collision radius r."""
+
+    @property
+    def nq(self) -> int:
+        """The relative readout's components (the barrier's input)."""
+        return len(self.A)
+
+
+def racecar_pair(A: np.ndarray, B: np.ndarray, u_max, radius: float) -> PairDynamics:
+    """q' = A q - B u of a double integrator s = (p, v) of ``len(u_max)`` axes."""
+    d = len(u_max)
+    return PairDynamics(A, ConstantRates(B), np.asarray(u_max), slice(0, d), slice(d, 2 * d),
+                        radius)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -228,16 +160,27 @@ class Search:
 def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: float):
     """A lower bound of m over each box, and bounds of h: (m_lo [B], h_lo [B], h_hi [B]).
 
-    m is :func:`margin`'s; each of its terms is bounded from the boxes of q and of grad h.
+    m is :func:`margin`'s; each of its terms is bounded from the boxes of w = (q, r), of
+    grad h and of d(r), G(r).
     """
-    A, B = (torch.as_tensor(m, dtype=torch.float64) for m in (dyn.A, dyn.B))
+    nq = dyn.nq
+    A = torch.as_tensor(dyn.A, dtype=torch.float64)
     u_max = torch.as_tensor(dyn.u_max, dtype=torch.float64)
-    glo, ghi = h.glo[:, 0], h.ghi[:, 0]  # [B, n]
-    drift = q.linear(A)  # A q over the box
-    lf_terms = _product(glo, ghi, drift.lo, drift.hi)[0]  # [B, n]
+    glo, ghi = h.glo[:, 0, :nq], h.ghi[:, 0, :nq]  # [B, nq]
+    d_lo, d_hi, g_lo, g_hi = dyn.rates.bounds(q.lo[:, nq:], q.hi[:, nq:])
+    drift = q[0:nq].linear(A)  # A q over the box
+    drift_lo, drift_hi = (drift.lo, drift.hi) if d_lo is None else widen(
+        drift.lo + d_lo, drift.hi + d_hi)  # fmt: skip
+    lf_terms = product(glo, ghi, drift_lo, drift_hi)[0]  # [B, nq]
     lf_lo = lf_terms.sum(1)
-    gc, gr = (glo + ghi) / 2, (ghi - glo) / 2  # L_g h = -B' grad h, centre-radius
-    lg_c, lg_r = -(gc @ B), gr @ B.abs()
+    gc, gr = (glo + ghi) / 2, (ghi - glo) / 2  # L_g h = G' grad h, centre-radius
+    if g_lo is g_hi:  # G exact: its products with the gradient's centre and radius
+        lg_c, lg_r = _times(gc, g_lo), _times(gr, g_lo.abs())
+    else:  # (gc +- gr)(Gc +- Gr) within gc Gc +- (|gc| Gr + gr |Gc| + gr Gr)
+        big_c, big_r = (g_lo + g_hi) / 2, (g_hi - g_lo) / 2
+        lg_c = _times(gc, big_c)
+        lg_r = _times(gc.abs(), big_r) + _times(gr, big_c.abs()) + _times(gr, big_r)
+        lg_r = lg_r + ROUNDING * (_times(gc.abs(), big_c.abs()) + lg_r)
     lg_abs_lo = torch.clamp((lg_c.abs() - lg_r), min=0)
     vel_abs_hi = torch.maximum(glo[:, dyn.vel].abs(), ghi[:, dyn.vel].abs()).sum(1)
     terms = [lf_lo, (u_max * lg_abs_lo).sum(1), alpha * h.lo[:, 0], -a_max * vel_abs_hi]
@@ -248,18 +191,28 @@ def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: 
     return m_lo, h.lo[:, 0], h.hi[:, 0]
 
 
+def _times(g: torch.Tensor, big: torch.Tensor) -> torch.Tensor:
+    """g [B, nq] times G [nq, m] or [B, nq, m]: [B, m]."""
+    return g @ big if big.dim() == 2 else torch.einsum("bn,bnm->bm", g, big)
+
+
 def margin(h_fn: Callable, q: torch.Tensor, dyn: PairDynamics, alpha: float, a_max: float, *,
            create_graph: bool = False) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """h and m at points q [P, n] (autograd): the one formula of m that every check uses.
+    """h and m at points w = (q, r) [P, nq + dims] (autograd): the one formula of m.
 
     ``q`` must ask for its gradient; with ``create_graph`` both stay differentiable (in q
     and in the barrier's weights: the retraining's R3 loss, the descent's objective).
     """
+    nq = dyn.nq
     h = h_fn(q)
     (grad,) = torch.autograd.grad(h.sum(), q, create_graph=create_graph)
-    A, B = (torch.as_tensor(m, dtype=q.dtype) for m in (dyn.A, dyn.B))
+    grad = grad[:, :nq]
+    d, big = dyn.rates.at(q[:, nq:].detach())
+    A = torch.as_tensor(dyn.A, dtype=q.dtype)
     u_max = torch.as_tensor(dyn.u_max, dtype=q.dtype)
-    m = (grad * (q @ A.T)).sum(1) + ((grad @ B).abs() * u_max).sum(1) + alpha * h
+    drift = q[:, :nq] @ A.T if d is None else q[:, :nq] @ A.T + d.to(q.dtype)
+    lg = _times(grad, big.to(q.dtype))
+    m = (grad * drift).sum(1) + (lg.abs() * u_max).sum(1) + alpha * h
     return h, m - a_max * grad[:, dyn.vel].abs().sum(1)
 
 

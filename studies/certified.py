@@ -35,7 +35,8 @@ import pandas as pd
 import torch
 
 from cbfirl.barrier import BarrierConfig, load_barrier, make_barrier, satisfaction, save_barrier
-from cbfirl.barrier.certified import CertifyConfig, certified_training, pair_dynamics
+from cbfirl.barrier.certified import CertifyConfig, certified_training
+from cbfirl.barrier.pair import pair_dynamics
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import get_setting, make_env, squared_distances
 from cbfirl.io import write_text_atomic

@@ -1,3 +1,4 @@
+import dataclasses
 import os
 import shutil
 import subprocess
@@ -7,6 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import torch
+
+from cbfirl import envs, systems
 
 
 @pytest.fixture(autouse=True)
@@ -122,3 +125,27 @@ def slow_filter():
     spec = filters.register_filter("slow", SlowConfig, SlowFilter)
     yield spec
     del filters.FILTERS["slow"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FastReadout(systems.ControlAffineRobot):
+    """A double integrator whose readout says twice its velocity: no relative pair form."""
+
+    def dynamics(self, s, ops):
+        """The racecar's: p' = v, v' = u."""
+        return [s[2], s[3], 0.0, 0.0], [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]
+
+    def readout(self, s, ops):
+        """(p, 2 v): the readout velocity is not the position's rate."""
+        return [s[0], s[1], 2 * s[2], 2 * s[3]]
+
+
+@pytest.fixture
+def fast_readout_env(monkeypatch):
+    """An env ``fast-8`` of :class:`FastReadout` in racecar-8's scene, for the test only."""
+    robot = FastReadout(name="fast", state_names=("px", "py", "vx", "vy"), dt=0.1,
+                        u_max=np.array([2.0, 2.0]), dim=2)  # fmt: skip
+    monkeypatch.setitem(systems.ROBOTS, "fast", robot)
+    setting = dataclasses.replace(envs.get_setting("racecar-8"), name="fast-8", robot="fast")
+    monkeypatch.setitem(envs.SETTINGS, "fast-8", setting)
+    return "fast-8"

@@ -22,8 +22,9 @@ from pathlib import Path
 
 import torch
 
-from cbfirl.barrier.certified import CertifyConfig, certified_training, pair_dynamics
+from cbfirl.barrier.certified import CertifyConfig, certified_training
 from cbfirl.barrier.models import BARRIERS, Barrier, PairBarrier, PositionBarrier, settings_radius
+from cbfirl.barrier.pair import pair_dynamics
 from cbfirl.barrier.training import (
     AUTHORS_DANGER_MARGIN,
     BarrierConfig,
@@ -80,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="verify the barrier (R1 and R3 for one pair, solvers.certify) and retrain it on "
         "the counterexamples until certified or --certify.rounds; rows in OUT.certify.jsonl "
-        "(the racecar's robots)",
+        "(any robot whose readout velocity is its position's rate)",
     )
     add_config_arguments(parser, CertifyConfig, prefix="certify.")
     parser.add_argument("--quiet", action="store_true", help="no progress report on stderr")

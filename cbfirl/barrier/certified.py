@@ -1,14 +1,13 @@
-r"""A barrier's pair in relative coordinates, its certificate, and counterexample-guided training.
+r"""A barrier's certificate, and counterexample-guided training.
 
-The learned barrier h_w reads one agent-obstacle pair through its relative readout; for a
-linear robot whose readout is its state and whose constant-velocity obstacle moves as its
-own dynamics without input (the racecar), the pair is q = z_o - z_a with q' = A q - B u,
-and :mod:`solvers.certify` proves or refutes R1 (h < 0 on the collision set) and R3 (the
-best admissible margin m >= 0 where h >= 0) over a box of q (:func:`certificate`).
+:func:`certificate` proves or refutes R1 (h < 0 on the collision set) and R3 (the best
+admissible margin m >= 0 where h >= 0) of a barrier's pair (:mod:`cbfirl.barrier.pair`:
+w = (q, r), the relative readout and the agent's state components its rates vary with)
+over the box of the demonstrations' pairs, with :mod:`solvers.certify`.
 
 :func:`certified_training` is counterexample-guided retraining (CEGIS): train the barrier
 as :func:`cbfirl.barrier.training.train_barrier` does, verify it, add every counterexample
-and the centres of the boxes left undecided to two sets of relative states, and train on
+and the centres of the boxes left undecided to two sets of pairs w, and train on
 with L_barrier plus
 
     w [ mean_{Q1} max(h(q) + gamma, 0) + mean_{Q3} max(gamma - m(q), 0) 1{h(q) >= -gamma} ],
@@ -25,71 +24,15 @@ import copy
 import time
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from cbfirl.barrier.models import Barrier
+from cbfirl.barrier.pair import pair_domain, pair_dynamics, pair_functions, pair_value
 from cbfirl.barrier.training import barrier_loss, satisfaction
 from cbfirl.data import Dataset
-from solvers.certify import CONDITIONS, PairDynamics, Search, certify, margin, network_barrier
-from solvers.config import UsageError, require
+from solvers.certify import CONDITIONS, PairDynamics, Search, certify, margin
+from solvers.config import require
 from solvers.qp_filter import FilterConfig
-
-
-def pair_dynamics(system, barrier: Barrier) -> PairDynamics:
-    """The pair's q' = A q - B u, q = z_o - z_a: a UsageError where it does not hold."""
-    robot = system.robot
-    n = robot.n
-    if not hasattr(robot, "A") or not robot.readout_is_state:
-        raise UsageError(f"--certify: robot {robot.name} is not linear with its state as readout")
-    drift = np.zeros((n, n))
-    drift[robot.pos, robot.vel] = np.eye(robot.dim)
-    if not np.allclose(drift, robot.A):
-        raise UsageError(
-            f"--certify: a constant-velocity obstacle of robot {robot.name} does not move as "
-            "its own dynamics without input, so the pair has no relative form; supported: "
-            "robots with s' = [v, u] (the racecar)"
-        )
-    layers = [m for m in barrier.net if not isinstance(m, torch.nn.Tanh)]
-    if type(barrier).pairs is not Barrier.pairs or not all(
-        isinstance(m, torch.nn.Linear) for m in layers
-    ):
-        raise UsageError("--certify: the barrier must be cbfirl.barrier.Barrier's tanh network")
-    return PairDynamics(robot.A, robot.B, robot.u_max, robot.pos, robot.vel,
-                        barrier.collision_radius)  # fmt: skip
-
-
-def pair_domain(system, data: Dataset, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """The box of the demonstrations' relative states q = z_o - z_a, widened by ``margin``."""
-    n = system.robot.n
-    z = system.bodies(data.states.double())
-    q = (z[:, 1:, :n] - z[:, :1, :n]).reshape(-1, n).numpy()
-    lo, hi = q.min(0), q.max(0)
-    return lo - margin * (hi - lo), hi + margin * (hi - lo)
-
-
-def pair_value(system, barrier: Barrier):
-    """h at relative states q [P, n]: the barrier itself on the pair whose difference is q.
-
-    (The agent at the origin and at rest, both goals at the origin: h reads only the
-    relative readout.)
-    """
-    nb, n = system.body_dim, system.robot.n
-
-    def h(q: torch.Tensor) -> torch.Tensor:
-        zo = torch.cat([q, q.new_zeros(len(q), nb - n)], 1)
-        return barrier.pairs(torch.zeros_like(zo), zo)
-
-    return h
-
-
-def pair_functions(system, barrier: Barrier):
-    """h's bounds over boxes of q (:func:`solvers.certify.network_barrier`) and h at points."""
-    linear = [m for m in barrier.net if isinstance(m, torch.nn.Linear)]
-    layers = [(m.weight.detach().double(), m.bias.detach().double()) for m in linear]
-    bounds = network_barrier(layers, barrier.scale.double(), barrier.collision_radius,
-                             system.robot.pos)  # fmt: skip
-    return bounds, pair_value(system, barrier)
 
 
 @dataclass(frozen=True)
@@ -123,8 +66,8 @@ class CertifyConfig:
 def certificate(system, data: Dataset, barrier: Barrier, config: CertifyConfig, progress=None):
     """R1's and R3's results (:func:`solvers.certify.certify`) on the data's domain."""
     barrier = copy.deepcopy(barrier).double().eval()  # float64, the training copy untouched
-    dyn = pair_dynamics(system, barrier)
-    domain = pair_domain(system, data, config.margin)
+    dyn = pair_dynamics(system, barrier, data, config.margin)
+    domain = pair_domain(system, data, config.margin, dyn)
     bounds, h = pair_functions(system, barrier)
     search = Search(depth=config.depth, max_boxes=config.boxes)
     return {
@@ -148,7 +91,7 @@ def _new_points(result: dict, limit: int, gen: torch.Generator) -> torch.Tensor:
 def margin_at(system, barrier: Barrier, q: torch.Tensor, dyn: PairDynamics, config):
     """h and m at q with their graph to the barrier's weights (for the R3 loss)."""
     q = q.to(next(barrier.parameters()).dtype).requires_grad_(True)
-    return margin(pair_value(system, barrier), q, dyn, config.alpha,
+    return margin(pair_value(barrier), q, dyn, config.alpha,
                   config.obstacle_acceleration, create_graph=True)  # fmt: skip
 
 
@@ -162,8 +105,9 @@ def certified_training(
     and ``batch_size``: its :class:`cbfirl.barrier.BarrierConfig`'s.
     """
     gen = torch.Generator().manual_seed(seed)
-    dyn = pair_dynamics(system, barrier)
-    collision, invariance = (torch.zeros(0, system.robot.n) for _ in range(2))
+    dyn = pair_dynamics(system, barrier, data, config.margin)
+    width = dyn.nq + dyn.rates.dims  # w = (q, r)
+    collision, invariance = (torch.zeros(0, width) for _ in range(2))
     rows: list[dict] = []
     opt = torch.optim.Adam(barrier.parameters(), lr=1e-3)
     for k in range(config.rounds + 1):
@@ -181,7 +125,7 @@ def certified_training(
             loss = barrier_loss(barrier, data.safe[i], data.dangerous[j], margin)
             if len(collision):  # R1's hinge on the collision states found
                 q1 = collision[torch.randint(len(collision), (batch_size,), generator=gen)]
-                h1 = pair_value(system, barrier)(q1)
+                h1 = pair_value(barrier)(q1)
                 loss = loss + config.weight * torch.relu(h1 + margin).mean()
             if len(invariance):  # R3's on the margin, where h is not clearly negative
                 q3 = invariance[torch.randint(len(invariance), (batch_size,), generator=gen)]

@@ -7,6 +7,7 @@ import torch
 
 from cbfirl import barrier as barrier_cli
 from cbfirl.barrier import BarrierConfig, certified, train_barrier
+from cbfirl.barrier.pair import pair_dynamics
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import get_setting, make_env
 
@@ -17,7 +18,7 @@ QUICK = certified.CertifyConfig(boxes=20_000, depth=24, rounds=1, steps=300)
 def _shortfall(system, barrier, condition, q):
     """How far the points miss their condition: h + gamma on R1's, gamma - m on R3's."""
     barrier = copy.deepcopy(barrier).double()
-    h, m = certified.margin_at(system, barrier, q, certified.pair_dynamics(system, barrier), QUICK)
+    h, m = certified.margin_at(system, barrier, q, pair_dynamics(system, barrier), QUICK)
     miss = h + 0.05 if condition == "R1" else 0.05 - m
     return torch.relu(miss).mean().item()
 
@@ -59,12 +60,12 @@ def test_the_command_writes_its_rounds(tmp_path, monkeypatch, capsys):
     assert [r["round"] for r in rows] == [0, 1] and out.exists()
 
 
-def test_a_robot_without_a_relative_form_is_refused_before_training(tmp_path, capsys, exit_code):
+def test_a_barrier_it_cannot_bound_is_refused_before_training(tmp_path, capsys, exit_code):
     out = tmp_path / "b.pt"
-    args = ["--env", "unicycle-8", "--out", str(out), "--certify"]
+    args = ["--env", "racecar-8", "--out", str(out), "--certify", "--variant", "positions"]
     assert exit_code(barrier_cli.main, args) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["error: --certify: robot unicycle is not linear with its state as readout"]
+    assert err == ["error: --certify: the barrier must be cbfirl.barrier.Barrier's tanh network"]
     assert not out.exists()
     assert exit_code(barrier_cli.main, ["--env", "racecar-8", "--out", str(out),
                                         "--certify.rounds", "2"]) == 2  # fmt: skip

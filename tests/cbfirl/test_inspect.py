@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from cbfirl import inspect as inspect_cli
-from cbfirl.barrier import Barrier, certified, load_barrier, satisfaction, save_barrier
+from cbfirl.barrier import Barrier, PositionBarrier, load_barrier, satisfaction, save_barrier
+from cbfirl.barrier import pair as pair_module
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from solvers.certify import Search, certify
@@ -187,10 +188,10 @@ def test_the_ipopt_counterexamples_lie_where_the_verifier_has_no_certificate(sma
     n = system.robot.n
     pair = found["worst_pair"]
     q = np.asarray(pair["obstacle"])[:n] - np.asarray(pair["agent"])[:n]
-    lo, hi = certified.pair_domain(system, data, 0.1)
+    lo, hi = pair_module.pair_domain(system, data, 0.1)
     domain = (np.minimum(lo, q - 0.01), np.maximum(hi, q + 0.01))  # the point in the domain
-    bounds, h = certified.pair_functions(system, barrier)
-    dyn = certified.pair_dynamics(system, barrier)
+    bounds, h = pair_module.pair_functions(system, barrier)
+    dyn = pair_module.pair_dynamics(system, barrier, data, 0.1)
     result = certify("R3", bounds, h, dyn, domain, alpha=5.0, search=Search(depth=24,
                      max_boxes=50_000))  # fmt: skip
 
@@ -201,14 +202,14 @@ def test_the_ipopt_counterexamples_lie_where_the_verifier_has_no_certificate(sma
     assert not holding("certified") and (holding("refuted") or holding("undecided"))
 
 
-def test_certify_refuses_a_robot_without_a_relative_form(tmp_path, monkeypatch, capsys, exit_code):
-    small = DataConfig(env="unicycle-8", episodes=8, heldout_episodes=4, num_states=128)
+def test_a_barrier_without_a_symbolic_form_is_one_line(tmp_path, monkeypatch, capsys, exit_code):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
-    monkeypatch.setattr(inspect_cli, "DataConfig", lambda env: small)
+    monkeypatch.setattr(inspect_cli, "DataConfig", lambda env: SMALL)
     path = tmp_path / "b.pt"
-    save_barrier(Barrier(make_env("unicycle-8").system), path, env="unicycle-8")
-    args = ["--env", "unicycle-8", "--barrier", str(path), "--episodes", "2", "--starts", "2",
+    save_barrier(PositionBarrier(make_env("racecar-8").system), path, env="racecar-8")
+    args = ["--env", "racecar-8", "--barrier", str(path), "--episodes", "2", "--starts", "2",
             "--quiet", "--certify"]  # fmt: skip
     assert exit_code(inspect_cli.main, args) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["error: --certify: robot unicycle is not linear with its state as readout"]
+    assert err == ["error: --barrier: a PositionBarrier has no CasADi form, which the "
+                   "inspection's symbolic Lie derivatives need"]  # fmt: skip

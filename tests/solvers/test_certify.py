@@ -5,13 +5,14 @@ import pytest
 import torch
 
 from solvers import certify
-from solvers.certify import Bounds, PairDynamics, Search, cat
+from solvers.certify import Search, racecar_pair
+from solvers.intervals import Bounds, cat
 
 A = np.zeros((4, 4))
 A[0, 2] = A[1, 3] = 1.0
 B = np.zeros((4, 2))
 B[2, 0] = B[3, 1] = 1.0
-RACECAR = PairDynamics(A, B, np.full(2, 2.0), slice(0, 2), slice(2, 4), radius=0.07)
+RACECAR = racecar_pair(A, B, np.full(2, 2.0), radius=0.07)
 """The racecar's pair under a constant-velocity obstacle: dp' = dv, dv' = -u, |u_i| <= 2."""
 ALPHA = 5.0
 DOMAIN = (np.array([-1.5, -1.5, -0.5, -0.5]), np.array([1.5, 1.5, 0.5, 0.5]))
@@ -158,3 +159,20 @@ def test_interval_bounds_contain_every_value_and_gradient():
         (g,) = torch.autograd.grad(h.sum(), q)
         assert ((b.lo[:, 0] <= h) & (h <= b.hi[:, 0])).all()
         assert ((b.glo[:, 0] <= g) & (g <= b.ghi[:, 0])).all()
+
+
+def test_sin_and_cos_bounds_contain_every_value_and_derivative():
+    """Boxes narrow and wide (past a whole turn), on both sides of 0, with peaks inside."""
+    rng = torch.Generator().manual_seed(3)
+    lo = torch.rand(512, 1, generator=rng, dtype=torch.float64) * 20 - 10
+    hi = lo + torch.rand(512, 1, generator=rng, dtype=torch.float64) ** 3 * 8
+    box = Bounds.of_box(lo, hi)
+    for name, derivative in (("sin", torch.cos), ("cos", lambda x: -torch.sin(x))):
+        b = getattr(box, name)()
+        x = lo + (hi - lo) * torch.linspace(0, 1, 401, dtype=torch.float64)  # [512, 401]
+        value, slope = getattr(torch, name)(x), derivative(x)
+        assert ((b.lo <= value) & (value <= b.hi)).all()
+        assert ((b.glo[:, :, 0] <= slope) & (slope <= b.ghi[:, :, 0])).all()
+        # tight: the sampled extremes are within the grid's spacing of the bounds
+        assert (b.hi[:, 0] - value.max(1).values).max() < 1e-3
+        assert (value.min(1).values - b.lo[:, 0]).max() < 1e-3

@@ -31,11 +31,11 @@ def test_the_learned_barriers_cells_are_the_ablations_nodes_and_the_others_its_r
     assert len(nodes) == len(set(nodes))
 
 
-def test_an_env_whose_pair_the_verifier_does_not_take_is_refused():
-    certified.check_envs(["racecar-8", "racecar-16"])
-    with pytest.raises(UsageError, match="unicycle-8 has no certified barrier: robot unicycle"):
-        certified.check_envs(["racecar-8", "unicycle-8"])
-    assert certified.main(["--envs", "unicycle-8", "--profile", "smoke"]) == 2
+def test_an_env_whose_pair_the_verifier_does_not_take_is_refused(fast_readout_env):
+    certified.check_envs(["racecar-8", "racecar-16", "unicycle-8", "drone-32"])
+    with pytest.raises(UsageError, match="fast-8 has no certified barrier: robot fast's readout"):
+        certified.check_envs(["racecar-8", fast_readout_env])
+    assert certified.main(["--envs", fast_readout_env, "--profile", "smoke"]) == 2
 
 
 @pytest.mark.slow
