@@ -312,7 +312,42 @@ def certify(
                 progress(explored, sum(len(q[0]) for q in queue))
     for lo, hi, _ in queue:  # the budget ran out with these open
         undecided.append((lo, hi))
-    return _result(condition, certified, refuted, undecided, d_lo, d_hi, explored, t0)
+    result = _result(condition, certified, refuted, undecided, d_lo, d_hi, explored, t0)
+    if condition == "R3":
+        result["doomed_counterexamples"] = _doomed_count(result, dyn)
+    return result
+
+
+def _doomed_count(result: dict, dyn: PairDynamics) -> int | None:
+    """How many of R3's counterexamples collide whatever the input (:func:`doomed`)."""
+    width = len(result["domain"][0])
+    found = doomed(torch.tensor(result["counterexamples"], dtype=torch.float64).reshape(
+        -1, width), dyn)  # fmt: skip
+    return None if found is None else int(found.sum())
+
+
+def doomed(q: torch.Tensor, dyn: PairDynamics, horizon: float = 1.0,
+           steps: int = 1000) -> torch.Tensor | None:  # fmt: skip
+    """Which pairs q [P, nq] collide whatever the input; None where the test does not apply.
+
+    For a double integrator's pair (dp' = dv, dv' = -u, |u_j| <= u_max_j) the relative
+    position at time t is dp + dv t - e(t), and e(t) fills the box |e_j| <= u_max_j t^2 / 2
+    whatever the input; a pair whose whole box lies in the collision disc at one of ``steps``
+    times up to ``horizon`` seconds collides whatever the input (sufficient, not necessary).
+    A barrier valid under the model has h < 0 at such a pair; at a counterexample that is not
+    doomed, a barrier with more input authority there could hold.
+    """
+    d = len(dyn.u_max)
+    a = np.zeros((2 * d, 2 * d))
+    a[:d, d:] = np.eye(d)
+    b = np.vstack([np.zeros((d, d)), np.eye(d)])
+    if not (isinstance(dyn.rates, ConstantRates) and dyn.nq == 2 * d and np.array_equal(dyn.A, a)
+            and np.array_equal(dyn.rates.B, b)):  # fmt: skip
+        return None
+    t = torch.linspace(0, horizon, steps + 1, dtype=torch.float64)[None, :, None]
+    centre = q[:, None, dyn.pos] + q[:, None, dyn.vel] * t
+    half = torch.as_tensor(dyn.u_max, dtype=torch.float64) * t**2 / 2
+    return ((centre.abs() + half).square().sum(-1).sqrt() <= dyn.radius).any(1)
 
 
 def _split(lo, hi, depth, width):
@@ -399,13 +434,18 @@ def _violated(condition, h_fn, q, dyn, alpha, a_max) -> torch.Tensor:
 
 def share_text(result: dict) -> str:
     """One line: the verdict, the certified share, the boxes and the time."""
-    return (
+    text = (
         f"{result['condition']} ({MEANINGS[result['condition']]}): {result['verdict']}, "
         f"{result['certified_share']:.2%} of the "
         f"domain certified ({result['refuted_share']:.2%} refuted, "
         f"{result['undecided_share']:.2%} undecided), {result['boxes_explored']:,} boxes in "
         f"{result['seconds']:.1f} s"
     )
+    if result.get("doomed_counterexamples") is not None:
+        doomed_count = result["doomed_counterexamples"]
+        text += f"; {len(result['counterexamples'])} counterexamples, {doomed_count} of them"
+        text += " colliding whatever the input"
+    return text
 
 
 def save_boxes(file: BinaryIO, results: dict[str, dict]) -> None:

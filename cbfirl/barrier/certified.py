@@ -146,5 +146,6 @@ def _row(k: int, barrier: Barrier, data: Dataset, results: dict, seconds: float)
     for c, r in results.items():
         row |= {f"{c}_verdict": r["verdict"], f"{c}_certified_share": r["certified_share"],
                 f"{c}_refuted_share": r["refuted_share"],
-                f"{c}_counterexamples": len(r["counterexamples"])}  # fmt: skip
+                f"{c}_counterexamples": len(r["counterexamples"]),
+                f"{c}_doomed": r.get("doomed_counterexamples")}  # fmt: skip
     return row

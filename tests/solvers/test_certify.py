@@ -176,3 +176,30 @@ def test_sin_and_cos_bounds_contain_every_value_and_derivative():
         # tight: the sampled extremes are within the grid's spacing of the bounds
         assert (b.hi[:, 0] - value.max(1).values).max() < 1e-3
         assert (value.min(1).values - b.lo[:, 0]).max() < 1e-3
+
+
+def test_a_doomed_pair_collides_under_every_input_tried_and_the_others_are_not_doomed():
+    q = torch.tensor([[0.1, 0.0, -1.0, 0.0],    # head-on, close and fast: doomed
+                      [0.1, 0.0, 1.0, 0.0],     # moving apart
+                      [1.0, 1.0, -0.1, -0.1]],  # far and slow
+                     dtype=torch.float64)  # fmt: skip
+    assert certify.doomed(q, RACECAR).tolist() == [True, False, False]
+    gen = torch.Generator().manual_seed(5)
+    start = torch.rand(20_000, 4, generator=gen, dtype=torch.float64) * 0.6 - 0.3
+    found = certify.doomed(start, RACECAR)
+    assert found.any() and not found.all()
+    x = start[found].repeat(50, 1)  # every doomed pair under 50 random piecewise inputs
+    hit = torch.zeros(len(x), dtype=torch.bool)
+    dt = 1e-3
+    for k in range(1000):
+        if k % 50 == 0:
+            u = (torch.rand(len(x), 2, generator=gen, dtype=torch.float64) * 2 - 1) * 2.0
+        hit |= x[:, :2].norm(dim=1) <= RACECAR.radius
+        x = torch.cat([x[:, :2] + dt * x[:, 2:] - 0.5 * dt**2 * u, x[:, 2:] - dt * u], 1)
+    assert hit.all()
+
+
+def test_the_doomed_test_is_only_for_a_double_integrators_pair():
+    other = certify.PairDynamics(RACECAR.A, certify.ConstantRates(2 * B), RACECAR.u_max,
+                                 RACECAR.pos, RACECAR.vel, RACECAR.radius)  # fmt: skip
+    assert certify.doomed(torch.zeros(1, 4, dtype=torch.float64), other) is None
