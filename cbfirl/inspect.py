@@ -35,7 +35,7 @@ from cbfirl.barrier import Barrier, barrier_of_env, load_barrier, satisfaction
 from cbfirl.barrier.certified import CertifyConfig
 from cbfirl.barrier.certified import certificate as barrier_certificate
 from cbfirl.barrier.pair import coordinates as pair_coordinates
-from cbfirl.barrier.pair import pair_dynamics
+from cbfirl.barrier.pair import doomed_states, pair_dynamics
 from cbfirl.cli import (
     Parser,
     add_deprecated_flag,
@@ -290,12 +290,14 @@ def certificate(args, data, barrier: Barrier) -> dict:
         bar.close()
     with torch.no_grad():
         safe = float((barrier.h(data.safe_heldout.double()) >= 0).float().mean())
+    dyn = pair_dynamics(system, barrier, data, config.margin)
+    sets = {"safe": data.safe, "safe_heldout": data.safe_heldout, "dangerous": data.dangerous}
+    doomed = {k: [doomed_states(system, dyn, x), len(x)] for k, x in sets.items()}
     full = {
         "env": args.env, "alpha": args.alpha, "obstacle_model": args.certify_model,
-        "obstacle_acceleration": a_max,
-        "coordinates": pair_coordinates(system, pair_dynamics(system, barrier, data,
-                                                              config.margin)),
+        "obstacle_acceleration": a_max, "coordinates": pair_coordinates(system, dyn),
         "safe_set_share": safe, "conditions": {c: summary(r) for c, r in conditions.items()},
+        "doomed_states": None if doomed["safe"][0] is None else doomed,
     }  # fmt: skip
     out = args.certify_out or (
         args.barrier.with_suffix(".certificate.json") if args.barrier is not None
@@ -355,6 +357,9 @@ def print_report(report: dict, args) -> None:
               f"{c['safe_set_share']:.2%} of held-out safe states) -> {c['file']}")  # fmt: skip
         for line in c["text"]:
             print(f"  {line}")
+        if c.get("doomed_states"):
+            counts = ", ".join(f"{k} {n} of {t}" for k, (n, t) in c["doomed_states"].items())
+            print(f"  states with a pair that collides whatever the input: {counts}")
 
 
 if __name__ == "__main__":

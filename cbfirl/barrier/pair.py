@@ -29,7 +29,7 @@ import torch
 from cbfirl.barrier.models import Barrier
 from cbfirl.data import Dataset
 from cbfirl.systems.robots import TORCH, ControlAffineRobot, Ops, stack_torch
-from solvers.certify import ConstantRates, PairDynamics, network_barrier
+from solvers.certify import ConstantRates, PairDynamics, doomed, network_barrier
 from solvers.config import UsageError
 from solvers.intervals import Bounds, interval_dot
 
@@ -296,3 +296,14 @@ def coordinates(system, dyn: PairDynamics) -> dict:
             "a certified box holds for all of them",
         }  # fmt: skip
     return out
+
+
+def doomed_states(system, dyn: PairDynamics, x: torch.Tensor) -> int | None:
+    """How many states x [B, nx] have a pair that collides whatever the input.
+
+    :func:`solvers.certify.doomed` on every agent-obstacle pair; None where it does not apply.
+    """
+    rho = system.body_readout(system.bodies(x.double()), barrier=True)
+    q = (rho[:, 1:] - rho[:, :1]).reshape(-1, rho.shape[-1])
+    found = doomed(q, dyn)
+    return None if found is None else int(found.reshape(len(x), -1).any(1).sum())

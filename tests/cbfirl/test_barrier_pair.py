@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from cbfirl.barrier import Barrier
-from cbfirl.barrier.pair import RobotRates, pair_domain, pair_dynamics, pair_functions, pair_value
+from cbfirl.barrier.pair import (
+    RobotRates,
+    doomed_states,
+    pair_domain,
+    pair_dynamics,
+    pair_functions,
+    pair_value,
+)
 from cbfirl.envs import get_setting, make_env
 from cbfirl.systems import ControlAffineRobot, FullSystem
 from solvers import certify
@@ -162,3 +169,15 @@ def test_a_users_nonlinear_robot_gets_its_pair_and_sound_rates():
     w = torch.cat([rho[:, 1] - rho[:, 0], z[:, 0, 2:4]], 1).requires_grad_(True)
     h, m = certify.margin(pair_value(barrier), w, dyn, ALPHA, 0.0)
     torch.testing.assert_close(m.detach(), _full_margin(system, barrier, z)[1])
+
+
+def test_a_state_with_a_doomed_pair_is_counted_and_other_robots_get_none():
+    system, z = _pair_states("racecar-8", 3)
+    z[:, :, :2] = torch.arange(9, dtype=torch.float64).reshape(1, 9, 1) * 0.3  # far apart
+    z[:, :, 2:4] = 0.0
+    z[0, 3, :4] = z[0, 0, :4] + torch.tensor([0.1, 0.0, -1.0, 0.0], dtype=torch.float64)
+    dyn = pair_dynamics(system, _barrier(system, "racecar-8"))
+    assert doomed_states(system, dyn, z.reshape(3, -1)) == 1  # head-on, close and fast
+    system, z = _pair_states("unicycle-8", 3)
+    dyn = pair_dynamics(system, _barrier(system, "unicycle-8"))
+    assert doomed_states(system, dyn, z.reshape(3, -1)) is None
