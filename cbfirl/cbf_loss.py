@@ -66,6 +66,18 @@ AUTHORS_DISCRIMINATOR = {"disc_lr": 1e-2, "disc_batch": 32, "disc_noise": 0.0,
 """The discriminator during the authors' stage (``CBFIRLConfig`` fields): Adam 1e-2
 (irl_npo_comb.py:242), batch 32 (airl_state.py:99), a replay of 2 000 paths
 (train_trpo_cbf.py:166-170), no instance noise."""
+AUTHORS_SCRIPTS = {
+    "racecar-8": {"weight": 1000.0, "entropy_coef": 0.01, "iterations": 65, "max_kl": 0.001},
+    "racecar-16": {"weight": 7500.0, "entropy_coef": 0.001, "iterations": 75, "max_kl": 0.01},
+}  # fmt: skip
+"""The stage's settings per env as the authors' shell scripts pass them to
+train_trpo_cbf.py (``CBFIRLConfig`` fields; 10 TRPO steps per epoch in both):
+racecar-16, run_trpo_cbf.sh:67-70 and :96 (w 7500, entropy 0.001, KL 0.01, 75 epochs);
+racecar-8, the second of the two runs of 8obs_run_trpo_cbf.sh, :97-100 and :121 (w 1000,
+entropy 0.01, KL 0.001, 65 epochs; its first run, :48-51 and :72, is ours at w 1000 and
+entropy 0.01: 30 epochs at KL 0.01). Both scripts pass ``--is_freeze_discriminator 1``,
+which train_trpo_cbf.py ignores (the lines that would use it, :173-183, are commented
+out): the discriminator trains on (:data:`AUTHORS_DISCRIMINATOR`)."""
 AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
 """The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form
 at w = 1000, over 32 random states of each update."""
@@ -148,6 +160,9 @@ class CBFIRLConfig:
     """The stage's instance noise (None: AIRL's; the authors: none, 0)."""
     replay_paths: int | None = None
     """The stage's replay in paths (None: AIRL's; the authors: 2 000)."""
+    max_kl: float | None = None
+    """The stage's TRPO step size, the KL bound (None: AIRL's ``trpo.max_kl``; the authors:
+    0.01 on racecar-16, 0.001 in their longer racecar-8 run, :data:`AUTHORS_SCRIPTS`)."""
 
     def __post_init__(self) -> None:
         require(self, positive=("iterations", "lookahead"))
@@ -168,7 +183,7 @@ class CBFIRLConfig:
             raise ConfigError("bc_coef", f"must be non-negative, got {self.bc_coef}")
         if self.gae_lambda is not None and not 0 <= self.gae_lambda <= 1:
             raise ConfigError("gae_lambda", f"must be in [0, 1], got {self.gae_lambda}")
-        for name in ("disc_lr", "disc_batch", "replay_paths"):
+        for name in ("disc_lr", "disc_batch", "replay_paths", "max_kl"):
             if (value := getattr(self, name)) is not None and not value > 0:
                 raise ConfigError(name, f"must be positive, got {value}")
         if self.disc_noise is not None and not self.disc_noise >= 0:
@@ -185,6 +200,8 @@ class CBFIRLConfig:
             )
         }  # fmt: skip
         changes = {k: v for k, v in changes.items() if v is not None}
+        if self.max_kl is not None:
+            changes["trpo"] = replace(airl.trpo, max_kl=self.max_kl)
         return replace(airl, **changes) if changes else airl
 
 

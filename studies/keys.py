@@ -42,7 +42,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "trpo_steps": None, "bc_coef": None, "scenarios": None, "entropy_coef": None,
         "advantages": None, "line_search": None, "policy": None, "trpo_ratio": None,
         "generator_reward": None, "gae_lambda": None, "disc_lr": None, "disc_batch": None,
-        "disc_noise": None, "replay_paths": None,
+        "disc_noise": None, "replay_paths": None, "max_kl": None,
     },
     FilterConfig: ORACLE_FIELDS,
     PredictiveConfig: ORACLE_FIELDS,

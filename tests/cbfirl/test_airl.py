@@ -1,10 +1,12 @@
 import math
+from dataclasses import replace
 
 import pytest
 import torch
 from torch import nn
 
 from cbfirl import airl
+from cbfirl.cbf_loss import AUTHORS_DISCRIMINATOR, AUTHORS_SCRIPTS, AUTHORS_TRPO, CBFIRLConfig
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
@@ -179,8 +181,6 @@ def test_the_line_search_redraws_the_objectives_noise_only_when_asked(line_searc
 
 
 def test_the_stage_overrides_airls_generator_settings():
-    from cbfirl.cbf_loss import CBFIRLConfig
-
     stage = CBFIRLConfig(entropy_coef=0.01, advantages="per-step", line_search="redrawn",
                          policy="gaussian")  # fmt: skip
     config = stage.stage_airl(airl.AIRLConfig())
@@ -277,8 +277,6 @@ def test_the_generator_is_rewarded_by_g_or_f_as_configured(reward, tmp_path, mon
 
 
 def test_the_stage_overrides_the_authors_trpo_settings():
-    from cbfirl.cbf_loss import AUTHORS_TRPO, CBFIRLConfig
-
     config = CBFIRLConfig(**AUTHORS_TRPO).stage_airl(airl.AIRLConfig())
     assert (config.trpo_ratio, config.line_search) == ("previous-step", "states")
     assert (config.gae_lambda, config.generator_reward) == (0.98, "g")
@@ -306,8 +304,6 @@ def test_the_replay_keeps_the_last_n_paths_whole_iterations_then_the_oldests_las
 
 
 def test_the_stage_sets_the_discriminators_step_size_and_the_authors_level():
-    from cbfirl.cbf_loss import AUTHORS_DISCRIMINATOR, CBFIRLConfig
-
     agent = _agent()
     config = CBFIRLConfig(**AUTHORS_DISCRIMINATOR).stage_airl(airl.AIRLConfig())
     assert (config.disc_lr, config.disc_batch, config.disc_noise) == (1e-2, 32, 0.0)
@@ -316,3 +312,17 @@ def test_the_stage_sets_the_discriminators_step_size_and_the_authors_level():
     assert [g["lr"] for g in agent.disc_opt.param_groups] == [5e-3]
     with pytest.raises(ConfigError, match="replay_paths"):
         CBFIRLConfig(replay_paths=0)
+
+
+def test_the_authors_scripts_set_the_stages_weight_entropy_epochs_and_step_size():
+    base = airl.AIRLConfig()
+    scripts = {"racecar-8": (1000.0, 0.01, 65, 0.001), "racecar-16": (7500.0, 0.001, 75, 0.01)}
+    for env, (w, entropy, epochs, kl) in scripts.items():
+        stage = CBFIRLConfig(**AUTHORS_SCRIPTS[env])
+        config = stage.stage_airl(base)
+        assert (stage.weight, stage.iterations) == (w, epochs)
+        assert (config.entropy_coef, config.trpo.max_kl) == (entropy, kl)
+        assert replace(config.trpo, max_kl=base.trpo.max_kl) == base.trpo  # only the KL bound
+    assert CBFIRLConfig().stage_airl(base) is base
+    with pytest.raises(ConfigError, match="max_kl"):
+        CBFIRLConfig(max_kl=0.0)
