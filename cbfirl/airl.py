@@ -25,6 +25,13 @@ from typing import Literal
 import torch
 from torch import nn
 
+from cbfirl.advantages import (
+    advantages,
+    discounted_returns,
+    fit_linear,
+    normalised_advantages,
+    predict_linear,
+)
 from cbfirl.data import Dataset
 from cbfirl.envs import BatchedEnv, sample_episodes
 from cbfirl.nets import GaussianPolicy, Normalizer, gradient_comparison, mlp
@@ -45,6 +52,8 @@ TRPORatio = Literal["sampling", "previous-step"]
 step starts from (the authors' stage: their old policy reset after every step)."""
 GeneratorReward = Literal["f", "g"]
 """The generator's reward: AIRL's shaped f(s, s'), or the state reward g(s) alone."""
+Baseline = Literal["network", "linear"]
+"""GAE's baseline: the value network, or garage's linear feature baseline (the authors')."""
 PolicyDistribution = Literal["squashed", "gaussian"]
 """The policy's distribution (:class:`cbfirl.nets.GaussianPolicy`): tanh-squashed into
 the input box, or an unbounded Gaussian (garage's)."""
@@ -141,6 +150,11 @@ class AIRLConfig:
     batch, for every step) or ``previous-step`` (the policy each step starts from: the
     authors' stage resets its old policy after each of its 10 steps, irl_npo_comb.py:356,
     486). Sampling: every step then weighs the batch's advantages as sampled."""
+    baseline: Baseline = "network"
+    """GAE's baseline, with ``generator = "trpo"``: ``network`` (the value net, bootstrapped
+    at the horizon) or ``linear`` (garage's ridge fit on the observations and the time,
+    fitted on the batch before, no bootstrap: the authors', train_trpo_cbf.py:216;
+    :mod:`cbfirl.advantages`). Network: it fits our 100-step episodes' returns closely."""
     generator_reward: GeneratorReward = "f"
     """The generator's reward: ``f`` (f(s, s') = g(s) + gamma V(s') - V(s)) or ``g`` (the
     state reward g(s) alone, the authors' airl_state.py:28, 238-243). f: AIRL's shaped
@@ -176,6 +190,8 @@ class AIRLConfig:
         require(self, nonnegative=("bc_steps",), positive=("trpo_steps",))
         if self.replay_paths is not None and self.replay_paths < 1:
             raise ConfigError("replay_paths", f"must be positive, got {self.replay_paths}")
+        if self.baseline == "linear" and self.generator != "trpo":
+            raise ConfigError("baseline", "linear is garage's TRPO's baseline; set generator trpo")
 
 
 class Discriminator(nn.Module):
@@ -216,6 +232,8 @@ class Agent:
     disc_opt: torch.optim.Optimizer
     iteration: int = 0
     replay: list[dict] = field(default_factory=list)
+    baseline: torch.Tensor | None = None
+    """The linear baseline's coefficients (``AIRLConfig.baseline = "linear"``), once fitted."""
 
 
 def make_agent(env: BatchedEnv, data: Dataset, config: AIRLConfig) -> Agent:
@@ -347,24 +365,6 @@ def update_discriminator(
     return accuracy
 
 
-def advantages(rewards, values, last_value, gamma: float, gae_lambda: float):
-    """GAE over [T, B]; episodes are truncated, not terminated, so the tail bootstraps.
-
-        delta_t = r_t + gamma V(s_{t+1}) - V(s_t),   A_t = delta_t + gamma lambda A_{t+1},
-
-    with V(s_T) = ``last_value``. Returns the advantages A and the returns A + V.
-    """
-    adv = torch.zeros_like(rewards)
-    running = torch.zeros_like(last_value)
-    next_value = last_value
-    for t in reversed(range(rewards.shape[0])):
-        delta = rewards[t] + gamma * next_value - values[t]
-        running = delta + gamma * gae_lambda * running
-        adv[t] = running
-        next_value = values[t]
-    return adv, adv + values
-
-
 def ppo_update(
     agent: Agent,
     batch: dict,
@@ -444,7 +444,12 @@ def trpo_update(
     like: torch's generator is set back to the step's state before every evaluation.
     """
     flat = {k: v.flatten(0, 1) for k, v in batch.items() if isinstance(v, torch.Tensor)}
-    value_loss = _fit_value(agent, flat, config, gen)
+    if config.baseline == "linear":  # fitted after the batch's advantages, as garage's
+        agent.baseline = fit_linear(batch["obs"], batch["discounted"])
+        value_loss = (predict_linear(agent.baseline, batch["obs"]) - batch["discounted"]).square()
+        value_loss = value_loss.mean()
+    else:
+        value_loss = _fit_value(agent, flat, config, gen)
     adv = normalised_advantages(batch["adv"], config.advantages)
     stats: dict = {"regularizer": 0.0}
     diagnostics: dict[str, list[float]] = {}
@@ -493,19 +498,6 @@ def _fit_value(agent: Agent, flat: dict, config: AIRLConfig, gen: torch.Generato
             nn.utils.clip_grad_norm_(agent.value.parameters(), config.max_grad_norm)
             agent.value_opt.step()
     return value_loss
-
-
-def normalised_advantages(adv: torch.Tensor, how: str) -> torch.Tensor:
-    """TRPO's advantages [T * B] from GAE's [T, B]: (A - mean) / std, over all or per step.
-
-    ``per-step``: the moments over the B episodes at each time step, the population std
-    (garage's ``center_advs`` on its [episodes, T] advantages, ``tf.nn.moments`` on axis 0).
-    """
-    if how == "per-step":
-        centred = adv - adv.mean(1, keepdim=True)
-        return (centred / (adv.std(1, keepdim=True, correction=0) + 1e-8)).flatten(0, 1)
-    flat = adv.flatten(0, 1)
-    return (flat - flat.mean()) / (flat.std() + 1e-8)
 
 
 def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
@@ -575,8 +567,13 @@ def iterate(
             rewards = agent.disc.f(batch["obs"], batch["next_obs"])
         if config.entropy_reward:
             rewards = rewards - batch["log_pi"]
-        values = agent.value(batch["obs"]).squeeze(-1)
-        last = agent.value(batch["next_obs"][-1]).squeeze(-1)
+        if config.baseline == "linear":  # the last batch's fit; no bootstrap after the tail
+            values = predict_linear(agent.baseline, batch["obs"])
+            last = torch.zeros_like(values[0])
+            batch["discounted"] = discounted_returns(rewards, config.gamma)
+        else:
+            values = agent.value(batch["obs"]).squeeze(-1)
+            last = agent.value(batch["next_obs"][-1]).squeeze(-1)
     batch["adv"], batch["returns"] = advantages(
         rewards, values, last, config.gamma, config.gae_lambda
     )

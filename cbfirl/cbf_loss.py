@@ -40,6 +40,7 @@ import torch
 from cbfirl.airl import (
     Advantages,
     AIRLConfig,
+    Baseline,
     Generator,
     GeneratorReward,
     LineSearch,
@@ -54,13 +55,14 @@ from solvers.config import ConfigError, require
 
 AUTHORS_TRPO = {
     "trpo_ratio": "previous-step", "line_search": "states", "gae_lambda": 0.98,
-    "generator_reward": "g",
+    "generator_reward": "g", "baseline": "linear",
 }  # fmt: skip
 """The authors' TRPO stage beyond the generator the fidelity study already varies
 (``CBFIRLConfig`` fields, YY-GX/CBFIRL at 16e85a1): the surrogate ratio against each step's
 own start (irl_npo_comb.py:356, 486), one draw of the loss's states per step with its action
-noise redrawn (irl_npo_comb.py:317-323), GAE lambda 0.98 (irl_trpo_comb.py:68) and the
-state reward g(s) (airl_state.py:238-243)."""
+noise redrawn (irl_npo_comb.py:317-323), GAE lambda 0.98 (irl_trpo_comb.py:68), the
+state reward g(s) (airl_state.py:238-243) and garage's linear feature baseline
+(train_trpo_cbf.py:216)."""
 AUTHORS_DISCRIMINATOR = {"disc_lr": 1e-2, "disc_batch": 32, "disc_noise": 0.0,
                          "replay_paths": 2000}  # fmt: skip
 """The discriminator during the authors' stage (``CBFIRLConfig`` fields): Adam 1e-2
@@ -160,6 +162,9 @@ class CBFIRLConfig:
     """The stage's instance noise (None: AIRL's; the authors: none, 0)."""
     replay_paths: int | None = None
     """The stage's replay in paths (None: AIRL's; the authors: 2 000)."""
+    baseline: Baseline | None = None
+    """The stage's GAE baseline (None: AIRL's, ``AIRLConfig.baseline``; the authors:
+    ``linear``, garage's linear feature baseline, train_trpo_cbf.py:216)."""
     max_kl: float | None = None
     """The stage's TRPO step size, the KL bound (None: AIRL's ``trpo.max_kl``; the authors:
     0.01 on racecar-16, 0.001 in their longer racecar-8 run, :data:`AUTHORS_SCRIPTS`)."""
@@ -196,7 +201,7 @@ class CBFIRLConfig:
             for name in (
                 "generator", "trpo_steps", "bc_coef", "scenarios", "entropy_coef", "advantages",
                 "line_search", "policy", "trpo_ratio", "generator_reward", "gae_lambda",
-                "disc_lr", "disc_batch", "disc_noise", "replay_paths",
+                "disc_lr", "disc_batch", "disc_noise", "replay_paths", "baseline",
             )
         }  # fmt: skip
         changes = {k: v for k, v in changes.items() if v is not None}

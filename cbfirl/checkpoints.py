@@ -61,17 +61,20 @@ def save_run(
 
 
 def agent_state(agent: Agent) -> dict:
-    """The state dicts of everything AIRL trains, its iteration and its replay."""
+    """The state dicts of everything AIRL trains, its iteration, replay and linear baseline."""
     states = {name: getattr(agent, name).state_dict() for name in MODULES}
+    if agent.baseline is not None:  # the linear baseline's fit, where it has one
+        states["baseline"] = agent.baseline
     return {**states, "iteration": agent.iteration, "replay": agent.replay}
 
 
 def restore_agent(agent: Agent, ckpt: dict) -> None:
-    """Load a checkpoint's networks, optimisers, iteration and replay into ``agent``."""
+    """Load a checkpoint's networks, optimisers, iteration, replay and baseline into ``agent``."""
     for name in MODULES:
         load_weights(getattr(agent, name), ckpt[name], f"the {name} of a {ckpt['env']} run")
     agent.iteration = ckpt["iteration"]
     agent.replay = list(ckpt["replay"])
+    agent.baseline = ckpt.get("baseline")
 
 
 def run_barrier(ckpt: dict, hidden: tuple[int, ...]) -> Barrier:

@@ -31,6 +31,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "generator": "ppo", "trpo": TRPO_BEFORE, "trpo_steps": 1, "scenarios": "fresh",
         "advantages": "global", "line_search": "fixed", "policy": "squashed",
         "trpo_ratio": "sampling", "generator_reward": "f", "replay_paths": None,
+        "baseline": "network",
     },
     BarrierConfig: {
         "variant": "relative", "dangerous_set": "ours", "observation_radius": 1.0,
@@ -42,7 +43,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "trpo_steps": None, "bc_coef": None, "scenarios": None, "entropy_coef": None,
         "advantages": None, "line_search": None, "policy": None, "trpo_ratio": None,
         "generator_reward": None, "gae_lambda": None, "disc_lr": None, "disc_batch": None,
-        "disc_noise": None, "replay_paths": None, "max_kl": None,
+        "disc_noise": None, "replay_paths": None, "max_kl": None, "baseline": None,
     },
     FilterConfig: ORACLE_FIELDS,
     PredictiveConfig: ORACLE_FIELDS,

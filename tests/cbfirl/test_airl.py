@@ -6,32 +6,13 @@ import torch
 from torch import nn
 
 from cbfirl import airl
+from cbfirl.advantages import discounted_returns, fit_linear, predict_linear
 from cbfirl.cbf_loss import AUTHORS_DISCRIMINATOR, AUTHORS_SCRIPTS, AUTHORS_TRPO, CBFIRLConfig
+from cbfirl.checkpoints import agent_state, restore_agent
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
 from solvers.config import ConfigError
-
-
-def test_gae_by_hand():
-    # T = 2, one episode, gamma = lambda = 0.5, V(s_2) = 2:
-    # delta_1 = 2 + 0.5 * 2 - 1 = 2,      A_1 = 2
-    # delta_0 = 1 + 0.5 * 1 - 0.5 = 1,    A_0 = 1 + 0.5 * 0.5 * 2 = 1.5
-    rewards = torch.tensor([[1.0], [2.0]])
-    values = torch.tensor([[0.5], [1.0]])
-    adv, returns = airl.advantages(rewards, values, torch.tensor([2.0]), 0.5, 0.5)
-    torch.testing.assert_close(adv, torch.tensor([[1.5], [2.0]]))
-    torch.testing.assert_close(returns, torch.tensor([[2.0], [3.0]]))
-
-
-def test_gae_with_lambda_one_is_the_discounted_return_minus_the_value():
-    torch.manual_seed(0)
-    rewards, values, last = torch.randn(5, 3), torch.randn(5, 3), torch.randn(3)
-    adv, _ = airl.advantages(rewards, values, last, 0.9, 1.0)
-    ret = last.clone()
-    for t in reversed(range(5)):
-        ret = rewards[t] + 0.9 * ret
-        torch.testing.assert_close(adv[t], ret - values[t])
 
 
 class _Linear(nn.Module):
@@ -277,9 +258,11 @@ def test_the_generator_is_rewarded_by_g_or_f_as_configured(reward, tmp_path, mon
 
 
 def test_the_stage_overrides_the_authors_trpo_settings():
-    config = CBFIRLConfig(**AUTHORS_TRPO).stage_airl(airl.AIRLConfig())
+    config = CBFIRLConfig(**AUTHORS_TRPO, generator="trpo").stage_airl(airl.AIRLConfig())
     assert (config.trpo_ratio, config.line_search) == ("previous-step", "states")
-    assert (config.gae_lambda, config.generator_reward) == (0.98, "g")
+    assert (config.gae_lambda, config.generator_reward, config.baseline) == (0.98, "g", "linear")
+    with pytest.raises(ConfigError, match="baseline"):  # garage's TRPO's, not PPO's
+        CBFIRLConfig(baseline="linear").stage_airl(airl.AIRLConfig())
     with pytest.raises(ConfigError, match="gae_lambda"):
         CBFIRLConfig(gae_lambda=1.5)
     with pytest.raises(ConfigError, match="trpo_ratio"):
@@ -326,3 +309,38 @@ def test_the_authors_scripts_set_the_stages_weight_entropy_epochs_and_step_size(
     assert CBFIRLConfig().stage_airl(base) is base
     with pytest.raises(ConfigError, match="max_kl"):
         CBFIRLConfig(max_kl=0.0)
+
+
+def test_the_linear_baseline_predicts_with_the_last_fit_and_refits_on_the_returns(
+    tmp_path, monkeypatch
+):
+    """garage's order: values from the fit of the batch before (0 at first), no bootstrap
+    after the tail, then the fit on this batch's discounted returns."""
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    data = load_or_generate(DataConfig(env="racecar-8", episodes=4, heldout_episodes=2))
+    config = airl.AIRLConfig(steps_per_iteration=400, minibatch=200, disc_steps=1,
+                             disc_warmup=0, generator="trpo", baseline="linear")  # fmt: skip
+    env = make_env("racecar-8", num_envs=4)
+    agent = airl.make_agent(env, data, config)
+    seen, batches, collect, gae = [], [], airl.collect, airl.advantages
+
+    def spy(rewards, values, last, *rest):
+        seen.append((rewards, values, last))
+        return gae(rewards, values, last, *rest)
+
+    monkeypatch.setattr(airl, "collect", lambda *a: batches.append(collect(*a)) or batches[-1])
+    monkeypatch.setattr(airl, "advantages", spy)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(2):
+        before = agent.baseline
+        airl.iterate(agent, env, data, config, gen)
+        rewards, values, last = seen[-1]
+        obs = batches[-1]["obs"]
+        torch.testing.assert_close(values, predict_linear(before, obs))
+        assert not last.any()
+        expected = fit_linear(obs, discounted_returns(rewards, config.gamma))
+        torch.testing.assert_close(agent.baseline, expected)
+    assert not values.eq(0).all()  # the second batch's values are the first fit's
+    resumed = airl.make_agent(env, data, config)
+    restore_agent(resumed, {**agent_state(agent), "env": "racecar-8"})
+    assert torch.equal(resumed.baseline, agent.baseline)  # a checkpoint keeps the fit
