@@ -129,10 +129,11 @@ def _add_certify_arguments(parser) -> None:
     )
     parser.add_argument(
         "--certify-model",
-        choices=("constant-velocity", "bounded"),
+        choices=("constant-velocity", "bounded", "known"),
         default="constant-velocity",
-        help="the obstacle model the certificate assumes: constant-velocity (default) or "
-        "bounded (any acceleration up to the QP filter's a_max)",
+        help="the obstacle model the certificate assumes: constant-velocity (default), "
+        "bounded (any acceleration up to the QP filter's a_max) or known (each obstacle on "
+        "its own controller towards its goal, the goal in the domain; linear robots)",
     )
     parser.add_argument("--certify-depth", type=int, default=40,
                         help="splits of a box at most (default 40)")  # fmt: skip
@@ -176,7 +177,8 @@ def _run(args) -> int:
         raise UsageError(f"--barrier: a {type(barrier).__name__} has no CasADi form, which the "
                          "inspection's symbolic Lie derivatives need")  # fmt: skip
     if args.certify:  # refused before any work
-        pair_dynamics(make_env(args.env).system, barrier, data, args.certify_margin)
+        pair_dynamics(make_env(args.env).system, barrier, data, args.certify_margin,
+                      known=args.certify_model == "known")  # fmt: skip
     report = inspect_barrier(args, data, barrier.double())
     if args.certify:
         report["certificate"] = certificate(args, data, barrier.double())
@@ -274,8 +276,8 @@ def certificate(args, data, barrier: Barrier) -> dict:
     system = make_env(args.env).system
     a_max = FilterConfig.obstacle_acceleration if args.certify_model == "bounded" else 0.0
     config = CertifyConfig(alpha=args.alpha, obstacle_acceleration=a_max,
-                           margin=args.certify_margin, depth=args.certify_depth,
-                           boxes=args.certify_boxes)  # fmt: skip
+                           known=args.certify_model == "known", margin=args.certify_margin,
+                           depth=args.certify_depth, boxes=args.certify_boxes)  # fmt: skip
     bars = {}
 
     def progress(condition):  # one bar per condition, the previous one closed
@@ -290,7 +292,7 @@ def certificate(args, data, barrier: Barrier) -> dict:
         bar.close()
     with torch.no_grad():
         safe = float((barrier.h(data.safe_heldout.double()) >= 0).float().mean())
-    dyn = pair_dynamics(system, barrier, data, config.margin)
+    dyn = pair_dynamics(system, barrier, data, config.margin, known=config.known)
     sets = {"safe": data.safe, "safe_heldout": data.safe_heldout, "dangerous": data.dangerous}
     doomed = {k: [doomed_states(system, dyn, x), len(x)] for k, x in sets.items()}
     full = {

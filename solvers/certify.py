@@ -113,6 +113,37 @@ class ConstantRates:
 
 
 @dataclass(frozen=True)
+class LinearRates:
+    """d = D r and G = -B: a linear pair whose r enters linearly.
+
+    An obstacle on its own linear controller towards its goal (the ``known`` model,
+    :mod:`cbfirl.barrier.pair`).
+    """
+
+    D: np.ndarray
+    """[nq, dims]."""
+    B: np.ndarray
+
+    @property
+    def dims(self) -> int:
+        """r's components."""
+        return self.D.shape[1]
+
+    def bounds(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple:
+        """D r over the boxes in centre-radius form, widened; G exact."""
+        d = torch.as_tensor(self.D, dtype=torch.float64)
+        c, r = (lo + hi) / 2, (hi - lo) / 2
+        value, width = c @ d.T, r @ d.abs().T
+        width = width + ROUNDING * (c.abs() @ d.abs().T + width)
+        g = -torch.as_tensor(self.B, dtype=torch.float64)
+        return *widen(value - width, value + width), g, g
+
+    def at(self, r: torch.Tensor) -> tuple:
+        """D r and G."""
+        return r @ torch.as_tensor(self.D, dtype=r.dtype).T, -torch.as_tensor(self.B, dtype=r.dtype)
+
+
+@dataclass(frozen=True)
 class PairDynamics:
     """q' = A q + d(r) + G(r) u with |u_j| <= u_max_j: a robot's pair in relative coordinates."""
 

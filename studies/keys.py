@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 
 from cbfirl.airl import AIRLConfig
-from cbfirl.barrier import BarrierConfig
+from cbfirl.barrier import BarrierConfig, CertifyConfig
 from cbfirl.cbf_loss import CBFIRLConfig
 from solvers.obstacles import ORACLE_FIELDS
 from solvers.predictive_filter import PredictiveConfig
@@ -45,6 +45,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "generator_reward": None, "gae_lambda": None, "disc_lr": None, "disc_batch": None,
         "disc_noise": None, "replay_paths": None, "max_kl": None, "baseline": None,
     },
+    CertifyConfig: {"known": False},
     FilterConfig: ORACLE_FIELDS,
     PredictiveConfig: ORACLE_FIELDS,
 }  # fmt: skip

@@ -103,7 +103,8 @@ def _run(args) -> int:
         refuse_flags(args, ["certify."], "is read only with --certify")
     else:  # a robot or barrier the verifier cannot take is refused before any training
         system = make_env(args.env).system
-        pair_dynamics(system, make_barrier(system, get_setting(args.env).collision_radius, config))
+        pair_dynamics(system, make_barrier(system, get_setting(args.env).collision_radius, config),
+                      known=certify.known)  # fmt: skip
     if args.out.is_dir():
         raise UsageError(f"--out {args.out} is a folder; give the checkpoint's file name")
     writable_folder(args.out.parent, "--out's folder")

@@ -31,7 +31,7 @@ from cbfirl.barrier.pair import pair_domain, pair_dynamics, pair_functions, pair
 from cbfirl.barrier.training import barrier_loss, satisfaction
 from cbfirl.data import Dataset
 from solvers.certify import CONDITIONS, PairDynamics, Search, certify, margin
-from solvers.config import require
+from solvers.config import ConfigError, require
 from solvers.qp_filter import FilterConfig
 
 
@@ -43,6 +43,9 @@ class CertifyConfig:
     """The class-K gain of R3 (the QP filter's)."""
     obstacle_acceleration: float = 0.0
     """a_max of the bounded obstacle model (0: constant velocity)."""
+    known: bool = False
+    """The ``known`` obstacle model instead (each obstacle on its own controller towards its
+    goal, the goal in the domain; linear robots, :func:`cbfirl.barrier.pair.known_pair`)."""
     margin: float = 0.1
     """The domain: the demonstrations' relative-state box widened by this share per side."""
     depth: int = 40
@@ -61,12 +64,15 @@ class CertifyConfig:
     def __post_init__(self) -> None:
         require(self, positive=("alpha", "depth", "boxes", "rounds", "steps", "points"),
                 nonnegative=("obstacle_acceleration", "margin", "weight"))  # fmt: skip
+        if self.known and self.obstacle_acceleration > 0:
+            raise ConfigError("known", "the known model has no acceleration bound; give one or "
+                              "the other")  # fmt: skip
 
 
 def certificate(system, data: Dataset, barrier: Barrier, config: CertifyConfig, progress=None):
     """R1's and R3's results (:func:`solvers.certify.certify`) on the data's domain."""
     barrier = copy.deepcopy(barrier).double().eval()  # float64, the training copy untouched
-    dyn = pair_dynamics(system, barrier, data, config.margin)
+    dyn = pair_dynamics(system, barrier, data, config.margin, known=config.known)
     domain = pair_domain(system, data, config.margin, dyn)
     bounds, h = pair_functions(system, barrier)
     search = Search(depth=config.depth, max_boxes=config.boxes)
@@ -105,7 +111,7 @@ def certified_training(
     and ``batch_size``: its :class:`cbfirl.barrier.BarrierConfig`'s.
     """
     gen = torch.Generator().manual_seed(seed)
-    dyn = pair_dynamics(system, barrier, data, config.margin)
+    dyn = pair_dynamics(system, barrier, data, config.margin, known=config.known)
     width = dyn.nq + dyn.rates.dims  # w = (q, r)
     collision, invariance = (torch.zeros(0, width) for _ in range(2))
     rows: list[dict] = []

@@ -29,7 +29,7 @@ import torch
 from cbfirl.barrier.models import Barrier
 from cbfirl.data import Dataset
 from cbfirl.systems.robots import TORCH, ControlAffineRobot, Ops, stack_torch
-from solvers.certify import ConstantRates, PairDynamics, doomed, network_barrier
+from solvers.certify import ConstantRates, LinearRates, PairDynamics, doomed, network_barrier
 from solvers.config import UsageError
 from solvers.intervals import Bounds, interval_dot
 
@@ -195,12 +195,13 @@ def _is_racecar_like(robot) -> bool:
 
 
 def pair_dynamics(system, barrier: Barrier, data: Dataset | None = None,
-                  margin: float = 0.1) -> PairDynamics:  # fmt: skip
+                  margin: float = 0.1, *, known: bool = False) -> PairDynamics:  # fmt: skip
     """The pair's q' = A q + d(r) + G(r) u: a UsageError where it has no such form.
 
     ``data`` and ``margin``: the agent's state box (the demonstrations' widened by
     ``margin`` per side) that r and the unsplit components range over; without data the
     robot's form is checked at standard normal states only (the box then is theirs).
+    ``known``: the obstacle on its own controller towards its goal (:func:`known_pair`).
     """
     robot = system.robot
     layers = [m for m in barrier.net if not isinstance(m, torch.nn.Tanh)]
@@ -215,6 +216,8 @@ def pair_dynamics(system, barrier: Barrier, data: Dataset | None = None,
     a[robot.pos, robot.vel] = np.eye(robot.dim)
     common = dict(u_max=np.asarray(robot.u_max, dtype=float), pos=robot.pos, vel=robot.vel,
                   radius=barrier.collision_radius)  # fmt: skip
+    if known:
+        return known_pair(system, common)
     if _is_racecar_like(robot):
         return PairDynamics(robot.A, ConstantRates(robot.B), **common)
     gen = torch.Generator().manual_seed(0)
@@ -236,6 +239,37 @@ def pair_dynamics(system, barrier: Barrier, data: Dataset | None = None,
     return PairDynamics(a, rates, **common)
 
 
+def known_pair(system, common: dict) -> PairDynamics:
+    r"""The pair under the ``known`` model of a linear robot on its LQR controller.
+
+    The obstacle moves as o' = (A - B K) s_o + B K P g_o (its own controller towards its
+    goal g_o, :class:`cbfirl.systems.LinearFullSystem`), so with s_o = q + s_a
+
+        q' = (A - B K) q - B K (s_a - P g_o) - B u,
+
+    r = s_a - P g_o: the agent's state less the obstacle goal's reference (the goal at rest).
+    """
+    robot = system.robot
+    if not (hasattr(system, "F_obstacle") and robot.readout_is_state
+            and robot.feature_dim == robot.n):  # fmt: skip
+        raise UsageError(f"--certify-model known: robot {robot.name} is not linear with its "
+                         "state as readout, so its obstacles' own controller has no linear "
+                         "pair form here")  # fmt: skip
+    n = robot.n
+    return PairDynamics(system.F_obstacle[:n, :n], LinearRates(-robot.B @ robot.K, robot.B),
+                        **common)  # fmt: skip
+
+
+def _pair_r(system, dyn: PairDynamics, z: torch.Tensor) -> torch.Tensor:
+    """r of every pair of bodies z [B, N + 1, body_dim]: [B, N, dims]."""
+    n = system.robot.n
+    agent = z[:, :1, :n].expand(-1, z.shape[1] - 1, -1)
+    if isinstance(dyn.rates, LinearRates):  # known: s_a - P g_o
+        goal = z[:, 1:, n:]
+        return agent - goal @ torch.as_tensor(system.robot.P.T, dtype=z.dtype)
+    return agent[..., list(dyn.rates.split)]
+
+
 def _widened(x: torch.Tensor, margin: float) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = x.min(0).values.numpy(), x.max(0).values.numpy()
     return lo - margin * (hi - lo), hi + margin * (hi - lo)
@@ -253,7 +287,7 @@ def pair_domain(system, data: Dataset, margin: float,
     lo, hi = _widened(q, margin)
     if dyn is None or not dyn.rates.dims:
         return lo, hi
-    r_lo, r_hi = _widened(_agent_states(system, data)[:, list(dyn.rates.split)], margin)
+    r_lo, r_hi = _widened(_pair_r(system, dyn, z).reshape(-1, dyn.rates.dims), margin)
     return np.concatenate([lo, r_lo]), np.concatenate([hi, r_hi])
 
 
@@ -286,6 +320,8 @@ def coordinates(system, dyn: PairDynamics) -> dict:
         f"({', '.join(names)}; rho is robot {robot.name}'s readout, position then velocity)",
         "r": [],
     }
+    if isinstance(dyn.rates, LinearRates):
+        out["r"] = [f"agent.{name} - P goal_obstacle" for name in robot.state_names]
     if isinstance(dyn.rates, RobotRates):
         rates = dyn.rates
         out["r"] = [f"agent.{robot.state_names[j]}" for j in rates.split]

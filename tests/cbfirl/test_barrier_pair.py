@@ -40,13 +40,13 @@ def _barrier(system, env):
     return Barrier(system, collision_radius=get_setting(env).collision_radius).double()
 
 
-def _full_margin(system, barrier, z):
-    """m of pair (agent, obstacle 0) from the full system: grad h . (f_a + g_a u*, v_o, 0) + ..."""
+def _full_margin(system, barrier, z, model="constant-velocity"):
+    """m of pair (agent, obstacle 0) from the full system: grad h . (f_a + g_a u*, o') + ..."""
     za, zo = z[:, :1].clone().requires_grad_(True), z[:, 1:2].clone().requires_grad_(True)
     h = barrier.pairs(za, zo)[:, 0]
     ga, go = torch.autograd.grad(h.sum(), (za, zo))
     ga, go = ga[:, 0], go[:, 0]
-    cv = ObstacleModel("constant-velocity").drift(system, zo.detach())[:, 0]
+    cv = ObstacleModel(model).drift(system, zo.detach())[:, 0]
     lf = (ga * system.agent_drift(za.detach())[:, 0]).sum(1) + (go * cv).sum(1)
     lg = torch.einsum("bn,bnm->bm", ga, system.agent_input(za.detach())[:, 0])
     u_max = torch.as_tensor(system.robot.u_max, dtype=torch.float64)
@@ -72,6 +72,33 @@ def test_the_pairs_margin_is_the_full_systems(env):
     h_full, m_full = _full_margin(system, barrier, z)
     torch.testing.assert_close(h.detach(), h_full)
     torch.testing.assert_close(m.detach(), m_full)
+
+
+@pytest.mark.parametrize("env", ("racecar-8", "drone-32"))
+def test_the_known_models_pair_is_the_full_systems(env):
+    """Under the known model (the obstacle on its LQR towards its goal), r = s_a - P g_o."""
+    system, z = _pair_states(env, 64)
+    barrier = _barrier(system, env)
+    data = SimpleNamespace(states=z.reshape(len(z), -1).float())
+    dyn = pair_dynamics(system, barrier, data, 0.1, known=True)
+    n = system.robot.n
+    r = z[:, 0, :n] - z[:, 1, n:] @ torch.as_tensor(system.robot.P.T)
+    w = torch.cat([z[:, 1, :n] - z[:, 0, :n], r], 1).requires_grad_(True)
+    _, m = certify.margin(pair_value(barrier), w, dyn, ALPHA, 0.0)
+    torch.testing.assert_close(m.detach(), _full_margin(system, barrier, z, "known")[1])
+    domain = pair_domain(system, data, 0.1, dyn)
+    assert len(domain[0]) == 2 * n
+    if env == "racecar-8":  # sound there too: h raised by 6.0, R3 certified somewhere
+        with torch.no_grad():
+            barrier.net[-1].bias.fill_(6.0)
+        bounds, h = pair_functions(system, barrier)
+        result = certify.certify("R3", bounds, h, dyn, domain, alpha=ALPHA,
+                                 search=Search(depth=30, max_boxes=20_000))  # fmt: skip
+        assert result["certified_share"] > 0, certify.share_text(result)
+        assert certify.violations(result, h, dyn, alpha=ALPHA, points=100_000) == 0
+    unicycle, _ = _pair_states("unicycle-8", 2)
+    with pytest.raises(UsageError, match="--certify-model known: robot unicycle"):
+        pair_dynamics(unicycle, _barrier(unicycle, "unicycle-8"), known=True)
 
 
 def test_each_robot_gets_the_pair_it_has():

@@ -178,6 +178,21 @@ def test_certify_writes_a_certificate_and_check_fails_where_it_is_not_one(
     assert "violated: certificate: R3 (forward invariance" in err
 
 
+def test_certify_under_the_known_model_adds_the_obstacles_goal_to_the_domain(
+    small_data, tmp_path, capsys
+):
+    out = tmp_path / "cert.json"
+    args = ["--env", "racecar-8", "--barrier", str(small_data), "--episodes", "2", "--starts",
+            "2", "--quiet", "--certify", "--certify-model", "known", "--certify-boxes", "5000",
+            "--certify-out", str(out)]  # fmt: skip
+    assert inspect_cli.main(args) == 0
+    assert "certificate (known obstacles" in capsys.readouterr().out
+    cert = json.loads(out.read_text())
+    assert cert["obstacle_model"] == "known" and cert["doomed_states"] is None
+    assert len(cert["conditions"]["R3"]["domain"][0]) == 8  # q and r = s_a - P g_o
+    assert cert["coordinates"]["r"][0] == "agent.px - P goal_obstacle"
+
+
 def test_the_ipopt_counterexamples_lie_where_the_verifier_has_no_certificate(small_data):
     data = load_or_generate(SMALL)
     barrier = load_barrier(small_data)[0].double()
