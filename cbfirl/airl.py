@@ -67,6 +67,9 @@ class AIRLConfig:
     """Policy iterations (one batch of full episodes each)."""
     steps_per_iteration: int = 6400
     """Agent-steps per iteration (episodes = steps / horizon)."""
+    train_horizon: int | None = None
+    """Steps of each training episode (None: the env's horizon, which evaluation keeps; the
+    authors' stage: 50, train_trpo_cbf.py:142). The env's: training sees what is scored."""
     gamma: float = 0.99
     """Discount factor."""
     gae_lambda: float = 0.95
@@ -188,6 +191,8 @@ class AIRLConfig:
             fraction=("gamma", "gae_lambda"),
         )
         require(self, nonnegative=("bc_steps",), positive=("trpo_steps",))
+        if self.train_horizon is not None and self.train_horizon < 1:
+            raise ConfigError("train_horizon", f"must be positive, got {self.train_horizon}")
         if self.replay_paths is not None and self.replay_paths < 1:
             raise ConfigError("replay_paths", f"must be positive, got {self.replay_paths}")
         if self.baseline == "linear" and self.generator != "trpo":

@@ -55,14 +55,16 @@ from solvers.config import ConfigError, require
 
 AUTHORS_TRPO = {
     "trpo_ratio": "previous-step", "line_search": "states", "gae_lambda": 0.98,
-    "generator_reward": "g", "baseline": "linear",
+    "generator_reward": "g", "baseline": "linear", "steps_per_iteration": 10_000,
+    "train_horizon": 50,
 }  # fmt: skip
 """The authors' TRPO stage beyond the generator the fidelity study already varies
 (``CBFIRLConfig`` fields, YY-GX/CBFIRL at 16e85a1): the surrogate ratio against each step's
 own start (irl_npo_comb.py:356, 486), one draw of the loss's states per step with its action
 noise redrawn (irl_npo_comb.py:317-323), GAE lambda 0.98 (irl_trpo_comb.py:68), the
-state reward g(s) (airl_state.py:238-243) and garage's linear feature baseline
-(train_trpo_cbf.py:216)."""
+state reward g(s) (airl_state.py:238-243), garage's linear feature baseline
+(train_trpo_cbf.py:216) and a batch of 10 000 steps in 50-step episodes
+(train_trpo_cbf.py:292, :142)."""
 AUTHORS_DISCRIMINATOR = {"disc_lr": 1e-2, "disc_batch": 32, "disc_noise": 0.0,
                          "replay_paths": 2000}  # fmt: skip
 """The discriminator during the authors' stage (``CBFIRLConfig`` fields): Adam 1e-2
@@ -165,6 +167,12 @@ class CBFIRLConfig:
     baseline: Baseline | None = None
     """The stage's GAE baseline (None: AIRL's, ``AIRLConfig.baseline``; the authors:
     ``linear``, garage's linear feature baseline, train_trpo_cbf.py:216)."""
+    steps_per_iteration: int | None = None
+    """The stage's batch in agent-steps (None: AIRL's; the authors: 10 000,
+    train_trpo_cbf.py:292)."""
+    train_horizon: int | None = None
+    """The stage's training episodes' length (None: AIRL's; the authors: 50,
+    train_trpo_cbf.py:142)."""
     max_kl: float | None = None
     """The stage's TRPO step size, the KL bound (None: AIRL's ``trpo.max_kl``; the authors:
     0.01 on racecar-16, 0.001 in their longer racecar-8 run, :data:`AUTHORS_SCRIPTS`)."""
@@ -188,7 +196,8 @@ class CBFIRLConfig:
             raise ConfigError("bc_coef", f"must be non-negative, got {self.bc_coef}")
         if self.gae_lambda is not None and not 0 <= self.gae_lambda <= 1:
             raise ConfigError("gae_lambda", f"must be in [0, 1], got {self.gae_lambda}")
-        for name in ("disc_lr", "disc_batch", "replay_paths", "max_kl"):
+        for name in ("disc_lr", "disc_batch", "replay_paths", "max_kl", "steps_per_iteration",
+                     "train_horizon"):  # fmt: skip
             if (value := getattr(self, name)) is not None and not value > 0:
                 raise ConfigError(name, f"must be positive, got {value}")
         if self.disc_noise is not None and not self.disc_noise >= 0:
@@ -202,6 +211,7 @@ class CBFIRLConfig:
                 "generator", "trpo_steps", "bc_coef", "scenarios", "entropy_coef", "advantages",
                 "line_search", "policy", "trpo_ratio", "generator_reward", "gae_lambda",
                 "disc_lr", "disc_batch", "disc_noise", "replay_paths", "baseline",
+                "steps_per_iteration", "train_horizon",
             )
         }  # fmt: skip
         changes = {k: v for k, v in changes.items() if v is not None}

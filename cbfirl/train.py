@@ -220,8 +220,7 @@ def train(run: Run, *, resume: bool = False, progress: bool = False, every: int 
     data = load_or_generate(
         DataConfig(env=run.env, episodes=run.config.data_episodes), progress=progress
     )
-    horizon = make_env(run.env).horizon
-    env = make_env(run.env, num_envs=episodes_per_iteration(run.config.airl, horizon))
+    env = training_env(run.env, run.config.airl)
     t = _Training(run, airl.make_agent(env, data, run.config.airl), env, data, gen, clock)
     checkpoint = run.out / "checkpoint.pt"
     start = _resume(t, checkpoint) if resume and checkpoint.exists() else _start(t, progress)
@@ -324,6 +323,9 @@ def _hooks(t: _Training) -> StageHooks:
         hooks = StageHooks(run.config.airl)
     else:
         config = run.config.cbfirl.stage_airl(run.config.airl)  # its generator, cloning, ...
+        batch = ("steps_per_iteration", "train_horizon")
+        if any(getattr(config, k) != getattr(run.config.airl, k) for k in batch):
+            t.env = training_env(run.env, config)  # the stage's own batch
         context = StageContext(run.config, config, t.agent, t.env, t.barrier)
         hooks = stage_named(run.method).hooks(context)
     t.agent.policy.squashed = hooks.airl.policy == "squashed"  # a stage may unsquash it
@@ -476,14 +478,23 @@ def episodes_per_iteration(config: AIRLConfig, horizon: int) -> int:
     return max(1, config.steps_per_iteration // horizon)
 
 
+def training_env(env: str, config: AIRLConfig) -> BatchedEnv:
+    """The batched env an iteration steps: its episodes of ``train_horizon`` steps, whole."""
+    horizon = config.train_horizon or make_env(env).horizon
+    out = make_env(env, num_envs=episodes_per_iteration(config, horizon))
+    out.horizon = horizon
+    return out
+
+
 def with_steps(config: TrainProfile, method: str, env: str, steps: int) -> TrainProfile:
     """``config`` with the stage of ``method`` long enough for ``steps`` agent-steps.
 
     An iteration steps every one of its episodes to the horizon, so the stage gets
     ceil(steps / (episodes x horizon)) iterations.
     """
-    horizon = make_env(env).horizon
-    per_iteration = episodes_per_iteration(config.airl, horizon) * horizon
+    airl_config = config.airl if method == "airl" else config.cbfirl.stage_airl(config.airl)
+    stepped = training_env(env, airl_config)
+    per_iteration = stepped.num_envs * stepped.horizon
     name = stage_config(method)
     stage = getattr(config, name)
     return replace(config, **{name: replace(stage, iterations=-(-steps // per_iteration))})

@@ -31,7 +31,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "generator": "ppo", "trpo": TRPO_BEFORE, "trpo_steps": 1, "scenarios": "fresh",
         "advantages": "global", "line_search": "fixed", "policy": "squashed",
         "trpo_ratio": "sampling", "generator_reward": "f", "replay_paths": None,
-        "baseline": "network",
+        "baseline": "network", "train_horizon": None,
     },
     BarrierConfig: {
         "variant": "relative", "dangerous_set": "ours", "observation_radius": 1.0,
@@ -44,6 +44,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "advantages": None, "line_search": None, "policy": None, "trpo_ratio": None,
         "generator_reward": None, "gae_lambda": None, "disc_lr": None, "disc_batch": None,
         "disc_noise": None, "replay_paths": None, "max_kl": None, "baseline": None,
+        "steps_per_iteration": None, "train_horizon": None,
     },
     CertifyConfig: {"known": False},
     FilterConfig: ORACLE_FIELDS,

@@ -261,6 +261,7 @@ def test_the_stage_overrides_the_authors_trpo_settings():
     config = CBFIRLConfig(**AUTHORS_TRPO, generator="trpo").stage_airl(airl.AIRLConfig())
     assert (config.trpo_ratio, config.line_search) == ("previous-step", "states")
     assert (config.gae_lambda, config.generator_reward, config.baseline) == (0.98, "g", "linear")
+    assert (config.steps_per_iteration, config.train_horizon) == (10_000, 50)
     with pytest.raises(ConfigError, match="baseline"):  # garage's TRPO's, not PPO's
         CBFIRLConfig(baseline="linear").stage_airl(airl.AIRLConfig())
     with pytest.raises(ConfigError, match="gae_lambda"):

@@ -7,6 +7,7 @@ import torch
 from cbfirl import airl, cli, train
 from cbfirl.checkpoints import load_policy, load_run
 from cbfirl.envs import make_env
+from solvers.config import ConfigError
 from solvers.qp_filter import SafetyFilter
 
 
@@ -411,3 +412,21 @@ def test_the_flags_qp_loop_refuses_are_fields_of_the_stages_config():
     names = {f.name for f in dataclasses.fields(train.TrainProfile().cbfirl)}
     assert set(train.DERIVATIVE_LOSS_FIELDS) <= names  # a misspelt one would refuse nothing
     assert set(train.AIRL_RUN_FIELDS) <= {f.name for f in dataclasses.fields(train.AIRLConfig)}
+
+
+def test_the_stages_own_batch_steps_episodes_of_its_length(tmp_path):
+    """The authors' batch: steps_per_iteration in whole episodes of train_horizon steps."""
+    env = train.training_env("racecar-8", airl.AIRLConfig(steps_per_iteration=200,
+                                                          train_horizon=50))  # fmt: skip
+    assert (env.num_envs, env.horizon) == (4, 50)
+    airl_run = tmp_path / "airl"
+    train.train(smoke("airl", 1, airl_run))
+    stage = replace(train.PROFILES["smoke"].cbfirl, iterations=2, steps_per_iteration=300,
+                    train_horizon=30)  # fmt: skip
+    out = tmp_path / "c"
+    config = replace(train.PROFILES["smoke"], cbfirl=stage)
+    r = train.train(replace(smoke("cbfirl", 1, out, airl_run=airl_run), config=config))
+    assert [row["agent_steps"] for row in _rows(out)] == [300, 600] and r["agent_steps"] == 600
+    assert train.with_steps(config, "cbfirl", "racecar-8", 900).cbfirl.iterations == 3
+    with pytest.raises(ConfigError, match="train_horizon"):
+        airl.AIRLConfig(train_horizon=0)
