@@ -8,7 +8,9 @@ into it first, as ``studies.ablation`` would) is verified as ``python -m cbfirl.
 --certify`` verifies it (:func:`cbfirl.barrier.certified.certificate`: R1 and R3 over the
 box of the demonstrations' pairs w = (q, r) widened by 0.1 per side), ``--runs`` times on
 one thread; a row gives w's dimensions, the median boxes per second with every run's, the
-seconds and the shares certified and refuted at that budget.
+seconds and the shares certified and refuted at that budget. A second table asks how
+complete the verifier is: R1 and R3 of a valid barrier of the racecar's pair and of a tanh
+network fitted to it (:mod:`solvers.certify_reference`), at the same budget.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ from cbfirl.cli import Parser, count_arg, guarded, progress_bar, writable_cache,
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
 from cbfirl.io import write_text_atomic
+from solvers.certify import CONDITIONS, Search, certify, racecar_pair
+from solvers.certify_reference import DOMAIN, braking_barrier, fitted_network
 from studies.command import choose
 from studies.nodes import barrier_node, data_node
 from studies.profiles import PROFILES, TRAIN_PROFILES
@@ -67,6 +71,32 @@ def benchmark_rows(env: str, barrier, data, config: CertifyConfig, runs: int, ba
             "certified_share": per[0]["certified_share"],
             "refuted_share": per[0]["refuted_share"], "verdict": per[0]["verdict"],
         })  # fmt: skip
+    return rows
+
+
+def completeness_rows(config: CertifyConfig) -> list[dict]:
+    """R1 and R3 of a valid barrier and of a network fitted to it, on the racecar's pair.
+
+    The braking-distance barrier (valid on :data:`solvers.certify_reference.DOMAIN`) and a
+    32x32 tanh network of the learned barrier's form fitted to it: what the verifier proves
+    of a network that is (nearly) valid, at the same budget.
+    """
+    robot = make_env("racecar-8").system.robot
+    radius = 0.07
+    dyn = racecar_pair(robot.A, robot.B, robot.u_max, radius)
+    braking = braking_barrier(radius)
+    scale = torch.tensor([1 / radius, 1 / radius, 1 / 0.53, 1 / 0.53], dtype=torch.float64)
+    fitted = fitted_network(braking[1], DOMAIN, radius, scale)
+    barriers = {"braking (valid)": braking, "network fitted to it": fitted}
+    search = Search(depth=config.depth, max_boxes=config.boxes)
+    rows = []
+    for name, (bounds, h) in barriers.items():
+        for condition in CONDITIONS:
+            r = certify(condition, bounds, h, dyn, DOMAIN, alpha=config.alpha, search=search)
+            rows.append({"barrier": name, "condition": condition, "boxes": r["boxes_explored"],
+                         "seconds": round(r["seconds"], 2), "verdict": r["verdict"],
+                         "certified_share": r["certified_share"],
+                         "refuted_share": r["refuted_share"]})  # fmt: skip
     return rows
 
 
@@ -134,6 +164,13 @@ def _run(args) -> int:
     write_text_atomic(args.out, text.getvalue())
     print(f"the verifier at {args.boxes:,} boxes per condition, depth {args.depth}, one thread")
     print(markdown(rows), end="")
+    print("\ncompleteness on the racecar's pair: a valid barrier and a network fitted to it")
+    print("| barrier | condition | verdict | certified | refuted | boxes | seconds |\n"
+          "| --- | --- | --- | --- | --- | --- | --- |")  # fmt: skip
+    for r in completeness_rows(config):
+        print(f"| {r['barrier']} | {r['condition']} | {r['verdict']} | "
+              f"{r['certified_share']:.1%} | {r['refuted_share']:.1%} | {r['boxes']:,} | "
+              f"{r['seconds']} |")  # fmt: skip
     return 0
 
 

@@ -6,7 +6,8 @@ import torch
 
 from solvers import certify
 from solvers.certify import Search, racecar_pair
-from solvers.intervals import Bounds, cat
+from solvers.certify_reference import DOMAIN, braking_barrier, fitted_network
+from solvers.intervals import Bounds
 
 A = np.zeros((4, 4))
 A[0, 2] = A[1, 3] = 1.0
@@ -15,25 +16,9 @@ B[2, 0] = B[3, 1] = 1.0
 RACECAR = racecar_pair(A, B, np.full(2, 2.0), radius=0.07)
 """The racecar's pair under a constant-velocity obstacle: dp' = dv, dv' = -u, |u_i| <= 2."""
 ALPHA = 5.0
-DOMAIN = (np.array([-1.5, -1.5, -0.5, -0.5]), np.array([1.5, 1.5, 0.5, 0.5]))
 EPS = 1e-12
-BRAKE, C = 2.0, 2.0
-FLOOR = 0.25
-DELTA = (C * C - FLOOR) / (2 * BRAKE) - RACECAR.radius
-
-
-def braking_torch(q):
-    s = (q[:, :2].square().sum(1) + EPS).sqrt()
-    phi = (2 * BRAKE * (s - RACECAR.radius - DELTA) + C * C).sqrt() - C
-    return phi + (q[:, :2] * q[:, 2:]).sum(1) / s
-
-
-def braking_bounds(q: Bounds) -> Bounds:
-    s = (q[0:2].square().sum() + EPS).at_least(EPS).sqrt()
-    shifted = (s - (RACECAR.radius + DELTA)).scale(torch.tensor([2 * BRAKE], dtype=torch.float64))
-    phi = (shifted + C * C).at_least(FLOOR).sqrt() - C
-    n = (q[0:2] * cat([s.reciprocal(), s.reciprocal()])).within(-1.0, 1.0)
-    return phi + (n * q[2:4]).sum()
+braking_bounds, braking_torch = braking_barrier(RACECAR.radius)
+"""The braking-distance barrier (solvers.certify_reference), a = c = 2, floor 0.25."""
 
 
 def distance_torch(q):
@@ -81,33 +66,11 @@ def test_the_bounded_model_costs_the_certificate_its_robust_term():
     assert result["verdict"] == "refuted"
 
 
-def _fitted_network():
-    """A tanh network of the learned barrier's form fitted to the braking barrier."""
-    torch.manual_seed(0)
-    scale = torch.tensor([1 / 0.07, 1 / 0.07, 1 / 0.53, 1 / 0.53], dtype=torch.float64)
-    net = torch.nn.Sequential(torch.nn.Linear(5, 32), torch.nn.Tanh(), torch.nn.Linear(32, 32),
-                              torch.nn.Tanh(), torch.nn.Linear(32, 1)).double()  # fmt: skip
-    lo, hi = (torch.tensor(v) for v in DOMAIN)
-
-    def features(q):
-        s = (q[:, :2].square().sum(1, keepdim=True) + EPS).sqrt()
-        return torch.cat([q * scale, (s - 0.07) / 0.07], 1)
-
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    for _ in range(1500):
-        q = lo + (hi - lo) * torch.rand(4096, 4, dtype=torch.float64)
-        loss = (net(features(q)).squeeze(1) - braking_torch(q)).square().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    layers = [(m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, torch.nn.Linear)]
-    bounds = certify.network_barrier(layers, scale, 0.07, slice(0, 2))
-    return bounds, lambda q: net(features(q)).squeeze(1)
-
-
 @pytest.fixture(scope="module")
 def network():
-    return _fitted_network()
+    """A tanh network of the learned barrier's form fitted to the braking barrier."""
+    scale = torch.tensor([1 / 0.07, 1 / 0.07, 1 / 0.53, 1 / 0.53], dtype=torch.float64)
+    return fitted_network(braking_torch, DOMAIN, RACECAR.radius, scale)
 
 
 def test_a_network_fitted_to_the_valid_barrier_is_certified_or_refuted_consistently(network):

@@ -18,7 +18,9 @@ def test_small_run_verifies_each_condition_and_writes_its_rows(tmp_path, monkeyp
         runs = [float(x) for x in r["boxes_per_s_runs"].split()]
         assert len(runs) == 2 and min(runs) <= float(r["boxes_per_s_median"]) <= max(runs)
         assert 2000 <= int(r["boxes"]) and 0 <= float(r["certified_share"]) <= 1
-    assert "| racecar-8 | 4 | R1 |" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "| racecar-8 | 4 | R1 |" in text
+    assert "| braking (valid) | R3 |" in text and "| network fitted to it | R3 |" in text
 
 
 def test_an_unknown_env_is_one_line(capsys, exit_code):

@@ -1,0 +1,78 @@
+r"""Reference barriers of the verifier: a valid CBF of the double integrator's pair, and a network.
+
+The braking-distance barrier, after Wang, Ames and Egerstedt (2017), smoothed so that it is
+defined for every s >= 0,
+
+    h(q) = sqrt(2 a (s - r - delta) + c^2) - c + n . dv,   s = |dp|, n = dp / s,
+    delta = (c^2 - floor) / (2 a) - r   (the root's argument at least ``floor`` at s = 0),
+
+is a valid CBF of the pair dp' = dv, dv' = -u, |u_i| <= a, for every alpha >= 0 (its proof
+is the docstring of ``tests/solvers/test_certify.py``'s known-answer test). A tanh network of
+the learned barrier's form fitted to it (:func:`fitted_network`) asks how much of that
+validity the verifier's interval bounds can prove of a network: the verifier's completeness,
+apart from whether a trained barrier is valid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from solvers.certify import network_barrier
+from solvers.intervals import Bounds, cat
+
+EPS = 1e-12
+"""The distance's smoothing, sqrt(|dp|^2 + eps), as the learned barrier's."""
+DOMAIN = (np.array([-1.5, -1.5, -0.5, -0.5]), np.array([1.5, 1.5, 0.5, 0.5]))
+"""The racecar pair's box the braking barrier's proof is written for (|dv| <= 0.71)."""
+
+
+def braking_barrier(radius: float, *, brake: float = 2.0, c: float = 2.0,
+                    floor: float = 0.25) -> tuple[Callable, Callable]:  # fmt: skip
+    """The braking-distance barrier's bounds over boxes and its values at points q [P, 4]."""
+    delta = (c * c - floor) / (2 * brake) - radius
+
+    def h(q: torch.Tensor) -> torch.Tensor:
+        s = (q[:, :2].square().sum(1) + EPS).sqrt()
+        phi = (2 * brake * (s - radius - delta) + c * c).sqrt() - c
+        return phi + (q[:, :2] * q[:, 2:4]).sum(1) / s
+
+    def bounds(q: Bounds) -> Bounds:
+        s = (q[0:2].square().sum() + EPS).at_least(EPS).sqrt()
+        shifted = (s - (radius + delta)).scale(torch.tensor([2 * brake], dtype=torch.float64))
+        phi = (shifted + c * c).at_least(floor).sqrt() - c
+        n = (q[0:2] * cat([s.reciprocal(), s.reciprocal()])).within(-1.0, 1.0)
+        return phi + (n * q[2:4]).sum()
+
+    return bounds, h
+
+
+def fitted_network(h_fn: Callable, domain: tuple[np.ndarray, np.ndarray], radius: float,
+                   scale: torch.Tensor, *, steps: int = 1500,
+                   seed: int = 0) -> tuple[Callable, Callable]:  # fmt: skip
+    """A 32x32 tanh network on the learned barrier's features fitted to ``h_fn``.
+
+    Least squares on uniform samples of ``domain``, by Adam; its bounds and its values.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(5, 32), torch.nn.Tanh(), torch.nn.Linear(32, 32),
+                              torch.nn.Tanh(), torch.nn.Linear(32, 1)).double()  # fmt: skip
+    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in domain)
+
+    def features(q):
+        s = (q[:, :2].square().sum(1, keepdim=True) + EPS).sqrt()
+        return torch.cat([q * scale, (s - radius) / radius], 1)
+
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(steps):
+        q = lo + (hi - lo) * torch.rand(4096, 4, generator=gen, dtype=torch.float64)
+        loss = (net(features(q)).squeeze(1) - h_fn(q)).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    layers = [(m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, torch.nn.Linear)]
+    bounds = network_barrier(layers, scale, radius, slice(0, 2))
+    return bounds, lambda q: net(features(q)).squeeze(1)
