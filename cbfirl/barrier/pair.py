@@ -51,7 +51,7 @@ def _sqrt(x: Bounds) -> Bounds:
 
 
 INTERVAL = Ops("interval", Bounds.sin, Bounds.cos, Bounds.tanh, _sqrt, _no_atan2)
-"""A robot's components as :class:`solvers.certify.Bounds` (one quantity each)."""
+"""A robot's components as :class:`solvers.intervals.Bounds` (one quantity each)."""
 CHECK_STATES = 256
 """Random agent states at which the readout's rates are checked and r is found."""
 
