@@ -31,6 +31,14 @@ def product(alo, ahi, blo, bhi):
     return p.amin(0), p.amax(0)
 
 
+def tanh_slope(lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The range of tanh' = 1 - tanh^2 over [lo, hi]: least farthest from 0, most nearest."""
+    straddles = (lo <= 0) & (hi >= 0)
+    near = torch.where(straddles, 0.0, torch.minimum(lo.abs(), hi.abs()))
+    far = torch.maximum(lo.abs(), hi.abs())
+    return 1 - far.tanh() ** 2, 1 - near.tanh() ** 2
+
+
 def interval_dot(alo, ahi, blo, bhi) -> tuple[torch.Tensor, torch.Tensor]:
     """The interval of sum_k a_k b_k over the last axis, widened outward (a, b broadcast)."""
     lo, hi = product(alo, ahi, blo, bhi)
@@ -90,12 +98,8 @@ class Bounds:
         return self._make(lo, hi, glo, ghi)
 
     def tanh(self) -> Bounds:
-        """tanh, monotone; its derivative 1 - tanh^2 is largest nearest 0."""
-        straddles = (self.lo <= 0) & (self.hi >= 0)
-        near = torch.where(straddles, 0.0, torch.minimum(self.lo.abs(), self.hi.abs()))
-        far = torch.maximum(self.lo.abs(), self.hi.abs())
-        return self._chain(self.lo.tanh(), self.hi.tanh(), 1 - far.tanh() ** 2,
-                           1 - near.tanh() ** 2)  # fmt: skip
+        """tanh, monotone; its derivative 1 - tanh^2 is largest nearest 0 (:func:`tanh_slope`)."""
+        return self._chain(self.lo.tanh(), self.hi.tanh(), *tanh_slope(self.lo, self.hi))
 
     def square(self) -> Bounds:
         """x^2; derivative 2x."""
