@@ -14,10 +14,12 @@ the same way. :func:`locked` serialises the processes that build one cached arte
 from __future__ import annotations
 
 import contextlib
+import csv
 import fcntl
 import glob
 import hashlib
 import importlib.metadata
+import io
 import json
 import os
 import platform
@@ -260,6 +262,15 @@ def save_atomic(obj: object, path: Path, *, seal: bool = False) -> None:
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` so that readers see the old file or the whole new one."""
     write_atomic(path, lambda f: f.write(text.encode()))
+
+
+def write_csv_atomic(path: Path, rows: list[dict]) -> None:
+    """Write ``rows`` (dicts with the same keys, in order) as a CSV file, atomically."""
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(path, text.getvalue())
 
 
 def versions(*extra: str) -> dict[str, str]:

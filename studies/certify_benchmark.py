@@ -15,8 +15,6 @@ network fitted to it (:mod:`solvers.certify_reference`), at the same budget.
 
 from __future__ import annotations
 
-import csv
-import io
 import statistics
 import sys
 from pathlib import Path
@@ -28,7 +26,7 @@ from cbfirl.barrier.certified import CertifyConfig, certificate
 from cbfirl.cli import Parser, count_arg, guarded, progress_bar, writable_cache, writable_folder
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
-from cbfirl.io import write_text_atomic
+from cbfirl.io import write_csv_atomic
 from solvers.certify import CONDITIONS, Search, certify, racecar_pair
 from solvers.certify_reference import DOMAIN, braking_barrier, fitted_network
 from studies.command import choose
@@ -157,11 +155,7 @@ def _run(args) -> int:
     rows = [row for env in envs
             for row in benchmark_rows(env, *barriers[env], config, args.runs, bar)]  # fmt: skip
     bar.close()
-    text = io.StringIO(newline="")
-    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(args.out, text.getvalue())
+    write_csv_atomic(args.out, rows)
     print(f"the verifier at {args.boxes:,} boxes per condition, depth {args.depth}, one thread")
     print(markdown(rows), end="")
     print("\ncompleteness on the racecar's pair: a valid barrier and a network fitted to it")

@@ -30,8 +30,6 @@ Writes ``--out`` (CSV) and prints both tables as markdown (``BENCHMARKS.md``'s f
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import statistics
 import sys
@@ -52,7 +50,7 @@ from cbfirl.cli import (
     writable_folder,
 )
 from cbfirl.envs import ENV_NAMES, PAPER_ENVS, make_env
-from cbfirl.io import write_text_atomic
+from cbfirl.io import write_csv_atomic
 from cbfirl.policies import policy_factory
 from cbfirl.rollout import check_episodes, initial_states
 from solvers.config import ConfigError, UsageError
@@ -319,11 +317,7 @@ def _run(args) -> int:
             env_name, alpha, timed, episodes=args.episodes, steps=steps, pair_s=pair_s[env_name]
         ))  # fmt: skip
     bar.close()
-    text = io.StringIO(newline="")
-    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(args.out, text.getvalue())
+    write_csv_atomic(args.out, rows)
     print(f"us per filtered state, B = {args.episodes}, one thread; refined: states the "
           "predictive filter planned for")  # fmt: skip
     print(markdown(rows), end="")

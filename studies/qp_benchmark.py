@@ -19,8 +19,6 @@ infeasible share. Written to ``--out`` (CSV) and ``--table`` (LaTeX, booktabs).
 
 from __future__ import annotations
 
-import csv
-import io
 import statistics
 import sys
 import time
@@ -42,7 +40,7 @@ from cbfirl.cli import (
 )
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import ENV_NAMES, make_env
-from cbfirl.io import default_cache_dir, write_text_atomic
+from cbfirl.io import default_cache_dir, write_csv_atomic, write_text_atomic
 from cbfirl.policies import check_policy, policy_factory
 from cbfirl.rollout import check_episodes, initial_states, rollout
 from solvers.config import UsageError
@@ -315,11 +313,7 @@ def _run(args) -> int:
     rows.sort(key=lambda r: r["total_us"])
     lie_rows = lie_variants(system, barrier, states, args.max_constraints)
     n_states = states.shape[0] * states.shape[1]
-    text = io.StringIO(newline="")
-    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    write_text_atomic(args.out, text.getvalue())
+    write_csv_atomic(args.out, rows)
     write_table(rows, args.table, args.env, n_states)
     print_rows(rows, lie_rows, f"{args.env}: {n_states} rollout states")
     return 0
