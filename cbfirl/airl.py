@@ -314,6 +314,10 @@ def collect(
         collided |= info["collision"]
         obs = next_obs
     batch = {k: torch.stack(v) for k, v in out.items()}
+    # each step's recorded next state, and which steps end their path (the authors' look-ahead)
+    batch["next_states"] = torch.cat([batch["states"][1:], env.state[None]])
+    batch["last"] = torch.zeros(batch["states"].shape[:2], dtype=torch.bool)
+    batch["last"][-1] = True
     batch["success_rate"] = success.float().mean().item()
     batch["collision_rate"] = collided.float().mean().item()
     return batch
@@ -517,7 +521,7 @@ def _trpo_terms(policy, flat, adv, config, data, expert, policy_regularizer):
     draws = torch.get_rng_state()
     drawn = None  # ``states``: the regulariser's states, drawn once for the step
     if config.line_search == "states" and hasattr(policy_regularizer, "draw"):
-        drawn = {**flat, "states": policy_regularizer.draw(flat["states"])}
+        drawn = {**flat, **policy_regularizer.draw(flat)}
 
     def terms(dist: torch.distributions.Normal) -> tuple[torch.Tensor, torch.Tensor]:
         if config.line_search == "fixed":

@@ -52,6 +52,10 @@ from cbfirl.barrier import Barrier
 from cbfirl.envs import BatchedEnv
 from cbfirl.nets import GaussianPolicy
 from solvers.config import ConfigError, require
+from solvers.obstacles import ObstacleModel
+
+CONSTANT_VELOCITY = ObstacleModel("constant-velocity")
+"""The obstacles after the recorded step of the authors' look-ahead."""
 
 AUTHORS_TRPO = {
     "trpo_ratio": "previous-step", "line_search": "states", "gae_lambda": 0.98,
@@ -85,6 +89,10 @@ out): the discriminator trains on (:data:`AUTHORS_DISCRIMINATOR`)."""
 AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
 """The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form
 at w = 1000, over 32 random states of each update."""
+AUTHORS_LOOKAHEAD = {"lookahead_obstacles": "recorded", "pad_last": True}
+"""Their look-ahead's obstacles (``CBFIRLConfig`` fields): the recorded next step, then
+constant velocity (comb_core.py:546-583), with each path's last step padded with zeros
+(imitation_learning.py:74-84)."""
 
 
 @dataclass(frozen=True)
@@ -112,6 +120,14 @@ class CBFIRLConfig:
     paper's method as written."""
     lookahead: int = 2
     """``authors``: k, the steps of the look-ahead (theirs: 2, since their h saw positions)."""
+    lookahead_obstacles: Literal["drift", "recorded"] = "drift"
+    """``authors``: how the obstacles move over the look-ahead: ``drift`` (their own, known
+    to the full state) or ``recorded`` (the sampled path's next state, then constant
+    velocity: the authors', comb_core.py:546-583). Drift: the model of every other term."""
+    pad_last: bool = False
+    """``recorded``: a path's last step, whose next state the authors' batch lacks, padded
+    with zeros (every obstacle at the origin, at rest: imitation_learning.py:74-84); off,
+    the env's own final state."""
     gain: float = 0.5
     """``authors``: gamma, the class-K gain in 1/s (theirs: 0.5, their 0.1 h over 0.2 s)."""
     authors_unsafe_weight: float = 2.0
@@ -179,6 +195,12 @@ class CBFIRLConfig:
 
     def __post_init__(self) -> None:
         require(self, positive=("iterations", "lookahead"))
+        if self.lookahead_obstacles == "recorded" and self.loss != "authors":
+            raise ConfigError("lookahead_obstacles", "recorded is the authors' form's; set loss "
+                              "authors")  # fmt: skip
+        if self.pad_last and self.lookahead_obstacles != "recorded":
+            raise ConfigError("pad_last", "pads the recorded next state; set "
+                              "lookahead_obstacles recorded")  # fmt: skip
         require(
             self,
             nonnegative=(
@@ -242,6 +264,23 @@ def condition(
     return (barrier.h(ahead) - h) / (steps * system.dt) + gain * h
 
 
+def recorded_ahead(env: BatchedEnv, x: torch.Tensor, u: torch.Tensor, x_next: torch.Tensor,
+                   steps: int) -> torch.Tensor:  # fmt: skip
+    """T^k(x, u) with the obstacles' first step the recorded one, then constant velocity.
+
+    The agent takes k Euler steps holding u; the obstacles are x_next's [M, nx] (the sampled
+    path's next state), then move at their velocity (the authors', comb_core.py:546-583).
+    """
+    system = env.system
+    nb = system.body_dim
+    ahead = torch.cat([system.step(x, u)[:, :nb], x_next[:, nb:]], 1)
+    for _ in range(steps - 1):
+        obstacles = system.bodies(ahead)[:, 1:]
+        obstacles = obstacles + system.dt * CONSTANT_VELOCITY.drift(system, obstacles)
+        ahead = torch.cat([system.step(ahead, u)[:, :nb], obstacles.flatten(1)], 1)
+    return ahead
+
+
 def authors_penalties(
     barrier: Barrier,
     env: BatchedEnv,
@@ -252,15 +291,23 @@ def authors_penalties(
     gain: float = 0.5,
     unsafe_weight: float = 2.0,
     unsafe_margin: float = 1e-3,
+    next_states: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The summands [M] of the authors' derivative loss (module docstring) at every state.
 
     Defaults: their code's (two steps, 0.5/s, h < 0 term weight 2 with margin 1e-3 of h).
+    ``next_states``: the recorded next states, for :func:`recorded_ahead` (None: the
+    obstacles' drift).
     """
     with torch.no_grad():
-        inside = barrier.h(states) >= 0
+        h = barrier.h(states)
+        inside = h >= 0
     action, _ = policy.sample(env.observe(states))
-    d = steps * env.system.dt * condition(barrier, env, states, action, gain, steps)
+    if next_states is None:
+        d = steps * env.system.dt * condition(barrier, env, states, action, gain, steps)
+    else:
+        ahead = recorded_ahead(env, states, action, next_states, steps)
+        d = barrier.h(ahead) - h + steps * env.system.dt * gain * h
     return torch.where(inside, torch.relu(-d), unsafe_weight * torch.relu(unsafe_margin - d))
 
 
@@ -296,6 +343,17 @@ def derivative_loss(penalty: torch.Tensor) -> torch.Tensor:
     return penalty.mean() if len(penalty) else penalty.new_zeros(())
 
 
+def drawn_rows(minibatch: dict, keys: tuple[str, ...], count: int, replacement: bool) -> dict:
+    """``keys``' rows of the minibatch: all, or ``count`` at random (torch's generator)."""
+    n = minibatch["states"].shape[0]
+    rows = None
+    if count and replacement:
+        rows = torch.randint(n, (count,))
+    elif 0 < count < n:
+        rows = torch.randperm(n)[:count]
+    return {k: minibatch[k] if rows is None else minibatch[k][rows] for k in keys}
+
+
 def regularizer(
     barrier: Barrier, env: BatchedEnv, policy: GaussianPolicy, config: CBFIRLConfig
 ) -> Callable[[dict], torch.Tensor] | None:
@@ -312,38 +370,30 @@ def regularizer(
     for p in barrier.parameters():
         p.requires_grad_(False)  # the barrier is frozen
 
-    def draw(states: torch.Tensor) -> torch.Tensor:
-        """The states the loss averages over: all, or ``config.states`` of them at random."""
-        if config.states and config.replacement:  # drawn from torch's generator
-            return states[torch.randint(states.shape[0], (config.states,))]
-        if 0 < config.states < states.shape[0]:
-            return states[torch.randperm(states.shape[0])[: config.states]]
-        return states
+    recorded = ("next_states", "last") if config.lookahead_obstacles == "recorded" else ()
+
+    def draw(minibatch: dict) -> dict:
+        """The rows the loss averages over: all, or ``config.states`` of them at random."""
+        rows = drawn_rows(minibatch, ("states", *recorded), config.states, config.replacement)
+        if config.pad_last:  # the authors' padding: zeros after each path's last step
+            rows["next_states"] = rows["next_states"] * ~rows["last"][:, None]
+        return rows
 
     def term(minibatch: dict, drawn: bool = False) -> torch.Tensor:
         """``drawn``: the minibatch's states are the ones to average over (:func:`draw`'s)."""
-        states = minibatch["states"] if drawn else draw(minibatch["states"])
+        rows = minibatch if drawn else draw(minibatch)
+        states = rows["states"]
         if config.loss == "authors":
             penalty = authors_penalties(
-                barrier,
-                env,
-                policy,
-                states,
-                steps=config.lookahead,
-                gain=config.gain,
+                barrier, env, policy, states, steps=config.lookahead, gain=config.gain,
                 unsafe_weight=config.authors_unsafe_weight,
-                unsafe_margin=config.authors_unsafe_margin,
-            )
+                unsafe_margin=config.authors_unsafe_margin, next_states=rows.get("next_states"),
+            )  # fmt: skip
         else:
             penalty = derivative_penalties(
-                barrier,
-                env,
-                policy,
-                states,
-                config.alpha,
-                unsafe_weight=config.unsafe_weight,
+                barrier, env, policy, states, config.alpha, unsafe_weight=config.unsafe_weight,
                 unsafe_margin=config.unsafe_margin,
-            )
+            )  # fmt: skip
         loss = derivative_loss(penalty)
         # whether the loss was active at all: read by the PPO update into the metrics
         term.diagnostics = {

@@ -38,7 +38,8 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "epsilon": 1e-12, "top_k": 0, "loss": "ours", "weight_decay": 0.0, "draws": "random",
     },
     CBFIRLConfig: {
-        "loss": "eq4", "lookahead": 2, "gain": 0.5, "authors_unsafe_weight": 2.0,
+        "loss": "eq4", "lookahead": 2, "lookahead_obstacles": "drift", "pad_last": False,
+        "gain": 0.5, "authors_unsafe_weight": 2.0,
         "authors_unsafe_margin": 1e-3, "states": 0, "replacement": False, "generator": None,
         "trpo_steps": None, "bc_coef": None, "scenarios": None, "entropy_coef": None,
         "advantages": None, "line_search": None, "policy": None, "trpo_ratio": None,

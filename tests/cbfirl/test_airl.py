@@ -183,11 +183,12 @@ def test_the_states_line_search_keeps_the_losss_states_and_redraws_its_noise():
     seen = []
 
     def regularizer(batch, drawn=False):  # the derivative loss's interface (cbf_loss)
-        states = batch["states"] if drawn else regularizer.draw(batch["states"])
+        states = batch["states"] if drawn else regularizer.draw(batch)["states"]
         seen.append(states)
         return states.sum() + policy.sample(batch["obs"])[0].sum()  # states and noise
 
-    regularizer.draw = lambda states: states[torch.randint(len(states), (3,))]
+    regularizer.draw = lambda batch: {"states": batch["states"][torch.randint(len(batch["states"]),
+                                                                                (3,))]}  # fmt: skip
     config = airl.AIRLConfig(generator="trpo", line_search="states")
     terms = airl._trpo_terms(policy, flat, torch.ones(8), config, None, None, regularizer)
     dist = policy.distribution(flat["obs"])

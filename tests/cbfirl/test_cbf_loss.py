@@ -6,6 +6,7 @@ from cbfirl.barrier import Barrier, PositionBarrier
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.nets import gradient_comparison
+from solvers.config import ConfigError
 
 
 @pytest.fixture
@@ -234,3 +235,53 @@ def test_the_authors_states_are_drawn_with_replacement_when_asked(
     assert rows.any(-1).all()  # every drawn state is one of the minibatch's
     if replacement:
         assert (rows.sum(0) > 1).any()  # 64 from 16: some drawn twice
+
+
+def test_the_recorded_look_ahead_moves_the_obstacles_as_the_authors_do(parts):
+    """The agent: k Euler steps holding u; the obstacles: the recorded next state, then at
+    its velocity (comb_core.py:546-583), by hand on the racecar with dt = 0.1."""
+    env, data, _, _ = parts
+    system = env.system
+    x = data.states[:1].clone()
+    x_next = data.states[1:2].clone()
+    u = torch.tensor([[1.0, -0.5]])
+    ahead = cbf_loss.recorded_ahead(env, x, u, x_next, steps=2)
+    z, z_next, z_ahead = (system.bodies(t)[0] for t in (x, x_next, ahead))
+    p, v = z[0, :2], z[0, 2:4]
+    p1, v1 = p + 0.1 * v, v + 0.1 * u[0]
+    torch.testing.assert_close(z_ahead[0, :2], p1 + 0.1 * v1)
+    torch.testing.assert_close(z_ahead[0, 2:4], v1 + 0.1 * u[0])
+    torch.testing.assert_close(z_ahead[1:, :2], z_next[1:, :2] + 0.1 * z_next[1:, 2:4])
+    torch.testing.assert_close(z_ahead[1:, 2:], z_next[1:, 2:])  # velocity and goal held
+
+
+def test_the_authors_padding_zeroes_the_next_state_of_each_paths_last_step(parts, monkeypatch):
+    env, data, agent, barrier = parts
+    seen = []
+
+    def spy(barrier, env, policy, states, *, next_states=None, **kw):
+        seen.append(next_states)
+        return states.new_zeros(states.shape[0])
+
+    monkeypatch.setattr(cbf_loss, "authors_penalties", spy)
+    rows = {"states": data.states[:4], "next_states": data.states[4:8],
+            "last": torch.tensor([False, True, False, True])}  # fmt: skip
+    for pad in (False, True):
+        config = cbf_loss.CBFIRLConfig(loss="authors", lookahead_obstacles="recorded",
+                                       pad_last=pad)  # fmt: skip
+        cbf_loss.regularizer(barrier, env, agent.policy, config)(rows)
+    unpadded, padded = seen
+    assert torch.equal(unpadded, data.states[4:8])
+    assert torch.equal(padded[[0, 2]], data.states[[4, 6]]) and not padded[[1, 3]].any()
+    with pytest.raises(ConfigError, match="pad_last"):
+        cbf_loss.CBFIRLConfig(loss="authors", pad_last=True)
+    with pytest.raises(ConfigError, match="lookahead_obstacles"):
+        cbf_loss.CBFIRLConfig(lookahead_obstacles="recorded")
+
+
+def test_a_batch_records_each_steps_next_state_and_its_paths_end(parts):
+    env, data, agent, _ = parts
+    batch = airl.collect(env, agent.policy, torch.Generator().manual_seed(0))
+    assert torch.equal(batch["next_states"][:-1], batch["states"][1:])
+    assert torch.equal(batch["next_states"][-1], env.state)
+    assert batch["last"][-1].all() and not batch["last"][:-1].any()

@@ -284,6 +284,25 @@ def test_the_stage_as_its_authors_ran_it(tmp_path):
     assert all(0 <= r["derivative_penalised_fraction"] <= 1 for r in rows)
 
 
+def test_the_authors_stage_runs_on_their_generator_and_look_ahead(tmp_path):
+    """Every authors' level of the stage at once: TRPO's, the look-ahead's, the batch's."""
+    airl_run = tmp_path / "airl"
+    train.train(smoke("airl", 1, airl_run))
+    out = tmp_path / "c"
+    args = ["--method", "cbfirl", *ARGS, "--profile", "smoke", "--airl", str(airl_run)]
+    authors = ["--cbfirl.trpo-ratio", "previous-step", "--cbfirl.line-search", "states",
+               "--cbfirl.gae-lambda", "0.98", "--cbfirl.generator-reward", "g",
+               "--cbfirl.baseline", "linear", "--cbfirl.steps-per-iteration", "400",
+               "--cbfirl.train-horizon", "50", "--cbfirl.lookahead-obstacles", "recorded",
+               "--cbfirl.pad-last"]  # fmt: skip
+    assert train.main([*args, "--out", str(out), *AUTHORS, *authors]) == 0
+    config = load_run(out)["config"]["cbfirl"]
+    assert (config["baseline"], config["pad_last"], config["train_horizon"]) == ("linear", True, 50)
+    rows = _rows(out)
+    assert [r["agent_steps"] for r in rows] == [400 * (i + 1) for i in range(len(rows))]
+    assert all(0 <= r["derivative_penalised_fraction"] <= 1 for r in rows)
+
+
 def test_the_authors_stage_resumes_exactly(tmp_path, monkeypatch, same_checkpoint):
     stage = replace(
         train.PROFILES["smoke"].cbfirl, iterations=4, loss="authors", states=32,
