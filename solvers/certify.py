@@ -11,6 +11,9 @@ dynamics are
 A moving q's position at q's velocity, and d, G the negated rates of the agent's readout
 (beyond its position, whose rate is its velocity), functions of some of the agent's state
 components r (:class:`AgentRates`; none for the racecar, whose pair is q' = A q - B u).
+Under the ``known`` model of a linear robot the obstacle follows its own controller
+towards its goal: A = A - B K and d = -B K r, r the agent's state less the obstacle goal's
+reference (:class:`LinearRates`).
 Over a box D of w = (q, r) the verifier proves or refutes
 
 - **R1** (unsafe excluded): h(q) < 0 wherever |q_pos| <= r_c, the collision radius;
