@@ -46,7 +46,7 @@ def study_barrier(profile: str, env: str, progress: bool):
     cache = study_cache()
     run_study([data, node], cache, jobs=1, progress=progress, desc=f"barrier {env}")
     barrier, _ = load_barrier(node.artefact(cache), env=env)
-    return barrier, load_or_generate(DataConfig(env=env))
+    return barrier, load_or_generate(DataConfig(env=env, episodes=data.spec.data_episodes))
 
 
 def benchmark_rows(env: str, barrier, data, config: CertifyConfig, runs: int, bar) -> list[dict]:
