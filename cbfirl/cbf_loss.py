@@ -272,13 +272,12 @@ def recorded_ahead(env: BatchedEnv, x: torch.Tensor, u: torch.Tensor, x_next: to
     path's next state), then move at their velocity (the authors', comb_core.py:546-583).
     """
     system = env.system
-    nb = system.body_dim
-    ahead = torch.cat([system.step(x, u)[:, :nb], x_next[:, nb:]], 1)
-    for _ in range(steps - 1):
-        obstacles = system.bodies(ahead)[:, 1:]
-        obstacles = obstacles + system.dt * CONSTANT_VELOCITY.drift(system, obstacles)
-        ahead = torch.cat([system.step(ahead, u)[:, :nb], obstacles.flatten(1)], 1)
-    return ahead
+    agent, obstacles = system.bodies(x)[:, 0], system.bodies(x_next)[:, 1:]
+    for k in range(steps):
+        agent = agent + system.dt * system.agent_rate(agent, u)
+        if k:  # after the recorded step, at their velocity
+            obstacles = obstacles + system.dt * CONSTANT_VELOCITY.drift(system, obstacles)
+    return torch.cat([agent, obstacles.flatten(1)], 1)
 
 
 def authors_penalties(

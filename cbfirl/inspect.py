@@ -53,6 +53,7 @@ from cbfirl.policies import check_policy, policy_factory
 from cbfirl.rollout import check_episodes, initial_states, rollout
 from solvers.certify import (
     MEANINGS,
+    PairDynamics,
     save_boxes,
     share_text,
     summary,
@@ -177,11 +178,11 @@ def _run(args) -> int:
         raise UsageError(f"--barrier: a {type(barrier).__name__} has no CasADi form, which the "
                          "inspection's symbolic Lie derivatives need")  # fmt: skip
     if args.certify:  # refused before any work
-        pair_dynamics(make_env(args.env).system, barrier, data, args.certify_margin,
-                      known=args.certify_model == "known")  # fmt: skip
+        dyn = pair_dynamics(make_env(args.env).system, barrier, data, args.certify_margin,
+                            known=args.certify_model == "known")  # fmt: skip
     report = inspect_barrier(args, data, barrier.double())
     if args.certify:
-        report["certificate"] = certificate(args, data, barrier.double())
+        report["certificate"] = certificate(args, data, barrier.double(), dyn)
     if args.json:
         print(json.dumps(report, indent=1))
     else:
@@ -271,7 +272,7 @@ def inspect_barrier(args, data, barrier: Barrier) -> dict:
     return report
 
 
-def certificate(args, data, barrier: Barrier) -> dict:
+def certificate(args, data, barrier: Barrier, dyn: PairDynamics) -> dict:
     """The certificate of R1 and R3 (:func:`solvers.certify.certify`), and where it went."""
     system = make_env(args.env).system
     a_max = FilterConfig.obstacle_acceleration if args.certify_model == "bounded" else 0.0
@@ -287,12 +288,11 @@ def certificate(args, data, barrier: Barrier) -> dict:
                                        unit="box", enabled=not args.quiet, leave=False)  # fmt: skip
         return lambda explored, _open, bar=bars[condition]: bar.update(explored - bar.n)
 
-    conditions = barrier_certificate(system, data, barrier, config, progress=progress)
+    conditions = barrier_certificate(system, data, barrier, config, progress=progress, dyn=dyn)
     for bar in bars.values():
         bar.close()
     with torch.no_grad():
         safe = float((barrier.h(data.safe_heldout.double()) >= 0).float().mean())
-    dyn = pair_dynamics(system, barrier, data, config.margin, known=config.known)
     sets = {"safe": data.safe, "safe_heldout": data.safe_heldout, "dangerous": data.dangerous}
     doomed = {k: [doomed_states(system, dyn, x), len(x)] for k, x in sets.items()}
     full = {

@@ -478,9 +478,14 @@ def episodes_per_iteration(config: AIRLConfig, horizon: int) -> int:
     return max(1, config.steps_per_iteration // horizon)
 
 
+def training_horizon(env: str, config: AIRLConfig) -> int:
+    """The steps of each training episode: ``train_horizon``, else the env's horizon."""
+    return config.train_horizon or make_env(env).horizon
+
+
 def training_env(env: str, config: AIRLConfig) -> BatchedEnv:
     """The batched env an iteration steps: its episodes of ``train_horizon`` steps, whole."""
-    horizon = config.train_horizon or make_env(env).horizon
+    horizon = training_horizon(env, config)
     out = make_env(env, num_envs=episodes_per_iteration(config, horizon))
     out.horizon = horizon
     return out
@@ -493,8 +498,8 @@ def with_steps(config: TrainProfile, method: str, env: str, steps: int) -> Train
     ceil(steps / (episodes x horizon)) iterations.
     """
     airl_config = config.airl if method == "airl" else config.cbfirl.stage_airl(config.airl)
-    stepped = training_env(env, airl_config)
-    per_iteration = stepped.num_envs * stepped.horizon
+    horizon = training_horizon(env, airl_config)
+    per_iteration = episodes_per_iteration(airl_config, horizon) * horizon
     name = stage_config(method)
     stage = getattr(config, name)
     return replace(config, **{name: replace(stage, iterations=-(-steps // per_iteration))})

@@ -69,10 +69,16 @@ class CertifyConfig:
                               "the other")  # fmt: skip
 
 
-def certificate(system, data: Dataset, barrier: Barrier, config: CertifyConfig, progress=None):
-    """R1's and R3's results (:func:`solvers.certify.certify`) on the data's domain."""
+def certificate(system, data: Dataset, barrier: Barrier, config: CertifyConfig, progress=None,
+                dyn: PairDynamics | None = None):  # fmt: skip
+    """R1's and R3's results (:func:`solvers.certify.certify`) on the data's domain.
+
+    ``dyn``: the pair's dynamics when the caller has them (:func:`pair_dynamics` of the
+    data and config).
+    """
     barrier = copy.deepcopy(barrier).double().eval()  # float64, the training copy untouched
-    dyn = pair_dynamics(system, barrier, data, config.margin, known=config.known)
+    if dyn is None:
+        dyn = pair_dynamics(system, barrier, data, config.margin, known=config.known)
     domain = pair_domain(system, data, config.margin, dyn)
     bounds, h = pair_functions(system, barrier)
     search = Search(depth=config.depth, max_boxes=config.boxes)
@@ -118,7 +124,7 @@ def certified_training(
     opt = torch.optim.Adam(barrier.parameters(), lr=1e-3)
     for k in range(config.rounds + 1):
         t0 = time.perf_counter()
-        results = certificate(system, data, barrier, config, progress)
+        results = certificate(system, data, barrier, config, progress, dyn)
         rows.append(_row(k, barrier, data, results, time.perf_counter() - t0))
         if all(r["verdict"] == "certified" for r in results.values()) or k == config.rounds:
             break

@@ -135,16 +135,24 @@ def readout_rates(robot: ControlAffineRobot, s: torch.Tensor, nq: int):
 
 
 def _readout_rates(robot: ControlAffineRobot, s: torch.Tensor, nq: int):
-    rho = stack_torch(robot.readout(list(s.unbind(-1)), TORCH), s)
-    f, g = robot.dynamics_torch(s)
+    _, f, g, jacs = _readout_jacobian(robot, s, range(robot.dim, nq))
     d = torch.zeros(len(s), nq, dtype=torch.float64)
     big = torch.zeros(len(s), nq, robot.m, dtype=torch.float64)
-    for i in range(robot.dim, nq):
-        (jac,) = torch.autograd.grad(rho[:, i].sum(), s, retain_graph=True, allow_unused=True)
-        if jac is not None:
-            d[:, i] = -(jac * f).sum(1).detach()
-            big[:, i] = -torch.einsum("pn,pnm->pm", jac, g).detach()
+    for i, jac in zip(range(robot.dim, nq), jacs, strict=True):
+        d[:, i] = -(jac * f).sum(1).detach()
+        big[:, i] = -torch.einsum("pn,pnm->pm", jac, g).detach()
     return d, big
+
+
+def _readout_jacobian(robot: ControlAffineRobot, s: torch.Tensor, rows) -> tuple:
+    """rho(s), f(s), g(s) and d rho_i / ds [P, n] for each i of ``rows`` at states s."""
+    rho = stack_torch(robot.readout(list(s.unbind(-1)), TORCH), s)
+    f, g = robot.dynamics_torch(s)
+    jacs = []
+    for i in rows:
+        (jac,) = torch.autograd.grad(rho[:, i].sum(), s, retain_graph=True, allow_unused=True)
+        jacs.append(torch.zeros_like(s) if jac is None else jac)
+    return rho, f, g, jacs
 
 
 def _agent_states(system, data: Dataset) -> torch.Tensor:
@@ -154,13 +162,10 @@ def _agent_states(system, data: Dataset) -> torch.Tensor:
 def _check_readout(robot: ControlAffineRobot, s: torch.Tensor) -> None:
     """The two facts the relative form rests on, at states s: else a UsageError."""
     s = s.detach().double().requires_grad_(True)
-    rho = stack_torch(robot.readout(list(s.unbind(-1)), TORCH), s)
-    f, g = robot.dynamics_torch(s)
+    rho, f, g, jacs = _readout_jacobian(robot, s, range(robot.readout_dim))
     u = (torch.rand(len(s), robot.m, dtype=torch.float64) * 2 - 1) * torch.as_tensor(robot.u_max)
     rate = f + (g @ u[..., None])[..., 0]
-    for i in range(robot.readout_dim):
-        (jac,) = torch.autograd.grad(rho[:, i].sum(), s, retain_graph=True, allow_unused=True)
-        jac = torch.zeros_like(s) if jac is None else jac
+    for i, jac in enumerate(jacs):
         if i < robot.dim and not torch.allclose((jac * rate).sum(1), rho[:, robot.dim + i],
                                                 atol=1e-9):  # fmt: skip
             raise UsageError(f"--certify: robot {robot.name}'s readout velocity is not its "
