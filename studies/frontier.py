@@ -19,18 +19,21 @@ one method with its knob swept (:func:`curves`):
   (:mod:`solvers.predictive_filter`), over its alpha in {1, 2, 5, 10} (at most 1 / dt).
 
 Every point is evaluated on the validation episodes (evaluation seed 1) and on the
-reported ones (seed 0), and gets 95% two-level bootstrap intervals (seeds, then episodes)
-on both axes. A method's operating point on an env is chosen on validation: the knob
-value with the fewest collisions per episode among those whose success is at least
-AIRL's - 0.02 (:data:`TOLERANCE`). It is reported on seed 0 beside AIRL + QP at Table 1's
-point, the safest method we had, to say whether some method is as safe at AIRL's success.
-Every run is the ablation's own node where the ablation has it (same keys), so a finished
-ablation is reused.
+reported ones (seed 0), and gets 95% intervals on both axes of what a new training run
+gives on new scenarios (:func:`studies.stats.interval`: the seeds crossed with the
+scenarios every run shares). A method's operating point on an env is chosen on validation:
+the knob value with the fewest collisions per episode among those whose success is at
+least AIRL's - 0.02 (:data:`TOLERANCE`). It is reported on seed 0 and compared, paired on
+the same seeds and scenarios, with AIRL + QP at Table 1's point, the safest method we had:
+the claim that it collides less is established or not after Holm's correction over the
+table (:func:`against_table_1`). Every run is the ablation's own node where the ablation
+has it (same keys), so a finished ablation is reused.
 
     python -m studies.frontier --profile smoke     # racecar-8, 1 seed, tiny budgets
     python -m studies.frontier                     # 3 envs, 5 seeds
 
-Outputs (under ``--out``): ``results/frontier.{csv,json,md}``,
+Outputs (under ``--out``): ``results/frontier.{csv,json,md}``, every episode
+(``results/frontier.episodes.csv.gz``), the claims (``results/frontier.claims.csv``),
 ``paper/figures/frontier.{pdf,png}`` and ``paper/tables/frontier.tex``.
 """
 
@@ -54,7 +57,9 @@ from cbfirl.envs import ENV_NAMES, PAPER_ENVS  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from cbfirl.stages import stages  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
+from studies.claims import ESTABLISHED, Claim, evaluate, write_claims  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
+from studies.episodes import crossed, episode_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS, FilteredMethod, Scope, TrainedMethod  # noqa: E402
 from studies.nodes import (  # noqa: E402
@@ -65,7 +70,8 @@ from studies.nodes import (  # noqa: E402
     run_evaluation,
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
-from studies.report import ENV_LABELS, outcome_intervals, provenance  # noqa: E402
+from studies.report import ENV_LABELS, provenance  # noqa: E402
+from studies.stats import LEVEL, interval  # noqa: E402
 from studies.tables import Section, latex_table  # noqa: E402
 
 
@@ -204,16 +210,39 @@ def frame(rows, results) -> pd.DataFrame:
     )  # fmt: skip
 
 
-def points(rows, results, resamples: int) -> pd.DataFrame:
-    """Each point's means over seeds with 95% two-level bootstrap intervals on both axes."""
-    groups: dict[tuple, list] = {}
-    for env, curve, value, _, eval_seed, node in rows:
-        groups.setdefault((env, curve, value, eval_seed), []).append(results[node]["per_episode"])
-    out = [
-        {"env": env, "curve": curve, "value": value, "eval_seed": eval_seed,
-         **outcome_intervals(episodes, resamples)}
-        for (env, curve, value, eval_seed), episodes in groups.items()
-    ]  # fmt: skip
+def episodes(rows, results) -> pd.DataFrame:
+    """Every episode of every point (:mod:`studies.episodes`), in the order of ``rows``.
+
+    Its cells: env, curve, the knob's value (none for AIRL), training seed, evaluation seed.
+    """
+    labels = [{"env": env, "curve": curve, "value": value, "seed": seed, "eval_seed": eval_seed}
+              for env, curve, value, seed, eval_seed, _ in rows]  # fmt: skip
+    return episode_frame(zip(labels, (results[row[-1]]["per_episode"] for row in rows),
+                             strict=True))  # fmt: skip
+
+
+def points(table: pd.DataFrame) -> pd.DataFrame:
+    """Each point's means with 95% intervals on both axes (:func:`studies.stats.interval`).
+
+    A point is one (env, curve, value, evaluation seed) of ``table`` (:func:`episodes`); its
+    interval is of a new training run on new scenarios, from the seeds crossed with the
+    scenarios; one seed gives none (NaN).
+    """
+    out = []
+    for (env, curve, value, eval_seed), cell in table.groupby(
+        ["env", "curve", "value", "eval_seed"], sort=False, dropna=False
+    ):
+        row = {"env": env, "curve": curve, "value": value, "eval_seed": eval_seed,
+               "seeds": cell.seed.nunique()}  # fmt: skip
+        axes = (("success", "success_rate", "success"),
+                ("contacts", "collisions_per_episode", "collisions"))  # fmt: skip
+        for outcome, name, short in axes:
+            y = crossed(cell, outcome)
+            row[name] = y.mean()
+            c = interval(y) if y.shape[0] > 1 else None
+            row[f"{short}_lo"] = math.nan if c is None else c.low
+            row[f"{short}_hi"] = math.nan if c is None else c.high
+        out.append(row)
     # envs as ENV_NAMES, curves as curves(), knob values in their curve's order
     order = {name: i for i, name in enumerate([*ENV_NAMES, AIRL, *(c.name for c in curves())])}
     pts = pd.DataFrame(out).sort_values(["env", "curve"], key=lambda c: c.map(order), kind="stable")
@@ -224,8 +253,9 @@ def operating_points(pts: pd.DataFrame) -> pd.DataFrame:
     """Each method's chosen point per env (validation), and how it reports (seed 0).
 
     ``value`` is NaN where no knob value keeps success within :data:`TOLERANCE` of AIRL's
-    on validation. ``as_safe_as_table_1``: reported collisions at most AIRL + QP's at
-    Table 1's point, with success at least AIRL's - :data:`TOLERANCE`.
+    on validation. The choice is a selection, on the validation episodes; what the chosen
+    point is claimed to do is tested on the reported ones (:func:`against_table_1`, which
+    fills the :data:`AGAINST_COLUMNS`).
     """
     out = []
     for env in dict.fromkeys(pts.env):
@@ -253,13 +283,47 @@ def operating_points(pts: pd.DataFrame) -> pd.DataFrame:
                 value = kept.collisions_per_episode.idxmin()
                 chosen = rep.loc[(curve.name, value)]
                 row |= {"value": value, **chosen[list(POINT_COLUMNS)].to_dict()}
-                row["as_safe_as_table_1"] = bool(
-                    table_1 is not None
-                    and chosen.collisions_per_episode <= table_1.collisions_per_episode
-                    and chosen.success_rate >= airl_rep.success_rate - TOLERANCE
-                )
             out.append(row)
-    return pd.DataFrame(out).reindex(columns=OPERATING_COLUMNS)
+    return pd.DataFrame(out).reindex(columns=[*OPERATING_COLUMNS, *AGAINST_COLUMNS])
+
+
+def _point(curve: str, value: float) -> str:
+    """A point's name in the claims: ``airl+qp@5``."""
+    return curve if curve == AIRL else f"{curve}@{value:g}"
+
+
+def against_table_1(ops: pd.DataFrame, table: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Each operating point against AIRL + QP at Table 1's point, paired, on reported episodes.
+
+    The claim of each (:class:`studies.claims.Claim`): it collides less, on the same seeds
+    and scenarios, Holm over the table's claims. Returns ``ops`` with the difference of
+    collisions per episode, its interval, the adjusted p and the verdict (``fewer``,
+    ``more`` where the interval lies above 0 at that p, else ``not established``), and
+    the claims' table.
+    """
+    reported = table[table.eval_seed == REPORTED]
+    reported = reported.assign(point=[_point(c, v) for c, v in zip(reported.curve, reported.value,
+                                                                   strict=True)])  # fmt: skip
+    table_1 = _point(*TABLE_1)
+    claims = {
+        i: Claim(f"frontier.{r.curve}-fewer-than-table-1.{r.env}",
+                 f"{_label(r.curve)} at its operating point collides less than AIRL+QP at "
+                 "Table 1's point", r.env, _point(r.curve, r.value), table_1, "contacts", "less")
+        for i, r in ops.iterrows()
+        if not math.isnan(r.value) and (r.curve, r.value) != TABLE_1
+        and table_1 in set(reported[reported.env == r.env].point)
+        and reported[reported.env == r.env].seed.nunique() > 1  # a difference's interval
+    }  # fmt: skip
+    verdicts = evaluate(list(claims.values()), reported, column="point")
+    ops = ops.copy()
+    ops["vs_table_1_verdict"] = ops.vs_table_1_verdict.astype(object)
+    for i, v in zip(claims, verdicts.itertuples(), strict=True):
+        more = v.p_holm < 1 - LEVEL and v.difference_low > 0
+        ops.loc[i, list(AGAINST_COLUMNS)] = (
+            v.difference, v.difference_low, v.difference_high, v.p_holm,
+            "fewer" if v.verdict == ESTABLISHED else "more" if more else "not established",
+        )  # fmt: skip
+    return ops, verdicts
 
 
 POINT_COLUMNS = (
@@ -267,9 +331,14 @@ POINT_COLUMNS = (
     "collisions_hi",
 )  # fmt: skip
 OPERATING_COLUMNS = (
-    "env", "curve", "value", *POINT_COLUMNS, "as_safe_as_table_1", "airl_success",
-    "airl_collisions", "table_1_success", "table_1_collisions",
+    "env", "curve", "value", *POINT_COLUMNS, "airl_success", "airl_collisions",
+    "table_1_success", "table_1_collisions",
 )  # fmt: skip
+AGAINST_COLUMNS = (
+    "vs_table_1", "vs_table_1_lo", "vs_table_1_hi", "vs_table_1_p", "vs_table_1_verdict",
+)  # fmt: skip
+""":func:`against_table_1`'s: the paired difference of collisions per episode, its interval,
+Holm's p and the verdict."""
 
 
 def _knob(curve: str, value: float) -> str:
@@ -289,6 +358,16 @@ def _axes(r) -> tuple[str, str]:
     )
 
 
+def _versus(r) -> str:
+    """An operating point against Table 1's AIRL + QP: the difference, its interval, verdict."""
+    if (r.curve, r.value) == TABLE_1:
+        return "Table 1's point"
+    if not isinstance(r.vs_table_1_verdict, str):
+        return ""
+    return (f"{r.vs_table_1:+.2f} [{r.vs_table_1_lo:+.2f}, {r.vs_table_1_hi:+.2f}], "
+            f"{r.vs_table_1_verdict}")  # fmt: skip
+
+
 def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
     """The operating points and every point of every curve (reported episodes)."""
     lines = ["# The safety-success frontier", ""]
@@ -296,13 +375,15 @@ def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
         f"Each method's operating point, chosen on the validation episodes (evaluation seed "
         f"{VALIDATION}): the knob value with the fewest collisions per episode among those whose "
         f"success is at least AIRL's - {TOLERANCE}; reported on seed {REPORTED} with 95% "
-        "bootstrap intervals (seeds, then episodes). *As safe as Table 1's AIRL+QP*: its "
-        "collisions at most AIRL+QP's at alpha = 5, at success at least AIRL's - "
-        f"{TOLERANCE}.",
+        "intervals of a new training run on new scenarios (seeds crossed with scenarios). "
+        "*Against Table 1's AIRL+QP*: the difference of collisions per episode from AIRL+QP "
+        "at alpha = 5, paired on the same seeds and scenarios, with its interval and the "
+        "verdict of the claim that it collides less (Holm over the table; *more* where the "
+        "interval lies above 0; results/frontier.claims.csv).",
         "",
     ]
     lines += [
-        "| env | method | chosen | success | collisions / episode | as safe as Table 1's AIRL+QP |"
+        "| env | method | chosen | success | collisions / episode | against Table 1's AIRL+QP |"
     ]
     lines += ["| --- | --- | --- | --- | --- | --- |"]
     for r in ops.itertuples():
@@ -311,7 +392,7 @@ def markdown(pts: pd.DataFrame, ops: pd.DataFrame) -> str:
             continue
         lines.append(
             f"| {r.env} | {_label(r.curve)} | {_knob(r.curve, r.value)} | "
-            f"{' | '.join(_axes(r))} | {'yes' if r.as_safe_as_table_1 else 'no'} |"
+            f"{' | '.join(_axes(r))} | {_versus(r)} |"
         )
     lines.append("")
     for env in dict.fromkeys(ops.env):
@@ -348,15 +429,17 @@ def latex(ops: pd.DataFrame, episodes: int, seeds: int) -> str:
                 rows.append([_label(r.curve), "none", "", "", ""])
                 continue
             knob = _knob(r.curve, r.value).replace("alpha", "\\alpha").replace("rho", "\\rho")
-            safe = "yes" if r.as_safe_as_table_1 else "no"
-            rows.append([_label(r.curve), f"${knob}$", *_axes(r), safe])
+            rows.append([_label(r.curve), f"${knob}$", *_axes(r),
+                         _versus(r).replace("Table 1's point", "Table~1's point")])  # fmt: skip
         sections.append(Section(rows, title))
-    head = [["method", "chosen", "success", "collisions / episode", "as safe as AIRL+QP"]]
+    head = [["method", "chosen", "success", "collisions / episode", "against AIRL+QP"]]
     caption = (
         "Each method's operating point: the knob value with the fewest collisions per episode "
         f"at success at least AIRL's $-\\,{TOLERANCE}$, chosen on validation episodes and "
-        f"reported on {episodes} others per seed ({seeds} seeds; 95\\% bootstrap intervals). "
-        "Last column: collisions at most those of AIRL+QP at Table~1's point, at that success."
+        f"reported on {episodes} others per seed ({seeds} seeds; 95\\% intervals of a new "
+        "training run on new scenarios). Last column: the difference of collisions per episode "
+        "from AIRL+QP at Table~1's point on the same seeds and scenarios, its interval, and "
+        "whether fewer is established (Holm over the table)."
     )
     return latex_table("lllll", head, sections, caption=caption, label="tab:frontier")
 
@@ -392,8 +475,9 @@ def figure(pts: pd.DataFrame, folder: Path) -> None:
         axes[0][column].set_title(ENV_LABELS.get(env, env), fontsize=10)
         zoom = p[p.curve.isin([c.name for c in filtered])]
         if len(zoom):
-            axes[1][column].set_xlim(min(zoom.success_lo.min(), airl.success_rate) - 0.02, 1.0)
-            top = zoom.collisions_hi.max() * 1.1 + 0.01
+            least = zoom.success_lo.fillna(zoom.success_rate).min()
+            axes[1][column].set_xlim(min(least, airl.success_rate) - 0.02, 1.0)
+            top = zoom.collisions_hi.fillna(zoom.collisions_per_episode).max() * 1.1 + 0.01
             axes[1][column].set_ylim(-0.03 * top, top)  # points at 0 shown whole
             axes[1][column].set_title("the filters", fontsize=9)
     for row in axes:
@@ -411,9 +495,10 @@ def _curve(ax, c: pd.DataFrame, colour, label: str) -> list[tuple]:
     """One curve: its points with both intervals; returns its knob values' labels."""
     ax.errorbar(
         c.success_rate, c.collisions_per_episode,
-        xerr=[c.success_rate - c.success_lo, c.success_hi - c.success_rate],
-        yerr=[c.collisions_per_episode - c.collisions_lo,
-              c.collisions_hi - c.collisions_per_episode],
+        # a point of one seed has no interval: no bar
+        xerr=[(c.success_rate - c.success_lo).fillna(0), (c.success_hi - c.success_rate).fillna(0)],
+        yerr=[(c.collisions_per_episode - c.collisions_lo).fillna(0),
+              (c.collisions_hi - c.collisions_per_episode).fillna(0)],
         marker="o", ms=3.5, lw=1.2, elinewidth=0.6, capsize=1.5, color=colour, label=label,
     )  # fmt: skip
     return [(r.success_rate, r.collisions_per_episode, f"{r.value:g}", colour)
@@ -493,8 +578,9 @@ def _run(args) -> int:
         study.seeds,
     )
     df = frame(rows, results)
-    pts = points(rows, results, profile.bootstrap)
-    ops = operating_points(pts)
+    table = episodes(rows, results)
+    pts = points(table)
+    ops, claims = against_table_1(operating_points(pts), table)
     meta = provenance(profile, args.profile, study.nodes, results, study.seconds, len(study.ran))
     meta["envs"], meta["seeds"] = study.envs, seeds
     meta["curves"] = [
@@ -503,6 +589,8 @@ def _run(args) -> int:
     ]
     meta["operating_points"] = json.loads(ops.to_json(orient="records"))
     write_text_atomic(out / "results/frontier.csv", df.to_csv(index=False, float_format="%.6g"))
+    write_episodes(out / "results/frontier.episodes.csv.gz", table)
+    write_claims(out / "results/frontier.claims.csv", claims)
     write_text_atomic(out / "results/frontier.json", json.dumps(meta, indent=1) + "\n")
     write_text_atomic(out / "results/frontier.md", markdown(pts, ops) + "\n")
     write_text_atomic(out / "paper/tables/frontier.tex", latex(ops, profile.episodes, len(seeds)))

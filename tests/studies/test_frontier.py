@@ -1,13 +1,16 @@
 import math
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from studies import frontier
+from studies.episodes import crossed, read_episodes
 from studies.frontier import AIRL, REPORTED, VALIDATION
 from studies.grid import build_grid
 from studies.methods import METHODS
 from studies.profiles import PROFILES
+from studies.stats import interval
 
 
 def test_the_ablations_points_are_its_own_runs():
@@ -72,12 +75,55 @@ def test_the_operating_point_is_the_safest_that_keeps_airls_success_on_validatio
     ops = frontier.operating_points(pts).set_index("curve")
     assert ops.loc["cbfirl", "value"] == 3.0
     assert ops.loc["cbfirl", "collisions_per_episode"] == pytest.approx(0.25)  # reported
-    assert bool(ops.loc["cbfirl", "as_safe_as_table_1"])
     # chosen on validation: the reported success below AIRL's - 0.02 does not unchoose it
     assert ops.loc["airl+qp", "value"] == 20.0
-    assert not bool(ops.loc["airl+qp", "as_safe_as_table_1"])
     assert math.isnan(ops.loc["cbfirl+qp", "value"])  # no value keeps AIRL's success
     assert ops.loc["cbfirl", "table_1_collisions"] == pytest.approx(0.3)
+
+
+def _episodes(cells, seeds=5, scenarios=50, seed=0):
+    """A reported episodes table: (curve, value) -> mean contacts, scenarios shared by all."""
+    rng = np.random.default_rng(seed)
+    hard = rng.poisson(1.0, scenarios)  # a scenario's difficulty, the same for every run
+    rows = []
+    for (curve, value), mean in cells.items():
+        for s in range(1, seeds + 1):
+            contacts = rng.binomial(hard + 1, min(1.0, mean / 2))
+            rows += [{"env": "e", "curve": curve, "value": value, "seed": s,
+                      "eval_seed": REPORTED, "scenario": j, "success": 1, "collided": int(c > 0),
+                      "contacts": int(c)} for j, c in enumerate(contacts)]  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_points_have_the_crossed_designs_intervals_and_none_for_one_seed():
+    table = _episodes({(AIRL, math.nan): 1.0, ("airl+qp", 5.0): 0.2})
+    pts = frontier.points(table).set_index("curve")
+    cell = table[table.curve == AIRL]
+    expected = interval(crossed(cell, "contacts"))
+    assert pts.loc[AIRL, "collisions_lo"] == pytest.approx(expected.low)
+    assert pts.loc[AIRL, "collisions_hi"] == pytest.approx(expected.high)
+    assert math.isnan(pts.loc[AIRL, "value"]) and pts.loc[AIRL, "seeds"] == 5
+    one = frontier.points(table[table.seed == 1])
+    assert one.collisions_lo.isna().all() and one.success_hi.isna().all()
+
+
+def test_a_point_is_fewer_than_table_1_only_where_the_paired_interval_says_so():
+    table = _episodes({(AIRL, math.nan): 1.0, ("airl+qp", 5.0): 0.5, ("cbfirl", 3.0): 0.1,
+                       ("airl+predictive", 2.0): 1.6})  # fmt: skip
+    pts = frontier.points(table)
+    val = pts.assign(eval_seed=VALIDATION)  # chosen where reported: one point per curve
+    ops = frontier.operating_points(pd.concat([val, pts]))
+    ops, claims = frontier.against_table_1(ops, table)
+    ops = ops.set_index("curve")
+    assert ops.loc["cbfirl", "vs_table_1_verdict"] == "fewer"
+    assert ops.loc["airl+qp", "value"] == 5.0  # Table 1's point itself: no claim
+    assert not isinstance(ops.loc["airl+qp", "vs_table_1_verdict"], str)
+    assert ops.loc["airl+predictive", "vs_table_1_verdict"] == "more"
+    assert set(claims.id) == {"frontier.cbfirl-fewer-than-table-1.e",
+                              "frontier.airl+predictive-fewer-than-table-1.e"}  # fmt: skip
+    assert (claims.p_holm >= claims.p).all()
+    d = claims.set_index("a").loc["cbfirl@3"]
+    assert d.difference_high < 0 and d.verdict == "established"
 
 
 def test_the_frontier_table_compiles_with_pdflatex(pdflatex):
@@ -94,13 +140,16 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     args = ["--profile", "smoke", "--quiet", "--jobs", "1"]
     assert frontier.main([*args, "--out", str(tmp_path / "a")]) == 0
     outputs = (
-        "results/frontier.csv", "results/frontier.md", "paper/tables/frontier.tex",
+        "results/frontier.csv", "results/frontier.md", "results/frontier.episodes.csv.gz",
+        "results/frontier.claims.csv", "paper/tables/frontier.tex",
         "paper/figures/frontier.pdf", "paper/figures/frontier.png",
     )  # fmt: skip
     first = {f: (tmp_path / "a" / f).read_bytes() for f in outputs}
     csv = pd.read_csv(tmp_path / "a/results/frontier.csv")
     assert set(csv.curve) == {AIRL, *(c.name for c in frontier.curves())}
     assert set(csv.eval_seed) == {VALIDATION, REPORTED}
+    table = read_episodes(tmp_path / "a/results/frontier.episodes.csv.gz")
+    assert len(table) == len(csv) * frontier.PROFILES["smoke"].episodes  # every episode
 
     nothing_runs()
     assert frontier.main([*args, "--out", str(tmp_path / "b")]) == 0

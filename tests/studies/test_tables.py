@@ -81,13 +81,14 @@ def _ablation_table(path: str):
     return lambda results, tmp: _ablation_tables(results, tmp)[path]
 
 
+# results/robots/* predate the per-episode tables and the paired claims: their tables are
+# re-rendered with their study's next run (``--envs unicycle-8,unicycle-16,quadrotor-16``)
 COMMITTED = {
     "paper/tables/ablation.tex": (_ablation_table("paper/tables/ablation.tex"),
                                   "results/ablation.csv"),
     "paper/tables/ablation_ci.tex": (_ablation_table("paper/tables/ablation_ci.tex"),
                                      "results/ablation.csv"),
     "paper/tables/frontier.tex": (_frontier_table, "results/frontier.json"),
-    "paper/tables/robots/frontier.tex": (_frontier_table, "results/robots/frontier.json"),
     "paper/tables/robustness.tex": (_robustness_table, "results/robustness.json"),
     "paper/tables/fidelity.tex": (_fidelity_table, "results/fidelity.json"),
     "paper/tables/qp_benchmark.tex": (_qp_benchmark_table, "results/qp_benchmark.csv"),
