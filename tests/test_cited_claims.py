@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from studies import certified, claims
+from studies import certified, claims, frontier
 from studies.ablation import CLAIMS
 from studies.episodes import read_episodes
 
@@ -55,3 +55,10 @@ def test_the_certified_studys_claims_are_the_codes_evaluation_of_its_committed_e
     table = read_episodes(ROOT / "results/certified.episodes.csv.gz")
     expected = certified.computed_claims(table).to_csv(index=False, float_format="%.6g")
     assert (ROOT / "results/certified.claims.csv").read_text() == expected
+
+
+def test_the_frontiers_claims_are_the_codes_evaluation_of_its_committed_episodes():
+    table = read_episodes(ROOT / "results/frontier.episodes.csv.gz")
+    _, found = frontier.against_table_1(frontier.operating_points(frontier.points(table)), table)
+    expected = found.to_csv(index=False, float_format="%.6g")
+    assert (ROOT / "results/frontier.claims.csv").read_text() == expected
