@@ -59,7 +59,7 @@ from cbfirl.stages import stages  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
 from studies.claims import ESTABLISHED, Claim, evaluate, write_claims  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
-from studies.episodes import crossed, episode_frame, write_episodes  # noqa: E402
+from studies.episodes import cell_interval, episode_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS, FilteredMethod, Scope, TrainedMethod  # noqa: E402
 from studies.nodes import (  # noqa: E402
@@ -71,7 +71,7 @@ from studies.nodes import (  # noqa: E402
 )
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
 from studies.report import ENV_LABELS, provenance  # noqa: E402
-from studies.stats import LEVEL, interval  # noqa: E402
+from studies.stats import LEVEL  # noqa: E402
 from studies.tables import Section, latex_table  # noqa: E402
 
 
@@ -237,9 +237,7 @@ def points(table: pd.DataFrame) -> pd.DataFrame:
         axes = (("success", "success_rate", "success"),
                 ("contacts", "collisions_per_episode", "collisions"))  # fmt: skip
         for outcome, name, short in axes:
-            y = crossed(cell, outcome)
-            row[name] = y.mean()
-            c = interval(y) if y.shape[0] > 1 else None
+            row[name], c = cell_interval(cell, outcome)
             row[f"{short}_lo"] = math.nan if c is None else c.low
             row[f"{short}_hi"] = math.nan if c is None else c.high
         out.append(row)
