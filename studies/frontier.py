@@ -569,12 +569,8 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     study = run_own_study(args, PROFILES, ENVS, build_nodes, "frontier")
     profile, rows, results, out, seeds = (
-        study.profile,
-        study.rows,
-        study.results,
-        study.out,
-        study.seeds,
-    )
+        study.profile, study.rows, study.results, study.out, study.seeds
+    )  # fmt: skip
     df = frame(rows, results)
     table = episodes(rows, results)
     pts = points(table)
