@@ -59,7 +59,7 @@ from cbfirl.stages import stages  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
 from studies.claims import ESTABLISHED, Claim, evaluate, write_claims  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
-from studies.episodes import cell_interval, episode_frame, write_episodes  # noqa: E402
+from studies.episodes import interval_columns, rows_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
 from studies.methods import METHODS, FilteredMethod, Scope, TrainedMethod  # noqa: E402
 from studies.nodes import (  # noqa: E402
@@ -215,10 +215,7 @@ def episodes(rows, results) -> pd.DataFrame:
 
     Its cells: env, curve, the knob's value (none for AIRL), training seed, evaluation seed.
     """
-    labels = [{"env": env, "curve": curve, "value": value, "seed": seed, "eval_seed": eval_seed}
-              for env, curve, value, seed, eval_seed, _ in rows]  # fmt: skip
-    return episode_frame(zip(labels, (results[row[-1]]["per_episode"] for row in rows),
-                             strict=True))  # fmt: skip
+    return rows_frame(("env", "curve", "value", "seed", "eval_seed"), rows, results)
 
 
 def points(table: pd.DataFrame) -> pd.DataFrame:
@@ -234,12 +231,8 @@ def points(table: pd.DataFrame) -> pd.DataFrame:
     ):
         row = {"env": env, "curve": curve, "value": value, "eval_seed": eval_seed,
                "seeds": cell.seed.nunique()}  # fmt: skip
-        axes = (("success", "success_rate", "success"),
-                ("contacts", "collisions_per_episode", "collisions"))  # fmt: skip
-        for outcome, name, short in axes:
-            row[name], c = cell_interval(cell, outcome)
-            row[f"{short}_lo"] = math.nan if c is None else c.low
-            row[f"{short}_hi"] = math.nan if c is None else c.high
+        row |= interval_columns(cell, "success", "success_rate", "success")
+        row |= interval_columns(cell, "contacts", "collisions_per_episode", "collisions")
         out.append(row)
     # envs as ENV_NAMES, curves as curves(), knob values in their curve's order
     order = {name: i for i, name in enumerate([*ENV_NAMES, AIRL, *(c.name for c in curves())])}
