@@ -86,7 +86,7 @@ def evaluate(claims: list[Claim], episodes: pd.DataFrame, column: str = "method"
         row["verdict"] = _verdict(claim, row)
         comp = row.pop("components")
         needed = None
-        if row["verdict"] != ESTABLISHED and claim.kind != "excludes":
+        if row["verdict"] != ESTABLISHED and _claimed_side(claim.kind, row["difference"]):
             needed = stats.seeds_needed(comp, row["difference"])
         row["seeds_needed"] = needed
     return pd.DataFrame(rows, columns=list(COLUMNS))
@@ -103,6 +103,14 @@ def evaluate_available(claims: list[Claim], episodes: pd.DataFrame,
     shown = [c for c in claims
              if seeds.get((c.env, c.a), 0) > 1 and seeds.get((c.env, c.b), 0) > 1]  # fmt: skip
     return evaluate(shown, episodes, column)
+
+
+def _claimed_side(kind: str, difference: float) -> bool:
+    """Whether a ``less`` or ``greater`` claim's difference lies on its claimed side.
+
+    Only there can more seeds establish it; an ``excludes`` claim has no side.
+    """
+    return (kind == "less" and difference < 0) or (kind == "greater" and difference > 0)
 
 
 def _verdict(claim: Claim, row: dict) -> str:
@@ -129,6 +137,8 @@ def markdown(frame: pd.DataFrame) -> str:
             needed = r.seeds_needed
             if r.difference == 0:
                 verdict += " (no difference seen)"
+            elif not _claimed_side(r.kind, r.difference):
+                verdict += " (the difference seen is the other way)"
             elif pd.isna(needed):  # the scenarios' term alone is wider than the effect
                 verdict += " (more scenarios, not seeds, would detect it)"
             else:

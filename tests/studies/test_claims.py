@@ -29,6 +29,7 @@ def test_a_claim_is_read_with_its_interval_side_and_the_holm_correction():
     ], episodes).set_index("id")  # fmt: skip
     assert found.loc["less", "verdict"] == claims.ESTABLISHED
     assert found.loc["greater", "verdict"] == claims.NOT_ESTABLISHED  # the other side
+    assert pd.isna(found.loc["greater", "seeds_needed"])  # no seed count establishes it
     assert found.loc["tiny", "verdict"] == claims.NOT_ESTABLISHED
     assert found.loc["tiny", "seeds_needed"] > 5  # more seeds would tell
     assert found.loc["not-half", "verdict"] == claims.NOT_ESTABLISHED  # -0.5 is inside
@@ -45,7 +46,10 @@ def test_the_markdown_gives_each_claims_interval_verdict_and_what_would_detect_i
     table = episode_frame(cells)
     found = claims.evaluate([Claim("x.fewer", "a collides less", "e", "a", "b", "contacts", "less"),
                              Claim("x.same", "same collides less", "e", "same", "b", "contacts",
+                                   "less"),
+                             Claim("x.more", "b collides less", "e", "b", "a", "contacts",
                                    "less")], table)  # fmt: skip
     text = claims.markdown(found)
     assert "| `x.fewer`: a collides less | e | " in text and "| established |" in text
     assert "not established (no difference seen)" in text
+    assert "not established (the difference seen is the other way)" in text
