@@ -7,9 +7,9 @@ same seeds and scenarios (:func:`studies.stats.compare`), adjusts the p-values o
 claims together (Holm), and writes ``results/<study>.claims.csv``: the id, the comparison,
 the estimate with its interval, the relative change with its interval, the adjusted
 p-value, the verdict, and, where it is not established, the seeds that would establish an
-effect of the size seen at 80% power. ``tests/test_cited_claims.py`` fails when a cited claim
-is missing or not established, so that a rerun that overturns a finding breaks the build
-rather than the paper.
+effect of the size seen at 80% power at the Bonferroni level of the study's claims.
+``tests/test_cited_claims.py`` fails when a cited claim is missing or not established, so
+that a rerun that overturns a finding breaks the build rather than the paper.
 """
 
 from __future__ import annotations
@@ -81,13 +81,15 @@ def evaluate(claims: list[Claim], episodes: pd.DataFrame, column: str = "method"
             "p": cmp.p, "components": d.components,
         })  # fmt: skip
     adjusted = stats.holm([r["p"] for r in rows])
+    family_level = 1 - (1 - stats.LEVEL) / max(len(rows), 1)
     for claim, row, p in zip(claims, rows, adjusted, strict=True):
         row["p_holm"] = p
         row["verdict"] = _verdict(claim, row)
         comp = row.pop("components")
         needed = None
         if row["verdict"] != ESTABLISHED and _claimed_side(claim.kind, row["difference"]):
-            needed = stats.seeds_needed(comp, row["difference"])
+            # at Bonferroni's level over the family: Holm's strictest step, so the count holds
+            needed = stats.seeds_needed(comp, row["difference"], level=family_level)
         row["seeds_needed"] = needed
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
