@@ -57,7 +57,7 @@ from cbfirl.envs import ENV_NAMES, PAPER_ENVS  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from cbfirl.stages import stages  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
-from studies.claims import ESTABLISHED, Claim, evaluate, write_claims  # noqa: E402
+from studies.claims import ESTABLISHED, Claim, evaluate_available, write_claims  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
 from studies.episodes import interval_columns, rows_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
@@ -119,11 +119,7 @@ def curves() -> list[Curve]:
 
 
 def register_curve(curve: Curve) -> None:
-    """Add a curve to the frontier: a method's knob swept.
-
-    The method is one of the ablation's, or one registered with
-    :func:`studies.methods.register_method`.
-    """
+    """Add a curve to the frontier: a method's knob swept (of :mod:`studies.methods`)."""
     if curve.name in {c.name for c in curves()}:
         raise ValueError(f"the frontier already has a curve {curve.name!r}")
     _REGISTERED.append(curve)
@@ -139,6 +135,14 @@ TOLERANCE = 0.02
 """A method's operating point keeps success at least AIRL's minus this: within noise of it."""
 VALIDATION, REPORTED = 1, 0
 """Evaluation seeds: operating points are chosen on 1, the tables report 0."""
+READINGS = (
+    *(Claim(f"frontier.predictive-succeeds-more-than-table-1.{env}", "AIRL+predictive at "
+            "alpha = 2 succeeds more than AIRL+QP at Table 1's point", env, "airl+predictive@2",
+            "airl+qp@5", "success", "greater") for env in PAPER_ENVS),
+    Claim("frontier.qp-loop-succeeds-more.racecar-16", "AIRL+QP-loop succeeds more than AIRL+QP, "
+          "both at alpha = 1", "racecar-16", "airl+qp-loop@1", "airl+qp@1", "success", "greater"),
+)  # fmt: skip
+"""The claims the docs' frontier readings make beyond :func:`against_table_1`'s."""
 PROFILES = {
     "paper": StudyProfile(seeds=5, out="."),
     "smoke": StudyProfile(
@@ -200,14 +204,12 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
 
 def frame(rows, results) -> pd.DataFrame:
     """One row per point and seed: env, curve, knob value, seed, eval seed, metrics."""
-    return pd.DataFrame(
-        [
-            {"env": env, "curve": curve, "value": value, "seed": seed, "eval_seed": eval_seed,
-             "success_rate": results[node]["success_rate"],
-             "collisions_per_episode": results[node]["collisions_per_episode"]}
-            for env, curve, value, seed, eval_seed, node in rows
-        ]
-    )  # fmt: skip
+    return pd.DataFrame([
+        {"env": env, "curve": curve, "value": value, "seed": seed, "eval_seed": eval_seed,
+         "success_rate": results[node]["success_rate"],
+         "collisions_per_episode": results[node]["collisions_per_episode"]}
+        for env, curve, value, seed, eval_seed, node in rows
+    ])  # fmt: skip
 
 
 def episodes(rows, results) -> pd.DataFrame:
@@ -287,10 +289,10 @@ def against_table_1(ops: pd.DataFrame, table: pd.DataFrame) -> tuple[pd.DataFram
     """Each operating point against AIRL + QP at Table 1's point, paired, on reported episodes.
 
     The claim of each (:class:`studies.claims.Claim`): it collides less, on the same seeds
-    and scenarios, Holm over the table's claims. Returns ``ops`` with the difference of
-    collisions per episode, its interval, the adjusted p and the verdict (``fewer``,
-    ``more`` where the interval lies above 0 at that p, else ``not established``), and
-    the claims' table.
+    and scenarios, Holm over these and the :data:`READINGS`. Returns ``ops`` with the
+    difference of collisions per episode, its interval, the adjusted p and the verdict
+    (``fewer``; ``more`` where the interval lies above 0 at that p; else ``not
+    established``), and the claims' table.
     """
     reported = table[table.eval_seed == REPORTED]
     reported = reported.assign(point=[_point(c, v) for c, v in zip(reported.curve, reported.value,
@@ -305,10 +307,12 @@ def against_table_1(ops: pd.DataFrame, table: pd.DataFrame) -> tuple[pd.DataFram
         and table_1 in set(reported[reported.env == r.env].point)
         and reported[reported.env == r.env].seed.nunique() > 1  # a difference's interval
     }  # fmt: skip
-    verdicts = evaluate(list(claims.values()), reported, column="point")
+    verdicts = evaluate_available([*claims.values(), *READINGS], reported, column="point")
+    by_id = verdicts.set_index("id")
     ops = ops.copy()
     ops["vs_table_1_verdict"] = ops.vs_table_1_verdict.astype(object)
-    for i, v in zip(claims, verdicts.itertuples(), strict=True):
+    for i, claim in claims.items():
+        v = by_id.loc[claim.id]
         more = v.p_holm < 1 - LEVEL and v.difference_low > 0
         ops.loc[i, list(AGAINST_COLUMNS)] = (
             v.difference, v.difference_low, v.difference_high, v.p_holm,
