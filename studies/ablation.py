@@ -5,9 +5,9 @@ and the AIRL policy is wrapped in the QP safety filter on the same learned barri
 barrier per env, the one CBFIRL's derivative loss uses); so is the CBFIRL policy
 (``cbfirl+qp``: does a policy trained on the barrier need the filter less?), and so is
 ``qp-loop``, AIRL trained on with the filter in its rollouts (``airl+qp-loop``: does a
-policy that learned behind the filter plan around what it blocks?), and every other stage
-deployed behind a filter (:mod:`cbfirl.stages`: AIRL through QP, the filter as the
-policy's last layer, its gradient through the QP). A control,
+policy that learned behind the filter plan around what it blocks?), and every other
+registered training stage deployed behind its filter (:mod:`cbfirl.stages` lists them,
+each with its label and row). A control,
 ``cbfirl-w0``, trains the same AIRL run on for CBFIRL's iterations with w = 0, so that
 the effect of the derivative loss is told apart from that of the extra training. Every
 method is evaluated on the same episodes (evaluation seed 0). The grid and its cache are those of

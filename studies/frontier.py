@@ -11,10 +11,9 @@ one method with its knob swept (:func:`curves`):
 - AIRL + QP over alpha in {1, 2, 5, 10, 20}, and over the slack weight rho in
   {10, 100, 1e3, 1e4} at alpha = 5 (Table 1's point: alpha = 5, rho = 1e3);
 - CBFIRL + QP, CBFIRL's policy (w = 1) behind the filter, over alpha;
-- each training stage deployed behind a filter (:mod:`cbfirl.stages`: AIRL + QP-loop, AIRL
-  trained on with the filter in its rollouts; AIRL through QP, with the filter as its
-  policy's last layer), its policy trained with and evaluated behind the filter, over the
-  stage's ``sweep`` of the filter's alpha;
+- each registered training stage deployed behind its filter (:mod:`cbfirl.stages` lists
+  them), its policy trained with and evaluated behind the filter, over the stage's
+  ``sweep`` of the filter's alpha;
 - AIRL + predictive, AIRL behind the predictive safety filter
   (:mod:`solvers.predictive_filter`), over its alpha in {1, 2, 5, 10} (at most 1 / dt).
 
