@@ -38,6 +38,7 @@ result lists every box, so that a certificate can be checked by sampling inside 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -318,6 +319,8 @@ def certify(
     t0 = time.perf_counter()
     d_lo, d_hi = (torch.as_tensor(np.asarray(v), dtype=torch.float64) for v in domain)
     width = d_hi - d_lo
+    if condition == "R1":  # h reads q alone: a split along r cannot decide an R1 box
+        width = torch.cat([width[: dyn.nq], torch.full_like(width[dyn.nq :], math.inf)])
     gen = torch.Generator().manual_seed(search.seed)
     queue = [(d_lo[None], d_hi[None], torch.zeros(1, dtype=torch.long))]
     certified, refuted, undecided = [], [], []
@@ -385,7 +388,10 @@ def doomed(q: torch.Tensor, dyn: PairDynamics, horizon: float = 1.0,
 
 
 def _split(lo, hi, depth, width):
-    """Each box halved along its widest side relative to the domain's."""
+    """Each box halved along its widest side relative to ``width``.
+
+    ``width``: the domain's, infinite along a side that is never split.
+    """
     axis = ((hi - lo) / width).argmax(1)
     rows = torch.arange(len(lo))
     mid = (lo[rows, axis] + hi[rows, axis]) / 2

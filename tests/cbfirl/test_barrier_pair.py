@@ -155,6 +155,10 @@ def test_the_unicycles_certified_boxes_hold_no_violation():
                                  search=Search(depth=30, max_boxes=20_000))  # fmt: skip
         assert result["certified_share"] > 0, certify.share_text(result)
         assert certify.violations(result, h, dyn, alpha=ALPHA, points=100_000) == 0
+        if condition == "R1":  # h reads q alone: R1 never splits the agent's heading or speed
+            r_lo, r_hi = (np.asarray(d)[dyn.nq :] for d in domain)
+            for lo, hi in result["boxes"].values():
+                assert (lo[:, dyn.nq :] == r_lo).all() and (hi[:, dyn.nq :] == r_hi).all()
 
 
 def test_a_readout_velocity_that_is_not_the_positions_rate_is_refused(fast_readout_env):
