@@ -57,16 +57,19 @@ from studies.runner import interruptible, run_study, study_cache
 def _claims() -> list[Claim]:
     paper = report.PAPER_TABLE_1
     claims = []
-    for env in PAPER_ENVS:
+    for env in ENV_NAMES:  # a study computes those of the envs it ran (evaluate_available)
         claims += [
             Claim(f"ablation.qp-fewer-collisions.{env}", "the QP filter cuts AIRL's collisions",
                   env, "airl+qp", "airl", "contacts", "less"),
             Claim(f"ablation.qp-costs-success.{env}", "the QP filter costs AIRL success",
                   env, "airl+qp", "airl", "success", "less"),
-            Claim(f"ablation.cbfirl-not-the-papers.{env}",
-                  "CBFIRL's change of AIRL's collisions is not the paper's reduction",
-                  env, "cbfirl", "airl", "contacts", "excludes",
-                  paper[env]["cbfirl"][2] / paper[env]["airl"][2] - 1),
+        ]  # fmt: skip
+        if env in paper:
+            claims.append(Claim(f"ablation.cbfirl-not-the-papers.{env}",
+                                "CBFIRL's change of AIRL's collisions is not the paper's "
+                                "reduction", env, "cbfirl", "airl", "contacts", "excludes",
+                                paper[env]["cbfirl"][2] / paper[env]["airl"][2] - 1))  # fmt: skip
+        claims += [
             Claim(f"ablation.cbfirl-fewer-collisions.{env}", "CBFIRL cuts AIRL's collisions",
                   env, "cbfirl", "airl", "contacts", "less"),
             Claim(f"ablation.cbfirl-fewer-than-control.{env}",
