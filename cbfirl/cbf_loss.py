@@ -95,6 +95,16 @@ constant velocity (comb_core.py:546-583), with each path's last step padded with
 (imitation_learning.py:74-84)."""
 
 
+STAGE_AIRL_FIELDS = (
+    "generator", "trpo_steps", "bc_coef", "scenarios", "entropy_coef", "advantages",
+    "line_search", "policy", "trpo_ratio", "generator_reward", "gae_lambda", "disc_lr",
+    "disc_batch", "disc_noise", "replay_paths", "baseline", "steps_per_iteration",
+    "train_horizon",
+)  # fmt: skip
+"""The stage's fields that set AIRL's of the same name where not None
+(:meth:`CBFIRLConfig.stage_airl`; ``max_kl`` sets ``trpo.max_kl``)."""
+
+
 @dataclass(frozen=True)
 class CBFIRLConfig:
     """Hyper-parameters of the CBFIRL stage (AIRL's own are in ``AIRLConfig``)."""
@@ -227,15 +237,7 @@ class CBFIRLConfig:
 
     def stage_airl(self, airl: AIRLConfig) -> AIRLConfig:
         """AIRL's config as the stage runs it: with the stage's generator, cloning and so on."""
-        changes = {
-            name: getattr(self, name)
-            for name in (
-                "generator", "trpo_steps", "bc_coef", "scenarios", "entropy_coef", "advantages",
-                "line_search", "policy", "trpo_ratio", "generator_reward", "gae_lambda",
-                "disc_lr", "disc_batch", "disc_noise", "replay_paths", "baseline",
-                "steps_per_iteration", "train_horizon",
-            )
-        }  # fmt: skip
+        changes = {name: getattr(self, name) for name in STAGE_AIRL_FIELDS}
         changes = {k: v for k, v in changes.items() if v is not None}
         if self.max_kl is not None:
             changes["trpo"] = replace(airl.trpo, max_kl=self.max_kl)

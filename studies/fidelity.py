@@ -3,12 +3,16 @@ r"""Why our CBFIRL's reductions differ from the paper's: the authors' choices, o
 Four two-level factors of the CBFIRL stage, each our choice against the one in the
 authors' public code (YY-GX/CBFIRL at 16e85a1):
 
-- ``loss``: equation 4 at w = 1 (ours) / their look-ahead form at w = 1000 over 32
-  random states per update, drawn with replacement (theirs:
-  :func:`cbfirl.cbf_loss.authors_penalties`);
-- ``generator``: PPO (ours) / TRPO as garage ran it (:data:`AUTHORS_GENERATOR`): 10 steps
-  per iteration in a KL bound of 0.01, entropy 0.01, advantages centred per time step, the
-  line search's draws redrawn, an unbounded Gaussian policy;
+- ``loss``: equation 4 at w = 1 (ours) / their look-ahead form over 32 random states per
+  update, drawn with replacement, with the recorded obstacles' next step and each path's
+  last step zero-padded, at their script's w (1000 on racecar-8 and the drone, 7500 on
+  racecar-16) (theirs: :func:`cbfirl.cbf_loss.authors_penalties`);
+- ``generator``: PPO (ours) / TRPO as their code runs it (:data:`AUTHORS_GENERATOR`): 10
+  steps per iteration with the ratio against each step's start, the line search on fixed
+  states, advantages centred per time step with GAE 0.98 and a linear baseline, the
+  reward g(s), an unbounded Gaussian policy, 10 000 steps of 50-step episodes, their
+  discriminator (Adam 1e-2, batch 32, 2 000 paths), and their script's entropy, epochs
+  and KL bound on the env (the drone: their cars', :func:`authors_script`);
 - ``cloning``: the stage keeps AIRL's behaviour-cloning term (ours) / none (theirs);
 - ``barrier``: ours / theirs as they trained it (:data:`AUTHORS_BARRIER`: positions only,
   zero beyond the observation radius R_obs, the minimum over the 12 nearest, 64-128-64,
@@ -114,10 +118,10 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
         barriers |= {(1, level): barrier_node(data, config) for level, config in theirs.items()}
         nodes += [data, *barriers.values()]
 
-        def stage(cell, seed, airl, barriers=barriers, theirs=theirs):
+        def stage(cell, seed, airl, barriers=barriers, theirs=theirs, env=env):
             which = (cell[3], levels(cell)[5] if cell[3] else 0)
             own = theirs[which[1]] if cell[3] else None  # a barrier other than the profile's
-            cbfirl = cell_stage(train.cbfirl, cell, train.airl.minibatch)
+            cbfirl = cell_stage(train, cell, env)
             return stage_node(
                 evaluation, cbfirl, airl, barriers[which], seed=seed, barrier_config=own
             )
@@ -127,7 +131,8 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
         for seed, airl in airls.items():
             runs.append(((), "airl", seed, airl))
             for cell in cells_of(env):
-                control = replace(cell_stage(train.cbfirl, control_of(cell)), weight=0.0)
+                control = cell_stage(train, control_of(cell), env, control=True)
+                control = replace(control, weight=0.0)
                 control = stage_node(evaluation, control, airl, barriers[0, 0])
                 runs += [(cell, "cbfirl", seed, stage(cell, seed, airl))]
                 runs += [(cell, "control", seed, control)]

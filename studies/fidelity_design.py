@@ -12,9 +12,16 @@ from __future__ import annotations
 import itertools
 from dataclasses import replace
 
-from cbfirl.cbf_loss import AUTHORS_LOSS
+from cbfirl.cbf_loss import (
+    AUTHORS_DISCRIMINATOR,
+    AUTHORS_LOOKAHEAD,
+    AUTHORS_LOSS,
+    AUTHORS_SCRIPTS,
+    AUTHORS_TRPO,
+)
 from cbfirl.data import REFERENCE_RADIUS
 from cbfirl.envs import get_setting
+from cbfirl.train import PROFILES as TRAIN_PROFILES
 from studies.profiles import StudyProfile
 
 FACTORS = ("loss", "generator", "cloning", "barrier")
@@ -31,11 +38,23 @@ observed set, their per-obstacle loss on their labelled contact states, Adam 1e-
 steps of 50 safe and 51 dangerous states (11 epochs of their 1024 + 1024), whatever the
 profile's budget; R_obs from :func:`authors_radius`."""
 AUTHORS_GENERATOR = {
-    "generator": "trpo", "trpo_steps": 10, "entropy_coef": 0.01, "advantages": "per-step",
-    "line_search": "redrawn", "policy": "gaussian",
+    "generator": "trpo", "trpo_steps": 10, "advantages": "per-step", "policy": "gaussian",
+    **AUTHORS_TRPO, **AUTHORS_DISCRIMINATOR,
 }  # fmt: skip
-"""The CBFIRL stage's generator as the authors' code runs it (garage's TRPO,
-``irl_trpo_comb.py``): ``CBFIRLConfig`` fields."""
+"""The CBFIRL stage's generator as the authors' code runs it (garage's TRPO around their
+loss, ``irl_trpo_comb.py``; ``CBFIRLConfig`` fields): 10 TRPO steps per iteration,
+advantages centred per time step, an unbounded Gaussian policy, their TRPO
+(:data:`~cbfirl.cbf_loss.AUTHORS_TRPO`: the ratio against each step's start, the line
+search on fixed states, GAE 0.98, the reward g(s), the linear baseline, 10 000 steps of
+50-step episodes) and their discriminator (:data:`~cbfirl.cbf_loss.AUTHORS_DISCRIMINATOR`),
+with their script's entropy, epochs and KL bound per env (:func:`authors_script`). Their
+look-ahead's recorded obstacles and zero-padded last step are their loss's form, so the
+loss's level (:func:`cell_stage`). Their policy network and its
+observation (2x32 on the absolute states, no goal) are not a level: our stage fine-tunes
+AIRL's policy, which would need AIRL trained on their observation."""
+SCRIPT_ENV = "racecar-8"
+"""The env whose script settings an env without one takes: the drone, for which the
+authors publish none, runs their cars' (``8obs_run_trpo_cbf.sh``)."""
 AUTHORS_DRAWS = {"replacement": True}
 """Their derivative loss's 32 states, drawn with replacement (``irl_npo_comb.py``); kept
 out of :data:`cbfirl.cbf_loss.AUTHORS_LOSS`, whose frontier runs draw without."""
@@ -90,22 +109,45 @@ VALIDATION, REPORTED = 1, 0
 """Evaluation seeds: settings are chosen on 1, the tables report 0."""
 
 
-def cell_stage(base, cell: tuple[int, ...], minibatch: int | None = None):
-    """The CBFIRL stage of a cell, from the profile's stage ``base``.
+def authors_script(env: str) -> dict:
+    """The stage's settings the authors' shell script passes on ``env``.
 
-    Equation 4 averages over the states of one update: a PPO minibatch (``minibatch``,
-    AIRL's), and as many drawn from TRPO's whole batch, so that the generator does not
-    change how many states the loss sees (and a TRPO step's line search stays cheap).
-    None: no draw (a control, at w = 0, computes no loss).
+    w, entropy, epochs and KL bound (:data:`cbfirl.cbf_loss.AUTHORS_SCRIPTS`);
+    :data:`SCRIPT_ENV`'s where the env has no script.
+    """
+    return AUTHORS_SCRIPTS.get(env, AUTHORS_SCRIPTS[SCRIPT_ENV])
+
+
+def cell_stage(train, cell: tuple[int, ...], env: str, *, control: bool = False):
+    """The CBFIRL stage of a cell on ``env``, from the training profile ``train``'s.
+
+    The authors' loss takes their look-ahead (:data:`~cbfirl.cbf_loss.AUTHORS_LOOKAHEAD`)
+    and their script's w on the env, their generator the script's
+    other settings (:func:`authors_script`), its epochs and batch scaled by the profile's
+    budget against the paper profile's (the paper profile: theirs as they are; the smoke
+    profile stays small). Equation 4 averages over the states of one update: a PPO
+    minibatch (AIRL's), and as many drawn from TRPO's whole batch, so that the generator
+    does not change how many states the loss sees (and a TRPO step's line search stays
+    cheap); a ``control``, at w = 0, computes no loss and draws none.
     """
     loss, generator, cloning, _, pool, _, lookahead = levels(cell)
-    stage = base
+    script = authors_script(env)
+    stage = train.cbfirl
     if loss:
-        stage = replace(stage, **AUTHORS_LOSS, **AUTHORS_DRAWS)
+        stage = replace(stage, **(AUTHORS_LOSS | AUTHORS_DRAWS | AUTHORS_LOOKAHEAD
+                                  | {"weight": script["weight"]}))  # fmt: skip
     if generator:
-        stage = replace(stage, **AUTHORS_GENERATOR)
-        if not loss and minibatch is not None:
-            stage = replace(stage, states=minibatch)
+        paper = TRAIN_PROFILES["paper"]
+        epochs = script["iterations"] * train.cbfirl.iterations / paper.cbfirl.iterations
+        batch = (AUTHORS_GENERATOR["steps_per_iteration"] * train.airl.steps_per_iteration
+                 / paper.airl.steps_per_iteration)  # fmt: skip
+        stage = replace(stage, **(AUTHORS_GENERATOR | {
+            "entropy_coef": script["entropy_coef"], "max_kl": script["max_kl"],
+            "iterations": max(1, round(epochs)),
+            "steps_per_iteration": max(AUTHORS_GENERATOR["train_horizon"], round(batch)),
+        }))  # fmt: skip
+        if not loss and not control:
+            stage = replace(stage, states=train.airl.minibatch)
     if cloning:
         stage = replace(stage, bc_coef=0.0)
     if pool:

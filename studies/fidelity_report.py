@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, fields
+from dataclasses import asdict
 
 import numpy as np
 import pandas as pd
 
+from cbfirl.cbf_loss import STAGE_AIRL_FIELDS
 from studies.fidelity_design import (
     DRONE_CELLS,
     PAPER,
@@ -14,7 +15,6 @@ from studies.fidelity_design import (
     REPORTED,
     VALIDATION,
     authors_barrier,
-    authors_radius,
     cell_name,
     cell_stage,
 )
@@ -117,21 +117,42 @@ def deviations(train, envs: list[str]) -> list[tuple[str, str, str]]:
     """Every setting in which the authors' cell differs from ours: (setting, ours, theirs).
 
     Read off the two cells' configs: the generator as the stage runs it (AIRL's config
-    with the stage's overrides), the stage's own fields and the barrier's (R_obs per env).
+    with the stage's overrides, a nested config by its fields), the stage's own fields
+    not already there, and the barrier's; a setting of theirs that differs between envs
+    (their scripts', R_obs) is given per env.
     """
-    ours, theirs = (cell_stage(train.cbfirl, c, train.airl.minibatch) for c in (OURS, THEIRS))
-    generators = (asdict(c.stage_airl(train.airl)) for c in (ours, theirs))
-    overridden = {f.name for f in fields(train.airl)}
-    stages = ({k: v for k, v in asdict(c).items() if k not in overridden} for c in (ours, theirs))
-    radii = {env: authors_radius(env, 0) for env in envs}
-    barriers = (asdict(train.barrier), asdict(authors_barrier(train.barrier, envs[0], 0)))
+    ours = _settings(train, OURS, envs[0])
+    theirs = {env: _settings(train, THEIRS, env) for env in envs}
     rows = []
-    for prefix, (a, b) in (("training", generators), ("stage", stages), ("barrier", barriers)):
-        rows += [(f"{prefix}.{k}", _setting(a[k]), _setting(b[k])) for k in a if a[k] != b[k]]
-    radius = ", ".join(f"{r:.3g} ({env})" for env, r in radii.items())
-    rows = [r for r in rows if r[0] != "barrier.observation_radius"]  # per env, below
-    rows.append(("barrier.observation_radius", _setting(train.barrier.observation_radius), radius))
+    for key, value in ours.items():
+        values = {env: t[key] for env, t in theirs.items()}
+        if all(v == value for v in values.values()):
+            continue
+        text = _setting(values[envs[0]])
+        if len(set(map(_setting, values.values()))) > 1:
+            text = ", ".join(f"{_per_env(v)} ({env})" for env, v in values.items())
+        rows.append((key, _setting(value), text))
     return rows
+
+
+def _settings(train, cell: tuple[int, ...], env: str) -> dict:
+    """A cell's settings on ``env`` by name: ``training.*``, ``stage.*``, ``barrier.*``."""
+    stage = cell_stage(train, cell, env)
+    generator = asdict(stage.stage_airl(train.airl))
+    out = {}
+    for k, v in generator.items():
+        nested = v if isinstance(v, dict) else {"": v}
+        out |= {f"training.{k}" + (f".{n}" if n else ""): x for n, x in nested.items()}
+    moved = {*STAGE_AIRL_FIELDS, "max_kl"}  # the stage's fields that set AIRL's, above
+    own = {k: v for k, v in asdict(stage).items() if k not in moved}
+    out |= {f"stage.{k}": v for k, v in own.items()}
+    barrier = authors_barrier(train.barrier, env, 0) if cell[3] else train.barrier
+    return out | {f"barrier.{k}": v for k, v in asdict(barrier).items()}
+
+
+def _per_env(value) -> str:
+    """A setting in a per-env list: a float to 3 significant digits below 100."""
+    return f"{value:.3g}" if isinstance(value, float) and abs(value) < 100 else _setting(value)
 
 
 def _setting(value) -> str:

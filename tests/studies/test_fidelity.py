@@ -152,13 +152,36 @@ def test_the_decision_takes_the_best_cell_that_cuts_15_percent_and_keeps_success
 
 
 def test_a_pooled_cell_and_its_control_train_on_the_demonstrations_scenarios():
-    base = fidelity.TRAIN_PROFILES["paper"].cbfirl
-    assert fidelity_design.cell_stage(base, (1, 1, 1, 1, 1)).scenarios == "demonstrations"
-    assert fidelity_design.cell_stage(base, (1, 1, 1, 1)).scenarios is None  # AIRL's: fresh
+    train = fidelity.TRAIN_PROFILES["paper"]
+    pooled = fidelity_design.cell_stage(train, (1, 1, 1, 1, 1), "racecar-8")
+    assert pooled.scenarios == "demonstrations"
+    assert fidelity_design.cell_stage(train, (1, 1, 1, 1), "racecar-8").scenarios is None
     assert fidelity_design.control_of((1, 1, 1, 1, 1)) == (0, 1, 1, 0, 1)
     assert fidelity_design.control_of((1, 0, 1, 0)) == (0, 0, 1, 0)
     assert fidelity_design.cell_name((0, 0, 0, 0, 1)).endswith("scenarios=demonstrations")
     assert fidelity_design.cell_name((0, 0, 0, 0)) == fidelity_design.cell_name((0, 0, 0, 0, 0))
+
+
+@pytest.mark.parametrize("env, weight, entropy, epochs, kl", [
+    ("racecar-8", 1000.0, 0.01, 65, 0.001), ("racecar-16", 7500.0, 0.001, 75, 0.01),
+    ("drone-32", 1000.0, 0.01, 65, 0.001),  # no script of theirs: their cars' (racecar-8's)
+])  # fmt: skip
+def test_the_authors_cell_runs_their_script_on_each_env(env, weight, entropy, epochs, kl):
+    train = fidelity.TRAIN_PROFILES["paper"]
+    stage = fidelity_design.cell_stage(train, (1, 1, 1, 1), env)
+    assert (stage.weight, stage.entropy_coef, stage.iterations, stage.max_kl) == (
+        weight, entropy, epochs, kl)  # fmt: skip
+    assert (stage.steps_per_iteration, stage.train_horizon) == (10_000, 50)
+    assert (stage.trpo_ratio, stage.line_search, stage.baseline) == (
+        "previous-step", "states", "linear")  # fmt: skip
+    assert (stage.disc_lr, stage.disc_batch, stage.replay_paths) == (1e-2, 32, 2000)
+    assert (stage.lookahead_obstacles, stage.pad_last) == ("recorded", True)
+    ours_loss = fidelity_design.cell_stage(train, (0, 1, 0, 1), env)  # their generator, eq. 4
+    assert ours_loss.weight == train.cbfirl.weight and ours_loss.states == train.airl.minibatch
+    smoke = fidelity.TRAIN_PROFILES["smoke"]
+    small = fidelity_design.cell_stage(smoke, (1, 1, 1, 1), env)  # their budget, scaled down
+    assert small.iterations == max(1, round(epochs * smoke.cbfirl.iterations / 30))
+    assert small.steps_per_iteration == 1250
 
 
 def test_the_fidelity_tables_compile_with_pdflatex(pdflatex):
@@ -202,7 +225,11 @@ def test_the_report_lists_every_setting_the_authors_cell_changes():
     table = {k: (a, b) for k, a, b in rows}
     for key, theirs in [
         ("training.entropy_coef", "0.01"), ("training.advantages", "per-step"),
-        ("training.line_search", "redrawn"), ("training.policy", "gaussian"),
+        ("training.line_search", "states"), ("training.policy", "gaussian"),
+        ("training.trpo_ratio", "previous-step"), ("training.gae_lambda", "0.98"),
+        ("training.baseline", "linear"), ("training.disc_lr", "0.01"),
+        ("training.steps_per_iteration", "10000"), ("training.train_horizon", "50"),
+        ("stage.iterations", "65"), ("stage.pad_last", "True"),
         ("training.generator", "trpo"), ("training.bc_coef", "0.0"),
         ("stage.replacement", "True"), ("stage.states", "32"), ("barrier.loss", "authors"),
         ("barrier.top_k", "12"), ("barrier.epsilon", "0.0002"), ("barrier.draws", "cycled"),

@@ -26,8 +26,8 @@ from studies.profiles import PROFILES, ROOT
 COMMITTED_KEYS = {
     ("ablation", "paper"): (246, "9df4efc1f53ced08"),
     ("ablation", "smoke"): (30, "19801af7471994c6"),
-    ("fidelity", "paper"): (1000, "a770788a0ac4c05e"),
-    ("fidelity", "smoke"): (200, "f14d220ff77d7326"),
+    ("fidelity", "paper"): (1000, "f4a33f56cd38a847"),
+    ("fidelity", "smoke"): (200, "3d2a8b4876c7bb9f"),
     ("frontier", "paper"): (1041, "114d9140093f72dd"),
     ("frontier", "smoke"): (213, "f8060ca9f2b80bc6"),
 }
@@ -36,7 +36,10 @@ committed results have them (measured at 2989d3f, before the node specs were typ
 fidelity study's since its TRPO runs carry the generator's revision mark; the ablation's
 and the frontier's since the predictive filter's config gained ``qp_backend``,
 ``start_iterations`` and ``warm_iterations`` and its default alpha became 2, so that
-its runs get new keys)."""
+its runs get new keys; the fidelity study's again since its generator level became the
+authors' whole generator and its loss level their look-ahead and script's w: 595 of its
+1 000 nodes, the authors'-level cells, controls and their evaluations, moved, for its
+rerun)."""
 MEASURED_KINDS = {
     "data", "barrier", "evaluation", "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp",
     "cbfirl+qp", "airl+qp-loop", "airl+predictive",
