@@ -296,10 +296,13 @@ class EvaluationSpec:
         else:
             make = policy_factory(str(run))
             m, outcomes = evaluate_episodes(node.env, make, episodes=episodes, seed=seed)
+        per_episode = outcomes.per_episode()
+        if self.protocol == "paper":  # the paper's count, episode by episode, for its tables
+            per_episode["paper_contacts"] = outcomes.paper_contacts.tolist()
         return {
             **{k: asdict(m)[k] for k in METRICS},
             "paper_collisions_per_episode": outcomes.paper_contacts.float().mean().item(),
-            "per_episode": outcomes.per_episode(),
+            "per_episode": per_episode,
         }
 
 

@@ -181,6 +181,42 @@ def compare(a: np.ndarray, b: np.ndarray, level: float = LEVEL) -> Comparison:
     return Comparison(diff, ratio, lo, hi, p)
 
 
+Pairs = list[tuple[np.ndarray, np.ndarray]]
+"""(A, B) tables of a ratio contrast: a cell and its control."""
+
+
+def ratio_contrast(plus: Pairs, minus: Pairs, level: float = LEVEL) -> Comparison:
+    r"""How a factor changes a ratio: exp(mean_+ log(A / B) - mean_- log(A / B)) - 1.
+
+    ``plus`` and ``minus``: (A, B) pairs of [S, E] tables, every one on the same seeds and
+    scenarios (a cell and its control, at the factor's level and at the other). Each
+    log(mean A / mean B) is linearised as in :func:`compare`, Y^A / mean A - Y^B / mean B,
+    so the contrast's linearisation is one crossed table; its interval on the log scale is
+    mapped back. ``difference`` is the contrast of the log ratios with that interval; all
+    NaN where a mean is not positive.
+    """
+    logs, lins = 0.0, 0.0
+    for pairs, sign in ((plus, 1.0), (minus, -1.0)):
+        for a, b in pairs:
+            a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+            ma, mb = a.mean(), b.mean()
+            if ma <= 0 or mb <= 0:
+                nan = Interval(math.nan, math.nan, math.nan, math.nan, math.nan,
+                               components(a - b)[0])  # fmt: skip
+                return Comparison(nan, math.nan, math.nan, math.nan, math.nan)
+            logs = logs + sign * math.log(ma / mb) / len(pairs)
+            lins = lins + sign * (a / ma - b / mb) / len(pairs)
+    lin = interval(lins, level)
+    half = lin.high - lin.estimate
+    if lin.se > 0:
+        p = float(2 * scipy_stats.t.sf(abs(logs) / lin.se, lin.df))
+    else:
+        p = 1.0 if logs == 0 else 0.0
+    diff = Interval(logs, logs - half, logs + half, lin.se, lin.df, lin.components)
+    return Comparison(diff, math.exp(logs) - 1, math.exp(logs - half) - 1,
+                      math.exp(logs + half) - 1, p)  # fmt: skip
+
+
 def holm(p_values: list[float]) -> list[float]:
     """Holm's step-down adjustment of the p-values of one table's comparisons.
 

@@ -95,6 +95,29 @@ def test_a_paired_comparison_cancels_what_both_share():
     assert stats.compare(np.zeros((3, 4)), np.ones((3, 4))).ratio == -1.0
 
 
+@pytest.mark.parametrize("seeds, scenarios", [(5, 100), (10, 500)])
+def test_a_factors_ratio_contrast_covers_at_its_level(seeds, scenarios):
+    """Four cells, each with its control from the same run: two at the factor's level
+    (ratios 0.6, 0.7 of their controls), two at the other (0.9, 1.0), so that the contrast
+    of the mean log ratios is log(0.6 * 0.7) / 2 - log(0.9 * 1.0) / 2."""
+    rng = np.random.default_rng(seeds + scenarios)
+    truth = (math.log(0.6 * 0.7) - math.log(0.9 * 1.0)) / 2
+    hits, draws = 0, 1000
+    for _ in range(draws):
+        shared = rng.normal(0, SCENARIO, (1, scenarios))  # every cell's scenarios
+        pairs = []
+        for ratio, mean in ((0.6, 2.0), (0.7, 2.5), (0.9, 2.0), (1.0, 3.0)):
+            run = rng.normal(0, SEED, (seeds, 1))  # the AIRL run cell and control start from
+            control = mean + run + shared + rng.normal(0, INTERACTION, (seeds, scenarios))
+            cell = ratio * (mean + run + shared) + rng.normal(0, SEED, (seeds, 1)) + rng.normal(
+                0, INTERACTION, (seeds, scenarios))  # fmt: skip
+            pairs.append((cell, control))
+        c = stats.ratio_contrast(pairs[:2], pairs[2:])
+        hits += c.difference.low <= truth <= c.difference.high
+        assert c.ratio == pytest.approx(math.exp(c.difference.estimate) - 1)
+    assert 0.92 <= hits / draws <= 0.98  # 0.95 +- 4 Monte Carlo standard errors
+
+
 def test_holm_adjusts_in_step_down_order():
     assert stats.holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert stats.holm([0.5]) == [0.5]
