@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import pandas as pd
 
 from cbfirl.io import write_text_atomic
@@ -56,6 +57,37 @@ class Claim:
             raise ValueError(f"claim {self.id}: an 'excludes' claim needs its value")
 
 
+@dataclass(frozen=True)
+class Contrast:
+    """A factor's claim: how it changes its cells' ratios to their controls, in one env.
+
+    Computed by :func:`studies.stats.ratio_contrast` (the relative change is the contrast
+    of mean log ratios, mapped back); its kind is ``excludes``: the change's interval
+    excludes ``value``.
+    """
+
+    id: str
+    statement: str
+    env: str
+    plus: tuple[tuple[str, str], ...]
+    """(cell, control) pairs at the factor's level claimed about."""
+    minus: tuple[tuple[str, str], ...]
+    """(cell, control) pairs at the other level."""
+    outcome: str
+    value: float = 0.0
+    kind: str = "excludes"
+
+    @property
+    def a(self) -> str:
+        """The cells at the level claimed about, as one label."""
+        return " + ".join(c for c, _ in self.plus)
+
+    @property
+    def b(self) -> str:
+        """The cells at the other level, as one label."""
+        return " + ".join(c for c, _ in self.minus)
+
+
 COLUMNS = (
     "id", "statement", "env", "a", "b", "outcome", "kind", "seeds", "scenarios", "mean_a",
     "mean_b", "difference", "difference_low", "difference_high", "change", "change_low",
@@ -63,14 +95,29 @@ COLUMNS = (
 )  # fmt: skip
 
 
-def evaluate(claims: list[Claim], episodes: pd.DataFrame, column: str = "method") -> pd.DataFrame:
-    """Every claim on ``episodes`` (its cells named in ``column``), Holm over all of them."""
+def evaluate(claims: list[Claim | Contrast], episodes: pd.DataFrame,
+             column: str = "method") -> pd.DataFrame:  # fmt: skip
+    """Every claim on ``episodes`` (its cells named in ``column``), Holm over all of them.
+
+    A :class:`Contrast`'s means are those of its cells at each level, its difference the
+    contrast of log ratios.
+    """
     rows = []
     for claim in claims:
         cell = episodes[episodes.env == claim.env]
-        a = crossed(cell[cell[column] == claim.a], claim.outcome)
-        b = crossed(cell[cell[column] == claim.b], claim.outcome)
-        cmp = stats.compare(a, b)
+
+        def table(name, cell=cell, claim=claim):
+            return crossed(cell[cell[column] == name], claim.outcome)
+
+        if isinstance(claim, Contrast):
+            plus = [(table(x), table(c)) for x, c in claim.plus]
+            minus = [(table(x), table(c)) for x, c in claim.minus]
+            cmp = stats.ratio_contrast(plus, minus)
+            a = np.mean([x for x, _ in plus], axis=0)
+            b = np.mean([x for x, _ in minus], axis=0)
+        else:
+            a, b = table(claim.a), table(claim.b)
+            cmp = stats.compare(a, b)
         d = cmp.difference
         rows.append({
             "id": claim.id, "statement": claim.statement, "env": claim.env, "a": claim.a,
@@ -94,16 +141,20 @@ def evaluate(claims: list[Claim], episodes: pd.DataFrame, column: str = "method"
     return pd.DataFrame(rows, columns=list(COLUMNS))
 
 
-def evaluate_available(claims: list[Claim], episodes: pd.DataFrame,
+def evaluate_available(claims: list[Claim | Contrast], episodes: pd.DataFrame,
                        column: str = "method") -> pd.DataFrame:  # fmt: skip
-    """:func:`evaluate` on the claims whose two cells ``episodes`` has on 2 seeds or more.
+    """:func:`evaluate` on the claims whose cells ``episodes`` has on 2 seeds or more.
 
     A study run on fewer envs, methods or seeds than its claims name computes the others'
     another time: they are left out, not failed.
     """
     seeds = episodes.groupby(["env", column]).seed.nunique() if len(episodes) else pd.Series()
-    shown = [c for c in claims
-             if seeds.get((c.env, c.a), 0) > 1 and seeds.get((c.env, c.b), 0) > 1]  # fmt: skip
+
+    def cells(c):
+        return [n for pair in (*c.plus, *c.minus) for n in pair] if isinstance(
+            c, Contrast) else [c.a, c.b]  # fmt: skip
+
+    shown = [c for c in claims if all(seeds.get((c.env, n), 0) > 1 for n in cells(c))]
     return evaluate(shown, episodes, column)
 
 
@@ -115,16 +166,17 @@ def _claimed_side(kind: str, difference: float) -> bool:
     return (kind == "less" and difference < 0) or (kind == "greater" and difference > 0)
 
 
-def _verdict(claim: Claim, row: dict) -> str:
+def _verdict(claim: Claim | Contrast, row: dict) -> str:
     """Established: the interval on the claimed side and the adjusted p below 1 - level."""
     significant = row["p_holm"] < 1 - stats.LEVEL
     if claim.kind == "less":
         holds = significant and row["difference_high"] < 0
     elif claim.kind == "greater":
         holds = significant and row["difference_low"] > 0
-    else:
+    else:  # p tests no change: Holm's where the excluded value is none, else the interval's
         low, high = row["change_low"], row["change_high"]
         holds = not math.isnan(low) and not low <= claim.value <= high
+        holds = holds and (significant or claim.value != 0)
     return ESTABLISHED if holds else NOT_ESTABLISHED
 
 

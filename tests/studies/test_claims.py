@@ -2,6 +2,7 @@
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from studies import claims
 from studies.claims import Claim
@@ -53,3 +54,22 @@ def test_the_markdown_gives_each_claims_interval_verdict_and_what_would_detect_i
     assert "| `x.fewer`: a collides less | e | " in text and "| established |" in text
     assert "not established (no difference seen)" in text
     assert "not established (the difference seen is the other way)" in text
+
+
+def test_a_contrast_claims_how_a_factor_changes_its_cells_ratio_to_their_controls():
+    rng = np.random.default_rng(1)
+    base = rng.poisson(2.0, size=(5, 200)).astype(float)
+    tables = {"halved": rng.binomial(base.astype(int), 0.5), "control-1": base,
+              "kept": rng.binomial(base.astype(int), 0.9), "control-2": base}  # fmt: skip
+    cells = [({"env": "e", "method": m, "seed": s + 1, "eval_seed": 0},
+              {"success": [1] * 200, "collided": [0] * 200, "contacts": list(y[s])})
+             for m, y in tables.items() for s in range(5)]  # fmt: skip
+    contrast = claims.Contrast("f.main", "the factor halves the ratio", "e",
+                               (("halved", "control-1"),), (("kept", "control-2"),), "contacts")
+    (row,) = claims.evaluate_available([contrast], episode_frame(cells)).itertuples()
+    assert row.change == pytest.approx(0.5 / 0.9 - 1, abs=0.05)
+    assert row.change_low < row.change < row.change_high < 0
+    assert row.verdict == claims.ESTABLISHED and row.a == "halved" and row.b == "kept"
+    missing = claims.Contrast("f.none", "", "e", (("halved", "absent"),), (("kept", "control-2"),),
+                              "contacts")  # fmt: skip
+    assert claims.evaluate_available([missing], episode_frame(cells)).empty
