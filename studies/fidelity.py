@@ -38,22 +38,31 @@ chosen) and the reported ones (seed 0), by our protocol and by the paper's
 (:mod:`cbfirl.rollout`).
 
 The effect of a cell is its collisions per episode relative to its control's, and to
-AIRL's; the main effect of a factor is the mean effect of the cells at the authors'
-level minus that at ours, with a 95% bootstrap interval over seeds. The paper's design
-is read as the fine-tunes' mean against the AIRL runs' mean (the paper's arithmetic),
-split into the luck of the checkpoint (its own collisions against the AIRL mean) and
-what the fine-tuning adds.
+AIRL's, paired on the same seeds and scenarios; the main effect of a factor is how its
+authors' level changes its cells' ratios to their controls (the contrast of mean log
+ratios); every interval is of a new training run on new scenarios (:mod:`studies.stats`,
+the seeds crossed with the scenarios every run shares). The paper's design is read as
+the fine-tunes' mean against the AIRL runs' mean (the paper's arithmetic), split into
+the luck of the checkpoint (its own collisions against the AIRL mean) and what the
+fine-tuning adds. Issue 11's decision rule is applied to interval bounds, and the
+study's claims (:func:`claims`: each cell against its control, ours and the authors'
+against the paper's reduction, each main effect) are computed with Holm's correction
+over all of them. The paper profile runs 12 seeds: the power its TRPO cells need to
+detect a 15% change against their controls (a seed-level SD of about 16 points).
 
     python -m studies.fidelity --profile smoke     # racecar-8, 1 seed, tiny budgets
-    python -m studies.fidelity                     # racecar-8/16 and drone-32, 5 seeds
+    python -m studies.fidelity                     # racecar-8/16 and drone-32, 12 seeds
 
-Outputs (under ``--out``): ``results/fidelity.{csv,json,md}``, ``paper/tables/fidelity.tex``.
+Outputs (under ``--out``): ``results/fidelity.{csv,json,md}``, every episode
+(``results/fidelity.episodes.csv.gz``), the claims (``results/fidelity.claims.csv``),
+``paper/tables/fidelity.tex``.
 """
 
 from __future__ import annotations
 
 import itertools
 import json
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -63,7 +72,11 @@ import pandas as pd
 
 from cbfirl.io import write_text_atomic
 from cbfirl.train import PROFILES as TRAIN_PROFILES
+from studies import stats
+from studies.claims import Claim, Contrast, evaluate_available, write_claims
+from studies.claims import markdown as claims_markdown
 from studies.command import every_node, own_study_main, register_study, run_own_study
+from studies.episodes import crossed, episode_frame, write_episodes
 from studies.fidelity_design import (
     CELLS,
     DECISION,
@@ -73,6 +86,8 @@ from studies.fidelity_design import (
     EXTRA,
     FACTORS,
     FINE_TUNED,
+    FRACTION_ENVS,
+    PAPER,
     POOLED,
     PROFILES,
     PROTOCOLS,
@@ -173,43 +188,65 @@ METRIC = {"ours": "collisions_per_episode", "paper": "paper_collisions_per_episo
 """The collision count of each protocol: our onsets per obstacle, the paper's events."""
 
 
-def effects(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
+def episodes(rows, results) -> pd.DataFrame:
+    """Every episode of every evaluation (:mod:`studies.episodes`), in the order of ``rows``.
+
+    Its cells: env, cell (``airl`` for AIRL's runs), role, training seed, protocol,
+    evaluation seed; ``contacts`` is the protocol's count (ours: onsets per obstacle; the
+    paper's: its events, :data:`METRIC`).
+    """
+    cells = []
+    for env, cell, role, seed, protocol, eval_seed, ev in rows:
+        per = dict(results[ev]["per_episode"])
+        if protocol == "paper":
+            per["contacts"] = per["paper_contacts"]
+        labels = {"env": env, "cell": cell_name(cell) if cell else "airl", "role": role,
+                  "seed": seed, "protocol": protocol, "eval_seed": eval_seed}  # fmt: skip
+        cells.append((labels, per))
+    return episode_frame(cells)
+
+
+def effects(table: pd.DataFrame) -> pd.DataFrame:
     """Each cell's change against its control and AIRL, and each factor's main effect.
 
-    Per env, protocol and evaluation seed; intervals are bootstraps over seeds. Main
-    effects only where the env ran the whole fraction.
+    Per env, protocol and evaluation seed, from the episodes (:func:`episodes`). A cell's
+    change is the relative change of collisions per episode, paired on the same seeds and
+    scenarios (:func:`studies.stats.compare`); a factor's main effect, where the env ran
+    the whole fraction, is how the authors' level changes its cells' ratios to their
+    controls, the contrast of mean log ratios (:func:`studies.stats.ratio_contrast`). 95%
+    intervals of a new training run on new scenarios; none with one seed.
     """
     out = []
-    for (env, protocol, eval_seed), g in df.groupby(["env", "protocol", "eval_seed"], sort=True):
-        col = METRIC[protocol]
-        airl = g[g.role == "airl"].set_index("seed")[col]
-        airl_success = g[g.role == "airl"].success_rate.mean()
-        runs = g[g.role == "cbfirl"].set_index(["cell", "seed"])
-        controls = g[g.role == "control"].set_index(["cell", "seed"])
-        change = (runs[col] / controls[col] - 1).rename("vs_control")
-        vs_airl = runs[col] / airl.reindex(runs.index.get_level_values("seed")).values - 1
-        cells = runs.assign(
-            vs_control=change, vs_airl=vs_airl.values, control_success=controls.success_rate
-        ).reset_index()
-        for cell, c in cells.groupby("cell", sort=True):
+    for (env, protocol, eval_seed), g in table.groupby(["env", "protocol", "eval_seed"], sort=True):
+        runs = {k: x for k, x in g.groupby(["cell", "role"], sort=False)}
+        y = {k: crossed(x, "contacts") for k, x in runs.items()}
+        won = {k: crossed(x, "success") for k, x in runs.items()}
+        airl = ("airl", "airl")
+        named = {cell_name(c): c for c in CELLS}
+        for name in sorted(n for n, r in runs if r == "cbfirl"):
+            run, control = (name, "cbfirl"), (name, "control")
+            vs_c, vs_a = _compare(y[run], y[control]), _compare(y[run], y[airl])
+            keeps_c, keeps_a = _compare(won[run], won[control]), _compare(won[run], won[airl])
             out.append({
-                "env": env, "protocol": protocol, "eval_seed": eval_seed, "row": cell,
-                "success_rate": c.success_rate.mean(), "collisions": c[col].mean(),
-                "control_success": c.control_success.mean(), "airl_success": airl_success,
-                "vs_control": c.vs_control.mean(), "vs_airl": c.vs_airl.mean(),
-                **_interval(c.vs_control.to_numpy(), resamples),
-                **_interval(c.vs_airl.to_numpy(), resamples, "airl_"),
+                "env": env, "protocol": protocol, "eval_seed": eval_seed, "row": name,
+                "success_rate": won[run].mean(), "collisions": y[run].mean(),
+                "control_success": won[control].mean(), "airl_success": won[airl].mean(),
+                "vs_control": vs_c.ratio, "lo": vs_c.ratio_low, "hi": vs_c.ratio_high,
+                "vs_airl": vs_a.ratio, "airl_lo": vs_a.ratio_low, "airl_hi": vs_a.ratio_high,
+                "success_vs_control_lo": keeps_c.difference.low,
+                "success_vs_airl_lo": keeps_a.difference.low,
             })  # fmt: skip
-        cells = cells[(cells[list(EXTRA)] == 0).all(axis=1)]  # the fraction's cells
-        if cells.cell.nunique() < len(CELLS):
+        fraction = [c for n, c in named.items() if (n, "cbfirl") in y]
+        if len(fraction) < len(CELLS):
             continue
-        for f in FACTORS:
-            per_seed = cells.groupby(["seed", f]).vs_control.mean().unstack(f)
-            diff = (per_seed[1] - per_seed[0]).to_numpy()
+        for i, f in enumerate(FACTORS):
+            plus, minus = ([(y[cell_name(c), "cbfirl"], y[cell_name(c), "control"])
+                            for c in fraction if c[i] == level] for level in (1, 0))  # fmt: skip
+            main = _contrast(plus, minus)
             out.append({
                 "env": env, "protocol": protocol, "eval_seed": eval_seed,
-                "row": f"main effect of {f}", "vs_control": float(diff.mean()),
-                **_interval(diff, resamples),
+                "row": f"main effect of {f}", "vs_control": main.ratio, "lo": main.ratio_low,
+                "hi": main.ratio_high,
             })  # fmt: skip
     return pd.DataFrame(out).reindex(columns=EFFECT_COLUMNS)
 
@@ -217,36 +254,64 @@ def effects(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
 EFFECT_COLUMNS = (
     "env", "protocol", "eval_seed", "row", "success_rate", "collisions", "control_success",
     "airl_success", "vs_control", "lo", "hi", "vs_airl", "airl_lo", "airl_hi",
+    "success_vs_control_lo", "success_vs_airl_lo",
 )  # fmt: skip
 
 
-def paper_design(df: pd.DataFrame, resamples: int) -> pd.DataFrame:
+def _compare(a: np.ndarray, b: np.ndarray) -> stats.Comparison:
+    """:func:`studies.stats.compare`, or the bare relative change with one seed.
+
+    One seed measures no spread between runs, so its interval is NaN.
+    """
+    if a.shape[0] > 1:
+        return stats.compare(a, b)
+    nan = stats.Interval(float((a - b).mean()), math.nan, math.nan, math.nan, math.nan, None)
+    ratio = a.mean() / b.mean() - 1 if b.mean() > 0 else math.nan
+    return stats.Comparison(nan, float(ratio), math.nan, math.nan, math.nan)
+
+
+def _contrast(plus: stats.Pairs, minus: stats.Pairs) -> stats.Comparison:
+    """:func:`studies.stats.ratio_contrast`, or its bare estimate with one seed."""
+    if plus[0][0].shape[0] > 1:
+        return stats.ratio_contrast(plus, minus)
+    nan = stats.Interval(math.nan, math.nan, math.nan, math.nan, math.nan, None)
+    if min(x.mean() for pair in (*plus, *minus) for x in pair) <= 0:
+        return stats.Comparison(nan, math.nan, math.nan, math.nan, math.nan)
+    logs = [math.log(a.mean() / b.mean()) for a, b in (*plus, *minus)]
+    change = math.exp(np.mean(logs[: len(plus)]) - np.mean(logs[len(plus) :])) - 1
+    return stats.Comparison(nan, float(change), math.nan, math.nan, math.nan)
+
+
+def paper_design(table: pd.DataFrame) -> pd.DataFrame:
     r"""The paper's arithmetic on our runs: one checkpoint's fine-tunes against AIRL.
 
     ``design_vs_airl`` = mean(fine-tunes) / mean(AIRL runs) - 1, the paper's reduction,
-    with a 95% bootstrap interval resampling both rows' seeds; it splits into
+    with its 95% interval (the fine-tune of seed k beside AIRL's run k on the same
+    scenarios: independent runs, so the seeds' term is of both); it splits into
     ``checkpoint_luck`` = c_1 / mean(AIRL) - 1 (c_1: the collisions of the checkpoint
     itself) and ``finetune_vs_checkpoint`` = mean(fine-tunes) / c_1 - 1. Every env also
     gets ``one_per_checkpoint_lo/hi``: the least and the most that the paper's arithmetic
     shows with one paired run of the cell per checkpoint, c_k^cell / mean(AIRL) - 1.
     """
     out = []
-    for (env, protocol, eval_seed), g in df.groupby(["env", "protocol", "eval_seed"], sort=True):
-        col = METRIC[protocol]
-        airl = g[g.role == "airl"].set_index("seed")[col].sort_index()
+    for (env, protocol, eval_seed), g in table.groupby(["env", "protocol", "eval_seed"], sort=True):
+        airl = crossed(g[g.role == "airl"], "contacts")
         for cell in dict.fromkeys(DECISIVE + POOLED):
             name = cell_name(cell)
-            paired = g[(g.role == "cbfirl") & (g.cell == name)][col].to_numpy()
+            paired = g[(g.role == "cbfirl") & (g.cell == name)]
             if not len(paired):
                 continue
+            runs = crossed(paired, "contacts").mean(axis=1)
             row = {"env": env, "protocol": protocol, "eval_seed": eval_seed, "row": name}
-            row["one_per_checkpoint_lo"] = float(paired.min() / airl.mean() - 1)
-            row["one_per_checkpoint_hi"] = float(paired.max() / airl.mean() - 1)
-            tunes = g[(g.role == "finetune") & (g.cell == name)][col].to_numpy()
+            row["one_per_checkpoint_lo"] = float(runs.min() / airl.mean() - 1)
+            row["one_per_checkpoint_hi"] = float(runs.max() / airl.mean() - 1)
+            tunes = g[(g.role == "finetune") & (g.cell == name)]
             if len(tunes):
-                checkpoint = airl.iloc[0]
-                row["design_vs_airl"] = float(tunes.mean() / airl.mean() - 1)
-                row.update(_ratio_interval(tunes, airl.to_numpy(), resamples))
+                tunes = crossed(tunes, "contacts")
+                checkpoint = airl[0].mean()  # the first seed's AIRL run
+                design = _compare(tunes, airl)
+                row["design_vs_airl"] = design.ratio
+                row["lo"], row["hi"] = design.ratio_low, design.ratio_high
                 row["checkpoint_luck"] = float(checkpoint / airl.mean() - 1)
                 row["finetune_vs_checkpoint"] = float(tunes.mean() / checkpoint - 1)
             out.append(row)
@@ -260,15 +325,21 @@ DESIGN_COLUMNS = (
 
 
 def decision(eff: pd.DataFrame) -> dict:
-    """Issue 11's rule (:data:`DECISION`) on the validation episodes, our protocol."""
+    """Issue 11's rule (:data:`DECISION`) on the validation episodes, our protocol, on bounds.
+
+    A cell passes where its cut of at least the reduction is established (the upper end of
+    its change against its control at most -reduction) and a loss of success of more
+    than ``success`` is excluded (the lower ends of its success difference from its
+    control and from AIRL at least -success).
+    """
     cells = eff[
         (eff.env == DECISION["env"]) & (eff.protocol == "ours") & (eff.eval_seed == VALIDATION)
         & eff.control_success.notna()
     ]  # fmt: skip
     passing = cells[
-        (cells.vs_control <= -DECISION["reduction"])
-        & ((cells.success_rate - cells.control_success).abs() <= DECISION["success"])
-        & ((cells.success_rate - cells.airl_success).abs() <= DECISION["success"])
+        (cells.hi <= -DECISION["reduction"])
+        & (cells.success_vs_control_lo >= -DECISION["success"])
+        & (cells.success_vs_airl_lo >= -DECISION["success"])
     ]
     best = passing.sort_values("vs_control").row.iloc[0] if len(passing) else None
     return {
@@ -279,26 +350,47 @@ def decision(eff: pd.DataFrame) -> dict:
     }
 
 
-def _interval(values: np.ndarray, resamples: int, prefix: str = "") -> dict:
-    """95% percentile bootstrap over seeds of the mean of ``values``."""
-    seeds = np.asarray(values, dtype=float).reshape(-1)
-    if len(seeds) < 2:
-        return {f"{prefix}lo": np.nan, f"{prefix}hi": np.nan}
-    rng = np.random.default_rng(0)
-    means = seeds[rng.integers(len(seeds), size=(resamples, len(seeds)))].mean(axis=1)
-    lo, hi = np.quantile(means, [0.025, 0.975])
-    return {f"{prefix}lo": float(lo), f"{prefix}hi": float(hi)}
+def claims(envs: Sequence[str]) -> list[Claim | Contrast]:
+    """The study's claims on each env (our protocol and the paper's, reported episodes).
+
+    Every cell against its control; ours and the authors' cell against AIRL, against the
+    paper's reduction; each factor's main effect where the env runs the whole fraction.
+    A run is named ``cell/role/protocol`` (:func:`computed_claims`).
+    """
+    out: list[Claim | Contrast] = []
+    for env, protocol in itertools.product(envs, PROTOCOLS):
+        def run(cell, role, protocol=protocol):
+            return f"{cell_name(cell) if cell else 'airl'}/{role}/{protocol}"
+
+        for cell in cells_of(env):
+            digits = "".join(map(str, cell))
+            out.append(Claim(
+                f"fidelity.cell-{digits}-fewer-than-control.{env}.{protocol}",
+                f"the cell {cell_name(cell)} cuts collisions against its w = 0 control",
+                env, run(cell, "cbfirl"), run(cell, "control"), "contacts", "less"))  # fmt: skip
+        for who, cell in (("ours", DECISIVE[0]), ("authors", DECISIVE[1])):
+            out.append(Claim(
+                f"fidelity.{who}-not-the-papers.{env}.{protocol}",
+                f"{'our' if who == 'ours' else 'the authors'} cell's change of AIRL's collisions "
+                "is not the paper's reduction", env, run(cell, "cbfirl"), run((), "airl"),
+                "contacts", "excludes", PAPER.get(env, math.nan)))  # fmt: skip
+        if env not in FRACTION_ENVS:
+            continue
+        for i, f in enumerate(FACTORS):
+            plus, minus = (tuple((run(c, "cbfirl"), run(c, "control")) for c in CELLS
+                                 if c[i] == level) for level in (1, 0))  # fmt: skip
+            out.append(Contrast(
+                f"fidelity.{f}-main-effect.{env}.{protocol}",
+                f"the authors' {f} changes a cell's collisions against its control", env,
+                plus, minus, "contacts"))  # fmt: skip
+    return [c for c in out if not (c.kind == "excludes" and math.isnan(c.value))]
 
 
-def _ratio_interval(a: np.ndarray, b: np.ndarray, resamples: int) -> dict:
-    """95% bootstrap of mean(a) / mean(b) - 1, resampling the two samples independently."""
-    if len(a) < 2 or len(b) < 2:
-        return {"lo": np.nan, "hi": np.nan}
-    rng = np.random.default_rng(0)
-    ma = a[rng.integers(len(a), size=(resamples, len(a)))].mean(axis=1)
-    mb = b[rng.integers(len(b), size=(resamples, len(b)))].mean(axis=1)
-    lo, hi = np.quantile(ma / mb - 1, [0.025, 0.975])
-    return {"lo": float(lo), "hi": float(hi)}
+def computed_claims(table: pd.DataFrame) -> pd.DataFrame:
+    """:func:`claims` on the reported episodes, Holm over all of them."""
+    reported = table[table.eval_seed == REPORTED]
+    named = reported.assign(run=reported.cell + "/" + reported.role + "/" + reported.protocol)
+    return evaluate_available(claims(list(dict.fromkeys(table.env))), named, column="run")
 
 
 def reachable(profile: str, envs: Sequence[str] | None = None) -> list:
@@ -328,9 +420,10 @@ def _run(args) -> int:
     profile, envs, seeds, out = study.profile, study.envs, study.seeds, study.out
     nodes, rows, results = study.nodes, study.rows, study.results
     df = frame(rows, results)
-    eff = effects(df, profile.bootstrap)
-    design = paper_design(df, profile.bootstrap)
+    table = episodes(rows, results)
+    eff, design = effects(table), paper_design(table)
     chosen = decision(eff)
+    found = computed_claims(table)
     meta = provenance(profile, args.profile, nodes, results, study.seconds, len(study.ran))
     meta["design"] = {
         "factors": FACTORS,
@@ -341,11 +434,14 @@ def _run(args) -> int:
     meta["decision"] = chosen
     meta["paper_design"] = json.loads(design.to_json(orient="records"))
     write_text_atomic(out / "results/fidelity.csv", df.to_csv(index=False, float_format="%.6g"))
+    write_episodes(out / "results/fidelity.episodes.csv.gz", table)
+    write_claims(out / "results/fidelity.claims.csv", found)
     write_text_atomic(out / "results/fidelity.json", json.dumps(meta, indent=1, default=str) + "\n")
     text = markdown(
         eff, design, chosen, deviations(TRAIN_PROFILES[profile.train_profile], envs),
         barrier_table(nodes, results),
-    )  # fmt: skip
+    ) + "\n## The claims (paired on seeds and scenarios, Holm over the study)\n\n" + (
+        claims_markdown(found))  # fmt: skip
     write_text_atomic(out / "results/fidelity.md", text + "\n")
     write_text_atomic(out / "paper/tables/fidelity.tex", latex(eff, design))
     print(text)

@@ -61,11 +61,14 @@ out of :data:`cbfirl.cbf_loss.AUTHORS_LOSS`, whose frontier runs draw without.""
 CARS_RADIUS = 1.0
 """The authors' R_obs, for their cars (collision radius 0.07)."""
 PROFILES = {
-    "paper": StudyProfile(seeds=5, out="."),
+    "paper": StudyProfile(seeds=12, out="."),
     "smoke": StudyProfile(
         train_profile="smoke", seeds=1, episodes=20, bootstrap=200, out="runs/fidelity-smoke"
     ),
 }
+"""The study's profiles. The paper profile's 12 seeds detect a 15% change of a TRPO cell
+against its control at 80% power (the cross-check of issue 44: a seed-level SD of about
+16 points); the committed study's 5 could not."""
 ENVS = {"paper": ("racecar-8", "racecar-16", "drone-32"), "smoke": ("racecar-8",)}
 """The envs of each profile."""
 LEVELS = {

@@ -200,10 +200,12 @@ def markdown(
     """
     lines = ["# CBFIRL as its authors ran it: the factors", ""]
     lines += [
-        "Collisions per episode of each cell against its w = 0 control and against AIRL",
-        f"(evaluation seed {REPORTED}; settings are chosen on seed {VALIDATION}); main effects",
-        "are the change against the control at the authors' level minus at ours, with 95%",
-        "bootstrap intervals over seeds.",
+        "Collisions per episode of each cell against its w = 0 control and against AIRL,",
+        "paired on the same seeds and scenarios (evaluation seed "
+        f"{REPORTED}; settings are chosen on seed {VALIDATION}); a",
+        "factor's main effect is how its authors' level changes its cells' ratios to their",
+        "controls (the contrast of mean log ratios). 95% intervals of a new training run on",
+        "new scenarios (seeds crossed with scenarios).",
         "",
     ]
     lines += reductions(eff, design)
@@ -215,9 +217,10 @@ def markdown(
         lines += [
             "",
             "Each factor's level sets its own of these (``loss``: the stage's loss fields;",
-            "``generator``: TRPO and its training settings; ``cloning``: bc_coef; ``barrier``: the",
-            "barrier's). On the drone the authors' cell also runs at R_obs 1.0 and with",
-            "lookahead 3. Inputs outside the box: our env clips them (the squashed policy",
+            "``generator``: TRPO and its training settings, their script's per env; ``cloning``:",
+            "bc_coef; ``barrier``: the barrier's). The drone has no script of theirs: it runs",
+            "their cars' (racecar-8's). On the drone the authors' cell also runs at R_obs 1.0",
+            "and with lookahead 3. Inputs outside the box: our env clips them (the squashed policy",
             "never makes one, the unbounded Gaussian does); the authors' car env applies them",
             "as they are (it has no input bounds).",
             "",
@@ -243,9 +246,11 @@ def markdown(
 def _decision_lines(chosen: dict) -> list[str]:
     """The report's decision section: the rule, and what passed it (:func:`decision`)."""
     rule = (
-        f"A cell that cuts collisions per episode by at least {chosen['reduction']:.0%} against "
-        f"its w=0 control on {chosen['env']} with success within {chosen['success']} of the "
-        "control's and of AIRL's replaces our CBFIRL."
+        f"A cell whose cut of collisions per episode by at least {chosen['reduction']:.0%} "
+        f"against its w=0 control on {chosen['env']} is established (its interval's upper end "
+        f"at most -{chosen['reduction']:.0%}) and whose loss of success of more than "
+        f"{chosen['success']} against the control and against AIRL is excluded (the lower "
+        "ends of the success differences) replaces our CBFIRL."
     )
     if not chosen["evaluated"]:
         verdict = f"{chosen['env']} was not in this run: no decision."
@@ -283,7 +288,8 @@ def latex(eff: pd.DataFrame, design: pd.DataFrame) -> str:
     first = latex_table(
         "lll", [["estimate of the reduction", "our protocol", "paper's protocol"]], reductions,
         caption="The paper's reductions of collisions per episode, CBFIRL against AIRL, "
-        "estimated on our runs (reported episodes, 95\\% bootstrap intervals over seeds).",
+        "estimated on our runs (reported episodes, 95\\% intervals of a new training run on new "
+        "scenarios).",
         label="tab:fidelity-reductions",
     )  # fmt: skip
     head = ["env", "cell", "success", "vs control", "vs AIRL", "vs control, paper's protocol"]
@@ -291,7 +297,8 @@ def latex(eff: pd.DataFrame, design: pd.DataFrame) -> str:
         "llllll", [head], [Section(cells)],
         caption="Relative change of collisions per episode of each CBFIRL cell against its "
         "$w=0$ control and against AIRL, and the main effects of the authors' choices "
-        "(reported episodes, our protocol unless named; 95\\% bootstrap intervals).",
+        "(reported episodes, our protocol unless named; 95\\% intervals of a new training run on "
+        "new scenarios).",
         label="tab:fidelity",
     )  # fmt: skip
     return first + "\n" + second

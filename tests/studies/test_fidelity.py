@@ -5,8 +5,9 @@ import pandas as pd
 import pytest
 
 from cbfirl.train import PROFILES as TRAIN_PROFILES
-from studies import fidelity, fidelity_design, fidelity_report
-from studies.fidelity_design import CELLS, FACTORS
+from studies import claims, fidelity, fidelity_design, fidelity_report
+from studies.episodes import episode_frame
+from studies.fidelity_design import CELLS
 from studies.grid import build_grid
 from studies.methods import METHODS
 from studies.profiles import PROFILES
@@ -37,37 +38,55 @@ def test_the_default_cell_and_airl_are_the_ablations_own_runs():
     assert len({n.key for n in controls}) == 4 + 2
 
 
-def _fraction_rows():
-    rows = []
-    for seed, cell in itertools.product((1, 2), CELLS):
-        # the authors' loss halves collisions against the control; nothing else matters
-        for role, collisions in (("cbfirl", 1.0 if not cell[0] else 0.5), ("control", 1.0)):
-            rows.append(
-                {"env": "e", "cell": fidelity_design.cell_name(cell), "role": role, "seed": seed,
-                 "protocol": "ours", "eval_seed": 0, "success_rate": 1.0,
-                 "collisions_per_episode": collisions, "paper_collisions_per_episode": 0.0,
-                 **dict(zip(FACTORS, cell, strict=True)), **dict.fromkeys(fidelity_design.EXTRA, 0)}
-            )  # fmt: skip
-        rows.append(
-            {"env": "e", "cell": "airl", "role": "airl", "seed": seed, "protocol": "ours",
-             "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": 2.0,
-             "paper_collisions_per_episode": 0.0,
-             **dict.fromkeys((*FACTORS, *fidelity_design.EXTRA), -1)}
-        )  # fmt: skip
-    return pd.DataFrame(rows)
+def _fraction_rows(scenarios=40):
+    """Episodes of every cell of the fraction, its control and AIRL on 3 seeds: the authors'
+    loss halves collisions against the control on every scenario; nothing else matters."""
+    rng = np.random.default_rng(0)
+    cells = []
+    for seed in (1, 2, 3):
+        base = 2 * rng.poisson(2.0, scenarios)  # even: halved exactly
+        labels = {"env": "racecar-16", "seed": seed, "protocol": "ours", "eval_seed": 0}
+        for cell in CELLS:
+            name = fidelity_design.cell_name(cell)
+            for role, contacts in (("cbfirl", base // 2 if cell[0] else base), ("control", base)):
+                cells.append(({**labels, "cell": name, "role": role}, _episodes(contacts)))
+        cells.append(({**labels, "cell": "airl", "role": "airl"}, _episodes(2 * base)))
+    return episode_frame(cells)
 
 
-def test_main_effects_are_the_difference_of_the_levels_means():
-    eff = fidelity.effects(_fraction_rows(), resamples=100).set_index("row")
+def _episodes(contacts):
+    n = len(contacts)
+    return {"success": [1] * n, "collided": [int(c > 0) for c in contacts],
+            "contacts": list(contacts)}  # fmt: skip
+
+
+def test_main_effects_are_the_contrast_of_the_levels_ratios():
+    eff = fidelity.effects(_fraction_rows()).set_index("row")
     assert eff.loc["main effect of loss", "vs_control"] == pytest.approx(-0.5)
     for f in ("generator", "cloning", "barrier"):
         assert eff.loc[f"main effect of {f}", "vs_control"] == pytest.approx(0.0)
     cell = fidelity_design.cell_name((1, 0, 0, 1))
     assert eff.loc[cell, "vs_airl"] == pytest.approx(-0.75)
+    assert eff.loc[cell, "airl_lo"] <= -0.75 <= eff.loc[cell, "airl_hi"]
     assert np.isfinite(eff.loc["main effect of loss", "lo"])
 
 
-@pytest.mark.slow
+def test_the_claims_are_each_cell_the_papers_reduction_and_the_main_effects():
+    table = _fraction_rows()
+    found = fidelity.computed_claims(table).set_index("id")
+    halved = "fidelity.cell-1001-fewer-than-control.racecar-16.ours"
+    assert found.loc[halved, "verdict"] == claims.ESTABLISHED
+    assert found.loc["fidelity.loss-main-effect.racecar-16.ours", "verdict"] == claims.ESTABLISHED
+    assert found.loc["fidelity.cell-0000-fewer-than-control.racecar-16.ours", "verdict"] == (
+        claims.NOT_ESTABLISHED)  # fmt: skip
+    assert found.loc["fidelity.generator-main-effect.racecar-16.ours", "verdict"] == (
+        claims.NOT_ESTABLISHED)  # fmt: skip
+    # the authors' cell: a quarter of AIRL's collisions, far from the paper's -20%
+    theirs = found.loc["fidelity.authors-not-the-papers.racecar-16.ours"]
+    assert theirs.change == pytest.approx(-0.75) and theirs.verdict == claims.ESTABLISHED
+    assert not any(i.endswith(".paper") for i in found.index)  # no paper-protocol episodes
+
+
 def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypatch, nothing_runs):
     monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
     args = ["--profile", "smoke", "--quiet", "--jobs", "1"]
@@ -108,22 +127,25 @@ def test_the_drone_runs_its_cells_and_the_paper_design_one_checkpoint():
         assert (t == paired[(cell, t.seed)]) == (t.seed == 1)
 
 
-def _design_rows(airl, tunes, paired):
-    rows = [{"env": "e", "cell": "airl", "role": "airl", "seed": s, "protocol": "ours",
-             "eval_seed": 0, "success_rate": 1.0, "collisions_per_episode": c,
-             "paper_collisions_per_episode": c} for s, c in enumerate(airl, 1)]  # fmt: skip
+def _design_rows(airl, tunes, paired, scenarios=20):
+    """Episodes of AIRL's runs, one checkpoint's fine-tunes and the paired runs: each run's
+    contacts the same on every scenario."""
     name = fidelity_design.cell_name(fidelity_report.THEIRS_POOLED)
-    for role, values in (("finetune", tunes), ("cbfirl", paired)):
-        rows += [{**rows[0], "cell": name, "role": role, "seed": s, "collisions_per_episode": c,
-                  "paper_collisions_per_episode": c} for s, c in enumerate(values, 1)]  # fmt: skip
-    return pd.DataFrame(rows)
+    cells = []
+    for role, cell, values in (("airl", "airl", airl), ("finetune", name, tunes),
+                               ("cbfirl", name, paired)):  # fmt: skip
+        for seed, c in enumerate(values, 1):
+            labels = {"env": "e", "cell": cell, "role": role, "seed": seed, "protocol": "ours",
+                      "eval_seed": 0}  # fmt: skip
+            cells.append((labels, _episodes([c] * scenarios)))
+    return episode_frame(cells)
 
 
 def test_the_paper_design_splits_into_the_checkpoints_luck_and_the_fine_tuning():
     # the checkpoint (AIRL seed 1) collides half as often as the mean of the AIRL runs and
     # fine-tuning it changes nothing: the paper's arithmetic still shows -50%
-    df = _design_rows(airl=[1.0, 3.0, 2.0], tunes=[1.0, 1.0, 1.0], paired=[1.0, 3.0, 0.5])
-    (r,) = fidelity.paper_design(df, resamples=200).itertuples()
+    df = _design_rows(airl=[2, 6, 4], tunes=[2, 2, 2], paired=[2, 6, 1])
+    (r,) = fidelity.paper_design(df).itertuples()
     assert r.design_vs_airl == pytest.approx(-0.5)
     assert r.checkpoint_luck == pytest.approx(-0.5)
     assert r.finetune_vs_checkpoint == pytest.approx(0.0)
@@ -131,23 +153,27 @@ def test_the_paper_design_splits_into_the_checkpoints_luck_and_the_fine_tuning()
     assert r.lo <= -0.5 <= r.hi
 
 
-def _cell_effect(row, vs_control, success, control_success, airl_success=0.95):
+def _cell_effect(row, vs_control, hi, loss_vs_control, loss_vs_airl):
+    """A cell's effect: its change against its control with the interval's upper end, and
+    the lower ends of its success differences from its control and from AIRL."""
     return {"env": "racecar-8", "protocol": "ours", "eval_seed": fidelity_design.VALIDATION,
-            "row": row, "vs_control": vs_control, "success_rate": success,
-            "control_success": control_success, "airl_success": airl_success}  # fmt: skip
+            "row": row, "vs_control": vs_control, "hi": hi, "control_success": 0.9,
+            "success_vs_control_lo": loss_vs_control,
+            "success_vs_airl_lo": loss_vs_airl}  # fmt: skip
 
 
-def test_the_decision_takes_the_best_cell_that_cuts_15_percent_and_keeps_success():
+def test_the_decision_takes_the_best_cell_whose_bounds_pass():
     eff = pd.DataFrame([
-        _cell_effect("a", -0.30, 0.80, 0.95),  # safer but stops: success falls by 0.15
-        _cell_effect("b", -0.16, 0.93, 0.95),
-        _cell_effect("c", -0.20, 0.94, 0.96),
-        _cell_effect("d", -0.05, 0.95, 0.95),
-        _cell_effect("e", -0.40, 0.10, 0.10),  # its control stops as well: not a method
+        _cell_effect("a", -0.30, -0.20, -0.17, -0.15),  # safer but stops: success falls
+        _cell_effect("b", -0.20, -0.16, -0.04, -0.04),
+        _cell_effect("c", -0.25, -0.18, -0.03, -0.04),
+        _cell_effect("d", -0.05, +0.05, -0.02, -0.02),
+        _cell_effect("e", -0.40, -0.30, -0.01, -0.85),  # its control stops as well
+        _cell_effect("f", -0.30, -0.10, -0.02, -0.02),  # -30%, but 15% not established
     ])  # fmt: skip
     chosen = fidelity.decision(eff)
     assert chosen["passing"] == ["b", "c"] and chosen["replaces_our_cbfirl"] == "c"
-    none = fidelity.decision(eff[eff.row.isin(["a", "d", "e"])])
+    none = fidelity.decision(eff[eff.row.isin(["a", "d", "e", "f"])])
     assert none["passing"] == [] and none["replaces_our_cbfirl"] is None
 
 
@@ -187,8 +213,7 @@ def test_the_authors_cell_runs_their_script_on_each_env(env, weight, entropy, ep
 def test_the_fidelity_tables_compile_with_pdflatex(pdflatex):
     df = _fraction_rows()
     df = pd.concat([df, df.assign(protocol="paper")], ignore_index=True)
-    eff = fidelity.effects(df, resamples=100)
-    pdflatex(t=fidelity_report.latex(eff, fidelity.paper_design(df, 100)))
+    pdflatex(t=fidelity_report.latex(fidelity.effects(df), fidelity.paper_design(df)))
 
 
 def test_the_authors_drone_cells_at_both_radii_and_look_aheads_share_one_control():
