@@ -26,7 +26,7 @@ from studies.profiles import PROFILES, ROOT
 COMMITTED_KEYS = {
     ("ablation", "paper"): (246, "9df4efc1f53ced08"),
     ("ablation", "smoke"): (30, "19801af7471994c6"),
-    ("fidelity", "paper"): (1000, "f4a33f56cd38a847"),
+    ("fidelity", "paper"): (2400, "8f48c1b59c37dc66"),
     ("fidelity", "smoke"): (200, "3d2a8b4876c7bb9f"),
     ("frontier", "paper"): (1041, "114d9140093f72dd"),
     ("frontier", "smoke"): (213, "f8060ca9f2b80bc6"),
@@ -39,7 +39,7 @@ and the frontier's since the predictive filter's config gained ``qp_backend``,
 its runs get new keys; the fidelity study's again since its generator level became the
 authors' whole generator and its loss level their look-ahead and script's w: 595 of its
 1 000 nodes, the authors'-level cells, controls and their evaluations, moved, for its
-rerun)."""
+rerun; its paper profile's 12 seeds then add seeds 6-12's nodes: 2 400)."""
 MEASURED_KINDS = {
     "data", "barrier", "evaluation", "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp",
     "cbfirl+qp", "airl+qp-loop", "airl+predictive",
