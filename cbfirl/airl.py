@@ -167,29 +167,18 @@ class AIRLConfig:
     ``gaussian`` (unbounded, around the same mean action, the paper's code; the env clips
     inputs outside the box). Squashed: its log-probabilities are those of what the robot
     executes."""
+    normalise: bool = True
+    """The policy's, value's and discriminator's inputs scaled by the demonstrations' mean
+    and std (ours: the features' scales differ by orders) or raw (the authors',
+    train_trpo_cbf.py:160-162)."""
 
     def __post_init__(self) -> None:
-        require(
-            self,
-            positive=(
-                "iterations",
-                "steps_per_iteration",
-                "policy_lr",
-                "value_lr",
-                "ppo_epochs",
-                "minibatch",
-                "clip",
-                "target_kl",
-                "max_grad_norm",
-                "disc_lr",
-                "disc_batch",
-                "replay_iterations",
-                "policy_hidden",
-                "reward_hidden",
-            ),
-            nonnegative=("entropy_coef", "disc_steps", "disc_noise", "disc_warmup", "bc_coef"),
-            fraction=("gamma", "gae_lambda"),
-        )
+        require(self, positive=(
+            "iterations", "steps_per_iteration", "policy_lr", "value_lr", "ppo_epochs",
+            "minibatch", "clip", "target_kl", "max_grad_norm", "disc_lr", "disc_batch",
+            "replay_iterations", "policy_hidden", "reward_hidden",
+        ), nonnegative=("entropy_coef", "disc_steps", "disc_noise", "disc_warmup", "bc_coef"),
+            fraction=("gamma", "gae_lambda"))  # fmt: skip
         require(self, nonnegative=("bc_steps",), positive=("trpo_steps",))
         if self.train_horizon is not None and self.train_horizon < 1:
             raise ConfigError("train_horizon", f"must be positive, got {self.train_horizon}")
@@ -251,12 +240,11 @@ def make_agent(env: BatchedEnv, data: Dataset, config: AIRLConfig) -> Agent:
         hidden=config.policy_hidden,
         squashed=config.policy == "squashed",
     )
-    policy.normalizer.fit(data.obs)
-    value = nn.Sequential(
-        Normalizer(obs_dim).fit(data.obs), mlp([obs_dim, *config.policy_hidden, 1])
-    )
+    value = nn.Sequential(Normalizer(obs_dim), mlp([obs_dim, *config.policy_hidden, 1]))
     disc = Discriminator(obs_dim, gamma=config.gamma, hidden=config.reward_hidden)
-    disc.normalizer.fit(data.obs)
+    if config.normalise:
+        for scale in (policy.normalizer, value[0], disc.normalizer):
+            scale.fit(data.obs)
     return Agent(
         policy=policy,
         value=value,

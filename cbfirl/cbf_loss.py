@@ -89,6 +89,13 @@ out): the discriminator trains on (:data:`AUTHORS_DISCRIMINATOR`)."""
 AUTHORS_LOSS = {"loss": "authors", "weight": 1000.0, "states": 32}
 """The derivative loss as the authors' code runs it (``CBFIRLConfig`` fields): their form
 at w = 1000, over 32 random states of each update."""
+AUTHORS_POLICY = {"policy_hidden": (32, 32), "normalise": False, "policy": "gaussian"}
+"""The authors' policy (``AIRLConfig`` fields, for AIRL and so for the stage that fine-tunes
+it): a Gaussian MLP of 2x32 on raw observations (train_trpo_cbf.py:160-162), with
+:data:`AUTHORS_OBSERVATION` as its env's observation."""
+AUTHORS_OBSERVATION = {"observation": "absolute"}
+"""The authors' observation, an env option (:attr:`cbfirl.envs.EnvSetting.observation`):
+the nearest obstacles' and the agent's absolute states, no goal (carEnv.py:87-88, 117-118)."""
 AUTHORS_LOOKAHEAD = {"lookahead_obstacles": "recorded", "pad_last": True}
 """Their look-ahead's obstacles (``CBFIRLConfig`` fields): the recorded next step, then
 constant velocity (comb_core.py:546-583), with each path's last step padded with zeros

@@ -31,7 +31,7 @@ NEUTRAL: dict[type, dict[str, object]] = {
         "generator": "ppo", "trpo": TRPO_BEFORE, "trpo_steps": 1, "scenarios": "fresh",
         "advantages": "global", "line_search": "fixed", "policy": "squashed",
         "trpo_ratio": "sampling", "generator_reward": "f", "replay_paths": None,
-        "baseline": "network", "train_horizon": None,
+        "baseline": "network", "train_horizon": None, "normalise": True,
     },
     BarrierConfig: {
         "variant": "relative", "dangerous_set": "ours", "observation_radius": 1.0,

@@ -21,7 +21,9 @@ Observation of the agent (computed from the full state x alone)::
          (s_obs_k - s_agent) * m_k, m_k  for k < K]  K nearest obstacles, sorted  (K (n + 1))
 
 where m_k = 1 when obstacle k is within the observation radius and 0 otherwise (absent
-slots, when N < K or beyond ``observed_limit``, are zero with m_k = 0).
+slots, when N < K or beyond ``observed_limit``, are zero with m_k = 0). A setting's
+``observation = absolute`` gives the authors' instead: the min(K, N) nearest obstacles'
+states, nearest first, then the agent's, as they are (no goal, no mask).
 
 How the obstacles move is a setting's ``behaviour`` (:data:`BEHAVIOURS`)::
 

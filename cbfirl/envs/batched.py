@@ -31,12 +31,14 @@ def observe(
 
     ``sq_dist`` [B, N], the squared agent-obstacle distances, saves recomputing them.
     """
+    if sq_dist is None:
+        sq_dist = squared_distances(system, x)
+    if setting.observation == "absolute":
+        return _absolute(system, setting, x, sq_dist)
     n = system.robot.readout_dim
     z = system.readouts(x)
     agent = z[..., 0, :]
     own = system.agent_error(x)
-    if sq_dist is None:
-        sq_dist = squared_distances(system, x)
     k = min(setting.num_observed, system.num_obstacles, setting.observed_limit or math.inf)
     nearest, order = torch.sort(sq_dist, dim=-1)
     nearest, order = nearest[..., :k], order[..., :k]
@@ -48,6 +50,24 @@ def observe(
         pad = slots.new_zeros(*slots.shape[:-2], setting.num_observed - k, n + 1)
         slots = torch.cat([slots, pad], dim=-2)
     return torch.cat([own, slots.flatten(-2)], dim=-1)
+
+
+def _absolute(system: FullSystem, setting: EnvSetting, x: torch.Tensor, sq_dist: torch.Tensor):
+    """The authors' observation: the K nearest obstacles' states, then the agent's.
+
+    As they are: no goal, no mask (``carEnv.py``'s ``remove_dist_obs``).
+    """
+    z = system.bodies(x)[..., : system.robot.n]  # each body's state, without its goal
+    k = observed_bodies(system, setting)
+    order = torch.sort(sq_dist, dim=-1, stable=True).indices[..., :k]
+    rows = order.unsqueeze(-1).expand(*order.shape, z.shape[-1])
+    nearest = torch.gather(z[..., 1:, :], -2, rows)
+    return torch.cat([nearest, z[..., :1, :]], dim=-2).flatten(-2)
+
+
+def observed_bodies(system: FullSystem, setting: EnvSetting) -> int:
+    """The obstacles an ``absolute`` observation holds: the K nearest, or all if fewer."""
+    return min(setting.num_observed, system.num_obstacles)
 
 
 def squared_distances(system: FullSystem, x: torch.Tensor) -> torch.Tensor:
@@ -264,6 +284,8 @@ class BatchedEnv:
         self.device = torch.device(device)
         r = self.system.robot.readout_dim
         self.obs_dim = r + setting.num_observed * (r + 1)
+        if setting.observation == "absolute":
+            self.obs_dim = (observed_bodies(self.system, setting) + 1) * self.system.robot.n
         self.horizon = setting.horizon
         self._generator = torch.Generator().manual_seed(seed)
         self.motion = None

@@ -82,8 +82,16 @@ class EnvSetting:
     """At most this many of the K slots are filled, the nearest obstacles' (0: all K). A
     policy trained with N < K obstacles never saw more than N; on a denser scene this
     shows it what it was trained on."""
+    observation: Observation = "relative"
+    """What the observation holds (the package docstring): ``relative``, the agent
+    relative to its goal and its K nearest obstacles relative to it, masked beyond the
+    observation radius (ours); ``absolute``, the K nearest obstacles' and then the agent's
+    own states as they are, no goal and no mask (the authors' ``carEnv.py``:87-88,
+    117-118, 223-225)."""
 
 
+Observation = Literal["relative", "absolute"]
+"""The observations' names (:attr:`EnvSetting.observation`)."""
 Behaviour = Literal["lqr-to-goal", "goal-switching", "noisy", "pursuit"]
 """The obstacle behaviours' names (the module docstring)."""
 BEHAVIOURS: tuple[str, ...] = get_args(Behaviour)
@@ -359,6 +367,9 @@ def check_setting(setting: EnvSetting) -> None:
         raise ValueError(
             f"{where}: behaviour must be one of {', '.join(BEHAVIOURS)}, got {setting.behaviour!r}"
         )
+    if setting.observation not in get_args(Observation):
+        raise ValueError(f"{where}: observation must be relative or absolute, got "
+                         f"{setting.observation!r}")  # fmt: skip
     for name in ("goal_switches", "obstacle_noise", "start_separation", "clearance"):
         value = getattr(setting, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 from dataclasses import replace
 
@@ -7,8 +8,14 @@ from torch import nn
 
 from cbfirl import airl
 from cbfirl.advantages import discounted_returns, fit_linear, predict_linear
-from cbfirl.cbf_loss import AUTHORS_DISCRIMINATOR, AUTHORS_SCRIPTS, AUTHORS_TRPO, CBFIRLConfig
-from cbfirl.checkpoints import agent_state, restore_agent
+from cbfirl.cbf_loss import (
+    AUTHORS_DISCRIMINATOR,
+    AUTHORS_POLICY,
+    AUTHORS_SCRIPTS,
+    AUTHORS_TRPO,
+    CBFIRLConfig,
+)
+from cbfirl.checkpoints import agent_state, load_policy, restore_agent, save_run
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import make_env
 from cbfirl.nets import GaussianPolicy, Normalizer, mlp
@@ -346,3 +353,37 @@ def test_the_linear_baseline_predicts_with_the_last_fit_and_refits_on_the_return
     resumed = airl.make_agent(env, data, config)
     restore_agent(resumed, {**agent_state(agent), "env": "racecar-8"})
     assert torch.equal(resumed.baseline, agent.baseline)  # a checkpoint keeps the fit
+
+
+def test_the_authors_policy_trains_on_their_raw_observation_and_acts_from_its_checkpoint(
+    tmp_path, monkeypatch
+):
+    """2x32 on the raw absolute observation: no scaling in the policy, value or
+    discriminator, and an AIRL run on that env variant acts again from its checkpoint."""
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path))
+    name = "racecar-8:observation=absolute"
+    data = load_or_generate(DataConfig(env=name, episodes=4, heldout_episodes=2))
+    assert data.obs.shape[1] == 36
+    config = airl.AIRLConfig(**AUTHORS_POLICY, steps_per_iteration=200, ppo_epochs=1,
+                             minibatch=100, bc_steps=5, disc_warmup=2)  # fmt: skip
+    torch.manual_seed(0)
+    env = make_env(name, num_envs=2)
+    agent = airl.make_agent(env, data, config)
+    for scale in (agent.policy.normalizer, agent.value[0], agent.disc.normalizer):
+        assert torch.equal(scale.mean, torch.zeros(36)) and torch.equal(scale.std, torch.ones(36))
+    widths = [m.out_features for m in agent.policy.mean_net if isinstance(m, nn.Linear)]
+    assert widths == [32, 32, 2] and agent.policy.squashed is False
+    ours = airl.make_agent(make_env("racecar-8"), load_or_generate(
+        DataConfig(env="racecar-8", episodes=4, heldout_episodes=2)), airl.AIRLConfig())
+    assert not torch.equal(ours.policy.normalizer.std, torch.ones_like(ours.policy.normalizer.std))
+    row = airl.iterate(agent, env, data, config, torch.Generator().manual_seed(1))
+    assert math.isfinite(row["policy_loss"])
+    record = {"method": "airl", "env": name, "seed": 1, "profile": "smoke",
+              "airl": dataclasses.asdict(config)}  # fmt: skip
+    path = tmp_path / "run" / "checkpoint.pt"
+    save_run(path, agent, config=record, stage_iteration=0,
+             generator=torch.Generator().manual_seed(0), barrier=None, complete=True)  # fmt: skip
+    policy, env_name = load_policy(path)
+    obs = env.observe(env.state)
+    assert env_name == name and policy.squashed is False
+    torch.testing.assert_close(policy.act(obs), agent.policy.act(obs))

@@ -558,3 +558,21 @@ def test_the_gymnasium_env_refuses_actions_it_would_misread(action, message):
 def test_the_vector_env_refuses_a_number_of_envs_that_is_not_one(num_envs):
     with pytest.raises(ValueError, match="num_envs must be a positive integer"):
         gymnasium.make_vec("cbfirl/Racecar8-v0", num_envs=num_envs)
+
+
+def test_the_absolute_observation_is_the_authors_nearest_states_then_the_agents():
+    """A transcription of their ``carEnv.py``: obstacles sorted by squared distance in the
+    plane, the first TOP_K kept as they are, the agent's state last, no goal."""
+    env = make_env("racecar-16:observation=absolute", num_envs=6)
+    obs = env.reset(seed=3)
+    assert env.obs_dim == (12 + 1) * 4 and obs.shape == (6, env.obs_dim)
+    bodies = env.system.bodies(env.state)[..., :4].numpy()  # [px, py, vx, vy] per body
+    for b in range(6):
+        agent, obstacles = bodies[b, 0], bodies[b, 1:]
+        nearest = np.argsort(np.sum(np.square((obstacles - agent)[:, :2]), axis=1))[:12]
+        theirs = np.concatenate([obstacles[nearest], agent[None, :]], axis=0).flatten()
+        np.testing.assert_allclose(obs[b].numpy(), theirs)
+    few = make_env("racecar-8:observation=absolute")  # 8 obstacles: all of them
+    assert few.obs_dim == 9 * 4 and get_setting("racecar-8").observation == "relative"
+    with pytest.raises(ValueError, match="observation must be relative or absolute"):
+        make_env("racecar-8:observation=raw")
