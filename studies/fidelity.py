@@ -12,7 +12,9 @@ authors' public code (YY-GX/CBFIRL at 16e85a1):
   states, advantages centred per time step with GAE 0.98 and a linear baseline, the
   reward g(s), an unbounded Gaussian policy, 10 000 steps of 50-step episodes, their
   discriminator (Adam 1e-2, batch 32, 2 000 paths), and their script's entropy, epochs
-  and KL bound on the env (the drone: their cars', :func:`authors_script`);
+  and KL bound on the env (the drone: their cars', :func:`authors_script`), fine-tuning
+  AIRL runs of their policy (a 2x32 Gaussian on the raw absolute states, no goal: the
+  env's ``observation=absolute``) rather than ours;
 - ``cloning``: the stage keeps AIRL's behaviour-cloning term (ours) / none (theirs);
 - ``barrier``: ours / theirs as they trained it (:data:`AUTHORS_BARRIER`: positions only,
   zero beyond the observation radius R_obs, the minimum over the 12 nearest, 64-128-64,
@@ -70,6 +72,8 @@ from dataclasses import replace
 import numpy as np
 import pandas as pd
 
+from cbfirl.cbf_loss import AUTHORS_OBSERVATION, AUTHORS_POLICY
+from cbfirl.envs import variant
 from cbfirl.io import write_text_atomic
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from studies import stats
@@ -119,40 +123,48 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
     A row is (env, cell, role, seed, protocol, evaluation seed, node), role ``airl``,
     ``cbfirl``, ``control`` or ``finetune`` (the paper's design: the stage of seed
     ``seed`` on the first seed's AIRL run). The default cell (all ours), its control and
-    every AIRL run are the ablation's own nodes (same keys), so a finished ablation is
-    reused.
+    every AIRL run of ours are the ablation's own nodes (same keys), so a finished ablation
+    is reused; the cells of the authors' generator fine-tune AIRL runs of their policy on
+    their observation (:func:`generator_env`), labelled ``airl, the authors' policy``.
     """
     train = TRAIN_PROFILES[profile.train_profile]
     evaluation = run_evaluation(profile)
     nodes, rows = [], []
     for env in envs:
-        data = data_node(profile, env)
         radii = sorted({levels(cell)[5] for cell in cells_of(env) if cell[3]})
         theirs = {level: authors_barrier(train.barrier, env, level) for level in radii}
-        barriers = {(0, 0): barrier_node(data, train.barrier)}
-        barriers |= {(1, level): barrier_node(data, config) for level, config in theirs.items()}
-        nodes += [data, *barriers.values()]
+        worlds = {}  # per generator level: its AIRL runs, on their env's data, and barriers
+        for generator in sorted({cell[1] for cell in cells_of(env)}):
+            data = data_node(profile, generator_env(env, generator))
+            barriers = {(0, 0): barrier_node(data, train.barrier)}
+            barriers |= {(1, level): barrier_node(data, c) for level, c in theirs.items()}
+            airl = replace(train.airl, **AUTHORS_POLICY) if generator else train.airl
+            airls = {seed: airl_node(evaluation, airl, data, seed) for seed in seeds}
+            worlds[generator] = (barriers, airls, airl if generator else None)
+            nodes += [data, *barriers.values()]
 
-        def stage(cell, seed, airl, barriers=barriers, theirs=theirs, env=env):
+        def stage(cell, seed, airl, theirs=theirs, env=env, worlds=worlds):
             which = (cell[3], levels(cell)[5] if cell[3] else 0)
             own = theirs[which[1]] if cell[3] else None  # a barrier other than the profile's
-            cbfirl = cell_stage(train, cell, env)
-            return stage_node(
-                evaluation, cbfirl, airl, barriers[which], seed=seed, barrier_config=own
-            )
+            barriers, _, airl_config = worlds[cell[1]]
+            return stage_node(evaluation, cell_stage(train, cell, env), airl, barriers[which],
+                              seed=seed, barrier_config=own, airl_config=airl_config)  # fmt: skip
 
-        airls = {seed: airl_node(evaluation, train.airl, data, seed) for seed in seeds}
         runs = []
-        for seed, airl in airls.items():
-            runs.append(((), "airl", seed, airl))
+        for seed in seeds:
+            for generator, (_, airls, _) in worlds.items():
+                runs.append((AIRL_CELLS[generator], "airl", seed, airls[seed]))
             for cell in cells_of(env):
+                barriers, airls, airl_config = worlds[cell[1]]
                 control = cell_stage(train, control_of(cell), env, control=True)
                 control = replace(control, weight=0.0)
-                control = stage_node(evaluation, control, airl, barriers[0, 0])
-                runs += [(cell, "cbfirl", seed, stage(cell, seed, airl))]
+                control = stage_node(evaluation, control, airls[seed], barriers[0, 0],
+                                     airl_config=airl_config)  # fmt: skip
+                runs += [(cell, "cbfirl", seed, stage(cell, seed, airls[seed]))]
                 runs += [(cell, "control", seed, control)]
             if env in DESIGN_ENVS:
-                runs += [(c, "finetune", seed, stage(c, seed, airls[seeds[0]])) for c in FINE_TUNED]
+                runs += [(c, "finetune", seed, stage(c, seed, worlds[c[1]][1][seeds[0]]))
+                         for c in FINE_TUNED]  # fmt: skip
         nodes += [run for *_, run in runs]
         for (cell, role, seed, run), protocol, eval_seed in itertools.product(
             runs, PROTOCOLS, (VALIDATION, REPORTED)
@@ -163,13 +175,39 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
     return list(dict.fromkeys(nodes)), rows  # each node once (Node equality is by key)
 
 
+AIRL_CELLS = {0: (), 1: (0, 1)}
+"""The rows of AIRL's runs, per generator level: ours, and those with the authors' policy
+that the cells at their generator's level fine-tune (:func:`label`)."""
+
+
+def generator_env(env: str, generator: int) -> str:
+    """The env a cell of ``generator`` level runs on: the authors' observes as their code."""
+    return variant(env, **AUTHORS_OBSERVATION) if generator else env
+
+
+def label(cell: tuple[int, ...], role: str) -> str:
+    """A row's cell in the tables: the cell's name, or AIRL's.
+
+    ``airl``, or ``airl, the authors' policy`` for the runs the authors' generator
+    fine-tunes.
+    """
+    if role == "airl":
+        return "airl, the authors' policy" if cell else "airl"
+    return cell_name(cell)
+
+
+def airl_of(cell: tuple[int, ...]) -> str:
+    """The label of the AIRL runs a cell fine-tunes (:func:`label`)."""
+    return label(AIRL_CELLS[cell[1]], "airl")
+
+
 def frame(rows, results) -> pd.DataFrame:
     """One row per evaluation: env, cell, role, seed, protocol, eval seed, metrics."""
     return pd.DataFrame(
         [
             {
                 "env": env,
-                "cell": cell_name(cell) if cell else "airl",
+                "cell": label(cell, role),
                 "role": role,
                 "seed": seed,
                 "protocol": protocol,
@@ -177,7 +215,8 @@ def frame(rows, results) -> pd.DataFrame:
                 "success_rate": results[ev]["success_rate"],
                 "collisions_per_episode": results[ev]["collisions_per_episode"],
                 "paper_collisions_per_episode": results[ev]["paper_collisions_per_episode"],
-                **dict(zip((*FACTORS, *EXTRA), levels(cell) if cell else (-1,) * 7, strict=True)),
+                **dict(zip((*FACTORS, *EXTRA), levels(cell) if role != "airl" else (-1,) * 7,
+                           strict=True)),
             }
             for env, cell, role, seed, protocol, eval_seed, ev in rows
         ]
@@ -200,7 +239,7 @@ def episodes(rows, results) -> pd.DataFrame:
         per = dict(results[ev]["per_episode"])
         if protocol == "paper":
             per["contacts"] = per["paper_contacts"]
-        labels = {"env": env, "cell": cell_name(cell) if cell else "airl", "role": role,
+        labels = {"env": env, "cell": label(cell, role), "role": role,
                   "seed": seed, "protocol": protocol, "eval_seed": eval_seed}  # fmt: skip
         cells.append((labels, per))
     return episode_frame(cells)
@@ -221,10 +260,10 @@ def effects(table: pd.DataFrame) -> pd.DataFrame:
         runs = {k: x for k, x in g.groupby(["cell", "role"], sort=False)}
         y = {k: crossed(x, "contacts") for k, x in runs.items()}
         won = {k: crossed(x, "success") for k, x in runs.items()}
-        airl = ("airl", "airl")
-        named = {cell_name(c): c for c in CELLS}
+        named = {cell_name(c): c for c in (*CELLS, *cells_of(env))}
         for name in sorted(n for n, r in runs if r == "cbfirl"):
             run, control = (name, "cbfirl"), (name, "control")
+            airl = (airl_of(named[name]), "airl")
             vs_c, vs_a = _compare(y[run], y[control]), _compare(y[run], y[airl])
             keeps_c, keeps_a = _compare(won[run], won[control]), _compare(won[run], won[airl])
             out.append({
@@ -236,7 +275,7 @@ def effects(table: pd.DataFrame) -> pd.DataFrame:
                 "success_vs_control_lo": keeps_c.difference.low,
                 "success_vs_airl_lo": keeps_a.difference.low,
             })  # fmt: skip
-        fraction = [c for n, c in named.items() if (n, "cbfirl") in y]
+        fraction = [c for c in CELLS if (cell_name(c), "cbfirl") in y]
         if len(fraction) < len(CELLS):
             continue
         for i, f in enumerate(FACTORS):
@@ -295,9 +334,12 @@ def paper_design(table: pd.DataFrame) -> pd.DataFrame:
     """
     out = []
     for (env, protocol, eval_seed), g in table.groupby(["env", "protocol", "eval_seed"], sort=True):
-        airl = crossed(g[g.role == "airl"], "contacts")
         for cell in dict.fromkeys(DECISIVE + POOLED):
             name = cell_name(cell)
+            airl = g[(g.role == "airl") & (g.cell == airl_of(cell))]
+            if not len(airl):
+                continue
+            airl = crossed(airl, "contacts")
             paired = g[(g.role == "cbfirl") & (g.cell == name)]
             if not len(paired):
                 continue
@@ -360,7 +402,7 @@ def claims(envs: Sequence[str]) -> list[Claim | Contrast]:
     out: list[Claim | Contrast] = []
     for env, protocol in itertools.product(envs, PROTOCOLS):
         def run(cell, role, protocol=protocol):
-            return f"{cell_name(cell) if cell else 'airl'}/{role}/{protocol}"
+            return f"{label(cell, role)}/{role}/{protocol}"
 
         for cell in cells_of(env):
             digits = "".join(map(str, cell))
@@ -372,7 +414,8 @@ def claims(envs: Sequence[str]) -> list[Claim | Contrast]:
             out.append(Claim(
                 f"fidelity.{who}-not-the-papers.{env}.{protocol}",
                 f"{'our' if who == 'ours' else 'the authors'} cell's change of AIRL's collisions "
-                "is not the paper's reduction", env, run(cell, "cbfirl"), run((), "airl"),
+                "is not the paper's reduction", env, run(cell, "cbfirl"),
+                run(AIRL_CELLS[cell[1]], "airl"),
                 "contacts", "excludes", PAPER.get(env, math.nan)))  # fmt: skip
         if env not in FRACTION_ENVS:
             continue

@@ -49,9 +49,10 @@ search on fixed states, GAE 0.98, the reward g(s), the linear baseline, 10 000 s
 50-step episodes) and their discriminator (:data:`~cbfirl.cbf_loss.AUTHORS_DISCRIMINATOR`),
 with their script's entropy, epochs and KL bound per env (:func:`authors_script`). Their
 look-ahead's recorded obstacles and zero-padded last step are their loss's form, so the
-loss's level (:func:`cell_stage`). Their policy network and its
-observation (2x32 on the absolute states, no goal) are not a level: our stage fine-tunes
-AIRL's policy, which would need AIRL trained on their observation."""
+loss's level (:func:`cell_stage`). Their policy, a 2x32 Gaussian on the raw absolute
+states without the goal (:data:`~cbfirl.cbf_loss.AUTHORS_POLICY`), is AIRL's: a cell at
+this level fine-tunes AIRL runs trained with it on that observation
+(:func:`studies.fidelity.generator_env`)."""
 SCRIPT_ENV = "racecar-8"
 """The env whose script settings an env without one takes: the drone, for which the
 authors publish none, runs their cars' (``8obs_run_trpo_cbf.sh``)."""

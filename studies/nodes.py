@@ -512,16 +512,19 @@ def stage_node(
     *,
     seed: int | None = None,
     barrier_config: BarrierConfig | None = None,
+    airl_config: AIRLConfig | None = None,
 ) -> Node:
     """The CBFIRL stage ``stage`` on an AIRL run, evaluated as ``evaluation`` says.
 
     Its kind is the ablation's name for it, ``cbfirl-w0`` at w = 0 and ``cbfirl`` else, so
     that every study reuses the ablation's runs. ``seed``: the stage's own (default: its
     AIRL run's; the paper's design fine-tunes one AIRL run on several seeds);
-    ``barrier_config``: the config of ``barrier`` where it is not the profile's.
+    ``barrier_config``: the config of ``barrier`` where it is not the profile's;
+    ``airl_config``: the AIRL run's where it is not the profile's (its networks' sizes).
     """
     name = "cbfirl-w0" if stage.weight == 0 else None  # the control, a method of its own
-    spec = TrainingSpec("cbfirl", evaluation, cbfirl=stage, barrier=barrier_config, name=name)
+    spec = TrainingSpec("cbfirl", evaluation, airl=airl_config, cbfirl=stage,
+                        barrier=barrier_config, name=name)  # fmt: skip
     seed = airl.seed if seed is None else seed
     return Node(spec, airl.env, seed, deps=(airl, barrier))
 

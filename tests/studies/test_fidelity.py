@@ -50,7 +50,8 @@ def _fraction_rows(scenarios=40):
             name = fidelity_design.cell_name(cell)
             for role, contacts in (("cbfirl", base // 2 if cell[0] else base), ("control", base)):
                 cells.append(({**labels, "cell": name, "role": role}, _episodes(contacts)))
-        cells.append(({**labels, "cell": "airl", "role": "airl"}, _episodes(2 * base)))
+        for airl in ("airl", "airl, the authors' policy"):  # ours, and the one theirs tunes
+            cells.append(({**labels, "cell": airl, "role": "airl"}, _episodes(2 * base)))
     return episode_frame(cells)
 
 
@@ -116,9 +117,11 @@ def test_the_drone_runs_its_cells_and_the_paper_design_one_checkpoint():
     tuned = {env for env, _, role, *_ in rows if role == "finetune"}
     assert tuned == {"racecar-8"}
     tunes = [ev.deps[0] for env, _, role, *_, ev in rows if role == "finetune"]
-    airl_1 = next(n for n in nodes if n.kind == "airl" and n.env == "racecar-8" and n.seed == 1)
+    airl_1 = {n.env: n for n in nodes if n.kind == "airl" and n.seed == 1
+              and n.env.startswith("racecar-8")}  # fmt: skip
+    assert set(airl_1) == {"racecar-8", "racecar-8:observation=absolute"}  # ours, their policy
     assert {t.seed for t in tunes} == {1, 2, 3}
-    assert all(t.deps[0] == airl_1 for t in tunes)  # every fine-tune starts from seed 1's AIRL
+    assert all(t.deps[0] == airl_1[t.env] for t in tunes)  # each from seed 1's AIRL
     paired = {(cell, ev.deps[0].seed): ev.deps[0] for env, cell, role, *_, ev in rows
               if env == "racecar-8" and role == "cbfirl"}  # fmt: skip
     # seed 1's fine-tune is its paired run; the others are new runs of the same stage
@@ -132,8 +135,8 @@ def _design_rows(airl, tunes, paired, scenarios=20):
     contacts the same on every scenario."""
     name = fidelity_design.cell_name(fidelity_report.THEIRS_POOLED)
     cells = []
-    for role, cell, values in (("airl", "airl", airl), ("finetune", name, tunes),
-                               ("cbfirl", name, paired)):  # fmt: skip
+    for role, cell, values in (("airl", "airl, the authors' policy", airl),
+                               ("finetune", name, tunes), ("cbfirl", name, paired)):  # fmt: skip
         for seed, c in enumerate(values, 1):
             labels = {"env": "e", "cell": cell, "role": role, "seed": seed, "protocol": "ours",
                       "eval_seed": 0}  # fmt: skip
@@ -262,3 +265,17 @@ def test_the_report_lists_every_setting_the_authors_cell_changes():
         assert table[key][1] == theirs, key
     assert table["barrier.observation_radius"] == ("1.0", "1 (racecar-8), 8.57 (drone-32)")
     assert all(a != b for a, b in table.values())
+
+
+def test_the_authors_generator_fine_tunes_airl_runs_of_their_policy_on_their_observation():
+    nodes, rows = fidelity.build_nodes(fidelity.PROFILES["smoke"], ["racecar-8"], [1])
+    runs = {(cell, role): ev.deps[0] for _, cell, role, *_, ev in rows}
+    theirs, ours = runs[(1, 1, 1, 1), "cbfirl"], runs[(0, 0, 0, 0), "cbfirl"]
+    start = theirs.deps[0]
+    assert start.env == "racecar-8:observation=absolute" and start.kind == "airl"
+    airl = start.config["airl"]
+    assert tuple(airl["policy_hidden"]) == (32, 32) and airl["normalise"] is False
+    assert theirs.config["airl"] == airl  # the stage builds the networks it restores
+    assert runs[(0, 1, 1, 0), "control"].deps[0] == start  # its control: the same start
+    assert ours.deps[0].env == "racecar-8" and "airl" not in ours.config
+    assert fidelity.label(fidelity.AIRL_CELLS[1], "airl") == "airl, the authors' policy"
