@@ -68,7 +68,7 @@ from studies.nodes import (  # noqa: E402
     evaluation_node,
     run_evaluation,
 )
-from studies.profiles import SMOKE_PREDICTIVE, StudyProfile  # noqa: E402
+from studies.profiles import StudyProfile, smoke_profile  # noqa: E402
 from studies.report import ENV_LABELS, provenance  # noqa: E402
 from studies.stats import LEVEL  # noqa: E402
 from studies.tables import Section, latex_table  # noqa: E402
@@ -144,14 +144,7 @@ READINGS = (
 """The claims the docs' frontier readings make beyond :func:`against_table_1`'s."""
 PROFILES = {
     "paper": StudyProfile(seeds=5, out="."),
-    "smoke": StudyProfile(
-        train_profile="smoke",
-        seeds=1,
-        episodes=20,
-        predictive=SMOKE_PREDICTIVE,
-        bootstrap=200,
-        out="runs/frontier-smoke",
-    ),  # fmt: skip
+    "smoke": smoke_profile("frontier"),
 }
 ENVS = {"paper": PAPER_ENVS, "smoke": ("racecar-8",)}
 """The envs of each profile (the smoke profile's one env keeps it under two minutes)."""

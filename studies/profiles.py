@@ -65,17 +65,17 @@ SMOKE_PREDICTIVE = PredictiveConfig(horizon=5)
 """The smoke profiles' predictive filter: half the horizon, about half the time of a
 state, where the weak smoke policies keep it planning on most states."""
 
-PROFILES = {
-    "paper": StudyProfile(),
-    "smoke": StudyProfile(
-        train_profile="smoke",
-        seeds=1,
-        episodes=20,
-        predictive=SMOKE_PREDICTIVE,
-        bootstrap=200,
-        out="runs/ablation-smoke",
-    ),  # fmt: skip
-}
+
+def smoke_profile(study: str) -> StudyProfile:
+    """A study's smoke profile, written under ``runs/STUDY-smoke``.
+
+    The smoke training budgets, one seed, 20 episodes, the smoke predictive filter.
+    """
+    return StudyProfile(train_profile="smoke", seeds=1, episodes=20, predictive=SMOKE_PREDICTIVE,
+                        bootstrap=200, out=f"runs/{study}-smoke")  # fmt: skip
+
+
+PROFILES = {"paper": StudyProfile(), "smoke": smoke_profile("ablation")}
 """The ablation's profiles (``studies.fidelity`` and ``studies.frontier`` have their own)."""
 
 
