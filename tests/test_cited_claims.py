@@ -6,7 +6,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from studies import certified, claims, frontier
+from studies import certified, claims, frontier, robustness
 from studies.ablation import CLAIMS
 from studies.episodes import read_episodes
 
@@ -62,3 +62,9 @@ def test_the_frontiers_claims_are_the_codes_evaluation_of_its_committed_episodes
     _, found = frontier.against_table_1(frontier.operating_points(frontier.points(table)), table)
     expected = found.to_csv(index=False, float_format="%.6g")
     assert (ROOT / "results/frontier.claims.csv").read_text() == expected
+
+
+def test_robustness_claims_are_the_codes_evaluation_of_its_committed_episodes():
+    table = read_episodes(ROOT / "results/robustness.episodes.csv.gz")
+    expected = robustness.computed_claims(table).to_csv(index=False, float_format="%.6g")
+    assert (ROOT / "results/robustness.claims.csv").read_text() == expected
