@@ -318,9 +318,7 @@ def certify(
         raise ValueError("alpha and a_max must be non-negative (the bound uses h's lower end)")
     t0 = time.perf_counter()
     d_lo, d_hi = (torch.as_tensor(np.asarray(v), dtype=torch.float64) for v in domain)
-    width = d_hi - d_lo
-    if condition == "R1":  # h reads q alone: a split along r cannot decide an R1 box
-        width = torch.cat([width[: dyn.nq], torch.full_like(width[dyn.nq :], math.inf)])
+    width = _split_widths(condition, d_hi - d_lo, dyn)
     gen = torch.Generator().manual_seed(search.seed)
     queue = [(d_lo[None], d_hi[None], torch.zeros(1, dtype=torch.long))]
     certified, refuted, undecided = [], [], []
@@ -385,6 +383,16 @@ def doomed(q: torch.Tensor, dyn: PairDynamics, horizon: float = 1.0,
     centre = q[:, None, dyn.pos] + q[:, None, dyn.vel] * t
     half = torch.as_tensor(dyn.u_max, dtype=torch.float64) * t**2 / 2
     return ((centre.abs() + half).square().sum(-1).sqrt() <= dyn.radius).any(1)
+
+
+def _split_widths(condition: str, width: torch.Tensor, dyn: PairDynamics) -> torch.Tensor:
+    """The widths :func:`_split` compares: the domain's, infinite along r for R1.
+
+    h reads q alone, so a split along r cannot decide an R1 box.
+    """
+    if condition != "R1":
+        return width
+    return torch.cat([width[: dyn.nq], torch.full_like(width[dyn.nq :], math.inf)])
 
 
 def _split(lo, hi, depth, width):
