@@ -273,10 +273,17 @@ class EvaluationSpec:
         return self.evaluation.train_profile
 
     def content(self) -> dict:
-        """The key content: the protocol and the episodes."""
+        """The key content: the protocol and the episodes.
+
+        The paper's protocol also marks that its result holds that protocol's count per
+        episode, so that a result cached before it had one is computed again.
+        """
         e = self.evaluation
-        return {"train_profile": e.train_profile, "protocol": self.protocol,
-                "episodes": e.episodes, "eval_seed": e.eval_seed}  # fmt: skip
+        content = {"train_profile": e.train_profile, "protocol": self.protocol,
+                   "episodes": e.episodes, "eval_seed": e.eval_seed}  # fmt: skip
+        if self.protocol == "paper":
+            content["per_episode"] = "paper_contacts"
+        return content
 
     def artefact(self, node: Node, folder: Path) -> None:
         """None: an evaluation leaves only its result."""

@@ -26,8 +26,8 @@ from studies.profiles import PROFILES, ROOT
 COMMITTED_KEYS = {
     ("ablation", "paper"): (246, "9df4efc1f53ced08"),
     ("ablation", "smoke"): (30, "19801af7471994c6"),
-    ("fidelity", "paper"): (2590, "17fe6f4c39bf01e8"),
-    ("fidelity", "smoke"): (225, "1d3853d6f16d8b97"),
+    ("fidelity", "paper"): (2590, "b5ac547046148a28"),
+    ("fidelity", "smoke"): (225, "2ed62024563911f8"),
     ("frontier", "paper"): (1041, "114d9140093f72dd"),
     ("frontier", "smoke"): (213, "f8060ca9f2b80bc6"),
 }
@@ -41,7 +41,8 @@ authors' whole generator and its loss level their look-ahead and script's w: 595
 1 000 nodes, the authors'-level cells, controls and their evaluations, moved, for its
 rerun; its paper profile's 12 seeds then add seeds 6-12's nodes, and the authors'
 generator's AIRL runs of their policy on their observation (with their data, barriers and
-evaluations) the rest: 2 590)."""
+evaluations) the rest: 2 590; its paper-protocol evaluations' keys mark that their
+results hold that protocol's count per episode)."""
 MEASURED_KINDS = {
     "data", "barrier", "evaluation", "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp",
     "cbfirl+qp", "airl+qp-loop", "airl+predictive",
