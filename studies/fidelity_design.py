@@ -126,10 +126,10 @@ def cell_stage(train, cell: tuple[int, ...], env: str, *, control: bool = False)
     """The CBFIRL stage of a cell on ``env``, from the training profile ``train``'s.
 
     The authors' loss takes their look-ahead (:data:`~cbfirl.cbf_loss.AUTHORS_LOOKAHEAD`)
-    and their script's w on the env, their generator the script's
-    other settings (:func:`authors_script`), its epochs and batch scaled by the profile's
-    budget against the paper profile's (the paper profile: theirs as they are; the smoke
-    profile stays small). Equation 4 averages over the states of one update: a PPO
+    and their script's w on the env; their generator the script's other settings
+    (:func:`authors_script`), its epochs and batch scaled by the profile's budget against
+    the paper profile's (the paper profile: theirs as they are; the smoke profile stays
+    small). Equation 4 averages over the states of one update: a PPO
     minibatch (AIRL's), and as many drawn from TRPO's whole batch, so that the generator
     does not change how many states the loss sees (and a TRPO step's line search stays
     cheap); a ``control``, at w = 0, computes no loss and draws none.
@@ -162,7 +162,7 @@ def cell_stage(train, cell: tuple[int, ...], env: str, *, control: bool = False)
 
 
 def levels(cell: tuple[int, ...]) -> tuple[int, ...]:
-    """A cell's seven levels: the four factors', then :data:`EXTRA`'s (0 where left out)."""
+    """A cell's levels: the four factors', then :data:`EXTRA`'s (0 where left out)."""
     return (*cell, *(0,) * (len(FACTORS) + len(EXTRA) - len(cell)))
 
 
