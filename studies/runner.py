@@ -151,6 +151,24 @@ def _cached_results(nodes: list[Node], cache: Path) -> dict[Node, dict]:
     return results
 
 
+def with_deps(nodes: list[Node]) -> list[Node]:
+    """``nodes`` with every node they depend on, each once, each after its deps.
+
+    A node whose dep is not in the list would otherwise wait for it forever.
+    """
+    out: dict[Node, None] = {}
+
+    def visit(node: Node) -> None:
+        if node not in out:
+            for dep in node.deps:
+                visit(dep)
+            out[node] = None
+
+    for node in nodes:
+        visit(node)
+    return list(out)
+
+
 def run_grid(
     nodes: list[Node],
     cache: Path,
@@ -169,6 +187,7 @@ def run_grid(
     while the nodes run, may end the study (:class:`studies.cluster.ClusterWatch`).
     """
     run = run or execute
+    nodes = with_deps(nodes)
     results = _cached_results(nodes, cache)
     todo = [n for n in nodes if n not in results]
     ran: list[Node] = []

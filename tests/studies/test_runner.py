@@ -195,3 +195,22 @@ def test_a_command_leaves_the_signal_handler_and_thread_hook_as_it_found_them():
     assert (signal.getsignal(signal.SIGTERM), threading.excepthook) == before
     assert runner.interruptible(lambda: 0) == 0
     assert (signal.getsignal(signal.SIGTERM), threading.excepthook) == before
+
+
+def test_a_node_given_without_its_deps_runs_them_first_instead_of_waiting_for_ever(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    nodes = build_grid(TINY, ["racecar-8"], ["airl"], [1])
+    (airl_run,) = [n for n in nodes if n.kind == "airl"]
+    assert runner.with_deps([airl_run]) == [*airl_run.deps[0].deps, *airl_run.deps, airl_run]
+    calls = []
+    real = runner.execute
+
+    def counting(node, cache, inputs):
+        calls.append(node.kind)
+        return real(node, cache, inputs)
+
+    monkeypatch.setattr(runner, "execute", counting)
+    results, _ = run_grid([airl_run], study_cache(), None, progress=False)
+    assert calls == ["data", "airl"] and airl_run in results
