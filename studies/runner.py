@@ -186,8 +186,7 @@ def run_grid(
     node (default :func:`execute`); ``watch(unfinished)``, called every few seconds
     while the nodes run, may end the study (:class:`studies.cluster.ClusterWatch`).
     """
-    run = run or execute
-    nodes = with_deps(nodes)
+    run, nodes = run or execute, with_deps(nodes)
     results = _cached_results(nodes, cache)
     todo = [n for n in nodes if n not in results]
     ran: list[Node] = []
