@@ -27,6 +27,9 @@ EPS = 1e-12
 """The distance's smoothing, sqrt(|dp|^2 + eps), as the learned barrier's."""
 DOMAIN = (np.array([-1.5, -1.5, -0.5, -0.5]), np.array([1.5, 1.5, 0.5, 0.5]))
 """The racecar pair's box the braking barrier's proof is written for (|dv| <= 0.71)."""
+VELOCITY_SCALE = 0.53
+"""What :func:`fitted_network`'s features divide the relative velocity by (positions by
+the collision radius), as the learned barrier scales its inputs."""
 
 
 def braking_barrier(radius: float, *, brake: float = 2.0, c: float = 2.0,
@@ -49,13 +52,16 @@ def braking_barrier(radius: float, *, brake: float = 2.0, c: float = 2.0,
     return bounds, h
 
 
-def fitted_network(h_fn: Callable, domain: tuple[np.ndarray, np.ndarray], radius: float,
-                   scale: torch.Tensor, *, steps: int = 1500,
-                   seed: int = 0) -> tuple[Callable, Callable]:  # fmt: skip
+def fitted_network(h_fn: Callable, domain: tuple[np.ndarray, np.ndarray], radius: float, *,
+                   steps: int = 1500, seed: int = 0) -> tuple[Callable, Callable]:  # fmt: skip
     """A 32x32 tanh network on the learned barrier's features fitted to ``h_fn``.
 
-    Least squares on uniform samples of ``domain``, by Adam; its bounds and its values.
+    Its inputs q scaled by 1 / radius (positions) and 1 / :data:`VELOCITY_SCALE`
+    (velocities), and (|dp| - r) / r; least squares on uniform samples of ``domain``, by
+    Adam. Returns its bounds and its values.
     """
+    scale = torch.tensor([1 / radius, 1 / radius, 1 / VELOCITY_SCALE, 1 / VELOCITY_SCALE],
+                         dtype=torch.float64)  # fmt: skip
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     net = torch.nn.Sequential(torch.nn.Linear(5, 32), torch.nn.Tanh(), torch.nn.Linear(32, 32),

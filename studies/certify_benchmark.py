@@ -83,8 +83,7 @@ def completeness_rows(config: CertifyConfig) -> list[dict]:
     radius = 0.07
     dyn = racecar_pair(robot.A, robot.B, robot.u_max, radius)
     braking = braking_barrier(radius)
-    scale = torch.tensor([1 / radius, 1 / radius, 1 / 0.53, 1 / 0.53], dtype=torch.float64)
-    fitted = fitted_network(braking[1], DOMAIN, radius, scale)
+    fitted = fitted_network(braking[1], DOMAIN, radius)
     barriers = {"braking (valid)": braking, "network fitted to it": fitted}
     search = Search(depth=config.depth, max_boxes=config.boxes)
     rows = []

@@ -69,8 +69,7 @@ def test_the_bounded_model_costs_the_certificate_its_robust_term():
 @pytest.fixture(scope="module")
 def network():
     """A tanh network of the learned barrier's form fitted to the braking barrier."""
-    scale = torch.tensor([1 / 0.07, 1 / 0.07, 1 / 0.53, 1 / 0.53], dtype=torch.float64)
-    return fitted_network(braking_torch, DOMAIN, RACECAR.radius, scale)
+    return fitted_network(braking_torch, DOMAIN, RACECAR.radius)
 
 
 def test_a_network_fitted_to_the_valid_barrier_is_certified_or_refuted_consistently(network):
