@@ -166,18 +166,25 @@ def _claimed_side(kind: str, difference: float) -> bool:
     return (kind == "less" and difference < 0) or (kind == "greater" and difference > 0)
 
 
-def _verdict(claim: Claim | Contrast, row: dict) -> str:
-    """Established: the interval on the claimed side and the adjusted p below 1 - level."""
+def holds(kind: str, row, value: float = math.nan) -> bool:
+    """Whether a claim of ``kind`` (``value`` for ``excludes``) holds on its computed ``row``.
+
+    The interval on the claimed side and the adjusted p below 1 - level; ``row`` is one of
+    :func:`evaluate`'s, as a mapping.
+    """
     significant = row["p_holm"] < 1 - stats.LEVEL
-    if claim.kind == "less":
-        holds = significant and row["difference_high"] < 0
-    elif claim.kind == "greater":
-        holds = significant and row["difference_low"] > 0
-    else:  # p tests no change: Holm's where the excluded value is none, else the interval's
-        low, high = row["change_low"], row["change_high"]
-        holds = not math.isnan(low) and not low <= claim.value <= high
-        holds = holds and (significant or claim.value != 0)
-    return ESTABLISHED if holds else NOT_ESTABLISHED
+    if kind == "less":
+        return significant and row["difference_high"] < 0
+    if kind == "greater":
+        return significant and row["difference_low"] > 0
+    # excludes: p tests no change, so Holm's where the excluded value is none, else the interval's
+    low, high = row["change_low"], row["change_high"]
+    return not math.isnan(low) and not low <= value <= high and (significant or value != 0)
+
+
+def _verdict(claim: Claim | Contrast, row: dict) -> str:
+    """:data:`ESTABLISHED` where the claim :func:`holds`."""
+    return ESTABLISHED if holds(claim.kind, row, claim.value) else NOT_ESTABLISHED
 
 
 def markdown(frame: pd.DataFrame) -> str:

@@ -56,7 +56,7 @@ from cbfirl.envs import ENV_NAMES, PAPER_ENVS  # noqa: E402
 from cbfirl.io import write_text_atomic  # noqa: E402
 from cbfirl.stages import stages  # noqa: E402
 from cbfirl.train import PROFILES as TRAIN_PROFILES  # noqa: E402
-from studies.claims import ESTABLISHED, Claim, evaluate_available, write_claims  # noqa: E402
+from studies.claims import ESTABLISHED, Claim, evaluate_available, holds, write_claims  # noqa: E402
 from studies.command import every_node, own_study_main, register_study, run_own_study  # noqa: E402
 from studies.episodes import interval_columns, rows_frame, write_episodes  # noqa: E402
 from studies.figures import save_figure  # noqa: E402
@@ -70,7 +70,6 @@ from studies.nodes import (  # noqa: E402
 )
 from studies.profiles import StudyProfile, smoke_profile  # noqa: E402
 from studies.report import ENV_LABELS, provenance  # noqa: E402
-from studies.stats import LEVEL  # noqa: E402
 from studies.tables import Section, latex_table  # noqa: E402
 
 
@@ -294,18 +293,18 @@ def against_table_1(ops: pd.DataFrame, table: pd.DataFrame) -> tuple[pd.DataFram
         i: Claim(f"frontier.{r.curve}-fewer-than-table-1.{r.env}",
                  f"{_label(r.curve)} at its operating point collides less than AIRL+QP at "
                  "Table 1's point", r.env, _point(r.curve, r.value), table_1, "contacts", "less")
-        for i, r in ops.iterrows()
-        if not math.isnan(r.value) and (r.curve, r.value) != TABLE_1
-        and table_1 in set(reported[reported.env == r.env].point)
-        and reported[reported.env == r.env].seed.nunique() > 1  # a difference's interval
+        for i, r in ops.iterrows() if not math.isnan(r.value) and (r.curve, r.value) != TABLE_1
     }  # fmt: skip
+    # those whose two points ran on 2 seeds or more: a difference's interval
     verdicts = evaluate_available([*claims.values(), *READINGS], reported, column="point")
     by_id = verdicts.set_index("id")
     ops = ops.copy()
     ops["vs_table_1_verdict"] = ops.vs_table_1_verdict.astype(object)
     for i, claim in claims.items():
+        if claim.id not in by_id.index:
+            continue
         v = by_id.loc[claim.id]
-        more = v.p_holm < 1 - LEVEL and v.difference_low > 0
+        more = holds("greater", v)
         ops.loc[i, list(AGAINST_COLUMNS)] = (
             v.difference, v.difference_low, v.difference_high, v.p_holm,
             "fewer" if v.verdict == ESTABLISHED else "more" if more else "not established",
