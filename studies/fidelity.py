@@ -410,13 +410,13 @@ def claims(envs: Sequence[str]) -> list[Claim | Contrast]:
                 f"fidelity.cell-{digits}-fewer-than-control.{env}.{protocol}",
                 f"the cell {cell_name(cell)} cuts collisions against its w = 0 control",
                 env, run(cell, "cbfirl"), run(cell, "control"), "contacts", "less"))  # fmt: skip
-        for who, cell in (("ours", DECISIVE[0]), ("authors", DECISIVE[1])):
+        paper = [("ours", DECISIVE[0]), ("authors", DECISIVE[1])] if env in PAPER else []
+        for who, cell in paper:  # against the paper's reduction, where it reports one
             out.append(Claim(
                 f"fidelity.{who}-not-the-papers.{env}.{protocol}",
                 f"{'our' if who == 'ours' else 'the authors'} cell's change of AIRL's collisions "
                 "is not the paper's reduction", env, run(cell, "cbfirl"),
-                run(AIRL_CELLS[cell[1]], "airl"),
-                "contacts", "excludes", PAPER.get(env, math.nan)))  # fmt: skip
+                run(AIRL_CELLS[cell[1]], "airl"), "contacts", "excludes", PAPER[env]))  # fmt: skip
         if env not in FRACTION_ENVS:
             continue
         for i, f in enumerate(FACTORS):
@@ -426,7 +426,7 @@ def claims(envs: Sequence[str]) -> list[Claim | Contrast]:
                 f"fidelity.{f}-main-effect.{env}.{protocol}",
                 f"the authors' {f} changes a cell's collisions against its control", env,
                 plus, minus, "contacts"))  # fmt: skip
-    return [c for c in out if not (c.kind == "excludes" and math.isnan(c.value))]
+    return out
 
 
 def computed_claims(table: pd.DataFrame) -> pd.DataFrame:
