@@ -28,11 +28,14 @@ Over a box D of w = (q, r) the verifier proves or refutes
 
 Bounds of h and of its gradient over a box come from interval arithmetic in forward mode
 (:mod:`solvers.intervals`), in float64 with every result widened outward, so that
-rounding cannot make a false certificate. A box is *certified* when the bounds prove the
-condition on all of it (or that it holds vacuously: no collision state for R1, h < 0
-throughout for R3), *refuted* when a point of it, evaluated with the barrier itself,
-violates the condition (a counterexample), and split in two along its widest side
-(relative to D) otherwise, until :attr:`Search.depth`; what is left is *undecided*. The
+rounding cannot make a false certificate; h's are tightened by its mean-value form about
+the box's centre (:func:`value_bounds`), and m's term alpha h is bounded below by
+alpha max(h_lo, 0), since R3 asks for m >= 0 only where h >= 0. A box is *certified* when
+the bounds prove the condition on all of it (or that it holds vacuously: no collision
+state for R1, h < 0 throughout for R3), *refuted* when a point of it, evaluated with the
+barrier itself, violates the condition (a counterexample), and split in two along its
+widest side (relative to D) otherwise, until :attr:`Search.depth`; what is left is
+*undecided*. The
 result lists every box, so that a certificate can be checked by sampling inside it.
 """
 
@@ -192,11 +195,13 @@ class Search:
     """The random points' seed."""
 
 
-def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: float):
-    """A lower bound of m over each box, and bounds of h: (m_lo [B], h_lo [B], h_hi [B]).
+def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: float,
+                  h_lo: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    """A lower bound of m over the part of each box where h >= 0 [B], term by term.
 
     m is :func:`margin`'s; each of its terms is bounded from the boxes of w = (q, r), of
-    grad h and of d(r), G(r).
+    grad h and of d(r), G(r); ``h_lo``: h's lower bound (:func:`value_bounds`), its term
+    alpha h at least 0 where R3 asks for m >= 0.
     """
     nq = dyn.nq
     A = torch.as_tensor(dyn.A, dtype=torch.float64)
@@ -217,13 +222,32 @@ def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: 
         lg_r = _times(gc.abs(), big_r) + _times(gr, big_c.abs()) + _times(gr, big_r)
         lg_r = lg_r + ROUNDING * (_times(gc.abs(), big_c.abs()) + lg_r)
     lg_abs_lo = torch.clamp((lg_c.abs() - lg_r), min=0)
-    vel_abs_hi = torch.maximum(glo[:, dyn.vel].abs(), ghi[:, dyn.vel].abs()).sum(1)
-    terms = [lf_lo, (u_max * lg_abs_lo).sum(1), alpha * h.lo[:, 0], -a_max * vel_abs_hi]
-    m_lo = sum(terms)
+    # only where h >= 0 does m matter, and there alpha h >= alpha max(h_lo, 0)
+    terms = [lf_lo, (u_max * lg_abs_lo).sum(1), alpha * torch.clamp(h_lo, min=0),
+             -a_max * _speed_term(h, dyn)]  # fmt: skip
     # rounding relative to the terms' magnitudes (they may cancel), as in the layers
     scale = lf_terms.abs().sum(1) + sum(t.abs() for t in terms)
-    m_lo = m_lo - ROUNDING * (scale + 1)
-    return m_lo, h.lo[:, 0], h.hi[:, 0]
+    return sum(terms) - ROUNDING * (scale + 1)
+
+
+def _speed_term(h: Bounds, dyn: PairDynamics) -> torch.Tensor:
+    """An upper bound of |dh/dv_o|_1 = |grad_v h|_1 over each box (the bounded model's)."""
+    glo, ghi = h.glo[:, 0, dyn.vel], h.ghi[:, 0, dyn.vel]
+    return torch.maximum(glo.abs(), ghi.abs()).sum(1)
+
+
+def value_bounds(h: Bounds, at_centre: Bounds, lo: torch.Tensor, hi: torch.Tensor) -> tuple:
+    """h's bounds over each box: its intervals', tightened by the mean-value form.
+
+    h(w) = h(c) + grad h(xi) . (w - c) for some xi in the box, so
+    |h(w) - h(c)| <= sum_i max |d_i h| rad_i, with the box's centre c and radius rad.
+    """
+    rad = torch.maximum(hi - (lo + hi) / 2, (lo + hi) / 2 - lo)
+    slope = torch.maximum(h.glo[:, 0].abs(), h.ghi[:, 0].abs())
+    spread = (slope * rad).sum(1)
+    spread = spread + ROUNDING * (spread + 1)
+    return (torch.maximum(h.lo[:, 0], at_centre.lo[:, 0] - spread),
+            torch.minimum(h.hi[:, 0], at_centre.hi[:, 0] + spread))
 
 
 def _times(g: torch.Tensor, big: torch.Tensor) -> torch.Tensor:
@@ -268,9 +292,10 @@ def _points(lo, hi, samples: int, gen: torch.Generator, pos: slice) -> torch.Ten
 
 def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen):
     """Per box: 1 certified, -1 refuted (with its counterexample), 0 split; points [B, n]."""
-    q = Bounds.of_box(lo, hi)
-    h = bounds_fn(q)
-    m_lo, h_lo, h_hi = margin_bounds(h, q, dyn, alpha, a_max)
+    h = bounds_fn(Bounds.of_box(lo, hi))
+    centre = (lo + hi) / 2
+    at_centre = bounds_fn(Bounds.of_box(centre, centre))
+    h_lo, h_hi = value_bounds(h, at_centre, lo, hi)
     pts = _points(lo, hi, search.samples, gen, dyn.pos)
     s, b, n = pts.shape
     h_pt, m_pt = exact_margin(h_fn, pts.reshape(-1, n), dyn, alpha, a_max)
@@ -282,6 +307,7 @@ def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen
         in_set = pts[..., dyn.pos].square().sum(-1).sqrt() <= dyn.radius
         bad = in_set & (h_pt >= 0)
     else:
+        m_lo = margin_bounds(h, Bounds.of_box(lo, hi), dyn, alpha, a_max, h_lo)
         proven = (h_hi < 0) | (m_lo >= 0)
         bad = (h_pt >= 0) & (m_pt < 0)
     found = bad.any(0)

@@ -7,7 +7,8 @@ field out while it holds that value, so the old runs keep their keys and any oth
 value, a changed default included, gets a key of its own. A field added to a config that
 study keys hash gets its entry here, at the behaviour the cached runs were computed with.
 A change of code that moves some runs' numbers with no field to show it gets a mark in
-:data:`GENERATOR_REVISIONS`, so those runs get new keys and a warm cache recomputes them.
+:data:`GENERATOR_REVISIONS` (or :data:`VERIFIER_REVISION`), so those runs get new keys and
+a warm cache recomputes them.
 """
 
 from __future__ import annotations
@@ -59,6 +60,12 @@ GENERATOR_REVISIONS: dict[str, str] = {"trpo": "closed-form-fisher"}
 numbers: TRPO's Fisher-vector products in closed form rather than by double backward
 (the same matrix, other rounding), and one forward pass per line-search trial. A
 training run whose policy updates use the generator carries the mark in its key."""
+
+
+VERIFIER_REVISION = "mean-value-h"
+"""The mark of the last change of the verifier (:mod:`solvers.certify`) that moved what a
+retraining round finds: h's mean-value bounds and R3's alpha h >= alpha max(h_lo, 0)
+where h >= 0. A barrier retrained on its counterexamples carries it in its key."""
 
 
 def key_content(config: object) -> dict:

@@ -98,15 +98,49 @@ def test_millions_of_samples_find_no_violation_in_a_certified_box(network):
 def test_a_bound_loosened_the_wrong_way_is_caught(monkeypatch):
     """The soundness check can fail: with m's lower bound's sign flipped it finds violations."""
     honest = certify.margin_bounds
-
-    def flipped(*args):
-        m_lo, h_lo, h_hi = honest(*args)
-        return -m_lo, h_lo, h_hi
-
-    monkeypatch.setattr(certify, "margin_bounds", flipped)
+    monkeypatch.setattr(certify, "margin_bounds", lambda *args: -honest(*args))
     result = certify.certify("R3", distance_bounds, distance_torch, RACECAR, DOMAIN, alpha=ALPHA,
                              search=Search(depth=12))  # fmt: skip
     assert certify.violations(result, distance_torch, RACECAR, alpha=ALPHA, points=200_000) > 0
+
+
+def test_a_mean_value_bound_of_h_taken_the_wrong_way_is_caught(monkeypatch):
+    """With h's mean-value spread subtracted from its upper end, R1 certifies collision states."""
+    honest = certify.value_bounds
+
+    def narrowed(h, at_centre, lo, hi):
+        h_lo, h_hi = honest(h, at_centre, lo, hi)
+        return h_lo, torch.minimum(h_hi, 2 * at_centre.hi[:, 0] - h_hi)
+
+    def inner(q):  # |dp| - r / 2: h >= 0 on the ring r / 2 <= |dp| <= r, an R1 violation
+        return distance_torch(q) + RACECAR.radius / 2
+
+    def inner_bounds(q: Bounds) -> Bounds:
+        return distance_bounds(q) + RACECAR.radius / 2
+
+    search = Search(depth=16)
+    honest_result = certify.certify("R1", inner_bounds, inner, RACECAR, DOMAIN, alpha=ALPHA,
+                                    search=search)  # fmt: skip
+    assert honest_result["verdict"] == "refuted"
+    assert certify.violations(honest_result, inner, RACECAR, alpha=ALPHA, points=200_000) == 0
+    monkeypatch.setattr(certify, "value_bounds", narrowed)
+    result = certify.certify("R1", inner_bounds, inner, RACECAR, DOMAIN, alpha=ALPHA,
+                             search=search)  # fmt: skip
+    assert certify.violations(result, inner, RACECAR, alpha=ALPHA, points=200_000) > 0
+
+
+def test_the_value_bounds_contain_every_value_and_are_no_wider_than_the_intervals():
+    rng = torch.Generator().manual_seed(2)
+    lo = torch.rand(512, 4, generator=rng, dtype=torch.float64) * 2 - 1
+    hi = lo + torch.rand(512, 4, generator=rng, dtype=torch.float64) * 0.2
+    centre = (lo + hi) / 2
+    b = braking_bounds(Bounds.of_box(lo, hi))
+    h_lo, h_hi = certify.value_bounds(b, braking_bounds(Bounds.of_box(centre, centre)), lo, hi)
+    assert ((h_lo >= b.lo[:, 0]) & (h_hi <= b.hi[:, 0])).all()
+    assert ((h_lo > b.lo[:, 0]) | (h_hi < b.hi[:, 0])).float().mean() > 0.5  # tighter, mostly
+    q = lo + (hi - lo) * torch.rand(200, *lo.shape, generator=rng, dtype=torch.float64)
+    h = braking_torch(q.reshape(-1, 4)).reshape(200, -1)
+    assert ((h_lo <= h) & (h <= h_hi)).all()
 
 
 def test_interval_bounds_contain_every_value_and_gradient():
