@@ -91,7 +91,18 @@ def active_set_solution(y0, a, b, active):
     n_rows = a[rows, index] * occupied[..., None]
     n_b = b[rows, index] * occupied
     gram = n_rows @ n_rows.transpose(1, 2) + torch.diag_embed((~occupied).to(a.dtype))
-    lam = torch.linalg.solve(gram, (n_rows @ y0[..., None])[..., 0] - n_b) * occupied
+    rhs = (n_rows @ y0[..., None])[..., 0] - n_b
+    # active rows that are (nearly) parallel, as two obstacles' rows can be, make N N'
+    # singular in its precision; the projection onto their plane is not: there, the
+    # least-norm multipliers, in float64 (each set solved apart, since a singular solve's
+    # graph would carry inf into every gradient)
+    singular = torch.linalg.solve_ex(gram.detach(), rhs.detach())[1] > 0
+    lam = torch.zeros_like(rhs)
+    lam[~singular] = torch.linalg.solve(gram[~singular], rhs[~singular])
+    if singular.any():
+        g, r = gram[singular].double(), rhs[singular].double()
+        lam[singular] = (torch.linalg.pinv(g) @ r[..., None])[..., 0].to(lam.dtype)
+    lam = lam * occupied
     return y0 - (n_rows.transpose(1, 2) @ lam[..., None])[..., 0]
 
 

@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
 import qpsolvers
+import torch
 
 from solvers.qp import BatchProblem, Problem, make_backend
-from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend
+from solvers.qp.goldfarb_idnani import GoldfarbIdnaniBackend, active_set_solution
 
 
 def random_batch(seed, size=300, n=3, m=8, tight=0.0):
@@ -74,3 +75,16 @@ def test_zero_rows_are_satisfied_or_infeasible():
     assert sol.found and np.allclose(sol.x, 0.0)
     qp.h = np.array([-1.0, 1.0])  # 0 <= -1
     assert not GoldfarbIdnaniBackend().solve(qp).found
+
+
+def test_the_differentiable_solution_takes_parallel_active_rows():
+    """Two obstacles' rows can coincide; N N' is then singular, the projection is not."""
+    row = torch.tensor([0.6, 0.8], dtype=torch.float32)
+    a = torch.stack([row, row, torch.tensor([1.0, 0.0])])[None]  # [1, 3, 2]
+    b = torch.tensor([[1.0, 1.0, 5.0]])
+    y0 = torch.tensor([[3.0, 4.0]], requires_grad=True)
+    both = active_set_solution(y0, a, b, np.array([[0, 1]]))
+    one = active_set_solution(y0, a, b, np.array([[0, -1]]))
+    assert torch.allclose(both, one) and torch.isclose((both * row).sum(), torch.tensor(1.0))
+    (grad,) = torch.autograd.grad(both.sum(), y0)
+    assert torch.isfinite(grad).all()
