@@ -33,9 +33,9 @@ the box's centre (:func:`value_bounds`), and m's term alpha h is bounded below b
 alpha max(h_lo, 0), since R3 asks for m >= 0 only where h >= 0. A box is *certified* when
 the bounds prove the condition on all of it (or that it holds vacuously: no collision
 state for R1, h < 0 throughout for R3), *refuted* when a point of it, evaluated with the
-barrier itself, violates the condition (a counterexample), and split in two along its
-widest side (relative to D) otherwise, until :attr:`Search.depth`; what is left is
-*undecided*. The
+barrier itself, violates the condition (a counterexample), and split in two otherwise
+(along the side where h's bounds spread most, :func:`_split`), until
+:attr:`Search.depth`; what is left is *undecided*. The
 result lists every box, so that a certificate can be checked by sampling inside it.
 """
 
@@ -184,7 +184,7 @@ class Search:
     """The branch and bound's budget."""
 
     depth: int = 30
-    """Splits of a box at most (each halves its widest side): the finest box is D / 2^(d/n)."""
+    """Splits of a box at most (each halves one side): 2^depth boxes would tile D."""
     max_boxes: int = 400_000
     """Boxes explored at most, per condition."""
     batch: int = 8192
@@ -291,7 +291,10 @@ def _points(lo, hi, samples: int, gen: torch.Generator, pos: slice) -> torch.Ten
 
 
 def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen):
-    """Per box: 1 certified, -1 refuted (with its counterexample), 0 split; points [B, n]."""
+    """Per box: 1 certified, -1 refuted (with its counterexample), 0 split; points [B, n].
+
+    And h's smear along each side of q, max |d_i h| (hi_i - lo_i) [B, nq] (:func:`_split`).
+    """
     h = bounds_fn(Bounds.of_box(lo, hi))
     centre = (lo + hi) / 2
     at_centre = bounds_fn(Bounds.of_box(centre, centre))
@@ -314,7 +317,8 @@ def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen
     first = bad.float().argmax(0)
     point = pts[first, torch.arange(b)]
     status = torch.where(proven, 1, torch.where(found, -1, 0))
-    return status, point
+    slope = torch.maximum(h.glo[:, 0, : dyn.nq].abs(), h.ghi[:, 0, : dyn.nq].abs())
+    return status, point, slope * (hi - lo)[:, : dyn.nq]
 
 
 def certify(
@@ -359,8 +363,8 @@ def certify(
             part = slice(start, start + search.batch)
             b_lo, b_hi, d = lo[part], hi[part], depth[part]
             explored += len(b_lo)
-            status, point = _classify(condition, bounds_fn, h_fn, b_lo, b_hi, dyn, alpha, a_max,
-                                      search, gen)  # fmt: skip
+            status, point, smear = _classify(condition, bounds_fn, h_fn, b_lo, b_hi, dyn,
+                                             alpha, a_max, search, gen)  # fmt: skip
             certified.append((b_lo[status == 1], b_hi[status == 1]))
             refuted.append((b_lo[status == -1], b_hi[status == -1], point[status == -1]))
             split = status == 0
@@ -368,7 +372,7 @@ def certify(
             undecided.append((b_lo[deep], b_hi[deep]))
             go = split & ~deep
             if go.any():
-                queue.append(_split(b_lo[go], b_hi[go], d[go], width))
+                queue.append(_split(b_lo[go], b_hi[go], d[go], width, smear[go]))
             if progress is not None:
                 progress(explored, sum(len(q[0]) for q in queue))
     for lo, hi, _ in queue:  # the budget ran out with these open
@@ -421,12 +425,21 @@ def _split_widths(condition: str, width: torch.Tensor, dyn: PairDynamics) -> tor
     return torch.cat([width[: dyn.nq], torch.full_like(width[dyn.nq :], math.inf)])
 
 
-def _split(lo, hi, depth, width):
-    """Each box halved along its widest side relative to ``width``.
+def _split(lo, hi, depth, width, smear):
+    """Each box halved along the side of q where h's bounds spread most, or along r.
 
-    ``width``: the domain's, infinite along a side that is never split.
+    ``smear`` [B, nq]: max |d_i h| (hi_i - lo_i), what a split along side i of q can
+    narrow (the maximal-smear rule of interval branch and bound; where h's bounds are flat,
+    the widest side relative to ``width``). r, which h does not read, is split where its
+    widest side relative to ``width`` is wider than every side of q (never for R1, whose
+    ``width`` is infinite along r).
     """
-    axis = ((hi - lo) / width).argmax(1)
+    rel = (hi - lo) / width
+    nq = smear.shape[1]
+    axis = torch.where(smear.amax(1) > 0, smear.argmax(1), rel.argmax(1))
+    if rel.shape[1] > nq:
+        wider = rel[:, nq:].amax(1) > rel[:, :nq].amax(1)
+        axis = torch.where(wider, nq + rel[:, nq:].argmax(1), axis)
     rows = torch.arange(len(lo))
     mid = (lo[rows, axis] + hi[rows, axis]) / 2
     left_hi, right_lo = hi.clone(), lo.clone()

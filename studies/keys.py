@@ -62,10 +62,11 @@ numbers: TRPO's Fisher-vector products in closed form rather than by double back
 training run whose policy updates use the generator carries the mark in its key."""
 
 
-VERIFIER_REVISION = "mean-value-h"
+VERIFIER_REVISION = "smear-split"
 """The mark of the last change of the verifier (:mod:`solvers.certify`) that moved what a
-retraining round finds: h's mean-value bounds and R3's alpha h >= alpha max(h_lo, 0)
-where h >= 0. A barrier retrained on its counterexamples carries it in its key."""
+retraining round finds: boxes split where h's bounds spread most, h's mean-value bounds
+and R3's alpha h >= alpha max(h_lo, 0) where h >= 0. A barrier retrained on its
+counterexamples carries it in its key."""
 
 
 def key_content(config: object) -> dict:

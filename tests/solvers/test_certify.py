@@ -76,22 +76,24 @@ def test_a_network_fitted_to_the_valid_barrier_is_certified_or_refuted_consisten
     bounds, h = network
     for condition in ("R1", "R3"):
         result = certify.certify(condition, bounds, h, RACECAR, DOMAIN, alpha=ALPHA,
-                                 search=Search(depth=28, max_boxes=300_000))  # fmt: skip
+                                 search=Search(depth=40, max_boxes=300_000))  # fmt: skip
         q = torch.tensor(result["counterexamples"], dtype=torch.float64).reshape(-1, 4)
         if len(q):  # a refutation is of the network itself, never of the bounds
             assert certify._violated(condition, h, q, RACECAR, ALPHA, 0.0).all()
         assert certify.violations(result, h, RACECAR, alpha=ALPHA, points=200_000) == 0
         shares = ("certified_share", "refuted_share", "undecided_share")
         assert sum(result[k] for k in shares) == pytest.approx(1.0)
-        if condition == "R1":  # its values' bounds are tight; R3's gradients' are not
-            assert result["certified_share"] > 0.9, certify.share_text(result)
+        if condition == "R1":  # its values' bounds are tight; R3's gradients' less so
+            assert result["verdict"] == "certified", certify.share_text(result)
 
 
 @pytest.mark.slow
-def test_millions_of_samples_find_no_violation_in_a_certified_box(network):
+def test_the_fitted_network_is_certified_and_millions_of_samples_find_no_violation(network):
+    """R3 of the network fitted to the valid barrier is proven on the whole domain."""
     bounds, h = network
     result = certify.certify("R3", bounds, h, RACECAR, DOMAIN, alpha=ALPHA,
-                             search=Search(depth=28, max_boxes=300_000))  # fmt: skip
+                             search=Search(depth=40, max_boxes=1_500_000))  # fmt: skip
+    assert result["verdict"] == "certified", certify.share_text(result)
     assert certify.violations(result, h, RACECAR, alpha=ALPHA, points=3_000_000) == 0
 
 
