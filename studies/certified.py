@@ -48,7 +48,7 @@ from studies.claims import Claim, evaluate_available, write_claims
 from studies.claims import markdown as claims_markdown
 from studies.command import every_node, own_study_main, register_study, run_own_study
 from studies.episodes import interval_columns, rows_frame, write_episodes
-from studies.keys import VERIFIER_REVISION, key_content
+from studies.keys import CERTIFY_REVISION, key_content
 from studies.methods import METHODS
 from studies.nodes import FilteredSpec, Node, airl_node, barrier_node, data_node, run_evaluation
 from studies.profiles import SMOKE_PREDICTIVE, StudyProfile
@@ -79,11 +79,11 @@ class CertifiedBarrierSpec:
     def content(self) -> dict:
         """The key content: the training profile, the barrier's config, the rounds'.
 
-        And the verifier's revision (:data:`studies.keys.VERIFIER_REVISION`): what the
-        rounds find depends on it.
+        And the verifier's and retraining's revision (:data:`studies.keys.CERTIFY_REVISION`):
+        what the rounds find depends on them.
         """
         return {"train_profile": self.train_profile, "barrier": key_content(self.barrier),
-                "certify": key_content(self.certify), "verifier": VERIFIER_REVISION}  # fmt: skip
+                "certify": key_content(self.certify), "verifier": CERTIFY_REVISION}  # fmt: skip
 
     def artefact(self, node: Node, folder: Path) -> Path:
         """The sealed retrained barrier."""

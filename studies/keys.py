@@ -7,7 +7,7 @@ field out while it holds that value, so the old runs keep their keys and any oth
 value, a changed default included, gets a key of its own. A field added to a config that
 study keys hash gets its entry here, at the behaviour the cached runs were computed with.
 A change of code that moves some runs' numbers with no field to show it gets a mark in
-:data:`GENERATOR_REVISIONS` (or :data:`VERIFIER_REVISION`), so those runs get new keys and
+:data:`GENERATOR_REVISIONS` (or :data:`CERTIFY_REVISION`), so those runs get new keys and
 a warm cache recomputes them.
 """
 
@@ -62,11 +62,12 @@ numbers: TRPO's Fisher-vector products in closed form rather than by double back
 training run whose policy updates use the generator carries the mark in its key."""
 
 
-VERIFIER_REVISION = "smear-split"
-"""The mark of the last change of the verifier (:mod:`solvers.certify`) that moved what a
-retraining round finds: boxes split where h's bounds spread most, h's mean-value bounds
-and R3's alpha h >= alpha max(h_lo, 0) where h >= 0. A barrier retrained on its
-counterexamples carries it in its key."""
+CERTIFY_REVISION = "doomed-to-r1"
+"""The mark of the last change of the verifier (:mod:`solvers.certify`) or of the
+counterexample-guided retraining (:mod:`cbfirl.barrier.certified`) that moved what the
+retraining finds: boxes split where h's bounds spread most, h's mean-value bounds, R3's
+alpha h >= alpha max(h_lo, 0) where h >= 0, and R3's counterexamples that collide
+whatever the input trained to h < 0. A retrained barrier carries it in its key."""
 
 
 def key_content(config: object) -> dict:

@@ -30,7 +30,7 @@ from cbfirl.barrier.models import Barrier
 from cbfirl.barrier.pair import pair_domain, pair_dynamics, pair_functions, pair_value
 from cbfirl.barrier.training import barrier_loss, satisfaction
 from cbfirl.data import Dataset
-from solvers.certify import CONDITIONS, PairDynamics, Search, certify, margin
+from solvers.certify import CONDITIONS, PairDynamics, Search, certify, doomed, margin
 from solvers.config import ConfigError, require
 from solvers.qp_filter import FilterConfig
 
@@ -100,6 +100,15 @@ def _new_points(result: dict, limit: int, gen: torch.Generator) -> torch.Tensor:
     return torch.cat([found.reshape(-1, lo.shape[1]), centres])[:limit]
 
 
+def _doomed(w: torch.Tensor, dyn: PairDynamics) -> torch.Tensor:
+    """Which pairs w collide whatever the input (:func:`solvers.certify.doomed`).
+
+    None of them where that test does not apply.
+    """
+    found = doomed(w[:, : dyn.nq].double(), dyn)
+    return torch.zeros(len(w), dtype=torch.bool) if found is None else found
+
+
 def margin_at(system, barrier: Barrier, q: torch.Tensor, dyn: PairDynamics, config):
     """h and m at q with their graph to the barrier's weights (for the R3 loss)."""
     q = q.to(next(barrier.parameters()).dtype).requires_grad_(True)
@@ -128,8 +137,12 @@ def certified_training(
         rows.append(_row(k, barrier, data, results, time.perf_counter() - t0))
         if all(r["verdict"] == "certified" for r in results.values()) or k == config.rounds:
             break
-        collision = torch.cat([collision, _new_points(results["R1"], config.points, gen).float()])
-        invariance = torch.cat([invariance, _new_points(results["R3"], config.points, gen).float()])
+        found = _new_points(results["R3"], config.points, gen)
+        # a pair that collides whatever the input needs h < 0 there, not a larger margin
+        lost = _doomed(found, dyn)
+        collision = torch.cat([collision, _new_points(results["R1"], config.points, gen).float(),
+                               found[lost].float()])  # fmt: skip
+        invariance = torch.cat([invariance, found[~lost].float()])
         t0 = time.perf_counter()
         for _ in range(config.steps):
             i = torch.randint(len(data.safe), (batch_size,), generator=gen)

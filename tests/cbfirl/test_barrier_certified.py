@@ -3,6 +3,7 @@
 import copy
 import json
 
+import numpy as np
 import torch
 
 from cbfirl import barrier as barrier_cli
@@ -10,6 +11,7 @@ from cbfirl.barrier import BarrierConfig, certified, train_barrier
 from cbfirl.barrier.pair import pair_dynamics
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import get_setting, make_env
+from solvers.certify import ConstantRates, PairDynamics, racecar_pair
 
 SMALL = DataConfig(env="racecar-8", episodes=8, heldout_episodes=4, num_states=128)
 QUICK = certified.CertifyConfig(boxes=20_000, depth=24, rounds=1, steps=300)
@@ -35,6 +37,11 @@ def test_a_round_of_retraining_shrinks_the_counterexamples_shortfall(tmp_path, m
     found = {c: torch.tensor(r["counterexamples"], dtype=torch.float64)
              for c, r in before.items() if r["counterexamples"]}  # fmt: skip
     assert found  # a barrier trained this little has counterexamples
+    if "R3" in found:  # a pair that collides whatever the input is trained to h < 0, as R1's
+        lost = certified._doomed(found["R3"], pair_dynamics(system, barrier))
+        found["R1"] = torch.cat([found.get("R1", found["R3"][:0]), found["R3"][lost]])
+        found["R3"] = found["R3"][~lost]
+    found = {c: q for c, q in found.items() if len(q)}
     missed = {c: _shortfall(system, barrier, c, q) for c, q in found.items()}
     barrier, rows = certified.certified_training(system, data, barrier, QUICK, margin=0.05,
                                                  batch_size=256)  # fmt: skip
@@ -44,6 +51,18 @@ def test_a_round_of_retraining_shrinks_the_counterexamples_shortfall(tmp_path, m
     for key in ("R1_certified_share", "R3_certified_share", "safe_set_share", "r1_safe",
                 "r2_dangerous"):  # fmt: skip
         assert 0 <= rows[-1][key] <= 1
+
+
+def test_a_pair_colliding_whatever_the_input_is_told_apart():
+    """Where :func:`solvers.certify.doomed` applies (a double integrator's pair) and where not."""
+    a, b = np.zeros((4, 4)), np.zeros((4, 2))
+    a[0, 2] = a[1, 3] = b[2, 0] = b[3, 1] = 1.0
+    racecar = racecar_pair(a, b, np.full(2, 2.0), radius=0.07)
+    w = torch.tensor([[0.1, 0.0, -1.0, 0.0],    # head-on, close and fast
+                      [1.0, 1.0, 0.1, 0.1]])    # far, moving apart  # fmt: skip
+    assert certified._doomed(w, racecar).tolist() == [True, False]
+    other = PairDynamics(a, ConstantRates(2 * b), racecar.u_max, racecar.pos, racecar.vel, 0.07)
+    assert certified._doomed(w, other).tolist() == [False, False]
 
 
 def test_the_command_writes_its_rounds(tmp_path, monkeypatch, capsys):
