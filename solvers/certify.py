@@ -295,7 +295,8 @@ def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen
 
     And h's smear along each side of q, max |d_i h| (hi_i - lo_i) [B, nq] (:func:`_split`).
     """
-    h = bounds_fn(Bounds.of_box(lo, hi))
+    q = Bounds.of_box(lo, hi)
+    h = bounds_fn(q)
     centre = (lo + hi) / 2
     at_centre = bounds_fn(Bounds.of_box(centre, centre))
     h_lo, h_hi = value_bounds(h, at_centre, lo, hi)
@@ -310,7 +311,7 @@ def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen
         in_set = pts[..., dyn.pos].square().sum(-1).sqrt() <= dyn.radius
         bad = in_set & (h_pt >= 0)
     else:
-        m_lo = margin_bounds(h, Bounds.of_box(lo, hi), dyn, alpha, a_max, h_lo)
+        m_lo = margin_bounds(h, q, dyn, alpha, a_max, h_lo)
         proven = (h_hi < 0) | (m_lo >= 0)
         bad = (h_pt >= 0) & (m_pt < 0)
     found = bad.any(0)

@@ -12,9 +12,11 @@ with L_barrier plus
 
     w [ mean_{Q1} max(h(q) + gamma, 0) + mean_{Q3} max(gamma - m(q), 0) 1{h(q) >= -gamma} ],
 
-R1's hinge on the collision states found and R3's on the margin where h is not clearly
-negative; verify again, until both conditions are certified or the rounds run out. Each
-round's certificate, held-out rates, safe-set size (the share of held-out safe states with
+R1's hinge on the collision states found (Q1, with R3's counterexamples that collide
+whatever the input: a valid barrier is negative there, :func:`solvers.certify.doomed`)
+and R3's on the margin where h is not clearly negative (Q3, the rest); verify again, until
+both conditions are certified or the rounds run out. Each round's certificate, held-out
+rates, safe-set size (the share of held-out safe states with
 h >= 0: a barrier negative everywhere is trivially valid) and time is one row.
 """
 
