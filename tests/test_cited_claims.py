@@ -45,10 +45,11 @@ def test_the_committed_claims_are_each_once_with_their_columns():
     assert set(committed.verdict) <= {claims.ESTABLISHED, claims.NOT_ESTABLISHED}
 
 
-def test_the_committed_claims_are_the_codes_evaluation_of_the_committed_episodes():
-    table = read_episodes(ROOT / "results/ablation.episodes.csv.gz")
+@pytest.mark.parametrize("folder", ["results", "results/robots"])
+def test_the_committed_claims_are_the_codes_evaluation_of_the_committed_episodes(folder):
+    table = read_episodes(ROOT / folder / "ablation.episodes.csv.gz")
     expected = claims.evaluate_available(CLAIMS, table).to_csv(index=False, float_format="%.6g")
-    assert (ROOT / "results/ablation.claims.csv").read_text() == expected
+    assert (ROOT / folder / "ablation.claims.csv").read_text() == expected
 
 
 def test_the_certified_studys_claims_are_the_codes_evaluation_of_its_committed_episodes():

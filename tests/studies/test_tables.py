@@ -75,14 +75,19 @@ def _ablation_table(path: str):
     return lambda results, tmp: _ablation_tables(results, tmp)[path]
 
 
-# results/robots/* and results/fidelity.* predate the per-episode tables and the paired
-# claims: their tables are re-rendered with their studies' next runs (the robots':
-# ``--envs unicycle-8,quadrotor-16``; the fidelity study's with the authors' whole generator)
+# results/robots/frontier.* and results/fidelity.* predate the per-episode tables and the
+# paired claims: their tables are re-rendered with their studies' next runs (the robots'
+# frontier: ``--envs unicycle-8,quadrotor-16``; the fidelity study's with the authors'
+# whole generator)
 COMMITTED = {
     "paper/tables/ablation.tex": (_ablation_table("paper/tables/ablation.tex"),
                                   "results/ablation.csv"),
     "paper/tables/ablation_ci.tex": (_ablation_table("paper/tables/ablation_ci.tex"),
                                      "results/ablation.csv"),
+    "paper/tables/robots/ablation.tex": (_ablation_table("paper/tables/ablation.tex"),
+                                         "results/robots/ablation.csv"),
+    "paper/tables/robots/ablation_ci.tex": (_ablation_table("paper/tables/ablation_ci.tex"),
+                                            "results/robots/ablation.csv"),
     "paper/tables/frontier.tex": (_frontier_table, "results/frontier.json"),
     "paper/tables/robustness.tex": (_robustness_table, "results/robustness.json"),
     "paper/tables/qp_benchmark.tex": (_qp_benchmark_table, "results/qp_benchmark.csv"),
