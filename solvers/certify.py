@@ -230,10 +230,14 @@ def margin_bounds(h: Bounds, q: Bounds, dyn: PairDynamics, alpha: float, a_max: 
     return sum(terms) - ROUNDING * (scale + 1)
 
 
+def slope_bound(h: Bounds) -> torch.Tensor:
+    """max |d_i h| over each box [B, n]: the larger end of each gradient interval."""
+    return torch.maximum(h.glo[:, 0].abs(), h.ghi[:, 0].abs())
+
+
 def _speed_term(h: Bounds, dyn: PairDynamics) -> torch.Tensor:
     """An upper bound of |dh/dv_o|_1 = |grad_v h|_1 over each box (the bounded model's)."""
-    glo, ghi = h.glo[:, 0, dyn.vel], h.ghi[:, 0, dyn.vel]
-    return torch.maximum(glo.abs(), ghi.abs()).sum(1)
+    return slope_bound(h)[:, dyn.vel].sum(1)
 
 
 def value_bounds(h: Bounds, at_centre: Bounds, lo: torch.Tensor, hi: torch.Tensor) -> tuple:
@@ -243,8 +247,7 @@ def value_bounds(h: Bounds, at_centre: Bounds, lo: torch.Tensor, hi: torch.Tenso
     |h(w) - h(c)| <= sum_i max |d_i h| rad_i, with the box's centre c and radius rad.
     """
     rad = torch.maximum(hi - (lo + hi) / 2, (lo + hi) / 2 - lo)
-    slope = torch.maximum(h.glo[:, 0].abs(), h.ghi[:, 0].abs())
-    spread = (slope * rad).sum(1)
+    spread = (slope_bound(h) * rad).sum(1)
     spread = spread + ROUNDING * (spread + 1)
     return (torch.maximum(h.lo[:, 0], at_centre.lo[:, 0] - spread),
             torch.minimum(h.hi[:, 0], at_centre.hi[:, 0] + spread))
@@ -318,8 +321,7 @@ def _classify(condition, bounds_fn, h_fn, lo, hi, dyn, alpha, a_max, search, gen
     first = bad.float().argmax(0)
     point = pts[first, torch.arange(b)]
     status = torch.where(proven, 1, torch.where(found, -1, 0))
-    slope = torch.maximum(h.glo[:, 0, : dyn.nq].abs(), h.ghi[:, 0, : dyn.nq].abs())
-    return status, point, slope * (hi - lo)[:, : dyn.nq]
+    return status, point, (slope_bound(h) * (hi - lo))[:, : dyn.nq]
 
 
 def certify(

@@ -61,10 +61,6 @@ def choose(
     return [v for v in items if v in chosen] + [c for c in dict.fromkeys(chosen) if c not in items]
 
 
-def _seeds(n: int) -> str:
-    return f"{n} seed" if n == 1 else f"{n} seeds"
-
-
 def add_own_profile_arguments(
     parser: Parser, profiles: dict[str, StudyProfile], envs: dict[str, tuple[str, ...]]
 ) -> None:
@@ -72,7 +68,7 @@ def add_own_profile_arguments(
     parser.add_argument(
         "--profile", default="paper",
         help=f"paper (default, {profiles['paper'].seeds} seeds) or smoke "
-        f"({_seeds(profiles['smoke'].seeds)}, tiny budgets)",
+        f"({profiles['smoke'].seeds} seed{'s' * (profiles['smoke'].seeds > 1)}, tiny budgets)",
     )  # fmt: skip
     parser.add_argument(
         "--envs", default=None,
