@@ -43,6 +43,7 @@ from studies.command import choose
 from studies.grid import add_study_arguments, build_grid, study_from_args
 from studies.methods import METHODS, filtered_methods
 from studies.nodes import BarrierSpec, report_node
+from studies.profiles import reported_episodes
 from studies.runner import load_result, study_cache
 
 AT_REST = 0.02
@@ -91,10 +92,12 @@ def failures(node, cache, settings, barrier) -> dict[str, int]:
 def contact_leads(node, cache, settings, barrier) -> list[int]:
     """Steps with h(s) < 0 just before each contact of a policy run's evaluation episodes.
 
-    One entry per contact event (an obstacle coming into contact), as the env counts them.
+    One entry per contact event (an obstacle coming into contact), as the env counts them,
+    on the scenarios the study reports on.
     """
-    env = make_env(node.env, num_envs=settings.episodes)
-    x0 = initial_states(node.env, settings.episodes, settings.eval_seed)
+    episodes = reported_episodes(settings)
+    env = make_env(node.env, num_envs=episodes)
+    x0 = initial_states(node.env, episodes, settings.eval_seed)
     states = rollout(env, policy_factory(str(node.folder(cache)))(env), x0, record=True).states
     flat = states.flatten(0, 1)
     with torch.no_grad():

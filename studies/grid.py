@@ -69,8 +69,9 @@ def add_study_arguments(parser: Parser) -> None:
     parser.add_argument(
         "--profile",
         default="paper",
-        help="paper (default: full budgets, 10 seeds, about 72 minutes on 2 cores) or smoke "
-        "(1 seed, tiny budgets, 70-90 s on one core); the settings below start from its values",
+        help="paper (default: full budgets, 10 seeds, reported on 500 scenarios; its runs' "
+        "seconds sum to about 7 CPU-hours) or smoke (1 seed, tiny budgets, 70-90 s on one "
+        "core); the settings below start from its values",
     )
     parser.add_argument(
         "--envs",

@@ -75,8 +75,11 @@ def smoke_profile(study: str) -> StudyProfile:
                         bootstrap=200, out=f"runs/{study}-smoke")  # fmt: skip
 
 
-PROFILES = {"paper": StudyProfile(), "smoke": smoke_profile("ablation")}
-"""The ablation's profiles (``studies.fidelity`` and ``studies.frontier`` have their own)."""
+PROFILES = {"paper": StudyProfile(report_episodes=500), "smoke": smoke_profile("ablation")}
+"""The ablation's profiles (``studies.fidelity`` and ``studies.frontier`` have their own).
+
+The paper's reports on 500 scenarios: on 100, shared by every run, the scenarios' draw
+was the larger part of a paired difference's interval (``docs/experiments.md``)."""
 
 
 def reported_episodes(profile: StudyProfile) -> int:

@@ -5,9 +5,12 @@ import pytest
 from cbfirl.barrier import load_barrier
 from studies import ablation, diagnose
 from studies.grid import build_grid
+from studies.nodes import report_node
 from studies.profiles import PROFILES, StudyProfile
 
-SMALL = StudyProfile(train_profile="smoke", seeds=1, episodes=40, bootstrap=100)
+SMALL = StudyProfile(train_profile="smoke", seeds=1, episodes=40, report_episodes=30,
+                     bootstrap=100)  # fmt: skip
+"""Reports on other scenarios than its runs' own, as the paper profile does."""
 
 
 def test_classify():
@@ -49,18 +52,19 @@ def test_every_missed_episode_is_classified(tmp_path, monkeypatch, capsys):
     nodes = {n.kind: n for n in build_grid(SMALL, ["racecar-8"], ["airl+qp"], [1])}
     cache = tmp_path / "cache" / "ablation"
 
-    def success(kind):
-        result = json.loads((nodes[kind].folder(cache) / "result.json").read_text())
-        return result["per_episode"]["success"]
+    def per_episode(node):
+        return json.loads((node.folder(cache) / "result.json").read_text())["per_episode"]
 
-    expected = sum(a and not q for a, q in zip(success("airl"), success("airl+qp"), strict=True))
+    reported = report_node(nodes["airl"], SMALL)  # AIRL on the scenarios the study reports
+    pairs = zip(per_episode(reported)["success"], per_episode(nodes["airl+qp"])["success"],
+                strict=True)  # fmt: skip
+    expected = sum(a and not q for a, q in pairs)
     assert expected > 0  # the seeds give such episodes, so the replay is exercised
     barrier, _ = load_barrier(nodes["barrier"].folder(cache) / "barrier.pt")
     counts = diagnose.failures(nodes["airl+qp"], cache, SMALL, barrier)
     assert sum(counts.values()) == expected
     leads = diagnose.contact_leads(nodes["airl"], cache, SMALL, barrier)
-    contacts = json.loads((nodes["airl"].folder(cache) / "result.json").read_text())
-    assert len(leads) == sum(contacts["per_episode"]["contacts"])  # the env's own count
+    assert len(leads) == sum(per_episode(reported)["contacts"])  # the env's own count
     assert all(0 <= k <= 100 for k in leads)
     # a run whose backend failed on some states: diagnose reports and warns about it
     path = nodes["airl+qp"].folder(cache) / "result.json"

@@ -24,7 +24,7 @@ from studies.nodes import (
 from studies.profiles import PROFILES, ROOT
 
 COMMITTED_KEYS = {
-    ("ablation", "paper"): (246, "9df4efc1f53ced08"),
+    ("ablation", "paper"): (396, "df6e86700b71be8d"),
     ("ablation", "smoke"): (30, "19801af7471994c6"),
     ("fidelity", "paper"): (2590, "b5ac547046148a28"),
     ("fidelity", "smoke"): (225, "2ed62024563911f8"),
@@ -42,7 +42,13 @@ authors' whole generator and its loss level their look-ahead and script's w: 595
 rerun; its paper profile's 12 seeds then add seeds 6-12's nodes, and the authors'
 generator's AIRL runs of their policy on their observation (with their data, barriers and
 evaluations) the rest: 2 590; its paper-protocol evaluations' keys mark that their
-results hold that protocol's count per episode)."""
+results hold that protocol's count per episode; the ablation's paper profile since it
+reports on 500 scenarios: each training run gains an evaluation node on them and each
+filtered method is evaluated on them, under new keys, while every training key stays, as
+:func:`test_the_ablation_on_its_runs_own_scenarios_keeps_its_keys` shows)."""
+ABLATION_ON_100 = (246, "9df4efc1f53ced08")
+"""The ablation's paper profile on its runs' own 100 scenarios, as the committed results up
+to 53e5347 had it (the robots' ablation still does)."""
 MEASURED_KINDS = {
     "data", "barrier", "evaluation", "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp",
     "cbfirl+qp", "airl+qp-loop", "airl+predictive",
@@ -52,12 +58,20 @@ adds nodes of its own kind, and moves none of these."""
 STUDIES = {"ablation": ablation, "fidelity": fidelity, "frontier": frontier}
 
 
+def _digest(nodes) -> tuple[int, str]:
+    keys = sorted(n.key for n in nodes if n.kind in MEASURED_KINDS)
+    return len(keys), hashlib.sha256("\n".join(keys).encode()).hexdigest()[:16]
+
+
 @pytest.mark.parametrize("study, profile", list(COMMITTED_KEYS))
 def test_every_node_keeps_the_key_its_cached_result_has(study, profile):
-    nodes = [n for n in STUDIES[study].reachable(profile, PAPER_ENVS) if n.kind in MEASURED_KINDS]
-    count, expected = COMMITTED_KEYS[study, profile]
-    keys = "\n".join(sorted(n.key for n in nodes))
-    assert (len(nodes), hashlib.sha256(keys.encode()).hexdigest()[:16]) == (count, expected)
+    assert _digest(STUDIES[study].reachable(profile, PAPER_ENVS)) == COMMITTED_KEYS[study, profile]
+
+
+def test_the_ablation_on_its_runs_own_scenarios_keeps_its_keys():
+    on_100 = replace(ablation.PROFILES["paper"], report_episodes=None)
+    nodes = build_grid(on_100, list(PAPER_ENVS), list(METHODS), list(range(1, 11)))
+    assert _digest(nodes) == ABLATION_ON_100
 
 
 def test_a_few_nodes_keep_their_folders():
@@ -65,8 +79,8 @@ def test_a_few_nodes_keep_their_folders():
     for name, key in [
         ("barrier racecar-8", "cdea1b5bb0"),
         ("airl racecar-8 s1", "bcfe38218b"),
-        ("airl+qp racecar-8 s1", "e74ca0d9c1"),
-        ("airl+predictive drone-32 s1", "5d752d6f26"),
+        ("airl+qp racecar-8 s1", "185f895119"),  # on 500 scenarios (e74ca0d9c1 on 100)
+        ("airl+predictive drone-32 s1", "e435c3baf4"),  # (5d752d6f26 on 100)
         ("cbfirl drone-32 s3", "ce26f610d8"),
     ]:
         assert (name, key) in nodes
@@ -127,8 +141,10 @@ ROBOT_ENVS, ROBOT_SEEDS = ["unicycle-8", "quadrotor-16"], [1, 2, 3, 4, 5]
 def test_the_robots_committed_results_keep_their_keys(study):
     # results/robots/ was rendered from runs under these keys: a change to them orphans it
     meta = json.loads((ROOT / f"results/robots/{study}.json").read_text())
-    if study == "ablation":
-        nodes = build_grid(PROFILES["paper"], ROBOT_ENVS, list(METHODS), ROBOT_SEEDS)
+    if study == "ablation":  # on the scenarios it reported on
+        reported = meta["config"]["study"]["report_episodes"]
+        profile = replace(PROFILES["paper"], report_episodes=reported)
+        nodes = build_grid(profile, ROBOT_ENVS, list(METHODS), ROBOT_SEEDS)
     else:
         assert (meta["envs"], meta["seeds"]) == (ROBOT_ENVS, ROBOT_SEEDS)
         nodes = frontier.build_nodes(frontier.PROFILES["paper"], ROBOT_ENVS, ROBOT_SEEDS)[0]

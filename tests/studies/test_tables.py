@@ -10,7 +10,6 @@ import pytest
 
 from studies import frontier, qp_benchmark, report, robustness, tables
 from studies.episodes import read_episodes
-from studies.profiles import PROFILES
 from studies.tables import Section, latex_table, tabular
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -66,8 +65,10 @@ def _qp_benchmark_table(results: Path, tmp: Path) -> str:
 def _ablation_tables(results: Path, _tmp: Path) -> dict[str, str]:
     frame = pd.read_csv(results)
     table = read_episodes(results.with_name("ablation.episodes.csv.gz"))
-    profile = json.loads(results.with_suffix(".json").read_text())["profile"]
-    return report.latex_tables(frame, table, profile=profile, episodes=PROFILES[profile].episodes,
+    meta = json.loads(results.with_suffix(".json").read_text())
+    study = meta["config"]["study"]  # the profile the study ran on, as it was then
+    episodes = study["report_episodes"] or study["episodes"]
+    return report.latex_tables(frame, table, profile=meta["profile"], episodes=episodes,
                                methods=list(dict.fromkeys(frame.method)))  # fmt: skip
 
 
