@@ -17,12 +17,13 @@ one method with its knob swept (:func:`curves`):
 - AIRL + predictive, AIRL behind the predictive safety filter
   (:mod:`solvers.predictive_filter`), over its alpha in {1, 2, 5, 10} (at most 1 / dt).
 
-Every point is evaluated on the validation episodes (evaluation seed 1) and on the
-reported ones (seed 0), and gets 95% intervals on both axes of what a new training run
-gives on new scenarios (:func:`studies.stats.interval`: the seeds crossed with the
-scenarios every run shares). A method's operating point on an env is chosen on validation:
-the knob value with the fewest collisions per episode among those whose success is at
-least AIRL's - 0.02 (:data:`TOLERANCE`). It is reported on seed 0 and compared, paired on
+Every point is evaluated on the validation episodes (evaluation seed 1, the runs' 100)
+and on the reported ones (seed 0; the paper profile's 500, the ablation's), and gets 95%
+intervals on both axes of what a new training run gives on new scenarios
+(:func:`studies.stats.interval`: the seeds crossed with the scenarios every run shares).
+A method's operating point on an env is chosen on validation: the knob value with the
+fewest collisions per episode among those whose success is at least AIRL's - 0.02
+(:data:`TOLERANCE`). It is reported on seed 0 and compared, paired on
 the same seeds and scenarios, with AIRL + QP at Table 1's point, the safest method we had:
 the claim that it collides less is established or not after Holm's correction over the
 table (:func:`against_table_1`). Every run is the ablation's own node where the ablation
@@ -66,9 +67,11 @@ from studies.nodes import (  # noqa: E402
     barrier_node,
     data_node,
     evaluation_node,
+    report_node,
+    reported_evaluation,
     run_evaluation,
 )
-from studies.profiles import StudyProfile, smoke_profile  # noqa: E402
+from studies.profiles import StudyProfile, reported_episodes, smoke_profile  # noqa: E402
 from studies.report import ENV_LABELS, provenance  # noqa: E402
 from studies.tables import Section, latex_table  # noqa: E402
 
@@ -142,7 +145,7 @@ READINGS = (
 )  # fmt: skip
 """The claims the docs' frontier readings make beyond :func:`against_table_1`'s."""
 PROFILES = {
-    "paper": StudyProfile(seeds=5, out="."),
+    "paper": StudyProfile(seeds=5, report_episodes=500, out="."),  # the ablation's scenarios
     "smoke": smoke_profile("frontier"),
 }
 ENVS = {"paper": PAPER_ENVS, "smoke": ("racecar-8",)}
@@ -152,12 +155,15 @@ ENVS = {"paper": PAPER_ENVS, "smoke": ("racecar-8",)}
 def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tuple[list, list]:
     """The study's nodes, and its points as rows (env, curve, value, seed, eval seed, node).
 
-    A training run's own evaluation is its reported point (the ablation's runs evaluate on
-    seed 0); an ``evaluation`` node gives its validation point. A filtered point is its
-    own node per evaluation seed.
+    A training run's reported point is its evaluation on the profile's reported episodes of
+    seed 0 (its own where the profile sets no ``report_episodes``: the ablation's runs
+    evaluate on seed 0); an ``evaluation`` node gives its validation point. A filtered
+    point is its own node per evaluation seed, on the validation episodes or the reported.
     """
     train = TRAIN_PROFILES[profile.train_profile]
     evaluation = run_evaluation(profile, REPORTED)
+    on = {VALIDATION: run_evaluation(profile, VALIDATION),
+          REPORTED: reported_evaluation(profile, REPORTED)}  # fmt: skip
     nodes, rows = [], []
     for env in envs:
         data = data_node(profile, env)
@@ -181,14 +187,14 @@ def build_nodes(profile: StudyProfile, envs: list[str], seeds: list[int]) -> tup
                     policy = needed.build(replace(scope, filter=flt), {"airl": airl})
                     nodes.append(policy)
                     for eval_seed in (VALIDATION, REPORTED):
-                        on = replace(evaluation, eval_seed=eval_seed)
-                        node = method.node_for(flt, on, policy, barrier)
+                        node = method.node_for(flt, on[eval_seed], policy, barrier)
                         nodes.append(node)
                         rows.append((env, curve.name, value, seed, eval_seed, node))
             for curve, value, run in runs:
                 check = evaluation_node(run, profile, protocol="ours", eval_seed=VALIDATION)
-                nodes += [run, check]
-                rows += [(env, curve, value, seed, REPORTED, run)]
+                reported = report_node(run, profile)
+                nodes += [run, check, reported]
+                rows += [(env, curve, value, seed, REPORTED, reported)]
                 rows += [(env, curve, value, seed, VALIDATION, check)]
     return list(dict.fromkeys(nodes)), rows  # each node once (Node equality is by key)
 
@@ -575,7 +581,8 @@ def _run(args) -> int:
     write_claims(out / "results/frontier.claims.csv", claims)
     write_text_atomic(out / "results/frontier.json", json.dumps(meta, indent=1) + "\n")
     write_text_atomic(out / "results/frontier.md", markdown(pts, ops) + "\n")
-    write_text_atomic(out / "paper/tables/frontier.tex", latex(ops, profile.episodes, len(seeds)))
+    tex = latex(ops, reported_episodes(profile), len(seeds))
+    write_text_atomic(out / "paper/tables/frontier.tex", tex)
     figure(pts, out / "paper" / "figures")
     print(markdown(pts, ops))
     print(study.summary())

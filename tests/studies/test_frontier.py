@@ -9,14 +9,15 @@ from studies.episodes import crossed, read_episodes
 from studies.frontier import AIRL, REPORTED, VALIDATION
 from studies.grid import build_grid
 from studies.methods import METHODS
+from studies.nodes import report_node
 from studies.profiles import PROFILES
 from studies.stats import interval
 
 
 def test_the_ablations_points_are_its_own_runs():
     nodes, rows = frontier.build_nodes(frontier.PROFILES["paper"], ["racecar-8"], [1])
-    ablation = {
-        n.kind: n.key
+    ablation = {  # each method's reported numbers' node, on the same 500 scenarios
+        n.kind: report_node(n, PROFILES["paper"]).key
         for n in build_grid(PROFILES["paper"], ["racecar-8"], list(METHODS), [1])
     }
     reported = {(curve, value): node for _, curve, value, _, s, node in rows if s == REPORTED}
@@ -39,8 +40,9 @@ def test_the_ablations_points_are_its_own_runs():
 
 def test_the_authors_curve_runs_their_loss_at_each_weight():
     nodes, rows = frontier.build_nodes(frontier.PROFILES["paper"], ["racecar-8"], [1])
-    runs = [node for _, curve, _, _, s, node in rows if curve == "cbfirl-authors" and s == REPORTED]
-    stages = [n.config["cbfirl"] for n in runs]
+    reported = [n for _, curve, _, _, s, n in rows if curve == "cbfirl-authors" and s == REPORTED]
+    assert all(n.kind == "evaluation" for n in reported)  # each run on the reported scenarios
+    stages = [n.deps[0].config["cbfirl"] for n in reported]
     assert [s["weight"] for s in stages] == [10.0, 100.0, 1000.0]
     assert all(s["loss"] == "authors" and s["states"] == 32 for s in stages)
     assert all("generator" not in s and "bc_coef" not in s for s in stages)  # our stage

@@ -28,7 +28,7 @@ COMMITTED_KEYS = {
     ("ablation", "smoke"): (30, "19801af7471994c6"),
     ("fidelity", "paper"): (2590, "b5ac547046148a28"),
     ("fidelity", "smoke"): (225, "2ed62024563911f8"),
-    ("frontier", "paper"): (1041, "114d9140093f72dd"),
+    ("frontier", "paper"): (1191, "1f4c48296e633183"),
     ("frontier", "smoke"): (213, "f8060ca9f2b80bc6"),
 }
 """Each study's node count and the digest of its sorted node keys, as the cached and
@@ -42,13 +42,14 @@ authors' whole generator and its loss level their look-ahead and script's w: 595
 rerun; its paper profile's 12 seeds then add seeds 6-12's nodes, and the authors'
 generator's AIRL runs of their policy on their observation (with their data, barriers and
 evaluations) the rest: 2 590; its paper-protocol evaluations' keys mark that their
-results hold that protocol's count per episode; the ablation's paper profile since it
-reports on 500 scenarios: each training run gains an evaluation node on them and each
-filtered method is evaluated on them, under new keys, while every training key stays, as
-:func:`test_the_ablation_on_its_runs_own_scenarios_keeps_its_keys` shows)."""
-ABLATION_ON_100 = (246, "9df4efc1f53ced08")
-"""The ablation's paper profile on its runs' own 100 scenarios, as the committed results up
-to 53e5347 had it (the robots' ablation still does)."""
+results hold that protocol's count per episode; the ablation's and the frontier's paper
+profiles since they report on 500 scenarios: each training run gains an evaluation node
+on them and each filtered point is evaluated on them, under new keys, while every
+training key stays, as :func:`test_the_studies_on_their_runs_own_scenarios_keep_their_keys`
+shows)."""
+ON_100 = {"ablation": (246, "9df4efc1f53ced08"), "frontier": (1041, "114d9140093f72dd")}
+"""The paper profiles on their runs' own 100 scenarios, as the committed results had them
+before they reported on 500 (the robots' still do)."""
 MEASURED_KINDS = {
     "data", "barrier", "evaluation", "airl", "cbfirl-w0", "cbfirl", "qp-loop", "airl+qp",
     "cbfirl+qp", "airl+qp-loop", "airl+predictive",
@@ -68,10 +69,11 @@ def test_every_node_keeps_the_key_its_cached_result_has(study, profile):
     assert _digest(STUDIES[study].reachable(profile, PAPER_ENVS)) == COMMITTED_KEYS[study, profile]
 
 
-def test_the_ablation_on_its_runs_own_scenarios_keeps_its_keys():
-    on_100 = replace(ablation.PROFILES["paper"], report_episodes=None)
-    nodes = build_grid(on_100, list(PAPER_ENVS), list(METHODS), list(range(1, 11)))
-    assert _digest(nodes) == ABLATION_ON_100
+@pytest.mark.parametrize("study", list(ON_100))
+def test_the_studies_on_their_runs_own_scenarios_keep_their_keys(study, monkeypatch):
+    profiles = STUDIES[study].PROFILES
+    monkeypatch.setitem(profiles, "paper", replace(profiles["paper"], report_episodes=None))
+    assert _digest(STUDIES[study].reachable("paper", PAPER_ENVS)) == ON_100[study]
 
 
 def test_a_few_nodes_keep_their_folders():
@@ -141,13 +143,14 @@ ROBOT_ENVS, ROBOT_SEEDS = ["unicycle-8", "quadrotor-16"], [1, 2, 3, 4, 5]
 def test_the_robots_committed_results_keep_their_keys(study):
     # results/robots/ was rendered from runs under these keys: a change to them orphans it
     meta = json.loads((ROOT / f"results/robots/{study}.json").read_text())
-    if study == "ablation":  # on the scenarios it reported on
-        reported = meta["config"]["study"]["report_episodes"]
-        profile = replace(PROFILES["paper"], report_episodes=reported)
+    config = meta["config"].get("study", meta["config"])  # the earliest runs': flat
+    reported = config.get("report_episodes")  # on the scenarios it reported on
+    profile = replace(STUDIES[study].PROFILES["paper"], report_episodes=reported)
+    if study == "ablation":
         nodes = build_grid(profile, ROBOT_ENVS, list(METHODS), ROBOT_SEEDS)
     else:
         assert (meta["envs"], meta["seeds"]) == (ROBOT_ENVS, ROBOT_SEEDS)
-        nodes = frontier.build_nodes(frontier.PROFILES["paper"], ROBOT_ENVS, ROBOT_SEEDS)[0]
+        nodes = frontier.build_nodes(profile, ROBOT_ENVS, ROBOT_SEEDS)[0]
     committed = sorted((r["kind"], r["env"], r["seed"], r["key"]) for r in meta["runs"])
     kinds = {r["kind"] for r in meta["runs"]}  # a method added since has nodes of its own
     assert sorted((n.kind, n.env, n.seed, n.key) for n in nodes if n.kind in kinds) == committed

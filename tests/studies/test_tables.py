@@ -40,10 +40,16 @@ def test_the_float_carries_size_separation_caption_and_label(pdflatex):
     assert "Overfull" not in pdflatex(narrow=text, wide=wide)  # the wide one shrunk to fit
 
 
+def _reported(meta: dict) -> int:
+    """The episodes a study reported on, from the profile its results record."""
+    config = meta["config"].get("study", meta["config"])  # the earliest runs': flat
+    return config.get("report_episodes") or config["episodes"]
+
+
 def _frontier_table(results: Path, _tmp: Path) -> str:
     meta = json.loads(results.read_text())
     ops = pd.DataFrame(meta["operating_points"])
-    return frontier.latex(ops, frontier.PROFILES[meta["profile"]].episodes, len(meta["seeds"]))
+    return frontier.latex(ops, _reported(meta), len(meta["seeds"]))
 
 
 def _robustness_table(results: Path, _tmp: Path) -> str:
@@ -66,8 +72,7 @@ def _ablation_tables(results: Path, _tmp: Path) -> dict[str, str]:
     frame = pd.read_csv(results)
     table = read_episodes(results.with_name("ablation.episodes.csv.gz"))
     meta = json.loads(results.with_suffix(".json").read_text())
-    study = meta["config"]["study"]  # the profile the study ran on, as it was then
-    episodes = study["report_episodes"] or study["episodes"]
+    episodes = _reported(meta)  # on the profile it ran on, as it was then
     return report.latex_tables(frame, table, profile=meta["profile"], episodes=episodes,
                                methods=list(dict.fromkeys(frame.method)))  # fmt: skip
 
