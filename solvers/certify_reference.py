@@ -32,22 +32,34 @@ VELOCITY_SCALE = 0.53
 the collision radius), as the learned barrier scales its inputs."""
 
 
-def braking_barrier(radius: float, *, brake: float = 2.0, c: float = 2.0,
-                    floor: float = 0.25) -> tuple[Callable, Callable]:  # fmt: skip
-    """The braking-distance barrier's bounds over boxes and its values at points q [P, 4]."""
-    delta = (c * c - floor) / (2 * brake) - radius
+def braking_barrier(radius: float, *, brake: float = 2.0, c: float = 2.0, floor: float = 0.25,
+                    delta: float | None = None,
+                    cap: float | None = None) -> tuple[Callable, Callable]:  # fmt: skip
+    """The braking-distance barrier's bounds over boxes and its values at points q [P, 4].
+
+    ``delta`` None: the offset at which the root's argument is ``floor`` at s = 0 (the
+    module's); a smaller one keeps the root at ``floor`` near s = 0 (phi' = 0 there).
+    ``cap``: the separating speed n . dv enters as cap tanh(n . dv / cap) where positive, so
+    that R1 holds with a small offset: h <= phi(r) + cap on the collision set, and where
+    capped L_g h only shrinks while L_f h and alpha h stay >= 0 (the proof's first case).
+    """
+    delta = (c * c - floor) / (2 * brake) - radius if delta is None else delta
 
     def h(q: torch.Tensor) -> torch.Tensor:
         s = (q[:, :2].square().sum(1) + EPS).sqrt()
-        phi = (2 * brake * (s - radius - delta) + c * c).sqrt() - c
-        return phi + (q[:, :2] * q[:, 2:4]).sum(1) / s
+        phi = (2 * brake * (s - radius - delta) + c * c).clamp(min=floor).sqrt() - c
+        closing = (q[:, :2] * q[:, 2:4]).sum(1) / s
+        if cap is None:
+            return phi + closing
+        return phi + torch.where(closing > 0, cap * torch.tanh(closing / cap), closing)
 
     def bounds(q: Bounds) -> Bounds:
         s = (q[0:2].square().sum() + EPS).at_least(EPS).sqrt()
         shifted = (s - (radius + delta)).scale(torch.tensor([2 * brake], dtype=torch.float64))
-        phi = (shifted + c * c).at_least(floor).sqrt() - c
+        phi = (shifted + c * c).floored(floor).sqrt() - c
         n = (q[0:2] * cat([s.reciprocal(), s.reciprocal()])).within(-1.0, 1.0)
-        return phi + (n * q[2:4]).sum()
+        closing = (n * q[2:4]).sum()
+        return phi + (closing if cap is None else closing.capped(cap))
 
     return bounds, h
 

@@ -101,6 +101,19 @@ class Bounds:
         """tanh, monotone; its derivative 1 - tanh^2 is largest nearest 0 (:func:`tanh_slope`)."""
         return self._chain(self.lo.tanh(), self.hi.tanh(), *tanh_slope(self.lo, self.hi))
 
+    def capped(self, cap: float) -> Bounds:
+        """x where x <= 0, cap tanh(x / cap) where x > 0: monotone, derivative in (0, 1].
+
+        The derivative, sech^2(x / cap) on the positive side, is largest nearest 0.
+        """
+        def g(x):
+            return torch.where(x > 0, cap * torch.tanh(x / cap), x)
+
+        def slope(x):
+            return 1 - torch.tanh(x.clamp(min=0) / cap).square()
+
+        return self._chain(g(self.lo), g(self.hi), slope(self.hi), slope(self.lo))
+
     def square(self) -> Bounds:
         """x^2; derivative 2x."""
         straddles = (self.lo <= 0) & (self.hi >= 0)
@@ -111,6 +124,16 @@ class Bounds:
     def at_least(self, floor: float) -> Bounds:
         """The same quantities known to be at least ``floor`` (their lower bounds raised)."""
         return Bounds(torch.clamp(self.lo, min=floor), self.hi, self.glo, self.ghi)
+
+    def floored(self, floor: float) -> Bounds:
+        """max(x, floor): its derivative is x's where x > floor, 0 where below."""
+        below, across = self.hi <= floor, self.lo < floor
+        zero = torch.zeros_like(self.glo)
+        glo = torch.where(below[..., None], zero, torch.where(across[..., None],
+                          self.glo.clamp(max=0), self.glo))  # fmt: skip
+        ghi = torch.where(below[..., None], zero, torch.where(across[..., None],
+                          self.ghi.clamp(min=0), self.ghi))  # fmt: skip
+        return Bounds(self.lo.clamp(min=floor), self.hi.clamp(min=floor), glo, ghi)
 
     def within(self, low: float, high: float) -> Bounds:
         """The same quantities known to lie in [low, high] (e.g. a unit vector's components)."""

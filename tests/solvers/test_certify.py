@@ -48,6 +48,32 @@ def test_a_braking_distance_barrier_is_certified():
         assert result["certified_share"] == pytest.approx(1.0)
 
 
+CAPPED = {"c": 0.6, "floor": 0.01, "delta": 0.08, "cap": 0.15}
+"""The braking barrier close to the collision radius (safe at rest from r + delta = 0.15),
+its separating speed capped: the certified study's reference barrier."""
+capped_bounds, capped_torch = braking_barrier(RACECAR.radius, **CAPPED)
+
+
+def test_the_capped_braking_barrier_is_certified_on_a_wider_domain():
+    r"""h = phi(s) + g(n . dv), phi = sqrt(max(2 a (s - r - delta) + c^2, floor)) - c,
+    g(x) = x for x <= 0 and cap tanh(x / cap) for x > 0, is a valid CBF.
+
+    R1: for s <= r, phi <= sqrt(max(c^2 - 2 a delta, floor)) - c = -0.4 and g <= cap =
+    0.15, so h < 0 at every relative velocity. R3: where n . dv <= 0, g is the identity
+    and the braking barrier's proof holds (where the floor binds phi' = 0 and h >= 0 needs
+    n . dv > 0, so this case has phi above it); where n . dv > 0, every term of
+    m = g' (phi' n . dv + (|dv|^2 - (n . dv)^2) / s + u_max |n|_1) + alpha h is >= 0 on
+    h >= 0, since g' > 0 and phi' >= 0.
+    """
+    wide = (np.array([-1.3, -1.3, -0.75, -0.75]), np.array([1.4, 1.3, 0.75, 0.65]))
+    for condition in ("R1", "R3"):
+        result = certify.certify(condition, capped_bounds, capped_torch, RACECAR, wide,
+                                 alpha=ALPHA, search=Search(depth=40))  # fmt: skip
+        assert result["verdict"] == "certified", certify.share_text(result)
+        assert certify.violations(result, capped_torch, RACECAR, alpha=ALPHA,
+                                  points=200_000) == 0  # fmt: skip
+
+
 def test_the_distance_barrier_is_refuted_with_a_counterexample():
     """h = |dp| - r has L_g h = 0: approaching fast, no input keeps it from falling."""
     result = certify.certify("R3", distance_bounds, distance_torch, RACECAR, DOMAIN,
@@ -145,15 +171,26 @@ def test_the_value_bounds_contain_every_value_and_are_no_wider_than_the_interval
     assert ((h_lo <= h) & (h <= h_hi)).all()
 
 
-def test_interval_bounds_contain_every_value_and_gradient():
+@pytest.mark.parametrize("barrier", ["braking", "capped"])
+def test_interval_bounds_contain_every_value_and_gradient(barrier):
+    """The capped one's boxes reach the floor and both sides of the cap's kink."""
+    bounds, value = {"braking": (braking_bounds, braking_torch),
+                     "capped": (capped_bounds, capped_torch)}[barrier]  # fmt: skip
     rng = torch.Generator().manual_seed(1)
     lo = torch.rand(256, 4, generator=rng, dtype=torch.float64) * 2 - 1
     hi = lo + torch.rand(256, 4, generator=rng, dtype=torch.float64) * 0.3
-    b = braking_bounds(Bounds.of_box(lo, hi))
+    # and small boxes where the floor binds (s < 0.06), off the origin
+    angle = torch.rand(64, generator=rng, dtype=torch.float64) * 2 * torch.pi
+    near = torch.stack([angle.cos(), angle.sin()], 1) * (0.02 + 0.03 * torch.rand(64, 1,
+                       generator=rng, dtype=torch.float64))  # fmt: skip
+    speed = torch.rand(64, 2, generator=rng, dtype=torch.float64) - 0.5
+    lo = torch.cat([lo, torch.cat([near, speed], 1)])
+    hi = torch.cat([hi, lo[-64:] + 0.005])
+    b = bounds(Bounds.of_box(lo, hi))
     for _ in range(20):
-        q = (lo + (hi - lo) * torch.rand(256, 4, generator=rng, dtype=torch.float64))
+        q = (lo + (hi - lo) * torch.rand(len(lo), 4, generator=rng, dtype=torch.float64))
         q.requires_grad_(True)
-        h = braking_torch(q)
+        h = value(q)
         (g,) = torch.autograd.grad(h.sum(), q)
         assert ((b.lo[:, 0] <= h) & (h <= b.hi[:, 0])).all()
         assert ((b.glo[:, 0] <= g) & (g <= b.ghi[:, 0])).all()
