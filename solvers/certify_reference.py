@@ -78,19 +78,31 @@ def fitted_network(h_fn: Callable, domain: tuple[np.ndarray, np.ndarray], radius
     torch.manual_seed(seed)
     net = torch.nn.Sequential(torch.nn.Linear(5, 32), torch.nn.Tanh(), torch.nn.Linear(32, 32),
                               torch.nn.Tanh(), torch.nn.Linear(32, 1)).double()  # fmt: skip
-    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in domain)
 
     def features(q):
         s = (q[:, :2].square().sum(1, keepdim=True) + EPS).sqrt()
         return torch.cat([q * scale, (s - radius) / radius], 1)
 
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    for _ in range(steps):
-        q = lo + (hi - lo) * torch.rand(4096, 4, generator=gen, dtype=torch.float64)
-        loss = (net(features(q)).squeeze(1) - h_fn(q)).square().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    fit(lambda q: net(features(q)).squeeze(1), net.parameters(), h_fn, domain, steps=steps,
+        generator=gen)  # fmt: skip
     layers = [(m.weight.detach(), m.bias.detach()) for m in net if isinstance(m, torch.nn.Linear)]
     bounds = network_barrier(layers, scale, radius, slice(0, 2))
     return bounds, lambda q: net(features(q)).squeeze(1)
+
+
+def fit(model: Callable, parameters, h_fn: Callable, domain: tuple[np.ndarray, np.ndarray], *,
+        steps: int, generator: torch.Generator, samples: int = 4096,
+        lr: float = 3e-3) -> float:  # fmt: skip
+    """Fit ``model`` to ``h_fn`` by least squares; the last step's loss.
+
+    Adam on fresh uniform draws of ``domain`` at each step, in float64.
+    """
+    lo, hi = (torch.as_tensor(v, dtype=torch.float64) for v in domain)
+    opt = torch.optim.Adam(parameters, lr=lr)
+    for _ in range(steps):
+        q = lo + (hi - lo) * torch.rand(samples, len(lo), generator=generator, dtype=torch.float64)
+        loss = (model(q) - h_fn(q)).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(loss.detach())

@@ -6,12 +6,13 @@ input wherever h >= 0) of the ablation's barriers. This study retrains each race
 barrier on the verifier's counterexamples and undecided boxes, round after round, until
 both conditions are certified on the demonstrations' domain or the rounds run out
 (:func:`cbfirl.barrier.certified.certified_training`, a node of its own:
-:class:`CertifiedBarrierSpec`), and puts the ablation's AIRL runs behind the QP filter and
-the predictive filter on it. The learned barrier's cells are the ablation's own nodes (the
-same keys); the retrained barrier's run on the same seeds and the same scenarios, so that
-each comparison is paired (:mod:`studies.stats`), and the study's claims, that the
-retrained barrier's filter collides less and that it costs success, are tested with Holm's
-correction over the study (:mod:`studies.claims`).
+:class:`CertifiedBarrierSpec`); beside it, a barrier shaped for validity: the learned
+barrier's network fitted to a braking-distance CBF and verified (:class:`ReferenceBarrierSpec`).
+It puts the ablation's AIRL runs behind the QP filter and the predictive filter on each of
+the three, under the certificate's obstacle model (constant velocity), on the same seeds and
+the same scenarios, so that each comparison is paired (:mod:`studies.stats`); the study's
+claims, that a barrier's filter collides less than on the learned barrier and that it
+costs success, are tested with Holm's correction over the study (:mod:`studies.claims`).
 
     python -m studies.certified --profile smoke     # racecar-8, 2 seeds, tiny budgets
     python -m studies.certified                     # racecar-8 and racecar-16, 10 seeds
@@ -26,8 +27,9 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -35,7 +37,14 @@ import pandas as pd
 import torch
 
 from cbfirl.barrier import BarrierConfig, load_barrier, make_barrier, satisfaction, save_barrier
-from cbfirl.barrier.certified import CertifyConfig, certified_training
+from cbfirl.barrier.certified import (
+    CertifyConfig,
+    ReferenceConfig,
+    certificate,
+    certified_training,
+    reference_barrier,
+    round_row,
+)
 from cbfirl.barrier.pair import pair_dynamics
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import get_setting, make_env, squared_distances
@@ -44,6 +53,8 @@ from cbfirl.policies import policy_factory
 from cbfirl.rollout import initial_states, rollout
 from cbfirl.train import PROFILES as TRAIN_PROFILES
 from solvers.config import UsageError
+from solvers.predictive_filter import PredictiveConfig
+from solvers.qp_filter import FilterConfig
 from studies.claims import Claim, evaluate_available, write_claims
 from studies.claims import markdown as claims_markdown
 from studies.command import every_node, own_study_main, register_study, run_own_study
@@ -56,8 +67,11 @@ from studies.report import provenance
 
 FILTERED = ("airl+qp", "airl+predictive")
 """The filtered methods put on both barriers."""
-BARRIERS = ("learned", "certified")
-"""The barrier column: the ablation's, and the one retrained on the counterexamples."""
+BARRIERS = ("learned", "certified", "braking")
+"""The barrier column: the ablation's, the one retrained on the counterexamples, and the
+learned barrier's network fitted to the capped braking barrier (:class:`ReferenceBarrierSpec`)."""
+MODEL = "constant-velocity"
+"""The filters' obstacle model: the certificate's (R3 with the obstacle's velocity held)."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +117,57 @@ class CertifiedBarrierSpec:
                      extra={"heldout": heldout, "rounds": rounds})  # fmt: skip
         return {"heldout": heldout, "rounds": rounds}
 
+
+@dataclass(frozen=True)
+class ReferenceBarrierSpec:
+    """A barrier node: the learned barrier's network fitted to a valid CBF, then verified.
+
+    The braking barrier of :class:`cbfirl.barrier.certified.ReferenceConfig`, fitted in the
+    learned barrier's form (the same features, widths and scales: every filter reads it as
+    it reads the learned one) on the certificate's domain; its certificate is one round.
+    """
+
+    kind: ClassVar[str] = "barrier"
+    train_profile: str
+    """The :mod:`cbfirl.train` profile of its data node."""
+    barrier: BarrierConfig
+    """The learned barrier's config (its form)."""
+    reference: ReferenceConfig
+    """The braking barrier fitted, and the fit."""
+    certify: CertifyConfig
+    """The certificate's domain and search."""
+
+    def content(self) -> dict:
+        """The key content: the profile, the form, the barrier fitted, the verifier's."""
+        return {"train_profile": self.train_profile, "barrier": key_content(self.barrier),
+                "reference": key_content(self.reference), "certify": key_content(self.certify),
+                "verifier": CERTIFY_REVISION}  # fmt: skip
+
+    def artefact(self, node: Node, folder: Path) -> Path:
+        """The sealed fitted barrier."""
+        return folder / "barrier.pt"
+
+    def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
+        """Fit, verify R1 and R3 once; the round's row and the fit's loss."""
+        episodes = TRAIN_PROFILES[self.train_profile].data_episodes
+        data = load_or_generate(DataConfig(env=node.env, episodes=episodes))
+        form, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+        system = make_env(node.env).system
+        t0 = time.perf_counter()
+        barrier, loss = reference_barrier(system, data, form, self.reference,
+                                          margin=self.certify.margin, seed=self.barrier.seed)
+        fit_seconds, t0 = time.perf_counter() - t0, time.perf_counter()
+        results = certificate(system, data, barrier, self.certify)
+        row = round_row(0, barrier, data, results, time.perf_counter() - t0)
+        rounds = [row | {"fit_loss": loss, "fit_seconds": fit_seconds}]
+        save_barrier(barrier, folder / "barrier.pt", env=node.env,
+                     extra={"heldout": {k: row[k] for k in ("r1_safe", "r2_dangerous")},
+                            "rounds": rounds})  # fmt: skip
+        return {"heldout": {k: row[k] for k in ("r1_safe", "r2_dangerous")}, "rounds": rounds}
+
+
+BARRIER_OF = {CertifiedBarrierSpec: "certified", ReferenceBarrierSpec: "braking"}
+"""The barrier column of the nodes that make a barrier of their own."""
 
 CAUSES = ("outside", "infeasible", "feasible")
 """What precedes a contact, at the state before it, for the pair that comes into contact:
@@ -174,14 +239,22 @@ class CertifiedProfile(StudyProfile):
 
     certify: CertifyConfig = field(default_factory=lambda: CertifyConfig(rounds=10))
     """The verifier and the retraining: 10 rounds, the measured runs' (docs/experiments.md)."""
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    """The braking barrier fitted as the reference barrier."""
+    filter: FilterConfig = field(default_factory=lambda: FilterConfig(obstacle_model=MODEL))
+    """The QP filter, under the certificate's obstacle model."""
+    predictive: PredictiveConfig = field(
+        default_factory=lambda: PredictiveConfig(obstacle_model=MODEL))
+    """The predictive filter, under the certificate's obstacle model."""
 
 
 PROFILES = {
     "paper": CertifiedProfile(out="."),
     "smoke": CertifiedProfile(
-        train_profile="smoke", seeds=2, episodes=20, predictive=SMOKE_PREDICTIVE,
-        out="runs/certified-smoke",
+        train_profile="smoke", seeds=2, episodes=20,
+        predictive=replace(SMOKE_PREDICTIVE, obstacle_model=MODEL), out="runs/certified-smoke",
         certify=CertifyConfig(rounds=1, boxes=5_000, steps=50, points=512),
+        reference=ReferenceConfig(steps=200),
     ),  # fmt: skip
 }
 ENVS = {"paper": ("racecar-8", "racecar-16"), "smoke": ("racecar-8",)}
@@ -214,13 +287,16 @@ def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
         learned = barrier_node(data, train.barrier)
         spec = CertifiedBarrierSpec(profile.train_profile, train.barrier, profile.certify)
         certified = Node(spec, env, deps=(data, learned))
-        nodes += [data, learned, certified]
+        braking = Node(ReferenceBarrierSpec(profile.train_profile, train.barrier,
+                                            profile.reference, profile.certify),
+                       env, deps=(data, learned))  # fmt: skip
+        nodes += [data, learned, certified, braking]
         for seed in seeds:
             airl = airl_node(evaluation, train.airl, data, seed)
             nodes.append(airl)
             for name in FILTERED:
                 method = METHODS[name]
-                for kind, barrier in (("learned", learned), ("certified", certified)):
+                for kind, barrier in zip(BARRIERS, (learned, certified, braking), strict=True):
                     node = method.node_for(method.config(profile), evaluation, airl, barrier)
                     why = Node(ContactSpec(node.spec), env, seed, deps=(airl, barrier))
                     nodes += [node, why]
@@ -245,20 +321,26 @@ def cells(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def claims(envs: Sequence[str]) -> list[Claim]:
-    """Per env and filter: the retrained barrier's filter collides less, and succeeds less."""
+    """Per env, filter and barrier beside the learned one: what its filter changes.
+
+    Collides less, and succeeds less; ids ``certified.METHOD-...`` for the retrained
+    barrier (as before), ``certified.braking-METHOD-...`` for the fitted braking barrier.
+    """
     out = []
     for env in envs:
         for method in FILTERED:
             label = METHODS[method].label
-            a, b = f"{method}@certified", f"{method}@learned"
-            out += [
-                Claim(f"certified.{method}-fewer-collisions.{env}",
-                      f"{label} on the retrained barrier collides less than on the learned one",
-                      env, a, b, "contacts", "less"),
-                Claim(f"certified.{method}-costs-success.{env}",
-                      f"{label} on the retrained barrier succeeds less than on the learned one",
-                      env, a, b, "success", "less"),
-            ]  # fmt: skip
+            for kind, name, what in (("certified", "", "the retrained barrier"),
+                                     ("braking", "braking-", "the fitted braking barrier")):
+                a, b = f"{method}@{kind}", f"{method}@learned"
+                out += [
+                    Claim(f"certified.{name}{method}-fewer-collisions.{env}",
+                          f"{label} on {what} collides less than on the learned one",
+                          env, a, b, "contacts", "less"),
+                    Claim(f"certified.{name}{method}-costs-success.{env}",
+                          f"{label} on {what} succeeds less than on the learned one",
+                          env, a, b, "success", "less"),
+                ]  # fmt: skip
     return out
 
 
@@ -273,7 +355,7 @@ def causes(nodes, results) -> pd.DataFrame:
     out = []
     for n in nodes:
         if isinstance(n.spec, ContactSpec):
-            kind = "certified" if isinstance(n.deps[1].spec, CertifiedBarrierSpec) else "learned"
+            kind = BARRIER_OF.get(type(n.deps[1].spec), "learned")
             out.append({"env": n.env, "barrier": kind, "method": n.spec.of.method, **results[n]})
     columns = ["contacts", *CAUSES, "safe_in_contact"]
     if not out:
@@ -283,11 +365,15 @@ def causes(nodes, results) -> pd.DataFrame:
 
 
 def rounds(nodes, results) -> pd.DataFrame:
-    """Each retrained barrier's rounds: verdicts, certified shares, held-out rates, times."""
+    """Each retrained or fitted barrier's rounds: verdicts, shares, held-out rates, times.
+
+    The fitted barrier's certificate is its one round.
+    """
     out = []
     for node in nodes:
-        if isinstance(node.spec, CertifiedBarrierSpec):
-            out += [{"env": node.env, **r} for r in results[node]["rounds"]]
+        if type(node.spec) in BARRIER_OF:
+            kind = BARRIER_OF[type(node.spec)]
+            out += [{"env": node.env, "barrier": kind, **r} for r in results[node]["rounds"]]
     return pd.DataFrame(out)
 
 
@@ -296,14 +382,14 @@ def markdown(c: pd.DataFrame, r: pd.DataFrame, why: pd.DataFrame, claimed: pd.Da
     """The rounds of each barrier, the cells, what precedes their contacts, the claims."""
     lines = ["# The filters on a barrier retrained on the verifier's counterexamples", ""]
     lines += ["## The rounds (R1: h < 0 on contact; R3: an admissible input where h >= 0)", ""]
-    lines += ["| env | round | R1 | R1 certified | R3 | R3 certified | held-out R1 "
-              "| held-out R2' | verified in |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    lines += ["| env | barrier | round | R1 | R1 certified | R3 | R3 certified | held-out R1 "
+              "| held-out R2' | safe set | verified in |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for x in r.itertuples():
         lines.append(
-            f"| {x.env} | {x.round} | {x.R1_verdict} | {x.R1_certified_share:.1%} | "
+            f"| {x.env} | {x.barrier} | {x.round} | {x.R1_verdict} | {x.R1_certified_share:.1%} | "
             f"{x.R3_verdict} | {x.R3_certified_share:.1%} | {x.r1_safe:.4f} | "
-            f"{x.r2_dangerous:.4f} | {x.verify_seconds:.0f} s |"
+            f"{x.r2_dangerous:.4f} | {x.safe_set_share:.3f} | {x.verify_seconds:.0f} s |"
         )
     lines += ["", f"## The filters ({seeds} seeds x the same {episodes} scenarios; 95% "
               "intervals of a new run on new scenarios)", ""]  # fmt: skip

@@ -33,7 +33,8 @@ from cbfirl.barrier.pair import pair_domain, pair_dynamics, pair_functions, pair
 from cbfirl.barrier.training import barrier_loss, satisfaction
 from cbfirl.data import Dataset
 from solvers.certify import CONDITIONS, PairDynamics, Search, certify, doomed, margin
-from solvers.config import ConfigError, require
+from solvers.certify_reference import braking_barrier, fit
+from solvers.config import ConfigError, UsageError, require
 from solvers.qp_filter import FilterConfig
 
 
@@ -92,6 +93,56 @@ def certificate(system, data: Dataset, barrier: Barrier, config: CertifyConfig, 
     }
 
 
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """The reference barrier: the learned barrier's network fitted to a valid CBF.
+
+    The braking-distance barrier of a double integrator's pair with its separating speed
+    capped (:func:`solvers.certify_reference.braking_barrier`); the defaults make it safe at
+    rest from twice the collision radius of the racecars (r + delta = 0.15) with R1's margin
+    0.25 at every relative velocity.
+    """
+
+    c: float = 0.6
+    """The root's offset c: larger is more conservative at speed, with more slack in R3."""
+    floor: float = 0.01
+    """The least argument of the root (its slope at most 1 / (2 sqrt(floor)))."""
+    delta: float = 0.08
+    """The distance beyond the collision radius from which the pair at rest is safe."""
+    cap: float = 0.15
+    """The most a separating speed adds to h (R1: phi(r) + cap < 0)."""
+    steps: int = 5000
+    """Adam steps of the least-squares fit on the pair's domain."""
+
+    def __post_init__(self) -> None:
+        require(self, positive=("c", "floor", "cap", "steps"), nonnegative=("delta",))
+
+
+def reference_barrier(system, data: Dataset, barrier: Barrier, config: ReferenceConfig, *,
+                      margin: float, seed: int = 0) -> tuple[Barrier, float]:  # fmt: skip
+    """A copy of ``barrier`` whose network is fitted to the braking barrier; the fit's loss.
+
+    Least squares on uniform draws of the pair's domain (the demonstrations' box widened by
+    ``margin``, the certificate's); only for a planar double integrator's pair (the
+    racecars'), the braking barrier's robot.
+    """
+    robot = system.robot
+    if pair_dynamics(system, barrier).rates.dims or robot.feature_dim != 4:
+        raise UsageError("--reference: the braking barrier is a planar double integrator's")
+    brake = float(robot.u_max.max())
+    _, target = braking_barrier(barrier.collision_radius, brake=brake, c=config.c,
+                                floor=config.floor, delta=config.delta, cap=config.cap)  # fmt: skip
+    fitted = copy.deepcopy(barrier).double()
+    torch.manual_seed(seed)
+    for layer in fitted.net:
+        if isinstance(layer, torch.nn.Linear):
+            layer.reset_parameters()
+    loss = fit(pair_value(fitted), fitted.net.parameters(), target,
+               pair_domain(system, data, margin), steps=config.steps,
+               generator=torch.Generator().manual_seed(seed))  # fmt: skip
+    return fitted.float().eval(), loss
+
+
 def _new_points(result: dict, limit: int, gen: torch.Generator) -> torch.Tensor:
     """A round's relative states: its counterexamples, then undecided boxes' centres."""
     found = torch.tensor(result["counterexamples"], dtype=torch.float64)
@@ -136,7 +187,7 @@ def certified_training(
     for k in range(config.rounds + 1):
         t0 = time.perf_counter()
         results = certificate(system, data, barrier, config, progress, dyn)
-        rows.append(_row(k, barrier, data, results, time.perf_counter() - t0))
+        rows.append(round_row(k, barrier, data, results, time.perf_counter() - t0))
         if all(r["verdict"] == "certified" for r in results.values()) or k == config.rounds:
             break
         found = _new_points(results["R3"], config.points, gen)
@@ -165,7 +216,8 @@ def certified_training(
     return barrier.eval(), rows
 
 
-def _row(k: int, barrier: Barrier, data: Dataset, results: dict, seconds: float) -> dict:
+def round_row(k: int, barrier: Barrier, data: Dataset, results: dict, seconds: float) -> dict:
+    """Round ``k``'s row: its held-out rates, safe-set share, verdicts, shares and time."""
     with torch.no_grad():
         rates = satisfaction(barrier, data.safe_heldout, data.dangerous_heldout)
         safe_set = float((barrier.h(data.safe_heldout) >= 0).float().mean())

@@ -4,14 +4,17 @@ import copy
 import json
 
 import numpy as np
+import pytest
 import torch
 
 from cbfirl import barrier as barrier_cli
-from cbfirl.barrier import BarrierConfig, certified, train_barrier
+from cbfirl.barrier import BarrierConfig, certified, make_barrier, train_barrier
 from cbfirl.barrier.pair import pair_dynamics
 from cbfirl.data import DataConfig, load_or_generate
 from cbfirl.envs import get_setting, make_env
 from solvers.certify import ConstantRates, PairDynamics, racecar_pair
+from solvers.certify_reference import braking_barrier
+from solvers.config import UsageError
 
 SMALL = DataConfig(env="racecar-8", episodes=8, heldout_episodes=4, num_states=128)
 QUICK = certified.CertifyConfig(boxes=20_000, depth=24, rounds=1, steps=300)
@@ -89,3 +92,28 @@ def test_a_barrier_it_cannot_bound_is_refused_before_training(tmp_path, capsys, 
     assert exit_code(barrier_cli.main, ["--env", "racecar-8", "--out", str(out),
                                         "--certify.rounds", "2"]) == 2  # fmt: skip
     assert "is read only with --certify" in capsys.readouterr().err
+
+
+def test_the_reference_barrier_is_the_learned_form_fitted_to_the_braking_barrier(tmp_path,
+                                                                                 monkeypatch):
+    monkeypatch.setenv("CBFIRL_CACHE", str(tmp_path / "cache"))
+    data = load_or_generate(SMALL)
+    system = make_env("racecar-8").system
+    radius = get_setting("racecar-8").collision_radius
+    form = train_barrier(system, radius, data.safe, data.dangerous, config=BarrierConfig(steps=5))
+    config = certified.ReferenceConfig(steps=300)
+    fitted, loss = certified.reference_barrier(system, data, form, config, margin=0.1)
+    assert type(fitted) is type(form) and torch.equal(fitted.scale, form.scale)
+    assert fitted.state_dict().keys() == form.state_dict().keys()
+    assert not torch.equal(fitted.net[0].weight, form.net[0].weight)  # refitted, form untouched
+    _, target = braking_barrier(radius, c=config.c, floor=config.floor, delta=config.delta,
+                                cap=config.cap)  # fmt: skip
+    q = torch.tensor([[0.5, 0.0, 0.0, 0.0], [0.05, 0.0, 0.0, 0.0], [0.3, 0.0, -0.9, 0.0]])
+    h, expected = certified.pair_value(fitted)(q), target(q.double())
+    assert loss < 0.01 and (expected > 0).tolist() == [True, False, False]
+    # safe far off at rest, not in contact, nor closing fast
+    assert (h > 0).tolist() == [True, False, False]
+    unicycle = make_env("unicycle-8").system
+    with pytest.raises(UsageError, match="planar double integrator"):
+        certified.reference_barrier(unicycle, data, make_barrier(
+            unicycle, radius, BarrierConfig()), config, margin=0.1)

@@ -13,21 +13,26 @@ from studies.profiles import PROFILES
 PAPER = certified.PROFILES["paper"]
 
 
-def test_the_learned_barriers_cells_are_the_ablations_nodes_and_the_others_its_retrained():
+def test_every_cell_filters_the_ablations_runs_on_its_barrier_under_the_certificates_model():
     nodes, rows = certified.build_nodes(PAPER, ["racecar-8"], [1, 2])
     ablation = build_grid(PROFILES["paper"], ["racecar-8"], list(METHODS), [1, 2])
     cells = {(kind, method, seed): node for _, kind, method, seed, node in rows}
+    learned = next(n for n in ablation if n.kind == "barrier")
     for seed in (1, 2):
+        airl = next(n for n in ablation if n.kind == "airl" and n.seed == seed)
         for method in certified.FILTERED:
-            own = next(n for n in ablation if n.kind == method and n.seed == seed)
-            assert cells[("learned", method, seed)] == own
-            other = cells[("certified", method, seed)]
-            assert other.deps[0] == own.deps[0]  # the same AIRL run
-            assert other.deps[1] != own.deps[1] and other.deps[1].kind == "barrier"
+            for kind in certified.BARRIERS:
+                cell = cells[(kind, method, seed)]
+                assert cell.deps[0] == airl  # the ablation's AIRL run
+                assert cell.spec.config.obstacle_model == "constant-velocity"  # the certificate's
+                assert (cell.deps[1] == learned) == (kind == "learned")
     retrained = cells[("certified", "airl+qp", 1)].deps[1]
     assert isinstance(retrained.spec, certified.CertifiedBarrierSpec)
-    assert retrained.deps[1] == cells[("learned", "airl+qp", 1)].deps[1]  # retrained from it
+    assert retrained.deps[1] == learned  # retrained from it
     assert retrained.config["certify"]["rounds"] == 10
+    fitted = cells[("braking", "airl+qp", 1)].deps[1]
+    assert isinstance(fitted.spec, certified.ReferenceBarrierSpec) and fitted.deps[1] == learned
+    assert fitted.kind == "barrier" and fitted.key != retrained.key
     assert len(nodes) == len(set(nodes))
 
 
@@ -53,7 +58,8 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     table = read_episodes(tmp_path / "a/results/certified.episodes.csv.gz")
     assert len(table) == len(runs) * certified.PROFILES["smoke"].episodes
     md = first["results/certified.md"].decode()
-    assert "| racecar-8 | 0 |" in md and "| racecar-8 | 1 |" in md  # the round before, and one
+    assert "| racecar-8 | certified | 0 |" in md and "| racecar-8 | certified | 1 |" in md
+    assert "| racecar-8 | braking | 0 |" in md  # the fitted barrier's one certificate
     meta = json.loads(first["results/certified.json"])
     why = pd.DataFrame(meta["causes"]).set_index(["barrier", "method"])
     counted = table.groupby(["barrier", "method"]).contacts.sum()
