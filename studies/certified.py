@@ -61,8 +61,16 @@ from studies.command import every_node, own_study_main, register_study, run_own_
 from studies.episodes import interval_columns, rows_frame, write_episodes
 from studies.keys import CERTIFY_REVISION, key_content
 from studies.methods import METHODS
-from studies.nodes import FilteredSpec, Node, airl_node, barrier_node, data_node, run_evaluation
-from studies.profiles import SMOKE_PREDICTIVE, StudyProfile
+from studies.nodes import (
+    FilteredSpec,
+    Node,
+    airl_node,
+    barrier_node,
+    data_node,
+    reported_evaluation,
+    run_evaluation,
+)
+from studies.profiles import SMOKE_PREDICTIVE, StudyProfile, reported_episodes
 from studies.report import provenance
 
 FILTERED = ("airl+qp", "airl+predictive")
@@ -249,7 +257,7 @@ class CertifiedProfile(StudyProfile):
 
 
 PROFILES = {
-    "paper": CertifiedProfile(out="."),
+    "paper": CertifiedProfile(report_episodes=500, out="."),  # the ablation's scenarios
     "smoke": CertifiedProfile(
         train_profile="smoke", seeds=2, episodes=20,
         predictive=replace(SMOKE_PREDICTIVE, obstacle_model=MODEL), out="runs/certified-smoke",
@@ -276,11 +284,11 @@ def check_envs(envs: Sequence[str]) -> None:
 def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
     """The study's nodes, and its cells as rows (env, barrier, method, seed, node).
 
-    The learned barrier's rows are the ablation's own nodes; each cell's contacts are
-    attributed by a node of its own (:class:`ContactSpec`, :func:`causes`).
+    Every cell filters the ablation's AIRL runs on the reported episodes; each cell's
+    contacts are attributed by a node of its own (:class:`ContactSpec`, :func:`causes`).
     """
     train = TRAIN_PROFILES[profile.train_profile]
-    evaluation = run_evaluation(profile)
+    evaluation, reported = run_evaluation(profile), reported_evaluation(profile)
     nodes, rows = [], []
     for env in envs:
         data = data_node(profile, env)
@@ -297,7 +305,7 @@ def build_nodes(profile: CertifiedProfile, envs: list[str], seeds: list[int]):
             for name in FILTERED:
                 method = METHODS[name]
                 for kind, barrier in zip(BARRIERS, (learned, certified, braking), strict=True):
-                    node = method.node_for(method.config(profile), evaluation, airl, barrier)
+                    node = method.node_for(method.config(profile), reported, airl, barrier)
                     why = Node(ContactSpec(node.spec), env, seed, deps=(airl, barrier))
                     nodes += [node, why]
                     rows.append((env, kind, name, seed, node))
@@ -452,7 +460,7 @@ def _run(args) -> int:
     meta["rounds"] = json.loads(r.to_json(orient="records"))
     why = causes(study.nodes, results)
     meta["causes"] = json.loads(why.to_json(orient="records"))
-    md = markdown(c, r, why, claimed, profile.episodes, len(study.seeds))
+    md = markdown(c, r, why, claimed, reported_episodes(profile), len(study.seeds))
     runs = pd.DataFrame([{"env": e, "barrier": k, "method": m, "seed": s,
                           "success_rate": results[n]["success_rate"],
                           "collisions_per_episode": results[n]["collisions_per_episode"]}
