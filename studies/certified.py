@@ -184,6 +184,11 @@ h >= 0 but the filter found no input that keeps its conditions (it took the slac
 obstacles at once, or the input bounds); ``feasible``, h >= 0 and an input keeping every
 condition, which the step still took into contact (the discrete step against the
 continuous condition, or a barrier that is not valid there)."""
+LEFT = ("never_safe", "left_infeasible", "left_feasible")
+"""Of the ``outside`` contacts, how the pair left the safe set: ``never_safe``, h < 0 at
+every step before (the episode began outside); else at the last step with h >= 0 the
+filter had no admissible input (``left_infeasible``) or had one (``left_feasible``: where
+a valid barrier's condition, kept, cannot let h fall below 0 but by the discrete step)."""
 
 
 @dataclass(frozen=True)
@@ -204,10 +209,10 @@ class ContactSpec:
         return self.of.evaluation.train_profile
 
     def content(self) -> dict:
-        """The key content: the method, its filter's config and its episodes."""
+        """The key content: the method, its filter's config, its episodes, what it counts."""
         of = self.of
         return {"method": of.method, "filter": of.filter, "config": key_content(of.config),
-                **asdict(of.evaluation)}  # fmt: skip
+                **asdict(of.evaluation), "counts": "left"}  # fmt: skip
 
     def artefact(self, node: Node, folder: Path) -> None:
         """None: it leaves only its counts."""
@@ -233,11 +238,16 @@ class ContactSpec:
         with torch.no_grad():
             h = barrier.pairs(z[..., :1, :].expand_as(z[..., 1:, :]), z[..., 1:, :])
         contact = squared_distances(env.system, states) < env.setting.collision_radius**2
-        counts = dict.fromkeys(CAUSES, 0) | {"safe_in_contact": 0}
+        counts = dict.fromkeys((*CAUSES, *LEFT), 0) | {"safe_in_contact": 0}
         for t, b, k in (contact[1:] & ~contact[:-1]).nonzero().tolist():  # contact at t + 1
             cause = "outside" if h[t, b, k] < 0 else "feasible" if feasible[t][b] else "infeasible"
             counts[cause] += 1
             counts["safe_in_contact"] += int(h[t + 1, b, k] >= 0)  # R1 broken there
+            if cause == "outside":
+                inside = (h[: t + 1, b, k] >= 0).nonzero()
+                s = int(inside[-1]) if len(inside) else None  # the last step with h >= 0
+                counts["never_safe" if s is None else
+                       "left_feasible" if feasible[s][b] else "left_infeasible"] += 1  # fmt: skip
         return counts | {"contacts": sum(counts[c] for c in CAUSES)}
 
 
@@ -365,7 +375,7 @@ def causes(nodes, results) -> pd.DataFrame:
         if isinstance(n.spec, ContactSpec):
             kind = BARRIER_OF.get(type(n.deps[1].spec), "learned")
             out.append({"env": n.env, "barrier": kind, "method": n.spec.of.method, **results[n]})
-    columns = ["contacts", *CAUSES, "safe_in_contact"]
+    columns = ["contacts", *CAUSES, *LEFT, "safe_in_contact"]
     if not out:
         return pd.DataFrame(columns=["env", "barrier", "method", *columns])
     return pd.DataFrame(out).groupby(["env", "barrier", "method"], sort=False)[columns].sum() \
@@ -411,12 +421,14 @@ def markdown(c: pd.DataFrame, r: pd.DataFrame, why: pd.DataFrame, claimed: pd.Da
         )
     lines += ["", "## What precedes each contact (the pair that comes into contact, the state "
               "before it; every seed)", ""]  # fmt: skip
-    lines += ["| env | method | barrier | contacts | h < 0 already | no admissible input "
+    lines += ["| env | method | barrier | contacts | h < 0 already | of them: never safe "
+              "| left with no admissible input | left with one | no admissible input "
               "| an admissible input | h >= 0 in contact |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for x in why.itertuples():
         shares = [f"{n} ({n / x.contacts:.0%})" if x.contacts else "0"
-                  for n in (x.outside, x.infeasible, x.feasible, x.safe_in_contact)]  # fmt: skip
+                  for n in (x.outside, x.never_safe, x.left_infeasible, x.left_feasible,
+                            x.infeasible, x.feasible, x.safe_in_contact)]  # fmt: skip
         lines.append(f"| {x.env} | {METHODS[x.method].label} | {x.barrier} | {x.contacts} | "
                      + " | ".join(shares) + " |")  # fmt: skip
     if len(claimed):

@@ -66,6 +66,7 @@ def test_smoke_study_writes_its_outputs_and_reruns_from_cache(tmp_path, monkeypa
     counted = table.groupby(["barrier", "method"]).contacts.sum()
     assert (why.contacts == counted.reindex(why.index)).all()  # the replay is the evaluation
     assert (why[list(certified.CAUSES)].sum(axis=1) == why.contacts).all()
+    assert (why[list(certified.LEFT)].sum(axis=1) == why.outside).all()  # each outside one
     assert "## What precedes each contact" in md
     claims = pd.read_csv(tmp_path / "a/results/certified.claims.csv")
     assert set(claims.id) == {c.id for c in certified.claims(["racecar-8"])}
