@@ -267,7 +267,7 @@ class CertifiedProfile(StudyProfile):
 
 
 PROFILES = {
-    "paper": CertifiedProfile(report_episodes=500, out="."),  # the ablation's scenarios
+    "paper": CertifiedProfile(out="."),
     "smoke": CertifiedProfile(
         train_profile="smoke", seeds=2, episodes=20,
         predictive=replace(SMOKE_PREDICTIVE, obstacle_model=MODEL), out="runs/certified-smoke",

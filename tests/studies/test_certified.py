@@ -8,6 +8,7 @@ from studies import certified
 from studies.episodes import read_episodes
 from studies.grid import build_grid
 from studies.methods import METHODS
+from studies.nodes import reported_evaluation
 from studies.profiles import PROFILES
 
 PAPER = certified.PROFILES["paper"]
@@ -25,7 +26,7 @@ def test_every_cell_filters_the_ablations_runs_on_its_barrier_under_the_certific
                 cell = cells[(kind, method, seed)]
                 assert cell.deps[0] == airl  # the ablation's AIRL run
                 assert cell.spec.config.obstacle_model == "constant-velocity"  # the certificate's
-                assert cell.spec.evaluation.episodes == 500  # the ablation's reported scenarios
+                assert cell.spec.evaluation == reported_evaluation(PAPER)  # its reported ones
                 assert (cell.deps[1] == learned) == (kind == "learned")
     retrained = cells[("certified", "airl+qp", 1)].deps[1]
     assert isinstance(retrained.spec, certified.CertifiedBarrierSpec)
