@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -17,7 +19,9 @@ PAPER = robustness.PROFILES["paper"]
 
 def test_the_known_models_cells_on_the_training_scene_are_the_ablations_nodes():
     _, rows = robustness.build_nodes(PAPER, ["racecar-8"], [1])
-    ablation = {n.kind: n for n in build_grid(PROFILES["paper"], ["racecar-8"], list(METHODS), [1])}
+    # on the ablation's runs' own scenarios, which the robustness study reports on
+    on_100 = replace(PROFILES["paper"], report_episodes=PAPER.report_episodes)
+    ablation = {n.kind: n for n in build_grid(on_100, ["racecar-8"], list(METHODS), [1])}
     on_training = {(m, model): node for _, scene, m, model, _, node in rows if scene == "racecar-8"}
     assert on_training[("airl", ALONE)] == ablation["airl"]
     assert on_training[("cbfirl", ALONE)] == ablation["cbfirl"]
