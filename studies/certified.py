@@ -82,6 +82,13 @@ MODEL = "constant-velocity"
 """The filters' obstacle model: the certificate's (R3 with the obstacle's velocity held)."""
 
 
+def _data_and_barrier(train_profile: str, node: Node, deps: dict[str, Path]):
+    """A barrier node's demonstrations and the barrier it starts from (its dependency's)."""
+    episodes = TRAIN_PROFILES[train_profile].data_episodes
+    data = load_or_generate(DataConfig(env=node.env, episodes=episodes))
+    return data, load_barrier(deps["barrier"] / "barrier.pt", env=node.env)[0]
+
+
 @dataclass(frozen=True)
 class CertifiedBarrierSpec:
     """A barrier node retrained on the verifier's counterexamples from a barrier node.
@@ -113,9 +120,7 @@ class CertifiedBarrierSpec:
 
     def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
         """Verify and retrain round after round; the rounds and the held-out R1 and R2'."""
-        episodes = TRAIN_PROFILES[self.train_profile].data_episodes
-        data = load_or_generate(DataConfig(env=node.env, episodes=episodes))
-        start, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+        data, start = _data_and_barrier(self.train_profile, node, deps)
         barrier, rounds = certified_training(
             make_env(node.env).system, data, start, self.certify, margin=self.barrier.margin,
             batch_size=self.barrier.batch_size, seed=self.barrier.seed,
@@ -157,9 +162,7 @@ class ReferenceBarrierSpec:
 
     def compute(self, node: Node, folder: Path, deps: dict[str, Path]) -> dict:
         """Fit, verify R1 and R3 once; the round's row and the fit's loss."""
-        episodes = TRAIN_PROFILES[self.train_profile].data_episodes
-        data = load_or_generate(DataConfig(env=node.env, episodes=episodes))
-        form, _ = load_barrier(deps["barrier"] / "barrier.pt", env=node.env)
+        data, form = _data_and_barrier(self.train_profile, node, deps)
         system = make_env(node.env).system
         t0 = time.perf_counter()
         barrier, loss = reference_barrier(system, data, form, self.reference,
