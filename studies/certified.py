@@ -74,7 +74,7 @@ from studies.profiles import SMOKE_PREDICTIVE, StudyProfile, reported_episodes
 from studies.report import provenance
 
 FILTERED = ("airl+qp", "airl+predictive")
-"""The filtered methods put on both barriers."""
+"""The filtered methods put on every barrier."""
 BARRIERS = ("learned", "certified", "braking")
 """The barrier column: the ablation's, the one retrained on the counterexamples, and the
 learned barrier's network fitted to the capped braking barrier (:class:`ReferenceBarrierSpec`)."""
@@ -171,10 +171,10 @@ class ReferenceBarrierSpec:
         results = certificate(system, data, barrier, self.certify)
         row = round_row(0, barrier, data, results, time.perf_counter() - t0)
         rounds = [row | {"fit_loss": loss, "fit_seconds": fit_seconds}]
+        heldout = {k: row[k] for k in ("r1_safe", "r2_dangerous")}
         save_barrier(barrier, folder / "barrier.pt", env=node.env,
-                     extra={"heldout": {k: row[k] for k in ("r1_safe", "r2_dangerous")},
-                            "rounds": rounds})  # fmt: skip
-        return {"heldout": {k: row[k] for k in ("r1_safe", "r2_dangerous")}, "rounds": rounds}
+                     extra={"heldout": heldout, "rounds": rounds})  # fmt: skip
+        return {"heldout": heldout, "rounds": rounds}
 
 
 BARRIER_OF = {CertifiedBarrierSpec: "certified", ReferenceBarrierSpec: "braking"}

@@ -128,7 +128,8 @@ def reference_barrier(system, data: Dataset, barrier: Barrier, config: Reference
     """
     robot = system.robot
     if pair_dynamics(system, barrier).rates.dims or robot.feature_dim != 4:
-        raise UsageError("--reference: the braking barrier is a planar double integrator's")
+        raise UsageError("the reference barrier is a planar double integrator's braking "
+                         "barrier; this robot's pair is not one")
     brake = float(robot.u_max.max())
     _, target = braking_barrier(barrier.collision_radius, brake=brake, c=config.c,
                                 floor=config.floor, delta=config.delta, cap=config.cap)  # fmt: skip
