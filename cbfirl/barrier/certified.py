@@ -29,7 +29,13 @@ from dataclasses import dataclass
 import torch
 
 from cbfirl.barrier.models import Barrier
-from cbfirl.barrier.pair import pair_domain, pair_dynamics, pair_functions, pair_value
+from cbfirl.barrier.pair import (
+    is_racecar_like,
+    pair_domain,
+    pair_dynamics,
+    pair_functions,
+    pair_value,
+)
 from cbfirl.barrier.training import barrier_loss, satisfaction
 from cbfirl.data import Dataset
 from solvers.certify import CONDITIONS, PairDynamics, Search, certify, doomed, margin
@@ -127,7 +133,7 @@ def reference_barrier(system, data: Dataset, barrier: Barrier, config: Reference
     racecars'), the braking barrier's robot.
     """
     robot = system.robot
-    if pair_dynamics(system, barrier).rates.dims or robot.feature_dim != 4:
+    if not (is_racecar_like(robot) and robot.dim == 2):
         raise UsageError("the reference barrier is a planar double integrator's braking "
                          "barrier; this robot's pair is not one")
     brake = float(robot.u_max.max())

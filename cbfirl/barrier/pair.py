@@ -190,7 +190,7 @@ def _varying(robot: ControlAffineRobot, s: torch.Tensor, nq: int) -> tuple[int, 
     return tuple(found)
 
 
-def _is_racecar_like(robot) -> bool:
+def is_racecar_like(robot) -> bool:
     """A linear robot s = (p, v) with s' = [v, B u]: its obstacle moves as its own drift."""
     if not hasattr(robot, "A") or not robot.readout_is_state or robot.feature_dim != robot.n:
         return False
@@ -223,7 +223,7 @@ def pair_dynamics(system, barrier: Barrier, data: Dataset | None = None,
                   radius=barrier.collision_radius)  # fmt: skip
     if known:
         return known_pair(system, common)
-    if _is_racecar_like(robot):
+    if is_racecar_like(robot):
         return PairDynamics(robot.A, ConstantRates(robot.B), **common)
     gen = torch.Generator().manual_seed(0)
     if data is None:
